@@ -1,0 +1,20 @@
+"""The ``audit`` subcommands, one module each.
+
+Each module defines ``add_arguments(parser)`` and ``run(args) -> int`` and keeps
+heavy imports inside ``run`` so that building the parser stays instant.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class CommandInfo:
+    module: str
+    summary: str
+
+
+COMMANDS: dict[str, CommandInfo] = {
+    "train": CommandInfo("audit.commands.train", "Train a classifier with a named recipe."),
+}

@@ -1,0 +1,88 @@
+"""``audit train``: train a classifier with a named recipe and save it with metadata."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from model.recipes import RECIPES
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True, help="folder with one sub-folder per class")
+    p.add_argument("--recipe", default="strong", choices=sorted(RECIPES),
+                   help="named recipe (default: strong)")
+    p.add_argument("--out", required=True, help="model file to write (.keras)")
+    p.add_argument("--epochs", type=int, help="override the recipe's epoch count")
+    p.add_argument("--seed", type=int, default=0, help="seed for split, augmentation, init")
+    p.add_argument("--weights", default="imagenet",
+                   help="backbone weights: imagenet (default), none, or a .h5 path")
+    p.add_argument("--skip-bad", action="store_true",
+                   help="skip unreadable images and record them instead of failing")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from audit.errors import ConfigError
+    from audit.progress import bar, say
+    from audit.provenance import library_versions, utc_now
+    from model.classifier import train
+    from model.data import load_dataset
+    from model.recipes import get_recipe
+    from model.store import save_classifier
+
+    out = Path(args.out)
+    if out.suffix not in (".keras", ".h5"):
+        raise ConfigError(f"--out must end in .keras (or .h5). Received `--out={args.out}`")
+    if args.epochs is not None and args.epochs < 1:
+        raise ConfigError(f"--epochs must be >= 1. Received `--epochs={args.epochs}`")
+    recipe = get_recipe(args.recipe).with_overrides(epochs=args.epochs)
+    weights = None if args.weights == "none" else args.weights
+    started = utc_now()
+    t0 = time.perf_counter()
+    say(f"loading {args.data} at {recipe.image_size} px", args.quiet)
+    data = load_dataset(args.data, recipe.image_size, skip_bad=args.skip_bad)
+    for b in data.bad:
+        say(f"skipped {b.path}: {b.reason}", args.quiet)
+    n_train = round(len(data.paths) * recipe.split[0])
+    total = n_train * (recipe.augment_views + 1) + (len(data.paths) - n_train)
+    epochs_seen: list[int] = []
+
+    def on_epoch(epoch: int, logs: dict) -> None:
+        epochs_seen.append(epoch)
+        if not args.quiet:
+            val = f" val_acc {logs['val_accuracy']:.3f}" if "val_accuracy" in logs else ""
+            say(f"epoch {epoch}/{recipe.epochs} loss {logs['loss']:.4f} "
+                f"acc {logs['accuracy']:.3f}{val}")
+
+    with bar(total, "backbone features", args.quiet) as advance:
+        result = train(data, recipe, seed=args.seed, weights=weights,
+                       on_items=advance, on_epoch=on_epoch)
+    meta = {
+        "classes": data.classes,
+        "image_size": recipe.image_size,
+        "preprocessing": recipe.preprocessing,
+        "recipe": recipe.to_dict(),
+        "seed": args.seed,
+        "weights": args.weights,
+        "data": {**data.describe(), "split": {
+            "fractions": list(recipe.split), "seed": args.seed,
+            "counts": {k: len(v) for k, v in result.split.items()},
+            "paths": result.split}},
+        "history": result.history,
+        "metrics": result.metrics,
+        "timings_s": {k: round(v, 3) for k, v in result.timings.items()},
+        "trained_at": started,
+        "wall_time_s": round(time.perf_counter() - t0, 2),
+        "libraries": library_versions(),
+    }
+    save_classifier(result.model, meta, out)
+    m = result.metrics
+    held = "test" if "test" in m else "val"
+    worst = min((r, c) for c, r in m[held]["recall"].items() if r is not None)
+    print(f"trained {recipe.name} in {meta['wall_time_s']:.0f}s: "
+          f"train acc {m['train']['accuracy']:.3f}, {held} acc {m[held]['accuracy']:.3f} "
+          f"(n={m[held]['n']}), worst {held} recall {worst[1]} {worst[0]:.3f} -> {out}")
+    return 0

@@ -1,0 +1,293 @@
+"""Building and training the MobileNetV2 classifier.
+
+Training never runs the frozen part of the network more than once per image
+view: its output is cached in one forward pass and only the trainable top
+(the head, plus the last backbone blocks when a recipe fine-tunes them) is
+fitted on the cache for N epochs. The top model shares its layers with the
+full model, so training it trains the full model that is saved.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from audit.errors import ConfigError, ModelError
+from model.data import Dataset, stratified_split
+from model.predict import compiled_forward, run_batches
+from model.recipes import Recipe
+
+_ALPHAS = (0.35, 0.5, 0.75, 1.0, 1.3, 1.4)
+_WEIGHTS_HINT = (
+    "set KERAS_HOME to a Keras cache holding "
+    "models/mobilenet_v2_weights_tf_dim_ordering_tf_kernels_{alpha}_224_no_top.h5, "
+    "connect to the internet, or pass --weights PATH"
+)
+
+
+def _check_build_args(image_size: int, alpha: float, weights: str | None) -> None:
+    if not isinstance(image_size, int) or image_size < 32:
+        raise ConfigError(f"image size must be an integer >= 32. Received `{image_size=}`")
+    if alpha not in _ALPHAS:
+        raise ConfigError(f"alpha must be one of {_ALPHAS}. Received `{alpha=}`")
+    if weights not in (None, "none", "imagenet"):
+        import os
+
+        if not os.path.isfile(weights):
+            raise ConfigError(
+                f"weights file {weights} does not exist",
+                "pass --weights imagenet, none, or the path of a MobileNetV2 no-top .h5 file",
+            )
+
+
+def build_backbone(image_size: int, alpha: float, weights: str | None):
+    """MobileNetV2 without its top, at any square input size.
+
+    ``weights="imagenet"`` goes through Keras' standard loading path (download,
+    or the Keras cache under ``KERAS_HOME``) for the 224 px checkpoint, which is
+    then reused at other sizes: convolution weights do not depend on input size.
+    """
+    import keras
+
+    _check_build_args(image_size, alpha, weights)
+    shape = (image_size, image_size, 3)
+    app = keras.applications.MobileNetV2
+    if weights in (None, "none"):
+        return app(input_shape=shape, alpha=alpha, include_top=False, weights=None)
+    if weights == "imagenet":
+        try:
+            ref = app(input_shape=(224, 224, 3), alpha=alpha, include_top=False, weights="imagenet")
+        except Exception as exc:  # Keras raises bare Exception on a failed download.
+            raise ModelError(
+                f"could not load ImageNet weights for MobileNetV2 alpha {alpha} ({exc})",
+                _WEIGHTS_HINT.format(alpha=alpha),
+            ) from None
+        if image_size == 224:
+            return ref
+        net = app(input_shape=shape, alpha=alpha, include_top=False, weights=None)
+        net.set_weights(ref.get_weights())
+        return net
+    try:
+        return app(input_shape=shape, alpha=alpha, include_top=False, weights=weights)
+    except (ValueError, OSError) as exc:
+        raise ModelError(
+            f"{weights}: not MobileNetV2 alpha {alpha} no-top weights ({exc})",
+            "pass the .h5 file matching the recipe's alpha",
+        ) from None
+
+
+def build_network(recipe: Recipe, n_classes: int, weights: str | None = "imagenet"):
+    """Backbone + GlobalAveragePooling -> Dropout -> Dense ReLU -> Dense softmax.
+
+    The backbone is frozen up to ``recipe.finetune_from`` (all of it when None);
+    batch-norm layers stay frozen everywhere.
+    """
+    import keras
+
+    if n_classes < 2:
+        raise ConfigError(f"need at least 2 classes to train. Received `{n_classes=}`")
+    base = build_backbone(recipe.image_size, recipe.alpha, weights)
+    x = keras.layers.GlobalAveragePooling2D(name="pool")(base.output)
+    x = keras.layers.Dropout(recipe.dropout, name="dropout")(x)
+    x = keras.layers.Dense(recipe.dense_units, activation="relu", name="fc")(x)
+    out = keras.layers.Dense(n_classes, activation="softmax", name="predictions")(x)
+    model = keras.Model(base.input, out, name=f"waste_{recipe.name}")
+    names = [layer.name for layer in base.layers]
+    if recipe.finetune_from is not None and recipe.finetune_from not in names:
+        raise ConfigError(
+            f"layer {recipe.finetune_from!r} is not in MobileNetV2. "
+            f"Received `finetune_from={recipe.finetune_from!r}`"
+        )
+    first = names.index(recipe.finetune_from) + 1 if recipe.finetune_from else len(names)
+    for i, layer in enumerate(base.layers):
+        layer.trainable = i >= first and not isinstance(layer, keras.layers.BatchNormalization)
+    return model
+
+
+def _cut(model, recipe: Recipe):
+    """(extractor, top): the frozen part and the trainable part of ``model``."""
+    import keras
+
+    layer = recipe.finetune_from or "pool"
+    cut = model.get_layer(layer).output
+    return keras.Model(model.input, cut), keras.Model(cut, model.output)
+
+
+@dataclass
+class TrainResult:
+    """A trained model and what to record about it."""
+
+    model: object
+    history: list[dict]
+    split: dict[str, list[str]]
+    metrics: dict
+    timings: dict = field(default_factory=dict)
+
+
+class _EpochProgress:
+    """Adapter from Keras' callback API to a plain ``progress(epoch, logs)`` function."""
+
+    def __new__(cls, report: Callable[[int, dict], None]):
+        import keras
+
+        class _CB(keras.callbacks.Callback):
+            def on_epoch_end(self, epoch, logs=None):
+                report(epoch + 1, dict(logs or {}))
+
+        return _CB()
+
+
+def _features(extractor, recipe, images, seed, views, progress) -> np.ndarray:
+    from model.augment import augment_batch
+
+    forward = compiled_forward(extractor, recipe.preprocessing)
+    out = []
+    for view in range(views + 1):
+        if view == 0:
+            out.append(run_batches(forward, images, 64, progress))
+            continue
+        chunks = []
+        for b, start in enumerate(range(0, len(images), 64)):
+            batch = augment_batch(images[start : start + 64], seed, view, b)
+            chunks.append(run_batches(forward, batch, 64, progress))
+        out.append(np.concatenate(chunks))
+    return np.concatenate(out)
+
+
+def _accuracy_report(proba: np.ndarray, labels: np.ndarray, classes: list[str]) -> dict:
+    pred = proba.argmax(axis=1)
+    recall = {
+        c: (float(np.mean(pred[labels == k] == k)) if np.any(labels == k) else None)
+        for k, c in enumerate(classes)
+    }
+    return {"n": int(len(labels)), "accuracy": float(np.mean(pred == labels)), "recall": recall}
+
+
+def train(
+    data: Dataset,
+    recipe: Recipe,
+    *,
+    seed: int = 0,
+    weights: str | None = "imagenet",
+    cached: bool = True,
+    on_items: Callable[[int], None] | None = None,
+    on_epoch: Callable[[int, dict], None] | None = None,
+) -> TrainResult:
+    """Train ``recipe`` on ``data``'s training split.
+
+    Parameters
+    ----------
+    data : Dataset
+        Decoded at ``recipe.image_size``.
+    recipe : Recipe
+    seed : int
+        Fixes the split, the augmentation, initialisation and shuffling.
+    weights : {"imagenet", "none"} or path
+    cached : bool, default=True
+        Train the top on cached features (fast). ``False`` runs plain
+        ``model.fit`` over images (kept for the benchmark; no augmentation).
+    on_items, on_epoch : callable, optional
+        Progress: items forwarded, and (epoch, logs) after each epoch.
+
+    Returns
+    -------
+    TrainResult
+        ``metrics`` holds accuracy and per-class recall on each split, computed
+        in inference mode.
+    """
+    import keras
+    import tensorflow as tf
+    from sklearn.utils.class_weight import compute_class_weight
+
+    if data.images.shape[1] != recipe.image_size:
+        raise ConfigError(
+            f"data decoded at {data.images.shape[1]} px but recipe {recipe.name!r} "
+            f"needs {recipe.image_size} px"
+        )
+    if not cached and recipe.augment_views:
+        raise ConfigError("plain fit supports recipes without augmentation only")
+    keras.utils.set_random_seed(seed)
+    tf.config.experimental.enable_op_determinism()
+    n_classes = len(data.classes)
+    parts = stratified_split(data.labels, recipe.split, seed)
+    names = ("train", "val", "test")
+    idx = dict(zip(names, parts))
+    if len(idx["train"]) == 0:
+        raise ConfigError(f"the training split is empty. Received `split={recipe.split}`")
+    model = build_network(recipe, n_classes, weights)
+    onehot = np.eye(n_classes, dtype=np.float32)
+    y = {k: data.labels[v] for k, v in idx.items()}
+    class_weight = None
+    if recipe.class_weight:
+        present = np.unique(y["train"])
+        w = compute_class_weight("balanced", classes=present, y=y["train"])
+        class_weight = {int(c): float(v) for c, v in zip(present, w)}
+    if recipe.weight_decay:
+        opt = keras.optimizers.AdamW(recipe.learning_rate, weight_decay=recipe.weight_decay)
+    else:
+        opt = keras.optimizers.Adam(recipe.learning_rate)
+    loss = keras.losses.CategoricalCrossentropy(label_smoothing=recipe.label_smoothing)
+    callbacks = []
+    if on_epoch is not None:
+        callbacks.append(_EpochProgress(on_epoch))
+    has_val = len(idx["val"]) > 0
+    if recipe.early_stopping_patience and has_val:
+        callbacks.append(keras.callbacks.EarlyStopping(
+            monitor="val_loss", patience=recipe.early_stopping_patience,
+            restore_best_weights=True))
+
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    if cached:
+        extractor, top = _cut(model, recipe)
+        feats = {
+            k: _features(extractor, recipe, data.images[v], seed,
+                         recipe.augment_views if k == "train" else 0, on_items)
+            for k, v in idx.items() if len(v)
+        }
+        timings["features_s"] = time.perf_counter() - t0
+        y_train = np.tile(y["train"], recipe.augment_views + 1)
+        top.compile(optimizer=opt, loss=loss, metrics=["accuracy"])
+        t1 = time.perf_counter()
+        fit = top.fit(
+            feats["train"], onehot[y_train],
+            validation_data=(feats["val"], onehot[y["val"]]) if has_val else None,
+            epochs=recipe.epochs, batch_size=recipe.batch_size, shuffle=True,
+            class_weight=class_weight, callbacks=callbacks, verbose=0,
+        )
+        timings["fit_s"] = time.perf_counter() - t1
+        clean = {k: f[: len(idx[k])] for k, f in feats.items()}
+        top_fwd = tf.function(lambda f: top(f, training=False), reduce_retracing=True)
+        proba = {k: run_batches(top_fwd, f, 256) for k, f in clean.items()}
+    else:
+        forward = compiled_forward(model, recipe.preprocessing)
+
+        def pixels(k):
+            # The preprocessing must match the cached path exactly.
+            from model.preprocess import preprocess_input
+
+            return preprocess_input(data.images[idx[k]], recipe.preprocessing).numpy()
+
+        model.compile(optimizer=opt, loss=loss, metrics=["accuracy"])
+        fit = model.fit(
+            pixels("train"), onehot[y["train"]],
+            validation_data=(pixels("val"), onehot[y["val"]]) if has_val else None,
+            epochs=recipe.epochs, batch_size=recipe.batch_size, shuffle=True,
+            class_weight=class_weight, callbacks=callbacks, verbose=0,
+        )
+        timings["fit_s"] = time.perf_counter() - t0
+        proba = {k: run_batches(forward, data.images[v], 64) for k, v in idx.items() if len(v)}
+    timings["total_s"] = time.perf_counter() - t0
+
+    history = [
+        {"epoch": e + 1, **{k: float(v[e]) for k, v in fit.history.items()}}
+        for e in range(len(fit.history.get("loss", [])))
+    ]
+    metrics = {k: _accuracy_report(p, y[k], data.classes) for k, p in proba.items()}
+    if "train" in metrics and "val" in metrics:
+        metrics["train_val_gap"] = metrics["train"]["accuracy"] - metrics["val"]["accuracy"]
+    split = {k: [data.paths[i] for i in v] for k, v in idx.items()}
+    return TrainResult(model=model, history=history, split=split, metrics=metrics, timings=timings)

@@ -1,0 +1,323 @@
+"""Image folders: scanning, decoding, fingerprinting and splitting.
+
+A dataset is a folder with one sub-folder per class (``root/<class>/<image>``).
+Images are decoded once, with EXIF orientation applied, converted to RGB and
+resized to a square of ``image_size`` pixels, into a ``uint8`` array of shape
+``(n_images, image_size, image_size, 3)``. Items keep a stable order: classes
+sorted by name, files sorted by name inside each class.
+
+Files that cannot be used are never dropped silently: a corrupt, truncated,
+zero-byte or non-image file raises :class:`~audit.errors.DataError` naming it,
+or, with ``skip_bad=True``, is left out and recorded in ``Dataset.bad``.
+Hidden files (``.DS_Store``) and nested folders are recorded in
+``Dataset.ignored``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import warnings
+from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from audit.errors import DataError
+
+IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".webp")
+
+_NOT_A_FOLDER = "data folder {0} does not exist or is not a folder"
+_NO_CLASSES = "data folder {0} has no class sub-folders"
+_EMPTY_CLASS = "class folder {0} holds no images"
+_LAYOUT_HINT = "expected one sub-folder per class, e.g. DIR/glass/img1.jpg"
+_BAD_FILE_HINT = "remove or replace it, or pass --skip-bad to skip and record it"
+
+
+@dataclass(frozen=True)
+class BadFile:
+    """A file that could not be used, with the reason."""
+
+    path: str
+    reason: str
+
+
+@dataclass
+class Dataset:
+    """Decoded images of one folder.
+
+    Attributes
+    ----------
+    root : str
+        The folder the images came from.
+    classes : list of str
+        Class names in label order (sorted).
+    paths : list of str
+        Paths relative to ``root``, shape ``(n_images,)``, in item order.
+    labels : ndarray of shape (n_images,), dtype int64
+        Index into ``classes`` for each item.
+    images : ndarray of shape (n_images, size, size, 3), dtype uint8
+        RGB pixels in [0, 255].
+    fingerprint : str
+        sha256 over the sorted relative paths and contents of the used files.
+    bad : list of BadFile
+        Files skipped with ``skip_bad=True``.
+    ignored : list of BadFile
+        Hidden files and nested folders that were not read.
+    """
+
+    root: str
+    classes: list[str]
+    paths: list[str]
+    labels: np.ndarray
+    images: np.ndarray
+    fingerprint: str
+    bad: list[BadFile] = field(default_factory=list)
+    ignored: list[BadFile] = field(default_factory=list)
+
+    @property
+    def class_counts(self) -> dict[str, int]:
+        """Number of images per class, in class order."""
+        counts = np.bincount(self.labels, minlength=len(self.classes))
+        return {c: int(n) for c, n in zip(self.classes, counts)}
+
+    def subset(self, index: np.ndarray) -> Dataset:
+        """The items at ``index`` (same classes; fingerprint of the parent)."""
+        index = np.asarray(index, dtype=np.int64)
+        return Dataset(
+            root=self.root,
+            classes=self.classes,
+            paths=[self.paths[i] for i in index],
+            labels=self.labels[index],
+            images=self.images[index],
+            fingerprint=self.fingerprint,
+            bad=self.bad,
+            ignored=self.ignored,
+        )
+
+    def describe(self) -> dict:
+        """A JSON-ready summary: root, fingerprint, counts, bad and ignored files."""
+        counts = self.class_counts
+        nonzero = [n for n in counts.values() if n > 0]
+        return {
+            "root": self.root,
+            "fingerprint": self.fingerprint,
+            "n_items": len(self.paths),
+            "classes": self.classes,
+            "class_counts": counts,
+            "imbalance_ratio": (max(nonzero) / min(nonzero)) if nonzero else None,
+            "bad_files": [vars(b) for b in self.bad],
+            "ignored_files": [vars(b) for b in self.ignored],
+        }
+
+
+def scan_folder(root: str | os.PathLike) -> tuple[list[str], list[tuple[str, str]], list[BadFile]]:
+    """List a class-per-folder tree without reading any image.
+
+    Returns
+    -------
+    classes : list of str
+        Sorted class folder names.
+    files : list of (relative path, class name)
+        Candidate files, sorted by class then name.
+    ignored : list of BadFile
+        Hidden files, loose files at the top level and nested folders.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise DataError(_NOT_A_FOLDER.format(root), _LAYOUT_HINT)
+    classes: list[str] = []
+    files: list[tuple[str, str]] = []
+    ignored: list[BadFile] = []
+    for entry in sorted(root.iterdir(), key=lambda p: p.name):
+        if entry.name.startswith("."):
+            continue
+        if not entry.is_dir():
+            ignored.append(BadFile(entry.name, "file outside a class folder"))
+            continue
+        classes.append(entry.name)
+        for item in sorted(entry.iterdir(), key=lambda p: p.name):
+            rel = f"{entry.name}/{item.name}"
+            if item.name.startswith("."):
+                ignored.append(BadFile(rel, "hidden file"))
+            elif item.is_dir():
+                ignored.append(BadFile(rel, "nested folder (only files directly in a class folder are read)"))
+            else:
+                files.append((rel, entry.name))
+    if not classes:
+        raise DataError(_NO_CLASSES.format(root), _LAYOUT_HINT)
+    return classes, files, ignored
+
+
+def decode_image(path: str | os.PathLike, image_size: int) -> np.ndarray:
+    """Decode one image file to RGB ``uint8`` of shape (image_size, image_size, 3).
+
+    EXIF orientation is applied before resizing (bilinear, antialiased).
+
+    Raises
+    ------
+    DataError
+        If the file is empty, not an image, truncated or corrupt.
+    """
+    from PIL import Image, ImageOps, UnidentifiedImageError
+
+    path = Path(path)
+    if path.suffix.lower() not in IMAGE_EXTENSIONS:
+        raise DataError(
+            f"{path}: not an image file (extension {path.suffix or 'none'}; "
+            f"expected one of {', '.join(IMAGE_EXTENSIONS)})",
+            _BAD_FILE_HINT,
+        )
+    if path.stat().st_size == 0:
+        raise DataError(f"{path}: zero-byte file", _BAD_FILE_HINT)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            with Image.open(path) as im:
+                im = ImageOps.exif_transpose(im)
+                im = im.convert("RGB").resize((image_size, image_size), Image.BILINEAR)
+                return np.asarray(im, dtype=np.uint8)
+    except UnidentifiedImageError:
+        raise DataError(f"{path}: not a readable image", _BAD_FILE_HINT) from None
+    except (OSError, SyntaxError, ValueError, Image.DecompressionBombWarning) as exc:
+        raise DataError(f"{path}: corrupt or truncated image ({exc})", _BAD_FILE_HINT) from None
+
+
+def file_fingerprint(root: str | os.PathLike, rel_paths: list[str]) -> str:
+    """sha256 over the sorted relative paths and the bytes of each file."""
+    digest = hashlib.sha256()
+    for rel in sorted(rel_paths):
+        digest.update(rel.encode("utf-8") + b"\0")
+        digest.update(hashlib.sha256(Path(root, rel).read_bytes()).digest())
+    return digest.hexdigest()
+
+
+def load_dataset(
+    root: str | os.PathLike,
+    image_size: int,
+    *,
+    skip_bad: bool = False,
+    classes: list[str] | None = None,
+    workers: int = 4,
+) -> Dataset:
+    """Scan, decode and fingerprint an image folder.
+
+    Parameters
+    ----------
+    root : path
+        Folder with one sub-folder per class.
+    image_size : int
+        Side of the square the images are resized to, in pixels.
+    skip_bad : bool, default=False
+        Skip unreadable files and record them instead of raising.
+    classes : list of str, optional
+        The class order a model expects. Every data class must be in it;
+        classes of the model that the data lacks are allowed (their count is 0).
+    workers : int, default=4
+        Decoding threads (PIL releases the GIL while decoding).
+
+    Raises
+    ------
+    DataError
+        Wrong layout, an empty class folder, a bad file (without
+        ``skip_bad``), or a data class the model does not know.
+    """
+    root = Path(root)
+    found, files, ignored = scan_folder(root)
+    if classes is None:
+        classes = found
+    else:
+        unknown = [c for c in found if c not in classes]
+        if unknown:
+            raise DataError(
+                f"data folder {root} has classes the model does not know: {unknown}; "
+                f"the model's classes are {classes}",
+                "audit data with the model's classes, or retrain the model on these classes",
+            )
+    counts = Counter(c for _, c in files)
+    for c in found:
+        if counts[c] == 0:
+            raise DataError(_EMPTY_CLASS.format(root / c), "add images or remove the folder")
+
+    def _decode(rel: str) -> np.ndarray | BadFile:
+        try:
+            return decode_image(root / rel, image_size)
+        except DataError as exc:
+            if not skip_bad:
+                raise
+            return BadFile(rel, exc.message.split(": ", 1)[-1])
+
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        decoded = list(pool.map(_decode, [rel for rel, _ in files]))
+
+    bad = [d for d in decoded if isinstance(d, BadFile)]
+    keep = [(f, d) for f, d in zip(files, decoded) if not isinstance(d, BadFile)]
+    kept_counts = Counter(c for (_, c), _ in keep)
+    for c in found:
+        if kept_counts[c] == 0:
+            raise DataError(
+                _EMPTY_CLASS.format(root / c) + " that could be read",
+                "replace the unreadable files listed with --skip-bad",
+            )
+    index = {c: i for i, c in enumerate(classes)}
+    paths = [rel for (rel, _), _ in keep]
+    images = (
+        np.stack([d for _, d in keep])
+        if keep
+        else np.zeros((0, image_size, image_size, 3), np.uint8)
+    )
+    return Dataset(
+        root=str(root),
+        classes=list(classes),
+        paths=paths,
+        labels=np.array([index[c] for (_, c), _ in keep], dtype=np.int64),
+        images=images,
+        fingerprint=file_fingerprint(root, paths),
+        bad=bad,
+        ignored=ignored,
+    )
+
+
+def stratified_split(
+    labels: np.ndarray, fractions: tuple[float, ...], seed: int
+) -> list[np.ndarray]:
+    """Split item indices into parts with the same class mix, deterministically.
+
+    Parameters
+    ----------
+    labels : ndarray of shape (n_items,)
+        Class index per item.
+    fractions : tuple of float
+        Share of items per part, e.g. ``(0.7, 0.15, 0.15)``; must sum to 1.
+    seed : int
+        The same seed and labels always give the same parts.
+
+    Returns
+    -------
+    list of ndarray of int64
+        Sorted indices of each part, in the order of ``fractions``.
+
+    Every class is split on its own (largest-remainder rounding), so each part
+    gets its share of every class, even the rare ones.
+    """
+    fractions = tuple(float(f) for f in fractions)
+    if any(f < 0 for f in fractions) or abs(sum(fractions) - 1.0) > 1e-6:
+        raise DataError(f"split fractions must be >= 0 and sum to 1; received {fractions}")
+    rng = np.random.default_rng(seed)
+    parts: list[list[int]] = [[] for _ in fractions]
+    labels = np.asarray(labels)
+    for c in np.unique(labels):
+        members = np.flatnonzero(labels == c)
+        members = members[rng.permutation(len(members))]
+        exact = np.array(fractions) * len(members)
+        sizes = np.floor(exact).astype(int)
+        # Largest remainder: hand the leftover items to the parts that lost most.
+        for k in np.argsort(-(exact - sizes), kind="stable")[: len(members) - sizes.sum()]:
+            sizes[k] += 1
+        start = 0
+        for part, size in zip(parts, sizes):
+            part.extend(members[start : start + size].tolist())
+            start += size
+    return [np.array(sorted(p), dtype=np.int64) for p in parts]

@@ -1,0 +1,102 @@
+"""Batched, compiled forward passes.
+
+One ``tf.function`` per (model, preprocessing) runs every batch, which is about
+twice as fast on a 2-core CPU as repeated ``model.predict`` calls, and keeps the
+outputs in data order.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from audit.errors import ModelError
+from model.preprocess import check_mode, preprocess_input
+
+#: Rows of a probability matrix must sum to 1 within this tolerance.
+PROBABILITY_TOLERANCE = 1e-3
+
+
+def compiled_forward(model, preprocessing: str) -> Callable:
+    """A ``tf.function`` mapping raw pixels (n, h, w, 3) to the model's output."""
+    import tensorflow as tf
+
+    check_mode(preprocessing)
+
+    @tf.function(reduce_retracing=True)
+    def forward(pixels):
+        return model(preprocess_input(pixels, preprocessing), training=False)
+
+    return forward
+
+
+def run_batches(
+    forward: Callable,
+    images: np.ndarray,
+    batch_size: int = 64,
+    progress: Callable[[int], None] | None = None,
+) -> np.ndarray:
+    """Apply ``forward`` to ``images`` batch by batch and stack the outputs.
+
+    Parameters
+    ----------
+    forward : callable
+        From :func:`compiled_forward`.
+    images : ndarray of shape (n, h, w, 3)
+    batch_size : int, default=64
+    progress : callable, optional
+        Called with the number of items done after each batch.
+
+    Returns
+    -------
+    ndarray of shape (n, ...), float32, in the order of ``images``.
+    """
+    outputs = []
+    for start in range(0, len(images), batch_size):
+        batch = images[start : start + batch_size]
+        outputs.append(np.asarray(forward(batch), dtype=np.float32))
+        if progress is not None:
+            progress(len(batch))
+    if not outputs:
+        return np.zeros((0,), np.float32)
+    return np.concatenate(outputs, axis=0)
+
+
+def check_probabilities(proba: np.ndarray, source: str) -> np.ndarray:
+    """Raise ModelError unless ``proba`` is a finite, row-normalised (n, k) matrix."""
+    if proba.ndim != 2:
+        raise ModelError(
+            f"{source}: model output has shape {proba.shape}, expected (n_items, n_classes)",
+            "the model must end in a softmax over the classes",
+        )
+    if not np.all(np.isfinite(proba)):
+        bad = int(np.flatnonzero(~np.all(np.isfinite(proba), axis=1))[0])
+        raise ModelError(
+            f"{source}: model output holds NaN or infinite values (first at item {bad})",
+            "the model file is broken; retrain or re-export it",
+        )
+    sums = proba.sum(axis=1)
+    if np.any(proba < -PROBABILITY_TOLERANCE) or np.any(np.abs(sums - 1) > PROBABILITY_TOLERANCE):
+        worst = int(np.argmax(np.abs(sums - 1)))
+        raise ModelError(
+            f"{source}: model outputs are not probabilities (row {worst} sums to "
+            f"{sums[worst]:.4f})",
+            "the model must end in a softmax layer",
+        )
+    return proba
+
+
+def predict_proba(
+    forward: Callable,
+    images: np.ndarray,
+    *,
+    source: str = "model",
+    batch_size: int = 64,
+    progress: Callable[[int], None] | None = None,
+) -> np.ndarray:
+    """Class probabilities of shape (n, k), float32, checked and in data order."""
+    proba = run_batches(forward, images, batch_size, progress)
+    if len(images) == 0:
+        return proba.reshape(0, 0)
+    return check_probabilities(proba, source)

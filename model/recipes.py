@@ -1,0 +1,157 @@
+"""Named training recipes.
+
+A recipe is every choice that shapes a trained model, so that its name plus a
+seed and a data fingerprint reproduce it. Recipes are plain data; the training
+code in :mod:`model.classifier` reads them.
+
+- ``paper``: the seed paper's recipe, followed to the letter (see ``notes``).
+- ``strong``: what reaches the project's accuracy target on TrashNet.
+- ``tiny``: a small, fast model for the embedded default and tests.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from audit.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """Hyper-parameters of one way to train the classifier.
+
+    Attributes
+    ----------
+    name : str
+    image_size : int
+        Square input side, pixels.
+    alpha : float
+        MobileNetV2 width multiplier (1.0, 0.5 or 0.35 have ImageNet weights here).
+    preprocessing : {"mobilenet", "unit"}
+        Pixel scaling, see :mod:`model.preprocess`.
+    split : tuple of float
+        (train, validation, test) fractions of the data folder, stratified.
+    dense_units, dropout : int, float
+        Head: GlobalAveragePooling -> Dropout -> Dense(dense_units, ReLU)
+        [-> Dropout] -> Dense(n_classes, softmax).
+    epochs, batch_size, learning_rate : int, int, float
+    finetune_from : str or None
+        Name of the backbone layer whose output is cached; the layers after it
+        are trained with the head (batch-norm statistics stay frozen). ``None``
+        trains the head alone on pooled backbone features.
+    augment_views : int
+        Augmented copies of each training image whose features are cached
+        (0 = the training images as they are, no augmentation).
+    label_smoothing : float
+    class_weight : bool
+        Weight the loss by inverse class frequency ("balanced").
+    early_stopping_patience : int or None
+        Stop when validation loss has not improved for this many epochs and
+        keep the best epoch; ``None`` runs every epoch.
+    weight_decay : float
+        AdamW decoupled weight decay; 0 means plain Adam.
+    notes : tuple of str
+        Choices made where the source was ambiguous.
+    """
+
+    name: str
+    image_size: int
+    alpha: float = 1.0
+    preprocessing: str = "mobilenet"
+    split: tuple[float, float, float] = (0.7, 0.15, 0.15)
+    dense_units: int = 128
+    dropout: float = 0.3
+    epochs: int = 30
+    batch_size: int = 32
+    learning_rate: float = 1e-3
+    finetune_from: str | None = None
+    augment_views: int = 0
+    label_smoothing: float = 0.0
+    class_weight: bool = False
+    early_stopping_patience: int | None = None
+    weight_decay: float = 0.0
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+    def to_dict(self) -> dict:
+        """JSON-ready hyper-parameters."""
+        d = dataclasses.asdict(self)
+        d["split"] = list(self.split)
+        d["notes"] = list(self.notes)
+        return d
+
+    def with_overrides(self, **changes) -> Recipe:
+        """A copy with some fields replaced (``None`` values are ignored)."""
+        return dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None})
+
+
+RECIPES: dict[str, Recipe] = {
+    "paper": Recipe(
+        name="paper",
+        image_size=128,
+        alpha=1.0,
+        preprocessing="unit",
+        split=(0.8, 0.2, 0.0),
+        dense_units=128,
+        dropout=0.3,
+        epochs=30,
+        batch_size=32,
+        learning_rate=1e-3,
+        notes=(
+            "pixels scaled to [0, 1] as the paper's text says, although Keras' "
+            "MobileNetV2 ImageNet weights expect [-1, 1]",
+            "Adam at Keras' default learning rate 0.001 (the paper names none)",
+            "80/20 split stratified by class (the paper does not say how it split)",
+            "backbone weights: the ImageNet 224 px checkpoint, reused at 128 px "
+            "(convolution weights do not depend on input size)",
+            "no augmentation, no class weights, no early stopping: the paper names none",
+        ),
+    ),
+    "strong": Recipe(
+        name="strong",
+        image_size=224,
+        alpha=1.0,
+        preprocessing="mobilenet",
+        split=(0.7, 0.15, 0.15),
+        dense_units=256,
+        dropout=0.3,
+        epochs=40,
+        batch_size=32,
+        learning_rate=3e-4,
+        finetune_from="block_15_add",
+        augment_views=4,
+        label_smoothing=0.1,
+        class_weight=True,
+        early_stopping_patience=6,
+        weight_decay=1e-4,
+        notes=(
+            "the last backbone block and Conv_1 are fine-tuned on cached "
+            "block_15 features of augmented views; batch-norm statistics frozen",
+        ),
+    ),
+    "tiny": Recipe(
+        name="tiny",
+        image_size=96,
+        alpha=0.35,
+        preprocessing="mobilenet",
+        split=(0.7, 0.15, 0.15),
+        dense_units=64,
+        dropout=0.3,
+        epochs=40,
+        batch_size=32,
+        learning_rate=1e-3,
+        augment_views=2,
+        class_weight=True,
+        early_stopping_patience=6,
+    ),
+}
+
+
+def get_recipe(name: str) -> Recipe:
+    """The recipe called ``name``; ConfigError listing the known ones otherwise."""
+    try:
+        return RECIPES[name]
+    except KeyError:
+        raise ConfigError(
+            f"unknown recipe; expected one of {sorted(RECIPES)}. Received `recipe={name!r}`"
+        ) from None

@@ -1,0 +1,251 @@
+"""Saving and loading classifiers with their metadata sidecar.
+
+A model ``m.keras`` travels with ``m.keras.json``: classes in output order,
+input size, preprocessing, recipe, seed, data fingerprint and split, history,
+library versions and the sha256 of the model file. ``.keras`` files load in
+Keras' safe mode (no Python code inside a model runs unless ``unsafe=True``);
+legacy ``.h5`` files (the seed paper's format) load too.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from audit.errors import ModelError
+from audit.provenance import sha256_file
+from model.preprocess import check_mode
+
+METADATA_VERSION = 1
+MODEL_SUFFIXES = (".keras", ".h5", ".hdf5")
+_UNSAFE_HINT = "inspect the file; if you trust it, pass --unsafe to allow the Python code in it"
+
+
+@dataclass
+class Classifier:
+    """A loaded model and what is known about it.
+
+    Attributes
+    ----------
+    model : keras.Model
+        Takes raw RGB pixels in [0, 255] after ``preprocessing``.
+    classes : list of str
+        Class of each output column.
+    image_size : int
+        Square input side, pixels.
+    preprocessing : {"mobilenet", "unit"}
+    path, sha256 : str
+    meta : dict
+        The sidecar's content (``{}`` when there is none).
+    assumptions : list of str
+        What had to be assumed because the sidecar was missing.
+    """
+
+    model: object
+    classes: list[str]
+    image_size: int
+    preprocessing: str
+    path: str
+    sha256: str
+    meta: dict
+    assumptions: list[str]
+
+    def forward(self):
+        """The compiled forward pass (raw pixels -> probabilities)."""
+        from model.predict import compiled_forward
+
+        return compiled_forward(self.model, self.preprocessing)
+
+
+def metadata_path(model_path: str | os.PathLike) -> Path:
+    """Where the sidecar of ``model_path`` lives: ``<model file>.json``."""
+    return Path(str(model_path) + ".json")
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save_classifier(model, meta: dict, path: str | os.PathLike) -> dict:
+    """Write ``model`` and its sidecar atomically; return the sidecar written.
+
+    ``meta`` must hold ``classes``, ``image_size`` and ``preprocessing``;
+    ``format_version``, ``model_file`` and ``model_sha256`` are added here.
+    """
+    path = Path(path)
+    if path.suffix not in (".keras", ".h5"):
+        raise ModelError(
+            f"{path}: model files must end in .keras (or .h5 for the legacy format)",
+            "choose an --out name like model.keras",
+        )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
+    os.close(fd)
+    try:
+        model.save(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    full = {
+        "format_version": METADATA_VERSION,
+        **meta,
+        "model_file": path.name,
+        "model_sha256": sha256_file(path),
+    }
+    _atomic_write_text(metadata_path(path), json.dumps(full, indent=2, sort_keys=False))
+    return full
+
+
+def _read_metadata(path: Path) -> dict:
+    side = metadata_path(path)
+    if not side.exists():
+        return {}
+    try:
+        meta = json.loads(side.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise ModelError(f"{side}: unreadable metadata ({exc})", "delete or restore it") from None
+    if not isinstance(meta, dict) or meta.get("format_version") != METADATA_VERSION:
+        raise ModelError(
+            f"{side}: metadata format_version {meta.get('format_version')!r} is not "
+            f"{METADATA_VERSION}",
+            "re-save the model with this version of waste-audit",
+        )
+    return meta
+
+
+def _load_keras(path: Path, unsafe: bool):
+    import keras
+
+    try:
+        if path.suffix == ".keras":
+            return keras.saving.load_model(path, compile=False, safe_mode=not unsafe)
+        if not unsafe:
+            _refuse_unsafe_h5(path)
+        return keras.models.load_model(path, compile=False, safe_mode=not unsafe)
+    except ModelError:
+        raise
+    except ValueError as exc:
+        text = str(exc)
+        if "safe_mode" in text or "Lambda" in text or "unsafe" in text.lower():
+            raise ModelError(
+                f"{path}: refused to load, the model holds Python code (a Lambda layer)",
+                _UNSAFE_HINT,
+            ) from None
+        raise ModelError(f"{path}: not a loadable Keras model ({text.splitlines()[0]})",
+                         "check the file was saved by Keras 3 or as legacy .h5") from None
+    except Exception as exc:  # zip/h5 libraries raise many unrelated types on junk input
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ModelError(f"{path}: not a loadable Keras model ({first})",
+                         "check the file was saved by Keras 3 or as legacy .h5") from None
+
+
+def _refuse_unsafe_h5(path: Path) -> None:
+    """Legacy .h5 files store Lambda layers as Python bytecode; look before loading."""
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as fh:
+            config = fh.attrs.get("model_config")
+    except OSError as exc:
+        raise ModelError(f"{path}: not an HDF5 model file ({exc})",
+                         "check the path, or re-save the model") from None
+    if config is None:
+        raise ModelError(f"{path}: HDF5 file holds no model (weights only?)",
+                         "save the whole model with model.save()")
+    if isinstance(config, bytes):
+        config = config.decode("utf-8")
+    if '"class_name": "Lambda"' in config:
+        raise ModelError(
+            f"{path}: refused to load, the model holds Python code (a Lambda layer)",
+            _UNSAFE_HINT,
+        )
+
+
+def load_classifier(
+    path: str | os.PathLike,
+    *,
+    unsafe: bool = False,
+    classes: list[str] | None = None,
+    preprocessing: str | None = None,
+) -> Classifier:
+    """Load a model file and its sidecar, validating before building anything.
+
+    Parameters
+    ----------
+    path : path to a .keras or .h5 file
+    unsafe : bool, default=False
+        Allow models holding Python code (Lambda layers).
+    classes : list of str, optional
+        Class order to assume when the model has no sidecar.
+    preprocessing : {"mobilenet", "unit"}, optional
+        Overrides the sidecar; for a model without one it defaults to "unit"
+        (the seed paper's scaling), recorded in ``assumptions``.
+
+    Raises
+    ------
+    ModelError
+        Missing, unsafe or broken file; a sidecar that does not match it.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ModelError(f"model file {path} does not exist",
+                         "train one with `audit train` or pass the right --model path")
+    if path.suffix not in MODEL_SUFFIXES:
+        raise ModelError(f"{path}: unknown model format {path.suffix or '(none)'}",
+                         f"expected one of {', '.join(MODEL_SUFFIXES)}")
+    meta = _read_metadata(path)
+    digest = sha256_file(path)
+    if meta and meta.get("model_sha256") != digest:
+        raise ModelError(
+            f"{path}: file does not match its metadata {metadata_path(path).name} "
+            "(sha256 differs; the model was replaced after training)",
+            "delete the stale .json sidecar or restore the original model file",
+        )
+    model = _load_keras(path, unsafe)
+    assumptions: list[str] = []
+    shape = tuple(model.input_shape)
+    if len(shape) != 4 or shape[1] != shape[2] or shape[3] != 3:
+        raise ModelError(f"{path}: input shape {shape} is not (None, s, s, 3)",
+                         "waste-audit audits square RGB image classifiers")
+    n_out = int(model.output_shape[-1])
+    if meta:
+        model_classes = list(meta["classes"])
+        prep = preprocessing or meta["preprocessing"]
+    else:
+        if classes is None:
+            raise ModelError(f"{path}: no metadata sidecar names the model's classes",
+                             "pass the data folder so its sorted class names can be assumed")
+        model_classes = list(classes)
+        prep = preprocessing or "unit"
+        assumptions.append(
+            f"no sidecar: classes assumed to be the data folder's in sorted order {model_classes}"
+        )
+        if preprocessing is None:
+            assumptions.append("no sidecar: pixels assumed scaled to [0, 1] (the seed's text)")
+    if len(model_classes) != n_out:
+        raise ModelError(
+            f"{path}: model has {n_out} outputs but {len(model_classes)} classes "
+            f"{model_classes}",
+            "the model was trained on other classes; audit it with matching data",
+        )
+    return Classifier(
+        model=model,
+        classes=model_classes,
+        image_size=int(shape[1]),
+        preprocessing=check_mode(prep),
+        path=str(path),
+        sha256=digest,
+        meta=meta,
+        assumptions=assumptions,
+    )
