@@ -32,6 +32,7 @@ IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".webp")
 _NOT_A_FOLDER = "data folder {0} does not exist or is not a folder"
 _NO_CLASSES = "data folder {0} has no class sub-folders"
 _EMPTY_CLASS = "class folder {0} holds no images"
+_NESTED = "nested folder (only files directly in a class folder are read)"
 _LAYOUT_HINT = "expected one sub-folder per class, e.g. DIR/glass/img1.jpg"
 _BAD_FILE_HINT = "remove or replace it, or pass --skip-bad to skip and record it"
 
@@ -143,7 +144,7 @@ def scan_folder(root: str | os.PathLike) -> tuple[list[str], list[tuple[str, str
             if item.name.startswith("."):
                 ignored.append(BadFile(rel, "hidden file"))
             elif item.is_dir():
-                ignored.append(BadFile(rel, "nested folder (only files directly in a class folder are read)"))
+                ignored.append(BadFile(rel, _NESTED))
             else:
                 files.append((rel, entry.name))
     if not classes:
@@ -241,19 +242,8 @@ def load_dataset(
         if counts[c] == 0:
             raise DataError(_EMPTY_CLASS.format(root / c), "add images or remove the folder")
 
-    def _decode(rel: str) -> np.ndarray | BadFile:
-        try:
-            return decode_image(root / rel, image_size)
-        except DataError as exc:
-            if not skip_bad:
-                raise
-            return BadFile(rel, exc.message.split(": ", 1)[-1])
-
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        decoded = list(pool.map(_decode, [rel for rel, _ in files]))
-
-    bad = [d for d in decoded if isinstance(d, BadFile)]
-    keep = [(f, d) for f, d in zip(files, decoded) if not isinstance(d, BadFile)]
+    decoded, bad = _decode_all(root, [rel for rel, _ in files], image_size, skip_bad, workers)
+    keep = [(f, d) for f, d in zip(files, decoded) if d is not None]
     kept_counts = Counter(c for (_, c), _ in keep)
     for c in found:
         if kept_counts[c] == 0:
@@ -278,6 +268,53 @@ def load_dataset(
         bad=bad,
         ignored=ignored,
     )
+
+
+def _decode_all(root: Path, rels: list[str], image_size: int, skip_bad: bool, workers: int
+                ) -> tuple[list[np.ndarray | None], list[BadFile]]:
+    """Decode files in parallel; bad ones raise, or become None and a BadFile."""
+
+    def _decode(rel: str) -> np.ndarray | BadFile:
+        try:
+            return decode_image(root / rel, image_size)
+        except DataError as exc:
+            if not skip_bad:
+                raise
+            return BadFile(rel, exc.message.split(": ", 1)[-1])
+
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        decoded = list(pool.map(_decode, rels))
+    bad = [d for d in decoded if isinstance(d, BadFile)]
+    return [None if isinstance(d, BadFile) else d for d in decoded], bad
+
+
+def load_unlabelled(root: str | os.PathLike, image_size: int, *, skip_bad: bool = False,
+                    workers: int = 4) -> Dataset:
+    """Every image under ``root`` (any depth), for out-of-distribution checks.
+
+    Labels are all 0 and ``classes`` is ``["unknown"]``. Hidden files are
+    recorded in ``ignored``; other non-image files are bad files as usual.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise DataError(_NOT_A_FOLDER.format(root), "pass a folder of images")
+    rels, ignored = [], []
+    for dirpath, dirnames, filenames in os.walk(root):
+        dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
+        for name in sorted(filenames):
+            rel = Path(dirpath, name).relative_to(root).as_posix()
+            (ignored.append(BadFile(rel, "hidden file")) if name.startswith(".")
+             else rels.append(rel))
+    if not rels:
+        raise DataError(f"folder {root} holds no images", "add images or drop the setting")
+    decoded, bad = _decode_all(root, rels, image_size, skip_bad, workers)
+    paths = [r for r, d in zip(rels, decoded) if d is not None]
+    if not paths:
+        raise DataError(f"folder {root} holds no readable images", "replace the bad files")
+    return Dataset(root=str(root), classes=["unknown"], paths=paths,
+                   labels=np.zeros(len(paths), np.int64),
+                   images=np.stack([d for d in decoded if d is not None]),
+                   fingerprint=file_fingerprint(root, paths), bad=bad, ignored=ignored)
 
 
 def stratified_split(

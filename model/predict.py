@@ -31,6 +31,42 @@ def compiled_forward(model, preprocessing: str) -> Callable:
     return forward
 
 
+def compiled_logits(model, preprocessing: str) -> tuple[Callable, bool]:
+    """A ``tf.function`` mapping raw pixels to pre-softmax logits.
+
+    For a model ending in ``Dense(softmax)`` (or a softmax layer) the logits are
+    read before the softmax, which energy scores and temperature scaling need.
+    Otherwise the model's output is returned as it is and the flag is False.
+
+    Returns
+    -------
+    forward : callable
+    has_logits : bool
+    """
+    import keras
+    import tensorflow as tf
+
+    check_mode(preprocessing)
+    last = model.layers[-1]
+    activation = getattr(getattr(last, "activation", None), "__name__", None)
+    if isinstance(last, keras.layers.Dense) and activation == "softmax":
+        hidden = keras.Model(model.input, last.input)
+        kernel, bias = last.kernel, last.bias
+
+        @tf.function(reduce_retracing=True)
+        def dense_logits(pixels):
+            h = hidden(preprocess_input(pixels, preprocessing), training=False)
+            z = tf.matmul(h, kernel)
+            return z + bias if bias is not None else z
+
+        return dense_logits, True
+    if isinstance(last, keras.layers.Softmax) or (
+        isinstance(last, keras.layers.Activation) and activation == "softmax"
+    ):
+        return compiled_forward(keras.Model(model.input, last.input), preprocessing), True
+    return compiled_forward(model, preprocessing), False
+
+
 def run_batches(
     forward: Callable,
     images: np.ndarray,

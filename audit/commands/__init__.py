@@ -17,4 +17,5 @@ class CommandInfo:
 
 COMMANDS: dict[str, CommandInfo] = {
     "train": CommandInfo("audit.commands.train", "Train a classifier with a named recipe."),
+    "run": CommandInfo("audit.commands.run", "Audit a classifier and write results.json."),
 }

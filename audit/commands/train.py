@@ -23,6 +23,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from audit.errors import ConfigError
+    from model.recipes import get_recipe
+
+    if args.epochs is not None and args.epochs < 1:
+        raise ConfigError(f"--epochs must be >= 1. Received `--epochs={args.epochs}`")
+    recipe = get_recipe(args.recipe).with_overrides(epochs=args.epochs)
+    meta = train_and_save(args.data, recipe, args.out, seed=args.seed, weights=args.weights,
+                          skip_bad=args.skip_bad, quiet=args.quiet)
+    m = meta["metrics"]
+    held = "test" if "test" in m else "val"
+    worst = min((r, c) for c, r in m[held]["recall"].items() if r is not None)
+    print(f"trained {recipe.name} in {meta['wall_time_s']:.0f}s: "
+          f"train acc {m['train']['accuracy']:.3f}, {held} acc {m[held]['accuracy']:.3f} "
+          f"(n={m[held]['n']}), worst {held} recall {worst[1]} {worst[0]:.3f} -> {args.out}")
+    return 0
+
+
+def train_and_save(data_dir, recipe, out, *, seed=0, weights="imagenet", skip_bad=False,
+                   quiet=True) -> dict:
+    """Load ``data_dir``, train ``recipe``, save model + sidecar to ``out``; return the sidecar."""
     from pathlib import Path
 
     from audit.errors import ConfigError
@@ -30,45 +50,38 @@ def run(args: argparse.Namespace) -> int:
     from audit.provenance import library_versions, utc_now
     from model.classifier import train
     from model.data import load_dataset
-    from model.recipes import get_recipe
     from model.store import save_classifier
 
-    out = Path(args.out)
+    out = Path(out)
     if out.suffix not in (".keras", ".h5"):
-        raise ConfigError(f"--out must end in .keras (or .h5). Received `--out={args.out}`")
-    if args.epochs is not None and args.epochs < 1:
-        raise ConfigError(f"--epochs must be >= 1. Received `--epochs={args.epochs}`")
-    recipe = get_recipe(args.recipe).with_overrides(epochs=args.epochs)
-    weights = None if args.weights == "none" else args.weights
+        raise ConfigError(f"--out must end in .keras (or .h5). Received `--out={out}`")
     started = utc_now()
     t0 = time.perf_counter()
-    say(f"loading {args.data} at {recipe.image_size} px", args.quiet)
-    data = load_dataset(args.data, recipe.image_size, skip_bad=args.skip_bad)
+    say(f"loading {data_dir} at {recipe.image_size} px", quiet)
+    data = load_dataset(data_dir, recipe.image_size, skip_bad=skip_bad)
     for b in data.bad:
-        say(f"skipped {b.path}: {b.reason}", args.quiet)
+        say(f"skipped {b.path}: {b.reason}", quiet)
     n_train = round(len(data.paths) * recipe.split[0])
     total = n_train * (recipe.augment_views + 1) + (len(data.paths) - n_train)
-    epochs_seen: list[int] = []
 
     def on_epoch(epoch: int, logs: dict) -> None:
-        epochs_seen.append(epoch)
-        if not args.quiet:
+        if not quiet:
             val = f" val_acc {logs['val_accuracy']:.3f}" if "val_accuracy" in logs else ""
             say(f"epoch {epoch}/{recipe.epochs} loss {logs['loss']:.4f} "
                 f"acc {logs['accuracy']:.3f}{val}")
 
-    with bar(total, "backbone features", args.quiet) as advance:
-        result = train(data, recipe, seed=args.seed, weights=weights,
+    with bar(total, "backbone features", quiet) as advance:
+        result = train(data, recipe, seed=seed, weights=None if weights == "none" else weights,
                        on_items=advance, on_epoch=on_epoch)
     meta = {
         "classes": data.classes,
         "image_size": recipe.image_size,
         "preprocessing": recipe.preprocessing,
         "recipe": recipe.to_dict(),
-        "seed": args.seed,
-        "weights": args.weights,
+        "seed": seed,
+        "weights": weights,
         "data": {**data.describe(), "split": {
-            "fractions": list(recipe.split), "seed": args.seed,
+            "fractions": list(recipe.split), "seed": seed,
             "counts": {k: len(v) for k, v in result.split.items()},
             "paths": result.split}},
         "history": result.history,
@@ -78,11 +91,4 @@ def run(args: argparse.Namespace) -> int:
         "wall_time_s": round(time.perf_counter() - t0, 2),
         "libraries": library_versions(),
     }
-    save_classifier(result.model, meta, out)
-    m = result.metrics
-    held = "test" if "test" in m else "val"
-    worst = min((r, c) for c, r in m[held]["recall"].items() if r is not None)
-    print(f"trained {recipe.name} in {meta['wall_time_s']:.0f}s: "
-          f"train acc {m['train']['accuracy']:.3f}, {held} acc {m[held]['accuracy']:.3f} "
-          f"(n={m[held]['n']}), worst {held} recall {worst[1]} {worst[0]:.3f} -> {out}")
-    return 0
+    return save_classifier(result.model, meta, out)

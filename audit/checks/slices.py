@@ -1,0 +1,115 @@
+"""Weak slices: groups of images, by simple image properties, where the model is worse.
+
+Each property is binned into quantiles over the evaluation images; a slice is
+flagged when its accuracy is below the overall accuracy and a one-sided
+binomial test rejects "same accuracy as overall" at level ``alpha`` after a
+Holm correction over all slices tested.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+PROPERTIES = {
+    "brightness": "mean grey level, 0-255",
+    "contrast": "standard deviation of the grey level, 0-255",
+    "sharpness": "variance of the Laplacian of the grey image",
+    "object_area": "share of pixels differing from the border colour by > 40 grey levels",
+}
+
+
+def image_properties(images: np.ndarray, chunk: int = 128) -> dict[str, np.ndarray]:
+    """Per-image properties (see :data:`PROPERTIES`).
+
+    Parameters
+    ----------
+    images : ndarray of shape (n, s, s, 3), uint8 or float in [0, 255]
+
+    Returns
+    -------
+    dict of property -> ndarray of shape (n,), float64.
+    """
+    from scipy.ndimage import laplace
+
+    out = {k: [] for k in PROPERTIES}
+    for start in range(0, len(images), chunk):
+        grey = images[start : start + chunk].astype(np.float32) @ np.array(
+            [0.299, 0.587, 0.114], np.float32)
+        out["brightness"].append(grey.mean(axis=(1, 2)))
+        out["contrast"].append(grey.std(axis=(1, 2)))
+        lap = np.stack([laplace(g) for g in grey])
+        out["sharpness"].append(lap.var(axis=(1, 2)))
+        border = np.concatenate([grey[:, 0, :], grey[:, -1, :], grey[:, :, 0], grey[:, :, -1]],
+                                axis=1)
+        bg = np.median(border, axis=1)[:, None, None]
+        out["object_area"].append(np.mean(np.abs(grey - bg) > 40, axis=(1, 2)))
+    return {k: np.concatenate(v).astype(np.float64) for k, v in out.items()}
+
+
+def _holm(p: np.ndarray) -> np.ndarray:
+    """Holm-adjusted p-values."""
+    order = np.argsort(p)
+    m = len(p)
+    adj = np.empty(m)
+    running = 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (m - rank) * p[i]))
+        adj[i] = running
+    return adj
+
+
+def slice_report(properties: dict[str, np.ndarray], correct: np.ndarray, *, n_bins: int = 4,
+                 alpha: float = 0.05, min_items: int = 5) -> dict:
+    """The weak-slice check.
+
+    Parameters
+    ----------
+    properties : dict of name -> ndarray of shape (n_items,)
+    correct : ndarray of bool, shape (n_items,)
+        Whether each evaluation item was classified correctly.
+    n_bins : int, default=4
+        Quantile bins per property.
+    alpha : float, default=0.05
+    min_items : int, default=5
+        Slices with fewer items are reported but not tested.
+
+    Returns
+    -------
+    dict: ``overall_accuracy``, ``slices`` (property, bin, range, n, accuracy,
+    p_value, p_adjusted, weak) and ``weak_slices`` (the flagged ones).
+    """
+    from scipy.stats import binomtest
+
+    correct = np.asarray(correct, dtype=bool)
+    overall = float(correct.mean())
+    slices = []
+    for name, values in properties.items():
+        edges = np.unique(np.quantile(values, np.linspace(0, 1, n_bins + 1)))
+        which = np.clip(np.searchsorted(edges, values, side="right") - 1, 0, len(edges) - 2)
+        for b in range(len(edges) - 1):
+            members = which == b
+            n = int(members.sum())
+            k = int(correct[members].sum())
+            p = None
+            if n >= min_items:
+                p = float(binomtest(k, n, overall, alternative="less").pvalue)
+            slices.append({"property": name, "bin": b, "lo": float(edges[b]),
+                           "hi": float(edges[b + 1]), "n": n,
+                           "accuracy": (k / n) if n else None, "p_value": p})
+    tested = [s for s in slices if s["p_value"] is not None]
+    if tested:
+        adj = _holm(np.array([s["p_value"] for s in tested]))
+        for s, a in zip(tested, adj):
+            s["p_adjusted"] = float(a)
+    for s in slices:
+        s.setdefault("p_adjusted", None)
+        s["weak"] = bool(s["p_adjusted"] is not None and s["p_adjusted"] < alpha
+                         and s["accuracy"] < overall)
+    return {
+        "overall_accuracy": overall,
+        "properties": PROPERTIES,
+        "n_bins": n_bins,
+        "alpha": alpha,
+        "slices": slices,
+        "weak_slices": [s for s in slices if s["weak"]],
+    }

@@ -1,0 +1,101 @@
+"""results.json: the contract between the audit and the gate, report and archive.
+
+The schema is ``audit/schema/results.schema.json`` (JSON Schema 2020-12); its
+``schema_version`` is :data:`SCHEMA_VERSION`. Readers refuse any other major
+version with a clear error. Files are written atomically (temp file + rename),
+so a reader never sees half a file.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from audit.errors import ResultsError
+
+SCHEMA_VERSION = "1.0"
+SCHEMA_PATH = Path(__file__).parent / "schema" / "results.schema.json"
+
+
+@lru_cache(maxsize=1)
+def schema() -> dict:
+    return json.loads(SCHEMA_PATH.read_text(encoding="utf-8"))
+
+
+def to_jsonable(obj):
+    """Numpy scalars and arrays to plain Python; NaN and inf to None."""
+    if isinstance(obj, dict):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return to_jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def validate(results: dict, source: str = "results") -> None:
+    """Raise ResultsError unless ``results`` matches the schema."""
+    import jsonschema
+
+    version = results.get("schema_version") if isinstance(results, dict) else None
+    if not isinstance(version, str) or version.split(".")[0] != SCHEMA_VERSION.split(".")[0]:
+        raise ResultsError(
+            f"{source}: schema_version {version!r} is not {SCHEMA_VERSION}",
+            "re-run the audit with this version of waste-audit",
+        )
+    validator = jsonschema.Draft202012Validator(schema())
+    error = next(iter(sorted(validator.iter_errors(results), key=lambda e: list(e.path))), None)
+    if error is not None:
+        where = "/".join(str(p) for p in error.absolute_path) or "(top level)"
+        raise ResultsError(f"{source}: does not match the results schema at {where}: "
+                           f"{error.message[:200]}", "re-run the audit to regenerate it")
+
+
+def atomic_write_json(data: dict, path: str | Path) -> Path:
+    """Write ``data`` as JSON to ``path`` through a temp file in the same folder."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            json.dump(data, fh, indent=1, ensure_ascii=False, allow_nan=False)
+            fh.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_results(results: dict, path: str | Path) -> Path:
+    """Validate and atomically write a results.json."""
+    results = to_jsonable(results)
+    validate(results, str(path))
+    return atomic_write_json(results, path)
+
+
+def load_results(path: str | Path) -> dict:
+    """Read and validate a results.json (ResultsError naming the file otherwise)."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "results.json"
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ResultsError(f"results file {path} does not exist",
+                           "run `audit run` first or pass the right path") from None
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise ResultsError(f"{path}: not valid JSON ({exc})",
+                           "re-run the audit to regenerate it") from None
+    validate(data, str(path))
+    return data

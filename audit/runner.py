@@ -1,0 +1,303 @@
+"""The audit pipeline: config -> model -> predictions -> checks -> results.json.
+
+Side effects (loading files, running the network) happen here; the checks in
+:mod:`audit.checks` are pure functions over the predictions this module makes.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from audit import __version__
+from audit.errors import ConfigError
+from audit.progress import bar, say
+
+
+@dataclass
+class Predictions:
+    """Network outputs of one set of images."""
+
+    logits: np.ndarray  # (n, k) float32; log-probabilities when has_logits is False
+    proba: np.ndarray  # (n, k) float32, softmax(logits)
+    has_logits: bool
+
+
+def _softmax32(logits: np.ndarray) -> np.ndarray:
+    from audit.checks.calibration import softmax
+
+    return softmax(logits).astype(np.float32)
+
+
+def _predict(forward, has_logits: bool, images: np.ndarray, batch_size: int, source: str,
+             advance) -> Predictions:
+    from model.predict import check_probabilities, run_batches
+
+    out = run_batches(forward, images, batch_size, advance)
+    if has_logits:
+        if not np.all(np.isfinite(out)):
+            check_probabilities(out, source)  # raises, naming the first bad item
+        return Predictions(out, _softmax32(out), True)
+    check_probabilities(out, source)
+    with np.errstate(divide="ignore"):
+        logits = np.log(np.clip(out, 1e-30, None)).astype(np.float32)
+    return Predictions(logits, out.astype(np.float32), False)
+
+
+def choose_items(data, meta: dict, calibration_fraction: float, seed: int
+                 ) -> tuple[np.ndarray, np.ndarray, str]:
+    """Evaluation and calibration indices into ``data``, and where they came from.
+
+    When the data folder is the one the model was trained on (same fingerprint),
+    only its held-out items are used: the test split for evaluation and the
+    validation split for calibration (or, without a test split, the validation
+    split divided in two). Otherwise the whole folder is split, stratified.
+    """
+    from model.data import stratified_split
+
+    split = (meta.get("data") or {}).get("split") or {}
+    if meta.get("data", {}).get("fingerprint") == data.fingerprint and split.get("paths"):
+        where = {p: i for i, p in enumerate(data.paths)}
+        paths = split["paths"]
+        test = np.array([where[p] for p in paths.get("test", []) if p in where], np.int64)
+        val = np.array([where[p] for p in paths.get("val", []) if p in where], np.int64)
+        if len(test):
+            return test, val, "held-out test split of the model's training data (val = calibration)"
+        cal, ev = stratified_split(data.labels[val], (calibration_fraction,
+                                                      1 - calibration_fraction), seed)
+        return val[ev], val[cal], "held-out validation split of the model's training data, halved"
+    cal, ev = stratified_split(data.labels, (calibration_fraction, 1 - calibration_fraction), seed)
+    return ev, cal, "whole data folder, stratified into calibration and evaluation parts"
+
+
+def _train_if_asked(config: dict, out_dir: Path, quiet: bool) -> str:
+    from audit.commands.train import train_and_save
+    from model.recipes import get_recipe
+
+    recipe = get_recipe(config["model"]["recipe"])
+    target = out_dir / f"model-{recipe.name}.keras"
+    say(f"training recipe {recipe.name!r} on {config['data']['eval']} -> {target}", quiet)
+    train_and_save(config["data"]["eval"], recipe, target, seed=config["seed"],
+                   skip_bad=config["data"]["skip_bad"], quiet=quiet)
+    return str(target)
+
+
+def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict:
+    """Run every check and return the results dict (not yet written).
+
+    Parameters
+    ----------
+    config : dict
+        From :func:`audit.config.load_config` and ``apply_overrides``.
+    out_dir : path
+        Where a model trained from ``[model].recipe`` is saved.
+    quiet : bool
+        No progress bars or messages.
+    """
+    from audit import corruptions as corr
+    from audit.checks.calibration import calibration_report, softmax
+    from audit.checks.fairness import fairness_report
+    from audit.checks.ood import ood_report
+    from audit.checks.performance import performance_report
+    from audit.checks.robustness import robustness_report
+    from audit.checks.slices import image_properties, slice_report
+    from audit.provenance import library_versions, utc_now
+    from model.data import load_dataset, load_unlabelled, scan_folder
+    from model.predict import compiled_logits
+    from model.store import load_classifier
+
+    started, t0 = utc_now(), time.perf_counter()
+    timings: dict[str, float] = {}
+    seed, bs = int(config["seed"]), int(config["batch_size"])
+    out_dir = Path(out_dir)
+    if not config["data"]["eval"]:
+        raise ConfigError("no evaluation data: pass --data DIR or set [data].eval")
+    model_path = config["model"]["path"]
+    if not model_path:
+        if not config["model"]["recipe"]:
+            raise ConfigError("no model: pass --model FILE or --recipe NAME")
+        model_path = _train_if_asked(config, out_dir, quiet)
+    data_classes = scan_folder(config["data"]["eval"])[0]
+    clf = load_classifier(model_path, unsafe=config["model"]["unsafe"], classes=data_classes,
+                          preprocessing=config["model"]["preprocessing"])
+    warnings: list[str] = list(clf.assumptions)
+    data = load_dataset(config["data"]["eval"], clf.image_size,
+                        skip_bad=config["data"]["skip_bad"], classes=clf.classes)
+    warnings += [f"skipped unreadable {b.path}: {b.reason}" for b in data.bad]
+    cal_dir = config["data"]["calibration"]
+    if cal_dir and cal_dir != "split":
+        cal_data = load_dataset(cal_dir, clf.image_size, skip_bad=config["data"]["skip_bad"],
+                                classes=clf.classes)
+        eval_idx, cal_idx = np.arange(len(data.paths)), np.array([], np.int64)
+        source = "whole data folder; calibration from a separate folder"
+    else:
+        cal_data = None
+        eval_idx, cal_idx, source = choose_items(
+            data, clf.meta, config["data"]["calibration_fraction"], seed)
+    timings["load_s"] = time.perf_counter() - t0
+
+    names = config["robustness"]["corruptions"]
+    severities = config["robustness"]["severities"]
+    ood_data = None
+    if config["data"]["ood"]:
+        ood_data = load_unlabelled(config["data"]["ood"], clf.image_size,
+                                   skip_bad=config["data"]["skip_bad"])
+    n_cal = len(cal_idx) if cal_data is None else len(cal_data.paths)
+    total = len(eval_idx) * (1 + len(names) * len(severities)) + n_cal + (
+        len(ood_data.paths) if ood_data else 0)
+    forward, has_logits = compiled_logits(clf.model, clf.preprocessing)
+    t1 = time.perf_counter()
+    with bar(total, "forward passes", quiet) as advance:
+        images = data.images[eval_idx]
+        clean = _predict(forward, has_logits, images, bs, clf.path, advance)
+        cal_images = data.images[cal_idx] if cal_data is None else cal_data.images
+        cal = _predict(forward, has_logits, cal_images, bs, clf.path, advance)
+        corrupted: dict[str, np.ndarray] = {}
+        for name in names:
+            preds = []
+            for sev in severities:
+                out = []
+                for b, start in enumerate(range(0, len(images), bs)):
+                    x = corr.corrupt(images[start : start + bs], name, sev, seed, b)
+                    out.append(np.asarray(forward(x)).argmax(axis=1))
+                    advance(len(x))
+                preds.append(np.concatenate(out) if out else np.zeros(0, np.int64))
+            corrupted[name] = np.stack(preds)
+        ood = _predict(forward, has_logits, ood_data.images, bs, "ood", advance) if ood_data \
+            else None
+    timings["forward_s"] = time.perf_counter() - t1
+    n_forward = total
+
+    t2 = time.perf_counter()
+    y_eval = data.labels[eval_idx]
+    y_cal = data.labels[cal_idx] if cal_data is None else cal_data.labels
+    fair_cfg = config["fairness"]
+    perf = performance_report(y_eval, clean.proba, clf.classes,
+                              n_resamples=int(fair_cfg["bootstrap"]), seed=seed)
+    history = clf.meta.get("history") or []
+    if history and "val_accuracy" in history[-1]:
+        perf["train_val_gap"] = history[-1]["accuracy"] - history[-1]["val_accuracy"]
+        perf["train_accuracy_history"] = history[-1]["accuracy"]
+        perf["val_accuracy_history"] = history[-1]["val_accuracy"]
+    else:
+        perf["train_val_gap"] = None
+    train_counts = None
+    if clf.meta.get("data", {}).get("split", {}).get("paths"):
+        train_paths = clf.meta["data"]["split"]["paths"]["train"]
+        train_counts = {c: 0 for c in clf.classes}
+        for p in train_paths:
+            train_counts[p.split("/", 1)[0]] = train_counts.get(p.split("/", 1)[0], 0) + 1
+    eval_counts = {c: int(np.sum(y_eval == j)) for j, c in enumerate(clf.classes)}
+    fairness = fairness_report(perf["per_class"], eval_counts, train_counts)
+    props = image_properties(images)
+    slices = slice_report(props, clean.proba.argmax(1) == y_eval,
+                          n_bins=int(fair_cfg["slice_bins"]), alpha=float(fair_cfg["alpha"]))
+    baseline = None
+    if config["robustness"]["baseline"]:
+        from audit.results import load_results
+
+        baseline = load_results(config["robustness"]["baseline"])["checks"]["robustness"]
+    robustness = robustness_report(y_eval, clean.proba.argmax(1), corrupted, clf.classes,
+                                   baseline)
+    robustness["parameters"] = corr.describe(names, clf.image_size)
+    robustness["severities"] = list(severities)
+    cal_cfg = config["calibration"]
+    if len(y_cal) < 2:
+        raise ConfigError(f"calibration split has {len(y_cal)} items; temperature scaling "
+                          "needs more", "add data or raise [data].calibration_fraction")
+    calibration = calibration_report(
+        cal.logits, y_cal, clean.logits, y_eval, n_bins=int(cal_cfg["bins"]),
+        target_accuracy=float(cal_cfg["target_accuracy"]),
+        min_calibration_items=int(cal_cfg["min_items"]))
+    calibration["logits_available"] = has_logits
+    warnings += calibration["warnings"]
+    temp = calibration["temperature"]
+    ood_check = None
+    if ood is not None:
+        ood_check = ood_report(softmax(clean.logits, temp), clean.logits,
+                               softmax(ood.logits, temp), ood.logits,
+                               calibration["reject_threshold"])
+        ood_check["energy_meaningful"] = has_logits
+    timings["checks_s"] = time.perf_counter() - t2
+
+    eval_conf_cal = softmax(clean.logits, temp).max(axis=1)
+    cal_conf_cal = softmax(cal.logits, temp).max(axis=1)
+    items = []
+    cal_paths = [data.paths[i] for i in cal_idx] if cal_data is None else cal_data.paths
+    for k, i in enumerate(eval_idx):
+        items.append({
+            "id": int(k), "path": data.paths[i], "split": "eval",
+            "true": clf.classes[y_eval[k]], "pred": clf.classes[int(clean.proba[k].argmax())],
+            "confidence": float(clean.proba[k].max()),
+            "confidence_calibrated": float(eval_conf_cal[k]),
+            "proba": clean.proba[k].tolist(), "logits": clean.logits[k].tolist(),
+            "corrupted": {n: [clf.classes[int(c)] for c in corrupted[n][:, k]] for n in names},
+            "properties": {p: float(v[k]) for p, v in props.items()},
+        })
+    for k, path in enumerate(cal_paths):
+        items.append({
+            "id": int(len(eval_idx) + k), "path": path, "split": "calibration",
+            "true": clf.classes[y_cal[k]], "pred": clf.classes[int(cal.proba[k].argmax())],
+            "confidence": float(cal.proba[k].max()),
+            "confidence_calibrated": float(cal_conf_cal[k]),
+            "proba": cal.proba[k].tolist(), "logits": cal.logits[k].tolist(),
+        })
+    ood_items = []
+    if ood is not None:
+        for k, path in enumerate(ood_data.paths):
+            ood_items.append({"id": k, "path": path,
+                              "pred": clf.classes[int(ood.proba[k].argmax())],
+                              "confidence": float(ood.proba[k].max()),
+                              "proba": ood.proba[k].tolist(), "logits": ood.logits[k].tolist()})
+    timings["total_s"] = time.perf_counter() - t0
+    timings["forward_items"] = n_forward
+    timings["items_per_s"] = n_forward / timings["total_s"]
+    return {
+        "schema_version": _schema_version(),
+        "tool": {"name": "waste-audit", "version": __version__},
+        "created_at": started,
+        "finished_at": utc_now(),
+        "seed": seed,
+        "config": config,
+        "model": {
+            "path": clf.path, "file": Path(clf.path).name, "sha256": clf.sha256,
+            "classes": clf.classes, "image_size": clf.image_size,
+            "preprocessing": clf.preprocessing, "logits_available": has_logits,
+            "recipe": clf.meta.get("recipe"), "assumptions": clf.assumptions,
+            "training": {k: clf.meta.get(k) for k in ("history", "metrics", "trained_at",
+                                                      "weights", "seed", "wall_time_s")},
+            "training_data": {k: v for k, v in (clf.meta.get("data") or {}).items()
+                              if k != "split"} or None,
+        },
+        "data": {
+            "eval": {**data.describe(), "source": source, "n_eval": int(len(eval_idx)),
+                     "n_calibration": int(n_cal)},
+            "calibration": cal_data.describe() if cal_data is not None else None,
+            "ood": ood_data.describe() if ood_data is not None else None,
+        },
+        "libraries": library_versions(),
+        "warnings": warnings,
+        "timings": timings,
+        "checks": {
+            "performance": perf,
+            "per_class": perf["per_class"],
+            "fairness": fairness,
+            "slices": slices,
+            "robustness": robustness,
+            "calibration": calibration,
+            "ood": ood_check,
+        },
+        "items": items,
+        "ood_items": ood_items,
+        "gate": None,
+        "sim": None,
+    }
+
+
+def _schema_version() -> str:
+    from audit.results import SCHEMA_VERSION
+
+    return SCHEMA_VERSION

@@ -1,0 +1,78 @@
+"""Shared fixtures: small synthetic image folders and tiny models."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("WASTE_AUDIT_SHARED", ROOT.parent / "shared"))
+TRASHNET = SHARED / "data" / "trashnet"
+KERAS_CACHE = SHARED / "keras"
+
+if KERAS_CACHE.is_dir():
+    os.environ.setdefault("KERAS_HOME", str(KERAS_CACHE))
+
+needs_shared = pytest.mark.skipif(
+    not (TRASHNET.is_dir() and KERAS_CACHE.is_dir()),
+    reason=f"../shared (TrashNet images and Keras weights) not found at {SHARED}",
+)
+
+CLASSES = ("glass", "metal", "paper")
+
+
+def write_image(path: Path, colour: tuple[int, int, int], size=(40, 30), seed=0, fmt=None):
+    """A noisy solid-colour image: classes are separable by colour."""
+    from PIL import Image
+
+    rng = np.random.default_rng(seed)
+    arr = np.clip(np.array(colour)[None, None, :] + rng.normal(0, 12, (size[1], size[0], 3)),
+                  0, 255).astype(np.uint8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(arr).save(path, format=fmt)
+    return path
+
+
+COLOURS = {"glass": (40, 160, 60), "metal": (150, 150, 160), "paper": (230, 220, 200),
+           "plastic": (40, 60, 200), "cardboard": (160, 110, 60), "trash": (90, 40, 90)}
+
+
+def make_folder(root: Path, classes=CLASSES, per_class=8, seed=0) -> Path:
+    for k, c in enumerate(classes):
+        for i in range(per_class):
+            ext = ".png" if i % 3 == 0 else ".jpg"
+            write_image(root / c / f"{c}_{i}{ext}", COLOURS[c], seed=seed * 1000 + k * 100 + i)
+    return root
+
+
+@pytest.fixture
+def image_folder(tmp_path: Path) -> Path:
+    return make_folder(tmp_path / "data")
+
+
+TEST_RECIPE_CHANGES = dict(image_size=32, epochs=3, augment_views=1,
+                           early_stopping_patience=None)
+
+
+def tiny_recipe():
+    """The ``tiny`` recipe shrunk to 32 px and 3 epochs, for fast tests."""
+    from model.recipes import get_recipe
+
+    return get_recipe("tiny").with_overrides(**TEST_RECIPE_CHANGES)
+
+
+@pytest.fixture(scope="session")
+def tiny_model_file(tmp_path_factory) -> Path:
+    """A tiny trained classifier (random backbone, 32 px) saved with its sidecar."""
+    from audit.commands.train import train_and_save
+
+    tmp = tmp_path_factory.mktemp("tiny")
+    data = make_folder(tmp / "data", per_class=10)
+    out = tmp / "tiny.keras"
+    train_and_save(data, tiny_recipe(), out, seed=0, weights="none")
+    return out

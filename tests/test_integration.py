@@ -1,0 +1,33 @@
+"""The paper recipe on real TrashNet images with the real ImageNet weights."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+
+from tests.conftest import TRASHNET, needs_shared
+
+
+@needs_shared
+@pytest.mark.integration
+def test_paper_recipe_trains_on_real_trashnet_subset(tmp_path):
+    from audit.commands.train import train_and_save
+    from model.recipes import get_recipe
+
+    subset = tmp_path / "trashnet"
+    for cls_dir in sorted(TRASHNET.iterdir()):
+        if cls_dir.is_dir():
+            (subset / cls_dir.name).mkdir(parents=True)
+            for f in sorted(cls_dir.iterdir())[:12]:
+                shutil.copy(f, subset / cls_dir.name / f.name)
+    recipe = get_recipe("paper").with_overrides(epochs=2, image_size=96)
+    meta = train_and_save(subset, recipe, tmp_path / "paper.keras", weights="imagenet")
+    assert meta["classes"] == ["cardboard", "glass", "metal", "paper", "plastic", "trash"]
+    assert meta["preprocessing"] == "unit"
+    assert meta["data"]["split"]["counts"] == {"train": 60, "val": 12, "test": 0}
+    assert len(meta["history"]) == 2
+    side = json.loads((tmp_path / "paper.keras.json").read_text())
+    # Real ImageNet features separate these classes far above chance (1/6) even in 2 epochs.
+    assert side["metrics"]["train"]["accuracy"] > 0.4

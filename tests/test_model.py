@@ -1,0 +1,151 @@
+"""Building, training, saving, loading and predicting with small real Keras models."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import numpy as np
+import pytest
+
+from audit.errors import ConfigError, ModelError
+from model.data import load_dataset
+from model.predict import check_probabilities, predict_proba
+from model.recipes import get_recipe
+from model.store import load_classifier, metadata_path, save_classifier
+
+
+def test_sidecar_records_what_reproduces_the_model(tiny_model_file):
+    meta = json.loads(metadata_path(tiny_model_file).read_text())
+    assert meta["classes"] == ["glass", "metal", "paper"]
+    assert meta["image_size"] == 32 and meta["preprocessing"] == "mobilenet"
+    assert meta["recipe"]["name"] == "tiny" and meta["seed"] == 0
+    assert len(meta["data"]["fingerprint"]) == 64
+    assert sum(meta["data"]["split"]["counts"].values()) == 30
+    assert set(meta["data"]["split"]["paths"]) == {"train", "val", "test"}
+    assert [h["epoch"] for h in meta["history"]] == [1, 2, 3]
+    assert {"loss", "accuracy", "val_loss", "val_accuracy"} <= set(meta["history"][0])
+    assert meta["libraries"]["tensorflow"]
+    assert 0 <= meta["metrics"]["val"]["accuracy"] <= 1
+
+
+def test_save_load_gives_identical_predictions(tiny_model_file, image_folder):
+    clf = load_classifier(tiny_model_file)
+    data = load_dataset(image_folder, clf.image_size, classes=clf.classes)
+    forward = clf.forward()
+    p1 = predict_proba(forward, data.images)
+    reloaded = load_classifier(tiny_model_file)
+    p2 = predict_proba(reloaded.forward(), data.images)
+    assert p1.shape == (24, 3) and p1.dtype == np.float32
+    np.testing.assert_array_equal(p1, p2)
+    # The compiled pass agrees with Keras' own predict on the same preprocessing.
+    ref = clf.model.predict(data.images.astype("float32") / 127.5 - 1.0, verbose=0)
+    np.testing.assert_allclose(p1, ref, atol=1e-5)
+
+
+def test_training_is_deterministic(tmp_path, image_folder):
+    from audit.commands.train import train_and_save
+    from tests.conftest import tiny_recipe
+
+    a = train_and_save(image_folder, tiny_recipe(), tmp_path / "a.keras", weights="none")
+    b = train_and_save(image_folder, tiny_recipe(), tmp_path / "b.keras", weights="none")
+    assert a["history"] == b["history"]
+    data = load_dataset(image_folder, 32)
+    pa = predict_proba(load_classifier(tmp_path / "a.keras").forward(), data.images)
+    pb = predict_proba(load_classifier(tmp_path / "b.keras").forward(), data.images)
+    np.testing.assert_array_equal(pa, pb)
+
+
+def _lambda_model():
+    import keras
+
+    inp = keras.Input((32, 32, 3))
+    x = keras.layers.Lambda(lambda t: t * 2.0)(inp)
+    x = keras.layers.GlobalAveragePooling2D()(x)
+    out = keras.layers.Dense(3, activation="softmax")(x)
+    return keras.Model(inp, out)
+
+
+@pytest.mark.parametrize("suffix", [".keras", ".h5"])
+def test_lambda_layer_is_refused_unless_unsafe(tmp_path, suffix):
+    path = tmp_path / f"evil{suffix}"
+    _lambda_model().save(path)
+    with pytest.raises(ModelError, match="Lambda layer") as info:
+        load_classifier(path, classes=["a", "b", "c"])
+    assert "--unsafe" in str(info.value)
+    clf = load_classifier(path, classes=["a", "b", "c"], unsafe=True)
+    assert clf.classes == ["a", "b", "c"]
+
+
+def test_legacy_h5_without_sidecar_records_assumptions(tmp_path):
+    import keras
+
+    inp = keras.Input((32, 32, 3))
+    out = keras.layers.Dense(3, activation="softmax")(keras.layers.GlobalAveragePooling2D()(inp))
+    path = tmp_path / "seed.h5"
+    keras.Model(inp, out).save(path)
+    clf = load_classifier(path, classes=["glass", "metal", "paper"])
+    assert clf.preprocessing == "unit" and clf.image_size == 32
+    assert any("sorted order" in a for a in clf.assumptions)
+    with pytest.raises(ModelError, match="3 outputs but 2 classes"):
+        load_classifier(path, classes=["glass", "metal"])
+    with pytest.raises(ModelError, match="no metadata sidecar"):
+        load_classifier(path)
+
+
+def test_missing_and_junk_model_files(tmp_path):
+    with pytest.raises(ModelError, match="does not exist"):
+        load_classifier(tmp_path / "nope.keras")
+    junk = tmp_path / "junk.keras"
+    junk.write_bytes(b"not a zip")
+    with pytest.raises(ModelError, match="junk.keras: not a loadable Keras model"):
+        load_classifier(junk, classes=["a", "b"])
+    txt = tmp_path / "model.txt"
+    txt.write_text("x")
+    with pytest.raises(ModelError, match="unknown model format .txt"):
+        load_classifier(txt)
+
+
+def test_replaced_model_file_does_not_match_sidecar(tmp_path, tiny_model_file):
+    import shutil
+
+    copy = tmp_path / "m.keras"
+    shutil.copy(tiny_model_file, copy)
+    shutil.copy(metadata_path(tiny_model_file), metadata_path(copy))
+    load_classifier(copy)
+    with open(copy, "ab") as fh:
+        fh.write(b"\0")
+    with pytest.raises(ModelError, match="sha256 differs"):
+        load_classifier(copy)
+
+
+def test_save_rejects_bad_suffix(tmp_path):
+    with pytest.raises(ModelError, match="must end in .keras"):
+        save_classifier(object(), {}, tmp_path / "m.pt")
+
+
+def test_probability_checks():
+    good = np.array([[0.2, 0.8], [0.5, 0.5]], np.float32)
+    assert check_probabilities(good, "m") is good
+    with pytest.raises(ModelError, match="NaN or infinite values \\(first at item 1\\)"):
+        check_probabilities(np.array([[0.5, 0.5], [np.nan, 1.0]]), "m")
+    with pytest.raises(ModelError, match="not probabilities \\(row 0 sums to 2.0000\\)"):
+        check_probabilities(np.array([[1.0, 1.0], [0.5, 0.5]]), "m")
+
+
+def test_recipe_validation():
+    with pytest.raises(ConfigError, match=re.escape("Received `recipe='fast'`")):
+        get_recipe("fast")
+    from model.classifier import build_backbone
+
+    with pytest.raises(ConfigError, match=re.escape("Received `alpha=0.3`")):
+        build_backbone(96, 0.3, None)
+    with pytest.raises(ConfigError, match=re.escape("Received `image_size=16`")):
+        build_backbone(16, 1.0, None)
+
+
+def test_paper_recipe_is_the_seed_recipe():
+    r = get_recipe("paper")
+    assert (r.image_size, r.alpha, r.preprocessing, r.split) == (128, 1.0, "unit", (0.8, 0.2, 0.0))
+    assert (r.dropout, r.dense_units, r.epochs, r.batch_size) == (0.3, 128, 30, 32)
+    assert r.finetune_from is None and r.augment_views == 0 and not r.class_weight
