@@ -22,14 +22,16 @@ class Predictions:
     """Network outputs of one set of images."""
 
     logits: np.ndarray  # (n, k) float32; log-probabilities when has_logits is False
-    proba: np.ndarray  # (n, k) float32, softmax(logits)
+    proba: np.ndarray  # (n, k) float64, softmax(logits): what every check reads
     has_logits: bool
 
 
-def _softmax32(logits: np.ndarray) -> np.ndarray:
+def _softmax(logits: np.ndarray) -> np.ndarray:
+    # The checks compute softmax(logits / T) with this same function, so the stored
+    # probabilities and every calibration number agree to the last bit.
     from audit.checks.calibration import softmax
 
-    return softmax(logits).astype(np.float32)
+    return softmax(logits)
 
 
 def _predict(forward, has_logits: bool, images: np.ndarray, batch_size: int, source: str,
@@ -40,11 +42,11 @@ def _predict(forward, has_logits: bool, images: np.ndarray, batch_size: int, sou
     if has_logits:
         if not np.all(np.isfinite(out)):
             check_probabilities(out, source)  # raises, naming the first bad item
-        return Predictions(out, _softmax32(out), True)
+        return Predictions(out, _softmax(out), True)
     check_probabilities(out, source)
     with np.errstate(divide="ignore"):
         logits = np.log(np.clip(out, 1e-30, None)).astype(np.float32)
-    return Predictions(logits, out.astype(np.float32), False)
+    return Predictions(logits, _softmax(logits), False)
 
 
 def choose_items(data, meta: dict, calibration_fraction: float, seed: int

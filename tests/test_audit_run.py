@@ -1,0 +1,148 @@
+"""End-to-end `audit run` on a tiny synthetic set with a real (tiny) Keras model."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from audit import status_codes
+from audit.checks.calibration import expected_calibration_error, softmax
+from audit.cli import main
+from audit.results import load_results, validate
+from tests.conftest import make_folder
+
+FAST = ["--quiet"]
+
+
+@pytest.fixture(scope="module")
+def audited(tmp_path_factory, tiny_model_file):
+    tmp = tmp_path_factory.mktemp("run")
+    data = make_folder(tmp / "eval", per_class=12, seed=5)
+    ood = make_folder(tmp / "ood", classes=("plastic", "trash"), per_class=4, seed=9)
+    out = tmp / "out"
+    rc = main(["run", "--model", str(tiny_model_file), "--data", str(data), "--ood", str(ood),
+               "--out", str(out), *FAST])
+    assert rc == 0
+    return tmp, load_results(out / "results.json")
+
+
+def test_results_validate_and_hold_every_section(audited):
+    _, res = audited
+    validate(res)
+    assert res["model"]["classes"] == ["glass", "metal", "paper"]
+    assert set(res["checks"]) >= {"performance", "fairness", "robustness", "calibration", "ood"}
+    evals = [i for i in res["items"] if i["split"] == "eval"]
+    cals = [i for i in res["items"] if i["split"] == "calibration"]
+    assert len(evals) + len(cals) == 36 and len(cals) >= 9
+    assert set(evals[0]["corrupted"]) == set(res["config"]["robustness"]["corruptions"])
+    assert len(evals[0]["corrupted"]["occlusion"]) == 5
+    assert res["checks"]["ood"]["n_ood"] == 8 and len(res["ood_items"]) == 8
+    assert res["checks"]["robustness"]["parameters"]["gaussian_blur"]["values"][0] == 1.0
+
+
+def test_numbers_recompute_exactly_from_items(audited):
+    _, res = audited
+    classes = res["model"]["classes"]
+    ev = [i for i in res["items"] if i["split"] == "eval"]
+    y = np.array([classes.index(i["true"]) for i in ev])
+    pred = np.array([classes.index(i["pred"]) for i in ev])
+    proba = np.array([i["proba"] for i in ev])
+    perf = res["checks"]["performance"]
+    assert perf["accuracy"] == np.mean(y == pred)
+    for j, c in enumerate(classes):
+        assert res["checks"]["per_class"][c]["recall"] == np.mean(pred[y == j] == j)
+    cm = np.zeros((3, 3), int)
+    np.add.at(cm, (y, pred), 1)
+    assert perf["confusion_matrix"]["counts"] == cm.tolist()
+    cal = res["checks"]["calibration"]
+    assert cal["ece"] == expected_calibration_error(y, proba, 15)
+    logits = np.array([i["logits"] for i in ev])
+    after = softmax(logits, cal["temperature"])
+    assert cal["ece_after"] == expected_calibration_error(y, after, 15)
+    rob = res["checks"]["robustness"]["gaussian_noise"]["severity_3"]
+    noisy = np.array([classes.index(i["corrupted"]["gaussian_noise"][2]) for i in ev])
+    assert rob["accuracy"] == np.mean(noisy == y)
+    assert rob["flip_rate"] == np.mean(noisy != pred)
+
+
+def test_same_seed_same_results(audited, tiny_model_file):
+    tmp, res = audited
+    out2 = tmp / "out2"
+    assert main(["run", "--model", str(tiny_model_file), "--data", str(tmp / "eval"),
+                 "--ood", str(tmp / "ood"), "--out", str(out2), *FAST]) == 0
+    res2 = load_results(out2 / "results.json")
+    for key in ("checks", "items", "ood_items", "data"):
+        assert res[key] == res2[key], key
+
+
+def test_nan_model_is_one_line_error(tmp_path, tiny_model_file, capsys):
+    from model.store import load_classifier, save_classifier
+
+    clf = load_classifier(tiny_model_file)
+    weights = clf.model.get_layer("predictions").get_weights()
+    weights[0][:] = np.nan
+    clf.model.get_layer("predictions").set_weights(weights)
+    meta = {k: v for k, v in clf.meta.items() if k not in ("model_file", "model_sha256")}
+    save_classifier(clf.model, meta, tmp_path / "nan.keras")
+    data = make_folder(tmp_path / "eval", per_class=4)
+    rc = main(["run", "--model", str(tmp_path / "nan.keras"), "--data", str(data),
+               "--out", str(tmp_path / "o"), *FAST])
+    err = capsys.readouterr().err
+    assert rc == status_codes.INPUT_ERROR
+    assert "NaN or infinite" in err and "nan.keras" in err
+    assert not (tmp_path / "o" / "results.json").exists()
+
+
+def test_data_classes_the_model_does_not_know(tmp_path, tiny_model_file, capsys):
+    data = make_folder(tmp_path / "eval", classes=("glass", "metal", "plastic"), per_class=3)
+    rc = main(["run", "--model", str(tiny_model_file), "--data", str(data),
+               "--out", str(tmp_path / "o"), *FAST])
+    assert rc == status_codes.INPUT_ERROR
+    assert "classes the model does not know: ['plastic']" in capsys.readouterr().err
+
+
+def test_bad_image_fails_then_skip_bad_records_it(tmp_path, tiny_model_file, capsys):
+    data = make_folder(tmp_path / "eval", per_class=6)
+    (data / "metal" / "broken.jpg").write_bytes(b"\xff\xd8\xff garbage")
+    args = ["run", "--model", str(tiny_model_file), "--data", str(data),
+            "--out", str(tmp_path / "o"), *FAST]
+    assert main(args) == status_codes.INPUT_ERROR
+    assert "broken.jpg" in capsys.readouterr().err
+    assert main([*args, "--skip-bad"]) == 0
+    res = json.loads((tmp_path / "o" / "results.json").read_text())
+    assert [b["path"] for b in res["data"]["eval"]["bad_files"]] == ["metal/broken.jpg"]
+    assert any("broken.jpg" in w for w in res["warnings"])
+
+
+def test_small_calibration_split_is_warned(audited):
+    _, res = audited
+    assert any("calibration split has only" in w for w in res["warnings"])
+
+
+def test_other_schema_version_is_refused(tmp_path, audited):
+    _, res = audited
+    bad = dict(res, schema_version="2.0")
+    (tmp_path / "r.json").write_text(json.dumps(bad))
+    from audit.errors import ResultsError
+
+    with pytest.raises(ResultsError, match="schema_version '2.0' is not 1.0"):
+        load_results(tmp_path / "r.json")
+
+
+def test_config_file_and_unknown_setting(tmp_path, tiny_model_file, capsys):
+    make_folder(tmp_path / "eval", per_class=6)
+    shutil.copy(tiny_model_file, tmp_path / "m.keras")
+    shutil.copy(str(tiny_model_file) + ".json", tmp_path / "m.keras.json")
+    cfg = tmp_path / "audit.toml"
+    cfg.write_text('[model]\npath = "m.keras"\n[data]\neval = "eval"\n'
+                   '[robustness]\ncorruptions = ["occlusion"]\nseverities = [1, 3]\n')
+    assert main(["run", "--config", str(cfg), "--out", str(tmp_path / "o"), *FAST]) == 0
+    res = load_results(tmp_path / "o")
+    assert res["checks"]["robustness"]["corruption_names"] == ["occlusion"]
+    assert res["checks"]["robustness"]["severities"] == [1, 3]
+    cfg.write_text('[model]\npaht = "m.keras"\n')
+    assert main(["run", "--config", str(cfg), *FAST]) == status_codes.INPUT_ERROR
+    assert "unknown setting 'paht'" in capsys.readouterr().err
