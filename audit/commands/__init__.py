@@ -13,6 +13,7 @@ from dataclasses import dataclass
 class CommandInfo:
     module: str
     summary: str
+    needs_tensorflow: bool = True
 
 
 COMMANDS: dict[str, CommandInfo] = {

@@ -56,5 +56,5 @@ def run(args: argparse.Namespace) -> int:
     results = run_audit(config, out, quiet=args.quiet)
     path = write_results(results, out / "results.json")
     print(summary_table(results))
-    print(f"results: {path}")
+    print(f"results: {path.resolve()}")
     return 0

@@ -1,0 +1,1 @@
+"""HTML trust report and reviewer archive, rendered from results.json only."""

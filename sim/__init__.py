@@ -1,0 +1,1 @@
+"""Replay of audited sorting decisions on a simulated arm (PyBullet)."""
