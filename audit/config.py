@@ -10,8 +10,8 @@ Sections (all optional; see ``audit/default/audit.toml`` for a full example):
 - ``[robustness]``: ``corruptions``, ``severities``, ``baseline`` (results.json).
 - ``[calibration]``: ``bins``, ``target_accuracy``, ``min_items``.
 - ``[fairness]``: ``slice_bins``, ``alpha``, ``bootstrap``.
-- ``[thresholds]``, ``[sim]``, ``[report]``: read by the gate, the arm
-  simulation and the report.
+- ``[thresholds]``: ``rules_file`` for ``audit run --gate`` (default: the shipped rules).
+- ``[sim]``, ``[report]``: read by the arm simulation and the report.
 
 Relative paths in a file are relative to that file's folder.
 """
@@ -45,13 +45,13 @@ DEFAULTS: dict = {
     },
     "calibration": {"bins": 15, "target_accuracy": 0.95, "min_items": 50},
     "fairness": {"slice_bins": 4, "alpha": 0.05, "bootstrap": 1000},
-    "thresholds": {},
+    "thresholds": {"rules_file": None},
     "sim": {"enabled": True},
     "report": {"enabled": True},
 }
 
 _PATH_KEYS = {("model", "path"), ("data", "eval"), ("data", "ood"), ("data", "calibration"),
-              ("robustness", "baseline")}
+              ("robustness", "baseline"), ("thresholds", "rules_file")}
 
 
 def _merge(base: dict, extra: dict, where: str) -> dict:

@@ -10,14 +10,13 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
 from audit.errors import ResultsError
+from audit.files import atomic_write_json
 
 SCHEMA_VERSION = "1.0"
 SCHEMA_PATH = Path(__file__).parent / "schema" / "results.schema.json"
@@ -61,27 +60,11 @@ def validate(results: dict, source: str = "results") -> None:
                            f"{error.message[:200]}", "re-run the audit to regenerate it")
 
 
-def atomic_write_json(data: dict, path: str | Path) -> Path:
-    """Write ``data`` as JSON to ``path`` through a temp file in the same folder."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(data, fh, indent=1, ensure_ascii=False, allow_nan=False)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
 def write_results(results: dict, path: str | Path) -> Path:
     """Validate and atomically write a results.json."""
     results = to_jsonable(results)
     validate(results, str(path))
-    return atomic_write_json(results, path)
+    return atomic_write_json(path, results)
 
 
 def load_results(path: str | Path) -> dict:

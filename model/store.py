@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from audit.errors import ModelError
+from audit.files import atomic_write_text
 from audit.provenance import sha256_file
 from model.preprocess import check_mode
 
@@ -65,17 +66,6 @@ def metadata_path(model_path: str | os.PathLike) -> Path:
     return Path(str(model_path) + ".json")
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def save_classifier(model, meta: dict, path: str | os.PathLike) -> dict:
     """Write ``model`` and its sidecar atomically; return the sidecar written.
 
@@ -103,7 +93,7 @@ def save_classifier(model, meta: dict, path: str | os.PathLike) -> dict:
         "model_file": path.name,
         "model_sha256": sha256_file(path),
     }
-    _atomic_write_text(metadata_path(path), json.dumps(full, indent=2, sort_keys=False))
+    atomic_write_text(metadata_path(path), json.dumps(full, indent=2))
     return full
 
 

@@ -22,12 +22,12 @@ def test_paper_recipe_trains_on_real_trashnet_subset(tmp_path):
             (subset / cls_dir.name).mkdir(parents=True)
             for f in sorted(cls_dir.iterdir())[:12]:
                 shutil.copy(f, subset / cls_dir.name / f.name)
-    recipe = get_recipe("paper").with_overrides(epochs=2, image_size=96)
+    recipe = get_recipe("paper").with_overrides(epochs=8, image_size=96)
     meta = train_and_save(subset, recipe, tmp_path / "paper.keras", weights="imagenet")
     assert meta["classes"] == ["cardboard", "glass", "metal", "paper", "plastic", "trash"]
     assert meta["preprocessing"] == "unit"
     assert meta["data"]["split"]["counts"] == {"train": 60, "val": 12, "test": 0}
-    assert len(meta["history"]) == 2
+    assert len(meta["history"]) == 8
     side = json.loads((tmp_path / "paper.keras.json").read_text())
-    # Real ImageNet features separate these classes far above chance (1/6) even in 2 epochs.
-    assert side["metrics"]["train"]["accuracy"] > 0.4
+    # Real ImageNet features separate these classes far above chance (1/6) in a few epochs.
+    assert side["metrics"]["train"]["accuracy"] > 0.6

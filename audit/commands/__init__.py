@@ -19,4 +19,6 @@ class CommandInfo:
 COMMANDS: dict[str, CommandInfo] = {
     "train": CommandInfo("audit.commands.train", "Train a classifier with a named recipe."),
     "run": CommandInfo("audit.commands.run", "Audit a classifier and write results.json."),
+    "gate": CommandInfo("audit.commands.gate", "Check results.json against threshold rules.",
+                        needs_tensorflow=False),
 }

@@ -18,6 +18,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--skip-bad", action="store_true", help="skip and record unreadable images")
     p.add_argument("--unsafe", action="store_true",
                    help="allow model files holding Python code (Lambda layers)")
+    p.add_argument("--gate", action="store_true",
+                   help="apply the gate rules at the end; exit 1 when a fail rule breaks")
+    p.add_argument("--rules", help="gate rules TOML (default: [thresholds].rules_file or the "
+                   "shipped rules)")
+    p.add_argument("--strict", action="store_true", help="with --gate: warnings fail too")
+    p.add_argument("--junit", help="with --gate: write JUnit XML here")
     p.add_argument("--quiet", action="store_true", help="no progress bars (for CI)")
 
 
@@ -54,7 +60,26 @@ def run(args: argparse.Namespace) -> int:
     say(f"config: {source}", args.quiet)
     out = Path(args.out)
     results = run_audit(config, out, quiet=args.quiet)
+    outcome = None
+    if args.gate:
+        from audit.commands.gate import apply_gate, write_junit
+        from audit.results import to_jsonable
+
+        rules = args.rules or config["thresholds"]["rules_file"]
+        outcome = apply_gate(to_jsonable(results), rules, config["robustness"]["baseline"],
+                             None, args.strict)
+        results["gate"] = outcome
     path = write_results(results, out / "results.json")
     print(summary_table(results))
+    if outcome is not None:
+        from audit.gate import format_table
+
+        print(format_table(outcome))
+        if args.junit:
+            write_junit(outcome, args.junit)
     print(f"results: {path.resolve()}")
+    if outcome is not None and outcome["status"] == "fail":
+        from audit import status_codes
+
+        return status_codes.GATE_FAILED
     return 0

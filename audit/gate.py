@@ -1,0 +1,298 @@
+"""The gate: threshold rules over results.json, for CI and scheduled re-audits.
+
+A rules file (TOML) holds ``[[rule]]`` tables of two kinds:
+
+- absolute: ``metric``, ``op`` (one of ``>= <= > < == !=``), ``value``;
+- change against a baseline audit: ``metric``, ``max_drop`` (the metric may
+  not fall by more, for higher-is-better metrics) or ``max_rise`` (for
+  lower-is-better ones), and ``mode = "absolute" | "relative"``.
+
+Each rule has ``severity = "fail" | "warn"`` (default ``fail``) and an optional
+``name``. Metric paths are dotted paths into ``results["checks"]`` (and
+``sim.*`` into the arm simulation's summary); ``*`` matches every key at its
+level, so ``per_class.*.recall`` is one rule per class.
+
+Rules whose metric is not available (a check that was not run, no baseline)
+are ``skipped``, never passed.
+"""
+
+from __future__ import annotations
+
+import math
+import operator
+from pathlib import Path
+
+from audit.errors import ConfigError
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+
+DEFAULT_RULES = Path(__file__).parent / "rules" / "default.toml"
+
+OPERATORS = {
+    ">=": operator.ge, "<=": operator.le, ">": operator.gt, "<": operator.lt,
+    "==": lambda a, b: math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-12),
+    "!=": lambda a, b: not math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-12),
+}
+SEVERITIES = ("fail", "warn")
+#: Sections a metric path may start with; one that is null was not run.
+SECTIONS = ("performance", "per_class", "fairness", "slices", "robustness", "calibration",
+            "ood", "sim")
+_UNKNOWN_METRIC = "unknown metric {0!r} in rule {1!r}; valid metrics include: {2}"
+
+
+def metric_namespace(results: dict) -> dict:
+    """What metric paths resolve against: the checks, plus ``sim`` = the sim summary."""
+    space = dict(results["checks"])
+    sim = results.get("sim")
+    space["sim"] = sim.get("summary") if isinstance(sim, dict) else None
+    return space
+
+
+def metric_names(space: dict) -> list[str]:
+    """Every dotted path to a number, with per-class names folded into ``*``."""
+    names: set[str] = set()
+
+    def walk(node, prefix):
+        if isinstance(node, bool):
+            return
+        if isinstance(node, (int, float)):
+            names.add(prefix)
+        elif isinstance(node, dict):
+            for k, v in node.items():
+                walk(v, f"{prefix}.{k}" if prefix else str(k))
+
+    for section, node in space.items():
+        if section == "per_class" and isinstance(node, dict):
+            for record in node.values():
+                walk(record, "per_class.*")
+        elif section in SECTIONS:
+            walk(node, section)
+    return sorted(names)
+
+
+def resolve(space: dict, path: str) -> list[tuple[str, object]]:
+    """Expand ``path`` (with ``*``) into (concrete path, value) pairs.
+
+    Raises KeyError if a component does not exist; values may be None.
+    """
+    parts = path.split(".")
+    found = [("", space)]
+    for part in parts:
+        nxt = []
+        for prefix, node in found:
+            if not isinstance(node, dict):
+                raise KeyError(path)
+            keys = list(node) if part == "*" else [part]
+            for k in keys:
+                if k not in node:
+                    raise KeyError(path)
+                nxt.append((f"{prefix}.{k}" if prefix else k, node[k]))
+        found = nxt
+    return found
+
+
+def load_rules(path: str | Path | None) -> tuple[list[dict], str]:
+    """Parse and check a rules file (the shipped defaults when ``path`` is None)."""
+    path = Path(path) if path else DEFAULT_RULES
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"rules file {path} does not exist",
+                          "pass --rules with an existing TOML file") from None
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})", "fix the rules file") from None
+    rules = raw.get("rule")
+    if not isinstance(rules, list) or not rules:
+        raise ConfigError(f"{path}: no [[rule]] tables", "see audit/rules/default.toml")
+    checked = []
+    for i, rule in enumerate(rules):
+        checked.append(_check_rule(rule, f"{path} rule {i + 1}"))
+    return checked, str(path)
+
+
+def _check_rule(rule: dict, where: str) -> dict:
+    allowed = {"name", "metric", "op", "value", "severity", "max_drop", "max_rise", "mode"}
+    extra = set(rule) - allowed
+    if extra:
+        raise ConfigError(f"{where}: unknown keys {sorted(extra)}; allowed: {sorted(allowed)}")
+    if not isinstance(rule.get("metric"), str):
+        raise ConfigError(f"{where}: needs metric = \"section.name\"")
+    severity = rule.get("severity", "fail")
+    if severity not in SEVERITIES:
+        raise ConfigError(f"{where}: severity must be one of {SEVERITIES}. "
+                          f"Received `severity={severity!r}`")
+    change = "max_drop" in rule or "max_rise" in rule
+    if change:
+        if "max_drop" in rule and "max_rise" in rule:
+            raise ConfigError(f"{where}: give max_drop or max_rise, not both")
+        mode = rule.get("mode", "absolute")
+        if mode not in ("absolute", "relative"):
+            raise ConfigError(f"{where}: mode must be absolute or relative. "
+                              f"Received `mode={mode!r}`")
+        limit = rule.get("max_drop", rule.get("max_rise"))
+        if not isinstance(limit, (int, float)) or limit < 0:
+            raise ConfigError(f"{where}: max_drop/max_rise must be a number >= 0")
+        kind = "drop" if "max_drop" in rule else "rise"
+        name = rule.get("name") or f"{rule['metric']} {kind} <= {limit} ({mode}) vs baseline"
+        return {"kind": "change", "name": name, "metric": rule["metric"], "direction": kind,
+                "limit": float(limit), "mode": mode, "severity": severity}
+    op = rule.get("op")
+    if op not in OPERATORS:
+        raise ConfigError(f"{where}: op must be one of {list(OPERATORS)}. Received `op={op!r}`")
+    if not isinstance(rule.get("value"), (int, float)) or isinstance(rule.get("value"), bool):
+        raise ConfigError(f"{where}: value must be a number")
+    name = rule.get("name") or f"{rule['metric']} {op} {rule['value']}"
+    return {"kind": "absolute", "name": name, "metric": rule["metric"], "op": op,
+            "limit": rule["value"], "severity": severity}
+
+
+def _expand(space: dict, rule: dict) -> list[tuple[str, object]]:
+    try:
+        return resolve(space, rule["metric"])
+    except KeyError:
+        section = rule["metric"].split(".")[0]
+        if section in SECTIONS and space.get(section) is None:
+            return [(rule["metric"], None)]
+        names = metric_names(space)
+        raise ConfigError(_UNKNOWN_METRIC.format(rule["metric"], rule["name"],
+                                                 ", ".join(names))) from None
+
+
+def evaluate(results: dict, rules: list[dict], baseline: dict | None = None, *,
+             strict: bool = False) -> dict:
+    """Apply ``rules`` to ``results`` (and ``baseline`` for change rules).
+
+    Returns
+    -------
+    dict: ``status`` ("pass", "warn" or "fail"), ``rules`` (one record per
+    concrete metric: name, metric, severity, value, limit, status in
+    {"pass", "fail", "warn", "skipped"}, message), ``warnings``, ``strict``,
+    ``baseline`` (its model sha and time, or None).
+    """
+    space = metric_namespace(results)
+    base_space = metric_namespace(baseline) if baseline else None
+    warnings = []
+    if baseline is not None:
+        a = results["data"]["eval"]["fingerprint"]
+        b = baseline["data"]["eval"]["fingerprint"]
+        if a != b:
+            warnings.append(f"baseline was audited on other data (fingerprint {b[:12]} vs "
+                            f"{a[:12]}); change rules compare different test sets")
+    records = []
+    for rule in rules:
+        for path, value in _expand(space, rule):
+            name = rule["name"] if path == rule["metric"] else f"{rule['name']} [{path}]"
+            rec = {"name": name, "metric": path, "kind": rule["kind"],
+                   "severity": rule["severity"], "value": value, "limit": rule["limit"]}
+            if rule["kind"] == "absolute":
+                rec["op"] = rule["op"]
+                _judge_absolute(rec, value)
+            else:
+                _judge_change(rec, rule, value, base_space, path)
+            records.append(rec)
+    failed = [r for r in records if r["status"] == "fail"]
+    warned = [r for r in records if r["status"] == "warn"]
+    if failed or (strict and warned):
+        status = "fail"
+    elif warned:
+        status = "warn"
+    else:
+        status = "pass"
+    return {"status": status, "strict": strict, "rules": records, "warnings": warnings,
+            "counts": {s: sum(r["status"] == s for r in records)
+                       for s in ("pass", "fail", "warn", "skipped")},
+            "baseline": None if baseline is None else {
+                "model_sha256": baseline["model"]["sha256"],
+                "created_at": baseline["created_at"]}}
+
+
+def _broken(rec: dict) -> str:
+    return "fail" if rec["severity"] == "fail" else "warn"
+
+
+def _judge_absolute(rec: dict, value) -> None:
+    if value is None:
+        rec.update(status="skipped", message="metric not available (check not run or undefined)")
+        return
+    if not isinstance(value, (int, float)) or isinstance(value, bool):
+        rec.update(status="skipped", message=f"metric is not a number: {value!r}")
+        return
+    ok = OPERATORS[rec["op"]](value, rec["limit"])
+    rec.update(status="pass" if ok else _broken(rec),
+               message=f"{value:.6g} {rec['op']} {rec['limit']}" + ("" if ok else " is false"))
+
+
+def _judge_change(rec: dict, rule: dict, value, base_space: dict | None, path: str) -> None:
+    rec["mode"], rec["direction"] = rule["mode"], rule["direction"]
+    if base_space is None:
+        rec.update(status="skipped", message="no baseline audit to compare with")
+        return
+    try:
+        base = dict(resolve(base_space, path))[path]
+    except KeyError:
+        base = None
+    rec["baseline_value"] = base
+    if value is None or base is None:
+        rec.update(status="skipped", message="metric missing in this audit or the baseline")
+        return
+    delta = value - base
+    if rule["mode"] == "relative":
+        if base == 0:
+            rec.update(status="skipped", message="baseline value is 0; relative change undefined")
+            return
+        delta = delta / abs(base)
+    moved = -delta if rule["direction"] == "drop" else delta
+    rec["change"] = delta
+    ok = moved <= rule["limit"] + 1e-12
+    unit = "" if rule["mode"] == "absolute" else " (relative)"
+    rec.update(status="pass" if ok else _broken(rec),
+               message=f"{rule['direction']} of {max(moved, 0):.4g}{unit} from baseline "
+                       f"{base:.6g}; allowed {rule['limit']}")
+
+
+def junit_xml(outcome: dict) -> str:
+    """JUnit XML with one test case per rule record (failures: broken rules that fail)."""
+    from xml.sax.saxutils import escape, quoteattr
+
+    strict = outcome["strict"]
+    cases = []
+    n_fail = n_skip = 0
+    for r in outcome["rules"]:
+        attrs = f'classname={quoteattr("audit.gate." + r["severity"])} name={quoteattr(r["name"])}'
+        msg = r.get("message", "")
+        if r["status"] == "fail" or (strict and r["status"] == "warn"):
+            n_fail += 1
+            body = (f'<failure message={quoteattr(msg)} type="{r["status"]}">'
+                    f"{escape(msg)}</failure>")
+        elif r["status"] == "skipped":
+            n_skip += 1
+            body = f"<skipped message={quoteattr(msg)}/>"
+        elif r["status"] == "warn":
+            body = f"<system-out>{escape('warning: ' + msg)}</system-out>"
+        else:
+            body = ""
+        cases.append(f"    <testcase {attrs}>{body}</testcase>")
+    head = (f'<testsuite name="waste-audit gate" tests="{len(cases)}" failures="{n_fail}" '
+            f'errors="0" skipped="{n_skip}">')
+    return ('<?xml version="1.0" encoding="UTF-8"?>\n<testsuites>\n  ' + head + "\n"
+            + "\n".join(cases) + "\n  </testsuite>\n</testsuites>\n")
+
+
+def format_table(outcome: dict) -> str:
+    """The terminal table: rule, value, limit, status."""
+    rows = [("rule", "value", "limit", "status")]
+    for r in outcome["rules"]:
+        v = r["value"]
+        value = "n/a" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
+        limit = f"{r.get('op', r.get('direction', ''))} {r['limit']}"
+        rows.append((r["name"], value, limit, r["status"].upper()))
+    widths = [min(60, max(len(row[i]) for row in rows)) for i in range(4)]
+    lines = ["  ".join(cell[:60].ljust(w) for cell, w in zip(row, widths)) for row in rows]
+    c = outcome["counts"]
+    lines.append(f"gate: {outcome['status'].upper()} ({c['pass']} passed, {c['fail']} failed, "
+                 f"{c['warn']} warnings, {c['skipped']} skipped)")
+    lines += [f"warning: {w}" for w in outcome["warnings"]]
+    return "\n".join(lines)
