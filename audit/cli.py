@@ -31,26 +31,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _import_tensorflow_quietly() -> None:
-    """Import TensorFlow with its C++ start-up chatter (absl, oneDNN, CUDA stubs) hidden.
-
-    That chatter is written to file descriptor 2 before any setting can stop it
-    and drowns the one-line messages users need. Python exceptions still propagate.
-    """
-    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
-    if "tensorflow" in sys.modules:
-        return
-    sys.stderr.flush()
-    saved = os.dup(2)
-    try:
-        with open(os.devnull, "w") as devnull:
-            os.dup2(devnull.fileno(), 2)
-            import tensorflow  # noqa: F401
-    finally:
-        os.dup2(saved, 2)
-        os.close(saved)
-
-
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv and not argv[0].startswith("-") and argv[0] not in COMMANDS:
@@ -66,8 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return status_codes.SUCCESS
-    if COMMANDS[args.command].needs_tensorflow and not args.debug:
-        _import_tensorflow_quietly()
+    if args.debug:
+        os.environ["WASTE_AUDIT_DEBUG"] = "1"
     logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING,
                         format="%(message)s")
     module = importlib.import_module(COMMANDS[args.command].module)

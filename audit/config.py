@@ -11,7 +11,7 @@ Sections (all optional; see ``audit/default/audit.toml`` for a full example):
 - ``[calibration]``: ``bins``, ``target_accuracy``, ``min_items``.
 - ``[fairness]``: ``slice_bins``, ``alpha``, ``bootstrap``.
 - ``[thresholds]``: ``rules_file`` for ``audit run --gate`` (default: the shipped rules).
-- ``[sim]``, ``[report]``: read by the arm simulation and the report.
+- ``[sim]``: the arm simulation; ``[report]``: ``enabled``, ``archive`` (folder).
 
 Relative paths in a file are relative to that file's folder.
 """
@@ -47,11 +47,11 @@ DEFAULTS: dict = {
     "fairness": {"slice_bins": 4, "alpha": 0.05, "bootstrap": 1000},
     "thresholds": {"rules_file": None},
     "sim": {"enabled": True},
-    "report": {"enabled": True},
+    "report": {"enabled": True, "archive": None},
 }
 
 _PATH_KEYS = {("model", "path"), ("data", "eval"), ("data", "ood"), ("data", "calibration"),
-              ("robustness", "baseline"), ("thresholds", "rules_file")}
+              ("robustness", "baseline"), ("thresholds", "rules_file"), ("report", "archive")}
 
 
 def _merge(base: dict, extra: dict, where: str) -> dict:
@@ -110,6 +110,8 @@ def apply_overrides(config: dict, **flags) -> dict:
             config["seed"] = int(value)
         elif flag == "no_sim":
             config["sim"]["enabled"] = False
+        elif flag == "archive":
+            config["report"]["archive"] = value
         else:
             section, key = mapping[flag]
             config[section][key] = value

@@ -95,7 +95,8 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
     config : dict
         From :func:`audit.config.load_config` and ``apply_overrides``.
     out_dir : path
-        Where a model trained from ``[model].recipe`` is saved.
+        Where thumbnails (``assets/``) and a model trained from ``[model].recipe``
+        are written.
     quiet : bool
         No progress bars or messages.
     """
@@ -107,11 +108,13 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
     from audit.checks.robustness import robustness_report
     from audit.checks.slices import image_properties, slice_report
     from audit.provenance import library_versions, utc_now
+    from audit.tf_quiet import import_tensorflow
     from model.data import load_dataset, load_unlabelled, scan_folder
     from model.predict import compiled_logits
     from model.store import load_classifier
 
     started, t0 = utc_now(), time.perf_counter()
+    import_tensorflow()
     timings: dict[str, float] = {}
     seed, bs = int(config["seed"]), int(config["batch_size"])
     out_dir = Path(out_dir)
@@ -254,6 +257,9 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
                               "pred": clf.classes[int(ood.proba[k].argmax())],
                               "confidence": float(ood.proba[k].max()),
                               "proba": ood.proba[k].tolist(), "logits": ood.logits[k].tolist()})
+    from reports.assets import write_thumbnails
+
+    assets = write_thumbnails(out_dir, images, items[: len(eval_idx)], names, severities, seed)
     timings["total_s"] = time.perf_counter() - t0
     timings["forward_items"] = n_forward
     timings["items_per_s"] = n_forward / timings["total_s"]
@@ -294,6 +300,7 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
         },
         "items": items,
         "ood_items": ood_items,
+        "assets": assets,
         "gate": None,
         "sim": None,
     }

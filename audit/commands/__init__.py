@@ -13,12 +13,14 @@ from dataclasses import dataclass
 class CommandInfo:
     module: str
     summary: str
-    needs_tensorflow: bool = True
 
 
 COMMANDS: dict[str, CommandInfo] = {
     "train": CommandInfo("audit.commands.train", "Train a classifier with a named recipe."),
     "run": CommandInfo("audit.commands.run", "Audit a classifier and write results.json."),
-    "gate": CommandInfo("audit.commands.gate", "Check results.json against threshold rules.",
-                        needs_tensorflow=False),
+    "report": CommandInfo("audit.commands.report", "Render results.json as an HTML report."),
+    "gate": CommandInfo("audit.commands.gate", "Check results.json against threshold rules."),
+    "compare": CommandInfo("audit.commands.compare", "Compare two audits, flag regressions."),
+    "archive": CommandInfo("audit.commands.archive", "List, show, verify or approve archived "
+                           "audits."),
 }

@@ -24,6 +24,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "shipped rules)")
     p.add_argument("--strict", action="store_true", help="with --gate: warnings fail too")
     p.add_argument("--junit", help="with --gate: write JUnit XML here")
+    p.add_argument("--archive", help="archive folder to store this audit in "
+                   "(default: [report].archive)")
+    p.add_argument("--if-changed", action="store_true",
+                   help="skip the audit when the model file and data are those of the latest "
+                   "archived audit")
+    p.add_argument("--no-report", action="store_true", help="do not write report.html")
     p.add_argument("--quiet", action="store_true", help="no progress bars (for CI)")
 
 
@@ -44,8 +50,36 @@ def resolve_config(args: argparse.Namespace) -> tuple[dict, str]:
     config = load_config(source)
     config = apply_overrides(
         config, model_path=args.model_path, recipe=args.recipe, data=args.data, ood=args.ood,
-        baseline=args.baseline, seed=args.seed, skip_bad=args.skip_bad, unsafe=args.unsafe)
+        baseline=args.baseline, seed=args.seed, skip_bad=args.skip_bad, unsafe=args.unsafe,
+        archive=args.archive)
+    if args.no_report:
+        config["report"]["enabled"] = False
     return config, source or "(defaults and flags)"
+
+
+def unchanged_since(config: dict) -> str | None:
+    """The latest archive entry if its model file and data match this config's, else None.
+
+    Cheap on purpose (hashes files, imports no TensorFlow), so a frequent
+    re-audit schedule costs little when nothing changed.
+    """
+    import json
+    from pathlib import Path
+
+    from audit.provenance import sha256_file
+    from model.data import file_fingerprint, scan_folder
+    from reports.archive import Archive
+
+    latest = Archive(config["report"]["archive"]).latest()
+    model_path = config["model"]["path"]
+    if latest is None or not model_path or not config["data"]["eval"]:
+        return None
+    summary = json.loads((latest / "entry.json").read_text(encoding="utf-8"))["summary"]
+    if not Path(model_path).is_file() or sha256_file(model_path) != summary["model_sha256"]:
+        return None
+    _, files, _ = scan_folder(config["data"]["eval"])
+    fingerprint = file_fingerprint(config["data"]["eval"], [rel for rel, _ in files])
+    return latest.name if fingerprint == summary["data_fingerprint"] else None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -58,6 +92,17 @@ def run(args: argparse.Namespace) -> int:
 
     config, source = resolve_config(args)
     say(f"config: {source}", args.quiet)
+    archive = config["report"]["archive"]
+    if args.if_changed:
+        from audit.errors import ConfigError
+
+        if not archive:
+            raise ConfigError("--if-changed needs --archive DIR (or [report].archive)")
+        same = unchanged_since(config)
+        if same:
+            print(f"unchanged since archived audit {same} (same model sha256 and data "
+                  "fingerprint); skipped")
+            return 0
     out = Path(args.out)
     results = run_audit(config, out, quiet=args.quiet)
     outcome = None
@@ -66,10 +111,22 @@ def run(args: argparse.Namespace) -> int:
         from audit.results import to_jsonable
 
         rules = args.rules or config["thresholds"]["rules_file"]
-        outcome = apply_gate(to_jsonable(results), rules, config["robustness"]["baseline"],
-                             None, args.strict)
+        baseline = config["robustness"]["baseline"] or ("approved" if archive else None)
+        outcome = apply_gate(to_jsonable(results), rules, baseline, archive, args.strict)
         results["gate"] = outcome
     path = write_results(results, out / "results.json")
+    if config["report"]["enabled"]:
+        from audit.results import load_results
+        from reports.render import write_report
+
+        report = write_report(load_results(path), out, out / "report.html")
+        say(f"report: {report.resolve()}", args.quiet)
+    if archive:
+        from audit.results import load_results
+        from reports.archive import Archive
+
+        entry = Archive(archive).add(out, load_results(path))
+        say(f"archived as {entry}", args.quiet)
     print(summary_table(results))
     if outcome is not None:
         from audit.gate import format_table

@@ -55,6 +55,9 @@ def train_and_save(data_dir, recipe, out, *, seed=0, weights="imagenet", skip_ba
     out = Path(out)
     if out.suffix not in (".keras", ".h5"):
         raise ConfigError(f"--out must end in .keras (or .h5). Received `--out={out}`")
+    from audit.tf_quiet import import_tensorflow
+
+    import_tensorflow()
     started = utc_now()
     t0 = time.perf_counter()
     say(f"loading {data_dir} at {recipe.image_size} px", quiet)

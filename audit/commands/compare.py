@@ -1,0 +1,25 @@
+"""``audit compare A B``: headline metrics of two audits side by side, regressions flagged."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("a", help="results.json, an audit folder, or an archive entry folder")
+    p.add_argument("b", help="the same, for the newer audit")
+    p.add_argument("--html", help="also write the comparison as HTML here")
+
+
+def run(args: argparse.Namespace) -> int:
+    from audit import status_codes
+    from audit.files import atomic_write_text
+    from audit.results import load_results
+    from reports.compare import compare, format_table, render_html
+
+    a, b = load_results(args.a), load_results(args.b)
+    rows = compare(a, b)
+    print(format_table(rows, args.a, args.b))
+    if args.html:
+        atomic_write_text(args.html, render_html(rows, args.a, args.b))
+    return status_codes.SUCCESS

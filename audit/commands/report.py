@@ -1,0 +1,25 @@
+"""``audit report``: render results.json into a self-contained HTML report."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("results", help="results.json (or the folder holding it)")
+    p.add_argument("--out", help="HTML file to write (default: report.html beside results.json)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from audit.results import load_results
+    from reports.render import write_report
+
+    path = Path(args.results)
+    folder = path if path.is_dir() else path.parent
+    results = load_results(path)
+    out = Path(args.out) if args.out else folder / "report.html"
+    written = write_report(results, folder, out)
+    print(f"report: {written.resolve()} ({written.stat().st_size / 1024:.0f} KiB)")
+    return 0

@@ -1,0 +1,286 @@
+"""The report's context: plain data built from results.json, rendered in one call.
+
+Nothing here reads files except through the ``asset`` callable the caller
+passes (paths relative to the results folder -> data URI or None), so the
+context is a pure function of results.json and its assets.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Callable
+
+from reports import charts
+
+#: Seed paper numbers the report checks.
+SEED_VAL_ACCURACY = 0.805
+SEED_TRAIN_ACCURACY = 0.998
+SEED_PLASTIC_PROXY = 8.62
+SEED_SAVING = (0.25, 0.30)
+
+_SECRET = re.compile(r"(token|secret|password|passwd|api[_-]?key)", re.I)
+
+REGULATORY = [
+    ("EU AI Act Art. 13 (transparency, instructions for use)",
+     "Model card, performance per class with intervals, known limits (weak slices, OOD), "
+     "reproducibility"),
+    ("EU AI Act Art. 15 (accuracy, robustness, cybersecurity)",
+     "Performance, robustness under corruption, calibration and review threshold, "
+     "safe-mode model loading"),
+    ("ISO/IEC TR 24027 (bias in AI systems)",
+     "Fairness across material classes, class imbalance, weak slices"),
+    ("ISO/IEC TR 24029-1 (robustness of neural networks)",
+     "Robustness: corruption accuracy, flip rate, CE; out-of-distribution detection"),
+]
+
+
+def _redact(obj):
+    if isinstance(obj, dict):
+        return {k: ("***" if _SECRET.search(str(k)) else _redact(v)) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_redact(v) for v in obj]
+    return obj
+
+
+def pct(x) -> str:
+    return "n/a" if x is None else f"{100 * x:.1f} %"
+
+
+def num(x, digits: int = 3) -> str:
+    return "n/a" if x is None else f"{x:.{digits}f}"
+
+
+def _interval(ci) -> str:
+    if not ci or ci[0] is None:
+        return ""
+    return f"{pct(ci[0])} – {pct(ci[1])}"
+
+
+def _claims(results: dict) -> list[dict]:
+    """The seed paper's claims, each reproduced, refuted or not checked, with the number."""
+    checks = results["checks"]
+    perf, fair = checks["performance"], checks["fairness"]
+    recipe = (results["model"].get("recipe") or {}).get("name")
+    out = []
+    hist_val = perf.get("val_accuracy_history")
+    if recipe == "paper" and hist_val is not None:
+        ok = abs(hist_val - SEED_VAL_ACCURACY) <= 0.05
+        out.append({"claim": "80.5 % validation accuracy (99.8 % train)",
+                    "status": "reproduced" if ok else "refuted",
+                    "evidence": f"paper recipe here: {pct(perf.get('train_accuracy_history'))} "
+                                f"train / {pct(hist_val)} validation (last epoch); held-out "
+                                f"accuracy in this audit {pct(perf['accuracy'])}"})
+    else:
+        out.append({"claim": "80.5 % validation accuracy", "status": "not checked",
+                    "evidence": f"this model is not the paper recipe; its accuracy here is "
+                                f"{pct(perf['accuracy'])}"})
+    ratio = fair.get("train_imbalance_ratio") or fair.get("eval_imbalance_ratio")
+    which = "training" if fair.get("train_imbalance_ratio") else "evaluation"
+    if ratio is not None:
+        out.append({"claim": "the dataset is balanced",
+                    "status": "refuted" if ratio > 1.5 else "reproduced",
+                    "evidence": f"largest / smallest class in the {which} data: {ratio:.2f}"})
+    sim = results.get("sim") or {}
+    summary = sim.get("summary") or {}
+    if "seed_plastic_proxy" in summary:
+        v = summary["seed_plastic_proxy"]
+        out.append({"claim": "plastic bin at (10, 4) costs 8.62 energy units",
+                    "status": "reproduced" if abs(v - SEED_PLASTIC_PROXY) < 0.005 else "refuted",
+                    "evidence": f"0.8 x |(10, 4)| = {v:.2f}"})
+    else:
+        out.append({"claim": "plastic bin at (10, 4) costs 8.62 energy units",
+                    "status": "not checked", "evidence": "the arm simulation was not run"})
+    layout = sim.get("layout_optimisation") or {}
+    if layout.get("measured_saving") is not None:
+        s = layout["measured_saving"]
+        ok = SEED_SAVING[0] <= s <= SEED_SAVING[1]
+        out.append({"claim": "25-30 % energy saving over naive movement",
+                    "status": "reproduced" if ok else "refuted",
+                    "evidence": f"measured saving of the energy-optimal layout in the physics "
+                                f"simulation: {pct(s)}"})
+    else:
+        out.append({"claim": "25-30 % energy saving", "status": "not checked",
+                    "evidence": "the arm simulation was not run"})
+    if "violations" in summary:
+        n = summary["violations"]
+        out.append({"claim": "safe motion", "status": "reproduced" if n == 0 else "refuted",
+                    "evidence": f"{n} safety-limit violations in the replay"})
+    else:
+        out.append({"claim": "safe motion", "status": "not checked",
+                    "evidence": "the arm simulation was not run"})
+    return out
+
+
+def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
+    """Everything the template shows, as plain strings, numbers and data URIs."""
+    c = results["checks"]
+    perf, fair, rob, cal = c["performance"], c["fairness"], c["robustness"], c["calibration"]
+    classes = results["model"]["classes"]
+    model = results["model"]
+    gate = results.get("gate")
+    per_class_rows = [
+        {"name": name, "support": r["support"], "precision": pct(r["precision"]),
+         "recall": pct(r["recall"]), "recall_ci": _interval(r.get("recall_ci")),
+         "f1": pct(r["f1"]), "fnr": pct(r["false_negative_rate"]),
+         "fpr": pct(r["false_positive_rate"])}
+        for name, r in c["per_class"].items()
+    ]
+    headline = [
+        {"name": k.replace("_", " "), "value": pct(perf[k]), "ci": _interval(perf["ci"].get(k))}
+        for k in ("accuracy", "balanced_accuracy", "macro_f1", "top2_accuracy")
+    ]
+    if perf.get("train_val_gap") is not None:
+        headline.append({"name": "train - validation gap (training history)",
+                         "value": pct(perf["train_val_gap"]), "ci": ""})
+    fairness_rows = [
+        {"name": f"{m} difference (max - min)", "value": num(fair[f"{m}_difference"])}
+        for m in ("recall", "precision", "f1")
+    ] + [
+        {"name": f"{m} ratio (min / max)", "value": num(fair[f"{m}_ratio"])}
+        for m in ("recall", "precision", "f1")
+    ] + [
+        {"name": "worst class (recall)", "value": f"{fair['worst_class']} "
+                                                  f"({pct(fair['worst_recall'])})"},
+        {"name": "evaluation imbalance (largest / smallest)",
+         "value": num(fair["eval_imbalance_ratio"], 2)},
+        {"name": "training imbalance (largest / smallest)",
+         "value": num(fair.get("train_imbalance_ratio"), 2)},
+    ]
+    rob_rows = []
+    for name in rob["corruption_names"]:
+        e = rob[name]
+        rob_rows.append({
+            "name": name, "parameter": rob["parameters"][name]["parameter"],
+            "param_values": ", ".join(str(v) for v in rob["parameters"][name]["values"]),
+            "accuracies": [pct(e[f"severity_{s}"]["accuracy"]) for s in rob["severities"]],
+            "flip": pct(sum(e[f"severity_{s}"]["flip_rate"] for s in rob["severities"])
+                        / len(rob["severities"])),
+            "mean": pct(e["mean_accuracy"]), "worst": f"{e['worst_class']} "
+                                                     f"({pct(e['worst_class_mean_accuracy'])})",
+            "ce": num(e.get("ce")), "rce": num(e.get("relative_ce")),
+        })
+    grid = (results.get("assets") or {}).get("corruption_grid") or {}
+    grid_rows = []
+    if grid:
+        for name, files in grid["corruptions"].items():
+            grid_rows.append({"name": name, "images": [asset(f) for f in files]})
+    items = {i["id"]: i for i in results["items"] if i["split"] == "eval"}
+    worst = [
+        {"src": asset(w["file"]), "true": items[w["id"]]["true"],
+         "pred": items[w["id"]]["pred"], "confidence": pct(items[w["id"]]["confidence"]),
+         "path": items[w["id"]]["path"]}
+        for w in (results.get("assets") or {}).get("worst_misclassified", [])
+        if w["id"] in items
+    ]
+    cal_rows = [
+        {"name": k, "before": num(cal["before"][k], 4), "after": num(cal["after"][k], 4)}
+        for k in ("ece", "mce", "classwise_ece", "brier", "nll")
+    ]
+    ood = c.get("ood")
+    sim = results.get("sim")
+    sim_ctx = None
+    if sim:
+        summ = sim.get("summary", {})
+        per_class_e = sim.get("per_class", {})
+        sim_ctx = {
+            "summary": [{"name": k.replace("_", " "), "value": v if not isinstance(v, float)
+                         else f"{v:.4g}"} for k, v in summ.items()],
+            "violations": sim.get("violations", [])[:50],
+            "n_violations": len(sim.get("violations", [])),
+            "contamination": [{"bin": b, "value": pct(v)}
+                              for b, v in (sim.get("contamination") or {}).items()],
+            "layout": sim.get("layout_optimisation"),
+            "top_view": charts.top_view(sim["bins"], sim.get("paths", []), sim["pick"])
+            if sim.get("bins") else None,
+            "energy_chart": charts.bars(list(per_class_e),
+                                        [per_class_e[k].get("energy_per_pick_j")
+                                         for k in per_class_e],
+                                        "Mechanical energy per pick by true class",
+                                        "J") if per_class_e else None,
+        }
+    data = results["data"]
+    config_text = json.dumps(_redact(results["config"]), indent=1, ensure_ascii=False)
+    return {
+        "title": f"Trust report: {model['file']}",
+        "created_at": results["created_at"],
+        "tool_version": results["tool"]["version"],
+        "schema_version": results["schema_version"],
+        "verdict": None if not gate else {
+            "status": gate["status"], "counts": gate["counts"], "rules": gate["rules"],
+            "warnings": gate["warnings"], "rules_file": gate.get("rules_file")},
+        "model_card": {
+            "details": f"{model['file']} (sha256 {model['sha256'][:16]}…), "
+                       f"{model['image_size']} px input, preprocessing "
+                       f"'{model['preprocessing']}', recipe "
+                       f"'{(model.get('recipe') or {}).get('name', 'unknown')}'",
+            "classes": ", ".join(classes),
+            "intended_use": "Classifying single waste items photographed at a sorting cell "
+                            "into the classes above, with low-confidence items routed to "
+                            "manual review.",
+            "out_of_scope": "Materials outside these classes (they should be flagged as "
+                            "unsure, see out-of-distribution), cluttered scenes with several "
+                            "items, safety decisions without human review.",
+            "training_data": (model.get("training_data") or {}).get("class_counts"),
+            "training_fingerprint": (model.get("training_data") or {}).get("fingerprint"),
+            "eval_data": f"{data['eval']['n_eval']} evaluation items from {data['eval']['root']}"
+                         f" ({data['eval']['source']}); fingerprint "
+                         f"{data['eval']['fingerprint'][:16]}…",
+            "ethical": "Errors shift work and risk onto sorting staff (contaminated bales, "
+                       "hazardous items in the wrong stream). The worst class, not the "
+                       "average, sets the risk.",
+            "caveats": list(results.get("warnings") or []) + list(model.get("assumptions")
+                                                                  or []),
+            "recipe_notes": list((model.get("recipe") or {}).get("notes") or []),
+        },
+        "headline": headline,
+        "per_class": per_class_rows,
+        "charts": {
+            "cm_counts": charts.confusion(perf["confusion_matrix"], normalised=False),
+            "cm_norm": charts.confusion(perf["confusion_matrix"], normalised=True),
+            "recall": charts.per_class_bars(c["per_class"], "recall"),
+            "severity": charts.severity_curves(rob) if rob["corruption_names"] else None,
+            "class_corruption": charts.class_corruption_heatmap(rob, classes)
+            if rob["corruption_names"] else None,
+            "reliability": charts.reliability(cal["before"]["reliability"],
+                                              cal["after"]["reliability"]),
+            "risk_coverage": charts.risk_coverage(cal["risk_coverage"],
+                                                  cal.get("coverage_at_threshold")),
+        },
+        "fairness": fairness_rows,
+        "weak_slices": c["slices"]["weak_slices"],
+        "slice_properties": c["slices"]["properties"],
+        "robustness": rob_rows,
+        "severities": rob["severities"],
+        "clean_accuracy": pct(rob["clean_accuracy"]),
+        "grid": {"clean": asset(grid["clean"]) if grid else None, "rows": grid_rows},
+        "calibration": {
+            "rows": cal_rows, "temperature": num(cal["temperature"]),
+            "n_calibration": cal["n_calibration"],
+            "threshold": num(cal["reject_threshold"]),
+            "target": pct(cal["reject_target_accuracy"]),
+            "reached": cal["reject_target_reached_on_calibration"],
+            "coverage": pct(cal["coverage_at_threshold"]),
+            "accuracy": pct(cal["accuracy_at_threshold"]),
+            "n_review": cal["n_review_at_threshold"],
+        },
+        "ood": None if not ood else {
+            "n": ood["n_ood"], "msp_auroc": num(ood["msp"]["auroc"]),
+            "msp_fpr": pct(ood["msp"]["fpr_at_95_tpr"]),
+            "energy_auroc": num(ood["energy"]["auroc"]),
+            "energy_fpr": pct(ood["energy"]["fpr_at_95_tpr"]),
+            "caught": pct(ood["caught_by_reject_threshold"]),
+        },
+        "sim": sim_ctx,
+        "claims": _claims(results),
+        "worst": worst,
+        "reproducibility": {
+            "model_sha256": model["sha256"],
+            "eval_fingerprint": data["eval"]["fingerprint"],
+            "seed": results["seed"],
+            "libraries": results["libraries"],
+            "created_at": results["created_at"], "finished_at": results["finished_at"],
+            "config": config_text,
+        },
+        "regulatory": REGULATORY,
+    }

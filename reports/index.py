@@ -1,0 +1,19 @@
+"""The archive's index.html: a table of every audit and trend charts."""
+
+from __future__ import annotations
+
+from reports import charts
+
+
+def render_index(rows: list[dict], root: str) -> str:
+    """HTML for the archive index (rows from ``Archive.write_index``)."""
+    from reports.render import _environment
+
+    trend = None
+    if rows:
+        trend = charts.trend([r["created_at"] for r in rows], {
+            "accuracy": [r["accuracy"] for r in rows],
+            "worst-class recall": [r["worst_recall"] for r in rows],
+            "ECE": [r["ece"] for r in rows]})
+    return _environment().get_template("index.html.jinja2").render(rows=rows, root=root,
+                                                                   trend=trend)

@@ -1,0 +1,44 @@
+"""Render results.json (and its assets) into one self-contained HTML file."""
+
+from __future__ import annotations
+
+import base64
+import mimetypes
+from pathlib import Path
+
+from audit.files import atomic_write_text
+
+
+def _environment():
+    from jinja2 import Environment, PackageLoader, StrictUndefined, select_autoescape
+
+    return Environment(loader=PackageLoader("reports", "templates"),
+                       autoescape=select_autoescape(enabled_extensions=("jinja2", "html")),
+                       undefined=StrictUndefined)
+
+
+def asset_loader(results_dir: Path):
+    """Map a path relative to the results folder to a data URI (None if missing)."""
+    base = Path(results_dir).resolve()
+
+    def load(rel: str) -> str | None:
+        path = (base / rel).resolve()
+        if base not in path.parents or not path.is_file():
+            return None  # missing, or pointing outside the audit folder
+        mime = mimetypes.guess_type(path.name)[0] or "application/octet-stream"
+        return f"data:{mime};base64," + base64.b64encode(path.read_bytes()).decode("ascii")
+
+    return load
+
+
+def render_report(results: dict, results_dir: str | Path) -> str:
+    """The HTML text: the context built from ``results`` rendered in one call."""
+    from reports.context import build_context
+
+    context = build_context(results, asset_loader(Path(results_dir)))
+    return _environment().get_template("report.html.jinja2").render(**context)
+
+
+def write_report(results: dict, results_dir: str | Path, out: str | Path) -> Path:
+    """Render and write atomically; returns the path written."""
+    return atomic_write_text(out, render_report(results, results_dir))
