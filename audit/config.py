@@ -11,7 +11,11 @@ Sections (all optional; see ``audit/default/audit.toml`` for a full example):
 - ``[calibration]``: ``bins``, ``target_accuracy``, ``min_items``.
 - ``[fairness]``: ``slice_bins``, ``alpha``, ``bootstrap``.
 - ``[thresholds]``: ``rules_file`` for ``audit run --gate`` (default: the shipped rules).
-- ``[sim]``: the arm simulation; ``[report]``: ``enabled``, ``archive`` (folder).
+- ``[sim]``: the arm replay: ``enabled``, ``layout`` ("seed" or "custom" with
+  ``[sim.custom]`` pick/bins/unit_m), ``shuffle``, ``speed_factor`` (share of joint
+  velocity limits), ``tcp_speed_limit`` (m/s, none by default), ``reach_tolerance`` (m),
+  ``max_steps_per_move``, ``optimise_layout``.
+- ``[report]``: ``enabled``, ``archive`` (folder).
 
 Relative paths in a file are relative to that file's folder.
 """
@@ -46,7 +50,9 @@ DEFAULTS: dict = {
     "calibration": {"bins": 15, "target_accuracy": 0.95, "min_items": 50},
     "fairness": {"slice_bins": 4, "alpha": 0.05, "bootstrap": 1000},
     "thresholds": {"rules_file": None},
-    "sim": {"enabled": True},
+    "sim": {"enabled": True, "layout": "seed", "shuffle": False, "speed_factor": 0.5,
+            "tcp_speed_limit": None, "reach_tolerance": 0.02, "max_steps_per_move": 2400,
+            "optimise_layout": True, "custom": {}},
     "report": {"enabled": True, "archive": None},
 }
 

@@ -31,6 +31,8 @@ def summary_table(results: dict) -> str:
     if results.get("sim"):
         s = results["sim"].get("summary", {})
         rows.append(("arm violations", str(s.get("violations"))))
+        rows.append(("energy per pick", f"{s['energy_per_pick_j']:.1f} J" if
+                     s.get("energy_per_pick_j") is not None else "n/a"))
     if results.get("gate"):
         rows.append(("gate", results["gate"]["status"]))
     width = max(len(k) for k, _ in rows)

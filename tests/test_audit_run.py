@@ -14,7 +14,7 @@ from audit.cli import main
 from audit.results import load_results, validate
 from tests.conftest import make_folder
 
-FAST = ["--quiet"]
+FAST = ["--quiet", "--no-sim"]
 
 
 @pytest.fixture(scope="module")

@@ -153,7 +153,7 @@ def audited_results(tmp_path_factory, tiny_model_file):
     tmp = tmp_path_factory.mktemp("gate")
     data = make_folder(tmp / "eval", per_class=6, seed=3)
     assert main(["run", "--model", str(tiny_model_file), "--data", str(data), "--out",
-                 str(tmp / "out"), "--quiet"]) == 0
+                 str(tmp / "out"), "--quiet", "--no-sim"]) == 0
     return tmp / "out" / "results.json"
 
 
@@ -165,7 +165,7 @@ def test_run_with_gate_stores_outcome(tmp_path, tiny_model_file, audited_results
     rules = tmp_path / "r.toml"
     rules.write_text('[[rule]]\nmetric = "performance.accuracy"\nop = ">="\nvalue = 1.01\n')
     rc = main(["run", "--model", str(tiny_model_file), "--data", str(data), "--out",
-               str(tmp_path / "o"), "--quiet", "--gate", "--rules", str(rules)])
+               str(tmp_path / "o"), "--quiet", "--no-sim", "--gate", "--rules", str(rules)])
     assert rc == status_codes.GATE_FAILED
     res = load_results(tmp_path / "o")
     assert res["gate"]["status"] == "fail"

@@ -59,7 +59,9 @@ def test_report_has_every_section_and_no_external_url(hostile_audit):
     imgs = soup.find_all("img")
     assert len(imgs) >= 8 and all(i["src"].startswith("data:image/") for i in imgs)
     assert soup.find("section", id="verdict").find(class_="banner")["class"][-1] == "pass"
+    # The seed layout has no bin for the hostile class: the replay is skipped, and says so.
     assert "not run" in soup.find("section", id="simulation").get_text()
+    assert "arm simulation skipped" in soup.find("section", id="model-card").get_text()
     assert (out / "report.html").stat().st_size < 3 * 1024 * 1024
 
 
@@ -159,7 +161,7 @@ def test_approve_then_gate_against_approved(hostile_audit, tmp_path, capsys):
     _, out, model, data = hostile_audit
     arch = tmp_path / "arch"
     assert main(["run", "--model", str(model), "--data", str(data), "--out",
-                 str(tmp_path / "o1"), "--quiet", "--archive", str(arch)]) == 0
+                 str(tmp_path / "o1"), "--quiet", "--no-sim", "--archive", str(arch)]) == 0
     assert main(["archive", "approve", str(arch), "latest"]) == 0
     approved = json.loads((arch / "approved.json").read_text())
     assert approved["approved_by"] and approved["approved_at"]
@@ -177,7 +179,7 @@ def test_if_changed_skips_then_runs(hostile_audit, tmp_path, capsys):
     _, _, model, data = hostile_audit
     arch = tmp_path / "arch"
     args = ["run", "--model", str(model), "--data", str(data), "--out", str(tmp_path / "o"),
-            "--quiet", "--archive", str(arch), "--if-changed"]
+            "--quiet", "--no-sim", "--archive", str(arch), "--if-changed"]
     assert main(args) == 0
     assert len(list(arch.glob("2*"))) == 1
     capsys.readouterr()

@@ -18,6 +18,7 @@ class CommandInfo:
 COMMANDS: dict[str, CommandInfo] = {
     "train": CommandInfo("audit.commands.train", "Train a classifier with a named recipe."),
     "run": CommandInfo("audit.commands.run", "Audit a classifier and write results.json."),
+    "sim": CommandInfo("audit.commands.sim", "Replay an audit on the simulated arm."),
     "report": CommandInfo("audit.commands.report", "Render results.json as an HTML report."),
     "gate": CommandInfo("audit.commands.gate", "Check results.json against threshold rules."),
     "compare": CommandInfo("audit.commands.compare", "Compare two audits, flag regressions."),

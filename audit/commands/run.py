@@ -30,6 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="skip the audit when the model file and data are those of the latest "
                    "archived audit")
     p.add_argument("--no-report", action="store_true", help="do not write report.html")
+    p.add_argument("--no-sim", action="store_true", help="skip the arm replay")
     p.add_argument("--quiet", action="store_true", help="no progress bars (for CI)")
 
 
@@ -51,7 +52,7 @@ def resolve_config(args: argparse.Namespace) -> tuple[dict, str]:
     config = apply_overrides(
         config, model_path=args.model_path, recipe=args.recipe, data=args.data, ood=args.ood,
         baseline=args.baseline, seed=args.seed, skip_bad=args.skip_bad, unsafe=args.unsafe,
-        archive=args.archive)
+        archive=args.archive, no_sim=args.no_sim)
     if args.no_report:
         config["report"]["enabled"] = False
     return config, source or "(defaults and flags)"
@@ -105,6 +106,17 @@ def run(args: argparse.Namespace) -> int:
             return 0
     out = Path(args.out)
     results = run_audit(config, out, quiet=args.quiet)
+    if config["sim"]["enabled"]:
+        from audit.results import to_jsonable
+        from sim.layouts import LayoutClassesError
+        from sim.section import simulate
+
+        say("replaying the sorting stream on the simulated arm", args.quiet)
+        try:
+            results["sim"] = simulate(to_jsonable(results), config["sim"], config["seed"])
+        except LayoutClassesError as exc:
+            results["warnings"].append(f"arm simulation skipped: {exc}")
+            say(f"warning: arm simulation skipped: {exc}", args.quiet)
     outcome = None
     if args.gate:
         from audit.commands.gate import apply_gate, write_junit

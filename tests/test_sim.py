@@ -1,0 +1,131 @@
+"""The PyBullet arm replay: proxy energy, reach, collisions, energy, determinism."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from audit.errors import ConfigError
+from sim.arm import Cell, Limits
+from sim.layouts import REVIEW, SEED, Layout, seed_proxy_energy, validate_layout
+from sim.replay import aggregate, optimal_assignment, replay, route
+
+
+def test_seed_proxy_energy_exact_values():
+    assert round(seed_proxy_energy(10, 4), 2) == 8.62
+    assert seed_proxy_energy(3, 4) == pytest.approx(4.0)
+    assert seed_proxy_energy(0, 0) == 0.0
+
+
+def _layout(bins, pick=(0.45, -0.2), side=0.14):
+    return Layout("test", 1.0, pick, {**bins}, side)
+
+
+def _items(classes, n=3):
+    return [{"id": k, "true": c, "pred": c, "confidence_calibrated": 0.99}
+            for k, c in enumerate(classes * n)]
+
+
+def test_reachable_bin_is_reached_within_tolerance():
+    layout = _layout({"glass": (0.5, 0.2), REVIEW: (0.0, -0.55)})
+    moves, robot = replay(_items(["glass"], 2), layout, Limits(), 0.5)
+    assert all(m["reached"] and m["reach_error_m"] < 0.02 for m in moves)
+    assert all(m["landed_in_bin"] and not m["collisions"] for m in moves)
+    agg = aggregate(moves, robot, Limits(), layout)
+    assert agg["summary"]["violations"] == 0 and agg["summary"]["energy_per_pick_j"] > 0
+
+
+def test_unreachable_bin_is_a_failed_move_record():
+    layout = _layout({"glass": (1.6, 0.0), REVIEW: (0.0, -0.55)})
+    moves, robot = replay(_items(["glass"], 1), layout, Limits(max_steps_per_move=600), 0.5)
+    assert moves[0]["failed"] and moves[0]["reach_error_m"] > 0.5
+    viol = aggregate(moves, robot, Limits(), layout)["violations"]
+    assert any(v["kind"] == "unreachable / failed move" and v["item_id"] == 0 for v in viol)
+
+
+def test_energy_grows_with_distance():
+    near = _layout({"glass": (0.45, 0.15), REVIEW: (0.0, -0.55)})
+    far = _layout({"glass": (-0.1, 0.65), REVIEW: (0.0, -0.55)})
+    e_near = replay(_items(["glass"], 1), near, Limits(), 0.5)[0][0]["energy_j"]
+    e_far = replay(_items(["glass"], 1), far, Limits(), 0.5)[0][0]["energy_j"]
+    assert e_far > e_near > 0
+
+
+def test_bin_inside_the_arm_base_is_a_collision():
+    layout = _layout({"glass": (0.0, 0.0), REVIEW: (0.0, -0.55)}, side=0.3)
+    moves, robot = replay(_items(["glass"], 1), layout, Limits(max_steps_per_move=600), 0.5)
+    viol = aggregate(moves, robot, Limits(), layout)["violations"]
+    assert any(v["kind"].startswith("collision with glass") for v in viol)
+
+
+def test_same_seed_same_numbers():
+    a = replay(_items(["glass", "metal"], 2), SEED, Limits(), 0.5)[0]
+    b = replay(_items(["glass", "metal"], 2), SEED, Limits(), 0.5)[0]
+    assert a == b
+
+
+def test_tcp_speed_limit_is_a_violation_when_set():
+    layout = _layout({"glass": (0.5, 0.2), REVIEW: (0.0, -0.55)})
+    moves, robot = replay(_items(["glass"], 1), layout, Limits(), 0.5)
+    slow = Limits(tcp_speed_limit=0.25)
+    assert any(v["kind"] == "TCP speed" for v in aggregate(moves, robot, slow,
+                                                           layout)["violations"])
+
+
+def test_routing_and_misroutes():
+    assert route({"pred": "glass", "confidence_calibrated": 0.4}, 0.5) == REVIEW
+    assert route({"pred": "glass", "confidence_calibrated": 0.6}, 0.5) == "glass"
+    items = [{"id": 0, "true": "glass", "pred": "metal", "confidence_calibrated": 0.9},
+             {"id": 1, "true": "metal", "pred": "metal", "confidence_calibrated": 0.9}]
+    moves, robot = replay(items, SEED, Limits(), 0.5)
+    agg = aggregate(moves, robot, Limits(), SEED)
+    assert [m["misrouted"] for m in moves] == [True, False]
+    assert agg["contamination"]["metal"] == pytest.approx(0.5)
+
+
+def test_layout_validation():
+    with pytest.raises(ConfigError, match="overlap"):
+        validate_layout(_layout({"glass": (0.5, 0.2), "metal": (0.55, 0.2),
+                                 REVIEW: (0, -0.5)}), ["glass", "metal"])
+    with pytest.raises(ConfigError, match=r"no bin for \['metal'\]"):
+        validate_layout(_layout({"glass": (0.5, 0.2), REVIEW: (0, -0.5)}), ["glass", "metal"])
+
+
+def test_linear_assignment_puts_the_frequent_class_in_the_cheap_slot():
+    import numpy as np
+
+    classes = ["a", "b"]
+    costs = np.array([[10.0, 1.0], [10.0, 1.0]])  # slot "b" is cheaper for everyone
+    assert optimal_assignment({"a": 0.9, "b": 0.1}, costs, classes) == {"a": "b", "b": "a"}
+
+
+def test_cell_urdf_limits_are_read():
+    cell = Cell(SEED, Limits())
+    try:
+        assert len(cell.vmax) == 7 and math.isclose(cell.vmax[0], 2.175)
+        assert math.isclose(cell.effort[0], 87.0)
+    finally:
+        cell.close()
+
+
+def test_audit_run_includes_the_sim_section(tmp_path, tiny_model_file):
+    from audit.cli import main
+    from audit.results import load_results
+    from tests.conftest import make_folder
+
+    data = make_folder(tmp_path / "eval", per_class=5, seed=2)
+    assert main(["run", "--model", str(tiny_model_file), "--data", str(data), "--out",
+                 str(tmp_path / "o"), "--quiet"]) == 0
+    res = load_results(tmp_path / "o")
+    sim = res["sim"]
+    n_eval = sum(i["split"] == "eval" for i in res["items"])
+    assert sim["summary"]["items"] == n_eval == len(sim["moves"])
+    assert sim["summary"]["seed_plastic_proxy"] == pytest.approx(8.6163, abs=1e-4)
+    assert "measured_saving" in sim["layout_optimisation"]
+    html = (tmp_path / "o" / "report.html").read_text()
+    assert "cell top view" in html and "reproduced" in html
+    # audit sim replays an existing results.json again, identically
+    before = res["sim"]["moves"]
+    assert main(["sim", "--results", str(tmp_path / "o"), "--quiet"]) == 0
+    assert load_results(tmp_path / "o")["sim"]["moves"] == before
