@@ -1,30 +1,37 @@
-"""Import TensorFlow with its C++ start-up chatter hidden."""
+"""Import TensorFlow and PyBullet with their C-level start-up chatter hidden."""
 
 from __future__ import annotations
 
+import importlib
 import os
 import sys
 
 
-def import_tensorflow():
-    """Import and return TensorFlow, muting what it writes to fd 2 while loading.
+def quiet_import(name: str, fds: tuple[int, ...] = (1, 2)):
+    """Import module ``name`` while file descriptors ``fds`` point at /dev/null.
 
-    absl, oneDNN and the CUDA stubs print to file descriptor 2 before any
-    setting can stop them, drowning the one-line messages users need. Python
-    exceptions still propagate. ``--debug`` (WASTE_AUDIT_DEBUG=1) shows it all.
+    TensorFlow (absl, oneDNN, CUDA stubs) and PyBullet ("pybullet build time")
+    print from C before any setting can stop them, drowning the one-line
+    messages users need and polluting stdout. Python exceptions still
+    propagate. WASTE_AUDIT_DEBUG=1 (``audit --debug``) shows everything.
     """
-    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
-    if "tensorflow" in sys.modules or os.environ.get("WASTE_AUDIT_DEBUG"):
-        import tensorflow
-
-        return tensorflow
+    if name in sys.modules or os.environ.get("WASTE_AUDIT_DEBUG"):
+        return importlib.import_module(name)
+    sys.stdout.flush()
     sys.stderr.flush()
-    saved = os.dup(2)
+    saved = {fd: os.dup(fd) for fd in fds}
     try:
         with open(os.devnull, "w") as devnull:
-            os.dup2(devnull.fileno(), 2)
-            import tensorflow
+            for fd in fds:
+                os.dup2(devnull.fileno(), fd)
+            return importlib.import_module(name)
     finally:
-        os.dup2(saved, 2)
-        os.close(saved)
-    return tensorflow
+        for fd, copy in saved.items():
+            os.dup2(copy, fd)
+            os.close(copy)
+
+
+def import_tensorflow():
+    """Import and return TensorFlow quietly."""
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+    return quiet_import("tensorflow")

@@ -140,10 +140,10 @@ class _EpochProgress:
         return _CB()
 
 
-def _features(extractor, recipe, images, seed, views, progress) -> np.ndarray:
+def _features(forward, images, seed, views, progress) -> np.ndarray:
+    """Frozen-part outputs of the images (view 0) and ``views`` augmented copies, stacked."""
     from model.augment import augment_batch
 
-    forward = compiled_forward(extractor, recipe.preprocessing)
     out = []
     for view in range(views + 1):
         if view == 0:
@@ -166,68 +166,10 @@ def _accuracy_report(proba: np.ndarray, labels: np.ndarray, classes: list[str]) 
     return {"n": int(len(labels)), "accuracy": float(np.mean(pred == labels)), "recall": recall}
 
 
-def _history(fit, stage: str, start: int = 0) -> list[dict]:
+def _history(fit, stage: str) -> list[dict]:
     n = len(fit.history.get("loss", []))
-    return [{"epoch": start + e + 1, "stage": stage,
+    return [{"epoch": e + 1, "stage": stage,
              **{k: float(v[e]) for k, v in fit.history.items()}} for e in range(n)]
-
-
-def _augmented_batches(images, targets, weights, recipe: Recipe, seed: int):
-    """A Keras PyDataset of freshly augmented, preprocessed batches, reshuffled per epoch."""
-    import keras
-
-    from model.augment import augment_batch
-    from model.preprocess import preprocess_input
-
-    class Batches(keras.utils.PyDataset):
-        def __init__(self):
-            super().__init__()
-            self.epoch = 0
-            self.order = np.random.default_rng([seed, 0]).permutation(len(images))
-
-        def __len__(self):
-            return -(-len(images) // recipe.batch_size)
-
-        def __getitem__(self, b):
-            sel = self.order[b * recipe.batch_size : (b + 1) * recipe.batch_size]
-            x = augment_batch(images[sel], seed, 1000 + self.epoch, b)
-            return preprocess_input(x, recipe.preprocessing), targets[sel], weights[sel]
-
-        def on_epoch_end(self):
-            self.epoch += 1
-            self.order = np.random.default_rng([seed, self.epoch]).permutation(len(images))
-
-    return Batches()
-
-
-def _finetune(model, recipe, data, idx, y, onehot, class_weight, seed, callbacks):
-    """Stage 2: end-to-end fine-tuning from ``recipe.unfreeze_from`` on augmented images."""
-    import keras
-
-    from model.preprocess import preprocess_input
-
-    names = [layer.name for layer in model.layers]
-    if recipe.unfreeze_from not in names:
-        raise ConfigError(f"layer {recipe.unfreeze_from!r} is not in the network. "
-                          f"Received `unfreeze_from={recipe.unfreeze_from!r}`")
-    first = names.index(recipe.unfreeze_from)
-    for i, layer in enumerate(model.layers):
-        if not isinstance(layer, keras.layers.BatchNormalization):
-            layer.trainable = i >= first
-    weights = np.ones(len(idx["train"]), np.float32)
-    if class_weight:
-        weights = np.array([class_weight[int(c)] for c in y["train"]], np.float32)
-    batches = _augmented_batches(data.images[idx["train"]], onehot[y["train"]], weights,
-                                 recipe, seed)
-    opt = keras.optimizers.AdamW(recipe.finetune_lr, weight_decay=recipe.weight_decay)
-    loss = keras.losses.CategoricalCrossentropy(label_smoothing=recipe.label_smoothing)
-    model.compile(optimizer=opt, loss=loss, metrics=["accuracy"])
-    val = None
-    if len(idx["val"]):
-        val = (preprocess_input(data.images[idx["val"]], recipe.preprocessing).numpy(),
-               onehot[y["val"]])
-    return model.fit(batches, validation_data=val, epochs=recipe.finetune_epochs,
-                     callbacks=callbacks, verbose=0)
 
 
 def train(
@@ -307,8 +249,9 @@ def train(
     t0 = time.perf_counter()
     if cached:
         extractor, top = _cut(model, recipe)
+        frozen = compiled_forward(extractor, recipe.preprocessing)
         feats = {
-            k: _features(extractor, recipe, data.images[v], seed,
+            k: _features(frozen, data.images[v], seed,
                          recipe.augment_views if k == "train" else 0, on_items)
             for k, v in idx.items() if len(v)
         }
@@ -345,13 +288,6 @@ def train(
         timings["fit_s"] = time.perf_counter() - t0
         proba = {k: run_batches(forward, data.images[v], 64) for k, v in idx.items() if len(v)}
     history = _history(fit, "cached" if cached else "plain")
-    if recipe.finetune_epochs:
-        t3 = time.perf_counter()
-        fit2 = _finetune(model, recipe, data, idx, y, onehot, class_weight, seed, callbacks)
-        timings["finetune_s"] = time.perf_counter() - t3
-        history += _history(fit2, "finetune", start=len(history))
-        forward = compiled_forward(model, recipe.preprocessing)
-        proba = {k: run_batches(forward, data.images[v], 64) for k, v in idx.items() if len(v)}
     timings["total_s"] = time.perf_counter() - t0
 
     metrics = {k: _accuracy_report(p, y[k], data.classes) for k, p in proba.items()}

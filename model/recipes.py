@@ -51,13 +51,6 @@ class Recipe:
         keep the best epoch; ``None`` runs every epoch.
     weight_decay : float
         AdamW decoupled weight decay; 0 means plain Adam.
-    finetune_epochs : int
-        After the cached stage, this many epochs of end-to-end fine-tuning on
-        freshly augmented images each epoch (0 = none).
-    unfreeze_from : str or None
-        First backbone layer trained in that stage (batch-norm stays frozen).
-    finetune_lr : float
-        Learning rate of that stage.
     notes : tuple of str
         Choices made where the source was ambiguous.
     """
@@ -78,9 +71,6 @@ class Recipe:
     class_weight: bool = False
     early_stopping_patience: int | None = None
     weight_decay: float = 0.0
-    finetune_epochs: int = 0
-    unfreeze_from: str | None = None
-    finetune_lr: float = 1e-4
     notes: tuple[str, ...] = field(default_factory=tuple)
 
     def to_dict(self) -> dict:
@@ -125,22 +115,19 @@ RECIPES: dict[str, Recipe] = {
         split=(0.7, 0.15, 0.15),
         dense_units=256,
         dropout=0.3,
+        epochs=40,
         batch_size=32,
-        finetune_from=None,
-        augment_views=2,
-        epochs=20,
-        learning_rate=1e-3,
+        learning_rate=3e-4,
+        finetune_from="block_15_add",
+        augment_views=4,
         label_smoothing=0.1,
         class_weight=True,
-        early_stopping_patience=4,
+        early_stopping_patience=6,
         weight_decay=1e-4,
-        finetune_epochs=15,
-        unfreeze_from="block_6_expand",
-        finetune_lr=1e-4,
         notes=(
-            "stage 1: the head on cached pooled features of the images and 2 augmented views",
-            "stage 2: blocks 6-16 and Conv_1 fine-tuned end to end on freshly augmented "
-            "images every epoch, batch-norm statistics frozen, early stopping on val loss",
+            "the last backbone block (block_16) and Conv_1 are fine-tuned with the head on "
+            "cached block_15 features of the images and 4 augmented views each; batch-norm "
+            "statistics frozen; early stopping on validation loss",
         ),
     ),
     "tiny": Recipe(

@@ -83,6 +83,7 @@ def save_classifier(model, meta: dict, path: str | os.PathLike) -> dict:
     os.close(fd)
     try:
         model.save(tmp)
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -65,8 +65,11 @@ class Cell:
     """The simulated cell: floor, arm at the origin, bins from a layout."""
 
     def __init__(self, layout: Layout, limits: Limits) -> None:
-        import pybullet as p
         import pybullet_data
+
+        from audit.tf_quiet import quiet_import
+
+        p = quiet_import("pybullet")
 
         self.p = p
         self.client = p.connect(p.DIRECT)
