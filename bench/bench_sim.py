@@ -45,7 +45,8 @@ def main() -> None:
             "peak_joint_torque_ratio", "violations", "collisions", "failed_moves",
             "misroute_rate", "landed_in_bin_rate", "sim_time_s", "real_time_factor")
     print(json.dumps({k: s[k] for k in keys}, indent=1))
-    print(f"replay of {args.n} items (seed layout) wall: {s['sim_time_s'] / s['real_time_factor']:.1f} s")
+    replay_wall = s["sim_time_s"] / s["real_time_factor"]
+    print(f"replay of {args.n} items (seed layout) wall: {replay_wall:.1f} s")
     print(f"whole sim section incl. slot costs and optimised replay: {wall:.1f} s")
     print(f"optimised assignment: {lo['assignment']}")
     print(f"measured saving: {100 * lo['measured_saving']:.1f} % "
