@@ -74,6 +74,17 @@ def _merge(base: dict, extra: dict, where: str) -> dict:
     return out
 
 
+def read_toml(path: Path, what: str, flag: str) -> dict:
+    """Parse a TOML file; ConfigError naming it (``what``) and the flag that sets it."""
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{what} {path} does not exist",
+                          f"pass {flag} with an existing TOML file") from None
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})", "fix the file") from None
+
+
 def load_config(path: str | Path | None) -> dict:
     """The defaults, updated by the TOML file at ``path`` (if any).
 
@@ -86,14 +97,7 @@ def load_config(path: str | Path | None) -> dict:
     if path is None:
         return config
     path = Path(path)
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"config file {path} does not exist",
-                          "pass --config with an existing audit.toml") from None
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})", "fix the file") from None
-    config = _merge(config, raw, str(path))
+    config = _merge(config, read_toml(path, "config file", "--config"), str(path))
     for section, key in _PATH_KEYS:
         value = config[section].get(key)
         if isinstance(value, str) and value != "split" and not Path(value).is_absolute():

@@ -24,11 +24,6 @@ from pathlib import Path
 
 from audit.errors import ConfigError
 
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python 3.10
-    import tomli as tomllib
-
 DEFAULT_RULES = Path(__file__).parent / "rules" / "default.toml"
 
 OPERATORS = {
@@ -96,15 +91,10 @@ def resolve(space: dict, path: str) -> list[tuple[str, object]]:
 
 def load_rules(path: str | Path | None) -> tuple[list[dict], str]:
     """Parse and check a rules file (the shipped defaults when ``path`` is None)."""
+    from audit.config import read_toml
+
     path = Path(path) if path else DEFAULT_RULES
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"rules file {path} does not exist",
-                          "pass --rules with an existing TOML file") from None
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})", "fix the rules file") from None
-    rules = raw.get("rule")
+    rules = read_toml(path, "rules file", "--rules").get("rule")
     if not isinstance(rules, list) or not rules:
         raise ConfigError(f"{path}: no [[rule]] tables", "see audit/rules/default.toml")
     checked = []

@@ -112,6 +112,21 @@ def _claims(results: dict) -> list[dict]:
     return out
 
 
+def _layout_rows(opt: dict | None) -> dict | None:
+    """The layout optimisation as table rows (class, given slot, optimised slot)."""
+    if not opt:
+        return None
+    return {
+        "rows": [{"cls": c, "slot": slot, "freq": pct(opt["frequencies"].get(c))}
+                 for c, slot in opt["assignment"].items()],
+        "expected": {k: num(v, 1) for k, v in opt["expected_energy_per_pick_j"].items()},
+        "measured": {k: num(v, 0) for k, v in opt["measured_energy_total_j"].items()},
+        "saving": pct(opt["measured_saving"]),
+        "method": opt["method"],
+        "violations": opt["optimised_violations"],
+    }
+
+
 def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
     """Everything the template shows, as plain strings, numbers and data URIs."""
     c = results["checks"]
@@ -190,7 +205,7 @@ def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
             "n_violations": len(sim.get("violations", [])),
             "contamination": [{"bin": b, "value": pct(v)}
                               for b, v in (sim.get("contamination") or {}).items()],
-            "layout": sim.get("layout_optimisation"),
+            "layout": _layout_rows(sim.get("layout_optimisation")),
             "top_view": charts.top_view(sim["bins"], sim.get("paths", []), sim["pick"])
             if sim.get("bins") else None,
             "energy_chart": charts.bars(list(per_class_e),

@@ -146,3 +146,16 @@ def test_config_file_and_unknown_setting(tmp_path, tiny_model_file, capsys):
     cfg.write_text('[model]\npaht = "m.keras"\n')
     assert main(["run", "--config", str(cfg), *FAST]) == status_codes.INPUT_ERROR
     assert "unknown setting 'paht'" in capsys.readouterr().err
+
+
+def test_baseline_gives_corruption_error(audited, tiny_model_file):
+    tmp, res = audited
+    out = tmp / "with-baseline"
+    assert main(["run", "--model", str(tiny_model_file), "--data", str(tmp / "eval"),
+                 "--out", str(out), "--baseline", str(tmp / "out" / "results.json"),
+                 *FAST]) == 0
+    rob = load_results(out)["checks"]["robustness"]
+    # Same model, same data, same seed: every corruption error equals the baseline's.
+    for name in rob["corruption_names"]:
+        assert rob[name]["ce"] == pytest.approx(1.0)
+    assert rob["mce"] == pytest.approx(1.0)

@@ -31,3 +31,21 @@ def test_paper_recipe_trains_on_real_trashnet_subset(tmp_path):
     side = json.loads((tmp_path / "paper.keras.json").read_text())
     # Real ImageNet features separate these classes far above chance (1/6) in a few epochs.
     assert side["metrics"]["train"]["accuracy"] > 0.6
+
+
+@needs_shared
+@pytest.mark.integration
+def test_audit_run_can_train_its_model_first(tmp_path):
+    from audit.cli import main
+    from audit.results import load_results
+    from tests.conftest import make_folder
+
+    data = make_folder(tmp_path / "data", classes=("glass", "metal", "paper"), per_class=10)
+    out = tmp_path / "out"
+    assert main(["run", "--recipe", "tiny", "--data", str(data), "--out", str(out), "--quiet",
+                 "--no-sim"]) == 0
+    res = load_results(out)
+    assert res["model"]["recipe"]["name"] == "tiny"
+    assert (out / "model-tiny.keras").is_file()
+    # The audit used only the items the model did not train on.
+    assert "held-out test split" in res["data"]["eval"]["source"]
