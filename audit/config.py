@@ -51,7 +51,7 @@ DEFAULTS: dict = {
     "fairness": {"slice_bins": 4, "alpha": 0.05, "bootstrap": 1000},
     "thresholds": {"rules_file": None},
     "sim": {"enabled": True, "layout": "seed", "shuffle": False, "speed_factor": 0.5,
-            "tcp_speed_limit": None, "reach_tolerance": 0.02, "max_steps_per_move": 2400,
+            "tcp_speed_limit": None, "reach_tolerance": 0.02, "max_steps_per_move": 1200,
             "optimise_layout": True, "custom": {}},
     "report": {"enabled": True, "archive": None},
 }

@@ -206,7 +206,7 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
 
         baseline = load_results(config["robustness"]["baseline"])["checks"]["robustness"]
     robustness = robustness_report(y_eval, clean.proba.argmax(1), corrupted, clf.classes,
-                                   baseline)
+                                   baseline, severities)
     robustness["parameters"] = corr.describe(names, clf.image_size)
     robustness["severities"] = list(severities)
     cal_cfg = config["calibration"]

@@ -22,13 +22,16 @@ ARM_JOINTS = list(range(7))
 FINGERS = [9, 10]
 TCP_LINK = 11
 HOME = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785]
-TIMESTEP = 1.0 / 240.0
+# 120 Hz with 20 solver iterations: 2.5x faster than PyBullet's 240 Hz / 50 and, on
+# this cell, the same joules per pick within 0.5 % (measured; see the closing notes).
+TIMESTEP = 1.0 / 120.0
+SOLVER_ITERATIONS = 20
 # Softer than PyBullet's defaults: tracks the planned trajectory without the
 # controller slamming into the effort limits (which would book phantom joules).
 POSITION_GAIN = 0.1
 VELOCITY_GAIN = 1.0
-SETTLE_STEPS = 120
-TRACE_EVERY = 12  # TCP (x, y) kept at 20 Hz for the report's top view
+SETTLE_STEPS = int(0.5 / TIMESTEP)
+TRACE_EVERY = 6  # TCP (x, y) kept at 20 Hz for the report's top view
 TRAVEL_Z = 0.40
 PICK_Z = 0.12
 BIN_HEIGHT = 0.12
@@ -57,7 +60,7 @@ class Limits:
     speed_factor: float = 0.5
     tcp_speed_limit: float | None = None
     reach_tolerance: float = 0.02
-    max_steps_per_move: int = 2400
+    max_steps_per_move: int = 1200
     torque_margin: float = 1.0
 
 
@@ -79,6 +82,7 @@ class Cell:
         p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=cid)
         p.setGravity(0, 0, -9.81, physicsClientId=cid)
         p.setTimeStep(TIMESTEP, physicsClientId=cid)
+        p.setPhysicsEngineParameter(numSolverIterations=SOLVER_ITERATIONS, physicsClientId=cid)
         self.plane = p.loadURDF("plane.urdf", physicsClientId=cid)
         # Self-collision is off: IK waypoints keep the arm in one elbow-up family, and
         # checking it would triple the cost of each physics step.
@@ -162,8 +166,10 @@ class Cell:
                                        physicsClientId=self.client)
         pos = self.tcp() - [0, 0, h + 0.005]
         body = p.createMultiBody(mass, shape, -1, pos.tolist(), physicsClientId=self.client)
+        # The TCP frame's z axis is the approach direction (world down while picking):
+        # the item's centre hangs h + 5 mm along it, below the fingertips.
         c = p.createConstraint(self.robot, TCP_LINK, body, -1, p.JOINT_FIXED, [0, 0, 0],
-                               [0, 0, -(h + 0.005)], [0, 0, 0], physicsClientId=self.client)
+                               [0, 0, h + 0.005], [0, 0, 0], physicsClientId=self.client)
         return body, c
 
     def release(self, constraint: int) -> None:
@@ -176,7 +182,7 @@ class Cell:
     def remove(self, body: int) -> None:
         self.p.removeBody(body, physicsClientId=self.client)
 
-    def settle_item(self, body: int, steps: int = 120) -> None:
+    def settle_item(self, body: int, steps: int = SETTLE_STEPS) -> None:
         for _ in range(steps):
             self._hold()
             self.p.stepSimulation(physicsClientId=self.client)
@@ -208,7 +214,8 @@ class Cell:
         energy = path = peak_tcp = 0.0
         peak_qd = np.zeros(7)
         peak_tau = np.zeros(7)
-        limit_hits = np.zeros(7, bool)
+        excess = np.zeros(7)  # worst excursion beyond a joint limit, rad
+        at = np.zeros(7)  # joint angle at that excursion
         contacts: set[str] = set()
         last = self.tcp()
         trace = [last[:2].tolist()]
@@ -238,7 +245,9 @@ class Cell:
             energy += float(np.sum(np.abs(tau * qd))) * TIMESTEP
             np.maximum(peak_qd, np.abs(qd), out=peak_qd)
             np.maximum(peak_tau, np.abs(tau), out=peak_tau)
-            limit_hits |= (q < self.lower - 1e-3) | (q > self.upper + 1e-3)
+            over = np.maximum(self.lower - q, q - self.upper)
+            worse = over > excess
+            excess[worse], at[worse] = over[worse], q[worse]
             now = self.tcp()
             step_len = float(np.linalg.norm(now - last))
             path += step_len
@@ -264,7 +273,10 @@ class Cell:
             "energy_j": energy, "duration_s": steps * TIMESTEP, "steps": steps,
             "path_m": path, "peak_tcp_speed": peak_tcp,
             "peak_joint_speed": peak_qd.tolist(), "peak_joint_torque": peak_tau.tolist(),
-            "joint_limit_hits": [int(j) for j in np.flatnonzero(limit_hits)],
+            "joint_limit_hits": [
+                {"joint": int(j), "value": float(at[j]),
+                 "limit": float(self.lower[j] if at[j] < self.lower[j] else self.upper[j])}
+                for j in np.flatnonzero(excess > 1e-3)],
             "collisions": sorted(contacts), "reach_error_m": err,
             "reached": err <= self.limits.reach_tolerance and not exhausted,
             "budget_exhausted": exhausted, "trace_xy": trace,

@@ -49,7 +49,7 @@ def _cycle(cell: Cell, layout: Layout, bin_name: str, mass: float) -> dict:
         "peak_tcp_speed": max(m["peak_tcp_speed"] for m in moves),
         "peak_joint_speed": np.max([m["peak_joint_speed"] for m in moves], axis=0).tolist(),
         "peak_joint_torque": np.max([m["peak_joint_torque"] for m in moves], axis=0).tolist(),
-        "joint_limit_hits": sorted({j for m in moves for j in m["joint_limit_hits"]}),
+        "joint_limit_hits": [h for m in moves for h in m["joint_limit_hits"]],
         "collisions": sorted({c for m in moves for c in m["collisions"]}),
         "reach_error_m": max(m["reach_error_m"] for m in moves),
         "reached": all(m["reached"] for m in moves),
@@ -108,9 +108,8 @@ def violations(moves: list[dict], robot: dict, limits: Limits) -> list[dict]:
             if t > effort[j] * limits.torque_margin * 1.001:
                 out.append({"item_id": i, "kind": "joint torque", "joint": j, "value": t,
                             "limit": effort[j] * limits.torque_margin})
-        for j in m["joint_limit_hits"]:
-            out.append({"item_id": i, "kind": "joint position limit", "joint": j,
-                        "value": float("nan"), "limit": float("nan")})
+        for hit in m["joint_limit_hits"]:
+            out.append({"item_id": i, "kind": "joint position limit", **hit})
         if limits.tcp_speed_limit is not None and m["peak_tcp_speed"] > limits.tcp_speed_limit:
             out.append({"item_id": i, "kind": "TCP speed", "joint": None,
                         "value": m["peak_tcp_speed"], "limit": limits.tcp_speed_limit})

@@ -25,7 +25,7 @@ def limits_from_config(cfg: dict) -> Limits:
     tcp = cfg.get("tcp_speed_limit")
     return Limits(speed_factor=speed, tcp_speed_limit=float(tcp) if tcp else None,
                   reach_tolerance=float(cfg.get("reach_tolerance", 0.02)),
-                  max_steps_per_move=int(cfg.get("max_steps_per_move", 2400)))
+                  max_steps_per_move=int(cfg.get("max_steps_per_move", 1200)))
 
 
 def simulate(results: dict, sim_cfg: dict, seed: int = 0) -> dict:

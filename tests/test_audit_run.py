@@ -143,6 +143,8 @@ def test_config_file_and_unknown_setting(tmp_path, tiny_model_file, capsys):
     res = load_results(tmp_path / "o")
     assert res["checks"]["robustness"]["corruption_names"] == ["occlusion"]
     assert res["checks"]["robustness"]["severities"] == [1, 3]
+    assert set(res["checks"]["robustness"]["occlusion"]) >= {"severity_1", "severity_3"}
+    assert "severity_2" not in res["checks"]["robustness"]["occlusion"]
     cfg.write_text('[model]\npaht = "m.keras"\n')
     assert main(["run", "--config", str(cfg), *FAST]) == status_codes.INPUT_ERROR
     assert "unknown setting 'paht'" in capsys.readouterr().err

@@ -23,6 +23,7 @@ def robustness_report(
     corrupted_pred: dict[str, np.ndarray],
     classes: list[str],
     baseline: dict | None = None,
+    severities: list[int] | None = None,
 ) -> dict:
     """The robustness check.
 
@@ -34,6 +35,8 @@ def robustness_report(
     corrupted_pred : dict of name -> ndarray of shape (n_severities, n_items)
         Predicted class under each corruption and severity (1 first).
     classes : list of str
+    severities : list of int, optional
+        The severity of each row of ``corrupted_pred`` (default 1, 2, ...).
     baseline : dict, optional
         The ``robustness`` check of a baseline results.json, for CE.
 
@@ -56,7 +59,8 @@ def robustness_report(
         entry: dict = {}
         errors = []
         class_means = {c: [] for c in classes}
-        for s, pred in enumerate(preds, start=1):
+        levels = severities or list(range(1, len(preds) + 1))
+        for s, pred in zip(levels, preds):
             acc = float(np.mean(pred == y_true))
             per_class = _per_class_accuracy(y_true, pred, classes)
             for c, a in per_class.items():
@@ -79,7 +83,7 @@ def robustness_report(
         base = (baseline or {}).get(name)
         entry["ce"] = entry["relative_ce"] = None
         if base:
-            base_err = [base[f"severity_{s}"]["error"] for s in range(1, len(preds) + 1)
+            base_err = [base[f"severity_{s}"]["error"] for s in levels
                         if f"severity_{s}" in base]
             if len(base_err) == len(errors) and sum(base_err) > 0:
                 entry["ce"] = float(sum(errors) / sum(base_err))
