@@ -86,7 +86,8 @@ def _blur(x, sigma: float):
     return tf.nn.depthwise_conv2d(x, ky, [1, 1, 1, 1], "VALID")
 
 
-def corrupt(images, name: str, severity: int, seed: int, batch: int = 0) -> np.ndarray:
+def corrupt(images, name: str, severity: int, seed: int, batch: int = 0, *,
+            as_numpy: bool = True):
     """Apply corruption ``name`` at ``severity`` (1-5) to a batch.
 
     Parameters
@@ -98,10 +99,13 @@ def corrupt(images, name: str, severity: int, seed: int, batch: int = 0) -> np.n
     severity : int in [1, 5]
     seed, batch : int
         Fix the random draws (noise, occlusion position).
+    as_numpy : bool, default=True
+        False returns the TensorFlow tensor, which a compiled forward pass takes
+        without a round trip through host memory.
 
     Returns
     -------
-    ndarray of shape (n, s, s, 3), float32 in [0, 255].
+    ndarray (or tensor) of shape (n, s, s, 3), float32 in [0, 255].
     """
     import tensorflow as tf
 
@@ -133,4 +137,5 @@ def corrupt(images, name: str, severity: int, seed: int, batch: int = 0) -> np.n
         u8 = tf.cast(tf.clip_by_value(tf.round(x), 0, 255), tf.uint8)
         x = tf.cast(tf.map_fn(lambda im: tf.image.adjust_jpeg_quality(im, int(v)), u8),
                     tf.float32)
-    return tf.clip_by_value(x, 0.0, 255.0).numpy()
+    x = tf.clip_by_value(x, 0.0, 255.0)
+    return x.numpy() if as_numpy else x

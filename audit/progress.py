@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import sys
-from collections.abc import Callable
 from contextlib import contextmanager
 
 
@@ -25,5 +24,3 @@ def say(message: str, quiet: bool = False) -> None:
     if not quiet:
         print(message, file=sys.stderr)
 
-
-Advance = Callable[[int], None]

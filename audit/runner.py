@@ -15,6 +15,7 @@ import numpy as np
 from audit import __version__
 from audit.errors import ConfigError
 from audit.progress import bar, say
+from audit.results import SCHEMA_VERSION
 
 
 @dataclass
@@ -47,6 +48,36 @@ def _predict(forward, has_logits: bool, images: np.ndarray, batch_size: int, sou
     with np.errstate(divide="ignore"):
         logits = np.log(np.clip(out, 1e-30, None)).astype(np.float32)
     return Predictions(logits, _softmax(logits), False)
+
+
+def _corrupted_predictions(forward, images, name, severities, seed, bs, advance) -> np.ndarray:
+    """Predicted class under ``name`` at each severity, shape (n_severities, n_items).
+
+    The next batch is corrupted on a worker thread while the network runs on the
+    current one: TensorFlow releases the GIL, and the forward pass alone does not
+    keep both cores busy.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    from audit.corruptions import corrupt
+
+    jobs = [(sev, b, start) for sev in severities
+            for b, start in enumerate(range(0, len(images), bs))]
+    preds: dict[int, list[np.ndarray]] = {sev: [] for sev in severities}
+
+    def make(job):
+        sev, b, start = job
+        return corrupt(images[start : start + bs], name, sev, seed, b, as_numpy=False)
+
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        pending = pool.submit(make, jobs[0]) if jobs else None
+        for k, (sev, _, _) in enumerate(jobs):
+            x = pending.result()
+            pending = pool.submit(make, jobs[k + 1]) if k + 1 < len(jobs) else None
+            preds[sev].append(np.asarray(forward(x)).argmax(axis=1))
+            advance(int(x.shape[0]))
+    return np.stack([np.concatenate(preds[sev]) if preds[sev] else np.zeros(0, np.int64)
+                     for sev in severities])
 
 
 def choose_items(data, meta: dict, calibration_fraction: float, seed: int
@@ -162,15 +193,8 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
         cal = _predict(forward, has_logits, cal_images, bs, clf.path, advance)
         corrupted: dict[str, np.ndarray] = {}
         for name in names:
-            preds = []
-            for sev in severities:
-                out = []
-                for b, start in enumerate(range(0, len(images), bs)):
-                    x = corr.corrupt(images[start : start + bs], name, sev, seed, b)
-                    out.append(np.asarray(forward(x)).argmax(axis=1))
-                    advance(len(x))
-                preds.append(np.concatenate(out) if out else np.zeros(0, np.int64))
-            corrupted[name] = np.stack(preds)
+            corrupted[name] = _corrupted_predictions(forward, images, name, severities, seed,
+                                                     bs, advance)
         ood = _predict(forward, has_logits, ood_data.images, bs, "ood", advance) if ood_data \
             else None
     timings["forward_s"] = time.perf_counter() - t1
@@ -264,7 +288,7 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
     timings["forward_items"] = n_forward
     timings["items_per_s"] = n_forward / timings["total_s"]
     return {
-        "schema_version": _schema_version(),
+        "schema_version": SCHEMA_VERSION,
         "tool": {"name": "waste-audit", "version": __version__},
         "created_at": started,
         "finished_at": utc_now(),
@@ -305,8 +329,3 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
         "sim": None,
     }
 
-
-def _schema_version() -> str:
-    from audit.results import SCHEMA_VERSION
-
-    return SCHEMA_VERSION

@@ -24,10 +24,12 @@ def main() -> None:
 
     from audit.config import DEFAULTS, apply_overrides
     from audit.runner import run_audit
+    from audit.tf_quiet import import_tensorflow
     from model.data import load_dataset
     from model.predict import compiled_logits, run_batches
     from model.store import load_classifier
 
+    import_tensorflow()  # interpreter start-up is not part of the audit being timed
     frac = 0.3
     with tempfile.TemporaryDirectory() as tmp:
         data_dir = subset(Path(tmp) / "data", int(round(args.n_eval / (1 - frac))))

@@ -127,17 +127,12 @@ class TrainResult:
     timings: dict = field(default_factory=dict)
 
 
-class _EpochProgress:
-    """Adapter from Keras' callback API to a plain ``progress(epoch, logs)`` function."""
+def _epoch_callback(report: Callable[[int, dict], None]):
+    """A Keras callback calling ``report(epoch, logs)`` after each epoch (1-based)."""
+    import keras
 
-    def __new__(cls, report: Callable[[int, dict], None]):
-        import keras
-
-        class _CB(keras.callbacks.Callback):
-            def on_epoch_end(self, epoch, logs=None):
-                report(epoch + 1, dict(logs or {}))
-
-        return _CB()
+    return keras.callbacks.LambdaCallback(
+        on_epoch_end=lambda epoch, logs: report(epoch + 1, dict(logs or {})))
 
 
 def _features(forward, images, seed, views, progress) -> np.ndarray:
@@ -238,7 +233,7 @@ def train(
     loss = keras.losses.CategoricalCrossentropy(label_smoothing=recipe.label_smoothing)
     callbacks = []
     if on_epoch is not None:
-        callbacks.append(_EpochProgress(on_epoch))
+        callbacks.append(_epoch_callback(on_epoch))
     has_val = len(idx["val"]) > 0
     if recipe.early_stopping_patience and has_val:
         callbacks.append(keras.callbacks.EarlyStopping(
