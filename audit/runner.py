@@ -80,6 +80,16 @@ def _corrupted_predictions(forward, images, name, severities, seed, bs, advance)
                      for sev in severities])
 
 
+def _training_overlap(meta: dict, eval_paths: list[str]) -> list[str]:
+    """A warning when evaluation items share relative paths with the model's training items."""
+    train = set(((meta.get("data") or {}).get("split") or {}).get("paths", {}).get("train", []))
+    shared = sum(p in train for p in eval_paths)
+    if not shared:
+        return []
+    return [f"{shared} of {len(eval_paths)} evaluation items have the relative path of a "
+            "training item of this model; if they are the same images, accuracy is inflated"]
+
+
 def choose_items(data, meta: dict, calibration_fraction: float, seed: int
                  ) -> tuple[np.ndarray, np.ndarray, str]:
     """Evaluation and calibration indices into ``data``, and where they came from.
@@ -164,15 +174,20 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
                         skip_bad=config["data"]["skip_bad"], classes=clf.classes)
     warnings += [f"skipped unreadable {b.path}: {b.reason}" for b in data.bad]
     cal_dir = config["data"]["calibration"]
+    eval_idx, cal_idx, source = choose_items(
+        data, clf.meta, config["data"]["calibration_fraction"], seed)
+    cal_data = None
     if cal_dir and cal_dir != "split":
         cal_data = load_dataset(cal_dir, clf.image_size, skip_bad=config["data"]["skip_bad"],
                                 classes=clf.classes)
-        eval_idx, cal_idx = np.arange(len(data.paths)), np.array([], np.int64)
-        source = "whole data folder; calibration from a separate folder"
-    else:
-        cal_data = None
-        eval_idx, cal_idx, source = choose_items(
-            data, clf.meta, config["data"]["calibration_fraction"], seed)
+        if source.startswith("held-out"):
+            eval_idx = np.sort(np.concatenate([eval_idx, cal_idx]))
+            source = "held-out items of the model's training data; calibration folder given"
+        else:
+            eval_idx = np.arange(len(data.paths))
+            source = "whole data folder; calibration from a separate folder"
+        cal_idx = np.array([], np.int64)
+    warnings += _training_overlap(clf.meta, [data.paths[i] for i in eval_idx])
     timings["load_s"] = time.perf_counter() - t0
 
     names = config["robustness"]["corruptions"]

@@ -161,3 +161,9 @@ def test_baseline_gives_corruption_error(audited, tiny_model_file):
     for name in rob["corruption_names"]:
         assert rob[name]["ce"] == pytest.approx(1.0)
     assert rob["mce"] == pytest.approx(1.0)
+
+
+def test_items_named_like_training_items_are_warned(audited):
+    # The fixture's evaluation images reuse the training set's file names (other pixels).
+    _, res = audited
+    assert any("relative path of a training item" in w for w in res["warnings"])
