@@ -252,7 +252,9 @@ def train(
         }
         timings["features_s"] = time.perf_counter() - t0
         y_train = np.tile(y["train"], recipe.augment_views + 1)
-        top.compile(optimizer=opt, loss=loss, metrics=["accuracy"])
+        # Many small steps per compiled call: on cached features Keras' per-step Python
+        # overhead, not arithmetic, is what costs.
+        top.compile(optimizer=opt, loss=loss, metrics=["accuracy"], steps_per_execution=16)
         t1 = time.perf_counter()
         fit = top.fit(
             feats["train"], onehot[y_train],
