@@ -118,6 +118,12 @@ def _read_metadata(path: Path) -> dict:
 def _load_keras(path: Path, unsafe: bool):
     import keras
 
+    if path.suffix == ".keras":
+        import zipfile
+
+        if not zipfile.is_zipfile(path):
+            raise ModelError(f"{path}: not a loadable Keras model (not a .keras zip archive)",
+                             "check the file was saved by Keras 3 with model.save()")
     try:
         if path.suffix == ".keras":
             return keras.saving.load_model(path, compile=False, safe_mode=not unsafe)
