@@ -80,6 +80,20 @@ def _corrupted_predictions(forward, images, name, severities, seed, bs, advance)
                      for sev in severities])
 
 
+def _prediction_record(pred: Predictions, k: int, classes: list[str], temperature: float
+                       ) -> dict:
+    """Item ``k``'s predicted class, confidences (raw and calibrated), probabilities, logits."""
+    from audit.checks.calibration import softmax
+
+    return {
+        "pred": classes[int(pred.proba[k].argmax())],
+        "confidence": float(pred.proba[k].max()),
+        "confidence_calibrated": float(softmax(pred.logits[k : k + 1], temperature).max()),
+        "proba": pred.proba[k].tolist(),
+        "logits": pred.logits[k].tolist(),
+    }
+
+
 def _training_overlap(meta: dict, eval_paths: list[str]) -> list[str]:
     """A warning when evaluation items share relative paths with the model's training items."""
     train = set(((meta.get("data") or {}).get("split") or {}).get("paths", {}).get("train", []))
@@ -267,35 +281,23 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
         ood_check["energy_meaningful"] = has_logits
     timings["checks_s"] = time.perf_counter() - t2
 
-    eval_conf_cal = softmax(clean.logits, temp).max(axis=1)
-    cal_conf_cal = softmax(cal.logits, temp).max(axis=1)
-    items = []
+    classes = clf.classes
     cal_paths = [data.paths[i] for i in cal_idx] if cal_data is None else cal_data.paths
-    for k, i in enumerate(eval_idx):
-        items.append({
-            "id": int(k), "path": data.paths[i], "split": "eval",
-            "true": clf.classes[y_eval[k]], "pred": clf.classes[int(clean.proba[k].argmax())],
-            "confidence": float(clean.proba[k].max()),
-            "confidence_calibrated": float(eval_conf_cal[k]),
-            "proba": clean.proba[k].tolist(), "logits": clean.logits[k].tolist(),
-            "corrupted": {n: [clf.classes[int(c)] for c in corrupted[n][:, k]] for n in names},
-            "properties": {p: float(v[k]) for p, v in props.items()},
-        })
-    for k, path in enumerate(cal_paths):
-        items.append({
-            "id": int(len(eval_idx) + k), "path": path, "split": "calibration",
-            "true": clf.classes[y_cal[k]], "pred": clf.classes[int(cal.proba[k].argmax())],
-            "confidence": float(cal.proba[k].max()),
-            "confidence_calibrated": float(cal_conf_cal[k]),
-            "proba": cal.proba[k].tolist(), "logits": cal.logits[k].tolist(),
-        })
-    ood_items = []
-    if ood is not None:
-        for k, path in enumerate(ood_data.paths):
-            ood_items.append({"id": k, "path": path,
-                              "pred": clf.classes[int(ood.proba[k].argmax())],
-                              "confidence": float(ood.proba[k].max()),
-                              "proba": ood.proba[k].tolist(), "logits": ood.logits[k].tolist()})
+    items = [
+        {"id": k, "path": data.paths[i], "split": "eval", "true": classes[y_eval[k]],
+         **_prediction_record(clean, k, classes, temp),
+         "corrupted": {n: [classes[int(c)] for c in corrupted[n][:, k]] for n in names},
+         "properties": {p: float(v[k]) for p, v in props.items()}}
+        for k, i in enumerate(eval_idx)
+    ] + [
+        {"id": len(eval_idx) + k, "path": path, "split": "calibration",
+         "true": classes[y_cal[k]], **_prediction_record(cal, k, classes, temp)}
+        for k, path in enumerate(cal_paths)
+    ]
+    ood_items = [] if ood is None else [
+        {"id": k, "path": path, **_prediction_record(ood, k, classes, temp)}
+        for k, path in enumerate(ood_data.paths)
+    ]
     from reports.assets import write_thumbnails
 
     assets = write_thumbnails(out_dir, images, items[: len(eval_idx)], names, severities, seed)
