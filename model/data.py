@@ -100,15 +100,16 @@ class Dataset:
 
     def describe(self) -> dict:
         """A JSON-ready summary: root, fingerprint, counts, bad and ignored files."""
+        from audit.checks.fairness import imbalance_ratio
+
         counts = self.class_counts
-        nonzero = [n for n in counts.values() if n > 0]
         return {
             "root": self.root,
             "fingerprint": self.fingerprint,
             "n_items": len(self.paths),
             "classes": self.classes,
             "class_counts": counts,
-            "imbalance_ratio": (max(nonzero) / min(nonzero)) if nonzero else None,
+            "imbalance_ratio": imbalance_ratio(counts),
             "bad_files": [vars(b) for b in self.bad],
             "ignored_files": [vars(b) for b in self.ignored],
         }

@@ -87,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from audit.progress import say
-    from audit.results import write_results
+    from audit.results import to_jsonable, write_results
     from audit.runner import run_audit
     from audit.summary import summary_table
 
@@ -105,39 +105,37 @@ def run(args: argparse.Namespace) -> int:
                   "fingerprint); skipped")
             return 0
     out = Path(args.out)
-    results = run_audit(config, out, quiet=args.quiet)
+    # Plain JSON types from here on: the sim, the gate, the report and the archive all read
+    # exactly what results.json will hold.
+    results = to_jsonable(run_audit(config, out, quiet=args.quiet))
     if config["sim"]["enabled"]:
-        from audit.results import to_jsonable
         from sim.layouts import LayoutClassesError
         from sim.section import simulate
 
         say("replaying the sorting stream on the simulated arm", args.quiet)
         try:
-            results["sim"] = simulate(to_jsonable(results), config["sim"], config["seed"])
+            results["sim"] = to_jsonable(simulate(results, config["sim"], config["seed"]))
         except LayoutClassesError as exc:
             results["warnings"].append(f"arm simulation skipped: {exc}")
             say(f"warning: arm simulation skipped: {exc}", args.quiet)
     outcome = None
     if args.gate:
         from audit.commands.gate import apply_gate, write_junit
-        from audit.results import to_jsonable
 
         rules = args.rules or config["thresholds"]["rules_file"]
         baseline = config["robustness"]["baseline"] or ("approved" if archive else None)
-        outcome = apply_gate(to_jsonable(results), rules, baseline, archive, args.strict)
+        outcome = to_jsonable(apply_gate(results, rules, baseline, archive, args.strict))
         results["gate"] = outcome
     path = write_results(results, out / "results.json")
     if config["report"]["enabled"]:
-        from audit.results import load_results
         from reports.render import write_report
 
-        report = write_report(load_results(path), out, out / "report.html")
+        report = write_report(results, out, out / "report.html")
         say(f"report: {report.resolve()}", args.quiet)
     if archive:
-        from audit.results import load_results
         from reports.archive import Archive
 
-        entry = Archive(archive).add(out, load_results(path))
+        entry = Archive(archive).add(out, results)
         say(f"archived as {entry}", args.quiet)
     print(summary_table(results))
     if outcome is not None:
