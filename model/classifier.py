@@ -82,6 +82,9 @@ def build_backbone(image_size: int, alpha: float, weights: str | None):
 def build_network(recipe: Recipe, n_classes: int, weights: str | None = "imagenet"):
     """Backbone + GlobalAveragePooling -> Dropout -> Dense ReLU -> Dense softmax.
 
+    With ``recipe.pool_layers`` the pooled outputs of those earlier layers are
+    concatenated, standardised (a ``Normalization`` layer, adapted on the
+    training features) and joined to the final pooled features before the head.
     The backbone is frozen up to ``recipe.finetune_from`` (all of it when None);
     batch-norm layers stay frozen everywhere.
     """
@@ -90,30 +93,75 @@ def build_network(recipe: Recipe, n_classes: int, weights: str | None = "imagene
     if n_classes < 2:
         raise ConfigError(f"need at least 2 classes to train. Received `{n_classes=}`")
     base = build_backbone(recipe.image_size, recipe.alpha, weights)
+    names = [layer.name for layer in base.layers]
+    _check_layers(recipe, names)
     x = keras.layers.GlobalAveragePooling2D(name="pool")(base.output)
+    if recipe.pool_layers:
+        levels = [keras.layers.GlobalAveragePooling2D(name=f"pool_{n}")(base.get_layer(n).output)
+                  for n in recipe.pool_layers]
+        if len(levels) > 1:
+            levels = [keras.layers.Concatenate(name="pool_levels")(levels)]
+        scaled = keras.layers.Normalization(name="pool_levels_norm")(levels[0])
+        x = keras.layers.Concatenate(name="pool_all")([x, scaled])
     x = keras.layers.Dropout(recipe.dropout, name="dropout")(x)
     x = keras.layers.Dense(recipe.dense_units, activation="relu", name="fc")(x)
     out = keras.layers.Dense(n_classes, activation="softmax", name="predictions")(x)
     model = keras.Model(base.input, out, name=f"waste_{recipe.name}")
-    names = [layer.name for layer in base.layers]
-    if recipe.finetune_from is not None and recipe.finetune_from not in names:
-        raise ConfigError(
-            f"layer {recipe.finetune_from!r} is not in MobileNetV2. "
-            f"Received `finetune_from={recipe.finetune_from!r}`"
-        )
     first = names.index(recipe.finetune_from) + 1 if recipe.finetune_from else len(names)
     for i, layer in enumerate(base.layers):
         layer.trainable = i >= first and not isinstance(layer, keras.layers.BatchNormalization)
     return model
 
 
+def _check_layers(recipe: Recipe, names: list[str]) -> None:
+    """The recipe's layer names exist, and pooled layers lie in the frozen part."""
+    for field_name, layer in [("finetune_from", recipe.finetune_from)] + [
+            ("pool_layers", n) for n in recipe.pool_layers]:
+        if layer is not None and layer not in names:
+            raise ConfigError(
+                f"layer {layer!r} is not in MobileNetV2. Received `{field_name}={layer!r}`")
+    cut = names.index(recipe.finetune_from) if recipe.finetune_from else len(names)
+    late = [n for n in recipe.pool_layers if names.index(n) > cut]
+    if late:
+        raise ConfigError(
+            f"pooled layers must come before finetune_from={recipe.finetune_from!r}, "
+            f"so that their features can be cached. Received `pool_layers={late}`")
+
+
 def _cut(model, recipe: Recipe):
-    """(extractor, top): the frozen part and the trainable part of ``model``."""
+    """(extractor, top): the frozen part and the trainable part of ``model``.
+
+    The extractor's outputs are the top's inputs: the cut layer's output, plus
+    the concatenated pooled features when the recipe pools earlier layers.
+    """
     import keras
 
-    layer = recipe.finetune_from or "pool"
-    cut = model.get_layer(layer).output
+    cut = [model.get_layer(recipe.finetune_from or "pool").output]
+    if recipe.pool_layers:
+        levels = "pool_levels" if len(recipe.pool_layers) > 1 else f"pool_{recipe.pool_layers[0]}"
+        cut.append(model.get_layer(levels).output)
+    cut = cut if len(cut) > 1 else cut[0]
     return keras.Model(model.input, cut), keras.Model(cut, model.output)
+
+
+def _as_list(x) -> list[np.ndarray]:
+    return list(x) if isinstance(x, tuple) else [x]
+
+
+def _stack(parts: list) -> np.ndarray | tuple[np.ndarray, ...]:
+    """Concatenate batch outputs along items; element-wise for multi-output ones."""
+    stacked = tuple(np.concatenate(p) for p in zip(*map(_as_list, parts)))
+    return stacked if len(stacked) > 1 else stacked[0]
+
+
+def _inputs(x):
+    """Keras reads several inputs from a list, not a tuple."""
+    return list(x) if isinstance(x, tuple) else x
+
+
+def _head(x, n: int):
+    """The first ``n`` items of one array or of each array of a tuple."""
+    return tuple(a[:n] for a in x) if isinstance(x, tuple) else x[:n]
 
 
 @dataclass
@@ -135,7 +183,7 @@ def _epoch_callback(report: Callable[[int, dict], None]):
         on_epoch_end=lambda epoch, logs: report(epoch + 1, dict(logs or {})))
 
 
-def _features(forward, images, seed, views, progress) -> np.ndarray:
+def _features(forward, images, seed, views, progress):
     """Frozen-part outputs of the images (view 0) and ``views`` augmented copies, stacked."""
     from model.augment import augment_batch
 
@@ -144,12 +192,11 @@ def _features(forward, images, seed, views, progress) -> np.ndarray:
         if view == 0:
             out.append(run_batches(forward, images, 64, progress))
             continue
-        chunks = []
-        for b, start in enumerate(range(0, len(images), 64)):
-            batch = augment_batch(images[start : start + 64], seed, view, b)
-            chunks.append(run_batches(forward, batch, 64, progress))
-        out.append(np.concatenate(chunks))
-    return np.concatenate(out)
+        out.extend(
+            run_batches(forward, augment_batch(images[start : start + 64], seed, view, b), 64,
+                        progress)
+            for b, start in enumerate(range(0, len(images), 64)))
+    return _stack(out)
 
 
 def _accuracy_report(proba: np.ndarray, labels: np.ndarray, classes: list[str]) -> dict:
@@ -208,8 +255,9 @@ def train(
             f"data decoded at {data.images.shape[1]} px but recipe {recipe.name!r} "
             f"needs {recipe.image_size} px"
         )
-    if not cached and recipe.augment_views:
-        raise ConfigError("plain fit supports recipes without augmentation only")
+    if not cached and (recipe.augment_views or recipe.pool_layers):
+        raise ConfigError(
+            "plain fit supports recipes without augmentation or pooled levels only")
     keras.utils.set_random_seed(seed)
     tf.config.experimental.enable_op_determinism()
     n_classes = len(data.classes)
@@ -251,20 +299,24 @@ def train(
             for k, v in idx.items() if len(v)
         }
         timings["features_s"] = time.perf_counter() - t0
+        if recipe.pool_layers:
+            # Standardise with the statistics of the training features, as the
+            # cached pooled levels are (views included).
+            model.get_layer("pool_levels_norm").adapt(feats["train"][1])
         y_train = np.tile(y["train"], recipe.augment_views + 1)
         # Many small steps per compiled call: on cached features Keras' per-step Python
         # overhead, not arithmetic, is what costs.
         top.compile(optimizer=opt, loss=loss, metrics=["accuracy"], steps_per_execution=16)
         t1 = time.perf_counter()
         fit = top.fit(
-            feats["train"], onehot[y_train],
-            validation_data=(feats["val"], onehot[y["val"]]) if has_val else None,
+            _inputs(feats["train"]), onehot[y_train],
+            validation_data=(_inputs(feats["val"]), onehot[y["val"]]) if has_val else None,
             epochs=recipe.epochs, batch_size=recipe.batch_size, shuffle=True,
             class_weight=class_weight, callbacks=callbacks, verbose=0,
         )
         timings["fit_s"] = time.perf_counter() - t1
-        clean = {k: f[: len(idx[k])] for k, f in feats.items()}
-        top_fwd = tf.function(lambda f: top(f, training=False), reduce_retracing=True)
+        clean = {k: _head(f, len(idx[k])) for k, f in feats.items()}
+        top_fwd = tf.function(lambda f: top(_inputs(f), training=False), reduce_retracing=True)
         proba = {k: run_batches(top_fwd, f, 256) for k, f in clean.items()}
     else:
         forward = compiled_forward(model, recipe.preprocessing)

@@ -80,23 +80,31 @@ def run_batches(
     forward : callable
         From :func:`compiled_forward`.
     images : ndarray of shape (n, h, w, 3)
+        Or a tuple of arrays of n items each, for a model with several inputs.
     batch_size : int, default=64
     progress : callable, optional
         Called with the number of items done after each batch.
 
     Returns
     -------
-    ndarray of shape (n, ...), float32, in the order of ``images``.
+    ndarray of shape (n, ...), float32, in the order of ``images``; a tuple of
+    such arrays when ``forward`` returns a list or tuple of outputs.
     """
+    several_inputs = isinstance(images, tuple)
+    n = len(images[0]) if several_inputs else len(images)
     outputs = []
-    for start in range(0, len(images), batch_size):
-        batch = images[start : start + batch_size]
-        outputs.append(np.asarray(forward(batch), dtype=np.float32))
+    for start in range(0, n, batch_size):
+        stop = start + batch_size
+        batch = tuple(a[start:stop] for a in images) if several_inputs else images[start:stop]
+        out = forward(batch)
+        several = isinstance(out, (list, tuple))
+        outputs.append(tuple(np.asarray(o, np.float32) for o in (out if several else [out])))
         if progress is not None:
-            progress(len(batch))
+            progress(min(stop, n) - start)
     if not outputs:
         return np.zeros((0,), np.float32)
-    return np.concatenate(outputs, axis=0)
+    stacked = tuple(np.concatenate(parts, axis=0) for parts in zip(*outputs))
+    return stacked if len(stacked) > 1 else stacked[0]
 
 
 def check_probabilities(proba: np.ndarray, source: str) -> np.ndarray:

@@ -40,6 +40,10 @@ class Recipe:
         Name of the backbone layer whose output is cached; the layers after it
         are trained with the head (batch-norm statistics stay frozen). ``None``
         trains the head alone on pooled backbone features.
+    pool_layers : tuple of str
+        Backbone layers (before ``finetune_from``) whose globally averaged
+        outputs join the final pooled features, standardised. Mid-level layers
+        carry texture and gloss, which tell materials apart.
     augment_views : int
         Augmented copies of each training image whose features are cached
         (0 = the training images as they are, no augmentation).
@@ -66,6 +70,7 @@ class Recipe:
     batch_size: int = 32
     learning_rate: float = 1e-3
     finetune_from: str | None = None
+    pool_layers: tuple[str, ...] = ()
     augment_views: int = 0
     label_smoothing: float = 0.0
     class_weight: bool = False
@@ -77,6 +82,7 @@ class Recipe:
         """JSON-ready hyper-parameters."""
         d = dataclasses.asdict(self)
         d["split"] = list(self.split)
+        d["pool_layers"] = list(self.pool_layers)
         d["notes"] = list(self.notes)
         return d
 
@@ -119,6 +125,7 @@ RECIPES: dict[str, Recipe] = {
         batch_size=32,
         learning_rate=3e-4,
         finetune_from="block_15_add",
+        pool_layers=("block_12_add", "block_13_expand_relu", "block_14_add", "block_15_add"),
         augment_views=4,
         label_smoothing=0.1,
         class_weight=True,

@@ -149,3 +149,35 @@ def test_paper_recipe_is_the_seed_recipe():
     assert (r.image_size, r.alpha, r.preprocessing, r.split) == (128, 1.0, "unit", (0.8, 0.2, 0.0))
     assert (r.dropout, r.dense_units, r.epochs, r.batch_size) == (0.3, 128, 30, 32)
     assert r.finetune_from is None and r.augment_views == 0 and not r.class_weight
+
+
+def test_finetuned_top_with_pooled_levels_is_the_saved_model(tmp_path, image_folder):
+    """The top trained on cached features is part of the saved model: the full
+    model reloaded from disk scores the held-out images exactly as training did."""
+    from audit.commands.train import train_and_save
+    from tests.conftest import tiny_recipe
+
+    recipe = tiny_recipe().with_overrides(
+        finetune_from="block_15_add", pool_layers=("block_12_add", "block_13_expand_relu"))
+    meta = train_and_save(image_folder, recipe, tmp_path / "m.keras", weights="none")
+    assert meta["recipe"]["pool_layers"] == ["block_12_add", "block_13_expand_relu"]
+    clf = load_classifier(tmp_path / "m.keras")
+    data = load_dataset(image_folder, 32)
+    val = [data.paths.index(p) for p in meta["data"]["split"]["paths"]["val"]]
+    proba = predict_proba(clf.forward(), data.images[val])
+    acc = float(np.mean(proba.argmax(1) == data.labels[val]))
+    assert acc == pytest.approx(meta["metrics"]["val"]["accuracy"])
+    norm = clf.model.get_layer("pool_levels_norm")
+    assert not np.allclose(np.asarray(norm.mean), 0.0)  # adapted on the training features
+
+
+def test_pooled_layers_must_lie_in_the_frozen_part():
+    from model.classifier import build_network
+    from tests.conftest import tiny_recipe
+
+    late = tiny_recipe().with_overrides(finetune_from="block_12_add",
+                                        pool_layers=("block_14_add",))
+    with pytest.raises(ConfigError, match=re.escape("Received `pool_layers=['block_14_add']`")):
+        build_network(late, 3, weights=None)
+    with pytest.raises(ConfigError, match=re.escape("Received `pool_layers='block_99'`")):
+        build_network(tiny_recipe().with_overrides(pool_layers=("block_99",)), 3, weights=None)
