@@ -135,6 +135,8 @@ RECIPES: dict[str, Recipe] = {
             "the last backbone block (block_16) and Conv_1 are fine-tuned with the head on "
             "cached block_15 features of the images and 4 augmented views each; batch-norm "
             "statistics frozen; early stopping on validation loss",
+            "the pooled outputs of blocks 12-15 (standardised) join the final pooled "
+            "features: mid-level texture tells paper, cardboard and plastic apart",
         ),
     ),
     "tiny": Recipe(
