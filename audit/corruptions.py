@@ -69,7 +69,8 @@ def _gaussian_kernel(sigma: float) -> np.ndarray:
     return (k / k.sum()).astype(np.float32)
 
 
-def _blur(x, sigma: float):
+def blur(x, sigma: float):
+    """Gaussian blur of a float batch (n, s, s, 3), sigma in pixels, reflect-padded."""
     import tensorflow as tf
 
     k = _gaussian_kernel(sigma)
@@ -119,7 +120,7 @@ def corrupt(images, name: str, severity: int, seed: int, batch: int = 0, *,
     if name == "gaussian_noise":
         x = x + tf.random.stateless_normal(tf.shape(x), s, stddev=v * 255.0)
     elif name == "gaussian_blur":
-        x = _blur(x, v * size / 224)
+        x = blur(x, v * size / 224)
     elif name == "occlusion":
         side = max(1, int(round(v * size)))
         corner = tf.random.stateless_uniform([n, 2], s, 0, size - side + 1, dtype=tf.int32)

@@ -8,8 +8,15 @@ from __future__ import annotations
 
 import numpy as np
 
+#: Largest training noise sigma (share of 255) and the blur sigma (pixels at 224 px) of
+#: ``sensor=True`` views: milder than the audit's weakest corruption (noise 0.08, blur 1.0
+#: at full strength), so the audit still measures strengths the model never saw.
+SENSOR_NOISE_MAX = 0.05
+SENSOR_BLUR_SIGMA = 1.0
 
-def augment_batch(images: np.ndarray, seed: int, view: int, batch: int) -> np.ndarray:
+
+def augment_batch(images: np.ndarray, seed: int, view: int, batch: int, *,
+                  sensor: bool = False) -> np.ndarray:
     """Randomly crop, flip, rotate and colour-jitter a batch of images.
 
     Parameters
@@ -18,6 +25,10 @@ def augment_batch(images: np.ndarray, seed: int, view: int, batch: int) -> np.nd
         Raw RGB pixels.
     seed, view, batch : int
         Together they fix every random draw.
+    sensor : bool, default=False
+        Also imitate another camera: Gaussian noise with a sigma drawn up to
+        :data:`SENSOR_NOISE_MAX` of 255, and a blur of :data:`SENSOR_BLUR_SIGMA`
+        blended in at a random strength.
 
     Returns
     -------
@@ -28,6 +39,8 @@ def augment_batch(images: np.ndarray, seed: int, view: int, batch: int) -> np.nd
         and under any light, so none of these changes the class.
     """
     import tensorflow as tf
+
+    from audit.corruptions import blur
 
     n, size = images.shape[0], images.shape[1]
     base = tf.constant([seed, view * 100_003 + batch], dtype=tf.int64)
@@ -52,4 +65,9 @@ def augment_batch(images: np.ndarray, seed: int, view: int, batch: int) -> np.nd
     x = mean + (x - mean) * draw(8, [n, 1, 1, 1], 0.7, 1.3)
     gray = tf.reduce_mean(x, axis=3, keepdims=True)
     x = gray + (x - gray) * draw(9, [n, 1, 1, 1], 0.7, 1.3)
+    if sensor:
+        mix = draw(10, [n, 1, 1, 1], 0.0, 1.0)
+        x = x + mix * (blur(x, SENSOR_BLUR_SIGMA * size / 224) - x)
+        sigma = draw(11, [n, 1, 1, 1], 0.0, SENSOR_NOISE_MAX * 255.0)
+        x = x + sigma * tf.random.stateless_normal(x.shape, base + [0, 12 * 7919])
     return tf.clip_by_value(x, 0.0, 255.0).numpy()

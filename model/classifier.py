@@ -183,7 +183,7 @@ def _epoch_callback(report: Callable[[int, dict], None]):
         on_epoch_end=lambda epoch, logs: report(epoch + 1, dict(logs or {})))
 
 
-def _features(forward, images, seed, views, progress):
+def _features(forward, images, seed, views, progress, sensor=False):
     """Frozen-part outputs of the images (view 0) and ``views`` augmented copies, stacked."""
     from model.augment import augment_batch
 
@@ -193,8 +193,8 @@ def _features(forward, images, seed, views, progress):
             out.append(run_batches(forward, images, 64, progress))
             continue
         out.extend(
-            run_batches(forward, augment_batch(images[start : start + 64], seed, view, b), 64,
-                        progress)
+            run_batches(forward, augment_batch(images[start : start + 64], seed, view, b,
+                                               sensor=sensor), 64, progress)
             for b, start in enumerate(range(0, len(images), 64)))
     return _stack(out)
 
@@ -295,7 +295,8 @@ def train(
         frozen = compiled_forward(extractor, recipe.preprocessing)
         feats = {
             k: _features(frozen, data.images[v], seed,
-                         recipe.augment_views if k == "train" else 0, on_items)
+                         recipe.augment_views if k == "train" else 0, on_items,
+                         recipe.augment_sensor)
             for k, v in idx.items() if len(v)
         }
         timings["features_s"] = time.perf_counter() - t0

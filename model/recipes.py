@@ -47,6 +47,10 @@ class Recipe:
     augment_views : int
         Augmented copies of each training image whose features are cached
         (0 = the training images as they are, no augmentation).
+    augment_sensor : bool
+        The views also get mild sensor noise and blur (see
+        :func:`model.augment.augment_batch`): another camera should not flip
+        the class.
     label_smoothing : float
     class_weight : bool
         Weight the loss by inverse class frequency ("balanced").
@@ -72,6 +76,7 @@ class Recipe:
     finetune_from: str | None = None
     pool_layers: tuple[str, ...] = ()
     augment_views: int = 0
+    augment_sensor: bool = False
     label_smoothing: float = 0.0
     class_weight: bool = False
     early_stopping_patience: int | None = None
@@ -127,6 +132,7 @@ RECIPES: dict[str, Recipe] = {
         finetune_from="block_15_add",
         pool_layers=("block_12_add", "block_13_expand_relu", "block_14_add", "block_15_add"),
         augment_views=4,
+        augment_sensor=True,
         label_smoothing=0.1,
         class_weight=True,
         early_stopping_patience=6,
@@ -137,6 +143,10 @@ RECIPES: dict[str, Recipe] = {
             "statistics frozen; early stopping on validation loss",
             "the pooled outputs of blocks 12-15 (standardised) join the final pooled "
             "features: mid-level texture tells paper, cardboard and plastic apart",
+            "the augmented views also carry mild sensor noise (sigma up to 5 % of 255) and "
+            "blur (sigma 1 px), milder than the audit's weakest noise and blur corruptions; "
+            "the audit's noise and blur results are therefore not those of an unseen "
+            "corruption family",
         ),
     ),
     "tiny": Recipe(

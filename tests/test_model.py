@@ -181,3 +181,21 @@ def test_pooled_layers_must_lie_in_the_frozen_part():
         build_network(late, 3, weights=None)
     with pytest.raises(ConfigError, match=re.escape("Received `pool_layers='block_99'`")):
         build_network(tiny_recipe().with_overrides(pool_layers=("block_99",)), 3, weights=None)
+
+
+def test_augmentation_is_seeded_and_sensor_views_add_noise():
+    from model.augment import augment_batch
+
+    rng = np.random.default_rng(0)
+    flat = np.full((8, 32, 32, 3), 128, np.uint8)  # a flat grey: geometry cannot change it
+    images = rng.integers(0, 256, (8, 32, 32, 3), dtype=np.uint8)
+    a = augment_batch(images, 0, 1, 0)
+    np.testing.assert_array_equal(a, augment_batch(images, 0, 1, 0))
+    assert not np.array_equal(a, augment_batch(images, 0, 2, 0))  # another view differs
+    plain = augment_batch(flat, 0, 1, 0)
+    noisy = augment_batch(flat, 0, 1, 0, sensor=True)
+    # Colour jitter keeps a flat image flat; sensor noise does not.
+    assert plain.std(axis=(1, 2, 3)).max() < 1e-3
+    assert noisy.std(axis=(1, 2, 3)).max() > 1.0
+    assert noisy.min() >= 0.0 and noisy.max() <= 255.0
+    np.testing.assert_array_equal(noisy, augment_batch(flat, 0, 1, 0, sensor=True))
