@@ -45,8 +45,11 @@ def augment_batch(images: np.ndarray, seed: int, view: int, batch: int, *,
     n, size = images.shape[0], images.shape[1]
     base = tf.constant([seed, view * 100_003 + batch], dtype=tf.int64)
 
+    def key(k: int):
+        return base + [0, k * 7919]
+
     def draw(k: int, shape, lo: float, hi: float):
-        return tf.random.stateless_uniform(shape, base + [0, k * 7919], lo, hi)
+        return tf.random.stateless_uniform(shape, key(k), lo, hi)
 
     x = tf.cast(images, tf.float32)
     side = draw(1, [n], 0.6, 1.0)
@@ -69,5 +72,5 @@ def augment_batch(images: np.ndarray, seed: int, view: int, batch: int, *,
         mix = draw(10, [n, 1, 1, 1], 0.0, 1.0)
         x = x + mix * (blur(x, SENSOR_BLUR_SIGMA * size / 224) - x)
         sigma = draw(11, [n, 1, 1, 1], 0.0, SENSOR_NOISE_MAX * 255.0)
-        x = x + sigma * tf.random.stateless_normal(x.shape, base + [0, 12 * 7919])
+        x = x + sigma * tf.random.stateless_normal(x.shape, key(12))
     return tf.clip_by_value(x, 0.0, 255.0).numpy()

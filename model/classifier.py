@@ -17,7 +17,7 @@ import numpy as np
 
 from audit.errors import ConfigError, ModelError
 from model.data import Dataset, stratified_split
-from model.predict import compiled_forward, run_batches
+from model.predict import compiled_forward, concat_items, run_batches
 from model.recipes import Recipe
 
 _ALPHAS = (0.35, 0.5, 0.75, 1.0, 1.3, 1.4)
@@ -144,16 +144,6 @@ def _cut(model, recipe: Recipe):
     return keras.Model(model.input, cut), keras.Model(cut, model.output)
 
 
-def _as_list(x) -> list[np.ndarray]:
-    return list(x) if isinstance(x, tuple) else [x]
-
-
-def _stack(parts: list) -> np.ndarray | tuple[np.ndarray, ...]:
-    """Concatenate batch outputs along items; element-wise for multi-output ones."""
-    stacked = tuple(np.concatenate(p) for p in zip(*map(_as_list, parts)))
-    return stacked if len(stacked) > 1 else stacked[0]
-
-
 def _inputs(x):
     """Keras reads several inputs from a list, not a tuple."""
     return list(x) if isinstance(x, tuple) else x
@@ -196,7 +186,7 @@ def _features(forward, images, seed, views, progress, sensor=False):
             run_batches(forward, augment_batch(images[start : start + 64], seed, view, b,
                                                sensor=sensor), 64, progress)
             for b, start in enumerate(range(0, len(images), 64)))
-    return _stack(out)
+    return concat_items(out)
 
 
 def _accuracy_report(proba: np.ndarray, labels: np.ndarray, classes: list[str]) -> dict:

@@ -103,7 +103,17 @@ def run_batches(
             progress(min(stop, n) - start)
     if not outputs:
         return np.zeros((0,), np.float32)
-    stacked = tuple(np.concatenate(parts, axis=0) for parts in zip(*outputs))
+    return concat_items(outputs)
+
+
+def concat_items(parts: list) -> np.ndarray | tuple[np.ndarray, ...]:
+    """Concatenate batch outputs along items.
+
+    ``parts`` holds arrays, or tuples of arrays (one per model output); the
+    result is one array, or a tuple with one array per output.
+    """
+    per_output = zip(*(p if isinstance(p, tuple) else (p,) for p in parts))
+    stacked = tuple(np.concatenate(list(arrays), axis=0) for arrays in per_output)
     return stacked if len(stacked) > 1 else stacked[0]
 
 

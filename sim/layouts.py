@@ -22,6 +22,9 @@ REVIEW = "review"
 
 class LayoutClassesError(ConfigError):
     """The layout has no bin for some of the model's classes."""
+
+
+#: The seed paper's energy cost per layout unit of Euclidean distance.
 SEED_COST_PER_UNIT = 0.8
 #: Default bin footprint, metres (square side).
 BIN_SIDE_M = 0.14
