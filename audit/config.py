@@ -6,7 +6,10 @@ Sections (all optional; see ``audit/default/audit.toml`` for a full example):
   ``unsafe``, ``preprocessing``.
 - ``[data]``: ``eval`` (image folder), ``calibration`` ("split" or a folder),
   ``calibration_fraction``, ``ood`` (folder of materials the model never saw),
-  ``skip_bad``.
+  ``skip_bad``, ``leakage`` ("exclude" | "flag" | "error": what to do with items
+  whose content equals a training image of the model), ``near_duplicate_distance``
+  (perceptual-hash bits, of 64, at or below which two images are near-duplicates;
+  -1 turns the near-duplicate search off).
 - ``[robustness]``: ``corruptions``, ``severities``, ``baseline`` (results.json).
 - ``[calibration]``: ``bins``, ``target_accuracy``, ``min_items``.
 - ``[fairness]``: ``slice_bins``, ``alpha``, ``bootstrap``.
@@ -40,7 +43,7 @@ DEFAULTS: dict = {
     "batch_size": 64,
     "model": {"path": None, "recipe": None, "unsafe": False, "preprocessing": None},
     "data": {"eval": None, "calibration": "split", "calibration_fraction": 0.3, "ood": None,
-             "skip_bad": False},
+             "skip_bad": False, "leakage": "exclude", "near_duplicate_distance": 4},
     "robustness": {
         "corruptions": ["gaussian_noise", "gaussian_blur", "occlusion", "brightness",
                         "contrast", "jpeg"],
@@ -139,6 +142,14 @@ def validate_config(config: dict) -> dict:
     if not sev or any(s not in (1, 2, 3, 4, 5) for s in sev) or sorted(set(sev)) != list(sev):
         raise ConfigError(f"robustness.severities must be increasing values in 1-5. "
                           f"Received `severities={sev}`")
+    leak = config["data"]["leakage"]
+    if leak not in ("exclude", "flag", "error"):
+        raise ConfigError(f'data.leakage must be "exclude", "flag" or "error". '
+                          f"Received `leakage={leak!r}`")
+    near = config["data"]["near_duplicate_distance"]
+    if isinstance(near, bool) or not isinstance(near, int) or not -1 <= near <= 32:
+        raise ConfigError(f"data.near_duplicate_distance must be an integer in -1..32 (bits of "
+                          f"64). Received `near_duplicate_distance={near!r}`")
     frac = config["data"]["calibration_fraction"]
     if not 0 < frac < 1:
         raise ConfigError(f"data.calibration_fraction must be in (0, 1). Received `{frac=}`")

@@ -12,8 +12,16 @@ Each rule has ``severity = "fail" | "warn"`` (default ``fail``) and an optional
 ``sim.*`` into the arm simulation's summary); ``*`` matches every key at its
 level, so ``per_class.*.recall`` is one rule per class.
 
-Rules whose metric is not available (a check that was not run, no baseline)
-are ``skipped``, never passed.
+The gate fails closed:
+
+- every rule's metric is checked against the catalogue of metrics results.json
+  can hold (:mod:`audit.metrics`) when the rules are loaded, before any value
+  is read: an unknown path, a text field or a whole section is a
+  :class:`ConfigError` (exit 2) naming the rule and close metric names;
+- a rule whose metric is not available (a check that did not run, no
+  baseline, an undefined value) is ``skipped`` with the reason, never passed;
+- the gate fails when no rule could be evaluated, and ``strict`` fails on any
+  skipped rule of severity ``fail`` (as well as on warnings).
 """
 
 from __future__ import annotations
@@ -34,8 +42,8 @@ OPERATORS = {
 SEVERITIES = ("fail", "warn")
 #: Sections a metric path may start with; one that is null was not run.
 SECTIONS = ("performance", "per_class", "fairness", "slices", "robustness", "calibration",
-            "ood", "sim")
-_UNKNOWN_METRIC = "unknown metric {0!r} in rule {1!r}; valid metrics include: {2}"
+            "ood", "leakage", "sim")
+_NOT_IN_RESULTS = "rule {0!r}: metric {1!r} is not in this results.json"
 
 
 def metric_namespace(results: dict) -> dict:
@@ -99,6 +107,9 @@ def load_rules(path: str | Path | None) -> tuple[list[dict], str]:
         raise ConfigError(f"{path}: no [[rule]] tables", "see audit/rules/default.toml")
     checked = []
     for i, rule in enumerate(rules):
+        if not isinstance(rule, dict):
+            raise ConfigError(f"{path} rule {i + 1}: each rule must be a [[rule]] table. "
+                              f"Received `{str(rule)[:60]}`")
         checked.append(_check_rule(rule, f"{path} rule {i + 1}"))
     return checked, str(path)
 
@@ -110,6 +121,9 @@ def _check_rule(rule: dict, where: str) -> dict:
         raise ConfigError(f"{where}: unknown keys {sorted(extra)}; allowed: {sorted(allowed)}")
     if not isinstance(rule.get("metric"), str):
         raise ConfigError(f"{where}: needs metric = \"section.name\"")
+    from audit.metrics import check_metric_path
+
+    check_metric_path(rule["metric"], where)
     severity = rule.get("severity", "fail")
     if severity not in SEVERITIES:
         raise ConfigError(f"{where}: severity must be one of {SEVERITIES}. "
@@ -146,9 +160,55 @@ def _expand(space: dict, rule: dict) -> list[tuple[str, object]]:
         section = rule["metric"].split(".")[0]
         if section in SECTIONS and space.get(section) is None:
             return [(rule["metric"], None)]
-        names = metric_names(space)
-        raise ConfigError(_UNKNOWN_METRIC.format(rule["metric"], rule["name"],
-                                                 ", ".join(names))) from None
+        if section == "leakage" and space["leakage"].get("status") == "not_run":
+            return [(rule["metric"], None)]
+        if section == "robustness" and _unaudited(space["robustness"], rule["metric"]):
+            return [(rule["metric"], None)]
+        import difflib
+
+        names = [p for name in metric_names(space) for p, _ in resolve(space, name)]
+        close = difflib.get_close_matches(rule["metric"], names, n=5, cutoff=0.5)
+        raise ConfigError(_NOT_IN_RESULTS.format(rule["name"], rule["metric"]),
+                          ("close: " + ", ".join(close)) if close else
+                          "see `audit gate RESULTS --list-metrics`") from None
+
+
+def _unaudited(rob: dict, path: str) -> str | None:
+    """Why a robustness path names a corruption or severity this audit did not run."""
+    parts = path.split(".")
+    if len(parts) > 1 and parts[1] != "*" and parts[1] not in rob:
+        from audit.corruptions import CORRUPTIONS
+
+        if parts[1] in CORRUPTIONS:
+            return f"{parts[1]} was not among the audited corruptions ([robustness] corruptions)"
+    if len(parts) > 2 and parts[2].startswith("severity_") and parts[1] in rob \
+            and parts[2] not in rob[parts[1]]:
+        return f"severity {parts[2][9:]} was not audited ([robustness] severities)"
+    return None
+
+
+def missing_reason(results: dict, path: str) -> str:
+    """Why the metric at ``path`` has no value in ``results`` (for a skipped rule)."""
+    from audit.metrics import SECTION_ABSENT
+
+    section = path.split(".")[0]
+    space = metric_namespace(results)
+    if space.get(section) is None:
+        return SECTION_ABSENT.get(section, f"the {section} check did not run")
+    if section == "leakage" and space["leakage"].get("status") == "not_run":
+        return "leakage check not run: " + str(space["leakage"].get("reason"))
+    leaf = path.split(".")[-1]
+    if section == "robustness" and _unaudited(space["robustness"], path):
+        return _unaudited(space["robustness"], path)
+    if section == "robustness" and leaf in ("ce", "relative_ce", "mce", "relative_mce"):
+        return "no --baseline audit (corruption error is relative to one)"
+    if path == "performance.train_val_gap":
+        return "the model's metadata has no training history"
+    if path.startswith("fairness.train_"):
+        return "the model's metadata has no training split"
+    if section == "per_class":
+        return f"undefined: no evaluation items of (or predictions for) {path.split('.')[1]}"
+    return "undefined in this audit"
 
 
 def evaluate(results: dict, rules: list[dict], baseline: dict | None = None, *,
@@ -171,27 +231,49 @@ def evaluate(results: dict, rules: list[dict], baseline: dict | None = None, *,
         if a != b:
             warnings.append(f"baseline was audited on other data (fingerprint {b[:12]} vs "
                             f"{a[:12]}); change rules compare different test sets")
+    from audit.metrics import lookup
+
     records = []
     for rule in rules:
         for path, value in _expand(space, rule):
             name = rule["name"] if path == rule["metric"] else f"{rule['name']} [{path}]"
+            metric = lookup(path)
             rec = {"name": name, "metric": path, "kind": rule["kind"],
-                   "severity": rule["severity"], "value": value, "limit": rule["limit"]}
+                   "severity": rule["severity"], "value": value, "limit": rule["limit"],
+                   "unit": metric.unit if metric else "1"}
             if rule["kind"] == "absolute":
                 rec["op"] = rule["op"]
                 _judge_absolute(rec, value)
             else:
                 _judge_change(rec, rule, value, base_space, path)
+            if rec["status"] == "skipped" and value is None and rule["kind"] == "absolute":
+                rec["message"] = missing_reason(results, path)
             records.append(rec)
     failed = [r for r in records if r["status"] == "fail"]
     warned = [r for r in records if r["status"] == "warn"]
-    if failed or (strict and warned):
+    skipped_fail = [r for r in records if r["status"] == "skipped" and r["severity"] == "fail"]
+    evaluated = [r for r in records if r["status"] != "skipped"]
+    reasons = []
+    if not evaluated:
+        reasons.append("no rule could be evaluated")
+    if failed:
+        reasons.append(f"{len(failed)} fail rule(s) broken")
+    if strict and warned:
+        reasons.append(f"{len(warned)} warning(s) under --strict")
+    if strict and skipped_fail:
+        reasons.append(f"{len(skipped_fail)} fail rule(s) skipped under --strict")
+    if reasons:
         status = "fail"
     elif warned:
         status = "warn"
     else:
         status = "pass"
+    skip_reasons: dict[str, int] = {}
+    for r in records:
+        if r["status"] == "skipped":
+            skip_reasons[r["message"]] = skip_reasons.get(r["message"], 0) + 1
     return {"status": status, "strict": strict, "rules": records, "warnings": warnings,
+            "fail_reasons": reasons, "skip_reasons": skip_reasons,
             "counts": {s: sum(r["status"] == s for r in records)
                        for s in ("pass", "fail", "warn", "skipped")},
             "baseline": None if baseline is None else {
@@ -210,9 +292,12 @@ def _judge_absolute(rec: dict, value) -> None:
     if not isinstance(value, (int, float)) or isinstance(value, bool):
         rec.update(status="skipped", message=f"metric is not a number: {value!r}")
         return
+    from audit.metrics import format_value
+
     ok = OPERATORS[rec["op"]](value, rec["limit"])
-    rec.update(status="pass" if ok else _broken(rec),
-               message=f"{value:.6g} {rec['op']} {rec['limit']}" + ("" if ok else " is false"))
+    unit = rec["unit"]
+    shown = f"{format_value(value, unit)} {rec['op']} {format_value(rec['limit'], unit)}"
+    rec.update(status="pass" if ok else _broken(rec), message=shown + ("" if ok else " is false"))
 
 
 def _judge_change(rec: dict, rule: dict, value, base_space: dict | None, path: str) -> None:
@@ -237,10 +322,14 @@ def _judge_change(rec: dict, rule: dict, value, base_space: dict | None, path: s
     moved = -delta if rule["direction"] == "drop" else delta
     rec["change"] = delta
     ok = moved <= rule["limit"] + 1e-12
-    unit = "" if rule["mode"] == "absolute" else " (relative)"
+    from audit.metrics import format_value
+
+    unit = rec["unit"] if rule["mode"] == "absolute" else "1"
+    rel = "" if rule["mode"] == "absolute" else " (relative)"
     rec.update(status="pass" if ok else _broken(rec),
-               message=f"{rule['direction']} of {max(moved, 0):.4g}{unit} from baseline "
-                       f"{base:.6g}; allowed {rule['limit']}")
+               message=f"{rule['direction']} of {format_value(max(moved, 0), unit)}{rel} from "
+                       f"baseline {format_value(base, rec['unit'])}; allowed "
+                       f"{format_value(rule['limit'], unit)}")
 
 
 def junit_xml(outcome: dict) -> str:
@@ -272,17 +361,27 @@ def junit_xml(outcome: dict) -> str:
 
 
 def format_table(outcome: dict) -> str:
-    """The terminal table: rule, value, limit, status."""
+    """The terminal table: rule, value (in its unit), limit, status; then the summary."""
+    from audit.metrics import format_value
+
     rows = [("rule", "value", "limit", "status")]
     for r in outcome["rules"]:
-        v = r["value"]
-        value = "n/a" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
-        limit = f"{r.get('op', r.get('direction', ''))} {r['limit']}"
-        rows.append((r["name"], value, limit, r["status"].upper()))
+        unit = r.get("unit", "1")
+        limit_unit = unit if r.get("mode", "absolute") == "absolute" else "1"
+        limit = f"{r.get('op', r.get('direction', ''))} {format_value(r['limit'], limit_unit)}"
+        rows.append((r["name"], format_value(r["value"], unit), limit, r["status"].upper()))
     widths = [min(60, max(len(row[i]) for row in rows)) for i in range(4)]
     lines = ["  ".join(cell[:60].ljust(w) for cell, w in zip(row, widths)) for row in rows]
-    c = outcome["counts"]
-    lines.append(f"gate: {outcome['status'].upper()} ({c['pass']} passed, {c['fail']} failed, "
-                 f"{c['warn']} warnings, {c['skipped']} skipped)")
+    lines.append(summary_line(outcome))
+    lines += [f"  skipped {n}: {why}" for why, n in (outcome.get("skip_reasons") or {}).items()]
     lines += [f"warning: {w}" for w in outcome["warnings"]]
     return "\n".join(lines)
+
+
+def summary_line(outcome: dict, prefix: str = "gate") -> str:
+    """``gate: FAIL (3 passed, 2 failed, 1 warnings, 4 skipped; no rule could be evaluated)``."""
+    c = outcome["counts"]
+    why = "; ".join(outcome.get("fail_reasons") or [])
+    sep = " " if prefix.endswith("would") else ": "
+    return (f"{prefix}{sep}{outcome['status'].upper()} ({c['pass']} passed, {c['fail']} failed, "
+            f"{c['warn']} warnings, {c['skipped']} skipped{'; ' + why if why else ''})")

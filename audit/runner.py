@@ -80,28 +80,79 @@ def _corrupted_predictions(forward, images, name, severities, seed, bs, advance)
                      for sev in severities])
 
 
-def _prediction_record(pred: Predictions, k: int, classes: list[str], temperature: float
-                       ) -> dict:
-    """Item ``k``'s predicted class, confidences (raw and calibrated), probabilities, logits."""
+def _prediction_record(pred: Predictions, k: int, classes: list[str], temperature: float,
+                       review_temperature: float) -> dict:
+    """Item ``k``'s predicted class, confidences (raw, calibrated, the one the review
+    threshold applies to), probabilities, logits."""
     from audit.checks.calibration import softmax
 
+    row = pred.logits[k : k + 1]
     return {
         "pred": classes[int(pred.proba[k].argmax())],
         "confidence": float(pred.proba[k].max()),
-        "confidence_calibrated": float(softmax(pred.logits[k : k + 1], temperature).max()),
+        "confidence_calibrated": float(softmax(row, temperature).max()),
+        "confidence_review": float(softmax(row, review_temperature).max()),
         "proba": pred.proba[k].tolist(),
         "logits": pred.logits[k].tolist(),
     }
 
 
-def _training_overlap(meta: dict, eval_paths: list[str]) -> list[str]:
-    """A warning when evaluation items share relative paths with the model's training items."""
-    train = set(((meta.get("data") or {}).get("split") or {}).get("paths", {}).get("train", []))
-    shared = sum(p in train for p in eval_paths)
-    if not shared:
-        return []
-    return [f"{shared} of {len(eval_paths)} evaluation items have the relative path of a "
-            "training item of this model; if they are the same images, accuracy is inflated"]
+def _reference(meta: dict, part: str):
+    """The model's record of one split (paths, and hashes when the sidecar has them)."""
+    from audit.checks.leakage import Reference, hex_to_hash
+
+    split = (meta.get("data") or {}).get("split") or {}
+    paths = list((split.get("paths") or {}).get(part) or [])
+    sha = list((split.get("sha256") or {}).get(part) or [])
+    phash = list((split.get("phash") or {}).get(part) or [])
+    return Reference(paths, sha if len(sha) == len(paths) else [],
+                     hex_to_hash(phash) if len(phash) == len(paths) else np.zeros(0, np.uint64))
+
+
+def check_leakage(config: dict, meta: dict, eval_set, cal_set) -> tuple[dict, np.ndarray,
+                                                                       np.ndarray]:
+    """Run the leakage check on the audited items; the report and the kept indices.
+
+    ``eval_set`` and ``cal_set`` are Datasets (already the chosen items). With
+    ``[data].leakage = "exclude"`` (the default) items identical to a training
+    image are dropped from both; ``"error"`` refuses to audit them.
+    """
+    from audit.checks.leakage import leakage_report, perceptual_hash
+    from audit.errors import DataError
+
+    mode = config["data"]["leakage"]
+    train, val = _reference(meta, "train"), _reference(meta, "val")
+    n_eval, n_cal = len(eval_set.paths), len(cal_set.paths)
+    everything = np.arange(n_eval), np.arange(n_cal)
+    if not train.paths:
+        return {"status": "not_run", "mode": mode,
+                "reason": "the model's metadata does not list its training images (no "
+                          "sidecar, or one written without a split)"}, *everything
+    phash = perceptual_hash(np.concatenate([eval_set.images, cal_set.images]))
+    report = leakage_report(eval_set.sha256 + cal_set.sha256, phash,
+                            eval_set.paths + cal_set.paths,
+                            ["eval"] * n_eval + ["calibration"] * n_cal, train, val,
+                            max_distance=int(config["data"]["near_duplicate_distance"]),
+                            mode=mode)
+    exclude = report.pop("exclude")
+    if report["status"] == "partial":
+        report["reason"] = ("the model's metadata has no content hashes (an older sidecar): "
+                            "items were matched by relative path only and not excluded")
+    if exclude and mode == "error":
+        first = report["exact_train"][0]
+        raise DataError(f"{len(exclude)} audited items are training images of this model, "
+                        f"e.g. {first['path']} = training image {first['matches']}",
+                        'audit held-out data, or set [data] leakage = "exclude"')
+    if mode != "exclude":
+        return report, *everything
+    drop = set(exclude)
+    keep_eval = np.array([k for k in range(n_eval) if k not in drop], np.int64)
+    keep_cal = np.array([k for k in range(n_cal) if k + n_eval not in drop], np.int64)
+    if not len(keep_eval):
+        raise DataError(f"all {n_eval} evaluation items are training images of this model "
+                        f"(same content as files of its training split; first: "
+                        f"{eval_set.paths[0]})", "audit images the model was not trained on")
+    return report, keep_eval, keep_cal
 
 
 def choose_items(data, meta: dict, calibration_fraction: float, seed: int
@@ -128,6 +179,20 @@ def choose_items(data, meta: dict, calibration_fraction: float, seed: int
         return val[ev], val[cal], "held-out validation split of the model's training data, halved"
     cal, ev = stratified_split(data.labels, (calibration_fraction, 1 - calibration_fraction), seed)
     return ev, cal, "whole data folder, stratified into calibration and evaluation parts"
+
+
+def _near_duplicate_thumbnails(out_dir: Path, leakage: dict, meta: dict, images: np.ndarray,
+                               eval_paths: list[str], cal_set, data_root: str) -> list[dict]:
+    from reports.assets import write_pair_thumbnails
+
+    pixels = dict(zip(eval_paths, images)) | dict(zip(cal_set.paths, cal_set.images))
+    split = (meta.get("data") or {}).get("split") or {}
+    reference_sha = {p: h for part in ("train", "val")
+                     for p, h in zip((split.get("paths") or {}).get(part, []),
+                                     (split.get("sha256") or {}).get(part, []))}
+    roots = [r for r in ((meta.get("data") or {}).get("root"), data_root) if r]
+    return write_pair_thumbnails(out_dir, leakage["near_train"] + leakage["near_val"], pixels,
+                                 roots, reference_sha)
 
 
 def _train_if_asked(config: dict, out_dir: Path, quiet: bool) -> str:
@@ -201,7 +266,12 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
             eval_idx = np.arange(len(data.paths))
             source = "whole data folder; calibration from a separate folder"
         cal_idx = np.array([], np.int64)
-    warnings += _training_overlap(clf.meta, [data.paths[i] for i in eval_idx])
+    cal_folder = cal_data  # a separate calibration folder, or None
+    cal_set = data.subset(cal_idx) if cal_data is None else cal_data
+    leakage, keep_eval, keep_cal = check_leakage(config, clf.meta, data.subset(eval_idx),
+                                                 cal_set)
+    eval_idx = eval_idx[keep_eval]
+    cal_set = cal_set.subset(keep_cal)
     timings["load_s"] = time.perf_counter() - t0
 
     names = config["robustness"]["corruptions"]
@@ -210,7 +280,7 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
     if config["data"]["ood"]:
         ood_data = load_unlabelled(config["data"]["ood"], clf.image_size,
                                    skip_bad=config["data"]["skip_bad"])
-    n_cal = len(cal_idx) if cal_data is None else len(cal_data.paths)
+    n_cal = len(cal_set.paths)
     total = len(eval_idx) * (1 + len(names) * len(severities)) + n_cal + (
         len(ood_data.paths) if ood_data else 0)
     forward, has_logits = compiled_logits(clf.model, clf.preprocessing)
@@ -218,8 +288,7 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
     with bar(total, "forward passes", quiet) as advance:
         images = data.images[eval_idx]
         clean = _predict(forward, has_logits, images, bs, clf.path, advance)
-        cal_images = data.images[cal_idx] if cal_data is None else cal_data.images
-        cal = _predict(forward, has_logits, cal_images, bs, clf.path, advance)
+        cal = _predict(forward, has_logits, cal_set.images, bs, clf.path, advance)
         corrupted: dict[str, np.ndarray] = {}
         for name in names:
             corrupted[name] = _corrupted_predictions(forward, images, name, severities, seed,
@@ -231,7 +300,7 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
 
     t2 = time.perf_counter()
     y_eval = data.labels[eval_idx]
-    y_cal = data.labels[cal_idx] if cal_data is None else cal_data.labels
+    y_cal = cal_set.labels
     fair_cfg = config["fairness"]
     perf = performance_report(y_eval, clean.proba, clf.classes,
                               n_resamples=int(fair_cfg["bootstrap"]), seed=seed)
@@ -264,43 +333,51 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
     robustness["severities"] = list(severities)
     cal_cfg = config["calibration"]
     if len(y_cal) < 2:
-        raise ConfigError(f"calibration split has {len(y_cal)} items; temperature scaling "
-                          "needs more", "add data or raise [data].calibration_fraction")
+        dropped = len(cal_idx) - len(y_cal) if cal_folder is None else 0
+        why = f" after excluding {dropped} training images" if dropped > 0 else ""
+        raise ConfigError(f"calibration split has {len(y_cal)} items{why}; temperature "
+                          "scaling needs at least 2",
+                          "add data, raise [data].calibration_fraction or give a "
+                          "[data].calibration folder")
     calibration = calibration_report(
         cal.logits, y_cal, clean.logits, y_eval, n_bins=int(cal_cfg["bins"]),
         target_accuracy=float(cal_cfg["target_accuracy"]),
         min_calibration_items=int(cal_cfg["min_items"]))
     calibration["logits_available"] = has_logits
     warnings += calibration["warnings"]
-    temp = calibration["temperature"]
+    temp, review_t = calibration["temperature"], calibration["review_temperature"]
     ood_check = None
     if ood is not None:
-        ood_check = ood_report(softmax(clean.logits, temp), clean.logits,
-                               softmax(ood.logits, temp), ood.logits,
+        ood_check = ood_report(softmax(clean.logits, review_t), clean.logits,
+                               softmax(ood.logits, review_t), ood.logits,
                                calibration["reject_threshold"])
         ood_check["energy_meaningful"] = has_logits
     timings["checks_s"] = time.perf_counter() - t2
 
     classes = clf.classes
-    cal_paths = [data.paths[i] for i in cal_idx] if cal_data is None else cal_data.paths
+    cal_paths = cal_set.paths
     items = [
         {"id": k, "path": data.paths[i], "split": "eval", "true": classes[y_eval[k]],
-         **_prediction_record(clean, k, classes, temp),
+         **_prediction_record(clean, k, classes, temp, review_t),
          "corrupted": {n: [classes[int(c)] for c in corrupted[n][:, k]] for n in names},
          "properties": {p: float(v[k]) for p, v in props.items()}}
         for k, i in enumerate(eval_idx)
     ] + [
         {"id": len(eval_idx) + k, "path": path, "split": "calibration",
-         "true": classes[y_cal[k]], **_prediction_record(cal, k, classes, temp)}
+         "true": classes[y_cal[k]], **_prediction_record(cal, k, classes, temp, review_t)}
         for k, path in enumerate(cal_paths)
     ]
     ood_items = [] if ood is None else [
-        {"id": k, "path": path, **_prediction_record(ood, k, classes, temp)}
+        {"id": k, "path": path, **_prediction_record(ood, k, classes, temp, review_t)}
         for k, path in enumerate(ood_data.paths)
     ]
     from reports.assets import write_thumbnails
 
     assets = write_thumbnails(out_dir, images, items[: len(eval_idx)], names, severities, seed)
+    if leakage.get("status") != "not_run":
+        assets["near_duplicates"] = _near_duplicate_thumbnails(
+            out_dir, leakage, clf.meta, images, [data.paths[i] for i in eval_idx], cal_set,
+            data.root)
     timings["total_s"] = time.perf_counter() - t0
     timings["forward_items"] = n_forward
     timings["items_per_s"] = n_forward / timings["total_s"]
@@ -324,7 +401,7 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
         "data": {
             "eval": {**data.describe(), "source": source, "n_eval": int(len(eval_idx)),
                      "n_calibration": int(n_cal)},
-            "calibration": cal_data.describe() if cal_data is not None else None,
+            "calibration": cal_folder.describe() if cal_folder is not None else None,
             "ood": ood_data.describe() if ood_data is not None else None,
         },
         "libraries": library_versions(),
@@ -338,6 +415,7 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
             "robustness": robustness,
             "calibration": calibration,
             "ood": ood_check,
+            "leakage": leakage,
         },
         "items": items,
         "ood_items": ood_items,

@@ -33,7 +33,24 @@ def summary_table(results: dict) -> str:
         rows.append(("arm violations", str(s.get("violations"))))
         rows.append(("energy per pick", f"{s['energy_per_pick_j']:.1f} J" if
                      s.get("energy_per_pick_j") is not None else "n/a"))
+    leak = c.get("leakage") or {}
+    if leak.get("status") in ("complete", "partial"):
+        n = leak["counts"]
+        rows.append(("leakage", f"{n['excluded']} training images excluded, "
+                                f"{n['exact_val']} validation copies, {n['near_items']} "
+                                "near-duplicates flagged"))
     if results.get("gate"):
-        rows.append(("gate", results["gate"]["status"]))
+        rows.append(("verdict", verdict_line(results["gate"])))
     width = max(len(k) for k, _ in rows)
-    return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
+    lines = [f"  {k:<{width}}  {v}" for k, v in rows]
+    lines += [f"  {f['severity']}: {f['message']}" for f in results.get("flags") or []]
+    return "\n".join(lines)
+
+
+def verdict_line(gate: dict) -> str:
+    """``gate: FAIL (...)`` when enforced, ``not gated: would FAIL (...)`` otherwise."""
+    from audit.gate import summary_line
+
+    if gate.get("enforced", True):
+        return summary_line(gate)
+    return summary_line(gate, prefix="not gated: would")

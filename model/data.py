@@ -63,6 +63,9 @@ class Dataset:
         RGB pixels in [0, 255].
     fingerprint : str
         sha256 over the sorted relative paths and contents of the used files.
+    sha256 : list of str
+        Content sha256 (hex) of each item's file, shape ``(n_images,)``: what the
+        leakage check matches training and evaluation items by.
     bad : list of BadFile
         Files skipped with ``skip_bad=True``.
     ignored : list of BadFile
@@ -77,6 +80,7 @@ class Dataset:
     fingerprint: str
     bad: list[BadFile] = field(default_factory=list)
     ignored: list[BadFile] = field(default_factory=list)
+    sha256: list[str] = field(default_factory=list)
 
     @property
     def class_counts(self) -> dict[str, int]:
@@ -96,6 +100,7 @@ class Dataset:
             fingerprint=self.fingerprint,
             bad=self.bad,
             ignored=self.ignored,
+            sha256=[self.sha256[i] for i in index] if self.sha256 else [],
         )
 
     def describe(self) -> dict:
@@ -187,13 +192,23 @@ def decode_image(path: str | os.PathLike, image_size: int) -> np.ndarray:
         raise DataError(f"{path}: corrupt or truncated image ({exc})", _BAD_FILE_HINT) from None
 
 
+def content_hashes(root: str | os.PathLike, rel_paths: list[str]) -> list[str]:
+    """sha256 (hex) of each file's bytes, in the order of ``rel_paths``."""
+    return [hashlib.sha256(Path(root, rel).read_bytes()).hexdigest() for rel in rel_paths]
+
+
+def fingerprint_of(rel_paths: list[str], hashes: list[str]) -> str:
+    """sha256 over the sorted (relative path, content sha256) pairs."""
+    digest = hashlib.sha256()
+    for rel, h in sorted(zip(rel_paths, hashes)):
+        digest.update(rel.encode("utf-8") + b"\0")
+        digest.update(bytes.fromhex(h))
+    return digest.hexdigest()
+
+
 def file_fingerprint(root: str | os.PathLike, rel_paths: list[str]) -> str:
     """sha256 over the sorted relative paths and the bytes of each file."""
-    digest = hashlib.sha256()
-    for rel in sorted(rel_paths):
-        digest.update(rel.encode("utf-8") + b"\0")
-        digest.update(hashlib.sha256(Path(root, rel).read_bytes()).digest())
-    return digest.hexdigest()
+    return fingerprint_of(list(rel_paths), content_hashes(root, rel_paths))
 
 
 def load_dataset(
@@ -254,6 +269,7 @@ def load_dataset(
             )
     index = {c: i for i, c in enumerate(classes)}
     paths = [rel for (rel, _), _ in keep]
+    hashes = content_hashes(root, paths)
     images = (
         np.stack([d for _, d in keep])
         if keep
@@ -265,9 +281,10 @@ def load_dataset(
         paths=paths,
         labels=np.array([index[c] for (_, c), _ in keep], dtype=np.int64),
         images=images,
-        fingerprint=file_fingerprint(root, paths),
+        fingerprint=fingerprint_of(paths, hashes),
         bad=bad,
         ignored=ignored,
+        sha256=hashes,
     )
 
 
@@ -312,10 +329,12 @@ def load_unlabelled(root: str | os.PathLike, image_size: int, *, skip_bad: bool 
     paths = [r for r, d in zip(rels, decoded) if d is not None]
     if not paths:
         raise DataError(f"folder {root} holds no readable images", "replace the bad files")
+    hashes = content_hashes(root, paths)
     return Dataset(root=str(root), classes=["unknown"], paths=paths,
                    labels=np.zeros(len(paths), np.int64),
                    images=np.stack([d for d in decoded if d is not None]),
-                   fingerprint=file_fingerprint(root, paths), bad=bad, ignored=ignored)
+                   fingerprint=fingerprint_of(paths, hashes), bad=bad, ignored=ignored,
+                   sha256=hashes)
 
 
 def stratified_split(

@@ -72,3 +72,55 @@ def write_thumbnails(out_dir: str | Path, images: np.ndarray, items: list[dict],
             grid["corruptions"][name] = files
     return {"worst_misclassified": worst, "corruption_grid": grid,
             "note": "Grad-CAM overlays are not produced"}
+
+
+N_PAIRS = 12
+
+
+def write_pair_thumbnails(out_dir: str | Path, pairs: list[dict], pixels: dict[str, np.ndarray],
+                          roots: list[str], reference_sha: dict[str, str]) -> list[dict]:
+    """Thumbnails of near-duplicate pairs: the audited item and the image it resembles.
+
+    Parameters
+    ----------
+    pairs : list of dict
+        ``path`` (an audited item) and ``matches`` (a training or validation path).
+    pixels : dict of path -> ndarray (s, s, 3)
+        The audited items' decoded pixels.
+    roots : list of str
+        Folders where the training images may still be (the model's recorded data
+        root, the audited folder); a file there is shown only when its content has
+        the sha256 the model recorded (``reference_sha``), so a same-named other
+        image is never shown as the match.
+
+    Returns
+    -------
+    list of {"path", "matches", "file", "match_file" (None when not found)}.
+    """
+    import hashlib
+
+    from audit.errors import DataError
+    from model.data import decode_image
+
+    out = []
+    for k, pair in enumerate(pairs[:N_PAIRS]):
+        rel = f"assets/near_{k}_item.jpg"
+        atomic_write_bytes(Path(out_dir) / rel, _jpeg(pixels[pair["path"]]))
+        match_rel = None
+        for root in roots:
+            candidate = Path(root) / pair["matches"]
+            if not candidate.is_file():
+                continue
+            want = reference_sha.get(pair["matches"])
+            if want and hashlib.sha256(candidate.read_bytes()).hexdigest() != want:
+                continue
+            try:
+                match = decode_image(candidate, THUMB_SIDE)
+            except DataError:
+                continue
+            match_rel = f"assets/near_{k}_match.jpg"
+            atomic_write_bytes(Path(out_dir) / match_rel, _jpeg(match))
+            break
+        out.append({"path": pair["path"], "matches": pair["matches"], "file": rel,
+                    "match_file": match_rel})
+    return out

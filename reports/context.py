@@ -11,6 +11,8 @@ import json
 import re
 from collections.abc import Callable
 
+from audit.metrics import format_value
+from audit.summary import verdict_line
 from reports import charts
 
 #: Seed paper numbers the report checks.
@@ -92,7 +94,12 @@ def _claims(results: dict) -> list[dict]:
         out.append({"claim": "plastic bin at (10, 4) costs 8.62 energy units",
                     "status": "not checked", "evidence": "the arm simulation was not run"})
     layout = sim.get("layout_optimisation") or {}
-    if layout.get("measured_saving") is not None:
+    if layout and not layout.get("recommended", layout.get("optimised_violations") == 0):
+        out.append({"claim": "25-30 % energy saving over naive movement", "status": "not checked",
+                    "evidence": f"no violation-free optimised layout was found (its replay broke "
+                                f"{layout['optimised_violations']} limits); a saving bought by "
+                                "breaking safety limits is no saving"})
+    elif layout.get("measured_saving") is not None:
         s = layout["measured_saving"]
         ok = SEED_SAVING[0] <= s <= SEED_SAVING[1]
         out.append({"claim": "25-30 % energy saving over naive movement",
@@ -124,7 +131,26 @@ def _layout_rows(opt: dict | None) -> dict | None:
         "saving": pct(opt["measured_saving"]),
         "method": opt["method"],
         "violations": opt["optimised_violations"],
+        "recommended": opt.get("recommended", opt["optimised_violations"] == 0),
+        "rejected": len(opt.get("rejected_layouts") or []),
     }
+
+
+def _leakage_context(leak: dict | None, assets: dict, asset: Callable[[str], str | None]
+                     ) -> dict | None:
+    """The leakage section: status, counts, listed matches and near-duplicate thumbnails."""
+    if not leak:
+        return None
+    pairs = [{**p, "src": asset(p["file"]),
+              "match_src": asset(p["match_file"]) if p.get("match_file") else None}
+             for p in assets.get("near_duplicates") or []]
+    return {"status": leak["status"], "mode": leak["mode"], "reason": leak.get("reason"),
+            "counts": leak.get("counts") or {}, "max_distance": leak.get("max_distance"),
+            "exact": (leak.get("exact_train") or []) + (leak.get("path_matches") or []),
+            "exact_val": leak.get("exact_val") or [],
+            "near": (leak.get("near_train") or []) + (leak.get("near_val") or []),
+            "within": leak.get("within_eval") or [], "pairs": pairs,
+            "truncated": leak.get("truncated", False)}
 
 
 def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
@@ -222,8 +248,15 @@ def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
         "tool_version": results["tool"]["version"],
         "schema_version": results["schema_version"],
         "verdict": None if not gate else {
-            "status": gate["status"], "counts": gate["counts"], "rules": gate["rules"],
+            "status": gate["status"], "enforced": gate.get("enforced", True),
+            "line": verdict_line(gate), "counts": gate["counts"],
+            "rules": [{**r, "value_text": format_value(r["value"], r.get("unit", "1")),
+                       "limit_text": f"{r.get('op') or r.get('direction')} "
+                                     f"{format_value(r['limit'], r.get('unit', '1'))}"}
+                      for r in gate["rules"]],
             "warnings": gate["warnings"], "rules_file": gate.get("rules_file")},
+        "flags": results.get("flags") or [],
+        "leakage": _leakage_context(c.get("leakage"), results.get("assets") or {}, asset),
         "model_card": {
             "details": f"{model['file']} (sha256 {model['sha256'][:16]}…), "
                        f"{model['image_size']} px input, preprocessing "

@@ -21,8 +21,13 @@ DEFAULT_MASS = 0.10
 
 
 def route(item: dict, threshold: float | None) -> str:
-    """The bin an item goes to: its predicted class, or review when unsure."""
-    if threshold is not None and item["confidence_calibrated"] < threshold:
+    """The bin an item goes to: its predicted class, or review when unsure.
+
+    The threshold applies to the confidence the calibration check chose for review
+    (``confidence_review``; results of schema 1.0 have only the calibrated one).
+    """
+    conf = item.get("confidence_review", item["confidence_calibrated"])
+    if threshold is not None and conf < threshold:
         return REVIEW
     return item["pred"]
 

@@ -13,6 +13,8 @@ from sim.replay import aggregate, optimal_assignment, replay, route, slot_costs
 
 #: How many items keep their TCP path in results.json (for the top-view plot).
 PATHS_KEPT = 25
+#: Assignments tried before the layout optimisation gives up on a violation-free layout.
+MAX_LAYOUT_TRIES = 4
 _MOVE_FIELDS = ("item_id", "true", "pred", "bin", "misrouted", "energy_j",
                 "seed_proxy_energy", "duration_s", "path_m", "peak_tcp_speed", "reach_error_m",
                 "collisions", "joint_limit_hits", "failed", "landed_in_bin")
@@ -78,10 +80,30 @@ def _optimise(items, threshold, layout, limits, classes, seed_section, order) ->
     total = sum(counts.values()) or 1
     freq = {c: n / total for c, n in counts.items()}
     costs = slot_costs(layout, limits, classes)
-    assignment = optimal_assignment(freq, costs, classes)
-    best = layout.with_assignment(assignment, f"{layout.name}-optimised")
-    moves, robot = replay(items, best, limits, threshold, order=order)
-    opt = aggregate(moves, robot, limits, best)
+    # Only a layout whose own replay breaks no limit is recommended: after each replay
+    # with violations, the (class, slot) pairs of the offending moves are ruled out and
+    # the assignment solved again.
+    forbidden = np.zeros(costs.shape, dtype=bool)
+    rejected = []
+    for _ in range(MAX_LAYOUT_TRIES):
+        penalty = np.where(forbidden, costs.max() * 1e3 + 1e6, costs)
+        assignment = optimal_assignment(freq, penalty, classes)
+        best = layout.with_assignment(assignment, f"{layout.name}-optimised")
+        moves, robot = replay(items, best, limits, threshold, order=order)
+        opt = aggregate(moves, robot, limits, best)
+        n_viol = opt["summary"]["violations"]
+        if n_viol == 0:
+            break
+        rejected.append({"assignment": assignment, "violations": n_viol})
+        bad = {v["item_id"] for v in opt["violations"]}
+        newly = False
+        for m in moves:
+            if m["item_id"] in bad and m["bin"] in assignment:
+                i, j = classes.index(m["bin"]), classes.index(assignment[m["bin"]])
+                newly |= not forbidden[i, j]
+                forbidden[i, j] = True
+        if not newly:  # violations not tied to a slot (e.g. a bin inside the arm's reach)
+            break
     e_seed = seed_section["summary"]["energy_total_j"]
     e_opt = opt["summary"]["energy_total_j"]
     expected_seed = float(sum(freq[c] * costs[i, i] for i, c in enumerate(classes)))
@@ -99,5 +121,7 @@ def _optimise(items, threshold, layout, limits, classes, seed_section, order) ->
         "measured_saving": (1 - e_opt / e_seed) if e_seed else None,
         "optimised_bins": {k: list(v) for k, v in best.bins_m().items()},
         "optimised_violations": opt["summary"]["violations"],
+        "recommended": opt["summary"]["violations"] == 0,
+        "rejected_layouts": rejected,
         "review_bin_fixed": REVIEW,
     }

@@ -163,7 +163,10 @@ def test_baseline_gives_corruption_error(audited, tiny_model_file):
     assert rob["mce"] == pytest.approx(1.0)
 
 
-def test_items_named_like_training_items_are_warned(audited):
-    # The fixture's evaluation images reuse the training set's file names (other pixels).
+def test_same_names_other_pixels_are_not_leakage(audited):
+    # The fixture's evaluation images reuse the training set's file names (other pixels):
+    # matched by content, they are not training images.
     _, res = audited
-    assert any("relative path of a training item" in w for w in res["warnings"])
+    leak = res["checks"]["leakage"]
+    assert leak["status"] == "complete"
+    assert leak["counts"]["exact_train"] == 0 and leak["counts"]["path_matches"] == 0

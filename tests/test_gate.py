@@ -66,20 +66,67 @@ def test_warn_fails_only_when_strict(tmp_path):
     assert evaluate(_results(), rules, strict=True)["status"] == "fail"
 
 
-def test_unknown_metric_lists_valid_names(tmp_path):
-    rules = _rules(tmp_path, '[[rule]]\nmetric = "fairness.recal_ratio"\nop = ">="\nvalue = 1\n')
+def test_unknown_metric_is_refused_when_the_rules_load(tmp_path):
+    # No results are read: a typo in a CI rules file fails before any audit.
     with pytest.raises(ConfigError, match="unknown metric 'fairness.recal_ratio'") as info:
-        evaluate(_results(), rules)
-    assert "fairness.recall_ratio" in str(info.value)
-    assert "per_class.*.recall" in str(info.value)
+        _rules(tmp_path, '[[rule]]\nmetric = "fairness.recal_ratio"\nop = ">="\nvalue = 1\n')
+    message = str(info.value)
+    assert "fairness.recall_ratio" in message and len(message) < 400 and "\n" not in message
 
 
-def test_check_not_run_is_skipped_not_passed(tmp_path):
+@pytest.mark.parametrize("metric, why", [
+    ("ood.aurocc_typo", "unknown metric"),
+    ("fairness.worst_class", "is a class name, not a number"),
+    ("performance", "names a whole section"),
+    ("robustness.gaussian_noise", "names a whole section"),
+    ("robustness.gaussian_noise.severity_9.accuracy", "unknown metric"),
+])
+def test_metrics_that_cannot_be_gated_are_exit_2(tmp_path, capsys, metric, why):
+    (tmp_path / "r.json").write_text("{}")
+    rules = tmp_path / "rules.toml"
+    rules.write_text(f'[[rule]]\nmetric = "{metric}"\nop = ">="\nvalue = 0.8\n')
+    with pytest.raises(ConfigError, match=why):
+        load_rules(rules)
+    assert main(["gate", str(tmp_path / "r.json"), "--rules", str(rules)]) == \
+        status_codes.INPUT_ERROR
+    err = capsys.readouterr().err.strip()
+    assert why in err and len(err) < 400 and "\n" not in err
+
+
+def test_check_not_run_is_skipped_and_nothing_evaluated_fails(tmp_path):
     rules = _rules(tmp_path, '[[rule]]\nmetric = "ood.auroc"\nop = ">="\nvalue = 0.8\n'
                              '[[rule]]\nmetric = "sim.violations"\nop = "=="\nvalue = 0\n')
     out = evaluate(_results(), rules)
     assert [r["status"] for r in out["rules"]] == ["skipped", "skipped"]
-    assert out["status"] == "pass" and out["counts"]["skipped"] == 2
+    assert out["status"] == "fail" and out["counts"]["skipped"] == 2
+    assert "no rule could be evaluated" in out["fail_reasons"]
+    assert out["skip_reasons"]["no --ood folder was given"] == 1
+    assert "did not run" in out["rules"][1]["message"]
+
+
+def test_strict_fails_on_a_skipped_fail_rule(tmp_path):
+    rules = _rules(tmp_path, '[[rule]]\nmetric = "performance.accuracy"\nop = ">="\nvalue = 0.5\n'
+                             '[[rule]]\nmetric = "ood.auroc"\nop = ">="\nvalue = 0.8\n')
+    assert evaluate(_results(), rules)["status"] == "pass"
+    strict = evaluate(_results(), rules, strict=True)
+    assert strict["status"] == "fail"
+    assert strict["fail_reasons"] == ["1 fail rule(s) skipped under --strict"]
+
+
+def test_typo_in_a_class_name_is_exit_2_with_close_names(tmp_path):
+    rules = _rules(tmp_path, '[[rule]]\nmetric = "per_class.glas.recall"\nop = ">="\n'
+                             'value = 0.5\n')
+    with pytest.raises(ConfigError, match="not in this results.json") as info:
+        evaluate(_results(), rules)
+    assert "per_class.glass.recall" in str(info.value)
+
+
+def test_gate_table_shows_rates_in_percent(tmp_path):
+    from audit.gate import format_table
+
+    rules = _rules(tmp_path, '[[rule]]\nmetric = "performance.accuracy"\nop = ">="\nvalue = 0.9\n')
+    table = format_table(evaluate(_results(accuracy=0.9312345678), rules))
+    assert "93.1 %" in table and ">= 90.0 %" in table and "0.9312345678" not in table
 
 
 CHANGE = ('[[rule]]\nmetric = "performance.accuracy"\nmax_drop = 0.01\n'
@@ -109,9 +156,10 @@ def test_baseline_on_other_data_warns(tmp_path):
 
 
 @pytest.mark.parametrize("text, message", [
-    ('[[rule]]\nmetric = "a.b"\nop = "=>"\nvalue = 1\n', "Received `op='=>'`"),
-    ('[[rule]]\nmetric = "a.b"\nop = ">="\nvalue = 1\nseverity = "info"\n', "severity="),
-    ('[[rule]]\nmetric = "a.b"\nop = ">="\nvalue = 1\nlimit = 2\n', "unknown keys ['limit']"),
+    ('[[rule]]\nmetric = "performance.accuracy"\nop = "=>"\nvalue = 1\n', "Received `op='=>'`"),
+    ('[[rule]]\nmetric = "slices.alpha"\nop = ">="\nvalue = 1\nseverity = "info"\n', "severity="),
+    ('[[rule]]\nmetric = "slices.alpha"\nop = ">="\nvalue = 1\nlimit = 2\n',
+     "unknown keys ['limit']"),
     ("x = 1\n", "no [[rule]] tables"),
 ])
 def test_bad_rule_files(tmp_path, text, message):

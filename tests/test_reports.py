@@ -93,7 +93,7 @@ def test_missing_optional_sections_do_not_crash(hostile_audit, tmp_path):
     res["gate"] = None
     res.pop("assets")
     html = render_report(res, tmp_path)
-    assert "No gate rules were applied" in html
+    assert "No gate rules were evaluated" in html
     assert "Thumbnails are not available" in html
 
 

@@ -213,9 +213,11 @@ def calibration_report(
     Returns
     -------
     dict with ``before`` and ``after`` (temperature scaling) metrics on the
-    evaluation items, ``temperature``, the risk-coverage curve on evaluation
-    items (after scaling), the recommended ``reject_threshold`` and what it
-    gives on the evaluation items, and ``warnings``.
+    evaluation items, ``temperature``, ``review_confidence`` ("calibrated", or
+    "raw" when scaling worsened ECE on the calibration split) and its
+    ``review_temperature``, the risk-coverage curve on evaluation items (of the
+    review confidence), the recommended ``reject_threshold`` and what it gives
+    on the evaluation items, and ``warnings``.
     """
     warnings = []
     if len(cal_true) < min_calibration_items:
@@ -226,17 +228,29 @@ def calibration_report(
     before = calibration_metrics(eval_true, softmax(eval_logits), n_bins)
     after_prob = softmax(eval_logits, t)
     after = calibration_metrics(eval_true, after_prob, n_bins)
-    rec = recommend_threshold(cal_true, softmax(cal_logits, t), target_accuracy)
-    applied = apply_threshold(eval_true, after_prob, rec["threshold"])
+    # The review threshold applies to whichever confidence is better calibrated on the
+    # calibration split: scaling fitted by NLL can still worsen the binned error there.
+    cal_ece = {"raw": expected_calibration_error(cal_true, softmax(cal_logits), n_bins),
+               "calibrated": expected_calibration_error(cal_true, softmax(cal_logits, t),
+                                                        n_bins)}
+    review = "calibrated" if cal_ece["calibrated"] <= cal_ece["raw"] else "raw"
+    review_t = t if review == "calibrated" else 1.0
+    rec = recommend_threshold(cal_true, softmax(cal_logits, review_t), target_accuracy)
+    review_prob = softmax(eval_logits, review_t)
+    applied = apply_threshold(eval_true, review_prob, rec["threshold"])
     return {
         "n_bins": n_bins,
         "n_calibration": int(len(cal_true)),
+        "min_calibration_items": int(min_calibration_items),
         "temperature": t,
         "before": before,
         "after": after,
         "ece": before["ece"],
         "ece_after": after["ece"],
-        "risk_coverage": risk_coverage(eval_true, after_prob),
+        "calibration_split_ece": cal_ece,
+        "review_confidence": review,
+        "review_temperature": review_t,
+        "risk_coverage": risk_coverage(eval_true, review_prob),
         "reject_threshold": rec["threshold"],
         "reject_target_accuracy": target_accuracy,
         "reject_target_reached_on_calibration": rec["reached"],

@@ -44,7 +44,8 @@ def robustness_report(
     -------
     dict: ``clean_accuracy``, ``corruption_names``; under each name,
     ``severity_<s>`` entries (accuracy, per-class accuracy, flip rate vs
-    clean), ``mean_accuracy``,
+    clean, share of items predicted as each class and the most predicted
+    class: a prediction collapse shows there), ``mean_accuracy``,
     ``worst_class`` and its mean accuracy, and ``ce``/``relative_ce`` when a
     baseline has that corruption; ``mean_corruption_accuracy`` and ``mce``,
     ``relative_mce`` over corruptions.
@@ -66,11 +67,16 @@ def robustness_report(
             for c, a in per_class.items():
                 if a is not None:
                     class_means[c].append(a)
+            shares = np.bincount(pred, minlength=len(classes)) / max(len(pred), 1)
+            top = int(shares.argmax())
             entry[f"severity_{s}"] = {
                 "accuracy": acc,
                 "error": 1 - acc,
                 "flip_rate": float(np.mean(pred != clean_pred)),
                 "per_class_accuracy": per_class,
+                "predicted_share": {c: float(v) for c, v in zip(classes, shares)},
+                "top_predicted_class": classes[top],
+                "top_predicted_share": float(shares[top]),
             }
             errors.append(1 - acc)
         entry["mean_accuracy"] = float(1 - np.mean(errors))

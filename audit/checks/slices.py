@@ -112,4 +112,5 @@ def slice_report(properties: dict[str, np.ndarray], correct: np.ndarray, *, n_bi
         "alpha": alpha,
         "slices": slices,
         "weak_slices": [s for s in slices if s["weak"]],
+        "n_weak": sum(s["weak"] for s in slices),
     }

@@ -36,11 +36,12 @@ def load_baseline(spec: str | None, archive: str | None) -> dict | None:
     return load_results(spec)
 
 
-def apply_gate(results: dict, rules_path, baseline_spec, archive, strict: bool) -> dict:
-    """Evaluate the rules; the outcome (with the rules file) for results.json."""
-    from audit.gate import evaluate, load_rules
+def apply_gate(results: dict, rules: tuple[list[dict], str], baseline_spec, archive,
+               strict: bool) -> dict:
+    """Evaluate ``rules`` (from :func:`audit.gate.load_rules`); the outcome for results.json."""
+    from audit.gate import evaluate
 
-    rules, source = load_rules(rules_path)
+    rules, source = rules
     baseline = load_baseline(baseline_spec, archive)
     outcome = evaluate(results, rules, baseline, strict=strict)
     outcome["rules_file"] = source
@@ -60,14 +61,16 @@ def write_junit(outcome: dict, path) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from audit import status_codes
-    from audit.gate import format_table, metric_names, metric_namespace
+    from audit.gate import format_table, load_rules, metric_names, metric_namespace
     from audit.results import load_results
 
+    # The rules first: a bad rules file is refused before any results are read.
+    rules = None if args.list_metrics else load_rules(args.rules)
     results = load_results(args.results)
-    if args.list_metrics:
+    if rules is None:
         print("\n".join(metric_names(metric_namespace(results))))
         return status_codes.SUCCESS
-    outcome = apply_gate(results, args.rules, args.baseline, args.archive, args.strict)
+    outcome = apply_gate(results, rules, args.baseline, args.archive, args.strict)
     print(format_table(outcome))
     if args.junit:
         write_junit(outcome, args.junit)

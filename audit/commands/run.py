@@ -86,6 +86,7 @@ def unchanged_since(config: dict) -> str | None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from audit.gate import load_rules
     from audit.progress import say
     from audit.results import to_jsonable, write_results
     from audit.runner import run_audit
@@ -94,6 +95,9 @@ def run(args: argparse.Namespace) -> int:
     config, source = resolve_config(args)
     say(f"config: {source}", args.quiet)
     archive = config["report"]["archive"]
+    # The rules are read (and every metric checked) before the audit: the verdict is
+    # always evaluated, and enforced (exit 1) only with --gate.
+    rules = load_rules(args.rules or config["thresholds"]["rules_file"])
     if args.if_changed:
         from audit.errors import ConfigError
 
@@ -118,14 +122,14 @@ def run(args: argparse.Namespace) -> int:
         except LayoutClassesError as exc:
             results["warnings"].append(f"arm simulation skipped: {exc}")
             say(f"warning: arm simulation skipped: {exc}", args.quiet)
-    outcome = None
-    if args.gate:
-        from audit.commands.gate import apply_gate, write_junit
+    from audit.commands.gate import apply_gate, write_junit
+    from audit.verdict import verdict_flags
 
-        rules = args.rules or config["thresholds"]["rules_file"]
-        baseline = config["robustness"]["baseline"] or ("approved" if archive else None)
-        outcome = to_jsonable(apply_gate(results, rules, baseline, archive, args.strict))
-        results["gate"] = outcome
+    baseline = config["robustness"]["baseline"] or ("approved" if archive else None)
+    outcome = to_jsonable(apply_gate(results, rules, baseline, archive, args.strict))
+    outcome["enforced"] = bool(args.gate)
+    results["gate"] = outcome
+    results["flags"] = verdict_flags(results)
     path = write_results(results, out / "results.json")
     if config["report"]["enabled"]:
         from reports.render import write_report
@@ -138,14 +142,14 @@ def run(args: argparse.Namespace) -> int:
         entry = Archive(archive).add(out, results)
         say(f"archived as {entry}", args.quiet)
     print(summary_table(results))
-    if outcome is not None:
+    if args.gate:
         from audit.gate import format_table
 
         print(format_table(outcome))
         if args.junit:
             write_junit(outcome, args.junit)
     print(f"results: {path.resolve()}")
-    if outcome is not None and outcome["status"] == "fail":
+    if args.gate and outcome["status"] == "fail":
         from audit import status_codes
 
         return status_codes.GATE_FAILED

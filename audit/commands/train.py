@@ -86,7 +86,7 @@ def train_and_save(data_dir, recipe, out, *, seed=0, weights="imagenet", skip_ba
         "data": {**data.describe(), "split": {
             "fractions": list(recipe.split), "seed": seed,
             "counts": {k: len(v) for k, v in result.split.items()},
-            "paths": result.split}},
+            "paths": result.split, **split_hashes(data, result.split)}},
         "history": result.history,
         "metrics": result.metrics,
         "timings_s": {k: round(v, 3) for k, v in result.timings.items()},
@@ -95,3 +95,20 @@ def train_and_save(data_dir, recipe, out, *, seed=0, weights="imagenet", skip_ba
         "libraries": library_versions(),
     }
     return save_classifier(result.model, meta, out)
+
+
+def split_hashes(data, split: dict[str, list[str]]) -> dict:
+    """Content sha256 and perceptual hash of every image of each split, parallel to its paths.
+
+    The audit's leakage check matches evaluation items against these by content, so a
+    renamed or copied training folder is still recognised.
+    """
+    import numpy as np
+
+    from audit.checks.leakage import hash_to_hex, perceptual_hash
+
+    where = {p: i for i, p in enumerate(data.paths)}
+    phash = hash_to_hex(perceptual_hash(data.images))
+    index = {k: np.array([where[p] for p in paths], np.int64) for k, paths in split.items()}
+    return {"sha256": {k: [data.sha256[i] for i in ix] for k, ix in index.items()},
+            "phash": {k: [phash[i] for i in ix] for k, ix in index.items()}}

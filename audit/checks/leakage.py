@@ -1,0 +1,206 @@
+"""Are the evaluation items really unseen? Exact and near-duplicate leakage.
+
+An audit's numbers are only as good as the separation between the images the
+model was fitted on and the images it is scored on. Two kinds of overlap are
+looked for:
+
+- **exact**: the same file content (sha256), whatever its name or folder. An
+  evaluation item identical to a *training* image is excluded from every
+  metric by default; one identical to a *validation* image (used for early
+  stopping) is flagged, since numbers on it are slightly optimistic.
+- **near-duplicate**: the same picture re-encoded, resized or shot twice. A
+  64-bit perceptual hash (pHash: sign of the low-frequency 8 x 8 DCT block of
+  a 32 x 32 grey thumbnail against its median) is compared by Hamming
+  distance; pairs at or below a threshold are listed and flagged, not
+  excluded, because a perceptual match is a likelihood, not a proof.
+
+Everything here is a pure function over hashes; the runner hashes the files.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+HASH_BITS = 64
+#: Hamming distance (of 64 bits) at or below which two images count as near-duplicates.
+DEFAULT_NEAR_DISTANCE = 4
+_POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.uint8)
+_CHUNK = 2048
+
+
+def perceptual_hash(images: np.ndarray) -> np.ndarray:
+    """pHash of each image.
+
+    Parameters
+    ----------
+    images : ndarray of shape (n, h, w, 3), uint8
+        RGB pixels in [0, 255].
+
+    Returns
+    -------
+    ndarray of shape (n,), uint64
+        Bit ``k`` is set when DCT coefficient ``k`` of the 8 x 8 low-frequency
+        block is above the block's median. JPEG re-encoding and resizing move
+        few bits; different photos differ in about half of them.
+    """
+    from PIL import Image
+    from scipy.fft import dctn
+
+    images = np.asarray(images)
+    out = np.zeros(len(images), dtype=np.uint64)
+    weights = (np.uint64(1) << np.arange(HASH_BITS, dtype=np.uint64))
+    for k, pixels in enumerate(images):
+        grey = Image.fromarray(np.asarray(pixels, dtype=np.uint8)).convert("L")
+        small = np.asarray(grey.resize((32, 32), Image.BILINEAR), dtype=np.float64)
+        block = dctn(small, norm="ortho")[:8, :8].reshape(-1)
+        bits = (block > np.median(block)).astype(np.uint64)
+        out[k] = np.bitwise_or.reduce(bits * weights)
+    return out
+
+
+def hash_to_hex(hashes: np.ndarray) -> list[str]:
+    return [f"{int(h):016x}" for h in np.asarray(hashes, dtype=np.uint64)]
+
+
+def hex_to_hash(values: list[str]) -> np.ndarray:
+    return np.array([int(v, 16) for v in values], dtype=np.uint64)
+
+
+def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Pairwise Hamming distances, shape (len(a), len(b)), of uint64 hashes."""
+    x = np.bitwise_xor(np.asarray(a, np.uint64)[:, None], np.asarray(b, np.uint64)[None, :])
+    return _POPCOUNT[x.view(np.uint8).reshape(*x.shape, 8)].sum(axis=-1, dtype=np.int64)
+
+
+def near_pairs(a: np.ndarray, b: np.ndarray | None, max_distance: int
+               ) -> list[tuple[int, int, int]]:
+    """(i, j, distance) with ``hamming(a[i], b[j]) <= max_distance``.
+
+    With ``b=None`` the pairs are within ``a`` (i < j). Work is chunked so memory
+    stays bounded; the cost is all pairs (fine to tens of thousands of items).
+    """
+    a = np.asarray(a, np.uint64)
+    within = b is None
+    b = a if within else np.asarray(b, np.uint64)
+    found: list[tuple[int, int, int]] = []
+    if max_distance < 0 or not len(a) or not len(b):
+        return found
+    for start in range(0, len(a), _CHUNK):
+        d = hamming(a[start:start + _CHUNK], b)
+        ii, jj = np.nonzero(d <= max_distance)
+        for i, j in zip(ii.tolist(), jj.tolist()):
+            if not within or start + i < j:
+                found.append((start + i, j, int(d[i, j])))
+    return found
+
+
+@dataclass(frozen=True)
+class Reference:
+    """What the model's sidecar says it was fitted on (one split).
+
+    ``sha256`` and ``phash`` are parallel to ``paths``; either may be empty for
+    sidecars written before they were recorded.
+    """
+
+    paths: list[str]
+    sha256: list[str]
+    phash: np.ndarray
+
+
+def leakage_report(sha256: list[str], phash: np.ndarray, paths: list[str], splits: list[str],
+                   train: Reference, val: Reference, *, max_distance: int = DEFAULT_NEAR_DISTANCE,
+                   mode: str = "exclude", max_listed: int = 200) -> dict:
+    """Exact and near-duplicate overlap of audited items with the model's training data.
+
+    Parameters
+    ----------
+    sha256, paths : list of str, length n
+        Content hash and path of each audited item (evaluation and calibration).
+    phash : ndarray of shape (n,), uint64
+        :func:`perceptual_hash` of each audited item.
+    splits : list of {"eval", "calibration"}, length n
+    train, val : Reference
+        The model's training and validation images.
+    max_distance : int
+        Near-duplicate threshold in bits (of 64); negative disables the search.
+    mode : {"exclude", "flag", "error"}
+        What the caller does with exact training matches (recorded here).
+
+    Returns
+    -------
+    dict with ``status`` ("complete"; "partial" when the sidecar had no
+    content hashes and paths were matched instead), ``exclude`` (indices of
+    items identical to a training image, to drop when mode is "exclude"),
+    ``exact_train`` / ``exact_val`` / ``path_matches`` (listed records),
+    ``near_train`` / ``near_val`` / ``within_eval`` pairs and counts.
+    """
+    n = len(sha256)
+    if not (len(paths) == len(splits) == len(phash) == n):
+        raise ValueError("sha256, phash, paths and splits must have the same length")
+    status = "complete" if train.sha256 else "partial"
+    exact_train, exact_val, path_matches, exclude = [], [], [], []
+    train_by_sha = dict(zip(train.sha256, train.paths))
+    val_by_sha = dict(zip(val.sha256, val.paths))
+    train_paths = set(train.paths)
+    for k in range(n):
+        if sha256[k] in train_by_sha:
+            exact_train.append({"path": paths[k], "split": splits[k],
+                                "matches": train_by_sha[sha256[k]]})
+            exclude.append(k)
+        elif splits[k] == "eval" and sha256[k] in val_by_sha:
+            exact_val.append({"path": paths[k], "split": splits[k],
+                              "matches": val_by_sha[sha256[k]]})
+        elif status == "partial" and paths[k] in train_paths:
+            path_matches.append({"path": paths[k], "split": splits[k], "matches": paths[k]})
+    excluded = set(exclude)
+    keep = np.array([k for k in range(n) if k not in excluded], dtype=np.int64)
+
+    def pairs_with(ref: Reference, label: str) -> list[dict]:
+        if not len(ref.phash):
+            return []
+        ref_sha = ref.sha256 or [None] * len(ref.paths)
+        out = []
+        for i, j, d in near_pairs(phash[keep], ref.phash, max_distance):
+            k = int(keep[i])
+            if ref_sha[j] == sha256[k]:
+                continue  # already an exact match
+            out.append({"path": paths[k], "split": splits[k], "matches": ref.paths[j],
+                        "reference": label, "distance": d})
+        return out
+
+    near_train = pairs_with(train, "train")
+    near_val = pairs_with(val, "val")
+    ev = [int(k) for k in keep if splits[k] == "eval"]
+    within = []
+    ev_hash = phash[ev] if ev else np.zeros(0, np.uint64)
+    for i, j, d in near_pairs(ev_hash, None, max_distance):
+        a, b = ev[i], ev[j]
+        within.append({"path": paths[a], "matches": paths[b], "distance": d,
+                       "exact": sha256[a] == sha256[b]})
+    n_eval = sum(s == "eval" for s in splits)
+    counts = {
+        "audited": n, "eval": n_eval,
+        "exact_train": len(exact_train),
+        "exact_train_eval": sum(r["split"] == "eval" for r in exact_train),
+        "exact_val": len(exact_val), "path_matches": len(path_matches),
+        "near_train": len(near_train), "near_val": len(near_val),
+        "near_items": len({r["path"] for r in near_train + near_val}),
+        "within_eval_pairs": len(within),
+        "within_eval_exact": sum(r["exact"] for r in within),
+        "excluded": len(exclude) if mode == "exclude" else 0,
+    }
+    return {
+        "status": status, "mode": mode, "max_distance": int(max_distance),
+        "hash": "pHash 64-bit (32x32 grey, 8x8 DCT, median)",
+        "reference_sizes": {"train": len(train.paths), "val": len(val.paths)},
+        "counts": counts,
+        "exclude": exclude,
+        "exact_train": exact_train[:max_listed], "exact_val": exact_val[:max_listed],
+        "path_matches": path_matches[:max_listed],
+        "near_train": near_train[:max_listed], "near_val": near_val[:max_listed],
+        "within_eval": within[:max_listed],
+        "truncated": any(len(x) > max_listed for x in (exact_train, exact_val, path_matches,
+                                                        near_train, near_val, within)),
+    }

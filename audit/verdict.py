@@ -1,0 +1,125 @@
+"""Sanity flags shown where the verdict is: numbers that may mislead, said plainly.
+
+A pure function over results.json: each flag is a dict ``code``, ``severity``
+("warn" or "info"), ``section`` (the report section it belongs to) and
+``message``, and every number in a message is read from results.json.
+"""
+
+from __future__ import annotations
+
+#: An accuracy interval wider than this (hi - lo) marks the evaluation split as small.
+WIDE_INTERVAL = 0.10
+#: A corruption severity collapses when one class takes at least this share of
+#: predictions while being at most half as common among the true labels.
+COLLAPSE_SHARE = 0.5
+
+
+def _flag(code: str, section: str, message: str, severity: str = "warn") -> dict:
+    return {"code": code, "severity": severity, "section": section, "message": message}
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.1f} %"
+
+
+def leakage_flags(leak: dict | None) -> list[dict]:
+    if not leak:
+        return []
+    if leak["status"] == "not_run":
+        return [_flag("leakage_not_checked", "leakage",
+                      f"leakage not checked: {leak.get('reason')}; the numbers may include "
+                      "training images")]
+    out = []
+    c = leak["counts"]
+    if leak["status"] == "partial":
+        out.append(_flag("leakage_partial", "leakage", leak.get("reason", "partial check")))
+    if c["exact_train"] and leak["mode"] == "exclude":
+        out.append(_flag("leakage_excluded", "leakage",
+                         f"{c['exact_train']} audited items are byte-identical to training "
+                         f"images of this model and were excluded from every metric"))
+    elif c["exact_train"]:
+        out.append(_flag("leakage_inflated", "leakage",
+                         f"{c['exact_train']} audited items are training images of this model "
+                         f"(leakage = \"{leak['mode']}\"): the numbers are inflated"))
+    if c["path_matches"]:
+        out.append(_flag("leakage_path_matches", "leakage",
+                         f"{c['path_matches']} audited items have the relative path of a "
+                         "training image (matched by name only): numbers may be inflated"))
+    if c["exact_val"]:
+        out.append(_flag("leakage_validation", "leakage",
+                         f"{c['exact_val']} evaluation items are identical to validation images "
+                         "used for early stopping: their numbers are slightly optimistic"))
+    if c["near_items"]:
+        out.append(_flag("near_duplicates", "leakage",
+                         f"{c['near_items']} evaluation or calibration items look like "
+                         f"near-duplicates of training or validation images (pHash distance "
+                         f"<= {leak['max_distance']} bits; flagged, not excluded)"))
+    if c["within_eval_pairs"]:
+        out.append(_flag("duplicates_within_eval", "leakage",
+                         f"{c['within_eval_pairs']} pairs of evaluation items are duplicates or "
+                         f"near-duplicates of each other ({c['within_eval_exact']} identical): "
+                         "intervals are narrower than the data warrant", "info"))
+    return out
+
+
+def collapse_flags(rob: dict, classes: list[str], eval_counts: dict[str, int]) -> list[dict]:
+    """One flag per corruption at its lowest collapsing severity."""
+    total = sum(eval_counts.values()) or 1
+    out = []
+    for name in rob.get("corruption_names", []):
+        entry = rob.get(name) or {}
+        levels = sorted((k for k in entry if k.startswith("severity_")),
+                        key=lambda k: int(k.split("_")[1]))
+        for key in levels:
+            sev = entry[key]
+            top, share = sev.get("top_predicted_class"), sev.get("top_predicted_share")
+            if top is None or share is None:
+                continue
+            truth = eval_counts.get(top, 0) / total
+            if share >= COLLAPSE_SHARE and truth <= share / 2:
+                out.append(_flag("prediction_collapse", "robustness",
+                                 f"prediction collapse under {name} severity "
+                                 f"{key.split('_')[1]}: {_pct(share)} of items are predicted "
+                                 f"{top} (true share {_pct(truth)})"))
+                break
+    return out
+
+
+def verdict_flags(results: dict) -> list[dict]:
+    """Every sanity flag of an audit, in report order."""
+    checks = results["checks"]
+    perf, cal = checks["performance"], checks["calibration"]
+    out = leakage_flags(checks.get("leakage"))
+    ci = (perf.get("ci") or {}).get("accuracy")
+    if ci and None not in ci and ci[1] - ci[0] > WIDE_INTERVAL:
+        out.append(_flag("small_split", "performance",
+                         f"small evaluation split: accuracy {_pct(perf['accuracy'])} has a 95 % "
+                         f"interval of {_pct(ci[0])} to {_pct(ci[1])} (n = {perf['n_items']})"))
+    if cal["ece_after"] > cal["ece"]:
+        out.append(_flag("calibration_worse", "calibration",
+                         f"temperature scaling worsened ECE on the evaluation split "
+                         f"({cal['ece']:.3f} -> {cal['ece_after']:.3f})"))
+    if cal.get("review_confidence") == "raw":
+        split = cal.get("calibration_split_ece") or {}
+        out.append(_flag("review_uses_raw_confidence", "calibration",
+                         f"the review threshold applies to the raw confidence: scaling worsened "
+                         f"ECE on the calibration split ({split.get('raw', 0):.3f} -> "
+                         f"{split.get('calibrated', 0):.3f})", "info"))
+    if cal["n_calibration"] < cal.get("min_calibration_items", 0):
+        out.append(_flag("calibration_small", "calibration",
+                         f"calibration split has {cal['n_calibration']} items (< "
+                         f"{cal['min_calibration_items']}): temperature and review threshold "
+                         "are uncertain"))
+    fair = checks.get("fairness") or {}
+    out += collapse_flags(checks.get("robustness") or {}, results["model"]["classes"],
+                          fair.get("eval_class_counts") or {})
+    sim = results.get("sim") or {}
+    if (sim.get("summary") or {}).get("violations"):
+        out.append(_flag("arm_violations", "simulation",
+                         f"the arm replay broke {sim['summary']['violations']} safety limits"))
+    layout = sim.get("layout_optimisation") or {}
+    if layout and not layout.get("recommended", layout.get("optimised_violations") == 0):
+        out.append(_flag("layout_not_recommended", "simulation",
+                         f"no energy-optimised layout is recommended: the best one's replay "
+                         f"broke {layout['optimised_violations']} safety limits"))
+    return out

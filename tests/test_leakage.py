@@ -1,0 +1,225 @@
+"""The leakage check: exact copies by content, near-duplicates by perceptual hash."""
+
+from __future__ import annotations
+
+import io
+import json
+import shutil
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from audit import status_codes
+from audit.checks.leakage import (
+    Reference,
+    hamming,
+    leakage_report,
+    near_pairs,
+    perceptual_hash,
+)
+from audit.cli import main
+from audit.results import load_results
+from model.data import load_dataset
+from tests.conftest import make_folder
+
+FAST = ["--quiet", "--no-sim", "--no-report"]
+
+
+def _photo(seed: int, side: int = 64) -> np.ndarray:
+    """A smooth random 'photo' (low-frequency structure, like a real scene)."""
+    rng = np.random.default_rng(seed)
+    small = rng.integers(0, 255, (6, 6, 3)).astype(np.uint8)
+    return np.asarray(Image.fromarray(small).resize((side, side), Image.BICUBIC))
+
+
+def _reencode(pixels: np.ndarray, quality: int = 70) -> np.ndarray:
+    buf = io.BytesIO()
+    Image.fromarray(pixels).save(buf, format="JPEG", quality=quality)
+    return np.asarray(Image.open(buf).convert("RGB"))
+
+
+def test_hamming_counts_bits():
+    a = np.array([0, 0b1011, 2**63], dtype=np.uint64)
+    d = hamming(a, a)
+    assert d.tolist() == [[0, 3, 1], [3, 0, 4], [1, 4, 0]]
+
+
+def test_reencoded_and_resized_copies_are_near_and_other_photos_far():
+    photos = np.stack([_photo(s) for s in range(20)])
+    base = perceptual_hash(photos)
+    jpeg = perceptual_hash(np.stack([_reencode(p) for p in photos]))
+    resized = perceptual_hash(np.stack([
+        np.asarray(Image.fromarray(p).resize((40, 40)).resize((64, 64))) for p in photos]))
+    assert np.diag(hamming(base, jpeg)).max() <= 4
+    assert np.diag(hamming(base, resized)).max() <= 4
+    others = hamming(base, base)[~np.eye(20, dtype=bool)]
+    assert others.min() > 8
+    assert near_pairs(base, None, 4) == []
+    assert sorted((i, j) for i, j, _ in near_pairs(base, jpeg, 4)) == [(k, k) for k in range(20)]
+
+
+def test_report_excludes_exact_training_copies_and_flags_validation_copies():
+    h = np.arange(4, dtype=np.uint64) * np.uint64(0xFF00FF)
+    train = Reference(["t/a.jpg", "t/b.jpg"], ["sa", "sb"], np.array([h[0], h[1]]))
+    val = Reference(["v/c.jpg"], ["sc"], np.array([h[2]]))
+    rep = leakage_report(["sa", "sc", "sx", "sb"], h, ["e1", "e2", "e3", "c1"],
+                         ["eval", "eval", "eval", "calibration"], train, val)
+    assert rep["exclude"] == [0, 3]
+    assert rep["counts"]["exact_train"] == 2 and rep["counts"]["exact_val"] == 1
+    assert rep["exact_train"][0] == {"path": "e1", "split": "eval", "matches": "t/a.jpg"}
+    assert rep["status"] == "complete"
+
+
+def test_old_sidecar_without_hashes_is_a_partial_check():
+    train = Reference(["glass/a.jpg"], [], np.zeros(0, np.uint64))
+    rep = leakage_report(["x"], np.zeros(1, np.uint64), ["glass/a.jpg"], ["eval"], train,
+                         Reference([], [], np.zeros(0, np.uint64)))
+    assert rep["status"] == "partial" and rep["exclude"] == []
+    assert rep["counts"]["path_matches"] == 1
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A tiny model trained on a folder whose images are all distinct photos."""
+    from audit.commands.train import train_and_save
+    from tests.conftest import tiny_recipe
+
+    tmp = tmp_path_factory.mktemp("leak")
+    data = tmp / "train"
+    for k, c in enumerate(("glass", "metal", "paper")):
+        (data / c).mkdir(parents=True)
+        for i in range(12):
+            px = np.clip(_photo(100 * k + i).astype(int) // 2 + [80 * k, 40, 120 - 40 * k], 0,
+                         255).astype(np.uint8)
+            Image.fromarray(px).save(data / c / f"{c}_{i}.png")
+    out = tmp / "m.keras"
+    meta = train_and_save(data, tiny_recipe(), out, seed=0, weights="none")
+    return tmp, data, out, meta
+
+
+def test_sidecar_records_content_and_perceptual_hashes(trained):
+    _, data, _, meta = trained
+    split = meta["data"]["split"]
+    for part in ("train", "val"):
+        assert len(split["sha256"][part]) == len(split["paths"][part])
+        assert len(split["phash"][part]) == len(split["paths"][part])
+    ds = load_dataset(data, 32)
+    where = dict(zip(ds.paths, ds.sha256))
+    assert [where[p] for p in split["paths"]["train"]] == split["sha256"]["train"]
+
+
+def test_renamed_copy_of_the_training_folder_is_excluded_by_content(trained, capsys):
+    tmp, data, model, meta = trained
+    copy = tmp / "renamed"
+    shutil.rmtree(copy, ignore_errors=True)
+    for rel in meta["data"]["split"]["paths"]["train"] + meta["data"]["split"]["paths"]["val"]:
+        c, name = rel.split("/")
+        (copy / c).mkdir(parents=True, exist_ok=True)
+        shutil.copy(data / rel, copy / c / f"copy_of_{name}")
+    # Three genuinely new images per class so something is left to score.
+    for k, c in enumerate(("glass", "metal", "paper")):
+        for i in range(3):
+            px = np.clip(_photo(900 + 10 * k + i).astype(int) // 2 + [80 * k, 40, 120 - 40 * k],
+                         0, 255).astype(np.uint8)
+            Image.fromarray(px).save(copy / c / f"new_{i}.png")
+    out = tmp / "out-renamed"
+    assert main(["run", "--model", str(model), "--data", str(copy), "--out", str(out),
+                 *FAST]) == 0
+    printed = capsys.readouterr().out
+    res = load_results(out / "results.json")
+    leak = res["checks"]["leakage"]
+    n_train = len(meta["data"]["split"]["paths"]["train"])
+    assert leak["counts"]["exact_train"] == n_train
+    assert leak["counts"]["excluded"] == n_train
+    assert all(r["path"].split("/")[1].startswith("copy_of_") for r in leak["exact_train"])
+    paths = {i["path"] for i in res["items"]}
+    assert not any(p.split("/")[1][8:] in {q.split("/")[1] for q in
+                   meta["data"]["split"]["paths"]["train"]} for p in paths)
+    assert res["checks"]["performance"]["n_items"] + res["checks"]["calibration"][
+        "n_calibration"] == len(paths)
+    assert f"{n_train} training images excluded" in printed
+    assert any(f["code"] == "leakage_excluded" for f in res["flags"])
+    assert any(f["code"] == "leakage_validation" for f in res["flags"]) == (
+        leak["counts"]["exact_val"] > 0)
+
+
+def test_reencoded_and_resized_copies_are_flagged_as_near_duplicates(trained):
+    tmp, data, model, meta = trained
+    ev = tmp / "near"
+    shutil.rmtree(ev, ignore_errors=True)
+    picked = meta["data"]["split"]["paths"]["train"][:6]
+    for k, rel in enumerate(picked):
+        c, name = rel.split("/")
+        (ev / c).mkdir(parents=True, exist_ok=True)
+        im = Image.open(data / rel).convert("RGB")
+        if k % 2:
+            im.save(ev / c / f"q70_{name}.jpg", quality=70)
+        else:
+            im.resize((48, 48)).save(ev / c / f"small_{name}")
+    for c in ("glass", "metal", "paper"):
+        (ev / c).mkdir(parents=True, exist_ok=True)
+        for i in range(4):
+            Image.fromarray(_photo(5000 + 7 * i + len(c))).save(ev / c / f"fresh_{i}.png")
+    out = tmp / "out-near"
+    assert main(["run", "--model", str(model), "--data", str(ev), "--out", str(out),
+                 *FAST]) == 0
+    leak = load_results(out / "results.json")["checks"]["leakage"]
+    assert leak["counts"]["exact_train"] == 0
+    flagged = {r["path"] for r in leak["near_train"]}
+    assert {p for p in flagged if not p.split("/")[1].startswith("fresh_")} == {
+        p for p in flagged}
+    assert len(flagged) == 6
+
+
+def test_everything_leaked_is_exit_2(trained, capsys):
+    # (The model's own folder would be audited on its held-out split, same fingerprint.)
+    tmp, data, model, _ = trained
+    only = tmp / "only-train"
+    shutil.rmtree(only, ignore_errors=True)
+    meta = json.loads((model.parent / "m.keras.json").read_text())
+    for rel in meta["data"]["split"]["paths"]["train"]:
+        c, name = rel.split("/")
+        (only / c).mkdir(parents=True, exist_ok=True)
+        shutil.copy(data / rel, only / c / f"x_{name}")
+    capsys.readouterr()
+    rc = main(["run", "--model", str(model), "--data", str(only), "--out", str(tmp / "o-only"),
+               *FAST])
+    err = capsys.readouterr().err
+    assert rc == status_codes.INPUT_ERROR
+    assert "training images of this model" in err and err.count("\n") == 1
+    assert not (tmp / "o-only" / "results.json").exists()
+
+
+def _leak_config(tmp, mode):
+    cfg = tmp / f"leak-{mode}.toml"
+    cfg.write_text(f'[data]\nleakage = "{mode}"\n')
+    return cfg
+
+
+def test_leakage_error_mode_refuses_and_flag_mode_keeps_items(trained, capsys):
+    tmp, data, model, meta = trained
+    mixed = tmp / "mixed"
+    shutil.rmtree(mixed, ignore_errors=True)
+    make_folder(mixed, per_class=6, seed=11)
+    first = meta["data"]["split"]["paths"]["train"][0]
+    shutil.copy(data / first, mixed / first.split("/")[0] / "leaked.png")
+    rc = main(["run", "--config", str(_leak_config(tmp, "error")), "--model", str(model),
+               "--data", str(mixed), "--out", str(tmp / "o-err"), *FAST])
+    assert rc == status_codes.INPUT_ERROR
+    assert "leaked.png" in capsys.readouterr().err
+    rc = main(["run", "--config", str(_leak_config(tmp, "flag")), "--model", str(model),
+               "--data", str(mixed), "--out", str(tmp / "o-flag"), *FAST])
+    assert rc == 0
+    res = load_results(tmp / "o-flag" / "results.json")
+    assert res["checks"]["leakage"]["counts"]["excluded"] == 0
+    assert any(i["path"].endswith("leaked.png") for i in res["items"])
+    assert any(f["code"] == "leakage_inflated" for f in res["flags"])
+
+
+def test_bad_leakage_setting_is_refused(tmp_path, capsys):
+    cfg = tmp_path / "a.toml"
+    cfg.write_text('[data]\nleakage = "ignore"\n')
+    assert main(["run", "--config", str(cfg), "--data", str(tmp_path)]) == \
+        status_codes.INPUT_ERROR
+    assert "Received `leakage='ignore'`" in capsys.readouterr().err
