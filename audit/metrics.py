@@ -172,7 +172,7 @@ CATALOGUE: tuple[Metric, ...] = (
     _m("sim.violations", "safety-limit violations", "count", "lower", True),
     _m("sim.collisions", "collisions", "count", "lower", True),
     _m("sim.failed_moves", "failed moves", "count", "lower", True),
-    _m("sim.misrouted", "misrouted items", "count", "lower", True),
+    _m("sim.misrouted", "misrouted items", "count", "lower"),  # compare: misroute_rate
     _m("sim.misroute_rate", "misroute rate", "fraction", "lower", True),
     _m("sim.landed_in_bin_rate", "items that landed in their bin", compare=True),
     _m("sim.sim_time_s", "simulated time", "s", "none"),

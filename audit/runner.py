@@ -268,8 +268,10 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
         cal_idx = np.array([], np.int64)
     cal_folder = cal_data  # a separate calibration folder, or None
     cal_set = data.subset(cal_idx) if cal_data is None else cal_data
+    t_leak = time.perf_counter()
     leakage, keep_eval, keep_cal = check_leakage(config, clf.meta, data.subset(eval_idx),
                                                  cal_set)
+    timings["leakage_s"] = time.perf_counter() - t_leak
     eval_idx = eval_idx[keep_eval]
     cal_set = cal_set.subset(keep_cal)
     timings["load_s"] = time.perf_counter() - t0

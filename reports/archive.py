@@ -1,26 +1,44 @@
-"""The reviewer archive: one folder per audit, a hash chain, an index page, approval.
+"""The reviewer archive: one folder per audit, an append-only hash chain, an index, approval.
 
 Layout of an archive folder::
 
-    DIR/index.html                      regenerated after every change
-    DIR/chain.json                      head entry, its results sha256, entry count
+    DIR/chain.jsonl                     append-only log, one line per archived audit
+    DIR/000042-<UTC time>-<model sha8>/ results.json, report.html, assets/, entry.json,
+                                        manifest.json
     DIR/approved.json                   the approved baseline (entry, time, user)
-    DIR/<UTC time>-<model sha8>/        results.json, report.html, assets/, entry.json
+    DIR/index.html                      regenerated after every change
+    DIR/.lock                           the cross-process lock of appends
 
-Each ``entry.json`` records the sha256 of its own results.json and of the
-previous entry's, so :meth:`Archive.verify` finds an edited, inserted or
-deleted entry. Entries are assembled in a hidden temp folder and renamed into
-place under a file lock: a half-written entry never appears, and two audits
-archiving at once both land.
+What the chain proves. Each entry's ``manifest.json`` holds the sha256 of every
+file in the entry (entry.json's summary included). Line ``seq`` of the log
+holds the entry's name, the sha256 of its manifest and
+``link = sha256(seq, entry, manifest sha256, previous link)``. :meth:`verify`
+recomputes every file hash and every link, so it finds an edited, added or
+missing file in any entry, an entry removed, re-ordered or added outside the
+tool, and a log cut short or edited. Nothing ever rewrites an earlier line.
+Someone who can rewrite every file *and* the whole log consistently is not
+caught from inside the archive: compare the head link that ``verify`` prints
+with one written down elsewhere (``verify --head HASH``).
+
+Crash safety. An append holds the lock for all of it: pick the next sequence
+number, write the entry under ``.tmp-<entry>`` and fsync it, append the log
+line and fsync, rename the folder into place. Killed before the log line, the
+archive is as before (the temp folder is ignored and removed by the next
+append); killed after it, the entry is complete under its temp name, verify
+accepts it there and the next append finishes the rename.
+
+Archives written before the log (``chain.json``, entries linked by name) are
+verified the old way; the first append converts them, keeping their history.
 """
 
 from __future__ import annotations
 
 import getpass
+import hashlib
 import json
 import os
 import shutil
-import uuid
+import signal
 from pathlib import Path
 
 from audit.errors import AuditError
@@ -28,10 +46,44 @@ from audit.files import atomic_write_json, atomic_write_text
 from audit.provenance import sha256_file, utc_now
 
 _ENTRY_FILE = "entry.json"
+_MANIFEST = "manifest.json"
+_LOG = "chain.jsonl"
+_LEGACY_CHAIN = "chain.json"
+_TMP = ".tmp-"
+GENESIS = "0" * 64
+#: Test hook: SIGKILL the process at this step of an append (see the tests).
+CRASH_ENV = "WASTE_AUDIT_ARCHIVE_CRASH_AT"
+STEPS = ("entry_written", "log_appended", "renamed")
 
 
 class ArchiveError(AuditError):
     """An archive that is missing, locked too long, or inconsistent."""
+
+
+def _crash_point(step: str) -> None:
+    if os.environ.get(CRASH_ENV) == step:
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def link_hash(seq: int, entry: str, manifest_sha256: str, previous: str) -> str:
+    """The chain link of one log line."""
+    text = f"{seq}\n{entry}\n{manifest_sha256}\n{previous}"
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def _file_hashes(folder: Path) -> dict[str, str]:
+    """sha256 of every file under ``folder`` except the manifest itself."""
+    return {p.relative_to(folder).as_posix(): sha256_file(p)
+            for p in sorted(folder.rglob("*"))
+            if p.is_file() and p.relative_to(folder).as_posix() != _MANIFEST}
 
 
 class Archive:
@@ -40,24 +92,70 @@ class Archive:
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
 
-    # -- reading -----------------------------------------------------------------
+    # -- the log -------------------------------------------------------------------
+    @property
+    def log_path(self) -> Path:
+        return self.root / _LOG
+
+    def log(self) -> tuple[list[dict], list[str]]:
+        """The log's complete lines, and problems reading it.
+
+        A last line without its newline is an append that was interrupted before
+        its fsync returned: ignored (the archive is as before it).
+        """
+        if not self.log_path.is_file():
+            return [], []
+        try:
+            raw = self.log_path.read_bytes()
+        except OSError as exc:
+            return [], [f"{_LOG} cannot be read ({exc.strerror})"]
+        lines, problems = [], []
+        chunks = raw.split(b"\n")
+        for n, chunk in enumerate(chunks[:-1], start=1):  # the last chunk has no newline
+            try:
+                rec = json.loads(chunk.decode("utf-8"))
+                if not isinstance(rec, dict) or not {"seq", "entry", "manifest_sha256",
+                                                     "previous", "link"} <= set(rec):
+                    raise ValueError("fields missing")
+                lines.append(rec)
+            except (ValueError, UnicodeDecodeError) as exc:
+                problems.append(f"{_LOG} line {n} is not a valid log line ({exc})")
+        return lines, problems
+
+    def _legacy(self) -> bool:
+        return not self.log_path.is_file() and (self.root / _LEGACY_CHAIN).is_file()
+
+    # -- reading -------------------------------------------------------------------
+    def _folder(self, name: str) -> Path:
+        """Where an entry named in the log lives: its folder, or its completed temp folder."""
+        final = self.root / name
+        return final if final.is_dir() or not (self.root / f"{_TMP}{name}").is_dir() else \
+            self.root / f"{_TMP}{name}"
+
     def entries(self) -> list[Path]:
-        """Entry folders in chronological (name) order."""
+        """Entry folders in append order (log order; legacy archives: name order)."""
         if not self.root.is_dir():
             return []
-        return sorted(p for p in self.root.iterdir()
-                      if p.is_dir() and not p.name.startswith(".") and
-                      (p / _ENTRY_FILE).is_file())
+        if self._legacy() or not self.log_path.is_file():
+            return sorted(p for p in self.root.iterdir()
+                          if p.is_dir() and not p.name.startswith(".")
+                          and (p / _ENTRY_FILE).is_file())
+        return [self._folder(rec["entry"]) for rec in self.log()[0]
+                if self._folder(rec["entry"]).is_dir()]
 
     def entry(self, name: str) -> Path:
         """The entry called ``name`` (a unique prefix is enough; 'latest' works)."""
         entries = self.entries()
         if name == "latest" and entries:
             return entries[-1]
-        matches = [p for p in entries if p.name == name] or [
-            p for p in entries if p.name.startswith(name)]
+
+        def plain(p: Path) -> str:
+            return p.name[len(_TMP):] if p.name.startswith(_TMP) else p.name
+
+        matches = [p for p in entries if plain(p) == name] or [
+            p for p in entries if plain(p).startswith(name)]
         if len(matches) != 1:
-            names = ", ".join(p.name for p in entries[-5:]) or "none"
+            names = ", ".join(plain(p) for p in entries[-5:]) or "none"
             raise ArchiveError(f"no single archive entry {name!r} in {self.root} "
                                f"({len(matches)} match)", f"latest entries: {names}")
         return matches[0]
@@ -66,68 +164,170 @@ class Archive:
         entries = self.entries()
         return entries[-1] if entries else None
 
-    def approved(self) -> Path | None:
-        """The approved baseline entry, or None."""
+    def approved_record(self) -> dict | None:
         path = self.root / "approved.json"
         if not path.is_file():
             return None
-        return self.entry(json.loads(path.read_text(encoding="utf-8"))["entry"])
+        try:
+            rec = json.loads(path.read_text(encoding="utf-8"))
+            return rec if isinstance(rec, dict) and isinstance(rec.get("entry"), str) else None
+        except (OSError, ValueError):
+            return None
 
-    # -- writing -----------------------------------------------------------------
+    def approved(self) -> Path | None:
+        """The approved baseline entry, or None (none approved, or it no longer exists)."""
+        rec = self.approved_record()
+        if rec is None:
+            return None
+        try:
+            return self.entry(rec["entry"])
+        except ArchiveError:
+            return None
+
+    @staticmethod
+    def summary(entry: Path) -> dict | None:
+        """An entry's summary, or None when its entry.json is missing or damaged."""
+        try:
+            rec = json.loads((entry / _ENTRY_FILE).read_text(encoding="utf-8"))
+            return rec["summary"] if isinstance(rec.get("summary"), dict) else None
+        except (OSError, ValueError, KeyError, AttributeError):
+            return None
+
+    # -- writing -------------------------------------------------------------------
     def _lock(self):
         from filelock import FileLock
 
         self.root.mkdir(parents=True, exist_ok=True)
-        return FileLock(str(self.root / ".lock"), timeout=120)
+        return FileLock(str(self.root / ".lock"), timeout=300)
 
     def add(self, audit_dir: str | Path, results: dict) -> Path:
         """Copy an audit folder (results.json, report.html, assets/) in as a new entry."""
         from filelock import Timeout
 
         audit_dir = Path(audit_dir)
-        stamp = results["created_at"].replace(":", "").replace("-", "")
-        base = f"{stamp}-{results['model']['sha256'][:8]}"
         try:
             with self._lock():
-                tmp = self.root / f".tmp-{uuid.uuid4().hex}"
-                tmp.mkdir()
+                notes = self._prepare()
+                lines, problems = self.log()
+                if problems:
+                    raise ArchiveError(f"archive {self.root}: {problems[0]}",
+                                       "run `audit archive verify` and restore the log")
+                seq = lines[-1]["seq"] + 1 if lines else 1
+                previous = lines[-1]["link"] if lines else GENESIS
+                stamp = results["created_at"].replace(":", "").replace("-", "")
+                name = f"{seq:06d}-{stamp}-{results['model']['sha256'][:8]}"
+                tmp = self.root / f"{_TMP}{name}"
                 try:
-                    for name in ("results.json", "report.html"):
-                        if (audit_dir / name).is_file():
-                            shutil.copy2(audit_dir / name, tmp / name)
-                    if (audit_dir / "assets").is_dir():
-                        shutil.copytree(audit_dir / "assets", tmp / "assets")
-                    prev = self.latest()
-                    name, k = base, 1
-                    while (self.root / name).exists():
-                        k += 1
-                        name = f"{base}-{k}"
-                    record = {
-                        "entry": name,
-                        "archived_at": utc_now(),
-                        "results_sha256": sha256_file(tmp / "results.json"),
-                        "previous": prev.name if prev else None,
-                        "previous_results_sha256": (
-                            sha256_file(prev / "results.json") if prev else None),
-                        "summary": summarise(results),
-                    }
-                    atomic_write_json(tmp / _ENTRY_FILE, record)
-                    os.rename(tmp, self.root / name)
+                    manifest_sha = self._write_entry(tmp, audit_dir, results, seq, name)
                 except BaseException:
                     shutil.rmtree(tmp, ignore_errors=True)
                     raise
-                self._write_chain()
+                _crash_point("entry_written")
+                self._append({"seq": seq, "entry": name, "manifest_sha256": manifest_sha,
+                              "previous": previous,
+                              "link": link_hash(seq, name, manifest_sha, previous),
+                              "archived_at": utc_now()})
+                _crash_point("log_appended")
+                os.rename(tmp, self.root / name)
+                _fsync_dir(self.root)
+                _crash_point("renamed")
                 self.write_index()
         except Timeout:
             raise ArchiveError(f"archive {self.root} is locked by another audit",
                                f"wait, or remove {self.root / '.lock'} if no audit runs") from None
+        except PermissionError as exc:
+            raise ArchiveError(f"archive {self.root} is not writable ({exc.strerror}: "
+                               f"{exc.filename})", "pass a writable --archive folder") from None
+        for note in notes:
+            print(note)
         return self.root / name
+
+    def _write_entry(self, tmp: Path, audit_dir: Path, results: dict, seq: int,
+                     name: str) -> str:
+        """Fill ``tmp`` with the entry and its manifest, all fsynced; the manifest's sha256."""
+        tmp.mkdir()
+        for item in ("results.json", "report.html"):
+            if (audit_dir / item).is_file():
+                shutil.copy2(audit_dir / item, tmp / item)
+        if (audit_dir / "assets").is_dir():
+            shutil.copytree(audit_dir / "assets", tmp / "assets")
+        atomic_write_json(tmp / _ENTRY_FILE, {"entry": name, "seq": seq,
+                                              "archived_at": utc_now(),
+                                              "summary": summarise(results)})
+        return self._seal(tmp)
+
+    @staticmethod
+    def _seal(folder: Path) -> str:
+        files = _file_hashes(folder)
+        for rel in files:
+            with open(folder / rel, "rb") as fh:
+                os.fsync(fh.fileno())
+        atomic_write_json(folder / _MANIFEST, {"files": files})
+        for sub in {folder, *[(folder / rel).parent for rel in files]}:
+            _fsync_dir(sub)
+        return sha256_file(folder / _MANIFEST)
+
+    def _append(self, record: dict) -> None:
+        line = (json.dumps(record, sort_keys=True) + "\n").encode("utf-8")
+        fd = os.open(self.log_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            os.write(fd, line)
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        _fsync_dir(self.root)
+
+    def _prepare(self) -> list[str]:
+        """Under the lock: finish or clear what a killed append left; convert a legacy archive."""
+        notes = []
+        lines, _ = self.log()
+        logged = {rec["entry"] for rec in lines}
+        # A torn last line (killed mid-write) never committed: cut it off.
+        if self.log_path.is_file():
+            raw = self.log_path.read_bytes()
+            if raw and not raw.endswith(b"\n"):
+                with open(self.log_path, "r+b") as fh:
+                    fh.truncate(raw.rfind(b"\n") + 1)
+                    os.fsync(fh.fileno())
+        for p in self.root.iterdir():
+            if not p.name.startswith(_TMP):
+                continue
+            name = p.name[len(_TMP):]
+            if name in logged and not (self.root / name).exists():
+                os.rename(p, self.root / name)  # logged, then killed before the rename
+            elif p.is_dir():
+                shutil.rmtree(p, ignore_errors=True)  # killed before its log line
+        for p in self.root.glob(".*.tmp"):  # atomic writes (index, approval) cut short
+            if p.is_file():
+                p.unlink(missing_ok=True)
+        if self._legacy():
+            notes.append(self._convert_legacy())
+        return notes
+
+    def _convert_legacy(self) -> str:
+        problems = self._verify_legacy()
+        if problems:
+            raise ArchiveError(f"archive {self.root} (old format) cannot be converted: "
+                               f"{problems[0]}", "restore it from a backup or start a new "
+                               "archive folder")
+        previous = GENESIS
+        entries = self.entries()
+        for seq, folder in enumerate(entries, start=1):
+            manifest_sha = self._seal(folder)
+            link = link_hash(seq, folder.name, manifest_sha, previous)
+            self._append({"seq": seq, "entry": folder.name, "manifest_sha256": manifest_sha,
+                          "previous": previous, "link": link, "archived_at": utc_now(),
+                          "converted_from": _LEGACY_CHAIN})
+            previous = link
+        os.replace(self.root / _LEGACY_CHAIN, self.root / f".{_LEGACY_CHAIN}.converted")
+        return (f"archive {self.root}: converted {len(entries)} entries from chain.json to "
+                f"the append-only log {_LOG} (history kept)")
 
     def approve(self, name: str) -> dict:
         """Mark an entry as the approved baseline (time and user recorded)."""
         with self._lock():
             entry = self.entry(name)
-            record = {"entry": entry.name, "approved_at": utc_now(),
+            record = {"entry": entry.name.removeprefix(_TMP), "approved_at": utc_now(),
                       "approved_by": os.environ.get("USER") or os.environ.get("LOGNAME")
                       or _user(),
                       "results_sha256": sha256_file(entry / "results.json")}
@@ -135,45 +335,119 @@ class Archive:
             self.write_index()
         return record
 
-    def _write_chain(self) -> None:
-        entries = self.entries()
-        head = entries[-1] if entries else None
-        atomic_write_json(self.root / "chain.json", {
-            "head": head.name if head else None,
-            "head_results_sha256": sha256_file(head / "results.json") if head else None,
-            "count": len(entries)})
+    # -- checking ------------------------------------------------------------------
+    def head(self) -> str | None:
+        lines, _ = self.log()
+        return lines[-1]["link"] if lines else None
 
-    # -- checking ----------------------------------------------------------------
-    def verify(self) -> list[str]:
-        """Problems found in the hash chain (empty when the archive is intact)."""
+    def verify(self, head: str | None = None) -> list[str]:
+        """Problems found (empty when the archive is intact).
+
+        ``head`` is a link written down earlier: the archive must still extend it.
+        """
+        if not self.root.is_dir():
+            return [f"archive folder {self.root} does not exist"]
+        problems = self._verify_legacy() if self._legacy() else self._verify_log(head)
+        rec = self.approved_record()
+        if (self.root / "approved.json").is_file() and rec is None:
+            problems.append("approved.json is damaged")
+        elif rec is not None:
+            try:
+                entry = self.entry(rec["entry"])
+                if rec.get("results_sha256") != _sha_or_none(entry / "results.json"):
+                    problems.append(f"approved entry {rec['entry']}: results.json differs from "
+                                    "the one approved")
+            except ArchiveError:
+                problems.append(f"approved.json names entry {rec['entry']!r}, which is not in "
+                                "the archive")
+        return problems
+
+    def _verify_log(self, head: str | None) -> list[str]:
+        lines, problems = self.log()
+        previous, links = GENESIS, set()
+        for n, rec in enumerate(lines, start=1):
+            name = rec["entry"]
+            if rec["seq"] != n:
+                problems.append(f"{_LOG} line {n}: sequence number {rec['seq']} (lines were "
+                                "removed, re-ordered or added)")
+            if rec["previous"] != previous:
+                problems.append(f"{_LOG} line {n} ({name}): does not link to the line before "
+                                "it (a line was removed, re-ordered or inserted)")
+            if rec["link"] != link_hash(rec["seq"], name, rec["manifest_sha256"],
+                                        rec["previous"]):
+                problems.append(f"{_LOG} line {n} ({name}): link hash does not match its "
+                                "fields (the line was edited)")
+            previous = rec["link"]
+            links.add(rec["link"])
+            problems += [f"{name}: {p}" for p in self._verify_entry(name, rec)]
+        logged = {rec["entry"] for rec in lines}
+        for p in sorted(self.root.iterdir()):
+            if p.is_dir() and not p.name.startswith(".") and p.name not in logged:
+                problems.append(f"{p.name}: entry folder not in {_LOG} (added outside the tool, "
+                                "or the log was cut short)")
+        if head is not None and head not in links:
+            problems.append(f"head {head[:16]}… is not in {_LOG}: the log was rewritten or "
+                            "cut short since that head was written down")
+        return problems
+
+    def _verify_entry(self, name: str, rec: dict) -> list[str]:
+        folder = self._folder(name)
+        if not folder.is_dir():
+            return ["entry folder is missing (deleted)"]
+        manifest = folder / _MANIFEST
+        if not manifest.is_file():
+            return ["manifest.json is missing"]
+        if sha256_file(manifest) != rec["manifest_sha256"]:
+            return ["manifest.json was edited (sha256 differs from the log)"]
+        try:
+            files = json.loads(manifest.read_text(encoding="utf-8"))["files"]
+        except (OSError, ValueError, KeyError, TypeError):
+            return ["manifest.json is unreadable"]
         problems = []
-        entries = self.entries()
+        actual = _file_hashes(folder)
+        for rel, sha in files.items():
+            if rel not in actual:
+                problems.append(f"{rel} is missing")
+            elif actual[rel] != sha:
+                problems.append(f"{rel} was changed (sha256 differs)")
+        problems += [f"{rel} was added after archiving" for rel in actual if rel not in files]
+        return problems
+
+    def _verify_legacy(self) -> list[str]:
+        """The chain.json format: entries linked by name and results sha256."""
+        problems = []
         prev = None
-        for e in entries:
-            rec = json.loads((e / _ENTRY_FILE).read_text(encoding="utf-8"))
-            actual = sha256_file(e / "results.json") if (e / "results.json").is_file() else None
-            if actual != rec["results_sha256"]:
-                problems.append(f"{e.name}: results.json was edited (sha256 differs)")
+        for e in self.entries():
+            try:
+                rec = json.loads((e / _ENTRY_FILE).read_text(encoding="utf-8"))
+                recorded, recorded_prev = rec["results_sha256"], rec["previous"]
+            except (OSError, ValueError, KeyError, TypeError):
+                problems.append(f"{e.name}: entry.json is unreadable or truncated")
+                prev = e
+                continue
+            if _sha_or_none(e / "results.json") != recorded:
+                problems.append(f"{e.name}: results.json was edited or removed")
             expected_prev = prev.name if prev else None
-            if rec["previous"] != expected_prev:
-                problems.append(f"{e.name}: previous entry should be {rec['previous']!r} but is "
+            if recorded_prev != expected_prev:
+                problems.append(f"{e.name}: previous entry should be {recorded_prev!r} but is "
                                 f"{expected_prev!r} (an entry was inserted or deleted)")
-            elif prev is not None:
-                prev_sha = sha256_file(prev / "results.json")
-                if rec["previous_results_sha256"] != prev_sha:
-                    problems.append(f"{e.name}: previous entry {prev.name} does not match the "
-                                    "hash recorded here")
+            elif prev is not None and rec.get("previous_results_sha256") != _sha_or_none(
+                    prev / "results.json"):
+                problems.append(f"{e.name}: previous entry {prev.name} does not match the "
+                                "hash recorded here")
             prev = e
-        chain = self.root / "chain.json"
-        if chain.is_file():
-            c = json.loads(chain.read_text(encoding="utf-8"))
-            head = entries[-1].name if entries else None
-            if c["head"] != head or c["count"] != len(entries):
-                problems.append(f"chain.json names head {c['head']!r} of {c['count']} entries "
-                                f"but the archive has {head!r} of {len(entries)} (entries "
-                                "deleted or added outside the tool)")
-        elif entries:
-            problems.append("chain.json is missing")
+        try:
+            c = json.loads((self.root / _LEGACY_CHAIN).read_text(encoding="utf-8"))
+            entries = self.entries()
+            head = entries[-1] if entries else None
+            if c.get("head") != (head.name if head else None) or c.get("count") != len(entries) \
+                    or c.get("head_results_sha256") != (
+                        _sha_or_none(head / "results.json") if head else None):
+                problems.append(f"chain.json names head {c.get('head')!r} of {c.get('count')} "
+                                f"entries, which the folders do not match (entries deleted, "
+                                "added or edited outside the tool)")
+        except (OSError, ValueError, AttributeError):
+            problems.append("chain.json is unreadable")
         return problems
 
     def write_index(self) -> Path:
@@ -181,15 +455,21 @@ class Archive:
         from reports.index import render_index
 
         rows = []
-        approved = None
-        path = self.root / "approved.json"
-        if path.is_file():
-            approved = json.loads(path.read_text(encoding="utf-8"))["entry"]
+        approved = (self.approved_record() or {}).get("entry")
         for e in self.entries():
-            rec = json.loads((e / _ENTRY_FILE).read_text(encoding="utf-8"))
-            rows.append({"entry": e.name, "approved": e.name == approved,
-                         "has_report": (e / "report.html").is_file(), **rec["summary"]})
+            name = e.name.removeprefix(_TMP)
+            summary = self.summary(e)
+            rows.append({"entry": name, "approved": name == approved,
+                         "has_report": (e / "report.html").is_file(),
+                         "damaged": summary is None, **(summary or {})})
         return atomic_write_text(self.root / "index.html", render_index(rows, str(self.root)))
+
+
+def _sha_or_none(path: Path) -> str | None:
+    try:
+        return sha256_file(path)
+    except OSError:
+        return None
 
 
 def _user() -> str:
@@ -217,4 +497,5 @@ def summarise(results: dict) -> dict:
         "ece_after": c["calibration"]["ece_after"],
         "energy_per_pick_j": (sim.get("summary") or {}).get("energy_per_pick_j"),
         "verdict": gate.get("status"),
+        "verdict_enforced": gate.get("enforced", bool(gate)),
     }

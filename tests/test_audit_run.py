@@ -170,3 +170,16 @@ def test_same_names_other_pixels_are_not_leakage(audited):
     leak = res["checks"]["leakage"]
     assert leak["status"] == "complete"
     assert leak["counts"]["exact_train"] == 0 and leak["counts"]["path_matches"] == 0
+
+
+def test_a_run_without_gate_still_has_a_verdict(audited):
+    from bs4 import BeautifulSoup
+
+    tmp, res = audited
+    gate = res["gate"]
+    assert gate["enforced"] is False and gate["status"] in ("pass", "warn", "fail")
+    assert gate["rules_file"].endswith("default.toml")
+    html = (tmp / "out" / "report.html").read_text()
+    banner = BeautifulSoup(html, "html.parser").select_one("#verdict .banner").get_text()
+    assert "Not gated" in banner and f"would {gate['status'].upper()}" in banner
+    assert isinstance(res["flags"], list)

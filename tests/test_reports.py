@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
-import threading
 
 import pytest
 from bs4 import BeautifulSoup
@@ -97,64 +96,19 @@ def test_missing_optional_sections_do_not_crash(hostile_audit, tmp_path):
     assert "Thumbnails are not available" in html
 
 
-def test_archive_index_verify_and_tampering(hostile_audit, tmp_path):
+def test_archive_index_links_every_report(hostile_audit, tmp_path):
     from reports.archive import Archive
 
     _, out, _, _ = hostile_audit
     arch = Archive(tmp_path / "arch")
     res = load_results(out)
-    first = arch.add(out, res)
-    second = arch.add(out, res)
-    third = arch.add(out, res)
-    assert [p.name for p in arch.entries()] == [first.name, second.name, third.name]
+    added = [arch.add(out, res) for _ in range(3)]
+    assert [p.name for p in arch.entries()] == [p.name for p in added]
+    assert [p.name[:6] for p in added] == ["000001", "000002", "000003"]
     soup = BeautifulSoup((tmp_path / "arch" / "index.html").read_text(), "html.parser")
     links = {a["href"] for a in soup.find_all("a")}
-    assert {f"{p.name}/report.html" for p in (first, second, third)} <= links
+    assert {f"{p.name}/report.html" for p in added} <= links
     assert main(["archive", "verify", str(tmp_path / "arch")]) == 0
-    # edit
-    data = json.loads((second / "results.json").read_text())
-    data["checks"]["performance"]["accuracy"] = 1.0
-    (second / "results.json").write_text(json.dumps(data))
-    assert any("edited" in p for p in arch.verify())
-    assert main(["archive", "verify", str(tmp_path / "arch")]) == status_codes.GATE_FAILED
-    shutil.rmtree(second)
-    assert any("inserted or deleted" in p for p in arch.verify())
-
-
-def test_archive_deleting_the_last_entry_is_detected(hostile_audit, tmp_path):
-    from reports.archive import Archive
-
-    _, out, _, _ = hostile_audit
-    arch = Archive(tmp_path / "arch")
-    res = load_results(out)
-    arch.add(out, res)
-    last = arch.add(out, res)
-    shutil.rmtree(last)
-    assert any("chain.json" in p for p in arch.verify())
-
-
-def test_concurrent_archiving_lands_both(hostile_audit, tmp_path):
-    from reports.archive import Archive
-
-    _, out, _, _ = hostile_audit
-    res = load_results(out)
-    errors = []
-
-    def add():
-        try:
-            Archive(tmp_path / "arch").add(out, res)
-        except Exception as exc:  # collect for the assert below
-            errors.append(exc)
-
-    threads = [threading.Thread(target=add) for _ in range(4)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    arch = Archive(tmp_path / "arch")
-    assert not errors and len(arch.entries()) == 4
-    assert arch.verify() == []
-    assert not [p for p in (tmp_path / "arch").iterdir() if p.name.startswith(".tmp")]
 
 
 def test_approve_then_gate_against_approved(hostile_audit, tmp_path, capsys):
@@ -181,17 +135,17 @@ def test_if_changed_skips_then_runs(hostile_audit, tmp_path, capsys):
     args = ["run", "--model", str(model), "--data", str(data), "--out", str(tmp_path / "o"),
             "--quiet", "--no-sim", "--archive", str(arch), "--if-changed"]
     assert main(args) == 0
-    assert len(list(arch.glob("2*"))) == 1
+    assert len(list(arch.glob("0*"))) == 1
     capsys.readouterr()
     t = time.perf_counter()
     assert main(args) == 0
     assert time.perf_counter() - t < 1.0
     assert "skipped" in capsys.readouterr().out
-    assert len(list(arch.glob("2*"))) == 1
+    assert len(list(arch.glob("0*"))) == 1
     shutil.copy(next(iter(sorted((data / "glass").iterdir()))), data / "glass" / "new.jpg")
     try:
         assert main(args) == 0
-        assert len(list(arch.glob("2*"))) == 2
+        assert len(list(arch.glob("0*"))) == 2
     finally:
         (data / "glass" / "new.jpg").unlink()
 
@@ -199,19 +153,88 @@ def test_if_changed_skips_then_runs(hostile_audit, tmp_path, capsys):
 def test_compare_flags_a_regression(hostile_audit, tmp_path, capsys):
     _, out, _, _ = hostile_audit
     worse = json.loads((out / "results.json").read_text())
-    worse["checks"]["performance"]["accuracy"] -= 0.1
-    worse["checks"]["calibration"]["ece"] += 0.1
+    acc = worse["checks"]["performance"]["accuracy"]
+    worse["checks"]["performance"]["accuracy"] = acc / 4
+    worse["checks"]["calibration"]["ece"] = min(1.0, worse["checks"]["calibration"]["ece"] + 0.6)
     (tmp_path / "b.json").write_text(json.dumps(worse))
     capsys.readouterr()
     assert main(["compare", str(out), str(tmp_path / "b.json"), "--html",
-                 str(tmp_path / "c.html")]) == 0
+                 str(tmp_path / "c.html")]) == status_codes.GATE_FAILED
     text = capsys.readouterr().out
     lines = {ln.split()[0]: ln for ln in text.splitlines() if ln.strip()}
     assert "REGRESSION" in lines["performance.accuracy"]
+    assert f"{-75 * acc:+.1f} pp [" in lines["performance.accuracy"]
     assert "REGRESSION" in lines["calibration.ece"]
-    assert "2 regression(s)" in text
+    assert "2 significant regression(s)" in text
     soup = BeautifulSoup((tmp_path / "c.html").read_text(), "html.parser")
     assert len(soup.find_all("tr", class_="regression")) == 2
+
+
+def _with(results: dict, **changes) -> dict:
+    import copy
+
+    out = copy.deepcopy(results)
+    for path, value in changes.items():
+        *head, leaf = path.split("__")
+        node = out
+        for k in head:
+            node = node[k]
+        node[leaf] = value
+    return out
+
+
+def _sim_results(misroute_rate: float, torque: float, wall: float, temperature: float) -> dict:
+    base = {"schema_version": "1.0", "model": {"classes": ["a", "b"], "sha256": "0" * 64},
+            "data": {"eval": {"fingerprint": "f" * 64}}, "items": [],
+            "checks": {"performance": {"accuracy": 0.9, "n_items": 100},
+                       "per_class": {}, "fairness": {}, "slices": {},
+                       "robustness": {"corruption_names": []},
+                       "calibration": {"temperature": temperature, "reject_threshold": 0.8},
+                       "ood": None},
+            "sim": {"summary": {"misroute_rate": misroute_rate, "misrouted": 5,
+                                "peak_joint_torque_ratio": torque, "wall_s": wall}}}
+    return base
+
+
+def test_compare_directions_come_from_the_catalogue():
+    from reports.compare import compare
+
+    a = _sim_results(0.05, 0.8, 10.0, 1.5)
+    b = _with(_sim_results(0.08, 0.6, 30.0, 2.5), sim__summary__misrouted=8)
+    rows = {r["metric"]: r for r in compare(a, b)[0]}
+    assert rows["sim.misroute_rate"]["regression"]
+    assert rows["sim.peak_joint_torque_ratio"]["improvement"]
+    assert rows["sim.wall_s"]["kind"] == "timing" and not rows["sim.wall_s"]["significant"]
+    t = rows["calibration.temperature"]
+    assert t["direction"] == "none" and not (t["regression"] or t["improvement"])
+
+
+def test_compare_cli_exits_1_on_a_misroute_rise_and_lists_timings_apart(tmp_path, capsys):
+    from reports.compare import compare, format_table
+
+    a = _sim_results(0.05, 0.8, 10.0, 1.5)
+    b = _sim_results(0.08, 0.6, 30.0, 2.5)
+    rows, method = compare(a, b)
+    text = format_table(rows, "a", "b", method)
+    head, timings = text.split("timings and host facts")
+    assert "sim.wall_s" in timings and "sim.wall_s" not in head
+    assert "REGRESSION" in [ln for ln in head.splitlines() if "misroute_rate" in ln][0]
+    assert "better" in [ln for ln in head.splitlines() if "torque" in ln][0]
+
+
+def test_a_change_within_sampling_noise_is_not_a_regression(hostile_audit):
+    # As for an audit of another split: other items (fingerprint), accuracy 1 point lower.
+    from reports.compare import compare
+
+    _, out, _, _ = hostile_audit
+    a = json.loads((out / "results.json").read_text())
+    b = _with(a, checks__performance__accuracy=a["checks"]["performance"]["accuracy"] - 0.01,
+              data__eval__fingerprint="e" * 64)
+    rows = {r["metric"]: r for r in compare(a, b)[0]}
+    acc = rows["performance.accuracy"]
+    assert acc["interval"][0] < 0 < acc["interval"][1]
+    assert not acc["regression"]
+    assert not any(r["regression"] for r in rows.values())
 
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")

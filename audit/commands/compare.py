@@ -1,4 +1,8 @@
-"""``audit compare A B``: headline metrics of two audits side by side, regressions flagged."""
+"""``audit compare A B``: headline metrics of two audits side by side, regressions flagged.
+
+Exit 0 when B has no significant regression against A, 1 when it has one (a
+metric with a direction moved the bad way beyond its noise), 2 on bad input.
+"""
 
 from __future__ import annotations
 
@@ -18,8 +22,10 @@ def run(args: argparse.Namespace) -> int:
     from reports.compare import compare, format_table, render_html
 
     a, b = load_results(args.a), load_results(args.b)
-    rows = compare(a, b)
-    print(format_table(rows, args.a, args.b))
+    rows, method = compare(a, b)
+    print(format_table(rows, args.a, args.b, method))
     if args.html:
-        atomic_write_text(args.html, render_html(rows, args.a, args.b))
-    return status_codes.SUCCESS
+        atomic_write_text(args.html, render_html(rows, args.a, args.b, method))
+    # Like the gate: 1 when B is significantly worse than A on a metric with a direction.
+    return status_codes.GATE_FAILED if any(r["regression"] for r in rows) else \
+        status_codes.SUCCESS

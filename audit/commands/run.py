@@ -64,7 +64,6 @@ def unchanged_since(config: dict) -> str | None:
     Cheap on purpose (hashes files, imports no TensorFlow), so a frequent
     re-audit schedule costs little when nothing changed.
     """
-    import json
     from pathlib import Path
 
     from audit.provenance import sha256_file
@@ -75,12 +74,12 @@ def unchanged_since(config: dict) -> str | None:
     model_path = config["model"]["path"]
     if latest is None or not model_path or not config["data"]["eval"]:
         return None
-    summary = json.loads((latest / "entry.json").read_text(encoding="utf-8"))["summary"]
-    if not Path(model_path).is_file() or sha256_file(model_path) != summary["model_sha256"]:
+    summary = Archive.summary(latest) or {}
+    if not Path(model_path).is_file() or sha256_file(model_path) != summary.get("model_sha256"):
         return None
     _, files, _ = scan_folder(config["data"]["eval"])
     fingerprint = file_fingerprint(config["data"]["eval"], [rel for rel, _ in files])
-    return latest.name if fingerprint == summary["data_fingerprint"] else None
+    return latest.name if fingerprint == summary.get("data_fingerprint") else None
 
 
 def run(args: argparse.Namespace) -> int:
