@@ -16,19 +16,34 @@ from audit.errors import AuditError
 log = logging.getLogger("audit")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParser]]:
+    """The top-level parser and each subcommand's (for errors with that usage)."""
     parser = argparse.ArgumentParser(
         prog="audit",
         description="Audit image classifiers for waste-sorting robots: fairness across "
         "material classes, robustness, calibration, and the arm that acts on them.",
+        allow_abbrev=False,
     )
     parser.add_argument("--version", action="version", version=f"waste-audit {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    subparsers = {}
     for name, info in COMMANDS.items():
-        p = sub.add_parser(name, help=info.summary, description=info.summary)
+        p = sub.add_parser(name, help=info.summary, description=info.summary,
+                           allow_abbrev=False)
         importlib.import_module(info.module).add_arguments(p)
-    return parser
+        subparsers[name] = p
+    return parser, subparsers
+
+
+def _quiet_broken_pipe() -> int:
+    # `audit gate R --list-metrics | head`: the reader left; say nothing more.
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except OSError:
+        pass
+    return status_codes.SUCCESS
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -38,34 +53,48 @@ def main(argv: list[str] | None = None) -> int:
         hint = f'; maybe you meant "{guess[0]}"' if guess else ""
         print(f'audit: error: unknown command "{argv[0]}"{hint}', file=sys.stderr)
         return status_codes.INPUT_ERROR
-    parser = build_parser()
+    parser, subparsers = build_parser()
     try:
-        args = parser.parse_args(argv)
+        args, extra = parser.parse_known_args(argv)
+        if extra:  # reported with the subcommand's usage, not the top-level one
+            target = subparsers.get(getattr(args, "command", None), parser)
+            target.error(f"unrecognized arguments: {' '.join(extra)}")
     except SystemExit as exc:  # argparse exits 2 on usage errors, 0 on --help
         return int(exc.code or 0)
     if args.command is None:
-        parser.print_help()
-        return status_codes.SUCCESS
+        parser.print_help(sys.stderr)
+        return status_codes.INPUT_ERROR
     if args.debug:
         os.environ["WASTE_AUDIT_DEBUG"] = "1"
     logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING,
                         format="%(message)s")
     module = importlib.import_module(COMMANDS[args.command].module)
     try:
-        return int(module.run(args))
+        code = int(module.run(args))
+        sys.stdout.flush()
+        return code
     except AuditError as exc:
         log.debug("traceback", exc_info=True)
-        print(f"audit: error: {exc}", file=sys.stderr)
+        print(f"audit: error: {_one_line(str(exc))}", file=sys.stderr)
         return status_codes.INPUT_ERROR
+    except BrokenPipeError:
+        return _quiet_broken_pipe()
     except KeyboardInterrupt:
         print("audit: operation cancelled by user", file=sys.stderr)
         return status_codes.INTERRUPTED
     except Exception as exc:
         if args.debug:
             raise
-        print(f"audit: internal error: {type(exc).__name__}: {exc} "
-              "(rerun with --debug for the traceback and report it)", file=sys.stderr)
+        print(f"audit: internal error (a bug in waste-audit): {type(exc).__name__}: "
+              f"{_one_line(str(exc))[:200]}. Please report it with the output of "
+              f"`audit --debug {args.command} ...`", file=sys.stderr)
         return status_codes.UNKNOWN_ERROR
+
+
+def _one_line(text: str, limit: int = 600) -> str:
+    """Messages stay on one line: newlines folded, very long values cut."""
+    text = " ".join(text.split())
+    return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
 if __name__ == "__main__":

@@ -9,7 +9,10 @@ Sections (all optional; see ``audit/default/audit.toml`` for a full example):
   ``skip_bad``, ``leakage`` ("exclude" | "flag" | "error": what to do with items
   whose content equals a training image of the model), ``near_duplicate_distance``
   (perceptual-hash bits, of 64, at or below which two images are near-duplicates;
-  -1 turns the near-duplicate search off).
+  -1 turns the near-duplicate search off), ``follow_symlinks`` (symbolic links
+  leaving the data folder are bad files unless true; then they are recorded),
+  ``max_image_pixels`` (larger images are bad files: decompression bombs;
+  default Pillow's limit).
 - ``[robustness]``: ``corruptions``, ``severities``, ``baseline`` (results.json).
 - ``[calibration]``: ``bins``, ``target_accuracy``, ``min_items``.
 - ``[fairness]``: ``slice_bins``, ``alpha``, ``bootstrap``.
@@ -37,13 +40,15 @@ except ModuleNotFoundError:  # Python 3.10
 
 DEFAULT_DIR = Path(__file__).parent / "default"
 DEFAULT_CONFIG = DEFAULT_DIR / "audit.toml"
+DEFAULT_MODEL = DEFAULT_DIR / "model" / "tiny.keras"
 
 DEFAULTS: dict = {
     "seed": 0,
     "batch_size": 64,
     "model": {"path": None, "recipe": None, "unsafe": False, "preprocessing": None},
     "data": {"eval": None, "calibration": "split", "calibration_fraction": 0.3, "ood": None,
-             "skip_bad": False, "leakage": "exclude", "near_duplicate_distance": 4},
+             "skip_bad": False, "leakage": "exclude", "near_duplicate_distance": 4,
+             "follow_symlinks": False, "max_image_pixels": 89_478_485},
     "robustness": {
         "corruptions": ["gaussian_noise", "gaussian_blur", "occlusion", "brightness",
                         "contrast", "jpeg"],
@@ -133,10 +138,76 @@ def apply_overrides(config: dict, **flags) -> dict:
     return validate_config(config)
 
 
+#: Settings whose default is None and which take a number (else a path or a name: a string).
+_OPTIONAL_NUMBERS = {("sim", "tcp_speed_limit")}
+#: Inclusive ranges of numeric settings (None: unbounded on that side).
+_RANGES = {
+    ("seed",): (0, 2**32 - 1), ("batch_size",): (1, 4096),
+    ("data", "near_duplicate_distance"): (-1, 32),
+    ("data", "max_image_pixels"): (1, None),
+    ("calibration", "bins"): (2, 1000), ("calibration", "min_items"): (0, None),
+    ("fairness", "slice_bins"): (1, 50), ("fairness", "bootstrap"): (0, 100_000),
+    ("sim", "max_steps_per_move"): (1, 100_000), ("sim", "reach_tolerance"): (1e-6, 1.0),
+    ("sim", "tcp_speed_limit"): (1e-6, None),
+}
+
+
+def _check_types(value, default, where: str) -> None:
+    """Each setting has its default's type (int for float allowed; bool never a number)."""
+    import math
+
+    if isinstance(default, dict):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where} must be a table. Received `{where}={value!r}`")
+        if default:
+            for k, v in value.items():
+                _check_types(v, default[k], f"{where}.{k}")
+        return
+    if default is None:
+        ok = value is None or isinstance(value, str)
+        kind = "a string (a path or a name)"
+    elif isinstance(default, bool):
+        ok, kind = isinstance(value, bool), "true or false"
+    elif isinstance(default, int):
+        ok, kind = isinstance(value, int) and not isinstance(value, bool), "an integer"
+    elif isinstance(default, float):
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool) \
+            and math.isfinite(value)
+        kind = "a finite number"
+    elif isinstance(default, list):
+        ok = isinstance(value, list) and all(
+            isinstance(v, type(default[0])) and not isinstance(v, bool) for v in value)
+        kind = f"a list of {type(default[0]).__name__}"
+    else:
+        ok, kind = isinstance(value, type(default)), type(default).__name__
+    if not ok:
+        raise ConfigError(f"{where} must be {kind}. Received `{where}={value!r}`"[:300])
+
+
 def validate_config(config: dict) -> dict:
-    """Check values that would otherwise fail deep inside the audit."""
+    """Check every value's type and range before any work (nothing fails deep inside)."""
     from audit.corruptions import check_corruptions
 
+    for key, default in DEFAULTS.items():
+        if key in config:
+            if (key,) in _OPTIONAL_NUMBERS or not isinstance(default, dict):
+                _check_types(config[key], default, key)
+            else:
+                for sub, d in default.items():
+                    value = config[key].get(sub, d)
+                    if (key, sub) in _OPTIONAL_NUMBERS:
+                        d = 1.0 if value is not None else None
+                    _check_types(value, d, f"{key}.{sub}")
+    for path, (lo, hi) in _RANGES.items():
+        node = config
+        for k in path:
+            node = node.get(k) if isinstance(node, dict) else None
+        if node is None:
+            continue
+        if (lo is not None and node < lo) or (hi is not None and node > hi):
+            span = f"{lo}..{hi}" if hi is not None else f">= {lo}"
+            name = ".".join(path)
+            raise ConfigError(f"{name} must be in {span}. Received `{name}={node!r}`")
     check_corruptions(config["robustness"]["corruptions"])
     sev = config["robustness"]["severities"]
     if not sev or any(s not in (1, 2, 3, 4, 5) for s in sev) or sorted(set(sev)) != list(sev):
@@ -156,6 +227,18 @@ def validate_config(config: dict) -> dict:
     target = config["calibration"]["target_accuracy"]
     if not 0 < target <= 1:
         raise ConfigError(f"calibration.target_accuracy must be in (0, 1]. Received `{target=}`")
-    if int(config["batch_size"]) < 1:
-        raise ConfigError(f"batch_size must be >= 1. Received `{config['batch_size']=}`")
+    alpha = config["fairness"]["alpha"]
+    if not 0 < alpha < 1:
+        raise ConfigError(f"fairness.alpha must be in (0, 1). Received `{alpha=}`")
+    speed = config["sim"]["speed_factor"]
+    if not 0 < speed <= 1:
+        raise ConfigError(f"sim.speed_factor must be in (0, 1]. Received `{speed=}`")
+    if config["model"]["recipe"] is not None:
+        from model.recipes import get_recipe
+
+        get_recipe(config["model"]["recipe"])
+    if config["model"]["preprocessing"] is not None:
+        from model.preprocess import check_mode
+
+        check_mode(config["model"]["preprocessing"])
     return config

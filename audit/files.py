@@ -1,6 +1,8 @@
-"""Atomic file writes: a temp file in the same folder, then a rename.
+"""Atomic file writes, and the checks that an output place is usable before work starts.
 
 A reader (or a crash) never sees half a file: it sees the old one or the new one.
+Every write failure (read-only mount, a folder where a file should go, a full
+disk) becomes an :class:`OutputError` naming the path, at the point of writing.
 """
 
 from __future__ import annotations
@@ -10,12 +12,59 @@ import os
 import tempfile
 from pathlib import Path
 
+from audit.errors import AuditError
+
 _UMASK = os.umask(0)
 os.umask(_UMASK)
 
 
+class OutputError(AuditError):
+    """An output path that cannot be written."""
+
+
+def _cannot_write(path: Path, exc: OSError) -> OutputError:
+    why = exc.strerror or type(exc).__name__
+    return OutputError(f"cannot write {path}: {why}", "choose a writable path (the folder "
+                       "must exist or be creatable, and the name must not be a folder)")
+
+
+def check_output_file(path: str | Path, flag: str) -> Path:
+    """Refuse, before any work, an output file that is a folder or cannot be created."""
+    path = Path(path)
+    if path.is_dir():
+        raise OutputError(f"{flag} {path} is a folder", f"give {flag} a file name")
+    check_output_dir(path.parent if str(path.parent) else Path("."), flag)
+    return path
+
+
+def check_output_dir(path: str | Path, flag: str) -> Path:
+    """Create ``path`` (or check it) and check a file can be written in it."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"{flag} {path} is a file, not a folder",
+                          f"give {flag} a folder (it is created when missing)")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=path, prefix=".write-check-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise OutputError(f"{flag} {path} is not writable ({exc.strerror or exc})",
+                          f"give {flag} a writable folder") from None
+    return path
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     path = Path(path)
+    try:
+        return _atomic_write(path, data)
+    except OutputError:
+        raise
+    except OSError as exc:
+        raise _cannot_write(path, exc) from None
+
+
+def _atomic_write(path: Path, data: bytes) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:

@@ -195,6 +195,13 @@ def _near_duplicate_thumbnails(out_dir: Path, leakage: dict, meta: dict, images:
                                  roots, reference_sha)
 
 
+def file_options(config: dict) -> dict:
+    """How image files are read: the bad-file rules of ``[data]``."""
+    d = config["data"]
+    return {"skip_bad": bool(d["skip_bad"]), "follow_symlinks": bool(d["follow_symlinks"]),
+            "max_pixels": int(d["max_image_pixels"])}
+
+
 def _train_if_asked(config: dict, out_dir: Path, quiet: bool) -> str:
     from audit.commands.train import train_and_save
     from model.recipes import get_recipe
@@ -202,8 +209,8 @@ def _train_if_asked(config: dict, out_dir: Path, quiet: bool) -> str:
     recipe = get_recipe(config["model"]["recipe"])
     target = out_dir / f"model-{recipe.name}.keras"
     say(f"training recipe {recipe.name!r} on {config['data']['eval']} -> {target}", quiet)
-    train_and_save(config["data"]["eval"], recipe, target, seed=config["seed"],
-                   skip_bad=config["data"]["skip_bad"], quiet=quiet)
+    train_and_save(config["data"]["eval"], recipe, target, seed=config["seed"], quiet=quiet,
+                   **file_options(config))
     return str(target)
 
 
@@ -249,16 +256,15 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
     clf = load_classifier(model_path, unsafe=config["model"]["unsafe"], classes=data_classes,
                           preprocessing=config["model"]["preprocessing"])
     warnings: list[str] = list(clf.assumptions)
-    data = load_dataset(config["data"]["eval"], clf.image_size,
-                        skip_bad=config["data"]["skip_bad"], classes=clf.classes)
+    files = file_options(config)
+    data = load_dataset(config["data"]["eval"], clf.image_size, classes=clf.classes, **files)
     warnings += [f"skipped unreadable {b.path}: {b.reason}" for b in data.bad]
     cal_dir = config["data"]["calibration"]
     eval_idx, cal_idx, source = choose_items(
         data, clf.meta, config["data"]["calibration_fraction"], seed)
     cal_data = None
     if cal_dir and cal_dir != "split":
-        cal_data = load_dataset(cal_dir, clf.image_size, skip_bad=config["data"]["skip_bad"],
-                                classes=clf.classes)
+        cal_data = load_dataset(cal_dir, clf.image_size, classes=clf.classes, **files)
         if source.startswith("held-out"):
             eval_idx = np.sort(np.concatenate([eval_idx, cal_idx]))
             source = "held-out items of the model's training data; calibration folder given"
@@ -280,8 +286,7 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
     severities = config["robustness"]["severities"]
     ood_data = None
     if config["data"]["ood"]:
-        ood_data = load_unlabelled(config["data"]["ood"], clf.image_size,
-                                   skip_bad=config["data"]["skip_bad"])
+        ood_data = load_unlabelled(config["data"]["ood"], clf.image_size, **files)
     n_cal = len(cal_set.paths)
     total = len(eval_idx) * (1 + len(names) * len(severities)) + n_cal + (
         len(ood_data.paths) if ood_data else 0)

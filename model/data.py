@@ -7,8 +7,11 @@ resized to a square of ``image_size`` pixels, into a ``uint8`` array of shape
 sorted by name, files sorted by name inside each class.
 
 Files that cannot be used are never dropped silently: a corrupt, truncated,
-zero-byte or non-image file raises :class:`~audit.errors.DataError` naming it,
-or, with ``skip_bad=True``, is left out and recorded in ``Dataset.bad``.
+zero-byte, unreadable or non-image file, an image over the pixel limit (a
+decompression bomb), a dangling or looping symbolic link, and a link to a file
+outside the data folder (unless ``follow_symlinks=True``, which records it)
+raises :class:`~audit.errors.DataError` naming it, or, with ``skip_bad=True``,
+is left out and recorded in ``Dataset.bad``.
 Hidden files (``.DS_Store``) and nested folders are recorded in
 ``Dataset.ignored``.
 """
@@ -35,6 +38,8 @@ _EMPTY_CLASS = "class folder {0} holds no images"
 _NESTED = "nested folder (only files directly in a class folder are read)"
 _LAYOUT_HINT = "expected one sub-folder per class, e.g. DIR/glass/img1.jpg"
 _BAD_FILE_HINT = "remove or replace it, or pass --skip-bad to skip and record it"
+#: Pillow's default decompression-bomb limit (pixels).
+DEFAULT_MAX_PIXELS = 89_478_485
 
 
 @dataclass(frozen=True)
@@ -81,6 +86,7 @@ class Dataset:
     bad: list[BadFile] = field(default_factory=list)
     ignored: list[BadFile] = field(default_factory=list)
     sha256: list[str] = field(default_factory=list)
+    links: list[BadFile] = field(default_factory=list)  # followed links: path, target
 
     @property
     def class_counts(self) -> dict[str, int]:
@@ -101,6 +107,7 @@ class Dataset:
             bad=self.bad,
             ignored=self.ignored,
             sha256=[self.sha256[i] for i in index] if self.sha256 else [],
+            links=self.links,
         )
 
     def describe(self) -> dict:
@@ -117,6 +124,7 @@ class Dataset:
             "imbalance_ratio": imbalance_ratio(counts),
             "bad_files": [vars(b) for b in self.bad],
             "ignored_files": [vars(b) for b in self.ignored],
+            "followed_links": [{"path": b.path, "target": b.reason} for b in self.links],
         }
 
 
@@ -138,18 +146,18 @@ def scan_folder(root: str | os.PathLike) -> tuple[list[str], list[tuple[str, str
     classes: list[str] = []
     files: list[tuple[str, str]] = []
     ignored: list[BadFile] = []
-    for entry in sorted(root.iterdir(), key=lambda p: p.name):
+    for entry in sorted(_listdir(root), key=lambda p: p.name):
         if entry.name.startswith("."):
             continue
         if not entry.is_dir():
             ignored.append(BadFile(entry.name, "file outside a class folder"))
             continue
         classes.append(entry.name)
-        for item in sorted(entry.iterdir(), key=lambda p: p.name):
+        for item in sorted(_listdir(entry), key=lambda p: p.name):
             rel = f"{entry.name}/{item.name}"
             if item.name.startswith("."):
                 ignored.append(BadFile(rel, "hidden file"))
-            elif item.is_dir():
+            elif item.is_dir() and not item.is_symlink():
                 ignored.append(BadFile(rel, _NESTED))
             else:
                 files.append((rel, entry.name))
@@ -158,15 +166,51 @@ def scan_folder(root: str | os.PathLike) -> tuple[list[str], list[tuple[str, str
     return classes, files, ignored
 
 
-def decode_image(path: str | os.PathLike, image_size: int) -> np.ndarray:
+def _listdir(folder: Path) -> list[Path]:
+    try:
+        return list(folder.iterdir())
+    except OSError as exc:
+        raise DataError(f"folder {folder} cannot be listed ({exc.strerror or exc})",
+                        "check its permissions") from None
+
+
+def link_problem(root: Path, path: Path, follow_symlinks: bool) -> tuple[str | None, str | None]:
+    """Why a symbolic link (``path`` or a folder above it inside ``root``) is a bad file.
+
+    Returns ``(problem, target)``: ``problem`` is None for a usable file; ``target``
+    is the resolved target of a followed link leaving ``root`` (to record), else None.
+    """
+    top = root.resolve()
+    inside = [path, *(p for p in path.parents if root in p.parents)]
+    if not any(p.is_symlink() for p in inside):
+        return None, None
+    try:
+        target = path.resolve(strict=True)
+    except FileNotFoundError:
+        return "dangling symbolic link (its target does not exist)", None
+    except (RuntimeError, OSError) as exc:
+        return f"symbolic link that cannot be resolved ({exc})", None
+    if top == target or top in target.parents:
+        return None, None
+    if not follow_symlinks:
+        return (f"symbolic link to {target}, outside the data folder; set [data] "
+                "follow_symlinks = true to allow such links"), None
+    return None, str(target)
+
+
+def decode_image(path: str | os.PathLike, image_size: int,
+                 max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
     """Decode one image file to RGB ``uint8`` of shape (image_size, image_size, 3).
 
     EXIF orientation is applied before resizing (bilinear, antialiased).
+    An image of more than ``max_pixels`` pixels is refused before it is decoded
+    (a decompression bomb).
 
     Raises
     ------
     DataError
-        If the file is empty, not an image, truncated or corrupt.
+        If the file is empty, unreadable, not an image, too large, truncated or
+        corrupt.
     """
     from PIL import Image, ImageOps, UnidentifiedImageError
 
@@ -177,18 +221,31 @@ def decode_image(path: str | os.PathLike, image_size: int) -> np.ndarray:
             f"expected one of {', '.join(IMAGE_EXTENSIONS)})",
             _BAD_FILE_HINT,
         )
-    if path.stat().st_size == 0:
+    try:
+        size = path.stat().st_size
+    except OSError as exc:
+        raise DataError(f"{path}: cannot be read ({exc.strerror or exc})", _BAD_FILE_HINT) \
+            from None
+    if size == 0:
         raise DataError(f"{path}: zero-byte file", _BAD_FILE_HINT)
+    if not os.access(path, os.R_OK):
+        raise DataError(f"{path}: not readable (permission denied)", _BAD_FILE_HINT)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("error", Image.DecompressionBombWarning)
+            Image.MAX_IMAGE_PIXELS = max_pixels
             with Image.open(path) as im:
                 im = ImageOps.exif_transpose(im)
                 im = im.convert("RGB").resize((image_size, image_size), Image.BILINEAR)
                 return np.asarray(im, dtype=np.uint8)
     except UnidentifiedImageError:
         raise DataError(f"{path}: not a readable image", _BAD_FILE_HINT) from None
-    except (OSError, SyntaxError, ValueError, Image.DecompressionBombWarning) as exc:
+    except (Image.DecompressionBombWarning, Image.DecompressionBombError) as exc:
+        raise DataError(f"{path}: image too large, a possible decompression bomb ({exc})",
+                        _BAD_FILE_HINT + "; or raise [data] max_image_pixels") from None
+    except PermissionError:
+        raise DataError(f"{path}: not readable (permission denied)", _BAD_FILE_HINT) from None
+    except (OSError, SyntaxError, ValueError, MemoryError) as exc:
         raise DataError(f"{path}: corrupt or truncated image ({exc})", _BAD_FILE_HINT) from None
 
 
@@ -218,6 +275,8 @@ def load_dataset(
     skip_bad: bool = False,
     classes: list[str] | None = None,
     workers: int = 4,
+    follow_symlinks: bool = False,
+    max_pixels: int = DEFAULT_MAX_PIXELS,
 ) -> Dataset:
     """Scan, decode and fingerprint an image folder.
 
@@ -234,6 +293,11 @@ def load_dataset(
         classes of the model that the data lacks are allowed (their count is 0).
     workers : int, default=4
         Decoding threads (PIL releases the GIL while decoding).
+    follow_symlinks : bool, default=False
+        Use links to files outside ``root`` (recorded in ``Dataset.links``)
+        instead of treating them as bad files.
+    max_pixels : int
+        Images with more pixels are bad files (decompression bombs).
 
     Raises
     ------
@@ -258,7 +322,8 @@ def load_dataset(
         if counts[c] == 0:
             raise DataError(_EMPTY_CLASS.format(root / c), "add images or remove the folder")
 
-    decoded, bad = _decode_all(root, [rel for rel, _ in files], image_size, skip_bad, workers)
+    decoded, bad, links = _decode_all(root, [rel for rel, _ in files], image_size, skip_bad,
+                                      workers, follow_symlinks, max_pixels)
     keep = [(f, d) for f, d in zip(files, decoded) if d is not None]
     kept_counts = Counter(c for (_, c), _ in keep)
     for c in found:
@@ -285,29 +350,40 @@ def load_dataset(
         bad=bad,
         ignored=ignored,
         sha256=hashes,
+        links=links,
     )
 
 
-def _decode_all(root: Path, rels: list[str], image_size: int, skip_bad: bool, workers: int
-                ) -> tuple[list[np.ndarray | None], list[BadFile]]:
-    """Decode files in parallel; bad ones raise, or become None and a BadFile."""
+def _decode_all(root: Path, rels: list[str], image_size: int, skip_bad: bool, workers: int,
+                follow_symlinks: bool = False, max_pixels: int = DEFAULT_MAX_PIXELS
+                ) -> tuple[list[np.ndarray | None], list[BadFile], list[BadFile]]:
+    """Decode files in parallel; bad ones raise, or become None and a BadFile.
 
-    def _decode(rel: str) -> np.ndarray | BadFile:
+    Also returns the followed links leaving ``root`` (path, target).
+    """
+
+    def _decode(rel: str) -> tuple[np.ndarray | BadFile, str | None]:
         try:
-            return decode_image(root / rel, image_size)
+            problem, target = link_problem(root, root / rel, follow_symlinks)
+            if problem:
+                raise DataError(f"{root / rel}: {problem}", _BAD_FILE_HINT)
+            return decode_image(root / rel, image_size, max_pixels), target
         except DataError as exc:
             if not skip_bad:
                 raise
-            return BadFile(rel, exc.message.split(": ", 1)[-1])
+            return BadFile(rel, exc.message.split(": ", 1)[-1]), None
 
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        decoded = list(pool.map(_decode, rels))
+        results = list(pool.map(_decode, rels))
+    decoded = [d for d, _ in results]
+    links = [BadFile(rel, t) for rel, (_, t) in zip(rels, results) if t is not None]
     bad = [d for d in decoded if isinstance(d, BadFile)]
-    return [None if isinstance(d, BadFile) else d for d in decoded], bad
+    return [None if isinstance(d, BadFile) else d for d in decoded], bad, links
 
 
 def load_unlabelled(root: str | os.PathLike, image_size: int, *, skip_bad: bool = False,
-                    workers: int = 4) -> Dataset:
+                    workers: int = 4, follow_symlinks: bool = False,
+                    max_pixels: int = DEFAULT_MAX_PIXELS) -> Dataset:
     """Every image under ``root`` (any depth), for out-of-distribution checks.
 
     Labels are all 0 and ``classes`` is ``["unknown"]``. Hidden files are
@@ -325,7 +401,8 @@ def load_unlabelled(root: str | os.PathLike, image_size: int, *, skip_bad: bool 
              else rels.append(rel))
     if not rels:
         raise DataError(f"folder {root} holds no images", "add images or drop the setting")
-    decoded, bad = _decode_all(root, rels, image_size, skip_bad, workers)
+    decoded, bad, links = _decode_all(root, rels, image_size, skip_bad, workers,
+                                      follow_symlinks, max_pixels)
     paths = [r for r, d in zip(rels, decoded) if d is not None]
     if not paths:
         raise DataError(f"folder {root} holds no readable images", "replace the bad files")
@@ -334,7 +411,7 @@ def load_unlabelled(root: str | os.PathLike, image_size: int, *, skip_bad: bool 
                    labels=np.zeros(len(paths), np.int64),
                    images=np.stack([d for d in decoded if d is not None]),
                    fingerprint=fingerprint_of(paths, hashes), bad=bad, ignored=ignored,
-                   sha256=hashes)
+                   sha256=hashes, links=links)
 
 
 def stratified_split(

@@ -78,13 +78,23 @@ def save_classifier(model, meta: dict, path: str | os.PathLike) -> dict:
             f"{path}: model files must end in .keras (or .h5 for the legacy format)",
             "choose an --out name like model.keras",
         )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
-    os.close(fd)
+    from audit.files import OutputError
+
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
+        os.close(fd)
+    except OSError as exc:
+        raise OutputError(f"cannot write {path}: {exc.strerror or exc}",
+                          "choose a writable --out") from None
     try:
         model.save(tmp)
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
+    except OSError as exc:
+        Path(tmp).unlink(missing_ok=True)
+        raise OutputError(f"cannot write {path}: {exc.strerror or exc}",
+                          "choose a writable --out") from None
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
@@ -107,11 +117,12 @@ def _read_metadata(path: Path) -> dict:
     except (OSError, ValueError) as exc:
         raise ModelError(f"{side}: unreadable metadata ({exc})", "delete or restore it") from None
     if not isinstance(meta, dict) or meta.get("format_version") != METADATA_VERSION:
+        version = meta.get("format_version") if isinstance(meta, dict) else None
         raise ModelError(
-            f"{side}: metadata format_version {meta.get('format_version')!r} is not "
-            f"{METADATA_VERSION}",
+            f"{side}: metadata format_version {version!r} is not {METADATA_VERSION}",
             "re-save the model with this version of waste-audit",
         )
+    _check_meta(meta, side)
     return meta
 
 
@@ -169,6 +180,39 @@ def _refuse_unsafe_h5(path: Path) -> None:
         )
 
 
+def check_model_file(path: str | os.PathLike) -> Path:
+    """A model path that exists, is readable and has a known suffix (no TensorFlow needed)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ModelError(f"model file {path} does not exist",
+                         "train one with `audit train` or pass the right --model path")
+    if path.suffix not in MODEL_SUFFIXES:
+        raise ModelError(f"{path}: unknown model format {path.suffix or '(none)'}",
+                         f"expected one of {', '.join(MODEL_SUFFIXES)}")
+    if not os.access(path, os.R_OK):
+        raise ModelError(f"model file {path} is not readable (permission denied)",
+                         "check its permissions")
+    return path
+
+
+def _check_meta(meta: dict, side: Path) -> None:
+    """The sidecar fields the audit relies on, with their types."""
+    classes = meta.get("classes")
+    size = meta.get("image_size")
+    if not (isinstance(classes, list) and len(classes) >= 2
+            and all(isinstance(c, str) and c for c in classes)
+            and len(set(classes)) == len(classes)):
+        raise ModelError(f"{side}: 'classes' must list at least 2 distinct class names. "
+                         f"Received `classes={str(classes)[:80]}`", "restore the sidecar")
+    if isinstance(size, bool) or not isinstance(size, int) or not 8 <= size <= 4096:
+        raise ModelError(f"{side}: 'image_size' must be an integer in 8..4096. "
+                         f"Received `image_size={size!r}`", "restore the sidecar")
+    if not isinstance(meta.get("preprocessing"), str):
+        raise ModelError(f"{side}: 'preprocessing' is missing", "restore the sidecar")
+    if meta.get("data") is not None and not isinstance(meta["data"], dict):
+        raise ModelError(f"{side}: 'data' must be a table", "restore the sidecar")
+
+
 def load_classifier(
     path: str | os.PathLike,
     *,
@@ -194,13 +238,7 @@ def load_classifier(
     ModelError
         Missing, unsafe or broken file; a sidecar that does not match it.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise ModelError(f"model file {path} does not exist",
-                         "train one with `audit train` or pass the right --model path")
-    if path.suffix not in MODEL_SUFFIXES:
-        raise ModelError(f"{path}: unknown model format {path.suffix or '(none)'}",
-                         f"expected one of {', '.join(MODEL_SUFFIXES)}")
+    path = check_model_file(path)
     meta = _read_metadata(path)
     digest = sha256_file(path)
     if meta and meta.get("model_sha256") != digest:
@@ -211,11 +249,23 @@ def load_classifier(
         )
     model = _load_keras(path, unsafe)
     assumptions: list[str] = []
-    shape = tuple(model.input_shape)
-    if len(shape) != 4 or shape[1] != shape[2] or shape[3] != 3:
+    shape = model.input_shape
+    if not isinstance(shape, tuple) or len(shape) != 4 or shape[1] != shape[2] \
+            or shape[3] != 3:
         raise ModelError(f"{path}: input shape {shape} is not (None, s, s, 3)",
                          "waste-audit audits square RGB image classifiers")
-    n_out = int(model.output_shape[-1])
+    if shape[1] is None:
+        if not meta:
+            raise ModelError(f"{path}: input shape {shape} has no fixed image size and no "
+                             "sidecar gives one",
+                             "save the model with a fixed input size, or add a sidecar "
+                             "with image_size")
+        shape = (None, meta["image_size"], meta["image_size"], 3)
+    out_shape = model.output_shape
+    if not isinstance(out_shape, tuple) or len(out_shape) != 2 or out_shape[-1] is None:
+        raise ModelError(f"{path}: output shape {out_shape} is not (None, n_classes)",
+                         "audit a classifier with one probability or logit vector output")
+    n_out = int(out_shape[-1])
     if meta:
         model_classes = list(meta["classes"])
         prep = preprocessing or meta["preprocessing"]

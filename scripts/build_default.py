@@ -58,7 +58,7 @@ def main() -> None:
         model_dir = DEFAULT / "model"
         model_dir.mkdir(parents=True, exist_ok=True)
         meta = train_and_save(train_dir, get_recipe("tiny"), model_dir / "tiny.keras",
-                              seed=args.seed, quiet=False)
+                              seed=args.seed, quiet=False, follow_symlinks=True)
     side = Path(str(model_dir / "tiny.keras") + ".json")
     # The training folder was temporary; keep the provenance, not the temp path.
     import json

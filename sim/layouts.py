@@ -99,16 +99,31 @@ def seed_proxy_energy(x: float, y: float) -> float:
     return SEED_COST_PER_UNIT * math.hypot(x, y)
 
 
+def _number(value, positive: bool = False) -> float:
+    import math
+
+    if isinstance(value, bool) or not isinstance(value, (int, float)) \
+            or not math.isfinite(value) or (positive and value <= 0):
+        raise ValueError(f"not a finite{' positive' if positive else ''} number: {value!r}")
+    return float(value)
+
+
+def _xy(value) -> tuple[float, float]:
+    if not isinstance(value, (list, tuple)) or len(value) != 2:
+        raise ValueError(f"not a pair [x, y]: {value!r}")
+    return _number(value[0]), _number(value[1])
+
+
 def layout_from_config(sim_cfg: dict, classes: list[str]) -> Layout:
     """The named layout, or ``[sim.custom]`` when ``layout = "custom"``; validated."""
     name = sim_cfg.get("layout", "seed")
     if name == "custom":
         c = sim_cfg.get("custom") or {}
         try:
-            layout = Layout("custom", float(c.get("unit_m", 1.0)), tuple(c["pick"]),
-                            {k: tuple(v) for k, v in c["bins"].items()},
-                            float(c.get("bin_side_m", BIN_SIDE_M)))
-        except (KeyError, TypeError, ValueError) as exc:
+            layout = Layout("custom", _number(c.get("unit_m", 1.0), True), _xy(c["pick"]),
+                            {str(k): _xy(v) for k, v in c["bins"].items()},
+                            _number(c.get("bin_side_m", BIN_SIDE_M), True))
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise ConfigError(f"[sim.custom] needs pick = [x, y] and bins = {{class = [x, y], "
                               f"review = [x, y]}} ({exc})") from None
     elif name in LAYOUTS:

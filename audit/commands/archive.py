@@ -11,7 +11,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                        ("show", "an entry's record and summary"),
                        ("verify", "check the hash chain (edited, inserted or deleted entries)"),
                        ("approve", "mark an entry as the approved baseline")):
-        a = sub.add_parser(name, help=text, description=text)
+        a = sub.add_parser(name, help=text, description=text, allow_abbrev=False)
         a.add_argument("archive", help="archive folder")
         if name in ("show", "approve"):
             a.add_argument("entry", help="entry name (a unique prefix, or 'latest')")

@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
+import shutil
+import uuid
+from pathlib import Path
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -38,7 +43,7 @@ def resolve_config(args: argparse.Namespace) -> tuple[dict, str]:
     """The effective config and where it came from."""
     from pathlib import Path
 
-    from audit.config import DEFAULT_CONFIG, apply_overrides, load_config
+    from audit.config import DEFAULT_CONFIG, DEFAULT_MODEL, apply_overrides, load_config
 
     if args.config:
         source = args.config
@@ -55,7 +60,64 @@ def resolve_config(args: argparse.Namespace) -> tuple[dict, str]:
         archive=args.archive, no_sim=args.no_sim)
     if args.no_report:
         config["report"]["enabled"] = False
+    if not (config["model"]["path"] or config["model"]["recipe"]) and config["data"]["eval"]:
+        # A data folder alone is audited with the shipped model (and says so).
+        config["model"]["path"] = str(DEFAULT_MODEL)
+        source = (source or "(defaults and flags)") + (
+            f"; no --model given, using the shipped model {DEFAULT_MODEL} (tiny recipe, "
+            "MobileNetV2 0.35 at 96 px)")
     return config, source or "(defaults and flags)"
+
+
+def preflight(config: dict, args: argparse.Namespace) -> None:
+    """Every path and value checked before TensorFlow is imported or an image decoded.
+
+    Cheap on purpose: a usage error answers in well under a second, not after
+    minutes of work.
+    """
+    from pathlib import Path
+
+    from audit.errors import ConfigError, DataError
+    from audit.files import OutputError, check_output_dir, check_output_file
+    from model.data import scan_folder
+    from model.store import check_model_file
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"--out {out} is a file", "give --out a folder (created when missing)")
+    if out.resolve() == Path.cwd().resolve() or out.resolve() in Path.cwd().resolve().parents:
+        raise OutputError(f"--out {out} is the current folder or one above it",
+                          "give --out a folder of its own, e.g. --out audit-out")
+    if out.is_dir() and any(out.iterdir()) and not (out / "results.json").is_file():
+        raise OutputError(f"--out {out} exists, is not empty and holds no earlier audit "
+                          "(results.json); it is replaced whole by the new audit",
+                          "give a new folder or an earlier audit's folder")
+    check_output_dir(out.parent if str(out.parent) else Path("."), "--out's parent folder")
+    if config["report"]["archive"]:
+        check_output_dir(config["report"]["archive"], "--archive")
+    if args.junit:
+        check_output_file(args.junit, "--junit")
+    if not config["data"]["eval"]:
+        raise ConfigError("no evaluation data: pass --data DIR or set [data].eval")
+    scan_folder(config["data"]["eval"])
+    cal = config["data"]["calibration"]
+    if cal and cal != "split":
+        scan_folder(cal)
+    if config["data"]["ood"] and not Path(config["data"]["ood"]).is_dir():
+        raise DataError(f"--ood folder {config['data']['ood']} does not exist",
+                        "pass a folder of images of materials the model never saw")
+    if config["model"]["path"]:
+        check_model_file(config["model"]["path"])
+    if config["robustness"]["baseline"]:
+        from audit.results import load_results
+
+        load_results(config["robustness"]["baseline"])
+    if config["sim"]["enabled"]:
+        from sim.layouts import LayoutClassesError, layout_from_config
+
+        # Which classes need a bin is known once the model is loaded.
+        with contextlib.suppress(LayoutClassesError):
+            layout_from_config(config["sim"], [])
 
 
 def unchanged_since(config: dict) -> str | None:
@@ -83,12 +145,8 @@ def unchanged_since(config: dict) -> str | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from audit.gate import load_rules
     from audit.progress import say
-    from audit.results import to_jsonable, write_results
-    from audit.runner import run_audit
     from audit.summary import summary_table
 
     config, source = resolve_config(args)
@@ -97,6 +155,7 @@ def run(args: argparse.Namespace) -> int:
     # The rules are read (and every metric checked) before the audit: the verdict is
     # always evaluated, and enforced (exit 1) only with --gate.
     rules = load_rules(args.rules or config["thresholds"]["rules_file"])
+    preflight(config, args)
     if args.if_changed:
         from audit.errors import ConfigError
 
@@ -108,33 +167,17 @@ def run(args: argparse.Namespace) -> int:
                   "fingerprint); skipped")
             return 0
     out = Path(args.out)
-    # Plain JSON types from here on: the sim, the gate, the report and the archive all read
-    # exactly what results.json will hold.
-    results = to_jsonable(run_audit(config, out, quiet=args.quiet))
-    if config["sim"]["enabled"]:
-        from sim.layouts import LayoutClassesError
-        from sim.section import simulate
-
-        say("replaying the sorting stream on the simulated arm", args.quiet)
-        try:
-            results["sim"] = to_jsonable(simulate(results, config["sim"], config["seed"]))
-        except LayoutClassesError as exc:
-            results["warnings"].append(f"arm simulation skipped: {exc}")
-            say(f"warning: arm simulation skipped: {exc}", args.quiet)
-    from audit.commands.gate import apply_gate, write_junit
-    from audit.verdict import verdict_flags
-
-    baseline = config["robustness"]["baseline"] or ("approved" if archive else None)
-    outcome = to_jsonable(apply_gate(results, rules, baseline, archive, args.strict))
-    outcome["enforced"] = bool(args.gate)
-    results["gate"] = outcome
-    results["flags"] = verdict_flags(results)
-    path = write_results(results, out / "results.json")
+    staging = out.parent / f".{out.name}.tmp-{uuid.uuid4().hex[:12]}"
+    try:
+        results = _audit_into(staging, config, rules, args, archive)
+        publish(staging, out)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    path = out / "results.json"
+    outcome = results["gate"]
     if config["report"]["enabled"]:
-        from reports.render import write_report
-
-        report = write_report(results, out, out / "report.html")
-        say(f"report: {report.resolve()}", args.quiet)
+        say(f"report: {(out / 'report.html').resolve()}", args.quiet)
     if archive:
         from reports.archive import Archive
 
@@ -142,6 +185,7 @@ def run(args: argparse.Namespace) -> int:
         say(f"archived as {entry}", args.quiet)
     print(summary_table(results))
     if args.gate:
+        from audit.commands.gate import write_junit
         from audit.gate import format_table
 
         print(format_table(outcome))
@@ -153,3 +197,56 @@ def run(args: argparse.Namespace) -> int:
 
         return status_codes.GATE_FAILED
     return 0
+
+
+def _audit_into(staging, config: dict, rules, args: argparse.Namespace, archive) -> dict:
+    """The whole audit, written into ``staging``; the results (plain JSON types)."""
+    from audit.commands.gate import apply_gate
+    from audit.progress import say
+    from audit.results import to_jsonable, write_results
+    from audit.runner import run_audit
+    from audit.verdict import verdict_flags
+
+    # Plain JSON types from here on: the sim, the gate, the report and the archive all read
+    # exactly what results.json will hold.
+    results = to_jsonable(run_audit(config, staging, quiet=args.quiet))
+    model_path = results["model"]["path"]
+    if model_path.startswith(str(staging)):  # a model trained by --recipe travels with out
+        results["model"]["path"] = str(Path(args.out) / Path(model_path).name)
+    if config["sim"]["enabled"]:
+        from sim.layouts import LayoutClassesError
+        from sim.section import simulate
+
+        say("replaying the sorting stream on the simulated arm", args.quiet)
+        try:
+            results["sim"] = to_jsonable(simulate(results, config["sim"], config["seed"]))
+        except LayoutClassesError as exc:
+            results["warnings"].append(f"arm simulation skipped: {exc}")
+            say(f"warning: arm simulation skipped: {exc}", args.quiet)
+    baseline = config["robustness"]["baseline"] or ("approved" if archive else None)
+    outcome = to_jsonable(apply_gate(results, rules, baseline, archive, args.strict))
+    outcome["enforced"] = bool(args.gate)
+    results["gate"] = outcome
+    results["flags"] = verdict_flags(results)
+    write_results(results, staging / "results.json")
+    if config["report"]["enabled"]:
+        from reports.render import write_report
+
+        write_report(results, staging, staging / "report.html")
+    return results
+
+
+def publish(staging, out) -> None:
+    """Put a finished audit folder in place of ``out``, keeping the old one until then.
+
+    Two renames: the old output moves aside, the new one takes its name, the old one
+    is removed. A reader sees the old audit or the new one, never a mix of both.
+    """
+    out = Path(out)
+    old = None
+    if out.exists():
+        old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:12]}"
+        os.rename(out, old)
+    os.rename(staging, out)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)

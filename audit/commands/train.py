@@ -19,6 +19,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="backbone weights: imagenet (default), none, or a .h5 path")
     p.add_argument("--skip-bad", action="store_true",
                    help="skip unreadable images and record them instead of failing")
+    p.add_argument("--follow-symlinks", action="store_true",
+                   help="use symbolic links to files outside --data (recorded in the sidecar)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -30,7 +32,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--epochs must be >= 1. Received `--epochs={args.epochs}`")
     recipe = get_recipe(args.recipe).with_overrides(epochs=args.epochs)
     meta = train_and_save(args.data, recipe, args.out, seed=args.seed, weights=args.weights,
-                          skip_bad=args.skip_bad, quiet=args.quiet)
+                          skip_bad=args.skip_bad, follow_symlinks=args.follow_symlinks,
+                          quiet=args.quiet)
     m = meta["metrics"]
     held = "test" if "test" in m else "val"
     worst = min((r, c) for c, r in m[held]["recall"].items() if r is not None)
@@ -41,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def train_and_save(data_dir, recipe, out, *, seed=0, weights="imagenet", skip_bad=False,
-                   quiet=True) -> dict:
+                   quiet=True, follow_symlinks=False, max_pixels=None) -> dict:
     """Load ``data_dir``, train ``recipe``, save model + sidecar to ``out``; return the sidecar."""
     from pathlib import Path
 
@@ -55,13 +58,21 @@ def train_and_save(data_dir, recipe, out, *, seed=0, weights="imagenet", skip_ba
     out = Path(out)
     if out.suffix not in (".keras", ".h5"):
         raise ConfigError(f"--out must end in .keras (or .h5). Received `--out={out}`")
+    # Before TensorFlow and minutes of training: the output place and the data layout.
+    from audit.files import check_output_file
+    from model.data import scan_folder
+
+    check_output_file(out, "--out")
+    scan_folder(data_dir)
     from audit.tf_quiet import import_tensorflow
 
     import_tensorflow()
     started = utc_now()
     t0 = time.perf_counter()
     say(f"loading {data_dir} at {recipe.image_size} px", quiet)
-    data = load_dataset(data_dir, recipe.image_size, skip_bad=skip_bad)
+    data = load_dataset(data_dir, recipe.image_size, skip_bad=skip_bad,
+                        follow_symlinks=follow_symlinks,
+                        **({"max_pixels": max_pixels} if max_pixels else {}))
     for b in data.bad:
         say(f"skipped {b.path}: {b.reason}", quiet)
     n_train = round(len(data.paths) * recipe.split[0])
