@@ -78,7 +78,14 @@ def load_results(path: str | Path) -> dict:
         raise ResultsError(f"results file {path} does not exist",
                            "run `audit run` first or pass the right path") from None
     except (OSError, UnicodeDecodeError, ValueError) as exc:
-        raise ResultsError(f"{path}: not valid JSON ({exc})",
+        raise ResultsError(f"{path}: not valid JSON ({str(exc)[:120]})",
                            "re-run the audit to regenerate it") from None
-    validate(data, str(path))
+    except RecursionError:
+        raise ResultsError(f"{path}: JSON nested too deeply to be a results file",
+                           "re-run the audit to regenerate it") from None
+    try:
+        validate(data, str(path))
+    except RecursionError:
+        raise ResultsError(f"{path}: nested too deeply to be a results file",
+                           "re-run the audit to regenerate it") from None
     return data

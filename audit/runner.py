@@ -195,6 +195,19 @@ def _near_duplicate_thumbnails(out_dir: Path, leakage: dict, meta: dict, images:
                                  roots, reference_sha)
 
 
+def _check_sizes(n_eval: int, n_cal: int, leaked: bool, source: str) -> None:
+    """Enough items to score and to calibrate on, before any forward pass."""
+    from audit.errors import DataError
+
+    if n_eval >= 1 and n_cal >= 2:
+        return
+    why = " after excluding training images" if leaked else ""
+    raise DataError(f"too few items to audit{why}: {n_eval} evaluation and {n_cal} "
+                    f"calibration items (need >= 1 and >= 2) from the {source}",
+                    "audit a larger folder, raise [data].calibration_fraction or give a "
+                    "[data].calibration folder")
+
+
 def file_options(config: dict) -> dict:
     """How image files are read: the bad-file rules of ``[data]``."""
     d = config["data"]
@@ -280,6 +293,7 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
     timings["leakage_s"] = time.perf_counter() - t_leak
     eval_idx = eval_idx[keep_eval]
     cal_set = cal_set.subset(keep_cal)
+    _check_sizes(len(eval_idx), len(cal_set.paths), len(keep_cal) < len(cal_idx), source)
     timings["load_s"] = time.perf_counter() - t0
 
     names = config["robustness"]["corruptions"]
@@ -339,13 +353,6 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
     robustness["parameters"] = corr.describe(names, clf.image_size)
     robustness["severities"] = list(severities)
     cal_cfg = config["calibration"]
-    if len(y_cal) < 2:
-        dropped = len(cal_idx) - len(y_cal) if cal_folder is None else 0
-        why = f" after excluding {dropped} training images" if dropped > 0 else ""
-        raise ConfigError(f"calibration split has {len(y_cal)} items{why}; temperature "
-                          "scaling needs at least 2",
-                          "add data, raise [data].calibration_fraction or give a "
-                          "[data].calibration folder")
     calibration = calibration_report(
         cal.logits, y_cal, clean.logits, y_eval, n_bins=int(cal_cfg["bins"]),
         target_accuracy=float(cal_cfg["target_accuracy"]),

@@ -22,9 +22,9 @@ from model.recipes import Recipe
 
 _ALPHAS = (0.35, 0.5, 0.75, 1.0, 1.3, 1.4)
 _WEIGHTS_HINT = (
-    "set KERAS_HOME to a Keras cache holding "
-    "models/mobilenet_v2_weights_tf_dim_ordering_tf_kernels_{alpha}_224_no_top.h5, "
-    "connect to the internet, or pass --weights PATH"
+    "offline: put mobilenet_v2_weights_tf_dim_ordering_tf_kernels_{alpha}_224_no_top.h5 in "
+    "$KERAS_HOME/models/ (default ~/.keras/models/) and set KERAS_HOME to that cache, or "
+    "connect to the internet once; `audit train` also takes --weights PATH"
 )
 
 
@@ -62,7 +62,8 @@ def build_backbone(image_size: int, alpha: float, weights: str | None):
             ref = app(input_shape=(224, 224, 3), alpha=alpha, include_top=False, weights="imagenet")
         except Exception as exc:  # Keras raises bare Exception on a failed download.
             raise ModelError(
-                f"could not load ImageNet weights for MobileNetV2 alpha {alpha} ({exc})",
+                f"could not load ImageNet weights for MobileNetV2 alpha {alpha} "
+                f"({str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__})",
                 _WEIGHTS_HINT.format(alpha=alpha),
             ) from None
         if image_size == 224:

@@ -21,6 +21,10 @@ def run(args: argparse.Namespace) -> int:
     from audit.results import load_results
     from reports.compare import compare, format_table, render_html
 
+    if args.html:
+        from audit.files import check_output_file
+
+        check_output_file(args.html, "--html")
     a, b = load_results(args.a), load_results(args.b)
     rows, method = compare(a, b)
     print(format_table(rows, args.a, args.b, method))

@@ -66,6 +66,10 @@ def run(args: argparse.Namespace) -> int:
 
     # The rules first: a bad rules file is refused before any results are read.
     rules = None if args.list_metrics else load_rules(args.rules)
+    if args.junit:
+        from audit.files import check_output_file
+
+        check_output_file(args.junit, "--junit")
     results = load_results(args.results)
     if rules is None:
         print("\n".join(metric_names(metric_namespace(results))))

@@ -13,13 +13,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from audit.files import check_output_file
     from audit.results import load_results
     from reports.render import write_report
 
     path = Path(args.results)
     folder = path if path.is_dir() else path.parent
+    out = check_output_file(Path(args.out) if args.out else folder / "report.html", "--out")
     results = load_results(path)
-    out = Path(args.out) if args.out else folder / "report.html"
     written = write_report(results, folder, out)
     print(f"report: {written.resolve()} ({written.stat().st_size / 1024:.0f} KiB)")
     return 0

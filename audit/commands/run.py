@@ -150,12 +150,12 @@ def run(args: argparse.Namespace) -> int:
     from audit.summary import summary_table
 
     config, source = resolve_config(args)
-    say(f"config: {source}", args.quiet)
     archive = config["report"]["archive"]
     # The rules are read (and every metric checked) before the audit: the verdict is
     # always evaluated, and enforced (exit 1) only with --gate.
     rules = load_rules(args.rules or config["thresholds"]["rules_file"])
     preflight(config, args)
+    say(f"config: {source}", args.quiet)
     if args.if_changed:
         from audit.errors import ConfigError
 
