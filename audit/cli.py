@@ -91,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
         return status_codes.UNKNOWN_ERROR
 
 
-def _one_line(text: str, limit: int = 600) -> str:
+def _one_line(text: str, limit: int = 280) -> str:
     """Messages stay on one line: newlines folded, very long values cut."""
     text = " ".join(text.split())
     return text if len(text) <= limit else text[: limit - 1] + "…"

@@ -288,3 +288,39 @@ def format_value(value, unit: str) -> str:
 def format_metric(path: str, value) -> str:
     metric = lookup(path)
     return format_value(value, metric.unit if metric else "1")
+
+
+def type_problems(space: dict, limit: int = 1) -> list[str]:
+    """Paths of the catalogue whose value in ``space`` is not a number (or null).
+
+    ``space`` is :func:`audit.gate.metric_namespace` of a results.json. Every reader
+    (gate, report, compare) may then do arithmetic on any catalogue metric present.
+    """
+    import math
+
+    problems: list[str] = []
+
+    def walk(node, segments: list[str], where: str) -> None:
+        if len(problems) >= limit:
+            return
+        if not segments:
+            ok = node is None or (isinstance(node, (int, float)) and not isinstance(node, bool)
+                                  and math.isfinite(node))
+            if not ok:
+                problems.append(f"{where} must be a number or null, not {str(node)[:40]!r}")
+            return
+        if node is None:
+            return
+        if not isinstance(node, dict):
+            problems.append(f"{where} must be an object, not {type(node).__name__}")
+            return
+        seg, rest = segments[0], segments[1:]
+        regex = _segment_regex(seg)
+        keys = [k for k in node if regex.match(str(k))] if _PLACEHOLDER.search(seg) else (
+            [seg] if seg in node else [])
+        for k in keys:
+            walk(node[k], rest, f"{where}.{k}" if where else str(k))
+
+    for metric in CATALOGUE:
+        walk(space, metric.pattern.split("."), "")
+    return problems

@@ -42,9 +42,48 @@ def to_jsonable(obj):
     return obj
 
 
+#: Deeper documents are refused before any reader walks them (results.json is ~8 deep).
+MAX_DEPTH = 64
+
+
+def _too_deep(doc) -> bool:
+    stack = [(doc, 1)]
+    while stack:
+        node, depth = stack.pop()
+        if depth > MAX_DEPTH:
+            return True
+        if isinstance(node, dict):
+            stack.extend((v, depth + 1) for v in node.values())
+        elif isinstance(node, list):
+            stack.extend((v, depth + 1) for v in node)
+    return False
+
+
+def _cross_problems(results: dict) -> list[str]:
+    """What the schema cannot say: names that must agree between sections."""
+    classes = set(results["model"]["classes"])
+    rob = results["checks"]["robustness"]
+    for name in rob["corruption_names"]:
+        entry = rob.get(name)
+        if not isinstance(entry, dict):
+            return [f"checks/robustness/{name} is missing (listed in corruption_names)"]
+        for sev in rob["severities"]:
+            if not isinstance(entry.get(f"severity_{sev}"), dict):
+                return [f"checks/robustness/{name}/severity_{sev} is missing"]
+    for k, item in enumerate(results["items"]):
+        if item["true"] not in classes or item["pred"] not in classes:
+            return [f"items/{k}: class {item['true']!r} or {item['pred']!r} is not one of the "
+                    "model's classes"]
+    return []
+
+
 def validate(results: dict, source: str = "results") -> None:
-    """Raise ResultsError unless ``results`` matches the schema."""
+    """Raise ResultsError unless ``results`` matches the schema (and the cross checks)."""
     import jsonschema
+
+    if _too_deep(results):
+        raise ResultsError(f"{source}: nested deeper than {MAX_DEPTH} levels, not a results "
+                           "file", "re-run the audit to regenerate it")
 
     version = results.get("schema_version") if isinstance(results, dict) else None
     if not isinstance(version, str) or version.split(".")[0] != SCHEMA_VERSION.split(".")[0]:
@@ -57,7 +96,14 @@ def validate(results: dict, source: str = "results") -> None:
     if error is not None:
         where = "/".join(str(p) for p in error.absolute_path) or "(top level)"
         raise ResultsError(f"{source}: does not match the results schema at {where}: "
-                           f"{error.message[:200]}", "re-run the audit to regenerate it")
+                           f"{error.message[:120]}", "re-run the audit to regenerate it")
+    # Beyond the schema file: every metric of the catalogue present is a number or null.
+    from audit.gate import metric_namespace
+    from audit.metrics import type_problems
+
+    problems = type_problems(metric_namespace(results)) + _cross_problems(results)
+    if problems:
+        raise ResultsError(f"{source}: {problems[0]}", "re-run the audit to regenerate it")
 
 
 def write_results(results: dict, path: str | Path) -> Path:

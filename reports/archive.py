@@ -122,6 +122,10 @@ class Archive:
                 problems.append(f"{_LOG} line {n} is not a valid log line ({exc})")
         return lines, problems
 
+    def is_legacy(self) -> bool:
+        """An archive of the format before the log (chain.json), not yet converted."""
+        return self._legacy()
+
     def _legacy(self) -> bool:
         return not self.log_path.is_file() and (self.root / _LEGACY_CHAIN).is_file()
 
@@ -459,9 +463,11 @@ class Archive:
         for e in self.entries():
             name = e.name.removeprefix(_TMP)
             summary = self.summary(e)
+            needed = ("created_at", "model", "model_sha256", "data_fingerprint", "worst_class")
+            damaged = summary is None or not all(isinstance(summary.get(k), str) for k in needed)
             rows.append({"entry": name, "approved": name == approved,
-                         "has_report": (e / "report.html").is_file(),
-                         "damaged": summary is None, **(summary or {})})
+                         "has_report": (e / "report.html").is_file(), "damaged": damaged,
+                         **({} if damaged else summary)})
         return atomic_write_text(self.root / "index.html", render_index(rows, str(self.root)))
 
 

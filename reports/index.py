@@ -10,10 +10,11 @@ def render_index(rows: list[dict], root: str) -> str:
     from reports.render import _environment
 
     trend = None
-    if rows:
-        trend = charts.trend([r["created_at"] for r in rows], {
-            "accuracy": [r["accuracy"] for r in rows],
-            "worst-class recall": [r["worst_recall"] for r in rows],
-            "ECE": [r["ece"] for r in rows]})
+    whole = [r for r in rows if not r.get("damaged")]
+    if whole:
+        trend = charts.trend([r["created_at"] for r in whole], {
+            "accuracy": [r["accuracy"] for r in whole],
+            "worst-class recall": [r["worst_recall"] for r in whole],
+            "ECE": [r["ece"] for r in whole]})
     return _environment().get_template("index.html.jinja2").render(rows=rows, root=root,
                                                                    trend=trend)

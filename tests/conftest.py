@@ -76,3 +76,18 @@ def tiny_model_file(tmp_path_factory) -> Path:
     out = tmp / "tiny.keras"
     train_and_save(data, tiny_recipe(), out, seed=0, weights="none")
     return out
+
+
+# Property-based tests: a short run by default; `pytest --hypothesis-profile=long` runs more.
+try:
+    from hypothesis import HealthCheck, settings
+
+    _quiet = [HealthCheck.too_slow, HealthCheck.function_scoped_fixture,
+              HealthCheck.data_too_large]
+    settings.register_profile("ci", max_examples=25, deadline=None,
+                              suppress_health_check=_quiet, derandomize=True)
+    settings.register_profile("long", max_examples=600, deadline=None,
+                              suppress_health_check=_quiet)
+    settings.load_profile("ci")
+except ModuleNotFoundError:  # hypothesis is a dev dependency; its tests skip without it
+    pass

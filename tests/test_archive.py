@@ -239,3 +239,11 @@ def test_a_tampered_legacy_archive_is_not_converted(tmp_path):
     assert any("unreadable" in p for p in Archive(root).verify())
     with pytest.raises(ArchiveError, match="cannot be converted"):
         Archive(root).add(audit, results)
+
+
+def test_a_damaged_entry_does_not_stop_the_next_append(archive):
+    arch, audit, results = archive
+    (arch.entries()[0] / "entry.json").write_text("{")
+    arch.add(audit, results)  # index.html is regenerated with the damaged row marked
+    assert "DAMAGED" in (arch.root / "index.html").read_text()
+    assert len(arch.entries()) == 4

@@ -42,9 +42,12 @@ def run(args: argparse.Namespace) -> int:
                       f"`audit archive verify`]")
                 continue
             try:
+                verdict = s["verdict"] or "not gated"
+                if s["verdict"] and not s.get("verdict_enforced", True):
+                    verdict = f"not gated (would {s['verdict']})"
                 print(f"{name}  {s['model']}  acc {100 * s['accuracy']:.1f}%  worst "
                       f"{s['worst_class']} {100 * (s['worst_recall'] or 0):.1f}%  "
-                      f"verdict {s['verdict'] or 'not gated'}{mark}")
+                      f"verdict {verdict}{mark}")
             except (KeyError, TypeError):
                 print(f"{name}  [DAMAGED: summary fields missing; run `audit archive verify`]")
         if rec is not None and approved is None:
@@ -74,6 +77,9 @@ def run(args: argparse.Namespace) -> int:
     if problems:
         print(f"archive {archive.root}: {len(problems)} problem(s) in {n} entries")
         return status_codes.GATE_FAILED
-    print(f"archive {archive.root}: {n} entries, every file and the hash chain intact"
+    what = ("results files and the old-format chain intact (files other than results.json "
+            "are covered once the next append converts the archive)" if archive.is_legacy()
+            else "every file and the hash chain intact")
+    print(f"archive {archive.root}: {n} entries, {what}"
           + (f"; it extends head {args.head[:16]}…" if args.head else ""))
     return status_codes.SUCCESS
