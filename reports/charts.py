@@ -71,9 +71,10 @@ def per_class_bars(per_class: dict, metric: str = "recall") -> str:
     fig, ax = plt.subplots(figsize=(5.5, 2.6))
     ax.bar(names, vals, color="#4c72b0")
     cis = [per_class[c].get(f"{metric}_ci") for c in names]
-    if metric == "recall" and all(ci and ci[0] is not None for ci in cis):
-        lo = [v - ci[0] for v, ci in zip(vals, cis)]
-        hi = [ci[1] - v for v, ci in zip(vals, cis)]
+    if metric == "recall" and all(ci and None not in ci[:2] for ci in cis):
+        # An interval drawn around its point estimate; never negative lengths.
+        lo = [max(v - ci[0], 0.0) for v, ci in zip(vals, cis)]
+        hi = [max(ci[1] - v, 0.0) for v, ci in zip(vals, cis)]
         ax.errorbar(names, vals, yerr=[lo, hi], fmt="none", ecolor="black", capsize=3)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel(metric)

@@ -87,7 +87,7 @@ def test_nan_model_is_one_line_error(tmp_path, tiny_model_file, capsys):
     clf.model.get_layer("predictions").set_weights(weights)
     meta = {k: v for k, v in clf.meta.items() if k not in ("model_file", "model_sha256")}
     save_classifier(clf.model, meta, tmp_path / "nan.keras")
-    data = make_folder(tmp_path / "eval", per_class=4)
+    data = make_folder(tmp_path / "eval", per_class=4, seed=3)
     rc = main(["run", "--model", str(tmp_path / "nan.keras"), "--data", str(data),
                "--out", str(tmp_path / "o"), *FAST])
     err = capsys.readouterr().err
