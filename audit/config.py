@@ -22,6 +22,9 @@ Sections (all optional; see ``audit/default/audit.toml`` for a full example):
   velocity limits), ``tcp_speed_limit`` (m/s, none by default), ``reach_tolerance`` (m),
   ``max_steps_per_move``, ``optimise_layout``.
 - ``[report]``: ``enabled``, ``archive`` (folder).
+- ``[run]``: ``engine`` ("auto" | "keras" | "litert": the forward engine; auto uses
+  LiteRT when it agrees with Keras on the calibration items), ``engine_tolerance``
+  (largest logit difference that still agrees).
 
 Relative paths in a file are relative to that file's folder.
 """
@@ -45,6 +48,7 @@ DEFAULT_MODEL = DEFAULT_DIR / "model" / "tiny.keras"
 DEFAULTS: dict = {
     "seed": 0,
     "batch_size": 64,
+    "run": {"engine": "auto", "engine_tolerance": 1e-3},
     "model": {"path": None, "recipe": None, "unsafe": False, "preprocessing": None},
     "data": {"eval": None, "calibration": "split", "calibration_fraction": 0.3, "ood": None,
              "skip_bad": False, "leakage": "exclude", "near_duplicate_distance": 4,
@@ -227,6 +231,14 @@ def validate_config(config: dict) -> dict:
     target = config["calibration"]["target_accuracy"]
     if not 0 < target <= 1:
         raise ConfigError(f"calibration.target_accuracy must be in (0, 1]. Received `{target=}`")
+    from model.engines import ENGINES
+
+    if config["run"]["engine"] not in ENGINES:
+        raise ConfigError(f"run.engine must be one of {ENGINES}. "
+                          f"Received `engine={config['run']['engine']!r}`")
+    if not 0 <= config["run"]["engine_tolerance"] < 1:
+        raise ConfigError("run.engine_tolerance must be in [0, 1). "
+                          f"Received `engine_tolerance={config['run']['engine_tolerance']!r}`")
     alpha = config["fairness"]["alpha"]
     if not 0 < alpha < 1:
         raise ConfigError(f"fairness.alpha must be in (0, 1). Received `{alpha=}`")

@@ -250,7 +250,7 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
     from audit.provenance import library_versions, utc_now
     from audit.tf_quiet import import_tensorflow
     from model.data import load_dataset, load_unlabelled, scan_folder
-    from model.predict import compiled_logits
+    from model.engines import choose_engine
     from model.store import load_classifier
 
     started, t0 = utc_now(), time.perf_counter()
@@ -304,7 +304,13 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
     n_cal = len(cal_set.paths)
     total = len(eval_idx) * (1 + len(names) * len(severities)) + n_cal + (
         len(ood_data.paths) if ood_data else 0)
-    forward, has_logits = compiled_logits(clf.model, clf.preprocessing)
+    t_engine = time.perf_counter()
+    engine = choose_engine(clf, config["run"]["engine"], cal_set.images, bs,
+                           float(config["run"]["engine_tolerance"]))
+    forward, has_logits = engine.forward, engine.has_logits
+    if engine.record.get("fallback"):
+        warnings.append(f"forward engine: {engine.record['fallback']}; using keras")
+    timings["engine_s"] = time.perf_counter() - t_engine
     t1 = time.perf_counter()
     with bar(total, "forward passes", quiet) as advance:
         images = data.images[eval_idx]
@@ -406,6 +412,7 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
             "path": clf.path, "file": Path(clf.path).name, "sha256": clf.sha256,
             "classes": clf.classes, "image_size": clf.image_size,
             "preprocessing": clf.preprocessing, "logits_available": has_logits,
+            "engine": engine.record,
             "recipe": clf.meta.get("recipe"), "assumptions": clf.assumptions,
             "training": {k: clf.meta.get(k) for k in ("history", "metrics", "trained_at",
                                                       "weights", "seed", "wall_time_s")},

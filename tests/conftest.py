@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+# Converted LiteRT flatbuffers of test models go to a private cache, not the user's.
+os.environ.setdefault("WASTE_AUDIT_CACHE", tempfile.mkdtemp(prefix="waste-audit-test-cache-"))
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("WASTE_AUDIT_SHARED", ROOT.parent / "shared"))

@@ -1,0 +1,188 @@
+"""Forward engines behind one interface: ``keras`` and ``litert``.
+
+An engine maps raw RGB pixels (n, s, s, 3) in [0, 255] to the model's logits
+(or its probabilities when it has no softmax to read under), float32, batch by
+batch. ``keras`` is the model in one ``tf.function``. ``litert`` is the same
+computation (preprocessing included) converted once to a float32 TFLite
+flatbuffer and run by LiteRT's interpreter with XNNPACK on every core, about
+3x faster on this kind of CPU. The flatbuffer is cached by the model's sha256
+in the user's cache folder, never beside the model.
+
+Before an audit uses ``litert``, :func:`check_agreement` compares it with
+Keras on the calibration items: the same arg-max on every item and the largest
+logit difference under a tolerance, else the audit falls back to Keras and
+says why. Results therefore do not depend on the engine beyond that tolerance.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+ENGINES = ("auto", "keras", "litert")
+#: Largest |logit difference| between an engine and Keras that still counts as agreement.
+DEFAULT_TOLERANCE = 1e-3
+CONVERTER_VERSION = 2  # part of the cache key: bump when the conversion changes
+
+
+@dataclass
+class Engine:
+    """A forward function and what is known about how it was chosen."""
+
+    name: str
+    forward: Callable
+    has_logits: bool
+    record: dict = field(default_factory=dict)
+
+
+def cache_dir() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(os.environ.get("WASTE_AUDIT_CACHE", Path(base) / "waste-audit")) / "litert"
+
+
+def logits_model(model, preprocessing: str, image_size: int):
+    """A Keras model of raw pixels -> the logits the Keras engine computes.
+
+    Preprocessing becomes a ``Rescaling`` layer and a final ``Dense(softmax)``
+    becomes the same ``Dense`` without its activation (weights copied), so the
+    flatbuffer holds the whole computation. (Converting the engine's
+    ``tf.function`` directly gave NaN outputs here: its captured variables were
+    not frozen.)
+    """
+    import keras
+
+    last = model.layers[-1]
+    activation = getattr(getattr(last, "activation", None), "__name__", None)
+    pixels = keras.Input((image_size, image_size, 3), name="pixels")
+    scale = (1 / 127.5, -1.0) if preprocessing == "mobilenet" else (1 / 255.0, 0.0)
+    x = keras.layers.Rescaling(scale[0], offset=scale[1])(pixels)
+    if isinstance(last, keras.layers.Dense) and activation == "softmax":
+        z = keras.Model(model.input, last.input)(x)
+        dense = keras.layers.Dense(last.units, use_bias=last.use_bias)
+        out = dense(z)
+        dense.set_weights(last.get_weights())
+    elif isinstance(last, keras.layers.Softmax) or (
+            isinstance(last, keras.layers.Activation) and activation == "softmax"):
+        out = keras.Model(model.input, last.input)(x)
+    else:
+        out = model(x)
+    return keras.Model(pixels, out)
+
+
+def convert(model, preprocessing: str, image_size: int, key: str) -> Path:
+    """The cached float32 TFLite flatbuffer of :func:`logits_model` (converted on first use).
+
+    ``key`` names the model (its sha256 and how it is read); a cached file whose
+    own sha256 no longer matches its record is converted again.
+    """
+    import tensorflow as tf
+
+    from audit.files import atomic_write_bytes
+
+    path = cache_dir() / f"{key}-v{CONVERTER_VERSION}.tflite"
+    digest = path.with_suffix(".sha256")
+    if path.is_file() and digest.is_file() and \
+            hashlib.sha256(path.read_bytes()).hexdigest() == digest.read_text().strip():
+        return path
+    converter = tf.lite.TFLiteConverter.from_keras_model(
+        logits_model(model, preprocessing, image_size))
+    flat = converter.convert()
+    atomic_write_bytes(path, flat)
+    atomic_write_bytes(digest, hashlib.sha256(flat).hexdigest().encode())
+    return path
+
+
+def _interpreter(path: Path, threads: int):
+    try:
+        from ai_edge_litert.interpreter import Interpreter
+    except ModuleNotFoundError:  # TensorFlow's own (deprecated) interpreter
+        import tensorflow as tf
+
+        Interpreter = tf.lite.Interpreter  # noqa: N806
+    return Interpreter(model_path=str(path), num_threads=threads)
+
+
+def litert_forward(path: Path, threads: int | None = None) -> Callable:
+    """A forward function over a TFLite flatbuffer (resized to each batch's size)."""
+    interp = _interpreter(path, threads or os.cpu_count() or 1)
+    inp = interp.get_input_details()[0]
+    out = interp.get_output_details()[0]
+    state = {"n": None}
+
+    def forward(pixels) -> np.ndarray:
+        x = np.asarray(pixels, dtype=np.float32)
+        if state["n"] != len(x):
+            interp.resize_tensor_input(inp["index"], x.shape, strict=False)
+            interp.allocate_tensors()
+            state["n"] = len(x)
+        interp.set_tensor(inp["index"], x)
+        interp.invoke()
+        return interp.get_tensor(out["index"]).copy()
+
+    return forward
+
+
+def check_agreement(reference: np.ndarray, candidate: np.ndarray, tolerance: float) -> dict:
+    """Compare an engine's outputs with Keras' on the same items.
+
+    Parameters
+    ----------
+    reference, candidate : ndarray of shape (n, k)
+        Keras' and the engine's logits (or probabilities).
+    tolerance : float
+        Largest allowed absolute difference.
+
+    Returns
+    -------
+    dict: ``n``, ``argmax_equal`` (items with the same predicted class),
+    ``max_abs_diff``, ``tolerance`` and ``agrees``.
+    """
+    reference = np.asarray(reference, np.float64)
+    candidate = np.asarray(candidate, np.float64)
+    same = int(np.sum(reference.argmax(1) == candidate.argmax(1))) if len(reference) else 0
+    diff = float(np.max(np.abs(reference - candidate))) if len(reference) else 0.0
+    return {"n": int(len(reference)), "argmax_equal": same, "max_abs_diff": diff,
+            "tolerance": tolerance,
+            "agrees": bool(len(reference) and same == len(reference) and diff <= tolerance)}
+
+
+def choose_engine(clf, requested: str, check_images: np.ndarray, batch_size: int,
+                  tolerance: float = DEFAULT_TOLERANCE) -> Engine:
+    """The engine an audit runs on: ``litert`` when asked (or ``auto``) and it agrees.
+
+    ``check_images`` are the calibration items: both engines score them and
+    must agree (:func:`check_agreement`); any failure falls back to Keras with
+    the reason recorded in ``Engine.record["fallback"]``.
+    """
+    from model.predict import compiled_logits, run_batches
+
+    forward, has_logits = compiled_logits(clf.model, clf.preprocessing)
+    keras_engine = Engine("keras", forward, has_logits, {"requested": requested,
+                                                         "name": "keras"})
+    if requested == "keras":
+        return keras_engine
+    try:
+        key = f"{clf.sha256}-{clf.preprocessing}-{clf.image_size}-{int(has_logits)}"
+        path = convert(clf.model, clf.preprocessing, clf.image_size, key)
+        lite = litert_forward(path)
+        reference = run_batches(forward, check_images, batch_size)
+        candidate = run_batches(lite, check_images, batch_size)
+    except Exception as exc:  # the converter and interpreter raise many unrelated types
+        reason = f"conversion to LiteRT failed ({type(exc).__name__}: {str(exc)[:120]})"
+        keras_engine.record["fallback"] = reason
+        return keras_engine
+    agreement = check_agreement(reference, candidate, tolerance)
+    if not agreement["agrees"]:
+        keras_engine.record.update(agreement=agreement, fallback=(
+            f"LiteRT disagreed with Keras on the calibration items ({agreement['argmax_equal']}"
+            f" of {agreement['n']} same class, largest difference "
+            f"{agreement['max_abs_diff']:.2g} > {tolerance:g})"))
+        return keras_engine
+    return Engine("litert", lite, has_logits, {
+        "requested": requested, "name": "litert", "agreement": agreement,
+        "flatbuffer": path.name, "threads": os.cpu_count() or 1})
