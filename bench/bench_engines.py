@@ -1,0 +1,92 @@
+"""Forward engines side by side: raw img/s of keras and litert, and a full audit with each.
+
+    KERAS_HOME=../shared/keras .venv/bin/python bench/bench_engines.py MODEL [MODEL ...]
+
+For each model: raw throughput of each engine on the same 512 TrashNet images
+(batch 32), then (``--audit``) a full default audit (6 corruptions x 5
+severities, no sim, no report) of ../shared/data/trashnet with ``[run] engine =
+"keras"`` and with ``"auto"``, its wall time and whether the per-class numbers
+agree. Run it on a quiet machine: the two engines share the 2 cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import tempfile
+import time
+from pathlib import Path
+
+from _common import TRASHNET, subset
+
+
+def raw_rates(model_path: str, images_dir: Path) -> dict[str, float]:
+    from model.data import load_dataset
+    from model.engines import choose_engine
+    from model.predict import compiled_logits, run_batches
+    from model.store import load_classifier
+
+    clf = load_classifier(model_path)
+    images = load_dataset(images_dir, clf.image_size, classes=clf.classes).images[:512]
+    keras_forward, _ = compiled_logits(clf.model, clf.preprocessing)
+    lite = choose_engine(clf, "litert", images[:64], 32)
+    rates = {}
+    for name, forward in (("keras", keras_forward), (lite.name + "-engine", lite.forward)):
+        run_batches(forward, images[:64], 32)  # trace / allocate
+        t = time.perf_counter()
+        run_batches(forward, images, 32)
+        rates[name] = len(images) / (time.perf_counter() - t)
+    return rates
+
+
+def audit_times(model_path: str) -> dict:
+    from audit.config import DEFAULTS, apply_overrides
+    from audit.runner import run_audit
+
+    out = {}
+    for engine in ("keras", "auto"):
+        config = apply_overrides(copy.deepcopy(DEFAULTS), model_path=model_path,
+                                 data=str(TRASHNET))
+        config["run"]["engine"] = engine
+        config["sim"]["enabled"] = False
+        config["report"]["enabled"] = False
+        with tempfile.TemporaryDirectory() as tmp:
+            t = time.perf_counter()
+            res = run_audit(config, Path(tmp), quiet=True)
+            out[engine] = {"wall_s": time.perf_counter() - t, "timings": res["timings"],
+                           "per_class": res["checks"]["per_class"],
+                           "engine": res["model"]["engine"],
+                           "n_eval": res["data"]["eval"]["n_eval"]}
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("models", nargs="+")
+    ap.add_argument("--audit", action="store_true", help="also a full audit with each engine")
+    args = ap.parse_args()
+    from audit.tf_quiet import import_tensorflow
+
+    import_tensorflow()
+    with tempfile.TemporaryDirectory() as tmp:
+        images_dir = subset(Path(tmp) / "imgs", 520)
+        for m in args.models:
+            rates = raw_rates(m, images_dir)
+            print(f"{Path(m).name}: raw img/s " + ", ".join(f"{k} {v:.1f}" for k, v in
+                                                              rates.items()))
+    if args.audit:
+        for m in args.models:
+            a = audit_times(m)
+            k, lite = a["keras"], a["auto"]
+            same = all(abs(k["per_class"][c]["recall"] - lite["per_class"][c]["recall"]) < 1e-9
+                       for c in k["per_class"] if k["per_class"][c]["recall"] is not None)
+            print(f"{Path(m).name}: full audit of {k['n_eval']} items: keras {k['wall_s']:.1f} s "
+                  f"(forward {k['timings']['forward_s']:.1f} s), auto {lite['wall_s']:.1f} s "
+                  f"(forward {lite['timings']['forward_s']:.1f} s, engine set-up "
+                  f"{lite['timings']['engine_s']:.1f} s, engine {lite['engine']['name']}); "
+                  f"speed-up {k['wall_s'] / lite['wall_s']:.2f}x; per-class recall identical: "
+                  f"{same}")
+
+
+if __name__ == "__main__":
+    main()
