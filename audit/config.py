@@ -2,8 +2,9 @@
 
 Sections (all optional; see ``audit/default/audit.toml`` for a full example):
 
-- ``[model]``: ``path`` (a .keras/.h5 file) or ``recipe`` (train one first),
-  ``unsafe``, ``preprocessing``.
+- ``[model]``: ``path`` (a .keras/.h5/.tflite file) or ``recipe`` (train one first),
+  ``unsafe``, ``preprocessing``, ``deployed`` (the artifact a robot runs, e.g. an int8
+  .tflite from ``audit export``, scored beside the source model).
 - ``[data]``: ``eval`` (image folder), ``calibration`` ("split" or a folder),
   ``calibration_fraction``, ``ood`` (folder of materials the model never saw),
   ``skip_bad``, ``leakage`` ("exclude" | "flag" | "error": what to do with items
@@ -49,7 +50,8 @@ DEFAULTS: dict = {
     "seed": 0,
     "batch_size": 64,
     "run": {"engine": "auto", "engine_tolerance": 1e-3},
-    "model": {"path": None, "recipe": None, "unsafe": False, "preprocessing": None},
+    "model": {"path": None, "recipe": None, "unsafe": False, "preprocessing": None,
+              "deployed": None},
     "data": {"eval": None, "calibration": "split", "calibration_fraction": 0.3, "ood": None,
              "skip_bad": False, "leakage": "exclude", "near_duplicate_distance": 4,
              "follow_symlinks": False, "max_image_pixels": 89_478_485},
@@ -68,8 +70,9 @@ DEFAULTS: dict = {
     "report": {"enabled": True, "archive": None},
 }
 
-_PATH_KEYS = {("model", "path"), ("data", "eval"), ("data", "ood"), ("data", "calibration"),
-              ("robustness", "baseline"), ("thresholds", "rules_file"), ("report", "archive")}
+_PATH_KEYS = {("model", "path"), ("model", "deployed"), ("data", "eval"), ("data", "ood"),
+              ("data", "calibration"), ("robustness", "baseline"), ("thresholds", "rules_file"),
+              ("report", "archive")}
 
 
 def _merge(base: dict, extra: dict, where: str) -> dict:
@@ -122,6 +125,7 @@ def apply_overrides(config: dict, **flags) -> dict:
     config = copy.deepcopy(config)
     mapping = {
         "model_path": ("model", "path"), "recipe": ("model", "recipe"),
+        "deployed": ("model", "deployed"),
         "unsafe": ("model", "unsafe"), "data": ("data", "eval"), "ood": ("data", "ood"),
         "skip_bad": ("data", "skip_bad"), "baseline": ("robustness", "baseline"),
     }

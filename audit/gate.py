@@ -42,7 +42,7 @@ OPERATORS = {
 SEVERITIES = ("fail", "warn")
 #: Sections a metric path may start with; one that is null was not run.
 SECTIONS = ("performance", "per_class", "fairness", "slices", "robustness", "calibration",
-            "ood", "leakage", "sim")
+            "ood", "leakage", "deployment", "sim")
 _NOT_IN_RESULTS = "rule {0!r}: metric {1!r} is not in this results.json"
 
 

@@ -156,6 +156,22 @@ CATALOGUE: tuple[Metric, ...] = (
           ("excluded", "items excluded as leaked", "none"))),
     *(_m(f"leakage.reference_sizes.{k}", f"{k} images in the model's record", "count", "none")
       for k in ("train", "val")),
+    # deployed artifact vs its source (audit run --deployed)
+    _m("deployment.agreement", "deployed model agrees with the source", compare=True),
+    _m("deployment.n_flips", "items whose class flips when deployed", "count", "lower"),
+    _m("deployment.n_items", "items scored by both models", "count", "none"),
+    _m("deployment.accuracy_source", "accuracy of the source model"),
+    _m("deployment.accuracy_deployed", "accuracy of the deployed model", compare=True),
+    _m("deployment.accuracy_drop", "accuracy lost when deployed", direction="lower",
+       compare=True),
+    _m("deployment.ece_source", "ECE of the source model", direction="lower"),
+    _m("deployment.ece_deployed", "ECE of the deployed model", direction="lower"),
+    _m("deployment.ece_delta", "ECE added when deployed", direction="lower"),
+    _m("deployment.per_class.<class>.recall_source", "recall of <class>, source model"),
+    _m("deployment.per_class.<class>.recall_deployed", "recall of <class>, deployed model"),
+    _m("deployment.per_class.<class>.recall_drop", "recall of <class> lost when deployed",
+       direction="lower", compare=True),
+    _m("deployment.per_class.<class>.support", "items of <class>", "count", "none"),
     # arm simulation (its summary)
     _m("sim.items", "items replayed", "count", "none"),
     _m("sim.energy_total_j", "energy, all picks", "J", "lower"),
@@ -198,6 +214,7 @@ SECTION_ABSENT = {
     "ood": "no --ood folder was given",
     "sim": "the arm simulation did not run (--no-sim, or it was skipped: see warnings)",
     "leakage": "the leakage check did not run",
+    "deployment": "no --deployed model was given",
 }
 
 _PLACEHOLDER = re.compile(r"<(class|corruption|s)>")

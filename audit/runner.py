@@ -181,6 +181,35 @@ def choose_items(data, meta: dict, calibration_fraction: float, seed: int
     return ev, cal, "whole data folder, stratified into calibration and evaluation parts"
 
 
+def _deployed_check(config: dict, clf, images: np.ndarray, y_eval: np.ndarray,
+                    clean: Predictions, paths: list[str], cal_images: np.ndarray) -> dict:
+    """Score the deployed artifact on the same evaluation items as the source model."""
+    from audit.checks.deployment import deployment_report
+    from audit.errors import ModelError
+    from model.engines import choose_engine
+    from model.store import load_classifier
+
+    dep = load_classifier(config["model"]["deployed"], unsafe=config["model"]["unsafe"],
+                          classes=clf.classes)
+    if dep.classes != clf.classes or dep.image_size != clf.image_size:
+        raise ModelError(f"{dep.path}: classes {dep.classes} at {dep.image_size} px do not "
+                         f"match the source model's {clf.classes} at {clf.image_size} px",
+                         "pass the artifact exported from this --model")
+    bs = int(config["batch_size"])
+    engine = choose_engine(dep, config["run"]["engine"], cal_images, bs,
+                           float(config["run"]["engine_tolerance"]))
+    pred = _predict(engine.forward, engine.has_logits, images, bs, dep.path, lambda n: None)
+    report = deployment_report(y_eval, clean.proba, pred.proba, clf.classes, paths,
+                               n_resamples=int(config["fairness"]["bootstrap"]) or 1000,
+                               seed=int(config["seed"]))
+    report["deployed_model"] = {"path": dep.path, "file": Path(dep.path).name,
+                                "sha256": dep.sha256, "engine": engine.record,
+                                "format": dep.meta.get("format", "keras"),
+                                "quantization": (dep.meta.get("tflite") or {}).get(
+                                    "quantization")}
+    return report
+
+
 def _near_duplicate_thumbnails(out_dir: Path, leakage: dict, meta: dict, images: np.ndarray,
                                eval_paths: list[str], cal_set, data_root: str) -> list[dict]:
     from reports.assets import write_pair_thumbnails
@@ -324,6 +353,12 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
             else None
     timings["forward_s"] = time.perf_counter() - t1
     n_forward = total
+    deployment = None
+    if config["model"]["deployed"]:
+        t_dep = time.perf_counter()
+        deployment = _deployed_check(config, clf, images, data.labels[eval_idx], clean,
+                                     [data.paths[i] for i in eval_idx], cal_set.images)
+        timings["deployment_s"] = time.perf_counter() - t_dep
 
     t2 = time.perf_counter()
     y_eval = data.labels[eval_idx]
@@ -437,6 +472,7 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
             "calibration": calibration,
             "ood": ood_check,
             "leakage": leakage,
+            "deployment": deployment,
         },
         "items": items,
         "ood_items": ood_items,

@@ -108,7 +108,12 @@ def _interpreter(path: Path, threads: int):
 
 
 def litert_forward(path: Path, threads: int | None = None) -> Callable:
-    """A forward function over a TFLite flatbuffer (resized to each batch's size)."""
+    """A forward function over a TFLite flatbuffer (resized to each batch's size).
+
+    Raw pixels in [0, 255] go in; a uint8 or int8 input (a full-integer model) gets
+    them rounded and quantised with the input's own scale and zero point, and an
+    integer output is dequantised, so every flatbuffer returns float32 logits.
+    """
     interp = _interpreter(path, threads or os.cpu_count() or 1)
     inp = interp.get_input_details()[0]
     out = interp.get_output_details()[0]
@@ -116,15 +121,52 @@ def litert_forward(path: Path, threads: int | None = None) -> Callable:
 
     def forward(pixels) -> np.ndarray:
         x = np.asarray(pixels, dtype=np.float32)
+        if inp["dtype"] != np.float32:
+            scale, zero = inp["quantization"]
+            info = np.iinfo(inp["dtype"])
+            q = np.rint(x / (scale or 1.0) + zero)
+            x = np.clip(q, info.min, info.max).astype(inp["dtype"])
         if state["n"] != len(x):
             interp.resize_tensor_input(inp["index"], x.shape, strict=False)
             interp.allocate_tensors()
             state["n"] = len(x)
         interp.set_tensor(inp["index"], x)
         interp.invoke()
-        return interp.get_tensor(out["index"]).copy()
+        y = interp.get_tensor(out["index"]).copy()
+        if out["dtype"] != np.float32:
+            scale, zero = out["quantization"]
+            y = (y.astype(np.float32) - zero) * scale
+        return y.astype(np.float32)
 
     return forward
+
+
+def export_tflite(clf, representative: np.ndarray | None = None) -> tuple[bytes, bool]:
+    """The flatbuffer a robot would run: raw uint8-range pixels in, logits out.
+
+    With ``representative`` images (n, s, s, 3) the model is quantised to full
+    integer (int8 weights and activations, uint8 pixel input, float32 logits
+    out), calibrated on those images.
+    """
+    import tensorflow as tf
+
+    from model.predict import compiled_logits
+
+    _, has_logits = compiled_logits(clf.model, clf.preprocessing)
+    converter = tf.lite.TFLiteConverter.from_keras_model(
+        logits_model(clf.model, clf.preprocessing, clf.image_size))
+    if representative is not None:
+        def samples():
+            for k in range(len(representative)):
+                yield [representative[k : k + 1].astype(np.float32)]
+
+        converter.optimizations = [tf.lite.Optimize.DEFAULT]
+        converter.representative_dataset = samples
+        converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8]
+        converter.inference_input_type = tf.uint8
+        converter.inference_output_type = tf.float32
+    flat = converter.convert()
+    return flat, has_logits
 
 
 def check_agreement(reference: np.ndarray, candidate: np.ndarray, tolerance: float) -> dict:
@@ -161,6 +203,12 @@ def choose_engine(clf, requested: str, check_images: np.ndarray, batch_size: int
     """
     from model.predict import compiled_logits, run_batches
 
+    if clf.model is None:  # a .tflite artifact: LiteRT is the only engine, nothing to compare
+        info = clf.meta.get("tflite") or {}
+        return Engine("litert", litert_forward(Path(clf.path)), info.get("output") == "logits",
+                      {"requested": requested, "name": "litert", "artifact": "tflite",
+                       "quantization": info.get("quantization"),
+                       "threads": os.cpu_count() or 1})
     forward, has_logits = compiled_logits(clf.model, clf.preprocessing)
     keras_engine = Engine("keras", forward, has_logits, {"requested": requested,
                                                          "name": "keras"})

@@ -21,7 +21,7 @@ from audit.provenance import sha256_file
 from model.preprocess import check_mode
 
 METADATA_VERSION = 1
-MODEL_SUFFIXES = (".keras", ".h5", ".hdf5")
+MODEL_SUFFIXES = (".keras", ".h5", ".hdf5", ".tflite")
 _UNSAFE_HINT = "inspect the file; if you trust it, pass --unsafe to allow the Python code in it"
 
 
@@ -31,8 +31,9 @@ class Classifier:
 
     Attributes
     ----------
-    model : keras.Model
-        Takes raw RGB pixels in [0, 255] after ``preprocessing``.
+    model : keras.Model or None
+        Takes raw RGB pixels in [0, 255] after ``preprocessing``; None for a
+        TFLite flatbuffer, which :mod:`model.engines` runs directly.
     classes : list of str
         Class of each output column.
     image_size : int
@@ -180,6 +181,39 @@ def _refuse_unsafe_h5(path: Path) -> None:
         )
 
 
+def _load_tflite(path: Path, meta: dict, digest: str) -> Classifier:
+    """A TFLite/LiteRT flatbuffer with its sidecar (from ``audit export``): run, not built.
+
+    The flatbuffer is opened once here so a corrupt file is a ModelError now, not
+    a crash in the middle of the audit.
+    """
+    if not meta:
+        raise ModelError(f"{path}: a .tflite model needs its sidecar {metadata_path(path).name} "
+                         "(classes, image size, preprocessing)",
+                         "export it with `audit export MODEL --tflite OUT`, which writes one")
+    from model.engines import _interpreter
+
+    try:
+        interp = _interpreter(path, 1)
+        interp.allocate_tensors()
+        shape = tuple(int(v) for v in interp.get_input_details()[0]["shape"])
+        n_out = int(interp.get_output_details()[0]["shape"][-1])
+    except (ValueError, RuntimeError, OSError, IndexError) as exc:
+        raise ModelError(f"{path}: not a loadable TFLite flatbuffer "
+                         f"({str(exc).splitlines()[0][:120] if str(exc) else type(exc).__name__})",
+                         "re-export it with `audit export`") from None
+    size = meta["image_size"]
+    if len(shape) != 4 or shape[1:] != (size, size, 3):
+        raise ModelError(f"{path}: input shape {shape} does not match the sidecar's image size "
+                         f"{size}", "re-export the model with `audit export`")
+    if n_out != len(meta["classes"]):
+        raise ModelError(f"{path}: flatbuffer has {n_out} outputs but the sidecar lists "
+                         f"{len(meta['classes'])} classes", "re-export the model")
+    return Classifier(model=None, classes=list(meta["classes"]), image_size=size,
+                      preprocessing=check_mode(meta["preprocessing"]), path=str(path),
+                      sha256=digest, meta=meta, assumptions=[])
+
+
 def check_model_file(path: str | os.PathLike) -> Path:
     """A model path that exists, is readable and has a known suffix (no TensorFlow needed)."""
     path = Path(path)
@@ -247,6 +281,8 @@ def load_classifier(
             "(sha256 differs; the model was replaced after training)",
             "delete the stale .json sidecar or restore the original model file",
         )
+    if path.suffix == ".tflite":
+        return _load_tflite(path, meta, digest)
     model = _load_keras(path, unsafe)
     assumptions: list[str] = []
     shape = model.input_shape

@@ -153,6 +153,26 @@ def _leakage_context(leak: dict | None, assets: dict, asset: Callable[[str], str
             "truncated": leak.get("truncated", False)}
 
 
+def _deployment_context(dep: dict | None) -> dict | None:
+    """The deployed artifact beside its source: agreement, per-class recall drops, flips."""
+    if not dep:
+        return None
+    model = dep.get("deployed_model") or {}
+    return {
+        "file": model.get("file"), "quantization": model.get("quantization") or "float32",
+        "format": model.get("format"), "agreement": pct(dep["agreement"]),
+        "n_flips": dep["n_flips"], "n_items": dep.get("n_items"),
+        "accuracy": (pct(dep.get("accuracy_source")), pct(dep.get("accuracy_deployed")),
+                     pct(dep["accuracy_drop"]), _interval(dep.get("accuracy_drop_ci"))),
+        "ece": (num(dep.get("ece_source")), num(dep.get("ece_deployed"))),
+        "rows": [{"cls": c, "support": r.get("support"), "source": pct(r.get("recall_source")),
+                  "deployed": pct(r.get("recall_deployed")), "drop": pct(r.get("recall_drop")),
+                  "ci": _interval(r.get("recall_drop_ci"))}
+                 for c, r in dep["per_class"].items()],
+        "flips": dep["flips"][:30],
+    }
+
+
 def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
     """Everything the template shows, as plain strings, numbers and data URIs."""
     c = results["checks"]
@@ -256,6 +276,7 @@ def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
                       for r in gate["rules"]],
             "warnings": gate["warnings"], "rules_file": gate.get("rules_file")},
         "flags": results.get("flags") or [],
+        "deployment": _deployment_context(c.get("deployment")),
         "leakage": _leakage_context(c.get("leakage"), results.get("assets") or {}, asset),
         "model_card": {
             "details": f"{model['file']} (sha256 {model['sha256'][:16]}…), "

@@ -85,3 +85,68 @@ def test_audit_numbers_do_not_depend_on_the_engine(tmp_path, tiny_model_file):
     la = np.array([i["logits"] for i in a["items"]])
     lk = np.array([i["logits"] for i in k["items"]])
     assert np.abs(la - lk).max() <= a["model"]["engine"]["agreement"]["tolerance"]
+
+
+def test_export_then_audit_the_tflite_and_the_int8_artifact(tmp_path, tiny_model_file):
+    from bs4 import BeautifulSoup
+
+    from audit.gate import evaluate, load_rules
+
+    data = make_folder(tmp_path / "data", per_class=8, seed=6)
+    f32, int8 = tmp_path / "m.tflite", tmp_path / "m_int8.tflite"
+    assert main(["export", str(tiny_model_file), "--tflite", str(f32)]) == 0
+    assert main(["export", str(tiny_model_file), "--tflite", str(int8), "--int8",
+                 "--calibration", str(data)]) == 0
+    side = json.loads((tmp_path / "m_int8.tflite.json").read_text())
+    assert side["tflite"]["quantization"] == "int8" and side["classes"] == ["glass", "metal",
+                                                                            "paper"]
+    # The float artifact audited directly gives the source model's numbers.
+    assert main(["run", "--model", str(f32), "--data", str(data), "--out", str(tmp_path / "t"),
+                 *FAST]) == 0
+    assert main(["run", "--model", str(tiny_model_file), "--data", str(data), "--out",
+                 str(tmp_path / "k"), *FAST]) == 0
+    t = json.loads((tmp_path / "t" / "results.json").read_text())
+    k = json.loads((tmp_path / "k" / "results.json").read_text())
+    assert t["model"]["engine"]["artifact"] == "tflite"
+    assert t["checks"]["per_class"] == k["checks"]["per_class"]
+    # Source vs deployed int8, on the same items, with gate paths.
+    out = tmp_path / "d"
+    assert main(["run", "--model", str(tiny_model_file), "--deployed", str(int8), "--data",
+                 str(data), "--out", str(out), "--quiet", "--no-sim"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    dep = res["checks"]["deployment"]
+    assert 0 <= dep["agreement"] <= 1 and dep["n_items"] == res["checks"]["performance"][
+        "n_items"]
+    assert set(dep["per_class"]) == {"glass", "metal", "paper"}
+    assert dep["deployed_model"]["quantization"] == "int8"
+    assert dep["n_flips"] == round((1 - dep["agreement"]) * dep["n_items"])
+    rules = tmp_path / "r.toml"
+    rules.write_text('[[rule]]\nmetric = "deployment.agreement"\nop = ">="\nvalue = 0.0\n'
+                     '[[rule]]\nmetric = "deployment.per_class.*.recall_drop"\nop = "<="\n'
+                     'value = 1.0\n')
+    outcome = evaluate(res, load_rules(rules)[0])
+    assert outcome["counts"]["pass"] == 4 and outcome["status"] == "pass"
+    html = BeautifulSoup((out / "report.html").read_text(), "html.parser")
+    assert html.select_one("#deployment") is not None
+
+
+def test_a_corrupt_tflite_is_exit_2(tmp_path, tiny_model_file, capsys):
+    bad = tmp_path / "bad.tflite"
+    assert main(["export", str(tiny_model_file), "--tflite", str(bad)]) == 0
+    bad.write_bytes(b"\x00" * 64)
+    side = json.loads((tmp_path / "bad.tflite.json").read_text())
+    import hashlib
+
+    side["model_sha256"] = hashlib.sha256(bad.read_bytes()).hexdigest()
+    (tmp_path / "bad.tflite.json").write_text(json.dumps(side))
+    data = make_folder(tmp_path / "data", per_class=4, seed=6)
+    capsys.readouterr()
+    assert main(["run", "--model", str(bad), "--data", str(data), "--out", str(tmp_path / "o"),
+                 *FAST]) == 2
+    err = capsys.readouterr().err
+    assert "not a loadable TFLite flatbuffer" in err and err.count("\n") == 1
+    bare = tmp_path / "bare.tflite"
+    bare.write_bytes(b"\x00" * 64)
+    assert main(["run", "--model", str(bare), "--data", str(data), "--out", str(tmp_path / "o"),
+                 *FAST]) == 2
+    assert "needs its sidecar" in capsys.readouterr().err

@@ -15,6 +15,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "embedded default)")
     p.add_argument("--model", dest="model_path", help="model file (.keras or .h5)")
     p.add_argument("--recipe", help="train a model with this recipe on --data first")
+    p.add_argument("--deployed", help="the deployed artifact of --model (e.g. an int8 .tflite "
+                   "from `audit export`): scored on the same items, agreement and per-class "
+                   "recall drop reported")
     p.add_argument("--data", help="evaluation folder, one sub-folder per class")
     p.add_argument("--ood", help="folder of materials the model never saw")
     p.add_argument("--baseline", help="results.json to normalise corruption errors (CE)")
@@ -55,7 +58,8 @@ def resolve_config(args: argparse.Namespace) -> tuple[dict, str]:
         source = None
     config = load_config(source)
     config = apply_overrides(
-        config, model_path=args.model_path, recipe=args.recipe, data=args.data, ood=args.ood,
+        config, model_path=args.model_path, recipe=args.recipe, deployed=args.deployed,
+        data=args.data, ood=args.ood,
         baseline=args.baseline, seed=args.seed, skip_bad=args.skip_bad, unsafe=args.unsafe,
         archive=args.archive, no_sim=args.no_sim)
     if args.no_report:
@@ -106,8 +110,9 @@ def preflight(config: dict, args: argparse.Namespace) -> None:
     if config["data"]["ood"] and not Path(config["data"]["ood"]).is_dir():
         raise DataError(f"--ood folder {config['data']['ood']} does not exist",
                         "pass a folder of images of materials the model never saw")
-    if config["model"]["path"]:
-        check_model_file(config["model"]["path"])
+    for key in ("path", "deployed"):
+        if config["model"][key]:
+            check_model_file(config["model"][key])
     if config["robustness"]["baseline"]:
         from audit.results import load_results
 
