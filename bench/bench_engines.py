@@ -3,10 +3,11 @@
     KERAS_HOME=../shared/keras .venv/bin/python bench/bench_engines.py MODEL [MODEL ...]
 
 For each model: raw throughput of each engine on the same 512 TrashNet images
-(batch 32), then (``--audit``) a full default audit (6 corruptions x 5
-severities, no sim, no report) of ../shared/data/trashnet with ``[run] engine =
-"keras"`` and with ``"auto"``, its wall time and whether the per-class numbers
-agree. Run it on a quiet machine: the two engines share the 2 cores.
+(batch 32; a ``.tflite`` from ``audit export``, float32 or int8, runs on LiteRT
+only). With ``--audit``, a full default audit (6 corruptions x 5 severities, no
+sim, no report) of ../shared/data/trashnet with ``[run] engine = "keras"`` and
+with ``"auto"``: wall time and whether the per-class numbers agree. Run it on a
+quiet machine: the engines share the 2 cores.
 """
 
 from __future__ import annotations
@@ -28,10 +29,12 @@ def raw_rates(model_path: str, images_dir: Path) -> dict[str, float]:
 
     clf = load_classifier(model_path)
     images = load_dataset(images_dir, clf.image_size, classes=clf.classes).images[:512]
-    keras_forward, _ = compiled_logits(clf.model, clf.preprocessing)
     lite = choose_engine(clf, "litert", images[:64], 32)
+    engines = [(f"{lite.name} ({lite.record.get('quantization') or 'float32'})", lite.forward)]
+    if clf.model is not None:  # a .tflite artifact has no Keras engine to compare with
+        engines.insert(0, ("keras", compiled_logits(clf.model, clf.preprocessing)[0]))
     rates = {}
-    for name, forward in (("keras", keras_forward), (lite.name + "-engine", lite.forward)):
+    for name, forward in engines:
         run_batches(forward, images[:64], 32)  # trace / allocate
         t = time.perf_counter()
         run_batches(forward, images, 32)
@@ -75,7 +78,7 @@ def main() -> None:
             print(f"{Path(m).name}: raw img/s " + ", ".join(f"{k} {v:.1f}" for k, v in
                                                               rates.items()))
     if args.audit:
-        for m in args.models:
+        for m in [m for m in args.models if not m.endswith(".tflite")]:
             a = audit_times(m)
             k, lite = a["keras"], a["auto"]
             same = all(abs(k["per_class"][c]["recall"] - lite["per_class"][c]["recall"]) < 1e-9
