@@ -148,16 +148,43 @@ def apply_overrides(config: dict, **flags) -> dict:
 
 #: Settings whose default is None and which take a number (else a path or a name: a string).
 _OPTIONAL_NUMBERS = {("sim", "tcp_speed_limit")}
-#: Inclusive ranges of numeric settings (None: unbounded on that side).
-_RANGES = {
-    ("seed",): (0, 2**32 - 1), ("batch_size",): (1, 4096),
-    ("data", "near_duplicate_distance"): (-1, 32),
-    ("data", "max_image_pixels"): (1, None),
-    ("calibration", "bins"): (2, 1000), ("calibration", "min_items"): (0, None),
-    ("fairness", "slice_bins"): (1, 50), ("fairness", "bootstrap"): (0, 100_000),
-    ("sim", "max_steps_per_move"): (1, 100_000), ("sim", "reach_tolerance"): (1e-6, 1.0),
-    ("sim", "tcp_speed_limit"): (1e-6, None),
+#: Numeric ranges: (low, high, low is open, high is open); None is unbounded on that side.
+_BOUNDS = {
+    ("seed",): (0, 2**32 - 1, False, False), ("batch_size",): (1, 4096, False, False),
+    ("data", "near_duplicate_distance"): (-1, 32, False, False),
+    ("data", "max_image_pixels"): (1, None, False, False),
+    ("data", "calibration_fraction"): (0, 1, True, True),
+    ("calibration", "bins"): (2, 1000, False, False),
+    ("calibration", "min_items"): (0, None, False, False),
+    ("calibration", "target_accuracy"): (0, 1, True, False),
+    ("fairness", "slice_bins"): (1, 50, False, False),
+    ("fairness", "bootstrap"): (0, 100_000, False, False),
+    ("fairness", "alpha"): (0, 1, True, True),
+    ("run", "engine_tolerance"): (0, 1, False, True),
+    ("sim", "max_steps_per_move"): (1, 100_000, False, False),
+    ("sim", "reach_tolerance"): (1e-6, 1.0, False, False),
+    ("sim", "tcp_speed_limit"): (1e-6, None, False, False),
+    ("sim", "speed_factor"): (0, 1, True, False),
 }
+
+
+def _choices() -> dict[tuple[str, ...], tuple[str, ...]]:
+    from model.engines import ENGINES
+
+    return {("data", "leakage"): ("exclude", "flag", "error"), ("run", "engine"): ENGINES}
+
+
+def _at(config: dict, path: tuple[str, ...]):
+    node = config
+    for k in path:
+        node = node.get(k) if isinstance(node, dict) else None
+    return node
+
+
+def _out_of_bounds(value, lo, hi, lo_open: bool, hi_open: bool) -> bool:
+    below = lo is not None and (value <= lo if lo_open else value < lo)
+    above = hi is not None and (value >= hi if hi_open else value > hi)
+    return below or above
 
 
 def _check_types(value, default, where: str) -> None:
@@ -206,49 +233,24 @@ def validate_config(config: dict) -> dict:
                     if (key, sub) in _OPTIONAL_NUMBERS:
                         d = 1.0 if value is not None else None
                     _check_types(value, d, f"{key}.{sub}")
-    for path, (lo, hi) in _RANGES.items():
-        node = config
-        for k in path:
-            node = node.get(k) if isinstance(node, dict) else None
-        if node is None:
-            continue
-        if (lo is not None and node < lo) or (hi is not None and node > hi):
-            span = f"{lo}..{hi}" if hi is not None else f">= {lo}"
+    for path, (lo, hi, lo_open, hi_open) in _BOUNDS.items():
+        value = _at(config, path)
+        if value is not None and _out_of_bounds(value, lo, hi, lo_open, hi_open):
             name = ".".join(path)
-            raise ConfigError(f"{name} must be in {span}. Received `{name}={node!r}`")
+            span = (f"{'(' if lo_open else '['}{lo}, {'inf' if hi is None else hi}"
+                    f"{')' if hi_open or hi is None else ']'}")
+            raise ConfigError(f"{name} must be in {span}. Received `{name}={value!r}`")
     check_corruptions(config["robustness"]["corruptions"])
     sev = config["robustness"]["severities"]
     if not sev or any(s not in (1, 2, 3, 4, 5) for s in sev) or sorted(set(sev)) != list(sev):
         raise ConfigError(f"robustness.severities must be increasing values in 1-5. "
                           f"Received `severities={sev}`")
-    leak = config["data"]["leakage"]
-    if leak not in ("exclude", "flag", "error"):
-        raise ConfigError(f'data.leakage must be "exclude", "flag" or "error". '
-                          f"Received `leakage={leak!r}`")
-    near = config["data"]["near_duplicate_distance"]
-    if isinstance(near, bool) or not isinstance(near, int) or not -1 <= near <= 32:
-        raise ConfigError(f"data.near_duplicate_distance must be an integer in -1..32 (bits of "
-                          f"64). Received `near_duplicate_distance={near!r}`")
-    frac = config["data"]["calibration_fraction"]
-    if not 0 < frac < 1:
-        raise ConfigError(f"data.calibration_fraction must be in (0, 1). Received `{frac=}`")
-    target = config["calibration"]["target_accuracy"]
-    if not 0 < target <= 1:
-        raise ConfigError(f"calibration.target_accuracy must be in (0, 1]. Received `{target=}`")
-    from model.engines import ENGINES
-
-    if config["run"]["engine"] not in ENGINES:
-        raise ConfigError(f"run.engine must be one of {ENGINES}. "
-                          f"Received `engine={config['run']['engine']!r}`")
-    if not 0 <= config["run"]["engine_tolerance"] < 1:
-        raise ConfigError("run.engine_tolerance must be in [0, 1). "
-                          f"Received `engine_tolerance={config['run']['engine_tolerance']!r}`")
-    alpha = config["fairness"]["alpha"]
-    if not 0 < alpha < 1:
-        raise ConfigError(f"fairness.alpha must be in (0, 1). Received `{alpha=}`")
-    speed = config["sim"]["speed_factor"]
-    if not 0 < speed <= 1:
-        raise ConfigError(f"sim.speed_factor must be in (0, 1]. Received `{speed=}`")
+    for path, options in _choices().items():
+        value = _at(config, path)
+        if value not in options:
+            name = ".".join(path)
+            raise ConfigError(f"{name} must be one of {list(options)}. "
+                              f"Received `{name}={value!r}`")
     if config["model"]["recipe"] is not None:
         from model.recipes import get_recipe
 
