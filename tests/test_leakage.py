@@ -222,4 +222,4 @@ def test_bad_leakage_setting_is_refused(tmp_path, capsys):
     cfg.write_text('[data]\nleakage = "ignore"\n')
     assert main(["run", "--config", str(cfg), "--data", str(tmp_path)]) == \
         status_codes.INPUT_ERROR
-    assert "Received `leakage='ignore'`" in capsys.readouterr().err
+    assert "Received `data.leakage='ignore'`" in capsys.readouterr().err
