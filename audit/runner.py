@@ -322,7 +322,8 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
     timings["leakage_s"] = time.perf_counter() - t_leak
     eval_idx = eval_idx[keep_eval]
     cal_set = cal_set.subset(keep_cal)
-    _check_sizes(len(eval_idx), len(cal_set.paths), len(keep_cal) < len(cal_idx), source)
+    _check_sizes(len(eval_idx), len(cal_set.paths),
+                 bool((leakage.get("counts") or {}).get("excluded")), source)
     timings["load_s"] = time.perf_counter() - t0
 
     names = config["robustness"]["corruptions"]

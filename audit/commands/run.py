@@ -79,8 +79,6 @@ def preflight(config: dict, args: argparse.Namespace) -> None:
     Cheap on purpose: a usage error answers in well under a second, not after
     minutes of work.
     """
-    from pathlib import Path
-
     from audit.errors import ConfigError, DataError
     from audit.files import OutputError, check_output_dir, check_output_file
     from model.data import scan_folder
@@ -145,7 +143,10 @@ def unchanged_since(config: dict) -> str | None:
     if not Path(model_path).is_file() or sha256_file(model_path) != summary.get("model_sha256"):
         return None
     _, files, _ = scan_folder(config["data"]["eval"])
-    fingerprint = file_fingerprint(config["data"]["eval"], [rel for rel, _ in files])
+    try:
+        fingerprint = file_fingerprint(config["data"]["eval"], [rel for rel, _ in files])
+    except OSError:  # an unreadable file or a dangling link: audit, and report it there
+        return None
     return latest.name if fingerprint == summary.get("data_fingerprint") else None
 
 
