@@ -278,7 +278,7 @@ def test_interrupted_run_leaves_the_previous_output_whole(folder, tiny_model_fil
     assert proc.returncode == status_codes.INTERRUPTED, proc.stderr.read()
     after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
     assert after == before
-    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".o.")]
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".o.") and p.suffix != ".lock"]
 
 
 @pytest.fixture(scope="module")
@@ -290,3 +290,27 @@ def hostile_results(tmp_path_factory, tiny_model_file):
     assert rc == 0, err
     return tmp / "out" / "results.json"
 
+
+
+def test_two_audits_into_one_out_both_finish_whole(folder, tiny_model_file, tmp_path):
+    out = tmp_path / "same"
+    args = ["-m", "audit", "run", "--model", str(tiny_model_file), "--data", str(folder),
+            "--out", str(out), "--quiet", "--no-sim", "--archive", str(tmp_path / "arch")]
+    procs = [subprocess.Popen([sys.executable, *args, "--seed", str(s)], cwd=ROOT,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for s in (1, 2)]
+    for p in procs:
+        p.wait(timeout=300)
+        assert p.returncode == 0, p.stderr.read()
+    res = json.loads((out / "results.json").read_text())
+    assert res["seed"] in (1, 2)
+    from reports.archive import Archive
+
+    arch = Archive(tmp_path / "arch")
+    assert arch.verify() == [] and len(arch.entries()) == 2
+    by_seed = {json.loads((e / "results.json").read_text())["seed"]: e for e in arch.entries()}
+    assert sorted(by_seed) == [1, 2]
+    # What is in --out is one audit whole: its report is the one archived with its results.
+    same = by_seed[res["seed"]]
+    assert (same / "report.html").read_bytes() == (out / "report.html").read_bytes()
+    assert (same / "results.json").read_bytes() == (out / "results.json").read_bytes()

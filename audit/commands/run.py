@@ -176,6 +176,11 @@ def run(args: argparse.Namespace) -> int:
     staging = out.parent / f".{out.name}.tmp-{uuid.uuid4().hex[:12]}"
     try:
         results = _audit_into(staging, config, rules, args, archive)
+        if archive:  # from the finished staging folder: exactly this audit's files
+            from reports.archive import Archive
+
+            entry = Archive(archive).add(staging, results)
+            say(f"archived as {entry}", args.quiet)
         publish(staging, out)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
@@ -184,11 +189,6 @@ def run(args: argparse.Namespace) -> int:
     outcome = results["gate"]
     if config["report"]["enabled"]:
         say(f"report: {(out / 'report.html').resolve()}", args.quiet)
-    if archive:
-        from reports.archive import Archive
-
-        entry = Archive(archive).add(out, results)
-        say(f"archived as {entry}", args.quiet)
     print(summary_table(results))
     if args.gate:
         from audit.commands.gate import write_junit
@@ -248,11 +248,15 @@ def publish(staging, out) -> None:
     Two renames: the old output moves aside, the new one takes its name, the old one
     is removed. A reader sees the old audit or the new one, never a mix of both.
     """
+    from filelock import FileLock
+
     out = Path(out)
     old = None
-    if out.exists():
-        old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:12]}"
-        os.rename(out, old)
-    os.rename(staging, out)
+    # Two audits finishing into the same --out at once: one after the other, last one wins.
+    with FileLock(str(out.parent / f".{out.name}.lock"), timeout=120):
+        if out.exists():
+            old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:12]}"
+            os.rename(out, old)
+        os.rename(staging, out)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
