@@ -181,5 +181,6 @@ def test_a_run_without_gate_still_has_a_verdict(audited):
     assert gate["rules_file"].endswith("default.toml")
     html = (tmp / "out" / "report.html").read_text()
     banner = BeautifulSoup(html, "html.parser").select_one("#verdict .banner").get_text()
-    assert "Not gated" in banner and f"would {gate['status'].upper()}" in banner
+    assert "not gated: would" in banner and "not enforced" in banner
+    assert f"would {gate['status'].upper()}" in banner
     assert isinstance(res["flags"], list)
