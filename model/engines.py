@@ -91,7 +91,7 @@ def convert(model, preprocessing: str, image_size: int, key: str) -> Path:
         return path
     converter = tf.lite.TFLiteConverter.from_keras_model(
         logits_model(model, preprocessing, image_size))
-    flat = converter.convert()
+    flat = _quietly(converter.convert)
     atomic_write_bytes(path, flat)
     atomic_write_bytes(digest, hashlib.sha256(flat).hexdigest().encode())
     return path
@@ -165,8 +165,19 @@ def export_tflite(clf, representative: np.ndarray | None = None) -> tuple[bytes,
         converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8]
         converter.inference_input_type = tf.uint8
         converter.inference_output_type = tf.float32
-    flat = converter.convert()
+    flat = _quietly(converter.convert)
     return flat, has_logits
+
+
+def _quietly(fn):
+    """Run ``fn`` without the converter's listing of every captured tensor on stdout."""
+    import contextlib
+    import io
+    import warnings
+
+    with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        return fn()
 
 
 def check_agreement(reference: np.ndarray, candidate: np.ndarray, tolerance: float) -> dict:
