@@ -213,6 +213,12 @@ class Archive:
             with self._lock():
                 notes = self._prepare()
                 lines, problems = self.log()
+                logged = {rec["entry"] for rec in lines}
+                unlogged = [p.name for p in self.root.iterdir() if p.is_dir()
+                            and not p.name.startswith(".") and p.name not in logged]
+                if unlogged and not problems:
+                    problems = [f"entry folder {unlogged[0]} is not in {_LOG} (the log was "
+                                "deleted or cut short, or the folder added by hand)"]
                 if problems:
                     raise ArchiveError(f"archive {self.root}: {problems[0]}",
                                        "run `audit archive verify` and restore the log")

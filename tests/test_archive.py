@@ -247,3 +247,14 @@ def test_a_damaged_entry_does_not_stop_the_next_append(archive):
     arch.add(audit, results)  # index.html is regenerated with the damaged row marked
     assert "DAMAGED" in (arch.root / "index.html").read_text()
     assert len(arch.entries()) == 4
+
+
+def test_append_to_an_archive_whose_log_was_deleted_is_refused(archive):
+    from reports.archive import ArchiveError
+
+    arch, audit, results = archive
+    arch.log_path.unlink()
+    assert verify(arch)[0] == 1
+    with pytest.raises(ArchiveError, match="not in chain.jsonl"):
+        arch.add(audit, results)
+    assert len(list(arch.root.glob("0*"))) == 3
