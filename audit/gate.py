@@ -31,6 +31,7 @@ import operator
 from pathlib import Path
 
 from audit.errors import ConfigError
+from audit.metrics import SECTION_ABSENT, check_metric_path, format_value, lookup
 
 DEFAULT_RULES = Path(__file__).parent / "rules" / "default.toml"
 
@@ -121,8 +122,6 @@ def _check_rule(rule: dict, where: str) -> dict:
         raise ConfigError(f"{where}: unknown keys {sorted(extra)}; allowed: {sorted(allowed)}")
     if not isinstance(rule.get("metric"), str):
         raise ConfigError(f"{where}: needs metric = \"section.name\"")
-    from audit.metrics import check_metric_path
-
     check_metric_path(rule["metric"], where)
     severity = rule.get("severity", "fail")
     if severity not in SEVERITIES:
@@ -189,8 +188,6 @@ def _unaudited(rob: dict, path: str) -> str | None:
 
 def missing_reason(results: dict, path: str) -> str:
     """Why the metric at ``path`` has no value in ``results`` (for a skipped rule)."""
-    from audit.metrics import SECTION_ABSENT
-
     section = path.split(".")[0]
     space = metric_namespace(results)
     if space.get(section) is None:
@@ -198,8 +195,9 @@ def missing_reason(results: dict, path: str) -> str:
     if section == "leakage" and space["leakage"].get("status") == "not_run":
         return "leakage check not run: " + str(space["leakage"].get("reason"))
     leaf = path.split(".")[-1]
-    if section == "robustness" and _unaudited(space["robustness"], path):
-        return _unaudited(space["robustness"], path)
+    unaudited = _unaudited(space["robustness"], path) if section == "robustness" else None
+    if unaudited:
+        return unaudited
     if section == "robustness" and leaf in ("ce", "relative_ce", "mce", "relative_mce"):
         return "no --baseline audit (corruption error is relative to one)"
     if path == "performance.train_val_gap":
@@ -231,8 +229,6 @@ def evaluate(results: dict, rules: list[dict], baseline: dict | None = None, *,
         if a != b:
             warnings.append(f"baseline was audited on other data (fingerprint {b[:12]} vs "
                             f"{a[:12]}); change rules compare different test sets")
-    from audit.metrics import lookup
-
     records = []
     for rule in rules:
         for path, value in _expand(space, rule):
@@ -292,8 +288,6 @@ def _judge_absolute(rec: dict, value) -> None:
     if not isinstance(value, (int, float)) or isinstance(value, bool):
         rec.update(status="skipped", message=f"metric is not a number: {value!r}")
         return
-    from audit.metrics import format_value
-
     ok = OPERATORS[rec["op"]](value, rec["limit"])
     unit = rec["unit"]
     shown = f"{format_value(value, unit)} {rec['op']} {format_value(rec['limit'], unit)}"
@@ -322,8 +316,6 @@ def _judge_change(rec: dict, rule: dict, value, base_space: dict | None, path: s
     moved = -delta if rule["direction"] == "drop" else delta
     rec["change"] = delta
     ok = moved <= rule["limit"] + 1e-12
-    from audit.metrics import format_value
-
     unit = rec["unit"] if rule["mode"] == "absolute" else "1"
     rel = "" if rule["mode"] == "absolute" else " (relative)"
     rec.update(status="pass" if ok else _broken(rec),
@@ -362,8 +354,6 @@ def junit_xml(outcome: dict) -> str:
 
 def format_table(outcome: dict) -> str:
     """The terminal table: rule, value (in its unit), limit, status; then the summary."""
-    from audit.metrics import format_value
-
     rows = [("rule", "value", "limit", "status")]
     for r in outcome["rules"]:
         unit = r.get("unit", "1")

@@ -19,7 +19,9 @@ def _flag(code: str, section: str, message: str, severity: str = "warn") -> dict
 
 
 def _pct(x: float) -> str:
-    return f"{100 * x:.1f} %"
+    from audit.metrics import format_value
+
+    return format_value(x, "fraction")
 
 
 def leakage_flags(leak: dict | None) -> list[dict]:

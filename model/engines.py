@@ -56,22 +56,45 @@ def logits_model(model, preprocessing: str, image_size: int):
     """
     import keras
 
-    last = model.layers[-1]
-    activation = getattr(getattr(last, "activation", None), "__name__", None)
+    from model.predict import softmax_head
+    from model.preprocess import SCALING
+
+    kind, last = softmax_head(model)
     pixels = keras.Input((image_size, image_size, 3), name="pixels")
-    scale = (1 / 127.5, -1.0) if preprocessing == "mobilenet" else (1 / 255.0, 0.0)
-    x = keras.layers.Rescaling(scale[0], offset=scale[1])(pixels)
-    if isinstance(last, keras.layers.Dense) and activation == "softmax":
+    divisor, offset = SCALING[preprocessing]
+    x = keras.layers.Rescaling(1 / divisor, offset=offset)(pixels)
+    if kind == "dense":
         z = keras.Model(model.input, last.input)(x)
         dense = keras.layers.Dense(last.units, use_bias=last.use_bias)
         out = dense(z)
         dense.set_weights(last.get_weights())
-    elif isinstance(last, keras.layers.Softmax) or (
-            isinstance(last, keras.layers.Activation) and activation == "softmax"):
+    elif kind == "softmax":
         out = keras.Model(model.input, last.input)(x)
     else:
         out = model(x)
     return keras.Model(pixels, out)
+
+
+def flatbuffer(model, preprocessing: str, image_size: int,
+               representative: np.ndarray | None = None) -> bytes:
+    """:func:`logits_model` converted to TFLite: float32, or full integer with
+    ``representative`` images (n, s, s, 3) to calibrate on (int8 weights and
+    activations, uint8 pixel input, float32 logits out)."""
+    import tensorflow as tf
+
+    converter = tf.lite.TFLiteConverter.from_keras_model(
+        logits_model(model, preprocessing, image_size))
+    if representative is not None:
+        def samples():
+            for k in range(len(representative)):
+                yield [representative[k : k + 1].astype(np.float32)]
+
+        converter.optimizations = [tf.lite.Optimize.DEFAULT]
+        converter.representative_dataset = samples
+        converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8]
+        converter.inference_input_type = tf.uint8
+        converter.inference_output_type = tf.float32
+    return _quietly(converter.convert)
 
 
 def convert(model, preprocessing: str, image_size: int, key: str) -> Path:
@@ -80,8 +103,6 @@ def convert(model, preprocessing: str, image_size: int, key: str) -> Path:
     ``key`` names the model (its sha256 and how it is read); a cached file whose
     own sha256 no longer matches its record is converted again.
     """
-    import tensorflow as tf
-
     from audit.files import atomic_write_bytes
 
     path = cache_dir() / f"{key}-v{CONVERTER_VERSION}.tflite"
@@ -89,15 +110,13 @@ def convert(model, preprocessing: str, image_size: int, key: str) -> Path:
     if path.is_file() and digest.is_file() and \
             hashlib.sha256(path.read_bytes()).hexdigest() == digest.read_text().strip():
         return path
-    converter = tf.lite.TFLiteConverter.from_keras_model(
-        logits_model(model, preprocessing, image_size))
-    flat = _quietly(converter.convert)
+    flat = flatbuffer(model, preprocessing, image_size)
     atomic_write_bytes(path, flat)
     atomic_write_bytes(digest, hashlib.sha256(flat).hexdigest().encode())
     return path
 
 
-def _interpreter(path: Path, threads: int):
+def interpreter(path: Path, threads: int):
     try:
         from ai_edge_litert.interpreter import Interpreter
     except ModuleNotFoundError:  # TensorFlow's own (deprecated) interpreter
@@ -114,7 +133,7 @@ def litert_forward(path: Path, threads: int | None = None) -> Callable:
     them rounded and quantised with the input's own scale and zero point, and an
     integer output is dequantised, so every flatbuffer returns float32 logits.
     """
-    interp = _interpreter(path, threads or os.cpu_count() or 1)
+    interp = interpreter(path, threads or os.cpu_count() or 1)
     inp = interp.get_input_details()[0]
     out = interp.get_output_details()[0]
     state = {"n": None}
@@ -142,31 +161,12 @@ def litert_forward(path: Path, threads: int | None = None) -> Callable:
 
 
 def export_tflite(clf, representative: np.ndarray | None = None) -> tuple[bytes, bool]:
-    """The flatbuffer a robot would run: raw uint8-range pixels in, logits out.
+    """The flatbuffer a robot would run (raw pixels in, logits out) and whether its
+    outputs are logits (False: the model's own probabilities)."""
+    from model.predict import softmax_head
 
-    With ``representative`` images (n, s, s, 3) the model is quantised to full
-    integer (int8 weights and activations, uint8 pixel input, float32 logits
-    out), calibrated on those images.
-    """
-    import tensorflow as tf
-
-    from model.predict import compiled_logits
-
-    _, has_logits = compiled_logits(clf.model, clf.preprocessing)
-    converter = tf.lite.TFLiteConverter.from_keras_model(
-        logits_model(clf.model, clf.preprocessing, clf.image_size))
-    if representative is not None:
-        def samples():
-            for k in range(len(representative)):
-                yield [representative[k : k + 1].astype(np.float32)]
-
-        converter.optimizations = [tf.lite.Optimize.DEFAULT]
-        converter.representative_dataset = samples
-        converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8]
-        converter.inference_input_type = tf.uint8
-        converter.inference_output_type = tf.float32
-    flat = _quietly(converter.convert)
-    return flat, has_logits
+    flat = flatbuffer(clf.model, clf.preprocessing, clf.image_size, representative)
+    return flat, softmax_head(clf.model)[0] is not None
 
 
 def _quietly(fn):

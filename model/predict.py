@@ -31,6 +31,21 @@ def compiled_forward(model, preprocessing: str) -> Callable:
     return forward
 
 
+def softmax_head(model):
+    """How a model ends: ``("dense", layer)`` for ``Dense(softmax)``, ``("softmax", layer)``
+    for a separate softmax layer, ``(None, None)`` when no logits can be read before it."""
+    import keras
+
+    last = model.layers[-1]
+    activation = getattr(getattr(last, "activation", None), "__name__", None)
+    if isinstance(last, keras.layers.Dense) and activation == "softmax":
+        return "dense", last
+    if isinstance(last, keras.layers.Softmax) or (
+            isinstance(last, keras.layers.Activation) and activation == "softmax"):
+        return "softmax", last
+    return None, None
+
+
 def compiled_logits(model, preprocessing: str) -> tuple[Callable, bool]:
     """A ``tf.function`` mapping raw pixels to pre-softmax logits.
 
@@ -47,9 +62,8 @@ def compiled_logits(model, preprocessing: str) -> tuple[Callable, bool]:
     import tensorflow as tf
 
     check_mode(preprocessing)
-    last = model.layers[-1]
-    activation = getattr(getattr(last, "activation", None), "__name__", None)
-    if isinstance(last, keras.layers.Dense) and activation == "softmax":
+    kind, last = softmax_head(model)
+    if kind == "dense":
         hidden = keras.Model(model.input, last.input)
         kernel, bias = last.kernel, last.bias
 
@@ -60,9 +74,7 @@ def compiled_logits(model, preprocessing: str) -> tuple[Callable, bool]:
             return z + bias if bias is not None else z
 
         return dense_logits, True
-    if isinstance(last, keras.layers.Softmax) or (
-        isinstance(last, keras.layers.Activation) and activation == "softmax"
-    ):
+    if kind == "softmax":
         return compiled_forward(keras.Model(model.input, last.input), preprocessing), True
     return compiled_forward(model, preprocessing), False
 

@@ -13,6 +13,8 @@ from __future__ import annotations
 from audit.errors import ConfigError
 
 PREPROCESSING_MODES = ("mobilenet", "unit")
+#: x -> x / divisor + offset, per mode (also the Rescaling layer of exported flatbuffers).
+SCALING = {"mobilenet": (127.5, -1.0), "unit": (255.0, 0.0)}
 
 
 def check_mode(mode: str) -> str:
@@ -40,7 +42,6 @@ def preprocess_input(pixels, mode: str):
     """
     import tensorflow as tf
 
-    x = tf.cast(pixels, tf.float32)
-    if check_mode(mode) == "mobilenet":
-        return x / 127.5 - 1.0
-    return x / 255.0
+    divisor, offset = SCALING[check_mode(mode)]
+    x = tf.cast(pixels, tf.float32) / divisor
+    return x + offset if offset else x

@@ -191,10 +191,10 @@ def _load_tflite(path: Path, meta: dict, digest: str) -> Classifier:
         raise ModelError(f"{path}: a .tflite model needs its sidecar {metadata_path(path).name} "
                          "(classes, image size, preprocessing)",
                          "export it with `audit export MODEL --tflite OUT`, which writes one")
-    from model.engines import _interpreter
+    from model.engines import interpreter
 
     try:
-        interp = _interpreter(path, 1)
+        interp = interpreter(path, 1)
         interp.allocate_tensors()
         shape = tuple(int(v) for v in interp.get_input_details()[0]["shape"])
         n_out = int(interp.get_output_details()[0]["shape"][-1])

@@ -130,7 +130,9 @@ class _Items:
 
 
 def _ece(w: np.ndarray, conf: np.ndarray, correct: np.ndarray) -> np.ndarray:
-    which = np.clip(np.ceil(conf * _ECE_BINS).astype(int) - 1, 0, _ECE_BINS - 1)
+    from audit.checks.calibration import confidence_bin
+
+    which = confidence_bin(conf, _ECE_BINS)  # the calibration check's own bins
     onehot = np.eye(_ECE_BINS)[which]  # (n, bins)
     gap = w @ (onehot * (conf - correct)[:, None])
     return np.abs(gap).sum(1) / w.sum(1)

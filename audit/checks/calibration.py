@@ -25,8 +25,8 @@ def _bin_edges(n_bins: int) -> np.ndarray:
     return np.linspace(0.0, 1.0, n_bins + 1)
 
 
-def _bin_of(conf: np.ndarray, n_bins: int) -> np.ndarray:
-    # Right-closed bins (lo, hi], with 0 put into the first bin.
+def confidence_bin(conf: np.ndarray, n_bins: int) -> np.ndarray:
+    """The equal-width bin of each confidence, shape (n,): right-closed, 0 in the first."""
     return np.clip(np.ceil(conf * n_bins).astype(int) - 1, 0, n_bins - 1)
 
 
@@ -41,7 +41,7 @@ def reliability_bins(y_true, y_prob, n_bins: int = 15) -> list[dict]:
     y_true, y_prob, y_pred = check_predictions(y_true, y_prob)
     conf = y_prob.max(axis=1)
     correct = (y_pred == y_true).astype(float)
-    which = _bin_of(conf, n_bins)
+    which = confidence_bin(conf, n_bins)
     count = np.bincount(which, minlength=n_bins)
     sum_conf = np.bincount(which, conf, minlength=n_bins)
     sum_acc = np.bincount(which, correct, minlength=n_bins)
@@ -80,7 +80,7 @@ def classwise_calibration_error(y_true, y_prob, n_bins: int = 15) -> float:
     for j in range(k):
         p = y_prob[:, j]
         hit = (y_true == j).astype(float)
-        which = _bin_of(p, n_bins)
+        which = confidence_bin(p, n_bins)
         gap = np.abs(np.bincount(which, hit, minlength=n_bins)
                      - np.bincount(which, p, minlength=n_bins))
         total += gap.sum() / n
