@@ -5,7 +5,9 @@ Sections (all optional; see ``audit/default/audit.toml`` for a full example):
 - ``[model]``: ``path`` (a .keras/.h5/.tflite file) or ``recipe`` (train one first),
   ``unsafe``, ``preprocessing``, ``deployed`` (the artifact a robot runs, e.g. an int8
   .tflite from ``audit export``, scored beside the source model).
-- ``[data]``: ``eval`` (image folder), ``calibration`` ("split" or a folder),
+- ``[data]``: ``eval`` (image folder, one sub-folder per class), ``manifest`` (a CSV,
+  JSON Lines or Parquet table of items instead: ``path``, optional ``label`` and ``id``,
+  any other column is item metadata), ``calibration`` ("split" or a folder),
   ``calibration_fraction``, ``ood`` (folder of materials the model never saw),
   ``skip_bad``, ``leakage`` ("exclude" | "flag" | "error": what to do with items
   whose content equals a training image of the model), ``near_duplicate_distance``
@@ -16,7 +18,10 @@ Sections (all optional; see ``audit/default/audit.toml`` for a full example):
   default Pillow's limit).
 - ``[robustness]``: ``corruptions``, ``severities``, ``baseline`` (results.json).
 - ``[calibration]``: ``bins``, ``target_accuracy``, ``min_items``.
-- ``[fairness]``: ``slice_bins``, ``alpha``, ``bootstrap``.
+- ``[fairness]``: ``slice_bins``, ``alpha``, ``bootstrap`` (Poisson-bootstrap
+  resamples), ``groups`` (metadata columns to compare groups of, e.g. ["site",
+  "camera"]), ``min_group_items`` and ``min_cell_items`` (smaller groups and class x
+  group cells are reported as too small).
 - ``[thresholds]``: ``rules_file`` for ``audit run --gate`` (default: the shipped rules).
 - ``[sim]``: the arm replay: ``enabled``, ``layout`` ("seed" or "custom" with
   ``[sim.custom]`` pick/bins/unit_m), ``shuffle``, ``speed_factor`` (share of joint
@@ -52,7 +57,8 @@ DEFAULTS: dict = {
     "run": {"engine": "auto", "engine_tolerance": 1e-3},
     "model": {"path": None, "recipe": None, "unsafe": False, "preprocessing": None,
               "deployed": None},
-    "data": {"eval": None, "calibration": "split", "calibration_fraction": 0.3, "ood": None,
+    "data": {"eval": None, "manifest": None, "calibration": "split",
+             "calibration_fraction": 0.3, "ood": None,
              "skip_bad": False, "leakage": "exclude", "near_duplicate_distance": 4,
              "follow_symlinks": False, "max_image_pixels": 89_478_485},
     "robustness": {
@@ -62,7 +68,8 @@ DEFAULTS: dict = {
         "baseline": None,
     },
     "calibration": {"bins": 15, "target_accuracy": 0.95, "min_items": 50},
-    "fairness": {"slice_bins": 4, "alpha": 0.05, "bootstrap": 1000},
+    "fairness": {"slice_bins": 4, "alpha": 0.05, "bootstrap": 1000, "groups": [],
+                 "min_group_items": 30, "min_cell_items": 10},
     "thresholds": {"rules_file": None},
     "sim": {"enabled": True, "layout": "seed", "shuffle": False, "speed_factor": 0.5,
             "tcp_speed_limit": None, "reach_tolerance": 0.02, "max_steps_per_move": 1200,
@@ -71,6 +78,7 @@ DEFAULTS: dict = {
 }
 
 _PATH_KEYS = {("model", "path"), ("model", "deployed"), ("data", "eval"), ("data", "ood"),
+              ("data", "manifest"),
               ("data", "calibration"), ("robustness", "baseline"), ("thresholds", "rules_file"),
               ("report", "archive")}
 
@@ -127,6 +135,7 @@ def apply_overrides(config: dict, **flags) -> dict:
         "model_path": ("model", "path"), "recipe": ("model", "recipe"),
         "deployed": ("model", "deployed"),
         "unsafe": ("model", "unsafe"), "data": ("data", "eval"), "ood": ("data", "ood"),
+        "manifest": ("data", "manifest"),
         "skip_bad": ("data", "skip_bad"), "baseline": ("robustness", "baseline"),
     }
     for flag, value in flags.items():
@@ -141,6 +150,10 @@ def apply_overrides(config: dict, **flags) -> dict:
         else:
             section, key = mapping[flag]
             config[section][key] = value
+    if flags.get("manifest"):  # a flag names the items: it replaces the file's folder
+        config["data"]["eval"] = None
+    elif flags.get("data"):
+        config["data"]["manifest"] = None
     if config["model"]["path"] and config["model"]["recipe"] and flags.get("model_path"):
         config["model"]["recipe"] = None  # an explicit --model wins over a file's recipe
     return validate_config(config)
@@ -160,6 +173,8 @@ _BOUNDS = {
     ("fairness", "slice_bins"): (1, 50, False, False),
     ("fairness", "bootstrap"): (0, 100_000, False, False),
     ("fairness", "alpha"): (0, 1, True, True),
+    ("fairness", "min_group_items"): (1, None, False, False),
+    ("fairness", "min_cell_items"): (1, None, False, False),
     ("run", "engine_tolerance"): (0, 1, False, True),
     ("sim", "max_steps_per_move"): (1, 100_000, False, False),
     ("sim", "reach_tolerance"): (1e-6, 1.0, False, False),
@@ -210,9 +225,10 @@ def _check_types(value, default, where: str) -> None:
             and math.isfinite(value)
         kind = "a finite number"
     elif isinstance(default, list):
+        item = type(default[0]) if default else str
         ok = isinstance(value, list) and all(
-            isinstance(v, type(default[0])) and not isinstance(v, bool) for v in value)
-        kind = f"a list of {type(default[0]).__name__}"
+            isinstance(v, item) and not isinstance(v, bool) for v in value)
+        kind = f"a list of {item.__name__}"
     else:
         ok, kind = isinstance(value, type(default)), type(default).__name__
     if not ok:
@@ -251,6 +267,14 @@ def validate_config(config: dict) -> dict:
             name = ".".join(path)
             raise ConfigError(f"{name} must be one of {list(options)}. "
                               f"Received `{name}={value!r}`")
+    groups = config["fairness"]["groups"]
+    if len(set(groups)) != len(groups) or any(not g or "." in g for g in groups):
+        raise ConfigError(f"fairness.groups must be distinct metadata column names without "
+                          f"dots. Received `groups={groups}`")
+    if config["data"]["eval"] and config["data"]["manifest"]:
+        raise ConfigError("both a data folder ([data].eval / --data) and a manifest "
+                          "([data].manifest / --manifest) are set",
+                          "audit one of them: a folder of class folders or a manifest")
     if config["model"]["recipe"] is not None:
         from model.recipes import get_recipe
 

@@ -3,8 +3,8 @@
 Each corruption maps a batch of raw pixels (n, s, s, 3) in [0, 255] to a
 float32 batch in [0, 255], with TensorFlow ops (vectorised over the batch,
 multi-threaded) so corrupting costs little next to the forward pass. Random
-draws are stateless functions of (seed, corruption, severity, batch index):
-the same seed and batch size give the same pixels.
+draws are stateless functions of (seed, corruption, severity, item key): an
+item gets the same pixels in any batch, part or order of the stream.
 
 Parameters are ImageNet-C's where it defines the corruption, scaled from its
 224 px images to the image size where they are lengths in pixels.
@@ -55,11 +55,14 @@ def describe(names, image_size: int) -> dict:
     return out
 
 
-def _seed(seed: int, name: str, severity: int, batch: int):
-    import tensorflow as tf
+def _item_seeds(seed: int, name: str, severity: int, keys: np.ndarray) -> np.ndarray:
+    """One stateless seed pair per item, shape (n, 2), int64."""
+    from audit.accumulators import mix
 
-    return tf.constant([seed, zlib.crc32(name.encode()) * 16 + severity * 100_000 + batch],
-                       dtype=tf.int64)
+    salt = zlib.crc32(name.encode()) * 16 + severity
+    h = mix(np.asarray(keys, np.uint64), seed, salt)
+    return np.stack([(h >> np.uint64(32)).astype(np.int64),
+                     (h & np.uint64(0xFFFFFFFF)).astype(np.int64)], axis=1)
 
 
 def _gaussian_kernel(sigma: float) -> np.ndarray:
@@ -87,7 +90,7 @@ def blur(x, sigma: float):
     return tf.nn.depthwise_conv2d(x, ky, [1, 1, 1, 1], "VALID")
 
 
-def corrupt(images, name: str, severity: int, seed: int, batch: int = 0, *,
+def corrupt(images, name: str, severity: int, seed: int, keys=None, *,
             as_numpy: bool = True):
     """Apply corruption ``name`` at ``severity`` (1-5) to a batch.
 
@@ -98,8 +101,11 @@ def corrupt(images, name: str, severity: int, seed: int, batch: int = 0, *,
     name : str
         One of :data:`CORRUPTIONS`.
     severity : int in [1, 5]
-    seed, batch : int
-        Fix the random draws (noise, occlusion position).
+    seed : int
+    keys : ndarray of shape (n,), uint64, optional
+        Item keys (:func:`audit.accumulators.item_keys`); with the seed they fix
+        each item's random draws (noise, occlusion position). Default: the
+        positions 0 .. n-1.
     as_numpy : bool, default=True
         False returns the TensorFlow tensor, which a compiled forward pass takes
         without a round trip through host memory.
@@ -116,14 +122,20 @@ def corrupt(images, name: str, severity: int, seed: int, batch: int = 0, *,
     v = PARAMETERS[name]["values"][severity - 1]
     x = tf.cast(images, tf.float32)
     n, size = int(x.shape[0]), int(x.shape[1])
-    s = _seed(seed, name, severity, batch)
+    if keys is None:
+        keys = np.arange(n, dtype=np.uint64)
+    seeds = _item_seeds(seed, name, severity, keys)
     if name == "gaussian_noise":
-        x = x + tf.random.stateless_normal(tf.shape(x), s, stddev=v * 255.0)
+        shape = tf.shape(x)[1:]
+        noise = tf.map_fn(lambda s: tf.random.stateless_normal(shape, s, stddev=v * 255.0),
+                          tf.constant(seeds), fn_output_signature=tf.float32)
+        x = x + noise
     elif name == "gaussian_blur":
         x = blur(x, v * size / 224)
     elif name == "occlusion":
         side = max(1, int(round(v * size)))
-        corner = tf.random.stateless_uniform([n, 2], s, 0, size - side + 1, dtype=tf.int32)
+        span = size - side + 1
+        corner = tf.constant(np.stack([seeds[:, 0] % span, seeds[:, 1] % span], 1), tf.int32)
         r = tf.range(size)
         rows = (r[None, :] >= corner[:, :1]) & (r[None, :] < corner[:, :1] + side)
         cols = (r[None, :] >= corner[:, 1:]) & (r[None, :] < corner[:, 1:] + side)

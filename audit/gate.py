@@ -43,7 +43,7 @@ OPERATORS = {
 SEVERITIES = ("fail", "warn")
 #: Sections a metric path may start with; one that is null was not run.
 SECTIONS = ("performance", "per_class", "fairness", "slices", "robustness", "calibration",
-            "ood", "leakage", "deployment", "sim")
+            "ood", "leakage", "deployment", "groups", "sim")
 _NOT_IN_RESULTS = "rule {0!r}: metric {1!r} is not in this results.json"
 
 
@@ -186,6 +186,23 @@ def _unaudited(rob: dict, path: str) -> str | None:
     return None
 
 
+def _group_reason(groups: dict, path: str) -> str:
+    parts = path.split(".")
+    col = groups.get(parts[1]) if len(parts) > 1 else None
+    if col is None:
+        return f"{parts[1]} is not among the audited group columns ([fairness] groups)"
+    if len(parts) > 3 and parts[2] in col.get("too_small", []):
+        return (f"{parts[1]} {parts[2]} has fewer than {col['min_items']} evaluation items "
+                "(too small to score)")
+    if len(parts) > 4 and parts[3] == "per_class":
+        return (f"{parts[4]} at {parts[1]} {parts[2]} has fewer than {col['min_cell_items']} "
+                "items (too small to score)")
+    if parts[-1] in ("accuracy_difference", "accuracy_ratio", "recall_ratio",
+                     "recall_difference"):
+        return f"fewer than two {parts[1]} groups large enough to compare"
+    return "undefined in this audit"
+
+
 def missing_reason(results: dict, path: str) -> str:
     """Why the metric at ``path`` has no value in ``results`` (for a skipped rule)."""
     section = path.split(".")[0]
@@ -204,6 +221,8 @@ def missing_reason(results: dict, path: str) -> str:
         return "the model's metadata has no training history"
     if path.startswith("fairness.train_"):
         return "the model's metadata has no training split"
+    if section == "groups":
+        return _group_reason(space["groups"], path)
     if section == "per_class":
         return f"undefined: no evaluation items of (or predictions for) {path.split('.')[1]}"
     return "undefined in this audit"

@@ -6,7 +6,8 @@ by the terminal and report tables (values in their unit).
 
 Patterns are dotted paths whose segments may hold placeholders: ``<class>``
 (any class name), ``<corruption>`` (a corruption name), ``<s>`` (a severity,
-1-5). A rule may write ``*`` where a pattern has a placeholder.
+1-5), ``<column>`` and ``<group>`` (a metadata column and one of its values).
+A rule may write ``*`` where a pattern has a placeholder.
 
 Directions: ``higher`` (higher is better), ``lower`` (lower is better),
 ``none`` (settings, counts of items, fitted parameters: a change is neither).
@@ -172,6 +173,24 @@ CATALOGUE: tuple[Metric, ...] = (
     _m("deployment.per_class.<class>.recall_drop", "recall of <class> lost when deployed",
        direction="lower", compare=True),
     _m("deployment.per_class.<class>.support", "items of <class>", "count", "none"),
+    # fairness across metadata groups (sites, cameras, ...)
+    _m("groups.<column>.<group>.accuracy", "accuracy of <column> <group>", compare=True),
+    _m("groups.<column>.<group>.macro_recall", "macro recall of <column> <group>"),
+    _m("groups.<column>.<group>.n", "items of <column> <group>", "count", "none"),
+    _m("groups.<column>.<group>.per_class.<class>.recall",
+       "recall of <class> at <column> <group>"),
+    _m("groups.<column>.<group>.per_class.<class>.n", "items of <class> at <column> <group>",
+       "count", "none"),
+    _m("groups.<column>.accuracy_difference", "<column> accuracy difference (max - min)",
+       direction="lower", compare=True),
+    _m("groups.<column>.accuracy_ratio", "<column> accuracy ratio (min / max)", "ratio",
+       compare=True),
+    _m("groups.<column>.worst_accuracy", "worst <column> accuracy", compare=True),
+    _m("groups.<column>.recall_ratio", "<column> worst recall ratio (min / max)", "ratio",
+       compare=True),
+    _m("groups.<column>.recall_difference", "<column> largest recall difference",
+       direction="lower"),
+    _m("groups.<column>.n_groups", "<column> groups", "count", "none"),
     # arm simulation (its summary)
     _m("sim.items", "items replayed", "count", "none"),
     _m("sim.energy_total_j", "energy, all picks", "J", "lower"),
@@ -206,6 +225,8 @@ TEXT_METRICS = {
     "robustness.<corruption>.worst_class": "a class name",
     "robustness.<corruption>.severity_<s>.top_predicted_class": "a class name",
     "leakage.status": "a status word",
+    "groups.<column>.worst_group": "a group name",
+    "groups.<column>.worst_recall_class": "a class name",
     "leakage.mode": "a setting",
 }
 
@@ -215,9 +236,10 @@ SECTION_ABSENT = {
     "sim": "the arm simulation did not run (--no-sim, or it was skipped: see warnings)",
     "leakage": "the leakage check did not run",
     "deployment": "no --deployed model was given",
+    "groups": "no [fairness] groups were set (or the data has no metadata columns)",
 }
 
-_PLACEHOLDER = re.compile(r"<(class|corruption|s)>")
+_PLACEHOLDER = re.compile(r"<(class|corruption|s|column|group)>")
 
 
 def _corruptions() -> str:
@@ -232,7 +254,7 @@ def _segment_regex(segment: str) -> re.Pattern:
     for m in _PLACEHOLDER.finditer(segment):
         parts.append(re.escape(segment[pos:m.start()]))
         parts.append({"class": r"[^.]+", "corruption": f"(?:{_corruptions()})",
-                      "s": "[1-5]"}[m.group(1)])
+                      "s": "[1-5]", "column": r"[^.]+", "group": r"[^.]+"}[m.group(1)])
         pos = m.end()
     parts.append(re.escape(segment[pos:]))
     return re.compile("".join(parts) + r"\Z")

@@ -18,7 +18,9 @@ import numpy as np
 from audit.errors import ResultsError
 from audit.files import atomic_write_json
 
-SCHEMA_VERSION = "1.0"
+SCHEMA_VERSION = "2.0"
+#: Major versions every reader accepts (1.x inlines its items; 2.x has items.parquet).
+READABLE_MAJORS = ("1", "2")
 SCHEMA_PATH = Path(__file__).parent / "schema" / "results.schema.json"
 
 
@@ -70,7 +72,7 @@ def _cross_problems(results: dict) -> list[str]:
         for sev in rob["severities"]:
             if not isinstance(entry.get(f"severity_{sev}"), dict):
                 return [f"checks/robustness/{name}/severity_{sev} is missing"]
-    for k, item in enumerate(results["items"]):
+    for k, item in enumerate(results.get("items") or []):
         if item["true"] not in classes or item["pred"] not in classes:
             return [f"items/{k}: class {item['true']!r} or {item['pred']!r} is not one of the "
                     "model's classes"]
@@ -86,9 +88,10 @@ def validate(results: dict, source: str = "results") -> None:
                            "file", "re-run the audit to regenerate it")
 
     version = results.get("schema_version") if isinstance(results, dict) else None
-    if not isinstance(version, str) or version.split(".")[0] != SCHEMA_VERSION.split(".")[0]:
+    if not isinstance(version, str) or version.split(".")[0] not in READABLE_MAJORS:
         raise ResultsError(
-            f"{source}: schema_version {version!r} is not {SCHEMA_VERSION}",
+            f"{source}: schema_version {version!r} is not one this version reads "
+            f"({', '.join(m + '.x' for m in READABLE_MAJORS)})",
             "re-run the audit with this version of waste-audit",
         )
     validator = jsonschema.Draft202012Validator(schema())

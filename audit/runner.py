@@ -7,7 +7,7 @@ Side effects (loading files, running the network) happen here; the checks in
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -16,85 +16,6 @@ from audit import __version__
 from audit.errors import ConfigError
 from audit.progress import bar, say
 from audit.results import SCHEMA_VERSION
-
-
-@dataclass
-class Predictions:
-    """Network outputs of one set of images."""
-
-    logits: np.ndarray  # (n, k) float32; log-probabilities when has_logits is False
-    proba: np.ndarray  # (n, k) float64, softmax(logits): what every check reads
-    has_logits: bool
-
-
-def _softmax(logits: np.ndarray) -> np.ndarray:
-    # The checks compute softmax(logits / T) with this same function, so the stored
-    # probabilities and every calibration number agree to the last bit.
-    from audit.checks.calibration import softmax
-
-    return softmax(logits)
-
-
-def _predict(forward, has_logits: bool, images: np.ndarray, batch_size: int, source: str,
-             advance) -> Predictions:
-    from model.predict import check_probabilities, run_batches
-
-    out = run_batches(forward, images, batch_size, advance)
-    if has_logits:
-        if not np.all(np.isfinite(out)):
-            check_probabilities(out, source)  # raises, naming the first bad item
-        return Predictions(out, _softmax(out), True)
-    check_probabilities(out, source)
-    with np.errstate(divide="ignore"):
-        logits = np.log(np.clip(out, 1e-30, None)).astype(np.float32)
-    return Predictions(logits, _softmax(logits), False)
-
-
-def _corrupted_predictions(forward, images, name, severities, seed, bs, advance) -> np.ndarray:
-    """Predicted class under ``name`` at each severity, shape (n_severities, n_items).
-
-    The next batch is corrupted on a worker thread while the network runs on the
-    current one: TensorFlow releases the GIL, and the forward pass alone does not
-    keep both cores busy.
-    """
-    from concurrent.futures import ThreadPoolExecutor
-
-    from audit.corruptions import corrupt
-
-    jobs = [(sev, b, start) for sev in severities
-            for b, start in enumerate(range(0, len(images), bs))]
-    preds: dict[int, list[np.ndarray]] = {sev: [] for sev in severities}
-
-    def make(job):
-        sev, b, start = job
-        return corrupt(images[start : start + bs], name, sev, seed, b, as_numpy=False)
-
-    with ThreadPoolExecutor(max_workers=1) as pool:
-        pending = pool.submit(make, jobs[0]) if jobs else None
-        for k, (sev, _, _) in enumerate(jobs):
-            x = pending.result()
-            pending = pool.submit(make, jobs[k + 1]) if k + 1 < len(jobs) else None
-            preds[sev].append(np.asarray(forward(x)).argmax(axis=1))
-            advance(int(x.shape[0]))
-    return np.stack([np.concatenate(preds[sev]) if preds[sev] else np.zeros(0, np.int64)
-                     for sev in severities])
-
-
-def _prediction_record(pred: Predictions, k: int, classes: list[str], temperature: float,
-                       review_temperature: float) -> dict:
-    """Item ``k``'s predicted class, confidences (raw, calibrated, the one the review
-    threshold applies to), probabilities, logits."""
-    from audit.checks.calibration import softmax
-
-    row = pred.logits[k : k + 1]
-    return {
-        "pred": classes[int(pred.proba[k].argmax())],
-        "confidence": float(pred.proba[k].max()),
-        "confidence_calibrated": float(softmax(row, temperature).max()),
-        "confidence_review": float(softmax(row, review_temperature).max()),
-        "proba": pred.proba[k].tolist(),
-        "logits": pred.logits[k].tolist(),
-    }
 
 
 def _reference(meta: dict, part: str):
@@ -109,15 +30,19 @@ def _reference(meta: dict, part: str):
                      hex_to_hash(phash) if len(phash) == len(paths) else np.zeros(0, np.uint64))
 
 
-def check_leakage(config: dict, meta: dict, eval_set, cal_set) -> tuple[dict, np.ndarray,
-                                                                       np.ndarray]:
+def check_leakage(config: dict, meta: dict, eval_set, cal_set,
+                  phash: np.ndarray | None = None) -> tuple[dict, np.ndarray, np.ndarray]:
     """Run the leakage check on the audited items; the report and the kept indices.
 
-    ``eval_set`` and ``cal_set`` are Datasets (already the chosen items). With
-    ``[data].leakage = "exclude"`` (the default) items identical to a training
-    image are dropped from both; ``"error"`` refuses to audit them.
+    ``eval_set`` and ``cal_set`` are Datasets (already the chosen items; their
+    pixels are not needed). Without ``phash`` (before the stream) only exact
+    matches are looked for, which is what decides exclusion; with the
+    perceptual hashes gathered during the stream (0 for excluded items) the
+    near-duplicate search runs too. With ``[data].leakage = "exclude"`` (the
+    default) items identical to a training image are dropped from both;
+    ``"error"`` refuses to audit them.
     """
-    from audit.checks.leakage import leakage_report, perceptual_hash
+    from audit.checks.leakage import leakage_report
     from audit.errors import DataError
 
     mode = config["data"]["leakage"]
@@ -128,12 +53,12 @@ def check_leakage(config: dict, meta: dict, eval_set, cal_set) -> tuple[dict, np
         return {"status": "not_run", "mode": mode,
                 "reason": "the model's metadata does not list its training images (no "
                           "sidecar, or one written without a split)"}, *everything
-    phash = perceptual_hash(np.concatenate([eval_set.images, cal_set.images]))
-    report = leakage_report(eval_set.sha256 + cal_set.sha256, phash,
+    near = int(config["data"]["near_duplicate_distance"]) if phash is not None else -1
+    report = leakage_report(eval_set.sha256 + cal_set.sha256,
+                            phash if phash is not None else np.zeros(n_eval + n_cal, np.uint64),
                             eval_set.paths + cal_set.paths,
                             ["eval"] * n_eval + ["calibration"] * n_cal, train, val,
-                            max_distance=int(config["data"]["near_duplicate_distance"]),
-                            mode=mode)
+                            max_distance=near, mode=mode)
     exclude = report.pop("exclude")
     if report["status"] == "partial":
         report["reason"] = ("the model's metadata has no content hashes (an older sidecar): "
@@ -162,7 +87,8 @@ def choose_items(data, meta: dict, calibration_fraction: float, seed: int
     When the data folder is the one the model was trained on (same fingerprint),
     only its held-out items are used: the test split for evaluation and the
     validation split for calibration (or, without a test split, the validation
-    split divided in two). Otherwise the whole folder is split, stratified.
+    split divided in two). Otherwise the labelled items are split, stratified;
+    unlabelled items (manifest rows without a label) are all evaluation items.
     """
     from model.data import stratified_split
 
@@ -177,51 +103,12 @@ def choose_items(data, meta: dict, calibration_fraction: float, seed: int
         cal, ev = stratified_split(data.labels[val], (calibration_fraction,
                                                       1 - calibration_fraction), seed)
         return val[ev], val[cal], "held-out validation split of the model's training data, halved"
-    cal, ev = stratified_split(data.labels, (calibration_fraction, 1 - calibration_fraction), seed)
-    return ev, cal, "whole data folder, stratified into calibration and evaluation parts"
-
-
-def _deployed_check(config: dict, clf, images: np.ndarray, y_eval: np.ndarray,
-                    clean: Predictions, paths: list[str], cal_images: np.ndarray) -> dict:
-    """Score the deployed artifact on the same evaluation items as the source model."""
-    from audit.checks.deployment import deployment_report
-    from audit.errors import ModelError
-    from model.engines import choose_engine
-    from model.store import load_classifier
-
-    dep = load_classifier(config["model"]["deployed"], unsafe=config["model"]["unsafe"],
-                          classes=clf.classes)
-    if dep.classes != clf.classes or dep.image_size != clf.image_size:
-        raise ModelError(f"{dep.path}: classes {dep.classes} at {dep.image_size} px do not "
-                         f"match the source model's {clf.classes} at {clf.image_size} px",
-                         "pass the artifact exported from this --model")
-    bs = int(config["batch_size"])
-    engine = choose_engine(dep, config["run"]["engine"], cal_images, bs,
-                           float(config["run"]["engine_tolerance"]))
-    pred = _predict(engine.forward, engine.has_logits, images, bs, dep.path, lambda n: None)
-    report = deployment_report(y_eval, clean.proba, pred.proba, clf.classes, paths,
-                               n_resamples=int(config["fairness"]["bootstrap"]) or 1000,
-                               seed=int(config["seed"]))
-    report["deployed_model"] = {"path": dep.path, "file": Path(dep.path).name,
-                                "sha256": dep.sha256, "engine": engine.record,
-                                "format": dep.meta.get("format", "keras"),
-                                "quantization": (dep.meta.get("tflite") or {}).get(
-                                    "quantization")}
-    return report
-
-
-def _near_duplicate_thumbnails(out_dir: Path, leakage: dict, meta: dict, images: np.ndarray,
-                               eval_paths: list[str], cal_set, data_root: str) -> list[dict]:
-    from reports.assets import write_pair_thumbnails
-
-    pixels = dict(zip(eval_paths, images)) | dict(zip(cal_set.paths, cal_set.images))
-    split = (meta.get("data") or {}).get("split") or {}
-    reference_sha = {p: h for part in ("train", "val")
-                     for p, h in zip((split.get("paths") or {}).get(part, []),
-                                     (split.get("sha256") or {}).get(part, []))}
-    roots = [r for r in ((meta.get("data") or {}).get("root"), data_root) if r]
-    return write_pair_thumbnails(out_dir, leakage["near_train"] + leakage["near_val"], pixels,
-                                 roots, reference_sha)
+    labelled = np.flatnonzero(data.labels >= 0)
+    cal, ev = stratified_split(data.labels[labelled],
+                               (calibration_fraction, 1 - calibration_fraction), seed)
+    ev = np.sort(np.concatenate([labelled[ev], np.flatnonzero(data.labels < 0)]))
+    what = "manifest" if data.manifest else "whole data folder"
+    return ev, labelled[cal], f"{what}, stratified into calibration and evaluation parts"
 
 
 def _check_sizes(n_eval: int, n_cal: int, leaked: bool, source: str) -> None:
@@ -256,57 +143,122 @@ def _train_if_asked(config: dict, out_dir: Path, quiet: bool) -> str:
     return str(target)
 
 
-def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict:
-    """Run every check and return the results dict (not yet written).
+#: Calibration items the LiteRT engine is checked against Keras on (decoded first).
+ENGINE_CHECK_ITEMS = 256
 
-    Parameters
-    ----------
-    config : dict
-        From :func:`audit.config.load_config` and ``apply_overrides``.
-    out_dir : path
-        Where thumbnails (``assets/``) and a model trained from ``[model].recipe``
-        are written.
-    quiet : bool
-        No progress bars or messages.
-    """
-    from audit import corruptions as corr
-    from audit.checks.calibration import calibration_report, softmax
-    from audit.checks.fairness import fairness_report
-    from audit.checks.ood import ood_report
-    from audit.checks.performance import performance_report
-    from audit.checks.robustness import robustness_report
-    from audit.checks.slices import image_properties, slice_report
-    from audit.provenance import library_versions, utc_now
-    from audit.tf_quiet import import_tensorflow
-    from model.data import load_dataset, load_unlabelled, scan_folder
+
+@dataclass
+class Prepared:
+    """Everything fixed before the evaluation stream starts."""
+
+    config: dict
+    clf: object
+    data: object  # model.data.Dataset without pixels: the evaluation source
+    eval_idx: np.ndarray
+    cal_set: object  # Dataset of the calibration items (pixels not kept)
+    cal_folder: object | None
+    ood_data: object | None
+    source: str
+    leakage: dict
+    plan: object  # audit.stages.Plan
+    engine: object
+    deployed: object | None  # (classifier, engine) of --deployed
+    cal_logits: np.ndarray
+    cal_proba: np.ndarray
+    cal_phash: np.ndarray
+    warnings: list[str]
+    timings: dict[str, float]
+
+
+def _load_source(config: dict, classes: list[str] | None, files: dict):
+    """The evaluation items: a class folder or a manifest, listed and checked, not decoded."""
+    from model.items import read_manifest, scan_items
+
+    if config["data"]["manifest"]:
+        return read_manifest(config["data"]["manifest"], classes=classes,
+                             skip_bad=files["skip_bad"], max_pixels=files["max_pixels"])
+    return scan_items(config["data"]["eval"], classes=classes, **files)
+
+
+def _source_classes(config: dict) -> list[str]:
+    """Class names the data holds (for a model file without its own list)."""
+    from model.data import scan_folder
+
+    if config["data"]["manifest"]:
+        return read_manifest_classes(config["data"]["manifest"])
+    return scan_folder(config["data"]["eval"])[0]
+
+
+def read_manifest_classes(manifest: str) -> list[str]:
+    from model.items import _read_table, _text
+
+    table = _read_table(Path(manifest))
+    if "label" not in table.columns:
+        return []
+    return sorted({t for t in map(_text, table["label"]) if t})
+
+
+def _engine_for(clf, config: dict, cal_set, files: dict, source: str):
+    """The forward engine, checked on the first calibration items."""
     from model.engines import choose_engine
+    from model.items import decode_batch
+
+    n = min(len(cal_set.paths), ENGINE_CHECK_ITEMS)
+    images, _, _ = decode_batch(cal_set, np.arange(n), clf.image_size,
+                                skip_bad=files["skip_bad"], max_pixels=files["max_pixels"])
+    return choose_engine(clf, config["run"]["engine"], images, int(config["batch_size"]),
+                         float(config["run"]["engine_tolerance"]))
+
+
+def _load_deployed(config: dict, clf, cal_set, files: dict):
+    from audit.errors import ModelError
     from model.store import load_classifier
 
-    started, t0 = utc_now(), time.perf_counter()
-    import_tensorflow()
+    dep = load_classifier(config["model"]["deployed"], unsafe=config["model"]["unsafe"],
+                          classes=clf.classes)
+    if dep.classes != clf.classes or dep.image_size != clf.image_size:
+        raise ModelError(f"{dep.path}: classes {dep.classes} at {dep.image_size} px do not "
+                         f"match the source model's {clf.classes} at {clf.image_size} px",
+                         "pass the artifact exported from this --model")
+    return dep, _engine_for(dep, config, cal_set, files, dep.path)
+
+
+def prepare(config: dict, out_dir: Path, *, quiet: bool = False, advance=None) -> Prepared:
+    """Load the model, list and check the items, exclude leaked ones, pick the engine
+    and score the calibration split (kept: it is bounded, and temperature fitting
+    needs its logits)."""
+    from audit.checks.calibration import fit_calibration
+    from audit.stages import Plan, chunks, score_batch
+    from model.items import scan_unlabelled
+    from model.store import load_classifier
+
+    t0 = time.perf_counter()
     timings: dict[str, float] = {}
     seed, bs = int(config["seed"]), int(config["batch_size"])
-    out_dir = Path(out_dir)
-    if not config["data"]["eval"]:
-        raise ConfigError("no evaluation data: pass --data DIR or set [data].eval")
+    if not (config["data"]["eval"] or config["data"]["manifest"]):
+        raise ConfigError("no evaluation data: pass --data DIR, --manifest FILE or set "
+                          "[data].eval")
     model_path = config["model"]["path"]
     if not model_path:
         if not config["model"]["recipe"]:
             raise ConfigError("no model: pass --model FILE or --recipe NAME")
         model_path = _train_if_asked(config, out_dir, quiet)
-    data_classes = scan_folder(config["data"]["eval"])[0]
-    clf = load_classifier(model_path, unsafe=config["model"]["unsafe"], classes=data_classes,
+    clf = load_classifier(model_path, unsafe=config["model"]["unsafe"],
+                          classes=_source_classes(config),
                           preprocessing=config["model"]["preprocessing"])
     warnings: list[str] = list(clf.assumptions)
     files = file_options(config)
-    data = load_dataset(config["data"]["eval"], clf.image_size, classes=clf.classes, **files)
+    data = _load_source(config, clf.classes, files)
     warnings += [f"skipped unreadable {b.path}: {b.reason}" for b in data.bad]
-    cal_dir = config["data"]["calibration"]
+    _check_groups(config, data)
     eval_idx, cal_idx, source = choose_items(
         data, clf.meta, config["data"]["calibration_fraction"], seed)
-    cal_data = None
+    cal_dir = config["data"]["calibration"]
+    cal_folder = None
     if cal_dir and cal_dir != "split":
-        cal_data = load_dataset(cal_dir, clf.image_size, classes=clf.classes, **files)
+        from model.items import scan_items
+
+        cal_folder = scan_items(cal_dir, classes=clf.classes, **files)
         if source.startswith("held-out"):
             eval_idx = np.sort(np.concatenate([eval_idx, cal_idx]))
             source = "held-out items of the model's training data; calibration folder given"
@@ -314,59 +266,246 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
             eval_idx = np.arange(len(data.paths))
             source = "whole data folder; calibration from a separate folder"
         cal_idx = np.array([], np.int64)
-    cal_folder = cal_data  # a separate calibration folder, or None
-    cal_set = data.subset(cal_idx) if cal_data is None else cal_data
-    t_leak = time.perf_counter()
+    cal_set = data.subset(cal_idx) if cal_folder is None else cal_folder
     leakage, keep_eval, keep_cal = check_leakage(config, clf.meta, data.subset(eval_idx),
                                                  cal_set)
-    timings["leakage_s"] = time.perf_counter() - t_leak
     eval_idx = eval_idx[keep_eval]
     cal_set = cal_set.subset(keep_cal)
-    _check_sizes(len(eval_idx), len(cal_set.paths),
+    _check_sizes(int(np.sum(data.labels[eval_idx] >= 0)), len(cal_set.paths),
                  bool((leakage.get("counts") or {}).get("excluded")), source)
+    ood_data = scan_unlabelled(config["data"]["ood"], **files) if config["data"]["ood"] \
+        else None
     timings["load_s"] = time.perf_counter() - t0
 
-    names = config["robustness"]["corruptions"]
-    severities = config["robustness"]["severities"]
-    ood_data = None
-    if config["data"]["ood"]:
-        ood_data = load_unlabelled(config["data"]["ood"], clf.image_size, **files)
-    n_cal = len(cal_set.paths)
-    total = len(eval_idx) * (1 + len(names) * len(severities)) + n_cal + (
-        len(ood_data.paths) if ood_data else 0)
-    t_engine = time.perf_counter()
-    engine = choose_engine(clf, config["run"]["engine"], cal_set.images, bs,
-                           float(config["run"]["engine_tolerance"]))
-    forward, has_logits = engine.forward, engine.has_logits
+    t = time.perf_counter()
+    engine = _engine_for(clf, config, cal_set, files, clf.path)
     if engine.record.get("fallback"):
         warnings.append(f"forward engine: {engine.record['fallback']}; using keras")
-    timings["engine_s"] = time.perf_counter() - t_engine
+    deployed = _load_deployed(config, clf, cal_set, files) if config["model"]["deployed"] \
+        else None
+    timings["engine_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    plan = Plan(classes=clf.classes, image_size=clf.image_size,
+                corruptions=list(config["robustness"]["corruptions"]),
+                severities=list(config["robustness"]["severities"]), seed=seed,
+                batch_size=bs, n_resamples=int(config["fairness"]["bootstrap"]),
+                calibration={}, group_columns=list(config["fairness"]["groups"]),
+                skip_bad=files["skip_bad"], max_pixels=files["max_pixels"],
+                engine=engine.name)
+    parts = [score_batch(cal_set, pos, plan, engine.forward, engine.has_logits,
+                         source=clf.path, corrupt=False, pool=None,
+                         advance=advance or (lambda n: None))
+             for pos in chunks(np.arange(len(cal_set.paths)), bs)]
+    keep = np.concatenate([p.positions for p in parts]) if parts else np.zeros(0, np.int64)
+    warnings += [f"skipped unreadable {b.path}: {b.reason}" for p in parts for b in p.bad]
+    cal_set = cal_set.subset(keep)
+    cal_logits = np.concatenate([p.logits for p in parts])
+    cal_cfg = config["calibration"]
+    plan.calibration = fit_calibration(
+        cal_logits, cal_set.labels, n_bins=int(cal_cfg["bins"]),
+        target_accuracy=float(cal_cfg["target_accuracy"]),
+        min_calibration_items=int(cal_cfg["min_items"]))
+    warnings += plan.calibration["warnings"]
+    timings["calibration_s"] = time.perf_counter() - t
+    return Prepared(config=config, clf=clf, data=data, eval_idx=eval_idx, cal_set=cal_set,
+                    cal_folder=cal_folder, ood_data=ood_data, source=source, leakage=leakage,
+                    plan=plan, engine=engine, deployed=deployed, cal_logits=cal_logits,
+                    cal_proba=np.concatenate([p.proba for p in parts]),
+                    cal_phash=np.concatenate([p.phash for p in parts]), warnings=warnings,
+                    timings=timings)
+
+
+def _check_groups(config: dict, data) -> None:
+    from audit.errors import DataError
+
+    missing = [g for g in config["fairness"]["groups"] if g not in data.meta]
+    if missing:
+        where = data.manifest or data.root
+        raise DataError(f"[fairness] groups names {missing}, which {where} has no column for "
+                        f"(metadata columns: {sorted(data.meta) or 'none'})",
+                        "audit a manifest with these columns, or drop them from groups")
+
+
+@dataclass
+class StreamSide:
+    """Per-item facts gathered during the stream that are not aggregates: what the
+    leakage search and the deployed-model comparison need (hashes, probabilities;
+    never pixels), the first item's pixels for the corruption grid."""
+
+    positions: list = field(default_factory=list)
+    phash: list = field(default_factory=list)
+    source_proba: list = field(default_factory=list)
+    deployed_proba: list = field(default_factory=list)
+    labels: list = field(default_factory=list)
+    ids: list = field(default_factory=list)
+    bad: list = field(default_factory=list)
+    first: np.ndarray | None = None
+    first_key: int = 0
+    row_of: dict = field(default_factory=dict)
+
+
+def accumulate(prep: Prepared, positions: np.ndarray, *, sink=None, advance=None,
+               first_row: int = 0):
+    """Stream the evaluation items at ``positions`` (into ``prep.data``) through the
+    stages; the :class:`~audit.stages.AuditAccumulator` and the :class:`StreamSide`.
+
+    ``sink`` receives each batch's item-table rows. Decoding of the next batch
+    overlaps the current one's forward passes.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    from audit.stages import AuditAccumulator, chunks, records, score_batch
+
+    plan, engine = prep.plan, prep.engine
+    acc, side = AuditAccumulator(plan), StreamSide()
+    advance = advance or (lambda n: None)
+    deployed = None
+    if prep.deployed is not None:
+        dep_engine = prep.deployed[1]
+
+        def deployed(pixels):
+            from audit.stages import predict_logits
+
+            return predict_logits(dep_engine.forward, dep_engine.has_logits, pixels,
+                                  prep.deployed[0].path)[1]
+    meta_columns = sorted(prep.data.meta)
+    row = first_row
+    batches = list(chunks(np.asarray(positions, np.int64), plan.batch_size))
+    from model.items import decode_batch
+
+    with ThreadPoolExecutor(max_workers=1) as corrupt_pool, \
+            ThreadPoolExecutor(max_workers=4) as decode_pool, \
+            ThreadPoolExecutor(max_workers=1) as ahead:
+        def decode(pos):
+            return decode_batch(prep.data, pos, plan.image_size, skip_bad=plan.skip_bad,
+                                max_pixels=plan.max_pixels, pool=decode_pool)
+
+        # Decode-ahead: the next batch's files are read while this one is predicted.
+        pending = ahead.submit(decode, batches[0]) if batches else None
+        for b, pos in enumerate(batches):
+            decoded = pending.result()
+            pending = ahead.submit(decode, batches[b + 1]) if b + 1 < len(batches) else None
+            s = score_batch(prep.data, pos, plan, engine.forward, engine.has_logits,
+                            source=prep.clf.path, corrupt=True, pool=corrupt_pool,
+                            deployed=deployed, advance=advance, decoded=decoded)
+            acc.add(s)
+            side.bad += s.bad
+            side.positions += s.positions.tolist()
+            side.phash += s.phash.tolist()
+            side.labels += s.labels.tolist()
+            side.ids += s.ids
+            for k, item_id in enumerate(s.ids):
+                side.row_of[item_id] = row + k
+            if s.deployed is not None:
+                side.source_proba.append(s.proba)
+                side.deployed_proba.append(s.deployed)
+            if side.first is None and len(s.pixels):
+                side.first, side.first_key = s.pixels[0], int(s.keys[0])
+            if sink is not None:
+                sink(records(s, plan, "eval", row, meta_columns))
+            row += len(s.ids)
+    return acc, side
+
+
+def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict:
+    """Run every check; write items.parquet and thumbnails into ``out_dir``; return the
+    results dict (not yet written).
+
+    Parameters
+    ----------
+    config : dict
+        From :func:`audit.config.load_config` and ``apply_overrides``.
+    out_dir : path
+        Where items.parquet, thumbnails (``assets/``) and a model trained from
+        ``[model].recipe`` are written.
+    quiet : bool
+        No progress bars or messages.
+    """
+    from audit.itemtable import TABLE_FILE, ItemTableWriter
+    from audit.provenance import utc_now
+    from audit.stages import table_fields
+    from audit.tf_quiet import import_tensorflow
+
+    started, t0 = utc_now(), time.perf_counter()
+    import_tensorflow()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    names = config["robustness"]["corruptions"]
+    severities = config["robustness"]["severities"]
+    prep = prepare(config, out_dir, quiet=quiet)
+    n_eval = len(prep.eval_idx)
+    n_ood = len(prep.ood_data.paths) if prep.ood_data else 0
+    total = n_eval * (1 + len(names) * len(severities)) + n_ood
+    writer = ItemTableWriter(out_dir / TABLE_FILE,
+                             table_fields(prep.plan, sorted(prep.data.meta),
+                                          prep.deployed is not None))
     t1 = time.perf_counter()
     with bar(total, "forward passes", quiet) as advance:
-        images = data.images[eval_idx]
-        clean = _predict(forward, has_logits, images, bs, clf.path, advance)
-        cal = _predict(forward, has_logits, cal_set.images, bs, clf.path, advance)
-        corrupted: dict[str, np.ndarray] = {}
-        for name in names:
-            corrupted[name] = _corrupted_predictions(forward, images, name, severities, seed,
-                                                     bs, advance)
-        ood = _predict(forward, has_logits, ood_data.images, bs, "ood", advance) if ood_data \
-            else None
-    timings["forward_s"] = time.perf_counter() - t1
-    n_forward = total
-    deployment = None
-    if config["model"]["deployed"]:
-        t_dep = time.perf_counter()
-        deployment = _deployed_check(config, clf, images, data.labels[eval_idx], clean,
-                                     [data.paths[i] for i in eval_idx], cal_set.images)
-        timings["deployment_s"] = time.perf_counter() - t_dep
+        acc, side = accumulate(prep, prep.eval_idx, sink=writer.write, advance=advance)
+        row = len(side.ids)
+        writer.write(_calibration_rows(prep, row))
+        row += len(prep.cal_set.paths)
+        if prep.ood_data is not None:
+            row = _stream_ood(prep, acc, writer, row, advance)
+    prep.timings["forward_s"] = time.perf_counter() - t1
+    table = writer.close()
+    return finish(prep, acc, side, out_dir, table, started=started, t0=t0,
+                  n_forward=total + len(prep.cal_set.paths))
 
+
+def _calibration_rows(prep: Prepared, first_row: int) -> dict:
+    from audit.stages import Scored, records
+
+    cal = prep.cal_set
+    n = len(cal.paths)
+    s = Scored(positions=np.arange(n), ids=list(cal.paths), keys=np.zeros(n, np.uint64),
+               paths=list(cal.paths), sha256=list(cal.sha256), labels=cal.labels,
+               meta={c: list(v) for c, v in cal.meta.items()}, pixels=np.zeros((0,)),
+               logits=prep.cal_logits, proba=prep.cal_proba, phash=prep.cal_phash)
+    return records(s, prep.plan, "calibration", first_row, sorted(prep.data.meta))
+
+
+def _stream_ood(prep: Prepared, acc, writer, row: int, advance) -> int:
+    from audit.stages import chunks, records, score_batch
+
+    ood = prep.ood_data
+    for pos in chunks(np.arange(len(ood.paths)), prep.plan.batch_size):
+        s = score_batch(ood, pos, prep.plan, prep.engine.forward, prep.engine.has_logits,
+                        source="ood", corrupt=False, pool=None, advance=advance)
+        acc.add_ood(s)
+        writer.write(records(s, prep.plan, "ood", row, sorted(prep.data.meta)))
+        row += len(s.ids)
+    return row
+
+
+def _train_counts(meta: dict, classes: list[str]) -> dict[str, int] | None:
+    paths = ((meta.get("data") or {}).get("split") or {}).get("paths")
+    if not paths:
+        return None
+    counts = {c: 0 for c in classes}
+    for p in paths["train"]:
+        cls = p.split("/", 1)[0]
+        counts[cls] = counts.get(cls, 0) + 1
+    return counts
+
+
+def finish(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict, *,
+           started: str, t0: float, n_forward: int) -> dict:
+    """The results dict from the merged accumulator and the stream's side facts."""
+    from audit import corruptions as corr
+    from audit.provenance import library_versions, utc_now
+    from reports.assets import write_thumbnails
+
+    config, clf = prep.config, prep.clf
     t2 = time.perf_counter()
-    y_eval = data.labels[eval_idx]
-    y_cal = cal_set.labels
-    fair_cfg = config["fairness"]
-    perf = performance_report(y_eval, clean.proba, clf.classes,
-                              n_resamples=int(fair_cfg["bootstrap"]), seed=seed)
+    baseline = None
+    if config["robustness"]["baseline"]:
+        from audit.results import load_results
+
+        baseline = load_results(config["robustness"]["baseline"])["checks"]["robustness"]
+    checks = acc.result(config, baseline, _train_counts(clf.meta, clf.classes))
+    perf = checks["performance"]
     history = clf.meta.get("history") or []
     if history and "val_accuracy" in history[-1]:
         perf["train_val_gap"] = history[-1]["accuracy"] - history[-1]["val_accuracy"]
@@ -374,80 +513,41 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
         perf["val_accuracy_history"] = history[-1]["val_accuracy"]
     else:
         perf["train_val_gap"] = None
-    train_counts = None
-    if clf.meta.get("data", {}).get("split", {}).get("paths"):
-        train_paths = clf.meta["data"]["split"]["paths"]["train"]
-        train_counts = {c: 0 for c in clf.classes}
-        for p in train_paths:
-            train_counts[p.split("/", 1)[0]] = train_counts.get(p.split("/", 1)[0], 0) + 1
-    eval_counts = {c: int(np.sum(y_eval == j)) for j, c in enumerate(clf.classes)}
-    fairness = fairness_report(perf["per_class"], eval_counts, train_counts)
-    props = image_properties(images)
-    slices = slice_report(props, clean.proba.argmax(1) == y_eval,
-                          n_bins=int(fair_cfg["slice_bins"]), alpha=float(fair_cfg["alpha"]))
-    baseline = None
-    if config["robustness"]["baseline"]:
-        from audit.results import load_results
-
-        baseline = load_results(config["robustness"]["baseline"])["checks"]["robustness"]
-    robustness = robustness_report(y_eval, clean.proba.argmax(1), corrupted, clf.classes,
-                                   baseline, severities)
-    robustness["parameters"] = corr.describe(names, clf.image_size)
-    robustness["severities"] = list(severities)
-    cal_cfg = config["calibration"]
-    calibration = calibration_report(
-        cal.logits, y_cal, clean.logits, y_eval, n_bins=int(cal_cfg["bins"]),
-        target_accuracy=float(cal_cfg["target_accuracy"]),
-        min_calibration_items=int(cal_cfg["min_items"]))
-    calibration["logits_available"] = has_logits
-    warnings += calibration["warnings"]
-    temp, review_t = calibration["temperature"], calibration["review_temperature"]
-    ood_check = None
-    if ood is not None:
-        ood_check = ood_report(softmax(clean.logits, review_t), clean.logits,
-                               softmax(ood.logits, review_t), ood.logits,
-                               calibration["reject_threshold"])
-        ood_check["energy_meaningful"] = has_logits
-    timings["checks_s"] = time.perf_counter() - t2
-
-    classes = clf.classes
-    cal_paths = cal_set.paths
-    items = [
-        {"id": k, "path": data.paths[i], "split": "eval", "true": classes[y_eval[k]],
-         **_prediction_record(clean, k, classes, temp, review_t),
-         "corrupted": {n: [classes[int(c)] for c in corrupted[n][:, k]] for n in names},
-         "properties": {p: float(v[k]) for p, v in props.items()}}
-        for k, i in enumerate(eval_idx)
-    ] + [
-        {"id": len(eval_idx) + k, "path": path, "split": "calibration",
-         "true": classes[y_cal[k]], **_prediction_record(cal, k, classes, temp, review_t)}
-        for k, path in enumerate(cal_paths)
-    ]
-    ood_items = [] if ood is None else [
-        {"id": k, "path": path, **_prediction_record(ood, k, classes, temp, review_t)}
-        for k, path in enumerate(ood_data.paths)
-    ]
-    from reports.assets import write_thumbnails
-
-    assets = write_thumbnails(out_dir, images, items[: len(eval_idx)], names, severities, seed)
+    rob = checks["robustness"]
+    rob["parameters"] = corr.describe(config["robustness"]["corruptions"], clf.image_size)
+    rob["severities"] = list(config["robustness"]["severities"])
+    checks["calibration"]["logits_available"] = prep.engine.has_logits
+    if checks["ood"] is not None:
+        checks["ood"]["energy_meaningful"] = prep.engine.has_logits
+    warnings = prep.warnings + [f"skipped unreadable {b.path}: {b.reason}" for b in side.bad]
+    leakage = _leakage_with_near(prep, side)
+    checks["leakage"] = leakage
+    checks["deployment"] = _deployment(prep, side) if prep.deployed is not None else None
+    unlabelled = int(np.sum(np.array(side.labels) < 0))
+    prep.timings["checks_s"] = time.perf_counter() - t2
+    worst = [(side.row_of[i], data) for _, i, data in acc.worst.items]
+    assets = write_thumbnails(out_dir, worst, side.first, side.first_key,
+                              config["robustness"]["corruptions"],
+                              config["robustness"]["severities"], int(config["seed"]))
     if leakage.get("status") != "not_run":
-        assets["near_duplicates"] = _near_duplicate_thumbnails(
-            out_dir, leakage, clf.meta, images, [data.paths[i] for i in eval_idx], cal_set,
-            data.root)
+        assets["near_duplicates"] = _near_duplicate_thumbnails(out_dir, leakage, prep)
+    timings = prep.timings
     timings["total_s"] = time.perf_counter() - t0
     timings["forward_items"] = n_forward
     timings["items_per_s"] = n_forward / timings["total_s"]
+    engine = prep.engine
+    data = prep.data
     return {
         "schema_version": SCHEMA_VERSION,
         "tool": {"name": "waste-audit", "version": __version__},
         "created_at": started,
         "finished_at": utc_now(),
-        "seed": seed,
+        "seed": int(config["seed"]),
         "config": config,
         "model": {
             "path": clf.path, "file": Path(clf.path).name, "sha256": clf.sha256,
             "classes": clf.classes, "image_size": clf.image_size,
-            "preprocessing": clf.preprocessing, "logits_available": has_logits,
+            "preprocessing": clf.preprocessing, "logits_available": engine.has_logits,
             "engine": engine.record,
             "recipe": clf.meta.get("recipe"), "assumptions": clf.assumptions,
             "training": {k: clf.meta.get(k) for k in ("history", "metrics", "trained_at",
@@ -456,29 +556,85 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
                               if k != "split"} or None,
         },
         "data": {
-            "eval": {**data.describe(), "source": source, "n_eval": int(len(eval_idx)),
-                     "n_calibration": int(n_cal)},
-            "calibration": cal_folder.describe() if cal_folder is not None else None,
-            "ood": ood_data.describe() if ood_data is not None else None,
+            "eval": {**data.describe(), "source": prep.source,
+                     "n_eval": int(len(side.ids) - unlabelled),
+                     "n_unlabelled_eval": unlabelled,
+                     "unlabelled_predicted": acc.unlabelled_counts(),
+                     "n_calibration": int(len(prep.cal_set.paths))},
+            "calibration": prep.cal_folder.describe() if prep.cal_folder is not None
+            else None,
+            "ood": prep.ood_data.describe() if prep.ood_data is not None else None,
         },
         "libraries": library_versions(),
         "warnings": warnings,
         "timings": timings,
-        "checks": {
-            "performance": perf,
-            "per_class": perf["per_class"],
-            "fairness": fairness,
-            "slices": slices,
-            "robustness": robustness,
-            "calibration": calibration,
-            "ood": ood_check,
-            "leakage": leakage,
-            "deployment": deployment,
-        },
-        "items": items,
-        "ood_items": ood_items,
+        "checks": checks,
+        "items_table": table,
         "assets": assets,
         "gate": None,
         "sim": None,
     }
 
+
+def _leakage_with_near(prep: Prepared, side: StreamSide) -> dict:
+    """The leakage check again, now with every streamed item's perceptual hash."""
+    if prep.leakage.get("status") == "not_run":
+        return prep.leakage
+    eval_set = prep.data.subset(prep.eval_idx)
+    where = {int(p): h for p, h in zip(side.positions, side.phash)}
+    phash = np.array([where.get(int(p), 0) for p in prep.eval_idx]
+                     + prep.cal_phash.tolist(), np.uint64)
+    report, _, _ = check_leakage(prep.config, prep.clf.meta, eval_set, prep.cal_set, phash)
+    # Items excluded before the stream were counted then; keep that record.
+    report["counts"]["excluded"] = prep.leakage["counts"]["excluded"]
+    report["counts"]["audited"] = prep.leakage["counts"]["audited"]
+    for key in ("exact_train", "path_matches"):
+        report[key] = prep.leakage[key]
+        report["counts"][key] = prep.leakage["counts"][key]
+    report["counts"]["exact_train_eval"] = prep.leakage["counts"]["exact_train_eval"]
+    return report
+
+
+def _deployment(prep: Prepared, side: StreamSide) -> dict:
+    from audit.checks.deployment import deployment_report
+
+    dep, engine = prep.deployed
+    labels = np.array(side.labels)
+    m = labels >= 0
+    source = np.concatenate(side.source_proba)[m]
+    deployed = np.concatenate(side.deployed_proba)[m]
+    config = prep.config
+    report = deployment_report(labels[m], source, deployed, prep.clf.classes,
+                               [i for i, k in zip(side.ids, m) if k],
+                               n_resamples=int(config["fairness"]["bootstrap"]) or 1000,
+                               seed=int(config["seed"]))
+    report["deployed_model"] = {"path": dep.path, "file": Path(dep.path).name,
+                                "sha256": dep.sha256, "engine": engine.record,
+                                "format": dep.meta.get("format", "keras"),
+                                "quantization": (dep.meta.get("tflite") or {}).get(
+                                    "quantization")}
+    return report
+
+
+def _near_duplicate_thumbnails(out_dir: Path, leakage: dict, prep: Prepared) -> list[dict]:
+    """Pair thumbnails of the listed near-duplicates (their few files decoded again)."""
+    from model.data import decode_image
+    from model.items import read_bytes
+    from reports.assets import write_pair_thumbnails
+
+    sets = [prep.data, prep.cal_set]
+    where = {p: (d, k) for d in sets for k, p in enumerate(d.paths)}
+
+    def pixels(path: str) -> np.ndarray:
+        d, k = where[path]
+        location = d.location(k)
+        return decode_image(location, prep.clf.image_size, data=read_bytes(location))
+
+    meta = prep.clf.meta
+    split = (meta.get("data") or {}).get("split") or {}
+    reference_sha = {p: h for part in ("train", "val")
+                     for p, h in zip((split.get("paths") or {}).get(part, []),
+                                     (split.get("sha256") or {}).get(part, []))}
+    roots = [r for r in ((meta.get("data") or {}).get("root"), prep.data.root) if r]
+    return write_pair_thumbnails(out_dir, leakage["near_train"] + leakage["near_val"], pixels,
+                                 roots, reference_sha)

@@ -87,11 +87,17 @@ class Dataset:
     ignored: list[BadFile] = field(default_factory=list)
     sha256: list[str] = field(default_factory=list)
     links: list[BadFile] = field(default_factory=list)  # followed links: path, target
+    #: Where each item is read from (absolute path or URI); empty: ``root / path``.
+    locations: list[str] = field(default_factory=list)
+    #: Metadata columns of a manifest (site, camera, ...): column -> value per item.
+    meta: dict[str, list] = field(default_factory=dict)
+    #: "folder", or the manifest file the items were listed in.
+    manifest: str | None = None
 
     @property
     def class_counts(self) -> dict[str, int]:
         """Number of images per class, in class order."""
-        counts = np.bincount(self.labels, minlength=len(self.classes))
+        counts = np.bincount(self.labels[self.labels >= 0], minlength=len(self.classes))
         return {c: int(n) for c, n in zip(self.classes, counts)}
 
     def subset(self, index: np.ndarray) -> Dataset:
@@ -102,13 +108,20 @@ class Dataset:
             classes=self.classes,
             paths=[self.paths[i] for i in index],
             labels=self.labels[index],
-            images=self.images[index],
+            images=self.images[index] if self.images is not None else None,
             fingerprint=self.fingerprint,
             bad=self.bad,
             ignored=self.ignored,
             sha256=[self.sha256[i] for i in index] if self.sha256 else [],
             links=self.links,
+            locations=[self.locations[i] for i in index] if self.locations else [],
+            meta={c: [v[i] for i in index] for c, v in self.meta.items()},
+            manifest=self.manifest,
         )
+
+    def location(self, k: int) -> str:
+        """Where item ``k`` is read from."""
+        return self.locations[k] if self.locations else str(Path(self.root, self.paths[k]))
 
     def describe(self) -> dict:
         """A JSON-ready summary: root, fingerprint, counts, bad and ignored files."""
@@ -125,6 +138,9 @@ class Dataset:
             "bad_files": [vars(b) for b in self.bad],
             "ignored_files": [vars(b) for b in self.ignored],
             "followed_links": [{"path": b.path, "target": b.reason} for b in self.links],
+            "manifest": self.manifest,
+            "metadata_columns": sorted(self.meta),
+            "n_unlabelled": int(np.sum(self.labels < 0)),
         }
 
 
@@ -199,12 +215,15 @@ def link_problem(root: Path, path: Path, follow_symlinks: bool) -> tuple[str | N
 
 
 def decode_image(path: str | os.PathLike, image_size: int,
-                 max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
+                 max_pixels: int = DEFAULT_MAX_PIXELS, *, data: bytes | None = None,
+                 header_only: bool = False) -> np.ndarray | None:
     """Decode one image file to RGB ``uint8`` of shape (image_size, image_size, 3).
 
     EXIF orientation is applied before resizing (bilinear, antialiased).
     An image of more than ``max_pixels`` pixels is refused before it is decoded
-    (a decompression bomb).
+    (a decompression bomb). ``data`` gives the file's bytes (read through a URI);
+    ``header_only`` checks the file and its header and returns None without
+    decoding the pixels (the cheap check run on every item before streaming).
 
     Raises
     ------
@@ -212,41 +231,50 @@ def decode_image(path: str | os.PathLike, image_size: int,
         If the file is empty, unreadable, not an image, too large, truncated or
         corrupt.
     """
+    import io
+
     from PIL import Image, ImageOps, UnidentifiedImageError
 
-    path = Path(path)
-    if path.suffix.lower() not in IMAGE_EXTENSIONS:
+    name = str(path)
+    suffix = os.path.splitext(name.split("?", 1)[0])[1]
+    if suffix.lower() not in IMAGE_EXTENSIONS:
         raise DataError(
-            f"{path}: not an image file (extension {path.suffix or 'none'}; "
+            f"{name}: not an image file (extension {suffix or 'none'}; "
             f"expected one of {', '.join(IMAGE_EXTENSIONS)})",
             _BAD_FILE_HINT,
         )
-    try:
-        size = path.stat().st_size
-    except OSError as exc:
-        raise DataError(f"{path}: cannot be read ({exc.strerror or exc})", _BAD_FILE_HINT) \
-            from None
+    if data is None:
+        path = Path(path)
+        try:
+            size = path.stat().st_size
+        except OSError as exc:
+            raise DataError(f"{path}: cannot be read ({exc.strerror or exc})", _BAD_FILE_HINT) \
+                from None
+        if not os.access(path, os.R_OK):
+            raise DataError(f"{path}: not readable (permission denied)", _BAD_FILE_HINT)
+    else:
+        size = len(data)
     if size == 0:
-        raise DataError(f"{path}: zero-byte file", _BAD_FILE_HINT)
-    if not os.access(path, os.R_OK):
-        raise DataError(f"{path}: not readable (permission denied)", _BAD_FILE_HINT)
+        raise DataError(f"{name}: zero-byte file", _BAD_FILE_HINT)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("error", Image.DecompressionBombWarning)
             Image.MAX_IMAGE_PIXELS = max_pixels
-            with Image.open(path) as im:
+            with Image.open(path if data is None else io.BytesIO(data)) as im:
+                if header_only:
+                    return None
                 im = ImageOps.exif_transpose(im)
                 im = im.convert("RGB").resize((image_size, image_size), Image.BILINEAR)
                 return np.asarray(im, dtype=np.uint8)
     except UnidentifiedImageError:
-        raise DataError(f"{path}: not a readable image", _BAD_FILE_HINT) from None
+        raise DataError(f"{name}: not a readable image", _BAD_FILE_HINT) from None
     except (Image.DecompressionBombWarning, Image.DecompressionBombError) as exc:
-        raise DataError(f"{path}: image too large, a possible decompression bomb ({exc})",
+        raise DataError(f"{name}: image too large, a possible decompression bomb ({exc})",
                         _BAD_FILE_HINT + "; or raise [data] max_image_pixels") from None
     except PermissionError:
-        raise DataError(f"{path}: not readable (permission denied)", _BAD_FILE_HINT) from None
+        raise DataError(f"{name}: not readable (permission denied)", _BAD_FILE_HINT) from None
     except (OSError, SyntaxError, ValueError, MemoryError) as exc:
-        raise DataError(f"{path}: corrupt or truncated image ({exc})", _BAD_FILE_HINT) from None
+        raise DataError(f"{name}: corrupt or truncated image ({exc})", _BAD_FILE_HINT) from None
 
 
 def content_hashes(root: str | os.PathLike, rel_paths: list[str]) -> list[str]:
@@ -381,15 +409,8 @@ def _decode_all(root: Path, rels: list[str], image_size: int, skip_bad: bool, wo
     return [None if isinstance(d, BadFile) else d for d in decoded], bad, links
 
 
-def load_unlabelled(root: str | os.PathLike, image_size: int, *, skip_bad: bool = False,
-                    workers: int = 4, follow_symlinks: bool = False,
-                    max_pixels: int = DEFAULT_MAX_PIXELS) -> Dataset:
-    """Every image under ``root`` (any depth), for out-of-distribution checks.
-
-    Labels are all 0 and ``classes`` is ``["unknown"]``. Hidden files are
-    recorded in ``ignored``; other non-image files are bad files as usual.
-    """
-    root = Path(root)
+def list_unlabelled(root: Path) -> tuple[list[str], list[BadFile]]:
+    """Relative paths of every file under ``root`` (any depth), and the hidden ones."""
     if not root.is_dir():
         raise DataError(_NOT_A_FOLDER.format(root), "pass a folder of images")
     rels, ignored = [], []
@@ -401,6 +422,19 @@ def load_unlabelled(root: str | os.PathLike, image_size: int, *, skip_bad: bool 
              else rels.append(rel))
     if not rels:
         raise DataError(f"folder {root} holds no images", "add images or drop the setting")
+    return rels, ignored
+
+
+def load_unlabelled(root: str | os.PathLike, image_size: int, *, skip_bad: bool = False,
+                    workers: int = 4, follow_symlinks: bool = False,
+                    max_pixels: int = DEFAULT_MAX_PIXELS) -> Dataset:
+    """Every image under ``root`` (any depth), for out-of-distribution checks.
+
+    Labels are all 0 and ``classes`` is ``["unknown"]``. Hidden files are
+    recorded in ``ignored``; other non-image files are bad files as usual.
+    """
+    root = Path(root)
+    rels, ignored = list_unlabelled(root)
     decoded, bad, links = _decode_all(root, rels, image_size, skip_bad, workers,
                                       follow_symlinks, max_pixels)
     paths = [r for r, d in zip(rels, decoded) if d is not None]

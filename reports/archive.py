@@ -205,7 +205,8 @@ class Archive:
         return FileLock(str(self.root / ".lock"), timeout=300)
 
     def add(self, audit_dir: str | Path, results: dict) -> Path:
-        """Copy an audit folder (results.json, report.html, assets/) in as a new entry."""
+        """Copy an audit folder (results.json, its item table, report.html, assets/) in as a
+        new entry."""
         from filelock import Timeout
 
         audit_dir = Path(audit_dir)
@@ -256,7 +257,8 @@ class Archive:
                      name: str) -> str:
         """Fill ``tmp`` with the entry and its manifest, all fsynced; the manifest's sha256."""
         tmp.mkdir()
-        for item in ("results.json", "report.html"):
+        table = (results.get("items_table") or {}).get("file")
+        for item in ("results.json", "report.html", *([table] if table else [])):
             if (audit_dir / item).is_file():
                 shutil.copy2(audit_dir / item, tmp / item)
         if (audit_dir / "assets").is_dir():

@@ -17,7 +17,7 @@ THUMB_SIDE = 80
 N_WORST = 8
 
 
-def _jpeg(pixels: np.ndarray, side: int = THUMB_SIDE) -> bytes:
+def jpeg(pixels: np.ndarray, side: int = THUMB_SIDE) -> bytes:
     from PIL import Image
 
     im = Image.fromarray(np.clip(pixels, 0, 255).astype(np.uint8))
@@ -27,18 +27,21 @@ def _jpeg(pixels: np.ndarray, side: int = THUMB_SIDE) -> bytes:
     return buf.getvalue()
 
 
-def write_thumbnails(out_dir: str | Path, images: np.ndarray, items: list[dict],
-                     corruptions: list[str], severities: list[int], seed: int) -> dict:
+def write_thumbnails(out_dir: str | Path, worst: list[tuple[int, bytes]],
+                     first: np.ndarray | None, first_key: int, corruptions: list[str],
+                     severities: list[int], seed: int) -> dict:
     """Write thumbnails of the worst errors and of one image under every corruption.
 
     Parameters
     ----------
     out_dir : path
         The audit's output folder; files go to ``out_dir/assets``.
-    images : ndarray of shape (n_eval, s, s, 3)
-        Evaluation images, in the order of the eval items.
-    items : list of dict
-        The eval items of results.json (id, true, pred, confidence).
+    worst : list of (row id, JPEG bytes)
+        The most confident misclassified evaluation items, kept during the stream.
+    first : ndarray of shape (s, s, 3), or None
+        The first evaluation item's pixels (for the corruption grid).
+    first_key : int
+        Its item key (the corruption's random draws depend on it).
     corruptions, severities, seed :
         As audited.
 
@@ -49,35 +52,32 @@ def write_thumbnails(out_dir: str | Path, images: np.ndarray, items: list[dict],
     from audit.corruptions import corrupt
 
     assets = Path(out_dir) / "assets"
-    wrong = sorted((i for i in items if i["true"] != i["pred"]),
-                   key=lambda i: (-i["confidence"], i["id"]))[:N_WORST]
-    worst = []
-    for item in wrong:
-        rel = f"assets/worst_{item['id']}.jpg"
-        atomic_write_bytes(Path(out_dir) / rel, _jpeg(images[item["id"]]))
-        worst.append({"id": item["id"], "file": rel})
+    files = []
+    for row, data in worst:
+        rel = f"assets/worst_{row}.jpg"
+        atomic_write_bytes(Path(out_dir) / rel, data)
+        files.append({"id": row, "file": rel})
     grid: dict = {}
-    if len(images):
-        k = 0
-        grid = {"item_id": k, "clean": "assets/corrupt_clean.jpg", "corruptions": {}}
-        atomic_write_bytes(assets / "corrupt_clean.jpg", _jpeg(images[k]))
+    if first is not None:
+        grid = {"item_id": 0, "clean": "assets/corrupt_clean.jpg", "corruptions": {}}
+        atomic_write_bytes(assets / "corrupt_clean.jpg", jpeg(first))
+        keys = np.array([first_key], np.uint64)
         for name in corruptions:
-            files = []
+            names = []
             for sev in severities:
-                # the first image with the audit's seed and batch index, as audited
-                x = corrupt(images[:1], name, sev, seed, 0)[0]
+                x = corrupt(first[None], name, sev, seed, keys)[0]  # as audited
                 rel = f"assets/corrupt_{name}_{sev}.jpg"
-                atomic_write_bytes(Path(out_dir) / rel, _jpeg(x))
-                files.append(rel)
-            grid["corruptions"][name] = files
-    return {"worst_misclassified": worst, "corruption_grid": grid,
+                atomic_write_bytes(Path(out_dir) / rel, jpeg(x))
+                names.append(rel)
+            grid["corruptions"][name] = names
+    return {"worst_misclassified": files, "corruption_grid": grid,
             "note": "Grad-CAM overlays are not produced"}
 
 
 N_PAIRS = 12
 
 
-def write_pair_thumbnails(out_dir: str | Path, pairs: list[dict], pixels: dict[str, np.ndarray],
+def write_pair_thumbnails(out_dir: str | Path, pairs: list[dict], pixels,
                           roots: list[str], reference_sha: dict[str, str]) -> list[dict]:
     """Thumbnails of near-duplicate pairs: the audited item and the image it resembles.
 
@@ -85,8 +85,8 @@ def write_pair_thumbnails(out_dir: str | Path, pairs: list[dict], pixels: dict[s
     ----------
     pairs : list of dict
         ``path`` (an audited item) and ``matches`` (a training or validation path).
-    pixels : dict of path -> ndarray (s, s, 3)
-        The audited items' decoded pixels.
+    pixels : callable, path -> ndarray (s, s, 3)
+        Decodes an audited item (only the few listed pairs are decoded again).
     roots : list of str
         Folders where the training images may still be (the model's recorded data
         root, the audited folder); a file there is shown only when its content has
@@ -105,7 +105,7 @@ def write_pair_thumbnails(out_dir: str | Path, pairs: list[dict], pixels: dict[s
     out = []
     for k, pair in enumerate(pairs[:N_PAIRS]):
         rel = f"assets/near_{k}_item.jpg"
-        atomic_write_bytes(Path(out_dir) / rel, _jpeg(pixels[pair["path"]]))
+        atomic_write_bytes(Path(out_dir) / rel, jpeg(pixels(pair["path"])))
         match_rel = None
         for root in roots:
             candidate = Path(root) / pair["matches"]
@@ -119,7 +119,7 @@ def write_pair_thumbnails(out_dir: str | Path, pairs: list[dict], pixels: dict[s
             except DataError:
                 continue
             match_rel = f"assets/near_{k}_match.jpg"
-            atomic_write_bytes(Path(out_dir) / match_rel, _jpeg(match))
+            atomic_write_bytes(Path(out_dir) / match_rel, jpeg(match))
             break
         out.append({"path": pair["path"], "matches": pair["matches"], "file": rel,
                     "match_file": match_rel})

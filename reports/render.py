@@ -33,8 +33,10 @@ def asset_loader(results_dir: Path):
 
 def render_report(results: dict, results_dir: str | Path) -> str:
     """The HTML text: the context built from ``results`` rendered in one call."""
+    from audit.itemtable import attach_items
     from reports.context import build_context
 
+    results = attach_items(results, results_dir)
     context = build_context(results, asset_loader(Path(results_dir)))
     return _environment().get_template("report.html.jinja2").render(**context)
 

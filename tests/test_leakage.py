@@ -55,8 +55,8 @@ def test_reencoded_and_resized_copies_are_near_and_other_photos_far():
     assert np.diag(hamming(base, resized)).max() <= 4
     others = hamming(base, base)[~np.eye(20, dtype=bool)]
     assert others.min() > 8
-    assert near_pairs(base, None, 4) == []
-    assert sorted((i, j) for i, j, _ in near_pairs(base, jpeg, 4)) == [(k, k) for k in range(20)]
+    assert near_pairs(base, None, 4) == ([], 0)
+    assert sorted((i, j) for i, j, _ in near_pairs(base, jpeg, 4)[0]) == [(k, k) for k in range(20)]
 
 
 def test_report_excludes_exact_training_copies_and_flags_validation_copies():

@@ -30,6 +30,57 @@ def confidence_bin(conf: np.ndarray, n_bins: int) -> np.ndarray:
     return np.clip(np.ceil(conf * n_bins).astype(int) - 1, 0, n_bins - 1)
 
 
+def reliability(y_true, y_prob, n_bins: int = 15):
+    """The :class:`~audit.accumulators.Reliability` counts of in-memory predictions."""
+    from audit.accumulators import Reliability
+
+    y_true, y_prob, _ = check_predictions(y_true, y_prob)
+    return Reliability(y_prob.shape[1], n_bins).add(y_true, y_prob)
+
+
+def _bins_of(acc) -> list[dict]:
+    from audit.accumulators import FIXED
+
+    edges = _bin_edges(acc.n_bins)
+    return [
+        {
+            "lo": float(edges[b]),
+            "hi": float(edges[b + 1]),
+            "count": int(acc.count[b]),
+            "mean_confidence": float(acc.conf[b] / FIXED / acc.count[b]) if acc.count[b]
+            else None,
+            "accuracy": float(acc.hit[b] / acc.count[b]) if acc.count[b] else None,
+        }
+        for b in range(acc.n_bins)
+    ]
+
+
+def metrics_from_reliability(acc) -> dict:
+    """ECE, MCE, classwise-ECE, Brier, NLL and the reliability bins from the counts.
+
+    ECE is the bin-share-weighted mean of |accuracy - mean confidence| (0 is
+    perfect); MCE the largest such gap; classwise-ECE the mean over classes of
+    the binned |frequency - probability| of that class; Brier the mean of
+    sum_j (p_j - 1[y = j])^2 in [0, 2]; NLL the mean -log p(true class) in
+    nats, p clipped at 1e-12. Lower is better for all.
+    """
+    from audit.accumulators import FIXED
+
+    bins = _bins_of(acc)
+    n = acc.n
+    gaps = [abs(b["accuracy"] - b["mean_confidence"]) for b in bins if b["count"]]
+    classwise = np.abs(acc.class_hit - acc.class_p / FIXED).sum() / n / acc.n_classes
+    return {
+        "ece": float(sum(b["count"] / n * abs(b["accuracy"] - b["mean_confidence"])
+                         for b in bins if b["count"])),
+        "mce": float(max(gaps)),
+        "classwise_ece": float(classwise),
+        "brier": acc.brier / FIXED / n,
+        "nll": acc.nll / FIXED / n,
+        "reliability": bins,
+    }
+
+
 def reliability_bins(y_true, y_prob, n_bins: int = 15) -> list[dict]:
     """Equal-width bins of top-label confidence.
 
@@ -38,78 +89,38 @@ def reliability_bins(y_true, y_prob, n_bins: int = 15) -> list[dict]:
     list of n_bins dicts: ``lo``, ``hi``, ``count``, ``mean_confidence`` and
     ``accuracy`` (None for empty bins).
     """
-    y_true, y_prob, y_pred = check_predictions(y_true, y_prob)
-    conf = y_prob.max(axis=1)
-    correct = (y_pred == y_true).astype(float)
-    which = confidence_bin(conf, n_bins)
-    count = np.bincount(which, minlength=n_bins)
-    sum_conf = np.bincount(which, conf, minlength=n_bins)
-    sum_acc = np.bincount(which, correct, minlength=n_bins)
-    edges = _bin_edges(n_bins)
-    return [
-        {
-            "lo": float(edges[b]),
-            "hi": float(edges[b + 1]),
-            "count": int(count[b]),
-            "mean_confidence": float(sum_conf[b] / count[b]) if count[b] else None,
-            "accuracy": float(sum_acc[b] / count[b]) if count[b] else None,
-        }
-        for b in range(n_bins)
-    ]
+    return _bins_of(reliability(y_true, y_prob, n_bins))
 
 
 def expected_calibration_error(y_true, y_prob, n_bins: int = 15) -> float:
     """ECE: sum over bins of (bin share) * |accuracy - mean confidence|. 0 is perfect."""
-    bins = reliability_bins(y_true, y_prob, n_bins)
-    n = sum(b["count"] for b in bins)
-    return float(sum(b["count"] / n * abs(b["accuracy"] - b["mean_confidence"])
-                     for b in bins if b["count"]))
+    return calibration_metrics(y_true, y_prob, n_bins)["ece"]
 
 
 def maximum_calibration_error(y_true, y_prob, n_bins: int = 15) -> float:
     """MCE: the largest |accuracy - mean confidence| over non-empty bins."""
-    bins = reliability_bins(y_true, y_prob, n_bins)
-    return float(max(abs(b["accuracy"] - b["mean_confidence"]) for b in bins if b["count"]))
+    return calibration_metrics(y_true, y_prob, n_bins)["mce"]
 
 
 def classwise_calibration_error(y_true, y_prob, n_bins: int = 15) -> float:
     """Classwise-ECE: mean over classes of the binned |frequency - probability| of that class."""
-    y_true, y_prob, _ = check_predictions(y_true, y_prob)
-    n, k = y_prob.shape
-    total = 0.0
-    for j in range(k):
-        p = y_prob[:, j]
-        hit = (y_true == j).astype(float)
-        which = confidence_bin(p, n_bins)
-        gap = np.abs(np.bincount(which, hit, minlength=n_bins)
-                     - np.bincount(which, p, minlength=n_bins))
-        total += gap.sum() / n
-    return float(total / k)
+    return calibration_metrics(y_true, y_prob, n_bins)["classwise_ece"]
 
 
 def brier_score_loss(y_true, y_prob) -> float:
     """Multiclass Brier score: mean over items of sum_j (p_j - 1[y = j])^2, in [0, 2]."""
-    y_true, y_prob, _ = check_predictions(y_true, y_prob)
-    onehot = np.eye(y_prob.shape[1])[y_true]
-    return float(np.mean(np.sum((y_prob - onehot) ** 2, axis=1)))
+    return calibration_metrics(y_true, y_prob)["brier"]
 
 
-def negative_log_likelihood(y_true, y_prob, eps: float = 1e-12) -> float:
-    """Mean -log p(true class), with p clipped at ``eps``; in nats."""
-    y_true, y_prob, _ = check_predictions(y_true, y_prob)
-    return float(-np.mean(np.log(np.clip(y_prob[np.arange(len(y_true)), y_true], eps, 1.0))))
+def negative_log_likelihood(y_true, y_prob) -> float:
+    """Mean -log p(true class), with p clipped at 1e-12; in nats."""
+    return calibration_metrics(y_true, y_prob)["nll"]
 
 
 def calibration_metrics(y_true, y_prob, n_bins: int = 15) -> dict:
-    """ECE, MCE, classwise-ECE, Brier, NLL and the reliability bins."""
-    return {
-        "ece": expected_calibration_error(y_true, y_prob, n_bins),
-        "mce": maximum_calibration_error(y_true, y_prob, n_bins),
-        "classwise_ece": classwise_calibration_error(y_true, y_prob, n_bins),
-        "brier": brier_score_loss(y_true, y_prob),
-        "nll": negative_log_likelihood(y_true, y_prob),
-        "reliability": reliability_bins(y_true, y_prob, n_bins),
-    }
+    """ECE, MCE, classwise-ECE, Brier, NLL and the reliability bins (see
+    :func:`metrics_from_reliability`)."""
+    return metrics_from_reliability(reliability(y_true, y_prob, n_bins))
 
 
 def fit_temperature(logits: np.ndarray, y_true: np.ndarray) -> float:
@@ -192,12 +203,113 @@ def apply_threshold(y_true, y_prob, threshold: float) -> dict:
     }
 
 
+def risk_coverage_from_histogram(hist) -> dict:
+    """The risk-coverage curve of a :class:`~audit.accumulators.ConfidenceHistogram`.
+
+    Items are accepted from the most confident bin down; ``threshold`` is the
+    lower edge of the last accepted bin (confidence resolution ``1 / n_bins``),
+    and ``aurc`` weights each bin's cumulative risk by its items.
+    """
+    count, wrong = hist.count[::-1], hist.wrong[::-1]
+    n = int(count.sum())
+    accepted, errors = np.cumsum(count), np.cumsum(wrong)
+    nonempty = count > 0
+    risk = np.where(accepted > 0, errors / np.maximum(accepted, 1), 0.0)
+    lo = (hist.n_bins - 1 - np.arange(hist.n_bins)) / hist.n_bins
+    return {
+        "threshold": lo[nonempty].tolist(),
+        "coverage": (accepted[nonempty] / n).tolist(),
+        "risk": risk[nonempty].tolist(),
+        "aurc": float((count * risk).sum() / n),
+        "resolution": 1 / hist.n_bins,
+    }
+
+
+def fit_calibration(cal_logits: np.ndarray, cal_true: np.ndarray, *, n_bins: int = 15,
+                    target_accuracy: float = 0.95, min_calibration_items: int = 50) -> dict:
+    """What the calibration split decides before any evaluation item is seen.
+
+    Returns
+    -------
+    dict: ``temperature``, ``calibration_split_ece`` (raw and calibrated),
+    ``review_confidence`` ("calibrated", or "raw" when scaling worsened ECE on
+    the calibration split), ``review_temperature``, ``reject_threshold`` (the
+    lowest review confidence whose accepted calibration items reach
+    ``target_accuracy``) and ``warnings``.
+    """
+    warnings = []
+    if len(cal_true) < min_calibration_items:
+        warnings.append(
+            f"calibration split has only {len(cal_true)} items (< {min_calibration_items}); "
+            "the temperature and reject threshold are uncertain")
+    t = fit_temperature(cal_logits, cal_true)
+    # The review threshold applies to whichever confidence is better calibrated on the
+    # calibration split: scaling fitted by NLL can still worsen the binned error there.
+    cal_ece = {"raw": expected_calibration_error(cal_true, softmax(cal_logits), n_bins),
+               "calibrated": expected_calibration_error(cal_true, softmax(cal_logits, t),
+                                                        n_bins)}
+    review = "calibrated" if cal_ece["calibrated"] <= cal_ece["raw"] else "raw"
+    review_t = t if review == "calibrated" else 1.0
+    rec = recommend_threshold(cal_true, softmax(cal_logits, review_t), target_accuracy)
+    return {"n_bins": n_bins, "n_calibration": int(len(cal_true)),
+            "min_calibration_items": int(min_calibration_items), "temperature": t,
+            "calibration_split_ece": cal_ece, "review_confidence": review,
+            "review_temperature": review_t, "reject_threshold": rec["threshold"],
+            "reject_target_accuracy": target_accuracy,
+            "reject_target_reached_on_calibration": rec["reached"], "warnings": warnings}
+
+
+class EvalCalibration:
+    """The evaluation items' side of the calibration check, as mergeable counts."""
+
+    def __init__(self, fit: dict, n_classes: int):
+        from audit.accumulators import ConfidenceHistogram, Reliability
+
+        self.fit = fit
+        self.raw = Reliability(n_classes, fit["n_bins"])
+        self.calibrated = Reliability(n_classes, fit["n_bins"])
+        self.review = ConfidenceHistogram(threshold=fit["reject_threshold"])
+
+    def add(self, y_true: np.ndarray, logits: np.ndarray) -> EvalCalibration:
+        self.raw.add(y_true, softmax(logits))
+        self.calibrated.add(y_true, softmax(logits, self.fit["temperature"]))
+        review = softmax(logits, self.fit["review_temperature"])
+        self.review.add(review.max(axis=1), review.argmax(axis=1) == y_true)
+        return self
+
+    def merge(self, other: EvalCalibration) -> EvalCalibration:
+        self.raw.merge(other.raw)
+        self.calibrated.merge(other.calibrated)
+        self.review.merge(other.review)
+        return self
+
+    def result(self) -> dict:
+        """The calibration check: ``before`` and ``after`` temperature scaling on the
+        evaluation items, the risk-coverage curve of the review confidence, and what
+        the reject threshold gives there; plus everything :func:`fit_calibration` set."""
+        before = metrics_from_reliability(self.raw)
+        after = metrics_from_reliability(self.calibrated)
+        h = self.review
+        n = int(h.count.sum())
+        return {
+            **{k: v for k, v in self.fit.items() if k != "warnings"},
+            "before": before, "after": after,
+            "ece": before["ece"], "ece_after": after["ece"],
+            "risk_coverage": risk_coverage_from_histogram(h),
+            "coverage_at_threshold": h.kept / n,
+            "accuracy_at_threshold": h.kept_correct / h.kept if h.kept else None,
+            "n_review_at_threshold": n - h.kept,
+            "warnings": list(self.fit["warnings"]),
+        }
+
+
 def calibration_report(
     cal_logits: np.ndarray, cal_true: np.ndarray, eval_logits: np.ndarray,
     eval_true: np.ndarray, *, n_bins: int = 15, target_accuracy: float = 0.95,
     min_calibration_items: int = 50,
 ) -> dict:
-    """The calibration check.
+    """The calibration check on in-memory logits (:func:`fit_calibration`, then
+    :class:`EvalCalibration` over the evaluation items).
 
     Parameters
     ----------
@@ -209,53 +321,8 @@ def calibration_report(
         Accuracy the accepted (not manually reviewed) items should reach.
     min_calibration_items : int, default=50
         Fewer calibration items than this gives a warning in the report.
-
-    Returns
-    -------
-    dict with ``before`` and ``after`` (temperature scaling) metrics on the
-    evaluation items, ``temperature``, ``review_confidence`` ("calibrated", or
-    "raw" when scaling worsened ECE on the calibration split) and its
-    ``review_temperature``, the risk-coverage curve on evaluation items (of the
-    review confidence), the recommended ``reject_threshold`` and what it gives
-    on the evaluation items, and ``warnings``.
     """
-    warnings = []
-    if len(cal_true) < min_calibration_items:
-        warnings.append(
-            f"calibration split has only {len(cal_true)} items (< {min_calibration_items}); "
-            "the temperature and reject threshold are uncertain")
-    t = fit_temperature(cal_logits, cal_true)
-    before = calibration_metrics(eval_true, softmax(eval_logits), n_bins)
-    after_prob = softmax(eval_logits, t)
-    after = calibration_metrics(eval_true, after_prob, n_bins)
-    # The review threshold applies to whichever confidence is better calibrated on the
-    # calibration split: scaling fitted by NLL can still worsen the binned error there.
-    cal_ece = {"raw": expected_calibration_error(cal_true, softmax(cal_logits), n_bins),
-               "calibrated": expected_calibration_error(cal_true, softmax(cal_logits, t),
-                                                        n_bins)}
-    review = "calibrated" if cal_ece["calibrated"] <= cal_ece["raw"] else "raw"
-    review_t = t if review == "calibrated" else 1.0
-    rec = recommend_threshold(cal_true, softmax(cal_logits, review_t), target_accuracy)
-    review_prob = softmax(eval_logits, review_t)
-    applied = apply_threshold(eval_true, review_prob, rec["threshold"])
-    return {
-        "n_bins": n_bins,
-        "n_calibration": int(len(cal_true)),
-        "min_calibration_items": int(min_calibration_items),
-        "temperature": t,
-        "before": before,
-        "after": after,
-        "ece": before["ece"],
-        "ece_after": after["ece"],
-        "calibration_split_ece": cal_ece,
-        "review_confidence": review,
-        "review_temperature": review_t,
-        "risk_coverage": risk_coverage(eval_true, review_prob),
-        "reject_threshold": rec["threshold"],
-        "reject_target_accuracy": target_accuracy,
-        "reject_target_reached_on_calibration": rec["reached"],
-        "coverage_at_threshold": applied["coverage"],
-        "accuracy_at_threshold": applied["accuracy"],
-        "n_review_at_threshold": applied["n_review"],
-        "warnings": warnings,
-    }
+    fit = fit_calibration(cal_logits, cal_true, n_bins=n_bins, target_accuracy=target_accuracy,
+                          min_calibration_items=min_calibration_items)
+    eval_logits = np.asarray(eval_logits, np.float64)
+    return EvalCalibration(fit, eval_logits.shape[1]).add(eval_true, eval_logits).result()

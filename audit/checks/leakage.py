@@ -27,7 +27,6 @@ HASH_BITS = 64
 #: Hamming distance (of 64 bits) at or below which two images count as near-duplicates.
 DEFAULT_NEAR_DISTANCE = 4
 _POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.uint8)
-_CHUNK = 2048
 
 
 def perceptual_hash(images: np.ndarray) -> np.ndarray:
@@ -74,26 +73,86 @@ def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return _POPCOUNT[x.view(np.uint8).reshape(*x.shape, 8)].sum(axis=-1, dtype=np.int64)
 
 
-def near_pairs(a: np.ndarray, b: np.ndarray | None, max_distance: int
-               ) -> list[tuple[int, int, int]]:
-    """(i, j, distance) with ``hamming(a[i], b[j]) <= max_distance``.
+#: Pairs materialised per search (the count is exact beyond it).
+MAX_PAIRS = 100_000
+#: Above this many bands (max_distance + 1) an index no longer prunes: compare all pairs.
+_MAX_BANDS = 8
 
-    With ``b=None`` the pairs are within ``a`` (i < j). Work is chunked so memory
-    stays bounded; the cost is all pairs (fine to tens of thousands of items).
+
+def _candidates(ua: np.ndarray, ub: np.ndarray, max_distance: int) -> list[tuple[int, int]]:
+    """Pairs of indices into the unique hashes ``ua`` x ``ub`` that may be within
+    ``max_distance`` bits: by pigeonhole, such a pair is equal on at least one of
+    ``max_distance + 1`` bands of bits, so only hashes sharing a band are compared."""
+    n_bands = max_distance + 1
+    if n_bands > _MAX_BANDS:  # a loose threshold: every pair, in bounded chunks
+        out = []
+        for start in range(0, len(ua), 1024):
+            ii, jj = np.nonzero(hamming(ua[start:start + 1024], ub) <= max_distance)
+            out += [(start + int(i), int(j)) for i, j in zip(ii, jj)]
+        return out
+    edges = np.linspace(0, HASH_BITS, n_bands + 1).astype(int)
+    found: set[tuple[int, int]] = set()
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        mask = np.uint64((1 << int(hi - lo)) - 1)
+        bucket: dict[int, list[int]] = {}
+        for j, v in enumerate(((ub >> np.uint64(lo)) & mask).tolist()):
+            bucket.setdefault(v, []).append(j)
+        for i, v in enumerate(((ua >> np.uint64(lo)) & mask).tolist()):
+            for j in bucket.get(v, ()):
+                found.add((i, j))
+    return sorted(found)
+
+
+def near_pairs(a: np.ndarray, b: np.ndarray | None, max_distance: int,
+               limit: int = MAX_PAIRS) -> tuple[list[tuple[int, int, int]], int]:
+    """(i, j, distance) with ``hamming(a[i], b[j]) <= max_distance``, and how many there are.
+
+    With ``b=None`` the pairs are within ``a`` (i < j). Identical hashes are grouped
+    and the rest searched through a band index, never all pairs of items; at most
+    ``limit`` pairs are listed (sorted), the count is exact.
     """
     a = np.asarray(a, np.uint64)
     within = b is None
     b = a if within else np.asarray(b, np.uint64)
-    found: list[tuple[int, int, int]] = []
     if max_distance < 0 or not len(a) or not len(b):
-        return found
-    for start in range(0, len(a), _CHUNK):
-        d = hamming(a[start:start + _CHUNK], b)
-        ii, jj = np.nonzero(d <= max_distance)
-        for i, j in zip(ii.tolist(), jj.tolist()):
-            if not within or start + i < j:
-                found.append((start + i, j, int(d[i, j])))
-    return found
+        return [], 0
+    ua, inv_a = np.unique(a, return_inverse=True)
+    ub, inv_b = (ua, inv_a) if within else np.unique(b, return_inverse=True)
+    members_a = _members(inv_a, len(ua))
+    members_b = members_a if within else _members(inv_b, len(ub))
+    close = []
+    cand = _candidates(ua, ub, max_distance)
+    if cand:
+        ci, cj = np.array(cand).T
+        d = _pair_hamming(ua[ci], ub[cj])
+        close = [(int(i), int(j), int(x)) for i, j, x in zip(ci, cj, d) if x <= max_distance
+                 and (not within or i <= j)]
+    pairs, count = [], 0
+    for i, j, dist in close:
+        ma, mb = members_a[i], members_b[j]
+        if within and i == j:
+            count += len(ma) * (len(ma) - 1) // 2
+            if len(pairs) < limit:
+                pairs += [(int(x), int(y), dist) for k, x in enumerate(ma) for y in ma[k + 1:]
+                          ][: limit - len(pairs)]
+            continue
+        count += len(ma) * len(mb)
+        if len(pairs) < limit:
+            pairs += [(int(min(x, y)), int(max(x, y)), dist) if within else (int(x), int(y), dist)
+                      for x in ma for y in mb][: limit - len(pairs)]
+    return sorted(pairs), count
+
+
+def _members(inverse: np.ndarray, n: int) -> list[np.ndarray]:
+    order = np.argsort(inverse, kind="stable")
+    bounds = np.searchsorted(inverse[order], np.arange(n + 1))
+    return [order[bounds[u]:bounds[u + 1]] for u in range(n)]
+
+
+def _pair_hamming(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Hamming distance of x[k] and y[k], shape (n,)."""
+    z = np.bitwise_xor(x, y)
+    return _POPCOUNT[z.view(np.uint8).reshape(-1, 8)].sum(axis=1, dtype=np.int64)
 
 
 @dataclass(frozen=True)
@@ -111,7 +170,7 @@ class Reference:
 
 def leakage_report(sha256: list[str], phash: np.ndarray, paths: list[str], splits: list[str],
                    train: Reference, val: Reference, *, max_distance: int = DEFAULT_NEAR_DISTANCE,
-                   mode: str = "exclude", max_listed: int = 200) -> dict:
+                   mode: str = "exclude", max_listed: int = 50) -> dict:
     """Exact and near-duplicate overlap of audited items with the model's training data.
 
     Parameters
@@ -162,7 +221,8 @@ def leakage_report(sha256: list[str], phash: np.ndarray, paths: list[str], split
             return []
         ref_sha = ref.sha256 or [None] * len(ref.paths)
         out = []
-        for i, j, d in near_pairs(phash[keep], ref.phash, max_distance):
+        pairs, _ = near_pairs(phash[keep], ref.phash, max_distance)
+        for i, j, d in pairs:
             k = int(keep[i])
             if ref_sha[j] == sha256[k]:
                 continue  # already an exact match
@@ -175,7 +235,8 @@ def leakage_report(sha256: list[str], phash: np.ndarray, paths: list[str], split
     ev = [int(k) for k in keep if splits[k] == "eval"]
     within = []
     ev_hash = phash[ev] if ev else np.zeros(0, np.uint64)
-    for i, j, d in near_pairs(ev_hash, None, max_distance):
+    pairs, n_within = near_pairs(ev_hash, None, max_distance)
+    for i, j, d in pairs:
         a, b = ev[i], ev[j]
         within.append({"path": paths[a], "matches": paths[b], "distance": d,
                        "exact": sha256[a] == sha256[b]})
@@ -187,7 +248,7 @@ def leakage_report(sha256: list[str], phash: np.ndarray, paths: list[str], split
         "exact_val": len(exact_val), "path_matches": len(path_matches),
         "near_train": len(near_train), "near_val": len(near_val),
         "near_items": len({r["path"] for r in near_train + near_val}),
-        "within_eval_pairs": len(within),
+        "within_eval_pairs": n_within,
         "within_eval_exact": sum(r["exact"] for r in within),
         "excluded": len(exclude) if mode == "exclude" else 0,
     }

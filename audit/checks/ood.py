@@ -24,26 +24,95 @@ def neg_energy_score(logits: np.ndarray, temperature: float = 1.0) -> np.ndarray
     return temperature * logsumexp(np.asarray(logits, dtype=np.float64) / temperature, axis=1)
 
 
+#: Score resolution of the mergeable OOD counts (MSP to 1e-4, energy to 1e-3).
+MSP_SCALE, ENERGY_SCALE = 1e4, 1e3
+
+
+class ScorePair:
+    """Counts of one score over in-distribution and OOD items."""
+
+    def __init__(self, scale: float):
+        from audit.accumulators import ScoreCounts
+
+        self.id, self.ood = ScoreCounts(scale), ScoreCounts(scale)
+
+    def merge(self, other: ScorePair) -> ScorePair:
+        self.id.merge(other.id)
+        self.ood.merge(other.ood)
+        return self
+
+
+def detection_from_counts(pair: ScorePair) -> dict:
+    """AUROC (ID as positives, ties count half) and FPR at 95 % TPR from score counts."""
+    id_v, id_c = pair.id.arrays()
+    ood_v, ood_c = pair.ood.arrays()
+    n_id, n_ood = int(id_c.sum()), int(ood_c.sum())
+    cum = np.r_[0, np.cumsum(id_c)]
+    below = cum[np.searchsorted(id_v, ood_v, side="left")]  # ID items scoring < v
+    equal = cum[np.searchsorted(id_v, ood_v, side="right")] - below
+    auroc = float(((n_id - below - equal) + 0.5 * equal) @ ood_c / (n_id * n_ood))
+    # numpy's quantile(id, 0.05, method="lower"): the value of rank floor((n - 1) * 0.05)
+    rank = int(np.floor((n_id - 1) * 0.05))
+    threshold = id_v[int(np.searchsorted(cum[1:], rank, side="right"))]
+    fpr = float(ood_c[ood_v >= threshold].sum() / n_ood)
+    return {"auroc": auroc, "fpr_at_95_tpr": fpr}
+
+
+class OODCounts:
+    """Mergeable counts of the OOD check: MSP and energy of ID and OOD items, and
+    OOD items under the review threshold."""
+
+    def __init__(self, reject_threshold: float | None):
+        self.reject_threshold = reject_threshold
+        self.msp, self.energy = ScorePair(MSP_SCALE), ScorePair(ENERGY_SCALE)
+        self.caught = 0
+
+    def add(self, proba: np.ndarray, logits: np.ndarray, *, ood: bool) -> OODCounts:
+        """Items of one batch, all in-distribution or all OOD; ``proba`` after the
+        review temperature."""
+        msp = msp_score(proba)
+        (self.msp.ood if ood else self.msp.id).add(msp)
+        (self.energy.ood if ood else self.energy.id).add(neg_energy_score(logits))
+        if ood and self.reject_threshold is not None:
+            self.caught += int(np.sum(msp < self.reject_threshold))
+        return self
+
+    def merge(self, other: OODCounts) -> OODCounts:
+        self.msp.merge(other.msp)
+        self.energy.merge(other.energy)
+        self.caught += other.caught
+        return self
+
+    def result(self) -> dict:
+        """The OOD check: ``msp`` and ``energy`` (auroc, fpr_at_95_tpr each), ``n_ood``,
+        ``caught_by_reject_threshold`` (share of OOD items whose confidence is below
+        the threshold, higher is better) and ``auroc`` (MSP's, for gate rules)."""
+        msp = detection_from_counts(self.msp)
+        n_ood = self.msp.ood.n
+        return {
+            "n_ood": n_ood,
+            "n_id": self.msp.id.n,
+            "msp": msp,
+            "energy": detection_from_counts(self.energy),
+            "auroc": msp["auroc"],
+            "caught_by_reject_threshold": (self.caught / n_ood
+                                           if self.reject_threshold is not None else None),
+            "reject_threshold": self.reject_threshold,
+            "score_resolution": {"msp": 1 / MSP_SCALE, "energy": 1 / ENERGY_SCALE},
+        }
+
+
 def fpr_at_tpr(id_scores: np.ndarray, ood_scores: np.ndarray, tpr: float = 0.95) -> float:
     """Share of OOD items scoring at or above the threshold that keeps ``tpr`` of ID items."""
     threshold = np.quantile(np.asarray(id_scores), 1 - tpr, method="lower")
     return float(np.mean(np.asarray(ood_scores) >= threshold))
 
 
-def detection_metrics(id_scores: np.ndarray, ood_scores: np.ndarray) -> dict:
-    """AUROC (ID as positives) and FPR at 95 % TPR of one score."""
-    from sklearn.metrics import roc_auc_score
-
-    y = np.r_[np.ones(len(id_scores)), np.zeros(len(ood_scores))]
-    s = np.r_[id_scores, ood_scores]
-    return {"auroc": float(roc_auc_score(y, s)), "fpr_at_95_tpr": fpr_at_tpr(id_scores, ood_scores)}
-
-
 def ood_report(
     id_proba: np.ndarray, id_logits: np.ndarray, ood_proba: np.ndarray, ood_logits: np.ndarray,
     reject_threshold: float | None,
 ) -> dict:
-    """The OOD check.
+    """The OOD check on in-memory predictions (see :meth:`OODCounts.result`).
 
     Parameters
     ----------
@@ -52,24 +121,6 @@ def ood_report(
     ood_proba, ood_logits : ndarray of shape (n_ood, n_classes)
     reject_threshold : float or None
         The calibration check's confidence threshold for manual review.
-
-    Returns
-    -------
-    dict: ``msp`` and ``energy`` (auroc, fpr_at_95_tpr each), ``n_ood``,
-    ``caught_by_reject_threshold`` (share of OOD items whose confidence is below
-    the threshold, higher is better) and ``auroc`` (MSP's, for gate rules).
     """
-    msp = detection_metrics(msp_score(id_proba), msp_score(ood_proba))
-    energy = detection_metrics(neg_energy_score(id_logits), neg_energy_score(ood_logits))
-    caught = None
-    if reject_threshold is not None:
-        caught = float(np.mean(msp_score(ood_proba) < reject_threshold))
-    return {
-        "n_ood": int(len(ood_proba)),
-        "n_id": int(len(id_proba)),
-        "msp": msp,
-        "energy": energy,
-        "auroc": msp["auroc"],
-        "caught_by_reject_threshold": caught,
-        "reject_threshold": reject_threshold,
-    }
+    counts = OODCounts(reject_threshold).add(id_proba, id_logits, ood=False)
+    return counts.add(ood_proba, ood_logits, ood=True).result()

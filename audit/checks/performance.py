@@ -103,18 +103,23 @@ def _num(x) -> float | None:
     return None if np.isnan(x) else x
 
 
+def top_k_hits(y_true: np.ndarray, y_prob: np.ndarray, k: int = 2) -> np.ndarray:
+    """Whether each item's true class is among its ``k`` most probable, shape (n,)."""
+    top = np.argsort(-np.asarray(y_prob), axis=1, kind="stable")[:, :k]
+    return np.any(top == np.asarray(y_true)[:, None], axis=1)
+
+
 def top_k_accuracy(y_true: np.ndarray, y_prob: np.ndarray, k: int = 2) -> float:
     """Share of items whose true class is among the ``k`` most probable."""
     y_true, y_prob, _ = check_predictions(y_true, y_prob)
-    top = np.argsort(-y_prob, axis=1, kind="stable")[:, :k]
-    return float(np.mean(np.any(top == y_true[:, None], axis=1)))
+    return float(np.mean(top_k_hits(y_true, y_prob, k)))
 
 
 def performance_report(
     y_true, y_prob, classes: list[str], *, n_resamples: int = 1000, seed: int = 0,
-    level: float = 0.95,
+    level: float = 0.95, ids: list[str] | None = None,
 ) -> dict:
-    """The performance check.
+    """The performance check on in-memory predictions.
 
     Parameters
     ----------
@@ -122,38 +127,59 @@ def performance_report(
     y_prob : array-like of shape (n_items, n_classes)
     classes : list of str, length n_classes
     n_resamples : int, default=1000
-        Bootstrap resamples for the confidence intervals (0 disables them).
+        Poisson-bootstrap resamples for the confidence intervals (0 disables them).
     seed : int
     level : float, default=0.95
+    ids : list of str, optional
+        Item ids the bootstrap weights are drawn from (default: the positions).
+
+    Returns
+    -------
+    See :func:`performance_from_confusion`; the streaming audit feeds the same
+    :class:`~audit.accumulators.Confusion` batch by batch.
+    """
+    from audit.accumulators import Confusion, item_keys
+
+    y_true, y_prob, y_pred = check_predictions(y_true, y_prob, len(classes))
+    keys = item_keys(ids if ids is not None else [str(i) for i in range(len(y_true))])
+    hits = top_k_hits(y_true, y_prob, min(2, len(classes)))
+    acc = Confusion(len(classes), n_resamples, seed).add(y_true, y_pred, keys, hits)
+    return performance_from_confusion(acc, classes, level)
+
+
+def performance_from_confusion(acc, classes: list[str], level: float = 0.95) -> dict:
+    """Performance metrics from a :class:`~audit.accumulators.Confusion`.
 
     Returns
     -------
     dict with ``accuracy``, ``balanced_accuracy``, ``macro_f1``, ``top2_accuracy``
-    (all in [0, 1], higher is better), ``ci`` (their intervals), ``per_class``
-    (precision, recall, f1, support, false-negative and false-positive rate, and
-    recall's interval, per class name) and ``confusion_matrix`` (counts and
-    row-normalised).
+    (all in [0, 1], higher is better), ``ci`` (their Poisson-bootstrap
+    intervals), ``per_class`` (precision, recall, f1, support, false-negative
+    and false-positive rate, and recall's interval, per class name) and
+    ``confusion_matrix`` (counts and row-normalised).
     """
-    y_true, y_prob, y_pred = check_predictions(y_true, y_prob, len(classes))
+    from audit.errors import AuditError
+
     k = len(classes)
-    cm = confusion_matrices(y_true, y_pred, k)
+    cm = acc.counts
+    if cm.sum() == 0:
+        raise AuditError("no items to evaluate")
     point = summary_from_confusion(cm)
     rates = rates_from_confusion(cm)
     report = {name: float(v) for name, v in point.items()}
-    report["top2_accuracy"] = top_k_accuracy(y_true, y_prob, min(2, k))
-    report["n_items"] = int(len(y_true))
+    report["top2_accuracy"] = acc.top2 / int(cm.sum())
+    report["n_items"] = int(cm.sum())
     ci: dict[str, list] = {}
     recall_ci = [[None, None]] * k
-    if n_resamples:
-        index = bootstrap_index(len(y_true), n_resamples, seed)
-        cms = confusion_matrices(y_true, y_pred, k, index)
-        boot = summary_from_confusion(cms)
+    if acc.n_resamples:
+        boot = summary_from_confusion(acc.boot)
         ci = {name: percentile_interval(v, level) for name, v in boot.items()}
-        boot_recall = rates_from_confusion(cms)["recall"]
+        boot_recall = rates_from_confusion(acc.boot)["recall"]
         recall_ci = [percentile_interval(boot_recall[:, j], level) for j in range(k)]
     report["ci"] = ci
     report["ci_level"] = level
-    report["n_resamples"] = n_resamples
+    report["n_resamples"] = acc.n_resamples
+    report["bootstrap"] = "poisson"
     report["per_class"] = {
         c: {
             "precision": _num(rates["precision"][j]),

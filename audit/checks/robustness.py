@@ -12,9 +12,38 @@ from __future__ import annotations
 import numpy as np
 
 
-def _per_class_accuracy(y_true: np.ndarray, y_pred: np.ndarray, classes: list[str]) -> dict:
-    return {c: (float(np.mean(y_pred[y_true == j] == j)) if np.any(y_true == j) else None)
-            for j, c in enumerate(classes)}
+class CorruptionCounts:
+    """Mergeable counts of the robustness check: the clean confusion matrix and, per
+    corruption and severity, the confusion matrix and the flips against clean."""
+
+    def __init__(self, n_classes: int, names: list[str], severities: list[int]):
+        k = self.n_classes = int(n_classes)
+        self.names, self.severities = list(names), list(severities)
+        self.clean = np.zeros((k, k), np.int64)
+        self.confusion = {n: np.zeros((len(self.severities), k, k), np.int64) for n in names}
+        self.flips = {n: np.zeros(len(self.severities), np.int64) for n in names}
+
+    def add(self, y_true: np.ndarray, clean_pred: np.ndarray,
+            corrupted_pred: dict[str, np.ndarray]) -> CorruptionCounts:
+        """``corrupted_pred[name]`` has shape (n_severities, n_items)."""
+        k = self.n_classes
+        y = np.asarray(y_true, np.int64)
+        clean_pred = np.asarray(clean_pred, np.int64)
+        self.clean += np.bincount(y * k + clean_pred, minlength=k * k).reshape(k, k)
+        for name in self.names:
+            preds = np.asarray(corrupted_pred[name], np.int64)
+            for s, pred in enumerate(preds):
+                self.confusion[name][s] += np.bincount(y * k + pred, minlength=k * k
+                                                       ).reshape(k, k)
+                self.flips[name][s] += int(np.sum(pred != clean_pred))
+        return self
+
+    def merge(self, other: CorruptionCounts) -> CorruptionCounts:
+        self.clean += other.clean
+        for name in self.names:
+            self.confusion[name] += other.confusion[name]
+            self.flips[name] += other.flips[name]
+        return self
 
 
 def robustness_report(
@@ -25,7 +54,7 @@ def robustness_report(
     baseline: dict | None = None,
     severities: list[int] | None = None,
 ) -> dict:
-    """The robustness check.
+    """The robustness check on in-memory predictions.
 
     Parameters
     ----------
@@ -42,6 +71,31 @@ def robustness_report(
 
     Returns
     -------
+    See :func:`robustness_from_counts`.
+    """
+    first = next(iter(corrupted_pred.values()), np.zeros((0, 0)))
+    levels = list(severities or range(1, len(first) + 1))
+    counts = CorruptionCounts(len(classes), list(corrupted_pred), levels)
+    return robustness_from_counts(counts.add(y_true, clean_pred, corrupted_pred), classes,
+                                  baseline)
+
+
+def _accuracy(cm: np.ndarray) -> float:
+    return float(np.trace(cm) / cm.sum())
+
+
+def _per_class_accuracy(cm: np.ndarray, classes: list[str]) -> dict:
+    support = cm.sum(axis=1)
+    return {c: (float(cm[j, j] / support[j]) if support[j] else None)
+            for j, c in enumerate(classes)}
+
+
+def robustness_from_counts(counts: CorruptionCounts, classes: list[str],
+                           baseline: dict | None = None) -> dict:
+    """The robustness check from :class:`CorruptionCounts`.
+
+    Returns
+    -------
     dict: ``clean_accuracy``, ``corruption_names``; under each name,
     ``severity_<s>`` entries (accuracy, per-class accuracy, flip rate vs
     clean, share of items predicted as each class and the most predicted
@@ -50,29 +104,27 @@ def robustness_report(
     baseline has that corruption; ``mean_corruption_accuracy`` and ``mce``,
     ``relative_mce`` over corruptions.
     """
-    y_true = np.asarray(y_true)
-    clean_pred = np.asarray(clean_pred)
-    clean_acc = float(np.mean(clean_pred == y_true))
-    report: dict = {"clean_accuracy": clean_acc, "corruption_names": list(corrupted_pred)}
+    clean_acc = _accuracy(counts.clean)
+    n = int(counts.clean.sum())
+    report: dict = {"clean_accuracy": clean_acc, "corruption_names": list(counts.names)}
     ces, rces, means = [], [], []
-    for name, preds in corrupted_pred.items():
-        preds = np.asarray(preds)
+    levels = counts.severities
+    for name in counts.names:
         entry: dict = {}
         errors = []
         class_means = {c: [] for c in classes}
-        levels = severities or list(range(1, len(preds) + 1))
-        for s, pred in zip(levels, preds):
-            acc = float(np.mean(pred == y_true))
-            per_class = _per_class_accuracy(y_true, pred, classes)
+        for s, cm in zip(levels, counts.confusion[name]):
+            acc = _accuracy(cm)
+            per_class = _per_class_accuracy(cm, classes)
             for c, a in per_class.items():
                 if a is not None:
                     class_means[c].append(a)
-            shares = np.bincount(pred, minlength=len(classes)) / max(len(pred), 1)
+            shares = cm.sum(axis=0) / max(n, 1)
             top = int(shares.argmax())
             entry[f"severity_{s}"] = {
                 "accuracy": acc,
                 "error": 1 - acc,
-                "flip_rate": float(np.mean(pred != clean_pred)),
+                "flip_rate": float(counts.flips[name][levels.index(s)] / n),
                 "per_class_accuracy": per_class,
                 "predicted_share": {c: float(v) for c, v in zip(classes, shares)},
                 "top_predicted_class": classes[top],

@@ -1,6 +1,7 @@
 """Weak slices: groups of images, by simple image properties, where the model is worse.
 
-Each property is binned into quantiles over the evaluation images; a slice is
+Each property is binned into quantiles over the evaluation images (at the
+resolution of fixed fine bins, so the counts merge across batches); a slice is
 flagged when its accuracy is below the overall accuracy and a one-sided
 binomial test rejects "same accuracy as overall" at level ``alpha`` after a
 Holm correction over all slices tested.
@@ -58,17 +59,71 @@ def _holm(p: np.ndarray) -> np.ndarray:
     return adj
 
 
+#: Fixed fine bins of each property: the streaming audit counts items and hits per
+#: fine bin, and the quantile slices are unions of consecutive fine bins.
+FINE_EDGES = {
+    "brightness": np.linspace(0.0, 255.0, 257),
+    "contrast": np.linspace(0.0, 128.0, 257),
+    "sharpness": np.r_[0.0, np.logspace(-2, 6, 321)],
+    "object_area": np.linspace(0.0, 1.0, 201),
+}
+
+
+class SliceCounts:
+    """Mergeable counts of the weak-slice check: items and correct items per fine bin."""
+
+    def __init__(self, names: list[str] | None = None):
+        from audit.accumulators import Histogram
+
+        self.hist = {name: Histogram(FINE_EDGES[name]) for name in names or FINE_EDGES}
+
+    def add(self, properties: dict[str, np.ndarray], correct: np.ndarray) -> SliceCounts:
+        for name, h in self.hist.items():
+            h.add(properties[name], correct)
+        return self
+
+    def merge(self, other: SliceCounts) -> SliceCounts:
+        for name, h in self.hist.items():
+            h.merge(other.hist[name])
+        return self
+
+
+def _quantile_groups(count: np.ndarray, n_bins: int) -> list[tuple[int, int]]:
+    """Consecutive runs of fine bins holding about 1 / n_bins of the items each."""
+    cum = np.cumsum(count)
+    n = cum[-1]
+    cuts = sorted({int(np.searchsorted(cum, n * q / n_bins)) for q in range(1, n_bins)})
+    groups, start = [], 0
+    for cut in [*cuts, len(count) - 1]:
+        if cut >= start and count[start : cut + 1].sum():
+            groups.append((start, cut))
+        start = max(start, cut + 1)
+    return groups
+
+
 def slice_report(properties: dict[str, np.ndarray], correct: np.ndarray, *, n_bins: int = 4,
                  alpha: float = 0.05, min_items: int = 5) -> dict:
-    """The weak-slice check.
+    """The weak-slice check on in-memory properties (see :func:`slices_from_counts`).
 
     Parameters
     ----------
     properties : dict of name -> ndarray of shape (n_items,)
     correct : ndarray of bool, shape (n_items,)
         Whether each evaluation item was classified correctly.
+    """
+    counts = SliceCounts(list(properties)).add(properties, np.asarray(correct, dtype=bool))
+    return slices_from_counts(counts, n_bins=n_bins, alpha=alpha, min_items=min_items)
+
+
+def slices_from_counts(counts: SliceCounts, *, n_bins: int = 4, alpha: float = 0.05,
+                       min_items: int = 5) -> dict:
+    """The weak-slice check.
+
+    Parameters
+    ----------
+    counts : SliceCounts
     n_bins : int, default=4
-        Quantile bins per property.
+        Quantile slices per property (at the resolution of :data:`FINE_EDGES`).
     alpha : float, default=0.05
     min_items : int, default=5
         Slices with fewer items are reported but not tested.
@@ -80,21 +135,19 @@ def slice_report(properties: dict[str, np.ndarray], correct: np.ndarray, *, n_bi
     """
     from scipy.stats import binomtest
 
-    correct = np.asarray(correct, dtype=bool)
-    overall = float(correct.mean())
+    first = next(iter(counts.hist.values()))
+    overall = float(first.hit.sum() / first.count.sum())
     slices = []
-    for name, values in properties.items():
-        edges = np.unique(np.quantile(values, np.linspace(0, 1, n_bins + 1)))
-        which = np.clip(np.searchsorted(edges, values, side="right") - 1, 0, len(edges) - 2)
-        for b in range(len(edges) - 1):
-            members = which == b
-            n = int(members.sum())
-            k = int(correct[members].sum())
+    for name, h in counts.hist.items():
+        for b, (lo, hi) in enumerate(_quantile_groups(h.count, n_bins)):
+            filled = np.flatnonzero(h.count[lo : hi + 1]) + lo
+            n = int(h.count[lo : hi + 1].sum())
+            k = int(h.hit[lo : hi + 1].sum())
             p = None
             if n >= min_items:
                 p = float(binomtest(k, n, overall, alternative="less").pvalue)
-            slices.append({"property": name, "bin": b, "lo": float(edges[b]),
-                           "hi": float(edges[b + 1]), "n": n,
+            slices.append({"property": name, "bin": b, "lo": float(h.edges[filled[0]]),
+                           "hi": float(h.edges[filled[-1] + 1]), "n": n,
                            "accuracy": (k / n) if n else None, "p_value": p})
     tested = [s for s in slices if s["p_value"] is not None]
     if tested:

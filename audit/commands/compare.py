@@ -18,6 +18,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from audit import status_codes
     from audit.files import atomic_write_text
+    from audit.itemtable import attach_items, results_folder
     from audit.results import load_results
     from reports.compare import compare, format_table, render_html
 
@@ -25,7 +26,7 @@ def run(args: argparse.Namespace) -> int:
         from audit.files import check_output_file
 
         check_output_file(args.html, "--html")
-    a, b = load_results(args.a), load_results(args.b)
+    a, b = (attach_items(load_results(p), results_folder(p)) for p in (args.a, args.b))
     rows, method = compare(a, b)
     print(format_table(rows, args.a, args.b, method))
     if args.html:

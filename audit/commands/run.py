@@ -208,6 +208,7 @@ def run(args: argparse.Namespace) -> int:
 def _audit_into(staging, config: dict, rules, args: argparse.Namespace, archive) -> dict:
     """The whole audit, written into ``staging``; the results (plain JSON types)."""
     from audit.commands.gate import apply_gate
+    from audit.itemtable import attach_items
     from audit.progress import say
     from audit.results import to_jsonable, write_results
     from audit.runner import run_audit
@@ -225,7 +226,8 @@ def _audit_into(staging, config: dict, rules, args: argparse.Namespace, archive)
 
         say("replaying the sorting stream on the simulated arm", args.quiet)
         try:
-            results["sim"] = to_jsonable(simulate(results, config["sim"], config["seed"]))
+            results["sim"] = to_jsonable(simulate(attach_items(results, staging),
+                                                  config["sim"], config["seed"]))
         except LayoutClassesError as exc:
             results["warnings"].append(f"arm simulation skipped: {exc}")
             say(f"warning: arm simulation skipped: {exc}", args.quiet)

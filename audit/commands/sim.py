@@ -17,6 +17,7 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from audit.config import load_config
+    from audit.itemtable import attach_items
     from audit.progress import say
     from audit.results import load_results, write_results
     from audit.summary import summary_table
@@ -30,8 +31,9 @@ def run(args: argparse.Namespace) -> int:
         sim_cfg["layout"] = args.layout
     if args.shuffle:
         sim_cfg["shuffle"] = True
-    say(f"replaying {sum(i['split'] == 'eval' for i in results['items'])} items", args.quiet)
-    results["sim"] = simulate(results, sim_cfg, results["seed"])
+    with_items = attach_items(results, path.parent)
+    say(f"replaying {len(with_items['items'])} items", args.quiet)
+    results["sim"] = simulate(with_items, sim_cfg, results["seed"])
     write_results(results, path)
     report = path.parent / "report.html"
     if report.exists():

@@ -1,0 +1,203 @@
+"""items.parquet: one row per audited item, beside results.json.
+
+results.json keeps the aggregates and names this table (``items_table``: file,
+rows, sha256, columns); every number of results.json can be recomputed from
+it. Rows are written in stream order in row groups of a fixed size, so the
+file's bytes (and its sha256) do not depend on the batch size.
+
+Columns: ``id`` (row number: evaluation items first, then calibration, then
+OOD), ``item_id`` (the item's id: its path in the folder or manifest),
+``path``, ``sha256`` (of the file's bytes), ``split`` ("eval", "calibration",
+"ood"), ``true`` (null for unlabelled and OOD items), ``pred``,
+``confidence``, ``confidence_calibrated``, ``confidence_review``, ``proba``
+and ``logits`` (lists, in class order), ``engine``, ``corrupted.<name>.<s>``
+(the class predicted under each corruption and severity; evaluation items),
+``prop.<property>`` (image properties of evaluation items), ``meta.<column>``
+(manifest metadata, as text) and ``pred_deployed`` (with ``--deployed``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+
+from audit.errors import ResultsError
+
+TABLE_FILE = "items.parquet"
+ROW_GROUP = 4096
+
+
+_TYPES = {"int64": "int64", "string": "string", "float64": "float64", "bool": "bool_",
+          "list<float64>": ("list_", "float64"), "list<float32>": ("list_", "float32")}
+
+
+def arrow_schema(fields: dict[str, str]):
+    """A pyarrow schema from column -> type name (int64, string, float64, bool,
+    list<float64>, list<float32>)."""
+    import pyarrow as pa
+
+    def typ(name: str):
+        spec = _TYPES[name]
+        if isinstance(spec, tuple):
+            return getattr(pa, spec[0])(getattr(pa, spec[1])())
+        return getattr(pa, spec)()
+
+    return pa.schema([(c, typ(t)) for c, t in fields.items()])
+
+
+class ItemTableWriter:
+    """Append rows (dicts of equal-length columns) to a Parquet file, atomically named."""
+
+    def __init__(self, path: str | Path, fields: dict[str, str]):
+        self.path = Path(path)
+        self.tmp = self.path.with_name(f".{self.path.name}.part")
+        self.writer = None
+        self.schema = arrow_schema(fields)
+        self.pending: list[dict] = []
+        self.n_pending = 0
+        self.rows = 0
+
+    def write(self, columns: dict[str, list | np.ndarray]) -> None:
+        n = len(next(iter(columns.values())))
+        if n:
+            self.pending.append(columns)
+            self.n_pending += n
+        while self.n_pending >= ROW_GROUP:
+            self._flush(ROW_GROUP)
+
+    def _flush(self, n: int) -> None:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        take, rest, got = [], [], 0
+        for part in self.pending:
+            m = len(next(iter(part.values())))
+            if got >= n:
+                rest.append(part)
+                continue
+            k = min(m, n - got)
+            take.append({c: v[:k] for c, v in part.items()} | {
+                c: [None] * k for c in self.schema.names if c not in part})
+            if k < m:
+                rest.append({c: v[k:] for c, v in part.items()})
+            got += k
+        self.pending, self.n_pending = rest, self.n_pending - got
+        cols = {c: [x for part in take for x in _as_list(part[c])] for c in self.schema.names}
+        table = pa.table(cols, schema=self.schema)
+        if self.writer is None:
+            self.writer = pq.ParquetWriter(self.tmp, self.schema, compression="zstd")
+        self.writer.write_table(table, row_group_size=ROW_GROUP)
+        self.rows += got
+
+    def close(self) -> dict:
+        """Write what is left, rename into place; the record for results.json."""
+        import pyarrow.parquet as pq
+
+        if self.n_pending:
+            self._flush(self.n_pending)
+        if self.writer is None:
+            raise ResultsError(f"{self.path}: no items to write", "audit at least one item")
+        self.writer.close()
+        self.tmp.replace(self.path)
+        digest = hashlib.sha256(self.path.read_bytes()).hexdigest()
+        return {"file": self.path.name, "rows": self.rows, "sha256": digest,
+                "columns": pq.read_schema(self.path).names, "format": "parquet"}
+
+
+def _as_list(values) -> list:
+    if isinstance(values, np.ndarray):
+        return values.tolist()
+    return list(values)
+
+
+def table_path(results: dict, base: str | Path) -> Path | None:
+    """Where the results' item table is (None for a 1.0 file, which inlines its items)."""
+    record = results.get("items_table")
+    if not record:
+        return None
+    return Path(base) / record["file"]
+
+
+def load_table(results: dict, base: str | Path, *, verify: bool = True):
+    """The item table as a pandas DataFrame; a 1.0 results.json's inline items too.
+
+    Raises ResultsError when the file is missing or its sha256 is not the one
+    results.json records.
+    """
+    import pandas as pd
+
+    path = table_path(results, base)
+    if path is None:
+        return _frame_of_items(results.get("items") or [], results.get("ood_items") or [],
+                               results)
+    if not path.is_file():
+        raise ResultsError(f"{path}: the item table of this results.json is missing",
+                           "keep items.parquet beside results.json (or re-run the audit)")
+    if verify:
+        digest = hashlib.sha256(path.read_bytes()).hexdigest()
+        if digest != results["items_table"]["sha256"]:
+            raise ResultsError(f"{path}: sha256 {digest[:12]} is not the "
+                               f"{results['items_table']['sha256'][:12]} results.json records",
+                               "the table was changed or replaced; re-run the audit")
+    try:
+        return pd.read_parquet(path)
+    except Exception as exc:  # pyarrow raises several types for a damaged file
+        raise ResultsError(f"{path}: not a readable Parquet file ({str(exc)[:100]})",
+                           "re-run the audit to regenerate it") from None
+
+
+def _frame_of_items(items: list[dict], ood_items: list[dict], results: dict):
+    import pandas as pd
+
+    severities = (results.get("checks", {}).get("robustness") or {}).get("severities") or []
+    rows = []
+    for item in items:
+        row = {k: v for k, v in item.items() if k not in ("corrupted", "properties")}
+        for name, preds in (item.get("corrupted") or {}).items():
+            for s, p in zip(severities, preds):
+                row[f"corrupted.{name}.{s}"] = p
+        for prop, v in (item.get("properties") or {}).items():
+            row[f"prop.{prop}"] = v
+        rows.append(row)
+    start = len(items)
+    rows += [{**i, "id": start + k, "split": "ood", "true": None}
+             for k, i in enumerate(ood_items)]
+    return pd.DataFrame(rows)
+
+
+def item_records(results: dict, base: str | Path, splits=("eval", "calibration")) -> list[dict]:
+    """Items of ``splits`` as records in the 1.0 shape (``corrupted`` lists per
+    corruption, ``properties``), for readers written against it (sim, report, compare)."""
+    frame = load_table(results, base)
+    frame = frame[frame["split"].isin(list(splits))]
+    severities = (results["checks"].get("robustness") or {}).get("severities") or []
+    names = (results["checks"].get("robustness") or {}).get("corruption_names") or []
+    props = [c for c in frame.columns if c.startswith("prop.")]
+    out = []
+    for row in frame.to_dict("records"):
+        rec = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in row.items()
+               if not k.startswith(("corrupted.", "prop."))}
+        if rec["split"] == "eval":
+            rec["corrupted"] = {n: [row.get(f"corrupted.{n}.{s}") for s in severities]
+                                for n in names}
+            rec["properties"] = {p[5:]: row[p] for p in props}
+        out.append(rec)
+    return out
+
+
+def attach_items(results: dict, base: str | Path) -> dict:
+    """A shallow copy of ``results`` whose ``items`` holds the evaluation and calibration
+    items as records and ``ood_items`` the OOD ones (read from items.parquet for a 2.x
+    file; a 1.x file already has them)."""
+    if results.get("items") is not None and not results.get("items_table"):
+        return results
+    return {**results, "items": item_records(results, base),
+            "ood_items": item_records(results, base, ("ood",))}
+
+
+def results_folder(path: str | Path) -> Path:
+    """The folder of a results.json given as the file or its folder."""
+    path = Path(path)
+    return path if path.is_dir() else path.parent

@@ -1,0 +1,304 @@
+"""The streaming stages of an audit, each a function over one bounded batch.
+
+read items -> decode -> predict (clean, and every corruption while the pixels
+are in memory) -> per-item records -> accumulate -> results. The local runner
+(:mod:`audit.runner`) chains them over the stream; another runner (Apache
+Beam) can call the same functions in its workers and merge the same
+:class:`AuditAccumulator` with a ``CombineFn``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+
+#: Worst misclassified evaluation items kept (with a thumbnail) for the report.
+N_WORST = 8
+
+
+@dataclass
+class Plan:
+    """What every batch of the stream is scored with, fixed before it starts."""
+
+    classes: list[str]
+    image_size: int
+    corruptions: list[str]
+    severities: list[int]
+    seed: int
+    batch_size: int
+    n_resamples: int
+    calibration: dict  # audit.checks.calibration.fit_calibration(...)
+    group_columns: list[str] = field(default_factory=list)
+    skip_bad: bool = False
+    max_pixels: int = 89_478_485
+    engine: str = "keras"
+
+
+@dataclass
+class Scored:
+    """One decoded and predicted batch (positions index into the source Dataset)."""
+
+    positions: np.ndarray
+    ids: list[str]
+    keys: np.ndarray
+    paths: list[str]
+    sha256: list[str]
+    labels: np.ndarray  # -1: unlabelled
+    meta: dict[str, list]
+    pixels: np.ndarray
+    logits: np.ndarray  # (n, k) float32 (log-probabilities when the model has no logits)
+    proba: np.ndarray  # (n, k) float64
+    phash: np.ndarray  # (n,) uint64
+    corrupted: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (S, n)
+    properties: dict[str, np.ndarray] = field(default_factory=dict)
+    deployed: np.ndarray | None = None  # (n, k) probabilities of the deployed model
+    bad: list = field(default_factory=list)
+
+
+def chunks(positions: np.ndarray, batch_size: int) -> Iterator[np.ndarray]:
+    """Consecutive batches of ``positions``."""
+    for start in range(0, len(positions), batch_size):
+        yield positions[start : start + batch_size]
+
+
+def predict_logits(forward: Callable, has_logits: bool, images, source: str
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """(logits, probabilities) of one batch; ModelError when the outputs are not
+    finite (logits) or not probabilities (a softmax model)."""
+    from audit.checks.calibration import softmax
+    from model.predict import check_probabilities
+
+    out = np.asarray(forward(images), np.float32)
+    if has_logits:
+        if not np.all(np.isfinite(out)):
+            check_probabilities(out, source)  # raises, naming the first bad item
+        return out, softmax(out)
+    check_probabilities(out, source)
+    with np.errstate(divide="ignore"):
+        logits = np.log(np.clip(out, 1e-30, None)).astype(np.float32)
+    return logits, softmax(logits)
+
+
+def corrupted_predictions(forward: Callable, pixels: np.ndarray, keys: np.ndarray,
+                          plan: Plan, pool, advance: Callable[[int], None]
+                          ) -> dict[str, np.ndarray]:
+    """Predicted class under each corruption and severity, name -> (n_severities, n).
+
+    The next corruption is computed on ``pool`` (one worker thread) while the
+    network runs on the current one: TensorFlow releases the GIL, and the
+    forward pass alone does not keep both cores busy.
+    """
+    from audit.corruptions import corrupt
+
+    jobs = [(name, sev) for name in plan.corruptions for sev in plan.severities]
+    out = {name: np.zeros((len(plan.severities), len(pixels)), np.int64)
+           for name in plan.corruptions}
+    if not jobs or not len(pixels):
+        return out
+
+    def make(job):
+        return corrupt(pixels, job[0], job[1], plan.seed, keys, as_numpy=False)
+
+    pending = pool.submit(make, jobs[0])
+    for k, (name, sev) in enumerate(jobs):
+        x = pending.result()
+        if k + 1 < len(jobs):
+            pending = pool.submit(make, jobs[k + 1])
+        out[name][plan.severities.index(sev)] = np.asarray(forward(x)).argmax(axis=1)
+        advance(len(pixels))
+    return out
+
+
+def score_batch(data, positions: np.ndarray, plan: Plan, forward: Callable, has_logits: bool,
+                *, source: str, corrupt: bool, pool, decode_pool=None,
+                deployed: Callable | None = None, advance: Callable[[int], None] = lambda n: None,
+                decoded: tuple | None = None) -> Scored:
+    """Decode one batch of ``data`` and score it: clean, corrupted (``corrupt``), image
+    properties and perceptual hashes; the deployed model's probabilities too.
+
+    ``decoded`` is :func:`model.items.decode_batch`'s result when a decode-ahead
+    thread already read the files."""
+    from audit.accumulators import item_keys
+    from audit.checks.leakage import perceptual_hash
+    from audit.checks.slices import image_properties
+    from model.items import decode_batch
+
+    if decoded is None:
+        decoded = decode_batch(data, positions, plan.image_size, skip_bad=plan.skip_bad,
+                               max_pixels=plan.max_pixels, pool=decode_pool)
+    pixels, ok, bad = decoded
+    positions = positions[ok]
+    ids = [data.paths[i] for i in positions]
+    keys = item_keys(ids)
+    logits, proba = predict_logits(forward, has_logits, pixels, source)
+    advance(len(pixels))
+    scored = Scored(
+        positions=positions, ids=ids, keys=keys, paths=ids,
+        sha256=[data.sha256[i] for i in positions] if data.sha256 else [""] * len(ids),
+        labels=data.labels[positions], meta={c: [v[i] for i in positions]
+                                             for c, v in data.meta.items()},
+        pixels=pixels, logits=logits, proba=proba, phash=perceptual_hash(pixels), bad=bad)
+    if corrupt:
+        scored.corrupted = corrupted_predictions(forward, pixels, keys, plan, pool, advance)
+        scored.properties = image_properties(pixels)
+    if deployed is not None:
+        scored.deployed = deployed(pixels)
+    return scored
+
+
+class AuditAccumulator:
+    """Every aggregate of the evaluation (and OOD) stream, mergeable.
+
+    ``add`` takes a :class:`Scored` evaluation batch, ``add_ood`` an OOD batch;
+    ``merge`` another accumulator of the same plan; :meth:`result` the checks.
+    Unlabelled items (a manifest row without a label) are counted by predicted
+    class only.
+    """
+
+    def __init__(self, plan: Plan):
+        from audit.accumulators import Confusion, TopK
+        from audit.checks.calibration import EvalCalibration
+        from audit.checks.groups import GroupCounts
+        from audit.checks.ood import OODCounts
+        from audit.checks.robustness import CorruptionCounts
+        from audit.checks.slices import SliceCounts
+
+        k = len(plan.classes)
+        self.plan = plan
+        self.performance = Confusion(k, plan.n_resamples, plan.seed)
+        self.calibration = EvalCalibration(plan.calibration, k)
+        self.robustness = CorruptionCounts(k, plan.corruptions, plan.severities)
+        self.slices = SliceCounts()
+        self.groups = GroupCounts(plan.group_columns, k, plan.n_resamples, plan.seed)
+        self.ood = OODCounts(plan.calibration["reject_threshold"])
+        self.worst = TopK(N_WORST)
+        self.unlabelled = np.zeros(k, np.int64)
+
+    def add(self, s: Scored) -> AuditAccumulator:
+        from audit.checks.calibration import softmax
+        from audit.checks.performance import top_k_hits
+
+        labelled = s.labels >= 0
+        pred = s.proba.argmax(axis=1)
+        self.unlabelled += np.bincount(pred[~labelled], minlength=len(self.plan.classes))
+        if not labelled.any():
+            return self
+        m = labelled
+        y, keys, proba, logits = s.labels[m], s.keys[m], s.proba[m], s.logits[m]
+        self.performance.add(y, pred[m], keys, top_k_hits(y, proba, min(2, proba.shape[1])))
+        self.calibration.add(y, logits)
+        self.robustness.add(y, pred[m], {n: v[:, m] for n, v in s.corrupted.items()})
+        self.slices.add({p: v[m] for p, v in s.properties.items()}, pred[m] == y)
+        if self.plan.group_columns:
+            self.groups.add({c: [v for v, keep in zip(s.meta[c], m) if keep]
+                             for c in self.plan.group_columns}, y, pred[m], keys)
+        self.ood.add(softmax(logits, self.plan.calibration["review_temperature"]), logits,
+                     ood=False)
+        self._add_worst(s, m, pred)
+        return self
+
+    def _add_worst(self, s: Scored, m: np.ndarray, pred: np.ndarray) -> None:
+        from reports.assets import jpeg
+
+        wrong = np.flatnonzero(m & (pred != s.labels))
+        conf = s.proba.max(axis=1)
+        # Only the batch's own top candidates get a thumbnail (bounded work per batch).
+        order = sorted(wrong.tolist(), key=lambda i: (-conf[i], s.ids[i]))[: self.worst.k]
+        self.worst.add([conf[i] for i in order], [s.ids[i] for i in order],
+                       [jpeg(s.pixels[i]) for i in order])
+
+    def add_ood(self, s: Scored) -> AuditAccumulator:
+        from audit.checks.calibration import softmax
+
+        self.ood.add(softmax(s.logits, self.plan.calibration["review_temperature"]),
+                     s.logits, ood=True)
+        return self
+
+    def unlabelled_counts(self) -> dict[str, int]:
+        """Unlabelled items by predicted class."""
+        return {c: int(n) for c, n in zip(self.plan.classes, self.unlabelled)}
+
+    def merge(self, other: AuditAccumulator) -> AuditAccumulator:
+        for name in ("performance", "calibration", "robustness", "slices", "groups", "ood",
+                     "worst"):
+            getattr(self, name).merge(getattr(other, name))
+        self.unlabelled += other.unlabelled
+        return self
+
+    def result(self, config: dict, baseline: dict | None = None,
+               train_counts: dict[str, int] | None = None) -> dict:
+        """The checks of results.json (``performance`` .. ``groups``), from the counts."""
+        from audit.checks.fairness import fairness_report
+        from audit.checks.groups import groups_report
+        from audit.checks.performance import performance_from_confusion
+        from audit.checks.robustness import robustness_from_counts
+        from audit.checks.slices import slices_from_counts
+
+        classes = self.plan.classes
+        fair = config["fairness"]
+        perf = performance_from_confusion(self.performance, classes)
+        robustness = robustness_from_counts(self.robustness, classes, baseline)
+        slices = slices_from_counts(self.slices, n_bins=int(fair["slice_bins"]),
+                                    alpha=float(fair["alpha"]))
+        calibration = self.calibration.result()
+        eval_counts = {c: int(n) for c, n in zip(classes, self.performance.counts.sum(axis=1))}
+        groups = None
+        if self.plan.group_columns:
+            groups = groups_report(self.groups, classes, min_items=int(fair["min_group_items"]),
+                                   min_cell_items=int(fair["min_cell_items"]))
+        return {"performance": perf, "per_class": perf["per_class"],
+                "fairness": fairness_report(perf["per_class"], eval_counts, train_counts),
+                "slices": slices, "robustness": robustness, "calibration": calibration,
+                "ood": self.ood.result() if self.ood.msp.ood.n else None, "groups": groups}
+
+
+def table_fields(plan: Plan, meta_columns: list[str], deployed: bool) -> dict[str, str]:
+    """Column -> type of items.parquet (see :mod:`audit.itemtable`)."""
+    from audit.checks.slices import PROPERTIES
+
+    fields = {"id": "int64", "item_id": "string", "path": "string", "sha256": "string",
+              "split": "string", "true": "string", "pred": "string",
+              "confidence": "float64", "confidence_calibrated": "float64",
+              "confidence_review": "float64", "proba": "list<float64>",
+              "logits": "list<float32>", "engine": "string"}
+    fields |= {f"corrupted.{n}.{s}": "string" for n in plan.corruptions for s in plan.severities}
+    fields |= {f"prop.{p}": "float64" for p in PROPERTIES}
+    fields |= {f"meta.{c}": "string" for c in meta_columns}
+    if deployed:
+        fields["pred_deployed"] = "string"
+    return fields
+
+
+def records(s: Scored, plan: Plan, split: str, first_id: int,
+            meta_columns: list[str]) -> dict[str, list]:
+    """The batch's rows of items.parquet, as columns."""
+    from audit.checks.calibration import softmax
+
+    classes = plan.classes
+    n = len(s.ids)
+    fit = plan.calibration
+    cols: dict[str, list] = {
+        "id": list(range(first_id, first_id + n)), "item_id": s.ids, "path": s.paths,
+        "sha256": s.sha256, "split": [split] * n,
+        "true": [classes[y] if y >= 0 and split != "ood" else None for y in s.labels],
+        "pred": [classes[i] for i in s.proba.argmax(axis=1)],
+        "confidence": s.proba.max(axis=1).tolist(),
+        "confidence_calibrated": softmax(s.logits, fit["temperature"]).max(axis=1).tolist(),
+        "confidence_review": softmax(s.logits, fit["review_temperature"]).max(axis=1).tolist(),
+        "proba": s.proba.tolist(), "logits": s.logits.tolist(), "engine": [plan.engine] * n,
+    }
+    for name in plan.corruptions:
+        for j, sev in enumerate(plan.severities):
+            cols[f"corrupted.{name}.{sev}"] = (
+                [classes[int(c)] for c in s.corrupted[name][j]] if s.corrupted else [None] * n)
+    from audit.checks.slices import PROPERTIES
+
+    for p in PROPERTIES:
+        cols[f"prop.{p}"] = s.properties[p].tolist() if s.properties else [None] * n
+    for c in meta_columns:
+        cols[f"meta.{c}"] = list(s.meta.get(c, [None] * n))
+    if s.deployed is not None:
+        cols["pred_deployed"] = [classes[i] for i in s.deployed.argmax(axis=1)]
+    return cols

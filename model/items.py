@@ -1,0 +1,302 @@
+"""Items to audit, listed but not decoded: a class folder or a manifest.
+
+A streaming audit first lists every item (where its file is, its label, its
+metadata, the sha256 of its bytes) and checks each file's header, so a
+non-image, a missing file or a decompression bomb is named before any forward
+pass; then it decodes bounded batches (:func:`decode_batch`). Pixels of all
+items are never held at once.
+
+A **manifest** is a CSV, JSON Lines or Parquet table with a ``path`` column
+(relative to the manifest's folder, absolute, or a URI read through fsspec when
+it is installed), an optional ``label`` column (a class name; empty for an
+unlabelled item), an optional ``id`` column (default: the path as written) and
+any other columns as item metadata (site, camera, robot, date, lighting).
+Bad rows (missing or unreadable file, unknown label, duplicate path) follow the
+bad-file rules: a DataError naming the row, or, with ``skip_bad``, skipped and
+recorded.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from audit.errors import DataError
+from model.data import (
+    _BAD_FILE_HINT,
+    _EMPTY_CLASS,
+    DEFAULT_MAX_PIXELS,
+    BadFile,
+    Dataset,
+    decode_image,
+    fingerprint_of,
+    link_problem,
+    scan_folder,
+)
+
+MANIFEST_FORMATS = {".csv": "csv", ".jsonl": "jsonl", ".ndjson": "jsonl", ".json": "jsonl",
+                    ".parquet": "parquet"}
+RESERVED = ("path", "label", "id")
+
+
+def is_uri(location: str) -> bool:
+    return "://" in location and not location.startswith("file://")
+
+
+def read_bytes(location: str) -> bytes:
+    """The bytes of a local file or of a URI (through fsspec)."""
+    if is_uri(location):
+        try:
+            import fsspec
+        except ImportError:
+            raise DataError(f"{location}: a URI, and fsspec is not installed",
+                            "pip install fsspec (and its filesystem, e.g. s3fs)") from None
+        try:
+            with fsspec.open(location, "rb") as f:
+                return f.read()
+        except (OSError, ValueError, ImportError) as exc:
+            raise DataError(f"{location}: cannot be read ({str(exc)[:120]})",
+                            _BAD_FILE_HINT) from None
+    if location.startswith("file://"):
+        location = location[len("file://"):]
+    try:
+        return Path(location).read_bytes()
+    except FileNotFoundError:
+        raise DataError(f"{location}: file does not exist", _BAD_FILE_HINT) from None
+    except OSError as exc:
+        raise DataError(f"{location}: cannot be read ({exc.strerror or exc})",
+                        _BAD_FILE_HINT) from None
+
+
+def _check(location: str, max_pixels: int) -> str:
+    """Header check of one item; its content sha256."""
+    data = read_bytes(location)
+    decode_image(location, 1, max_pixels, data=data, header_only=True)
+    return hashlib.sha256(data).hexdigest()
+
+
+def _check_all(jobs: list[tuple[str, str]], skip_bad: bool, workers: int, max_pixels: int,
+               extra: dict[str, str] | None = None, rows: bool = False
+               ) -> tuple[list[str | None], list[BadFile]]:
+    """sha256 of each (name, location), None and a BadFile for a bad one.
+
+    ``rows``: names are manifest rows, and errors name the row (and its file)."""
+    extra = extra or {}
+
+    def one(job):
+        name, location = job
+        try:
+            if name in extra:
+                raise DataError(f"{name}: {extra[name]}", _BAD_FILE_HINT)
+            try:
+                return _check(location, max_pixels)
+            except DataError as exc:
+                if not rows:
+                    raise
+                reason = exc.message.split(": ", 1)[-1]
+                raise DataError(f"{name}: {location}: {reason}", exc.hint) from None
+        except DataError as exc:
+            if not skip_bad:
+                raise
+            return BadFile(name, exc.message.split(": ", 1)[-1])
+
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        out = list(pool.map(one, jobs))
+    return ([None if isinstance(h, BadFile) else h for h in out],
+            [h for h in out if isinstance(h, BadFile)])
+
+
+def scan_items(root: str | os.PathLike, *, classes: list[str] | None = None,
+               skip_bad: bool = False, follow_symlinks: bool = False,
+               max_pixels: int = DEFAULT_MAX_PIXELS, workers: int = 4) -> Dataset:
+    """List a class folder's items, check and hash every file; no pixels decoded.
+
+    Same layout and bad-file rules as :func:`model.data.load_dataset`; the
+    Dataset returned has ``images=None``.
+    """
+    root = Path(root)
+    found, files, ignored = scan_folder(root)
+    if classes is None:
+        classes = found
+    unknown = [c for c in found if c not in classes]
+    if unknown:
+        raise DataError(f"data folder {root} has classes the model does not know: {unknown}; "
+                        f"the model's classes are {classes}",
+                        "audit data with the model's classes, or retrain the model on these "
+                        "classes")
+    links, problems = [], {}
+    for rel, _ in files:
+        problem, target = link_problem(root, root / rel, follow_symlinks)
+        if problem:
+            problems[rel] = problem
+        elif target:
+            links.append(BadFile(rel, target))
+    hashes, bad = _check_all([(rel, str(root / rel)) for rel, _ in files], skip_bad, workers,
+                             max_pixels, problems)
+    keep = [(f, h) for f, h in zip(files, hashes) if h is not None]
+    for c in found:
+        if not any(fc == c for (_, fc), _ in keep):
+            raise DataError(_EMPTY_CLASS.format(root / c) + (" that could be read" if any(
+                fc == c for _, fc in files) else ""), "add images or remove the folder")
+    index = {c: i for i, c in enumerate(classes)}
+    paths = [rel for (rel, _), _ in keep]
+    sha = [h for _, h in keep]
+    return Dataset(root=str(root), classes=list(classes), paths=paths,
+                   labels=np.array([index[c] for (_, c), _ in keep], np.int64), images=None,
+                   fingerprint=fingerprint_of(paths, sha), bad=bad, ignored=ignored,
+                   sha256=sha, links=links)
+
+
+def _read_table(path: Path):
+    import pandas as pd
+
+    fmt = MANIFEST_FORMATS.get(path.suffix.lower())
+    if fmt is None:
+        raise DataError(f"manifest {path}: unknown format {path.suffix or '(no extension)'}",
+                        "use a .csv, .jsonl or .parquet file")
+    if not path.is_file():
+        raise DataError(f"manifest {path} does not exist", "pass the path of a manifest file")
+    try:
+        if fmt == "csv":
+            return pd.read_csv(path, dtype=str, keep_default_na=False)
+        if fmt == "jsonl":
+            return pd.read_json(path, lines=True, dtype=False)
+        return pd.read_parquet(path)
+    except ImportError as exc:
+        raise DataError(f"manifest {path}: cannot be read ({exc})",
+                        "pip install pyarrow") from None
+    except Exception as exc:  # pandas raises many parser errors; all mean "not a manifest"
+        raise DataError(f"manifest {path}: not a readable {fmt} table "
+                        f"({type(exc).__name__}: {str(exc)[:100]})",
+                        "check the file; one row per image with a path column") from None
+
+
+def _text(value) -> str | None:
+    if value is None:
+        return None
+    if isinstance(value, float) and np.isnan(value):
+        return None
+    text = str(value).strip()
+    return text or None
+
+
+def read_manifest(manifest: str | os.PathLike, *, classes: list[str] | None = None,
+                  skip_bad: bool = False, max_pixels: int = DEFAULT_MAX_PIXELS,
+                  workers: int = 4) -> Dataset:
+    """List, check and hash a manifest's items (see the module docstring).
+
+    Returns a Dataset with ``images=None``, ``paths`` = item ids, ``locations``,
+    ``labels`` (-1 for unlabelled rows), ``meta`` (the other columns, as text or
+    None) and ``manifest`` = the file.
+    """
+    path = Path(manifest)
+    table = _read_table(path)
+    if "path" not in table.columns:
+        raise DataError(f"manifest {path} has no 'path' column (columns: "
+                        f"{list(table.columns)[:8]})", "name the image column 'path'")
+    if not len(table):
+        raise DataError(f"manifest {path} has no rows", "list at least one image")
+    base = path.parent
+    names = list(classes) if classes is not None else sorted(
+        {t for t in map(_text, table["label"]) if t}) if "label" in table.columns else []
+    index = {c: i for i, c in enumerate(names)}
+    meta_cols = [str(c) for c in table.columns if c not in RESERVED]
+    problems: dict[str, str] = {}
+    jobs, ids, labels, seen = [], [], [], {}
+    for row, record in enumerate(table.to_dict("records"), start=1):
+        written = _text(record["path"])
+        name = f"{path.name} row {row}" + (f" ({written})" if written else "")
+        location = written or ""
+        if written and not is_uri(written):
+            location = str(Path(written) if Path(written).is_absolute() else base / written)
+        label = _text(record.get("label"))
+        if not written:
+            problems[name] = "empty path"
+        elif location in seen:
+            problems[name] = f"duplicate of row {seen[location]}"
+        elif label is not None and label not in index:
+            problems[name] = (f"label {label!r} is not one of the model's classes {names}")
+        seen.setdefault(location, row)
+        jobs.append((name, location))
+        ids.append(_text(record.get("id")) or written or name)
+        labels.append(index.get(label, -1))
+    hashes, bad = _check_all(jobs, skip_bad, workers, max_pixels, problems, rows=True)
+    keep = [k for k, h in enumerate(hashes) if h is not None]
+    if not keep:
+        raise DataError(f"manifest {path}: none of its {len(jobs)} rows can be read",
+                        "fix the paths (relative to the manifest's folder)")
+    records = table.to_dict("list")
+    ids_kept = [ids[k] for k in keep]
+    dupes = {i for i in ids_kept if ids_kept.count(i) > 1} if len(set(ids_kept)) < len(
+        ids_kept) else set()
+    if dupes:
+        raise DataError(f"manifest {path}: item id {sorted(dupes)[0]!r} is used by more than "
+                        "one row", "give every row a unique id (or drop the id column)")
+    sha = [hashes[k] for k in keep]
+    return Dataset(root=str(base), classes=names, paths=ids_kept,
+                   labels=np.array([labels[k] for k in keep], np.int64), images=None,
+                   fingerprint=fingerprint_of(ids_kept, sha), bad=bad, ignored=[], sha256=sha,
+                   locations=[jobs[k][1] for k in keep],
+                   meta={c: [_text(records[c][k]) for k in keep] for c in meta_cols},
+                   manifest=str(path))
+
+
+def decode_batch(data: Dataset, index: np.ndarray, image_size: int, *, skip_bad: bool,
+                 max_pixels: int = DEFAULT_MAX_PIXELS, pool: ThreadPoolExecutor | None = None
+                 ) -> tuple[np.ndarray, np.ndarray, list[BadFile]]:
+    """Decode the items at ``index``.
+
+    Returns
+    -------
+    pixels : ndarray of shape (n_ok, s, s, 3), uint8
+    ok : ndarray of bool, shape (len(index),): which items decoded
+    bad : list of BadFile (only with ``skip_bad``; otherwise DataError)
+    """
+    def one(k: int):
+        location = data.location(int(k))
+        try:
+            raw = read_bytes(location)
+            return decode_image(location, image_size, max_pixels, data=raw)
+        except DataError as exc:
+            if not skip_bad:
+                raise
+            return BadFile(data.paths[int(k)], exc.message.split(": ", 1)[-1])
+
+    out = list(pool.map(one, index)) if pool is not None else [one(k) for k in index]
+    ok = np.array([not isinstance(d, BadFile) for d in out], bool)
+    pixels = [d for d in out if not isinstance(d, BadFile)]
+    stack = np.stack(pixels) if pixels else np.zeros((0, image_size, image_size, 3), np.uint8)
+    return stack, ok, [d for d in out if isinstance(d, BadFile)]
+
+
+def scan_unlabelled(root: str | os.PathLike, *, skip_bad: bool = False,
+                    follow_symlinks: bool = False, max_pixels: int = DEFAULT_MAX_PIXELS,
+                    workers: int = 4) -> Dataset:
+    """Every image under ``root`` (any depth), checked and hashed, for the OOD check.
+
+    Labels are all -1 and ``classes`` is ``[]``; as :func:`model.data.load_unlabelled`
+    without decoding.
+    """
+    from model.data import list_unlabelled
+
+    root = Path(root)
+    rels, ignored = list_unlabelled(root)
+    problems = {}
+    for rel in rels:
+        problem, _ = link_problem(root, root / rel, follow_symlinks)
+        if problem:
+            problems[rel] = problem
+    hashes, bad = _check_all([(rel, str(root / rel)) for rel in rels], skip_bad, workers,
+                             max_pixels, problems)
+    paths = [r for r, h in zip(rels, hashes) if h is not None]
+    if not paths:
+        raise DataError(f"folder {root} holds no readable images", "replace the bad files")
+    sha = [h for h in hashes if h is not None]
+    return Dataset(root=str(root), classes=["unknown"], paths=paths,
+                   labels=np.full(len(paths), -1, np.int64), images=None,
+                   fingerprint=fingerprint_of(paths, sha), bad=bad, ignored=ignored,
+                   sha256=sha)

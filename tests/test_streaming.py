@@ -1,0 +1,209 @@
+"""The streaming audit: manifests, the item table, mergeable metrics, group fairness."""
+
+from __future__ import annotations
+
+import copy
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from audit.config import DEFAULTS, validate_config
+from audit.errors import DataError
+from audit.itemtable import load_table
+from audit.results import to_jsonable
+from audit.runner import accumulate, prepare, run_audit
+from tests.conftest import make_folder
+
+SITES = ("north", "south", "east")
+
+
+def _config(**data) -> dict:
+    config = copy.deepcopy(DEFAULTS)
+    config["robustness"]["corruptions"] = ["gaussian_noise"]
+    config["robustness"]["severities"] = [1]
+    config["fairness"]["bootstrap"] = 200
+    config["sim"]["enabled"] = False
+    config["report"]["enabled"] = False
+    config["data"].update(data)
+    return validate_config(config)
+
+
+def _canonical(results: dict) -> str:
+    return json.dumps(to_jsonable(results["checks"]), sort_keys=True)
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    return make_folder(tmp_path_factory.mktemp("stream") / "data", per_class=14, seed=3)
+
+
+def _manifest(folder, name="items.csv", site=True) -> str:
+    rows = sorted(p.relative_to(folder).as_posix() for p in folder.glob("*/*"))
+    frame = pd.DataFrame({"path": rows, "label": [r.split("/")[0] for r in rows]})
+    if site:
+        frame["site"] = [SITES[k % 3] for k in range(len(rows))]
+    path = folder / name
+    if name.endswith(".csv"):
+        frame.to_csv(path, index=False)
+    elif name.endswith(".jsonl"):
+        frame.to_json(path, orient="records", lines=True)
+    else:
+        frame.to_parquet(path)
+    return str(path)
+
+
+def test_folder_and_manifest_give_the_same_aggregates(folder, tiny_model_file, tmp_path):
+    a = run_audit(_config(eval=str(folder)) | {"model": {**DEFAULTS["model"],
+                                                          "path": str(tiny_model_file)}},
+                  tmp_path / "a", quiet=True)
+    for name in ("items.csv", "items.jsonl", "items.parquet"):
+        cfg = _config(manifest=_manifest(folder, name, site=False))
+        cfg["model"]["path"] = str(tiny_model_file)
+        b = run_audit(cfg, tmp_path / name, quiet=True)
+        assert _canonical(a) == _canonical(b), name
+
+
+def test_batch_size_does_not_change_results_or_table(folder, tiny_model_file, tmp_path):
+    out = {}
+    for bs in (16, 64):
+        cfg = _config(eval=str(folder))
+        cfg["model"]["path"] = str(tiny_model_file)
+        cfg["batch_size"] = bs
+        out[bs] = run_audit(cfg, tmp_path / str(bs), quiet=True)
+    assert _canonical(out[16]) == _canonical(out[64])
+    assert out[16]["items_table"]["sha256"] == out[64]["items_table"]["sha256"]
+
+
+def test_parts_merged_equal_one_stream(folder, tiny_model_file, tmp_path):
+    cfg = _config(manifest=_manifest(folder))
+    cfg["model"]["path"] = str(tiny_model_file)
+    cfg["fairness"]["groups"] = ["site"]
+    cfg["fairness"]["min_group_items"] = 3
+    cfg["fairness"]["min_cell_items"] = 2
+    prep = prepare(cfg, tmp_path, quiet=True)
+    whole, _ = accumulate(prep, prep.eval_idx)
+    # Parts in another order and of uneven sizes, as workers of a distributed runner get them.
+    idx = prep.eval_idx
+    parts = [idx[5:17], idx[:5], idx[17:]]
+    merged, _ = accumulate(prep, parts[0])
+    for part in parts[1:]:
+        merged.merge(accumulate(prep, part)[0])
+    assert json.dumps(to_jsonable(whole.result(cfg)), sort_keys=True) == \
+        json.dumps(to_jsonable(merged.result(cfg)), sort_keys=True)
+
+
+def test_every_number_recomputes_from_the_item_table(folder, tiny_model_file, tmp_path):
+    from audit.checks.calibration import calibration_metrics, softmax
+    from audit.checks.groups import GroupCounts, groups_report
+    from audit.checks.slices import slice_report
+
+    cfg = _config(manifest=_manifest(folder))
+    cfg["model"]["path"] = str(tiny_model_file)
+    cfg["fairness"]["groups"] = ["site"]
+    cfg["fairness"]["min_group_items"] = 3
+    cfg["fairness"]["min_cell_items"] = 2
+    res = run_audit(cfg, tmp_path, quiet=True)
+    table = load_table(to_jsonable(res), tmp_path)
+    classes = res["model"]["classes"]
+    ev = table[table.split == "eval"]
+    y = ev["true"].map(classes.index).to_numpy()
+    pred = ev["pred"].map(classes.index).to_numpy()
+    checks = res["checks"]
+    assert checks["performance"]["n_items"] == len(ev) == res["data"]["eval"]["n_eval"]
+    assert checks["performance"]["accuracy"] == np.mean(y == pred)
+    cm = np.zeros((3, 3), int)
+    np.add.at(cm, (y, pred), 1)
+    assert checks["performance"]["confusion_matrix"]["counts"] == cm.tolist()
+    for j, c in enumerate(classes):
+        assert checks["per_class"][c]["recall"] == np.mean(pred[y == j] == j)
+    noisy = ev["corrupted.gaussian_noise.1"].map(classes.index).to_numpy()
+    rob = checks["robustness"]["gaussian_noise"]["severity_1"]
+    assert rob["accuracy"] == np.mean(noisy == y) and rob["flip_rate"] == np.mean(noisy != pred)
+    logits = np.stack(ev["logits"].to_numpy()).astype(np.float64)
+    cal = checks["calibration"]
+    assert cal["ece"] == calibration_metrics(y, softmax(logits), 15)["ece"]
+    assert cal["ece_after"] == calibration_metrics(y, softmax(logits, cal["temperature"]),
+                                                   15)["ece"]
+    props = {p[5:]: ev[p].to_numpy() for p in ev.columns if p.startswith("prop.")}
+    assert slice_report(props, pred == y)["slices"] == checks["slices"]["slices"]
+    counts = GroupCounts(["site"], 3, 200, 0)
+    from audit.accumulators import item_keys
+
+    counts.add({"site": ev["meta.site"].tolist()}, y, pred, item_keys(ev["item_id"].tolist()))
+    assert to_jsonable(groups_report(counts, classes, min_items=3, min_cell_items=2)) == \
+        to_jsonable(checks["groups"])
+    site = checks["groups"]["site"]
+    for g in SITES:
+        m = (ev["meta.site"] == g).to_numpy()
+        assert site[g]["accuracy"] == np.mean(pred[m] == y[m])
+    assert len(table[table.split == "calibration"]) == res["data"]["eval"]["n_calibration"]
+
+
+def test_small_groups_are_too_small_not_zero(folder, tiny_model_file, tmp_path):
+    path = _manifest(folder)
+    frame = pd.read_csv(path)
+    frame.loc[0, "site"] = "tiny"  # one item: far below min_group_items
+    frame.to_csv(path, index=False)
+    cfg = _config(manifest=path)
+    cfg["model"]["path"] = str(tiny_model_file)
+    cfg["fairness"]["groups"] = ["site"]
+    cfg["fairness"]["min_group_items"] = 3
+    res = run_audit(cfg, tmp_path, quiet=True)
+    site = res["checks"]["groups"]["site"]
+    if "tiny" in site:  # the item may have gone to the calibration split
+        assert site["tiny"]["accuracy"] is None and site["tiny"]["too_small"]
+        assert "tiny" in site["too_small"]
+    assert site["worst_group"] in SITES
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda f: f.assign(path=f.path.where(f.index != 2, "glass/nope.jpg")), "row 3"),
+    (lambda f: f.assign(label=f.label.where(f.index != 1, "wood")), "label 'wood'"),
+    (lambda f: pd.concat([f, f.iloc[[0]]]), "duplicate of row 1"),
+    (lambda f: f.drop(columns=["path"]), "no 'path' column"),
+])
+def test_bad_manifest_rows_are_named(folder, edit, message, tmp_path):
+    from model.items import read_manifest
+
+    path = folder / f"m_{abs(hash(message)) % 1000}.csv"  # beside the images: relative paths
+    edit(pd.read_csv(_manifest(folder))).to_csv(path, index=False)
+    with pytest.raises(DataError, match=message):
+        read_manifest(path, classes=["glass", "metal", "paper"])
+
+
+def test_skip_bad_records_bad_rows(folder, tmp_path):
+    from model.items import read_manifest
+
+    frame = pd.read_csv(_manifest(folder))
+    frame.loc[2, "path"] = "glass/nope.jpg"
+    target = folder / "m_bad.csv"
+    frame.to_csv(target, index=False)
+    data = read_manifest(target, classes=["glass", "metal", "paper"], skip_bad=True)
+    assert len(data.paths) == len(frame) - 1
+    assert "row 3" in data.bad[0].path and "does not exist" in data.bad[0].reason
+    assert data.meta["site"][0] == "north"
+
+
+def test_unknown_manifest_format_and_missing_group_column(folder, tiny_model_file, tmp_path):
+    from model.items import read_manifest
+
+    with pytest.raises(DataError, match="unknown format"):
+        read_manifest(tmp_path / "m.xlsx")
+    cfg = _config(manifest=_manifest(folder, site=False))
+    cfg["model"]["path"] = str(tiny_model_file)
+    cfg["fairness"]["groups"] = ["site"]
+    with pytest.raises(DataError, match="no column for"):
+        prepare(cfg, tmp_path, quiet=True)
+
+
+def test_poisson_weights_do_not_depend_on_the_batch():
+    from audit.accumulators import item_keys, poisson_weights
+
+    keys = item_keys([f"glass/{k}.jpg" for k in range(300)])
+    whole = poisson_weights(keys, 7, 50)
+    parts = np.concatenate([poisson_weights(keys[:17], 7, 50), poisson_weights(keys[17:], 7, 50)])
+    assert np.array_equal(whole, parts)
+    assert abs(whole.mean() - 1) < 0.05 and abs(whole.var() - 1) < 0.1  # Poisson(1)
+    assert not np.array_equal(whole, poisson_weights(keys, 8, 50))
