@@ -187,14 +187,23 @@ def item_records(results: dict, base: str | Path, splits=("eval", "calibration")
     return out
 
 
-def attach_items(results: dict, base: str | Path) -> dict:
+def attach_items(results: dict, base: str | Path, *, missing_ok: bool = False) -> dict:
     """A shallow copy of ``results`` whose ``items`` holds the evaluation and calibration
     items as records and ``ood_items`` the OOD ones (read from items.parquet for a 2.x
-    file; a 1.x file already has them)."""
+    file; a 1.x file already has them).
+
+    With ``missing_ok`` a missing or altered table gives no items and the reason in
+    ``items_problem`` (the report and compare then show the aggregates only).
+    """
     if results.get("items") is not None and not results.get("items_table"):
         return results
-    return {**results, "items": item_records(results, base),
-            "ood_items": item_records(results, base, ("ood",))}
+    try:
+        return {**results, "items": item_records(results, base),
+                "ood_items": item_records(results, base, ("ood",))}
+    except ResultsError as exc:
+        if not missing_ok:
+            raise
+        return {**results, "items": [], "ood_items": [], "items_problem": exc.message}
 
 
 def results_folder(path: str | Path) -> Path:

@@ -248,13 +248,20 @@ def _corruptions() -> str:
     return "|".join(re.escape(c) for c in CORRUPTIONS)
 
 
+def _group_regex() -> str:
+    """A group value: any segment but the column entry's own summary keys."""
+    from audit.checks.groups import SUMMARY_KEYS
+
+    return "(?!(?:" + "|".join(SUMMARY_KEYS) + r")\Z)[^.]+"
+
+
 def _segment_regex(segment: str) -> re.Pattern:
     parts = []
     pos = 0
     for m in _PLACEHOLDER.finditer(segment):
         parts.append(re.escape(segment[pos:m.start()]))
         parts.append({"class": r"[^.]+", "corruption": f"(?:{_corruptions()})",
-                      "s": "[1-5]", "column": r"[^.]+", "group": r"[^.]+"}[m.group(1)])
+                      "s": "[1-5]", "column": r"[^.]+", "group": _group_regex()}[m.group(1)])
         pos = m.end()
     parts.append(re.escape(segment[pos:]))
     return re.compile("".join(parts) + r"\Z")

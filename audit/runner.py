@@ -185,17 +185,10 @@ def _source_classes(config: dict) -> list[str]:
     from model.data import scan_folder
 
     if config["data"]["manifest"]:
-        return read_manifest_classes(config["data"]["manifest"])
+        from model.items import manifest_classes
+
+        return manifest_classes(config["data"]["manifest"])
     return scan_folder(config["data"]["eval"])[0]
-
-
-def read_manifest_classes(manifest: str) -> list[str]:
-    from model.items import _read_table, _text
-
-    table = _read_table(Path(manifest))
-    if "label" not in table.columns:
-        return []
-    return sorted({t for t in map(_text, table["label"]) if t})
 
 
 def _engine_for(clf, config: dict, cal_set, files: dict, source: str):

@@ -24,6 +24,28 @@ def _pct(x: float) -> str:
     return format_value(x, "fraction")
 
 
+def group_flags(groups: dict | None) -> list[dict]:
+    """Groups (sites, cameras) too small to score, and a worst group whose interval lies
+    wholly below another group's accuracy."""
+    out = []
+    for column, entry in (groups or {}).items():
+        if entry["too_small"]:
+            out.append(_flag("groups_too_small", "groups",
+                             f"{len(entry['too_small'])} {column} group(s) have fewer than "
+                             f"{entry['min_items']} evaluation items and are not scored: "
+                             f"{', '.join(entry['too_small'][:5])}", "info"))
+        worst = entry.get("worst_group")
+        if worst and entry.get("accuracy_difference"):
+            ci = entry[worst]["accuracy_ci"]
+            best = entry["worst_accuracy"] + entry["accuracy_difference"]
+            if ci and ci[1] is not None and ci[1] < best:
+                out.append(_flag("group_gap", "groups",
+                                 f"{column} {worst} is clearly worse: accuracy "
+                                 f"{_pct(entry['worst_accuracy'])} (95 % interval up to "
+                                 f"{_pct(ci[1])}) against {_pct(best)} for the best group"))
+    return out
+
+
 def leakage_flags(leak: dict | None) -> list[dict]:
     if not leak:
         return []
@@ -112,6 +134,7 @@ def verdict_flags(results: dict) -> list[dict]:
                          f"calibration split has {cal['n_calibration']} items (< "
                          f"{cal['min_calibration_items']}): temperature and review threshold "
                          "are uncertain"))
+    out += group_flags(checks.get("groups"))
     fair = checks.get("fairness") or {}
     out += collapse_flags(checks.get("robustness") or {}, results["model"]["classes"],
                           fair.get("eval_class_counts") or {})

@@ -151,7 +151,7 @@ def scan_items(root: str | os.PathLike, *, classes: list[str] | None = None,
                    sha256=sha, links=links)
 
 
-def _read_table(path: Path):
+def read_table(path: Path):
     import pandas as pd
 
     fmt = MANIFEST_FORMATS.get(path.suffix.lower())
@@ -184,6 +184,14 @@ def _text(value) -> str | None:
     return text or None
 
 
+def manifest_classes(manifest: str | os.PathLike) -> list[str]:
+    """The class names a manifest's label column holds, sorted."""
+    table = read_table(Path(manifest))
+    if "label" not in table.columns:
+        return []
+    return sorted({t for t in map(_text, table["label"]) if t})
+
+
 def read_manifest(manifest: str | os.PathLike, *, classes: list[str] | None = None,
                   skip_bad: bool = False, max_pixels: int = DEFAULT_MAX_PIXELS,
                   workers: int = 4) -> Dataset:
@@ -194,7 +202,7 @@ def read_manifest(manifest: str | os.PathLike, *, classes: list[str] | None = No
     None) and ``manifest`` = the file.
     """
     path = Path(manifest)
-    table = _read_table(path)
+    table = read_table(path)
     if "path" not in table.columns:
         raise DataError(f"manifest {path} has no 'path' column (columns: "
                         f"{list(table.columns)[:8]})", "name the image column 'path'")

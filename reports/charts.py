@@ -65,20 +65,31 @@ def confusion(cm: dict, normalised: bool) -> str:
 
 def per_class_bars(per_class: dict, metric: str = "recall") -> str:
     """Bars of a per-class metric with its bootstrap interval when present."""
+    return metric_bars(per_class, metric, f"Per-class {metric}")
+
+
+def metric_bars(records: dict, metric: str, title: str) -> str:
+    """Bars of ``records[name][metric]`` with its ``<metric>_ci`` interval where every bar
+    has one; a record whose metric is None is marked "too small" (no bar, not 0)."""
     plt = _plt()
-    names = list(per_class)
-    vals = [per_class[c][metric] or 0.0 for c in names]
+    names = list(records)
+    vals = [records[c][metric] for c in names]
     fig, ax = plt.subplots(figsize=(5.5, 2.6))
-    ax.bar(names, vals, color="#4c72b0")
-    cis = [per_class[c].get(f"{metric}_ci") for c in names]
-    if metric == "recall" and all(ci and None not in ci[:2] for ci in cis):
+    ax.bar(names, [v or 0.0 for v in vals], color="#4c72b0")
+    for k, v in enumerate(vals):
+        if v is None:
+            ax.text(k, 0.02, "too small", ha="center", va="bottom", fontsize=7, rotation=90)
+    cis = [records[c].get(f"{metric}_ci") for c, v in zip(names, vals) if v is not None]
+    scored = [(c, v) for c, v in zip(names, vals) if v is not None]
+    if cis and all(ci and None not in ci[:2] for ci in cis):
         # An interval drawn around its point estimate; never negative lengths.
-        lo = [max(v - ci[0], 0.0) for v, ci in zip(vals, cis)]
-        hi = [max(ci[1] - v, 0.0) for v, ci in zip(vals, cis)]
-        ax.errorbar(names, vals, yerr=[lo, hi], fmt="none", ecolor="black", capsize=3)
+        lo = [max(v - ci[0], 0.0) for (_, v), ci in zip(scored, cis)]
+        hi = [max(ci[1] - v, 0.0) for (_, v), ci in zip(scored, cis)]
+        ax.errorbar([c for c, _ in scored], [v for _, v in scored], yerr=[lo, hi], fmt="none",
+                    ecolor="black", capsize=3)
     ax.set_ylim(0, 1.05)
-    ax.set_ylabel(metric)
-    ax.set_title(f"Per-class {metric} (bars: 95 % bootstrap interval)", fontsize=9)
+    ax.set_ylabel(metric.replace("_", " "))
+    ax.set_title(f"{title} (bars: 95 % bootstrap interval)", fontsize=9)
     ax.tick_params(axis="x", labelsize=8)
     return _data_uri(fig)
 

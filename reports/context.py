@@ -173,6 +173,38 @@ def _deployment_context(dep: dict | None) -> dict | None:
     }
 
 
+def _group_sections(groups: dict | None) -> list[dict]:
+    """One block per metadata column of the group-fairness check."""
+    from audit.checks.groups import SUMMARY_KEYS
+
+    out = []
+    for column, entry in (groups or {}).items():
+        per_group = {g: v for g, v in entry.items() if g not in SUMMARY_KEYS}
+        labels = entry.get("labels") or {}
+        rows = [{"group": labels.get(g, g), "n": v["n"], "accuracy": pct(v["accuracy"]),
+                 "ci": _interval(v["accuracy_ci"]), "macro_recall": pct(v["macro_recall"]),
+                 "too_small": v["too_small"],
+                 "small_cells": sum(c["too_small"] and c["n"] > 0
+                                    for c in v["per_class"].values())}
+                for g, v in per_group.items()]
+        out.append({
+            "column": column, "rows": rows, "min_items": entry["min_items"],
+            "min_cell_items": entry["min_cell_items"],
+            "summary": [("accuracy difference (max - min)", pct(entry["accuracy_difference"])),
+                        ("accuracy ratio (min / max)", num(entry["accuracy_ratio"])),
+                        ("worst group", f"{labels.get(entry['worst_group'], entry['worst_group'])}"
+                                        f" ({pct(entry['worst_accuracy'])})"
+                         if entry["worst_group"] else "n/a"),
+                        ("largest per-class recall spread",
+                         f"{entry['worst_recall_class']}: ratio {num(entry['recall_ratio'])}, "
+                         f"difference {pct(entry['recall_difference'])}"
+                         if entry["worst_recall_class"] else
+                         "n/a (no class has two groups large enough)")],
+            "chart": charts.metric_bars(per_group, "accuracy", f"Accuracy by {column}"),
+        })
+    return out
+
+
 def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
     """Everything the template shows, as plain strings, numbers and data URIs."""
     c = results["checks"]
@@ -299,7 +331,9 @@ def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
                        "hazardous items in the wrong stream). The worst class, not the "
                        "average, sets the risk.",
             "caveats": list(results.get("warnings") or []) + list(model.get("assumptions")
-                                                                  or []),
+                                                                  or [])
+            + ([f"item table unavailable, per-item views left out: {results['items_problem']}"]
+               if results.get("items_problem") else []),
             "recipe_notes": list((model.get("recipe") or {}).get("notes") or []),
         },
         "headline": headline,
@@ -317,6 +351,7 @@ def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
                                                   cal.get("coverage_at_threshold")),
         },
         "fairness": fairness_rows,
+        "groups": _group_sections(c.get("groups")),
         "weak_slices": c["slices"]["weak_slices"],
         "slice_properties": c["slices"]["properties"],
         "robustness": rob_rows,

@@ -36,7 +36,7 @@ def render_report(results: dict, results_dir: str | Path) -> str:
     from audit.itemtable import attach_items
     from reports.context import build_context
 
-    results = attach_items(results, results_dir)
+    results = attach_items(results, results_dir, missing_ok=True)
     context = build_context(results, asset_loader(Path(results_dir)))
     return _environment().get_template("report.html.jinja2").render(**context)
 

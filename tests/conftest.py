@@ -29,6 +29,14 @@ needs_shared = pytest.mark.skipif(
 CLASSES = ("glass", "metal", "paper")
 
 
+def load_with_items(folder: Path) -> dict:
+    """A results.json with its item table attached as ``items`` / ``ood_items`` records."""
+    from audit.itemtable import attach_items
+    from audit.results import load_results
+
+    return attach_items(load_results(folder), folder if folder.is_dir() else folder.parent)
+
+
 def write_image(path: Path, colour: tuple[int, int, int], size=(40, 30), seed=0, fmt=None):
     """A noisy solid-colour image: classes are separable by colour."""
     from PIL import Image

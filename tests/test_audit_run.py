@@ -12,7 +12,7 @@ from audit import status_codes
 from audit.checks.calibration import expected_calibration_error, softmax
 from audit.cli import main
 from audit.results import load_results, validate
-from tests.conftest import make_folder
+from tests.conftest import load_with_items, make_folder
 
 FAST = ["--quiet", "--no-sim"]
 
@@ -26,7 +26,7 @@ def audited(tmp_path_factory, tiny_model_file):
     rc = main(["run", "--model", str(tiny_model_file), "--data", str(data), "--ood", str(ood),
                "--out", str(out), *FAST])
     assert rc == 0
-    return tmp, load_results(out / "results.json")
+    return tmp, load_with_items(out)
 
 
 def test_results_validate_and_hold_every_section(audited):
@@ -73,7 +73,8 @@ def test_same_seed_same_results(audited, tiny_model_file):
     out2 = tmp / "out2"
     assert main(["run", "--model", str(tiny_model_file), "--data", str(tmp / "eval"),
                  "--ood", str(tmp / "ood"), "--out", str(out2), *FAST]) == 0
-    res2 = load_results(out2 / "results.json")
+    res2 = load_with_items(out2)
+    assert res["items_table"]["sha256"] == res2["items_table"]["sha256"]
     for key in ("checks", "items", "ood_items", "data"):
         assert res[key] == res2[key], key
 
@@ -124,11 +125,13 @@ def test_small_calibration_split_is_warned(audited):
 
 def test_other_schema_version_is_refused(tmp_path, audited):
     _, res = audited
-    bad = dict(res, schema_version="2.0")
+    bad = {k: v for k, v in res.items() if k not in ("items", "ood_items")}
+    bad["schema_version"] = "3.0"
     (tmp_path / "r.json").write_text(json.dumps(bad))
     from audit.errors import ResultsError
 
-    with pytest.raises(ResultsError, match="schema_version '2.0' is not 1.0"):
+    with pytest.raises(ResultsError, match=r"schema_version '3.0' is not one this version "
+                       r"reads \(1.x, 2.x\)"):
         load_results(tmp_path / "r.json")
 
 

@@ -10,7 +10,7 @@ from audit.cli import main
 from model.engines import cache_dir, check_agreement, choose_engine
 from model.predict import compiled_logits, run_batches
 from model.store import load_classifier
-from tests.conftest import make_folder
+from tests.conftest import load_with_items, make_folder
 
 FAST = ["--quiet", "--no-sim", "--no-report"]
 
@@ -76,7 +76,7 @@ def test_audit_numbers_do_not_depend_on_the_engine(tmp_path, tiny_model_file):
                        '["gaussian_noise", "occlusion"]\nseverities = [1, 3]\n')
         assert main(["run", "--config", str(cfg), "--model", str(tiny_model_file), "--data",
                      str(data), "--out", str(tmp_path / engine), *FAST]) == 0
-        outs[engine] = json.loads((tmp_path / engine / "results.json").read_text())
+        outs[engine] = load_with_items(tmp_path / engine)
     k, a = outs["keras"], outs["auto"]
     assert k["model"]["engine"]["name"] == "keras" and a["model"]["engine"]["name"] == "litert"
     assert a["checks"]["per_class"] == k["checks"]["per_class"]

@@ -21,7 +21,7 @@ from audit.checks.leakage import (
 from audit.cli import main
 from audit.results import load_results
 from model.data import load_dataset
-from tests.conftest import make_folder
+from tests.conftest import load_with_items, make_folder
 
 FAST = ["--quiet", "--no-sim", "--no-report"]
 
@@ -127,7 +127,7 @@ def test_renamed_copy_of_the_training_folder_is_excluded_by_content(trained, cap
     assert main(["run", "--model", str(model), "--data", str(copy), "--out", str(out),
                  *FAST]) == 0
     printed = capsys.readouterr().out
-    res = load_results(out / "results.json")
+    res = load_with_items(out)
     leak = res["checks"]["leakage"]
     n_train = len(meta["data"]["split"]["paths"]["train"])
     assert leak["counts"]["exact_train"] == n_train
@@ -211,7 +211,7 @@ def test_leakage_error_mode_refuses_and_flag_mode_keeps_items(trained, capsys):
     rc = main(["run", "--config", str(_leak_config(tmp, "flag")), "--model", str(model),
                "--data", str(mixed), "--out", str(tmp / "o-flag"), *FAST])
     assert rc == 0
-    res = load_results(tmp / "o-flag" / "results.json")
+    res = load_with_items(tmp / "o-flag")
     assert res["checks"]["leakage"]["counts"]["excluded"] == 0
     assert any(i["path"].endswith("leaked.png") for i in res["items"])
     assert any(f["code"] == "leakage_inflated" for f in res["flags"])

@@ -12,6 +12,7 @@ from bs4 import BeautifulSoup
 from audit import status_codes
 from audit.cli import main
 from audit.results import load_results
+from tests.conftest import load_with_items
 
 SECTIONS = ["verdict", "model-card", "performance", "fairness", "robustness", "calibration",
             "ood", "simulation", "claims", "worst", "reproducibility", "regulatory"]
@@ -157,6 +158,7 @@ def test_compare_flags_a_regression(hostile_audit, tmp_path, capsys):
     worse["checks"]["performance"]["accuracy"] = acc / 4
     worse["checks"]["calibration"]["ece"] = min(1.0, worse["checks"]["calibration"]["ece"] + 0.6)
     (tmp_path / "b.json").write_text(json.dumps(worse))
+    shutil.copy(out / "items.parquet", tmp_path / "items.parquet")  # the same items
     capsys.readouterr()
     assert main(["compare", str(out), str(tmp_path / "b.json"), "--html",
                  str(tmp_path / "c.html")]) == status_codes.GATE_FAILED
@@ -227,7 +229,7 @@ def test_a_change_within_sampling_noise_is_not_a_regression(hostile_audit):
     from reports.compare import compare
 
     _, out, _, _ = hostile_audit
-    a = json.loads((out / "results.json").read_text())
+    a = load_with_items(out)
     b = _with(a, checks__performance__accuracy=a["checks"]["performance"]["accuracy"] - 0.01,
               data__eval__fingerprint="e" * 64)
     rows = {r["metric"]: r for r in compare(a, b)[0]}

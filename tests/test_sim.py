@@ -112,12 +112,12 @@ def test_cell_urdf_limits_are_read():
 def test_audit_run_includes_the_sim_section(tmp_path, tiny_model_file):
     from audit.cli import main
     from audit.results import load_results
-    from tests.conftest import make_folder
+    from tests.conftest import load_with_items, make_folder
 
     data = make_folder(tmp_path / "eval", per_class=5, seed=2)
     assert main(["run", "--model", str(tiny_model_file), "--data", str(data), "--out",
                  str(tmp_path / "o"), "--quiet"]) == 0
-    res = load_results(tmp_path / "o")
+    res = load_with_items(tmp_path / "o")
     sim = res["sim"]
     n_eval = sum(i["split"] == "eval" for i in res["items"])
     assert sim["summary"]["items"] == n_eval == len(sim["moves"])

@@ -127,10 +127,12 @@ def groups_report(counts: GroupCounts, classes: list[str], *, min_items: int = 3
                 with np.errstate(invalid="ignore", divide="ignore"):
                     boot_acc = np.trace(acc.boot, axis1=1, axis2=2) / acc.boot.sum(axis=(1, 2))
                 ci = percentile_interval(boot_acc, level)
-            scored = [v["recall"] for v in per_class.values() if v["recall"] is not None]
+            present = [v for v in per_class.values() if v["n"] > 0]
+            # Macro recall only when every class present is large enough to score.
+            complete = present and all(v["recall"] is not None for v in present)
             entry[g] = {"n": n, "too_small": small, "accuracy": accuracy, "accuracy_ci": ci,
-                        "macro_recall": float(np.mean(scored)) if scored and not small
-                        else None, "per_class": per_class}
+                        "macro_recall": float(np.mean([v["recall"] for v in present]))
+                        if complete else None, "per_class": per_class}
             if accuracy is not None:
                 acc_by_group[g] = accuracy
         entry["n_groups"] = len(counts.by[col])

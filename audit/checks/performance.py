@@ -78,10 +78,11 @@ def summary_from_confusion(cm: np.ndarray) -> dict[str, np.ndarray]:
     present = rates["support"] > 0
     tp = np.diagonal(cm, axis1=-2, axis2=-1).sum(axis=-1)
     total = cm.sum(axis=(-2, -1))
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore", divide="ignore"):
         recall = np.where(present, rates["recall"], 0.0).sum(-1) / present.sum(-1)
         f1 = np.where(present, np.nan_to_num(rates["f1"]), 0.0).sum(-1) / present.sum(-1)
-    return {"accuracy": tp / total, "balanced_accuracy": recall, "macro_f1": f1}
+        accuracy = tp / total  # NaN for an empty resample (dropped by the interval)
+    return {"accuracy": accuracy, "balanced_accuracy": recall, "macro_f1": f1}
 
 
 def bootstrap_index(n_items: int, n_resamples: int, seed: int) -> np.ndarray:

@@ -26,7 +26,8 @@ def run(args: argparse.Namespace) -> int:
         from audit.files import check_output_file
 
         check_output_file(args.html, "--html")
-    a, b = (attach_items(load_results(p), results_folder(p)) for p in (args.a, args.b))
+    a, b = (attach_items(load_results(p), results_folder(p), missing_ok=True)
+            for p in (args.a, args.b))
     rows, method = compare(a, b)
     print(format_table(rows, args.a, args.b, method))
     if args.html:

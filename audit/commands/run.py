@@ -19,6 +19,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "from `audit export`): scored on the same items, agreement and per-class "
                    "recall drop reported")
     p.add_argument("--data", help="evaluation folder, one sub-folder per class")
+    p.add_argument("--manifest", help="evaluation items listed in a CSV, JSON Lines or Parquet "
+                   "table instead: a path column, optional label and id, any other column is "
+                   "item metadata (for [fairness] groups)")
     p.add_argument("--ood", help="folder of materials the model never saw")
     p.add_argument("--baseline", help="results.json to normalise corruption errors (CE)")
     p.add_argument("--out", default="audit-out", help="output folder (default: audit-out)")
@@ -52,19 +55,20 @@ def resolve_config(args: argparse.Namespace) -> tuple[dict, str]:
         source = args.config
     elif Path("audit.toml").is_file():
         source = "audit.toml"
-    elif not (args.model_path or args.recipe or args.data):
+    elif not (args.model_path or args.recipe or args.data or args.manifest):
         source = str(DEFAULT_CONFIG)
     else:
         source = None
     config = load_config(source)
     config = apply_overrides(
         config, model_path=args.model_path, recipe=args.recipe, deployed=args.deployed,
-        data=args.data, ood=args.ood,
+        data=args.data, manifest=args.manifest, ood=args.ood,
         baseline=args.baseline, seed=args.seed, skip_bad=args.skip_bad, unsafe=args.unsafe,
         archive=args.archive, no_sim=args.no_sim)
     if args.no_report:
         config["report"]["enabled"] = False
-    if not (config["model"]["path"] or config["model"]["recipe"]) and config["data"]["eval"]:
+    if not (config["model"]["path"] or config["model"]["recipe"]) and (
+            config["data"]["eval"] or config["data"]["manifest"]):
         # A data folder alone is audited with the shipped model (and says so).
         config["model"]["path"] = str(DEFAULT_MODEL)
         source = (source or "(defaults and flags)") + (
@@ -99,9 +103,15 @@ def preflight(config: dict, args: argparse.Namespace) -> None:
         check_output_dir(config["report"]["archive"], "--archive")
     if args.junit:
         check_output_file(args.junit, "--junit")
-    if not config["data"]["eval"]:
-        raise ConfigError("no evaluation data: pass --data DIR or set [data].eval")
-    scan_folder(config["data"]["eval"])
+    if config["data"]["manifest"]:
+        from model.items import read_table
+
+        read_table(Path(config["data"]["manifest"]))
+    elif not config["data"]["eval"]:
+        raise ConfigError("no evaluation data: pass --data DIR or --manifest FILE, or set "
+                          "[data].eval")
+    else:
+        scan_folder(config["data"]["eval"])
     cal = config["data"]["calibration"]
     if cal and cal != "split":
         scan_folder(cal)
@@ -137,7 +147,7 @@ def unchanged_since(config: dict) -> str | None:
 
     latest = Archive(config["report"]["archive"]).latest()
     model_path = config["model"]["path"]
-    if latest is None or not model_path or not config["data"]["eval"]:
+    if latest is None or not model_path or not config["data"]["eval"]:  # manifests: always run
         return None
     summary = Archive.summary(latest) or {}
     if not Path(model_path).is_file() or sha256_file(model_path) != summary.get("model_sha256"):
