@@ -30,7 +30,10 @@ Sections (all optional; see ``audit/default/audit.toml`` for a full example):
 - ``[report]``: ``enabled``, ``archive`` (folder).
 - ``[run]``: ``engine`` ("auto" | "keras" | "litert": the forward engine; auto uses
   LiteRT when it agrees with Keras on the calibration items), ``engine_tolerance``
-  (largest logit difference that still agrees).
+  (largest logit difference that still agrees), ``runner`` ("local", or "beam": the
+  evaluation stream on Apache Beam, ``pip install waste-audit[beam]``) and
+  ``beam_options`` (``["runner=FlinkRunner", ...]``, passed to Beam's PipelineOptions;
+  the in-process ``FnApiRunner`` when no runner is named).
 
 Relative paths in a file are relative to that file's folder.
 """
@@ -54,7 +57,8 @@ DEFAULT_MODEL = DEFAULT_DIR / "model" / "tiny.keras"
 DEFAULTS: dict = {
     "seed": 0,
     "batch_size": 64,
-    "run": {"engine": "auto", "engine_tolerance": 1e-3},
+    "run": {"engine": "auto", "engine_tolerance": 1e-3, "runner": "local",
+            "beam_options": []},
     "model": {"path": None, "recipe": None, "unsafe": False, "preprocessing": None,
               "deployed": None},
     "data": {"eval": None, "manifest": None, "calibration": "split",
@@ -147,6 +151,10 @@ def apply_overrides(config: dict, **flags) -> dict:
             config["sim"]["enabled"] = False
         elif flag == "archive":
             config["report"]["archive"] = value
+        elif flag == "runner":
+            config["run"]["runner"] = value
+        elif flag == "beam_option":
+            config["run"]["beam_options"] = [*config["run"]["beam_options"], *value]
         else:
             section, key = mapping[flag]
             config[section][key] = value
@@ -186,7 +194,8 @@ _BOUNDS = {
 def _choices() -> dict[tuple[str, ...], tuple[str, ...]]:
     from model.engines import ENGINES
 
-    return {("data", "leakage"): ("exclude", "flag", "error"), ("run", "engine"): ENGINES}
+    return {("data", "leakage"): ("exclude", "flag", "error"), ("run", "engine"): ENGINES,
+            ("run", "runner"): ("local", "beam")}
 
 
 def _at(config: dict, path: tuple[str, ...]):
@@ -271,6 +280,17 @@ def validate_config(config: dict) -> dict:
     if len(set(groups)) != len(groups) or any(not g or "." in g for g in groups):
         raise ConfigError(f"fairness.groups must be distinct metadata column names without "
                           f"dots. Received `groups={groups}`")
+    if config["run"]["runner"] == "beam":
+        import importlib.util
+
+        if importlib.util.find_spec("apache_beam") is None:
+            raise ConfigError("[run] runner = \"beam\" needs Apache Beam, which is not "
+                              "installed", "pip install 'waste-audit[beam]'")
+        bad = [o for o in config["run"]["beam_options"] if "=" not in o.lstrip("-")
+               and not o.lstrip("-").isidentifier()]
+        if bad:
+            raise ConfigError(f"run.beam_options must be KEY=VALUE (or a flag name). "
+                              f"Received `{bad[0]}`")
     if config["data"]["eval"] and config["data"]["manifest"]:
         raise ConfigError("both a data folder ([data].eval / --data) and a manifest "
                           "([data].manifest / --manifest) are set",

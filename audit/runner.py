@@ -242,7 +242,7 @@ def prepare(config: dict, out_dir: Path, *, quiet: bool = False, advance=None) -
     warnings: list[str] = list(clf.assumptions)
     files = file_options(config)
     data = _load_source(config, clf.classes, files)
-    warnings += [f"skipped unreadable {b.path}: {b.reason}" for b in data.bad]
+    warnings += bad_file_warnings(data.bad)
     _check_groups(config, data)
     eval_idx, cal_idx, source = choose_items(
         data, clf.meta, config["data"]["calibration_fraction"], seed)
@@ -291,7 +291,7 @@ def prepare(config: dict, out_dir: Path, *, quiet: bool = False, advance=None) -
                          advance=advance or (lambda n: None))
              for pos in chunks(np.arange(len(cal_set.paths)), bs)]
     keep = np.concatenate([p.positions for p in parts]) if parts else np.zeros(0, np.int64)
-    warnings += [f"skipped unreadable {b.path}: {b.reason}" for p in parts for b in p.bad]
+    warnings += bad_file_warnings([b for p in parts for b in p.bad])
     cal_set = cal_set.subset(keep)
     cal_logits = np.concatenate([p.logits for p in parts])
     cal_cfg = config["calibration"]
@@ -307,6 +307,15 @@ def prepare(config: dict, out_dir: Path, *, quiet: bool = False, advance=None) -
                     cal_proba=np.concatenate([p.proba for p in parts]),
                     cal_phash=np.concatenate([p.phash for p in parts]), warnings=warnings,
                     timings=timings)
+
+
+def bad_file_warnings(bad: list, listed: int = 10) -> list[str]:
+    """One warning per skipped file, up to ``listed``, then one line counting the rest."""
+    out = [f"skipped unreadable {b.path}: {b.reason}" for b in bad[:listed]]
+    if len(bad) > listed:
+        out.append(f"skipped {len(bad) - listed} more unreadable files (listed under "
+                   "data.eval.bad_files)")
+    return out
 
 
 def _check_groups(config: dict, data) -> None:
@@ -434,8 +443,12 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
                              table_fields(prep.plan, sorted(prep.data.meta),
                                           prep.deployed is not None))
     t1 = time.perf_counter()
-    with bar(total, "forward passes", quiet) as advance:
-        acc, side = accumulate(prep, prep.eval_idx, sink=writer.write, advance=advance)
+    runner = config["run"]["runner"]
+    with bar(total, "forward passes", quiet or runner == "beam") as advance:
+        if runner == "beam":
+            acc, side = _beam_stream(prep, out_dir, writer, quiet)
+        else:
+            acc, side = accumulate(prep, prep.eval_idx, sink=writer.write, advance=advance)
         row = len(side.ids)
         writer.write(_calibration_rows(prep, row))
         row += len(prep.cal_set.paths)
@@ -445,6 +458,22 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
     table = writer.close()
     return finish(prep, acc, side, out_dir, table, started=started, t0=t0,
                   n_forward=total + len(prep.cal_set.paths))
+
+
+def _beam_stream(prep: Prepared, out_dir: Path, writer, quiet: bool):
+    """The evaluation stream on Apache Beam (``[run] runner = "beam"``)."""
+    import shutil
+
+    from audit.beam_runner import beam_options, merge_shards, stream_on_beam
+
+    options = beam_options(prep.config)
+    say(f"streaming {len(prep.eval_idx)} items on Apache Beam ({' '.join(options)})", quiet)
+    t = time.perf_counter()
+    acc, side, shards = stream_on_beam(prep, out_dir, options)
+    merge_shards(shards, writer)
+    shutil.rmtree(out_dir / ".beam", ignore_errors=True)
+    prep.timings["beam_s"] = time.perf_counter() - t
+    return acc, side
 
 
 def _calibration_rows(prep: Prepared, first_row: int) -> dict:
@@ -512,7 +541,8 @@ def finish(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict, *,
     checks["calibration"]["logits_available"] = prep.engine.has_logits
     if checks["ood"] is not None:
         checks["ood"]["energy_meaningful"] = prep.engine.has_logits
-    warnings = prep.warnings + [f"skipped unreadable {b.path}: {b.reason}" for b in side.bad]
+    warnings = prep.warnings + bad_file_warnings(side.bad)
+    prep.data.bad.extend(side.bad)  # decoded badly mid-stream: listed with the others
     leakage = _leakage_with_near(prep, side)
     checks["leakage"] = leakage
     checks["deployment"] = _deployment(prep, side) if prep.deployed is not None else None

@@ -38,6 +38,8 @@ _EMPTY_CLASS = "class folder {0} holds no images"
 _NESTED = "nested folder (only files directly in a class folder are read)"
 _LAYOUT_HINT = "expected one sub-folder per class, e.g. DIR/glass/img1.jpg"
 _BAD_FILE_HINT = "remove or replace it, or pass --skip-bad to skip and record it"
+#: Bad and ignored files listed in a dataset's description (all are counted).
+LISTED_FILES = 100
 #: Pillow's default decompression-bomb limit (pixels).
 DEFAULT_MAX_PIXELS = 89_478_485
 
@@ -135,8 +137,11 @@ class Dataset:
             "classes": self.classes,
             "class_counts": counts,
             "imbalance_ratio": imbalance_ratio(counts),
-            "bad_files": [vars(b) for b in self.bad],
-            "ignored_files": [vars(b) for b in self.ignored],
+            # Listed up to a bound (counted in full) so results.json stays small.
+            "bad_files": [vars(b) for b in self.bad[:LISTED_FILES]],
+            "n_bad_files": len(self.bad),
+            "ignored_files": [vars(b) for b in self.ignored[:LISTED_FILES]],
+            "n_ignored_files": len(self.ignored),
             "followed_links": [{"path": b.path, "target": b.reason} for b in self.links],
             "manifest": self.manifest,
             "metadata_columns": sorted(self.meta),

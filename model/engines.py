@@ -204,6 +204,26 @@ def check_agreement(reference: np.ndarray, candidate: np.ndarray, tolerance: flo
             "agrees": bool(len(reference) and same == len(reference) and diff <= tolerance)}
 
 
+def _converted(clf, has_logits: bool) -> Path:
+    key = f"{clf.sha256}-{clf.preprocessing}-{clf.image_size}-{int(has_logits)}"
+    return convert(clf.model, clf.preprocessing, clf.image_size, key)
+
+
+def build_engine(clf, name: str, threads: int | None = None) -> Engine:
+    """Engine ``name`` ("keras" or "litert") of ``clf``, not checked again: for a worker
+    rebuilding the engine that the launching process chose with :func:`choose_engine`."""
+    from model.predict import compiled_logits
+
+    if clf.model is None:
+        info = clf.meta.get("tflite") or {}
+        return Engine("litert", litert_forward(Path(clf.path), threads),
+                      info.get("output") == "logits")
+    forward, has_logits = compiled_logits(clf.model, clf.preprocessing)
+    if name == "keras":
+        return Engine("keras", forward, has_logits)
+    return Engine("litert", litert_forward(_converted(clf, has_logits), threads), has_logits)
+
+
 def choose_engine(clf, requested: str, check_images: np.ndarray, batch_size: int,
                   tolerance: float = DEFAULT_TOLERANCE) -> Engine:
     """The engine an audit runs on: ``litert`` when asked (or ``auto``) and it agrees.
@@ -226,8 +246,7 @@ def choose_engine(clf, requested: str, check_images: np.ndarray, batch_size: int
     if requested == "keras":
         return keras_engine
     try:
-        key = f"{clf.sha256}-{clf.preprocessing}-{clf.image_size}-{int(has_logits)}"
-        path = convert(clf.model, clf.preprocessing, clf.image_size, key)
+        path = _converted(clf, has_logits)
         lite = litert_forward(path)
         reference = run_batches(forward, check_images, batch_size)
         candidate = run_batches(lite, check_images, batch_size)

@@ -223,3 +223,32 @@ def test_bad_leakage_setting_is_refused(tmp_path, capsys):
     assert main(["run", "--config", str(cfg), "--data", str(tmp_path)]) == \
         status_codes.INPUT_ERROR
     assert "Received `data.leakage='ignore'`" in capsys.readouterr().err
+
+
+def test_band_index_finds_exactly_the_pairs_all_pairs_would():
+    rng = np.random.default_rng(3)
+    a = rng.integers(0, 2**63, 600, dtype=np.uint64)
+    near = a[::5].copy()
+    for k in range(len(near)):  # flip up to four bits
+        for bit in rng.integers(0, 64, rng.integers(0, 5)):
+            near[k] ^= np.uint64(1) << np.uint64(int(bit))
+    hashes = np.concatenate([a, near, a[:7]])  # and some exact copies
+    for d in (0, 3, 4, 10):
+        pairs, count = near_pairs(hashes, None, d)
+        dist = hamming(hashes, hashes)
+        ii, jj = np.nonzero(np.triu(dist <= d, 1))
+        assert [(i, j) for i, j, _ in pairs] == sorted(zip(ii.tolist(), jj.tolist()))
+        assert count == len(ii)
+        cross, n_cross = near_pairs(hashes[:300], hashes[300:], d)
+        ii, jj = np.nonzero(hamming(hashes[:300], hashes[300:]) <= d)
+        assert sorted((i, j) for i, j, _ in cross) == sorted(zip(ii.tolist(), jj.tolist()))
+        assert n_cross == len(ii)
+
+
+def test_many_copies_are_counted_but_listed_within_bounds():
+    distinct = np.random.default_rng(4).integers(0, 2**63, 50, dtype=np.uint64)
+    hashes = np.repeat(distinct, 40)  # 50 images, 40 copies each
+    far = np.triu(hamming(distinct, distinct) > 4, 1) | np.tril(np.ones((50, 50), bool))
+    assert far.all()  # random 64-bit hashes are far apart
+    pairs, count = near_pairs(hashes, None, 4, limit=1000)
+    assert count == 50 * 40 * 39 // 2 and len(pairs) == 1000

@@ -30,6 +30,14 @@ def _config(**data) -> dict:
     return validate_config(config)
 
 
+def _grouped_config(folder, model) -> dict:
+    """A manifest audit with groups by site, minimums small enough for the tiny set."""
+    cfg = _config(manifest=_manifest(folder))
+    cfg["model"]["path"] = str(model)
+    cfg["fairness"].update(groups=["site"], min_group_items=3, min_cell_items=2)
+    return cfg
+
+
 def _canonical(results: dict) -> str:
     return json.dumps(to_jsonable(results["checks"]), sort_keys=True)
 
@@ -77,11 +85,7 @@ def test_batch_size_does_not_change_results_or_table(folder, tiny_model_file, tm
 
 
 def test_parts_merged_equal_one_stream(folder, tiny_model_file, tmp_path):
-    cfg = _config(manifest=_manifest(folder))
-    cfg["model"]["path"] = str(tiny_model_file)
-    cfg["fairness"]["groups"] = ["site"]
-    cfg["fairness"]["min_group_items"] = 3
-    cfg["fairness"]["min_cell_items"] = 2
+    cfg = _grouped_config(folder, tiny_model_file)
     prep = prepare(cfg, tmp_path, quiet=True)
     whole, _ = accumulate(prep, prep.eval_idx)
     # Parts in another order and of uneven sizes, as workers of a distributed runner get them.
@@ -99,11 +103,7 @@ def test_every_number_recomputes_from_the_item_table(folder, tiny_model_file, tm
     from audit.checks.groups import GroupCounts, groups_report
     from audit.checks.slices import slice_report
 
-    cfg = _config(manifest=_manifest(folder))
-    cfg["model"]["path"] = str(tiny_model_file)
-    cfg["fairness"]["groups"] = ["site"]
-    cfg["fairness"]["min_group_items"] = 3
-    cfg["fairness"]["min_cell_items"] = 2
+    cfg = _grouped_config(folder, tiny_model_file)
     res = run_audit(cfg, tmp_path, quiet=True)
     table = load_table(to_jsonable(res), tmp_path)
     classes = res["model"]["classes"]
@@ -207,3 +207,26 @@ def test_poisson_weights_do_not_depend_on_the_batch():
     assert np.array_equal(whole, parts)
     assert abs(whole.mean() - 1) < 0.05 and abs(whole.var() - 1) < 0.1  # Poisson(1)
     assert not np.array_equal(whole, poisson_weights(keys, 8, 50))
+
+
+def test_manifest_paths_may_be_uris(folder, tmp_path):
+    fsspec = pytest.importorskip("fsspec")
+    from model.items import decode_batch, read_manifest
+
+    fs = fsspec.filesystem("memory")
+    rows = sorted(p.relative_to(folder).as_posix() for p in folder.glob("*/*"))[:6]
+    for rel in rows:
+        fs.pipe(f"/bucket/{rel}", (folder / rel).read_bytes())
+    frame = pd.DataFrame({"path": [f"memory://bucket/{r}" for r in rows],
+                          "label": [r.split("/")[0] for r in rows]})
+    frame.to_csv(tmp_path / "uris.csv", index=False)
+    data = read_manifest(tmp_path / "uris.csv", classes=["glass", "metal", "paper"])
+    local = read_manifest(_manifest(folder, "local.csv", site=False),
+                          classes=["glass", "metal", "paper"])
+    assert data.sha256 == [local.sha256[local.paths.index(r)] for r in rows]
+    pixels, ok, _ = decode_batch(data, np.arange(6), 32, skip_bad=False)
+    assert ok.all() and pixels.shape == (6, 32, 32, 3)
+    frame.loc[0, "path"] = "memory://bucket/glass/missing.jpg"
+    frame.to_csv(tmp_path / "uris.csv", index=False)
+    with pytest.raises(DataError, match="row 1"):
+        read_manifest(tmp_path / "uris.csv", classes=["glass", "metal", "paper"])

@@ -42,6 +42,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "archived audit")
     p.add_argument("--no-report", action="store_true", help="do not write report.html")
     p.add_argument("--no-sim", action="store_true", help="skip the arm replay")
+    p.add_argument("--runner", choices=("local", "beam"),
+                   help="where the evaluation stream runs (default: [run].runner, local)")
+    p.add_argument("--beam-option", action="append", metavar="KEY=VALUE",
+                   help="an Apache Beam pipeline option, e.g. direct_num_workers=2 (repeatable)")
     p.add_argument("--quiet", action="store_true", help="no progress bars (for CI)")
 
 
@@ -64,7 +68,8 @@ def resolve_config(args: argparse.Namespace) -> tuple[dict, str]:
         config, model_path=args.model_path, recipe=args.recipe, deployed=args.deployed,
         data=args.data, manifest=args.manifest, ood=args.ood,
         baseline=args.baseline, seed=args.seed, skip_bad=args.skip_bad, unsafe=args.unsafe,
-        archive=args.archive, no_sim=args.no_sim)
+        archive=args.archive, no_sim=args.no_sim, runner=args.runner,
+        beam_option=args.beam_option)
     if args.no_report:
         config["report"]["enabled"] = False
     if not (config["model"]["path"] or config["model"]["recipe"]) and (
