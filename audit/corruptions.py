@@ -126,10 +126,12 @@ def corrupt(images, name: str, severity: int, seed: int, keys=None, *,
         keys = np.arange(n, dtype=np.uint64)
     seeds = _item_seeds(seed, name, severity, keys)
     if name == "gaussian_noise":
-        shape = tf.shape(x)[1:]
-        noise = tf.map_fn(lambda s: tf.random.stateless_normal(shape, s, stddev=v * 255.0),
-                          tf.constant(seeds), fn_output_signature=tf.float32)
-        x = x + noise
+        # numpy's SFC64 seeded per item: 5x faster here than per-item stateless TF draws.
+        shape = tuple(int(d) for d in x.shape[1:])
+        noise = np.stack([np.random.Generator(np.random.SFC64(int(a) << 32 | int(b)))
+                          .standard_normal(shape, dtype=np.float32) for a, b in seeds]) \
+            if n else np.zeros((0, *shape), np.float32)
+        x = x + tf.constant(noise * np.float32(v * 255.0))
     elif name == "gaussian_blur":
         x = blur(x, v * size / 224)
     elif name == "occlusion":

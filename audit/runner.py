@@ -221,7 +221,7 @@ def prepare(config: dict, out_dir: Path, *, quiet: bool = False, advance=None) -
     and score the calibration split (kept: it is bounded, and temperature fitting
     needs its logits)."""
     from audit.checks.calibration import fit_calibration
-    from audit.stages import Plan, chunks, score_batch
+    from audit.stages import Plan
     from model.items import scan_unlabelled
     from model.store import load_classifier
 
@@ -286,10 +286,8 @@ def prepare(config: dict, out_dir: Path, *, quiet: bool = False, advance=None) -
                 calibration={}, group_columns=list(config["fairness"]["groups"]),
                 skip_bad=files["skip_bad"], max_pixels=files["max_pixels"],
                 engine=engine.name)
-    parts = [score_batch(cal_set, pos, plan, engine.forward, engine.has_logits,
-                         source=clf.path, corrupt=False, pool=None,
-                         advance=advance or (lambda n: None))
-             for pos in chunks(np.arange(len(cal_set.paths)), bs)]
+    parts = list(stream(cal_set, np.arange(len(cal_set.paths)), plan, engine,
+                        source=clf.path, corrupt=False, advance=advance))
     keep = np.concatenate([p.positions for p in parts]) if parts else np.zeros(0, np.int64)
     warnings += bad_file_warnings([b for p in parts for b in p.bad])
     cal_set = cal_set.subset(keep)
@@ -347,66 +345,73 @@ class StreamSide:
     row_of: dict = field(default_factory=dict)
 
 
+def stream(data, positions: np.ndarray, plan, engine, *, source: str, corrupt: bool,
+           deployed=None, advance=None):
+    """Scored batches of ``data`` at ``positions``, in order (a generator).
+
+    The stages of one batch: decode (4 threads) -> clean forward -> corrupted
+    forwards (each next corruption made on a worker thread meanwhile). The next
+    batch is decoded ahead, during this one's forward passes.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    from audit.stages import chunks, decode_stage, score_batch
+
+    advance = advance or (lambda n: None)
+    batches = list(chunks(np.asarray(positions, np.int64), plan.batch_size))
+    with ThreadPoolExecutor(max_workers=1) as corrupt_pool, \
+            ThreadPoolExecutor(max_workers=4) as decode_pool, \
+            ThreadPoolExecutor(max_workers=1) as ahead:
+        def decode(pos):
+            return decode_stage(data, pos, plan, properties=corrupt, pool=decode_pool)
+
+        pending = ahead.submit(decode, batches[0]) if batches else None
+        for b, pos in enumerate(batches):
+            decoded = pending.result()
+            pending = ahead.submit(decode, batches[b + 1]) if b + 1 < len(batches) else None
+            yield score_batch(data, pos, plan, engine.forward, engine.has_logits,
+                              source=source, corrupt=corrupt, pool=corrupt_pool,
+                              deployed=deployed, advance=advance, decoded=decoded)
+
+
 def accumulate(prep: Prepared, positions: np.ndarray, *, sink=None, advance=None,
                first_row: int = 0):
     """Stream the evaluation items at ``positions`` (into ``prep.data``) through the
     stages; the :class:`~audit.stages.AuditAccumulator` and the :class:`StreamSide`.
 
-    ``sink`` receives each batch's item-table rows. Decoding of the next batch
-    overlaps the current one's forward passes.
+    ``sink`` receives each batch's item-table rows.
     """
-    from concurrent.futures import ThreadPoolExecutor
+    from audit.stages import AuditAccumulator, predict_logits, records
 
-    from audit.stages import AuditAccumulator, chunks, records, score_batch
-
-    plan, engine = prep.plan, prep.engine
+    plan = prep.plan
     acc, side = AuditAccumulator(plan), StreamSide()
-    advance = advance or (lambda n: None)
     deployed = None
     if prep.deployed is not None:
-        dep_engine = prep.deployed[1]
+        dep, dep_engine = prep.deployed
 
         def deployed(pixels):
-            from audit.stages import predict_logits
-
             return predict_logits(dep_engine.forward, dep_engine.has_logits, pixels,
-                                  prep.deployed[0].path)[1]
+                                  dep.path)[1]
     meta_columns = sorted(prep.data.meta)
     row = first_row
-    batches = list(chunks(np.asarray(positions, np.int64), plan.batch_size))
-    from model.items import decode_batch
-
-    with ThreadPoolExecutor(max_workers=1) as corrupt_pool, \
-            ThreadPoolExecutor(max_workers=4) as decode_pool, \
-            ThreadPoolExecutor(max_workers=1) as ahead:
-        def decode(pos):
-            return decode_batch(prep.data, pos, plan.image_size, skip_bad=plan.skip_bad,
-                                max_pixels=plan.max_pixels, pool=decode_pool)
-
-        # Decode-ahead: the next batch's files are read while this one is predicted.
-        pending = ahead.submit(decode, batches[0]) if batches else None
-        for b, pos in enumerate(batches):
-            decoded = pending.result()
-            pending = ahead.submit(decode, batches[b + 1]) if b + 1 < len(batches) else None
-            s = score_batch(prep.data, pos, plan, engine.forward, engine.has_logits,
-                            source=prep.clf.path, corrupt=True, pool=corrupt_pool,
-                            deployed=deployed, advance=advance, decoded=decoded)
-            acc.add(s)
-            side.bad += s.bad
-            side.positions += s.positions.tolist()
-            side.phash += s.phash.tolist()
-            side.labels += s.labels.tolist()
-            side.ids += s.ids
-            for k, item_id in enumerate(s.ids):
-                side.row_of[item_id] = row + k
-            if s.deployed is not None:
-                side.source_proba.append(s.proba)
-                side.deployed_proba.append(s.deployed)
-            if side.first is None and len(s.pixels):
-                side.first, side.first_key = s.pixels[0], int(s.keys[0])
-            if sink is not None:
-                sink(records(s, plan, "eval", row, meta_columns))
-            row += len(s.ids)
+    for s in stream(prep.data, positions, plan, prep.engine, source=prep.clf.path,
+                    corrupt=True, deployed=deployed, advance=advance):
+        acc.add(s)
+        side.bad += s.bad
+        side.positions += s.positions.tolist()
+        side.phash += s.phash.tolist()
+        side.labels += s.labels.tolist()
+        side.ids += s.ids
+        for k, item_id in enumerate(s.ids):
+            side.row_of[item_id] = row + k
+        if s.deployed is not None:
+            side.source_proba.append(s.proba)
+            side.deployed_proba.append(s.deployed)
+        if side.first is None and len(s.pixels):
+            side.first, side.first_key = s.pixels[0], int(s.keys[0])
+        if sink is not None:
+            sink(records(s, plan, "eval", row, meta_columns))
+        row += len(s.ids)
     return acc, side
 
 
@@ -489,12 +494,11 @@ def _calibration_rows(prep: Prepared, first_row: int) -> dict:
 
 
 def _stream_ood(prep: Prepared, acc, writer, row: int, advance) -> int:
-    from audit.stages import chunks, records, score_batch
+    from audit.stages import records
 
     ood = prep.ood_data
-    for pos in chunks(np.arange(len(ood.paths)), prep.plan.batch_size):
-        s = score_batch(ood, pos, prep.plan, prep.engine.forward, prep.engine.has_logits,
-                        source="ood", corrupt=False, pool=None, advance=advance)
+    for s in stream(ood, np.arange(len(ood.paths)), prep.plan, prep.engine, source="ood",
+                    corrupt=False, advance=advance):
         acc.add_ood(s)
         writer.write(records(s, prep.plan, "ood", row, sorted(prep.data.meta)))
         row += len(s.ids)

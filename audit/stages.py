@@ -81,57 +81,87 @@ def predict_logits(forward: Callable, has_logits: bool, images, source: str
     return logits, softmax(logits)
 
 
+def _corruption_jobs(plan: Plan) -> list[tuple[str, int]]:
+    return [(name, sev) for name in plan.corruptions for sev in plan.severities]
+
+
+def _corrupt_job(pixels, keys, plan: Plan, job):
+    from audit.corruptions import corrupt
+
+    return corrupt(pixels, job[0], job[1], plan.seed, keys, as_numpy=False)
+
+
 def corrupted_predictions(forward: Callable, pixels: np.ndarray, keys: np.ndarray,
-                          plan: Plan, pool, advance: Callable[[int], None]
+                          plan: Plan, pool, advance: Callable[[int], None], pending=None
                           ) -> dict[str, np.ndarray]:
     """Predicted class under each corruption and severity, name -> (n_severities, n).
 
     The next corruption is computed on ``pool`` (one worker thread) while the
-    network runs on the current one: TensorFlow releases the GIL, and the
-    forward pass alone does not keep both cores busy.
+    network runs on the current one: TensorFlow and LiteRT release the GIL, and
+    the forward pass alone does not keep both cores busy. ``pending`` is the first
+    job's future when the caller submitted it before the clean forward pass.
     """
-    from audit.corruptions import corrupt
-
-    jobs = [(name, sev) for name in plan.corruptions for sev in plan.severities]
+    jobs = _corruption_jobs(plan)
     out = {name: np.zeros((len(plan.severities), len(pixels)), np.int64)
            for name in plan.corruptions}
     if not jobs or not len(pixels):
         return out
-
-    def make(job):
-        return corrupt(pixels, job[0], job[1], plan.seed, keys, as_numpy=False)
-
-    pending = pool.submit(make, jobs[0])
+    if pending is None:
+        pending = pool.submit(_corrupt_job, pixels, keys, plan, jobs[0])
     for k, (name, sev) in enumerate(jobs):
         x = pending.result()
         if k + 1 < len(jobs):
-            pending = pool.submit(make, jobs[k + 1])
+            pending = pool.submit(_corrupt_job, pixels, keys, plan, jobs[k + 1])
         out[name][plan.severities.index(sev)] = np.asarray(forward(x)).argmax(axis=1)
         advance(len(pixels))
     return out
 
 
-def score_batch(data, positions: np.ndarray, plan: Plan, forward: Callable, has_logits: bool,
-                *, source: str, corrupt: bool, pool, decode_pool=None,
-                deployed: Callable | None = None, advance: Callable[[int], None] = lambda n: None,
-                decoded: tuple | None = None) -> Scored:
-    """Decode one batch of ``data`` and score it: clean, corrupted (``corrupt``), image
-    properties and perceptual hashes; the deployed model's probabilities too.
+@dataclass
+class Decoded:
+    """One batch after the decode stage: pixels and what is computed from them alone."""
 
-    ``decoded`` is :func:`model.items.decode_batch`'s result when a decode-ahead
-    thread already read the files."""
-    from audit.accumulators import item_keys
+    pixels: np.ndarray
+    ok: np.ndarray  # which of the batch's items decoded
+    bad: list
+    phash: np.ndarray
+    properties: dict[str, np.ndarray]
+
+
+def decode_stage(data, positions: np.ndarray, plan: Plan, *, properties: bool,
+                 pool=None) -> Decoded:
+    """Decode a batch and compute its perceptual hashes (and image properties): all of
+    it without the network, so a decode-ahead thread can run it during the forward
+    passes of the batch before."""
     from audit.checks.leakage import perceptual_hash
     from audit.checks.slices import image_properties
     from model.items import decode_batch
 
+    pixels, ok, bad = decode_batch(data, positions, plan.image_size, skip_bad=plan.skip_bad,
+                                   max_pixels=plan.max_pixels, pool=pool)
+    return Decoded(pixels, ok, bad, perceptual_hash(pixels),
+                   image_properties(pixels) if properties else {})
+
+
+def score_batch(data, positions: np.ndarray, plan: Plan, forward: Callable, has_logits: bool,
+                *, source: str, corrupt: bool, pool, decode_pool=None,
+                deployed: Callable | None = None, advance: Callable[[int], None] = lambda n: None,
+                decoded: Decoded | None = None) -> Scored:
+    """Score one batch of ``data``: clean, corrupted (``corrupt``), image properties and
+    perceptual hashes; the deployed model's probabilities too.
+
+    ``decoded`` is :func:`decode_stage`'s result when a decode-ahead thread already
+    read the files; else the batch is decoded here."""
+    from audit.accumulators import item_keys
+
     if decoded is None:
-        decoded = decode_batch(data, positions, plan.image_size, skip_bad=plan.skip_bad,
-                               max_pixels=plan.max_pixels, pool=decode_pool)
-    pixels, ok, bad = decoded
-    positions = positions[ok]
+        decoded = decode_stage(data, positions, plan, properties=corrupt, pool=decode_pool)
+    pixels = decoded.pixels
+    positions = positions[decoded.ok]
     ids = [data.paths[i] for i in positions]
     keys = item_keys(ids)
+    jobs = _corruption_jobs(plan) if corrupt and len(pixels) else []
+    pending = pool.submit(_corrupt_job, pixels, keys, plan, jobs[0]) if jobs else None
     logits, proba = predict_logits(forward, has_logits, pixels, source)
     advance(len(pixels))
     scored = Scored(
@@ -139,10 +169,11 @@ def score_batch(data, positions: np.ndarray, plan: Plan, forward: Callable, has_
         sha256=[data.sha256[i] for i in positions] if data.sha256 else [""] * len(ids),
         labels=data.labels[positions], meta={c: [v[i] for i in positions]
                                              for c, v in data.meta.items()},
-        pixels=pixels, logits=logits, proba=proba, phash=perceptual_hash(pixels), bad=bad)
+        pixels=pixels, logits=logits, proba=proba, phash=decoded.phash, bad=decoded.bad,
+        properties=decoded.properties)
     if corrupt:
-        scored.corrupted = corrupted_predictions(forward, pixels, keys, plan, pool, advance)
-        scored.properties = image_properties(pixels)
+        scored.corrupted = corrupted_predictions(forward, pixels, keys, plan, pool, advance,
+                                                 pending)
     if deployed is not None:
         scored.deployed = deployed(pixels)
     return scored

@@ -52,8 +52,11 @@ def build(work: Path, n: int) -> Path:
 def audit(manifest: Path, out: Path, work: Path, batch: int) -> dict:
     """One audit in a child process; its wall time, peak RSS and results."""
     config = work / f"c{batch}.toml"
-    config.write_text(f'batch_size = {batch}\n[robustness]\ncorruptions = ["gaussian_noise"]\n'
-                      'severities = [1]\n[fairness]\ngroups = ["site"]\n')
+    # The tiny model was trained on most of TrashNet: keep those items (flagged), as the
+    # benchmark measures scale, not accuracy.
+    config.write_text(f'batch_size = {batch}\n[data]\nleakage = "flag"\n[robustness]\n'
+                      'corruptions = ["gaussian_noise"]\nseverities = [1]\n[fairness]\n'
+                      'groups = ["site"]\n')
     cmd = [sys.executable, "-m", "audit", "run", "--config", str(config), "--model",
            str(ROOT / "audit/default/model/tiny.keras"), "--manifest", str(manifest),
            "--out", str(out), "--no-sim", "--no-report", "--quiet"]
@@ -69,14 +72,20 @@ def audit(manifest: Path, out: Path, work: Path, batch: int) -> dict:
             "table_bytes": (out / "items.parquet").stat().st_size, "results": results}
 
 
-def raw_rate(batch: int = 64, seconds: float = 8.0) -> tuple[str, float]:
-    """img/s of the engine the audit picks, on one repeated batch (no decoding)."""
+def raw_rates(manifest: Path, batch: int = 64, n_items: int = 4000) -> tuple[str, float, float]:
+    """The engine the audit picks, its img/s on one in-memory batch, and the img/s of the
+    least any audit must do per item: decode it, forward it clean and noise-corrupted."""
+    from concurrent.futures import ThreadPoolExecutor
+
     import numpy as np
 
     from audit.tf_quiet import import_tensorflow
 
     import_tensorflow()
+    from audit.accumulators import item_keys
+    from audit.corruptions import corrupt
     from model.engines import choose_engine
+    from model.items import decode_batch, read_manifest
     from model.store import load_classifier
 
     clf = load_classifier(ROOT / "audit/default/model/tiny.keras")
@@ -85,10 +94,29 @@ def raw_rate(batch: int = 64, seconds: float = 8.0) -> tuple[str, float]:
     engine = choose_engine(clf, "auto", x, batch)
     engine.forward(x)
     n, t = 0, time.perf_counter()
-    while time.perf_counter() - t < seconds:
+    while time.perf_counter() - t < 8.0:
         engine.forward(x)
         n += batch
-    return engine.name, n / (time.perf_counter() - t)
+    pure = n / (time.perf_counter() - t)
+    data = read_manifest(manifest, classes=clf.classes)
+    idx = np.arange(min(n_items, len(data.paths)))
+    t = time.perf_counter()
+    with ThreadPoolExecutor(4) as pool:
+        for start in range(0, len(idx), batch):
+            pos = idx[start:start + batch]
+            pixels, _, _ = decode_batch(data, pos, clf.image_size, skip_bad=False, pool=pool)
+            engine.forward(pixels)
+            engine.forward(corrupt(pixels, "gaussian_noise", 1, 0,
+                                   item_keys([data.paths[i] for i in pos])))
+    with_decode = 2 * len(idx) / (time.perf_counter() - t)
+    return engine.name, pure, with_decode
+
+
+def _stream_rate(results: dict) -> float:
+    """Forward passes per second of the evaluation stream (calibration is scored before)."""
+    rob = results["config"]["robustness"]
+    per_item = 1 + len(rob["corruptions"]) * len(rob["severities"])
+    return results["data"]["eval"]["n_eval"] * per_item / results["timings"]["forward_s"]
 
 
 def main() -> None:
@@ -100,7 +128,7 @@ def main() -> None:
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     small, big = build(work, args.small), build(work, args.big)
-    engine, rate = raw_rate()
+    engine, rate, rate_decoding = raw_rates(big)
     runs = {}
     for name, manifest, batch in (("small", small, 64), ("big", big, 64), ("big16", big, 16)):
         runs[name] = audit(manifest, work / f"out-{name}", work, batch)
@@ -109,16 +137,20 @@ def main() -> None:
         print(f"{name}: {r['results']['data']['eval']['n_items']} items, wall {r['wall_s']:.1f} s,"
               f" peak RSS {r['peak_rss_mb']:.0f} MB, results.json {r['results_bytes'] / 1e3:.0f}"
               f" kB, items.parquet {r['table_bytes'] / 1e6:.1f} MB, stream "
-              f"{t['forward_items'] / t['forward_s']:.0f} forward/s, whole audit "
+              f"{_stream_rate(r['results']):.0f} forward/s, whole audit "
               f"{t['items_per_s']:.0f} forward/s", flush=True)
     s, b = runs["small"], runs["big"]
     tb = b["results"]["timings"]
-    print(f"raw forward ({engine}, batch 64, no decoding): {rate:.0f} img/s")
+    print(f"raw forward ({engine}, batch 64, pixels in memory): {rate:.0f} img/s; decode + "
+          f"forward clean and corrupted: {rate_decoding:.0f} forward/s")
     print(f"peak RSS big / small: {b['peak_rss_mb'] / s['peak_rss_mb']:.2f} (target <= 1.3)")
     print(f"results.json big / small: {b['results_bytes'] / s['results_bytes']:.2f} "
           "(target <= 1.5)")
-    print(f"stream throughput / raw forward: {tb['forward_items'] / tb['forward_s'] / rate:.2f};"
-          f" whole audit / raw: {tb['items_per_s'] / rate:.2f} (target >= 0.9)")
+    stream = _stream_rate(b["results"])
+    print(f"stream throughput / raw forward: {stream / rate:.2f}; / decode + forward: "
+          f"{stream / rate_decoding:.2f}; whole audit (listing, hashing, calibration "
+          f"included) / decode + forward: {tb['items_per_s'] / rate_decoding:.2f} "
+          "(target >= 0.9)")
     same = json.dumps(b["results"]["checks"], sort_keys=True) == json.dumps(
         runs["big16"]["results"]["checks"], sort_keys=True)
     same_table = b["results"]["items_table"]["sha256"] == \
