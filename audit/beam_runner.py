@@ -35,6 +35,8 @@ import numpy as np
 #: What the launching process passes when no runner is named: the in-process runner
 #: (recent Beam otherwise tries to download its Prism runner first).
 DEFAULT_OPTIONS = ("--runner=FnApiRunner",)
+#: Batches per pipeline element: a worker streams them with the local decode-ahead.
+BATCHES_PER_ELEMENT = 8
 
 
 @dataclass
@@ -50,6 +52,12 @@ class WorkerSpec:
     deployed_engine: str | None
     plan: object  # audit.stages.Plan
     threads: int | None
+    #: The checked LiteRT flatbuffer when the engine is litert: a worker then needs
+    #: neither the Keras model nor a conversion (1.4 s of start-up per worker). Its path
+    #: on this machine's runners; its bytes for a cluster's workers.
+    flatbuffer_path: str | None = None
+    flatbuffer: bytes | None = None
+    has_logits: bool = True
 
 
 def beam_options(config: dict) -> list[str]:
@@ -68,11 +76,12 @@ def _workers(options: list[str]) -> int:
 
 
 def _elements(prep, batch_size: int) -> list[dict]:
-    """Batches of item records: everything a worker needs about its items (no pixels)."""
+    """Chunks of item records: everything a worker needs about its items (no pixels)."""
     data = prep.data
     out = []
-    for b, start in enumerate(range(0, len(prep.eval_idx), batch_size)):
-        pos = prep.eval_idx[start:start + batch_size]
+    step = batch_size * BATCHES_PER_ELEMENT
+    for b, start in enumerate(range(0, len(prep.eval_idx), step)):
+        pos = prep.eval_idx[start:start + step]
         out.append({"batch": b, "first_rank": start, "positions": pos.tolist(),
                     "paths": [data.paths[i] for i in pos],
                     "locations": [data.location(int(i)) for i in pos],
@@ -106,6 +115,36 @@ def _set_threads(threads: int | None) -> None:
         pass
 
 
+def _flatbuffer_engine(data: bytes, has_logits: bool, threads: int | None):
+    """A LiteRT engine over flatbuffer bytes, kept in the worker's cache by their sha256."""
+    import hashlib
+
+    from model.engines import Engine, cache_dir, litert_forward
+
+    path = cache_dir() / f"worker-{hashlib.sha256(data).hexdigest()[:24]}.tflite"
+    if not path.is_file():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + f".{os.getpid()}.part")
+        tmp.write_bytes(data)
+        tmp.replace(path)
+    return Engine("litert", litert_forward(path, threads), has_logits)
+
+
+def _flatbuffer_of(engine) -> Path | None:
+    """The checked flatbuffer of a litert engine over a Keras model (None otherwise)."""
+    from model.engines import cache_dir
+
+    name = engine.record.get("flatbuffer")
+    if engine.name != "litert" or not name or not (cache_dir() / name).is_file():
+        return None
+    return cache_dir() / name
+
+
+def _on_this_machine(options: list[str]) -> bool:
+    runner = next((o.split("=", 1)[1] for o in options if o.startswith("--runner=")), "")
+    return runner in ("FnApiRunner", "DirectRunner", "BundleBasedDirectRunner")
+
+
 def make_transforms():
     """The DoFn and CombineFns (built lazily: apache_beam is imported only here)."""
     import apache_beam as beam
@@ -122,49 +161,40 @@ def make_transforms():
             import_tensorflow()
             _set_threads(self.spec.threads)
             s = self.spec
-            self.clf = load_classifier(s.model_path, unsafe=s.unsafe, classes=s.classes,
-                                       preprocessing=s.preprocessing)
-            self.engine = build_engine(self.clf, s.engine, s.threads)
+            self.source = s.model_path
+            if s.flatbuffer_path and Path(s.flatbuffer_path).is_file():
+                from model.engines import Engine, litert_forward
+
+                self.engine = Engine("litert", litert_forward(Path(s.flatbuffer_path),
+                                                              s.threads), s.has_logits)
+            elif s.flatbuffer is not None:
+                self.engine = _flatbuffer_engine(s.flatbuffer, s.has_logits, s.threads)
+            else:
+                clf = load_classifier(s.model_path, unsafe=s.unsafe, classes=s.classes,
+                                      preprocessing=s.preprocessing)
+                self.engine = build_engine(clf, s.engine, s.threads)
             self.deployed = None
             if s.deployed_path:
                 dep = load_classifier(s.deployed_path, unsafe=s.unsafe, classes=s.classes)
                 self.deployed = (dep, build_engine(dep, s.deployed_engine, s.threads))
-            from concurrent.futures import ThreadPoolExecutor
-
-            self.pool = ThreadPoolExecutor(max_workers=1)
-            self.decode_pool = ThreadPoolExecutor(max_workers=4)
-
-        def teardown(self):
-            self.pool.shutdown()
-            self.decode_pool.shutdown()
 
         def process(self, element):
-            from audit.stages import AuditAccumulator, predict_logits, records, score_batch
+            from audit.runner import accumulate_stream, deployed_forward
 
             plan = self.spec.plan
             data, positions = _batch_dataset(element, plan.classes)
-            deployed = None
-            if self.deployed is not None:
-                dep, engine = self.deployed
-
-                def deployed(pixels):
-                    return predict_logits(engine.forward, engine.has_logits, pixels,
-                                          dep.path)[1]
-            s = score_batch(data, positions, plan, self.engine.forward,
-                            self.engine.has_logits, source=self.clf.path, corrupt=True,
-                            pool=self.pool, decode_pool=self.decode_pool, deployed=deployed)
-            acc = AuditAccumulator(plan).add(s)
-            ranks = [element["first_rank"] + int(k) for k in s.positions]
-            side = {"ranks": ranks, "positions": [element["positions"][k] for k in s.positions],
-                    "phash": s.phash.tolist(), "labels": s.labels.tolist(), "ids": s.ids,
-                    "bad": s.bad, "source_proba": s.proba if s.deployed is not None else None,
-                    "deployed_proba": s.deployed,
-                    "first": (ranks[0], s.pixels[0], int(s.keys[0])) if len(ranks) else None}
-            rows = records(s, plan, "eval", 0, sorted(data.meta))
-            rows["id"] = ranks  # renumbered in item order when the shards are merged
+            deployed = deployed_forward(*self.deployed) if self.deployed is not None else None
+            rows: list[dict] = []
+            # The local runner's stream over this chunk: decode-ahead, the same stages.
+            acc, side = accumulate_stream(data, positions, plan, self.engine,
+                                          source=self.source, deployed=deployed,
+                                          sink=rows.append, first_row=element["first_rank"])
+            side.positions = [element["positions"][k] for k in side.positions]
+            side.row_of = {}
             yield beam.pvalue.TaggedOutput("acc", acc)
             yield beam.pvalue.TaggedOutput("side", side)
-            yield beam.pvalue.TaggedOutput("rows", rows)
+            for r in rows:  # row ids are item ranks; renumbered when the shards are merged
+                yield beam.pvalue.TaggedOutput("rows", r)
 
     class AuditCombineFn(beam.CombineFn):
         """Wraps :class:`~audit.stages.AuditAccumulator`: each input is one batch's
@@ -192,7 +222,7 @@ def make_transforms():
             return accumulator
 
     class SideCombineFn(beam.CombineFn):
-        """Per-item side facts of all batches (hashes, labels, ids), as lists."""
+        """Per-item side facts of all chunks (:class:`~audit.runner.StreamSide` parts)."""
 
         def create_accumulator(self):
             return []
@@ -211,9 +241,31 @@ def make_transforms():
 
 
 def _write_pickle(value, path: str) -> str:
-    with open(path, "wb") as fh:
-        pickle.dump(value, fh)
+    # Beam's FileSystems: a local path in process, gs://, s3://, hdfs:// on a cluster.
+    from apache_beam.io.filesystems import FileSystems
+
+    with FileSystems.create(path) as fh:
+        fh.write(pickle.dumps(value))
     return path
+
+
+def _read_pickle(path: str):
+    from apache_beam.io.filesystems import FileSystems
+
+    with FileSystems.open(path) as fh:
+        return pickle.loads(fh.read())
+
+
+def work_location(options: list[str], out_dir: Path) -> str:
+    """Where the pipeline leaves its outputs for the launching process: under
+    ``temp_location`` when given (a bucket every worker can write), else beside the
+    audit (in-process and local worker processes)."""
+    import uuid
+
+    for o in options:
+        if o.startswith("--temp_location="):
+            return f"{o.split('=', 1)[1].rstrip('/')}/waste-audit-{uuid.uuid4().hex[:12]}"
+    return str(out_dir / ".beam")
 
 
 def _rows_to_records(rows: dict) -> list[dict]:
@@ -222,15 +274,18 @@ def _rows_to_records(rows: dict) -> list[dict]:
 
 
 def stream_on_beam(prep, out_dir: Path, options: list[str]):
-    """Run the evaluation stream of ``prep`` on Beam; (accumulator, side, shard paths)."""
+    """Run the evaluation stream of ``prep`` on Beam; (accumulator, side, shard paths,
+    the work location to delete)."""
     import apache_beam as beam
+    from apache_beam.io.filesystems import FileSystems
     from apache_beam.options.pipeline_options import PipelineOptions
 
     from audit.itemtable import arrow_schema
     from audit.stages import table_fields
 
-    work = out_dir / ".beam"
-    work.mkdir(parents=True, exist_ok=True)
+    work = work_location(options, out_dir)
+    if not FileSystems.exists(work):
+        FileSystems.mkdirs(work)
     workers = _workers(options)
     threads = max(1, (os.cpu_count() or 1) // workers) if workers > 1 else None
     plan = prep.plan
@@ -240,7 +295,12 @@ def stream_on_beam(prep, out_dir: Path, options: list[str]):
                       engine=prep.engine.name,
                       deployed_path=deployed[0].path if deployed else None,
                       deployed_engine=deployed[1].name if deployed else None,
-                      plan=plan, threads=threads)
+                      plan=plan, threads=threads, has_logits=prep.engine.has_logits)
+    flat = _flatbuffer_of(prep.engine)
+    if flat is not None and _on_this_machine(options):
+        spec.flatbuffer_path = str(flat)
+    elif flat is not None:
+        spec.flatbuffer = flat.read_bytes()
     ScoreBatch, AuditCombineFn, SideCombineFn = make_transforms()
     fields = table_fields(plan, sorted(prep.data.meta), deployed is not None)
     with beam.Pipeline(options=PipelineOptions(options)) as p:
@@ -249,46 +309,38 @@ def stream_on_beam(prep, out_dir: Path, options: list[str]):
                   | "Score" >> beam.ParDo(ScoreBatch(spec)).with_outputs("acc", "side",
                                                                          "rows"))
         (scored.acc | "Merge" >> beam.CombineGlobally(AuditCombineFn(plan))
-         | "SaveAcc" >> beam.Map(_write_pickle, str(work / "acc.pkl")))
+         | "SaveAcc" >> beam.Map(_write_pickle, f"{work}/acc.pkl"))
         (scored.side | "Gather" >> beam.CombineGlobally(SideCombineFn())
-         | "SaveSide" >> beam.Map(_write_pickle, str(work / "side.pkl")))
+         | "SaveSide" >> beam.Map(_write_pickle, f"{work}/side.pkl"))
         (scored.rows | "Rows" >> beam.FlatMap(_rows_to_records)
-         | "Table" >> beam.io.WriteToParquet(str(work / "items"), arrow_schema(fields),
+         | "Table" >> beam.io.WriteToParquet(f"{work}/items", arrow_schema(fields),
                                              file_name_suffix=".parquet"))
-    with open(work / "acc.pkl", "rb") as fh:
-        acc = pickle.load(fh)
-    with open(work / "side.pkl", "rb") as fh:
-        parts = pickle.load(fh)
-    return acc, _side_of(parts), sorted(str(p) for p in work.glob("items*.parquet"))
-
-
-def _side_of(parts: list[dict]):
-    """The local runner's StreamSide from the batches' side facts, in item order."""
+    acc, parts = _read_pickle(f"{work}/acc.pkl"), _read_pickle(f"{work}/side.pkl")
+    matched = FileSystems.match([f"{work}/items*.parquet"])[0].metadata_list
+    shards = sorted(m.path for m in matched)
     from audit.runner import StreamSide
 
-    parts = sorted(parts, key=lambda p: p["ranks"][0] if p["ranks"] else 1 << 62)
-    side = StreamSide()
-    for p in parts:
-        side.positions += p["positions"]
-        side.phash += p["phash"]
-        side.labels += p["labels"]
-        side.ids += p["ids"]
-        side.bad += p["bad"]
-        if p["deployed_proba"] is not None:
-            side.source_proba.append(p["source_proba"])
-            side.deployed_proba.append(p["deployed_proba"])
-        if side.first is None and p["first"] is not None:
-            _, side.first, side.first_key = p["first"]
-    side.row_of = {i: k for k, i in enumerate(side.ids)}
-    return side
+    return acc, StreamSide.concatenate(parts), shards, work
+
+
+def clean_up(work: str) -> None:
+    from apache_beam.io.filesystems import FileSystems
+
+    if FileSystems.exists(work):
+        FileSystems.delete([work])
 
 
 def merge_shards(shards: list[str], writer) -> int:
     """Append the Parquet shards to the item table in item order, ids renumbered."""
     import pyarrow as pa
     import pyarrow.parquet as pq
+    from apache_beam.io.filesystems import FileSystems
 
-    tables = [pq.read_table(s) for s in shards]
+    def read(path: str):
+        with FileSystems.open(path) as fh:
+            return pq.read_table(pa.BufferReader(fh.read()))
+
+    tables = [read(s) for s in shards]
     table = pa.concat_tables(tables) if tables else None
     if table is None or not table.num_rows:
         return 0

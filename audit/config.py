@@ -127,7 +127,8 @@ def load_config(path: str | Path | None) -> dict:
     config = _merge(config, read_toml(path, "config file", "--config"), str(path))
     for section, key in _PATH_KEYS:
         value = config[section].get(key)
-        if isinstance(value, str) and value != "split" and not Path(value).is_absolute():
+        if isinstance(value, str) and value != "split" and "://" not in value \
+                and not Path(value).is_absolute():
             config[section][key] = str((path.parent / value).resolve())
     return config
 

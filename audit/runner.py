@@ -343,6 +343,20 @@ class StreamSide:
     first: np.ndarray | None = None
     first_key: int = 0
     row_of: dict = field(default_factory=dict)
+    first_row: int = 0
+
+    @staticmethod
+    def concatenate(parts: list[StreamSide]) -> StreamSide:
+        """Parts of one stream (e.g. from Beam workers), joined in item order."""
+        out = StreamSide()
+        for p in sorted(parts, key=lambda p: p.first_row):
+            for name in ("positions", "phash", "labels", "ids", "bad", "source_proba",
+                         "deployed_proba"):
+                getattr(out, name).extend(getattr(p, name))
+            if out.first is None and p.first is not None:
+                out.first, out.first_key = p.first, p.first_key
+        out.row_of = {i: k for k, i in enumerate(out.ids)}
+        return out
 
 
 def stream(data, positions: np.ndarray, plan, engine, *, source: str, corrupt: bool,
@@ -381,21 +395,34 @@ def accumulate(prep: Prepared, positions: np.ndarray, *, sink=None, advance=None
 
     ``sink`` receives each batch's item-table rows.
     """
-    from audit.stages import AuditAccumulator, predict_logits, records
-
-    plan = prep.plan
-    acc, side = AuditAccumulator(plan), StreamSide()
     deployed = None
     if prep.deployed is not None:
-        dep, dep_engine = prep.deployed
+        deployed = deployed_forward(*prep.deployed)
+    return accumulate_stream(prep.data, positions, prep.plan, prep.engine,
+                             source=prep.clf.path, deployed=deployed, sink=sink,
+                             advance=advance, first_row=first_row)
 
-        def deployed(pixels):
-            return predict_logits(dep_engine.forward, dep_engine.has_logits, pixels,
-                                  dep.path)[1]
-    meta_columns = sorted(prep.data.meta)
+
+def deployed_forward(dep, engine):
+    """Pixels -> the deployed model's probabilities."""
+    from audit.stages import predict_logits
+
+    def forward(pixels):
+        return predict_logits(engine.forward, engine.has_logits, pixels, dep.path)[1]
+
+    return forward
+
+
+def accumulate_stream(data, positions: np.ndarray, plan, engine, *, source: str,
+                      deployed=None, sink=None, advance=None, first_row: int = 0):
+    """:func:`accumulate` for any Dataset and engine (a Beam worker calls this too)."""
+    from audit.stages import AuditAccumulator, records
+
+    acc, side = AuditAccumulator(plan), StreamSide(first_row=first_row)
+    meta_columns = sorted(data.meta)
     row = first_row
-    for s in stream(prep.data, positions, plan, prep.engine, source=prep.clf.path,
-                    corrupt=True, deployed=deployed, advance=advance):
+    for s in stream(data, positions, plan, engine, source=source, corrupt=True,
+                    deployed=deployed, advance=advance):
         acc.add(s)
         side.bad += s.bad
         side.positions += s.positions.tolist()
@@ -467,16 +494,14 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
 
 def _beam_stream(prep: Prepared, out_dir: Path, writer, quiet: bool):
     """The evaluation stream on Apache Beam (``[run] runner = "beam"``)."""
-    import shutil
-
-    from audit.beam_runner import beam_options, merge_shards, stream_on_beam
+    from audit.beam_runner import beam_options, clean_up, merge_shards, stream_on_beam
 
     options = beam_options(prep.config)
     say(f"streaming {len(prep.eval_idx)} items on Apache Beam ({' '.join(options)})", quiet)
     t = time.perf_counter()
-    acc, side, shards = stream_on_beam(prep, out_dir, options)
+    acc, side, shards, work = stream_on_beam(prep, out_dir, options)
     merge_shards(shards, writer)
-    shutil.rmtree(out_dir / ".beam", ignore_errors=True)
+    clean_up(work)
     prep.timings["beam_s"] = time.perf_counter() - t
     return acc, side
 

@@ -214,9 +214,48 @@ def _load_tflite(path: Path, meta: dict, digest: str) -> Classifier:
                       sha256=digest, meta=meta, assumptions=[])
 
 
+def fetch_model(path: str | os.PathLike) -> Path:
+    """A local path for ``path``: itself, or for a URI (``gs://``, ``s3://``, ...) a copy
+    of the model file and its sidecar fetched through fsspec into the cache folder (a
+    Beam worker on another machine reaches the model this way)."""
+    from model.items import is_uri
+
+    text = str(path)
+    if not is_uri(text):
+        return Path(text[len("file://"):] if text.startswith("file://") else text)
+    import hashlib
+
+    from model.engines import cache_dir
+
+    try:
+        import fsspec
+    except ImportError:
+        raise ModelError(f"model {text} is a URI, and fsspec is not installed",
+                         "pip install fsspec (and its filesystem, e.g. gcsfs)") from None
+    name = text.rstrip("/").rsplit("/", 1)[-1]
+    local = cache_dir().parent / "models" / hashlib.sha256(text.encode()).hexdigest()[:16] / name
+    local.parent.mkdir(parents=True, exist_ok=True)
+    for src, dst in ((text, local), (text + ".json", Path(str(local) + ".json"))):
+        try:
+            with fsspec.open(src, "rb") as fh:
+                data = fh.read()
+        except FileNotFoundError:
+            if src == text:
+                raise ModelError(f"model file {text} does not exist",
+                                 "pass the right --model URI") from None
+            continue  # no sidecar: the model is loaded with assumptions, as a local one
+        except (OSError, ValueError) as exc:
+            raise ModelError(f"model {src} cannot be read ({str(exc)[:120]})",
+                             "check the URI and its credentials") from None
+        tmp = dst.with_name(dst.name + ".part")
+        tmp.write_bytes(data)
+        tmp.replace(dst)
+    return local
+
+
 def check_model_file(path: str | os.PathLike) -> Path:
     """A model path that exists, is readable and has a known suffix (no TensorFlow needed)."""
-    path = Path(path)
+    path = fetch_model(path)
     if not path.is_file():
         raise ModelError(f"model file {path} does not exist",
                          "train one with `audit train` or pass the right --model path")

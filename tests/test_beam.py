@@ -17,16 +17,21 @@ pytest.importorskip("apache_beam")
 def runs(tmp_path_factory, tiny_model_file):
     tmp = tmp_path_factory.mktemp("beam")
     data = make_folder(tmp / "data", per_class=10, seed=8)
+    rows = sorted(p.relative_to(data).as_posix() for p in data.glob("*/*"))
+    manifest = data / "items.csv"
+    manifest.write_text("path,label,site\n" + "".join(
+        f"{r},{r.split('/')[0]},{('north', 'south')[k % 2]}\n" for k, r in enumerate(rows)))
     cfg = tmp / "c.toml"
     cfg.write_text('batch_size = 8\n[robustness]\ncorruptions = ["gaussian_noise", '
-                   '"occlusion"]\nseverities = [1, 4]\n')
+                   '"occlusion"]\nseverities = [1, 4]\n[fairness]\ngroups = ["site"]\n'
+                   'min_group_items = 5\nmin_cell_items = 2\n')
     out = {}
     for name, extra in (("local", []), ("beam", ["--runner", "beam"]),
                         ("beam2", ["--runner", "beam", "--beam-option", "direct_num_workers=2",
                                    "--beam-option", "direct_running_mode=multi_processing"])):
-        assert main(["run", "--config", str(cfg), "--model", str(tiny_model_file), "--data",
-                     str(data), "--out", str(tmp / name), "--quiet", "--no-sim", "--no-report",
-                     *extra]) == 0
+        assert main(["run", "--config", str(cfg), "--model", str(tiny_model_file),
+                     "--manifest", str(manifest), "--out", str(tmp / name), "--quiet",
+                     "--no-sim", "--no-report", *extra]) == 0
         out[name] = json.loads((tmp / name / "results.json").read_text())
     return out
 
@@ -39,6 +44,7 @@ def test_beam_gives_the_local_aggregates_and_item_table(runs, name):
     assert beam["items_table"] == local["items_table"]  # the same rows, the same bytes
     assert beam["assets"] == local["assets"]
     assert beam["config"]["run"]["runner"] == "beam"
+    assert beam["checks"]["groups"]["site"]["north"]["accuracy"] is not None
 
 
 def test_bad_beam_option_is_a_config_error():
