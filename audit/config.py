@@ -26,7 +26,10 @@ Sections (all optional; see ``audit/default/audit.toml`` for a full example):
 - ``[sim]``: the arm replay: ``enabled``, ``layout`` ("seed" or "custom" with
   ``[sim.custom]`` pick/bins/unit_m), ``shuffle``, ``speed_factor`` (share of joint
   velocity limits), ``tcp_speed_limit`` (m/s, none by default), ``reach_tolerance`` (m),
-  ``max_steps_per_move``, ``optimise_layout``.
+  ``max_steps_per_move``, ``optimise_layout``, ``mode`` ("full": every item's cycle in
+  turn; "distinct": each distinct cycle (start bin, routed bin, mass bucket) measured once
+  and counted; "auto": distinct above 300 items), ``variation`` (seeded item masses and
+  pick points, with intervals), ``workers`` (processes measuring distinct cycles).
 - ``[report]``: ``enabled``, ``archive`` (folder).
 - ``[run]``: ``engine`` ("auto" | "keras" | "litert": the forward engine; auto uses
   LiteRT when it agrees with Keras on the calibration items), ``engine_tolerance``
@@ -77,7 +80,8 @@ DEFAULTS: dict = {
     "thresholds": {"rules_file": None},
     "sim": {"enabled": True, "layout": "seed", "shuffle": False, "speed_factor": 0.5,
             "tcp_speed_limit": None, "reach_tolerance": 0.02, "max_steps_per_move": 1200,
-            "optimise_layout": True, "custom": {}},
+            "optimise_layout": True, "custom": {}, "mode": "auto", "variation": True,
+            "workers": 2},
     "report": {"enabled": True, "archive": None},
 }
 
@@ -189,6 +193,7 @@ _BOUNDS = {
     ("sim", "reach_tolerance"): (1e-6, 1.0, False, False),
     ("sim", "tcp_speed_limit"): (1e-6, None, False, False),
     ("sim", "speed_factor"): (0, 1, True, False),
+    ("sim", "workers"): (1, 64, False, False),
 }
 
 
@@ -196,7 +201,7 @@ def _choices() -> dict[tuple[str, ...], tuple[str, ...]]:
     from model.engines import ENGINES
 
     return {("data", "leakage"): ("exclude", "flag", "error"), ("run", "engine"): ENGINES,
-            ("run", "runner"): ("local", "beam")}
+            ("run", "runner"): ("local", "beam"), ("sim", "mode"): ("auto", "full", "distinct")}
 
 
 def _at(config: dict, path: tuple[str, ...]):

@@ -205,6 +205,9 @@ CATALOGUE: tuple[Metric, ...] = (
     _m("sim.peak_joint_torque_ratio", "peak joint torque / limit", "ratio", "lower", True),
     _m("sim.max_reach_error_m", "largest reach error", "m", "lower"),
     _m("sim.violations", "safety-limit violations", "count", "lower", True),
+    _m("sim.violations_at_extremes", "violations with the heaviest item at the farthest "
+       "pick point", "count", "lower", True),
+    _m("sim.energy_per_pick_j_p95", "energy per pick, 95th percentile of items", "J", "lower"),
     _m("sim.collisions", "collisions", "count", "lower", True),
     _m("sim.failed_moves", "failed moves", "count", "lower", True),
     _m("sim.misrouted", "misrouted items", "count", "lower"),  # compare: misroute_rate

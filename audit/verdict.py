@@ -142,6 +142,10 @@ def verdict_flags(results: dict) -> list[dict]:
     if (sim.get("summary") or {}).get("violations"):
         out.append(_flag("arm_violations", "simulation",
                          f"the arm replay broke {sim['summary']['violations']} safety limits"))
+    if (sim.get("summary") or {}).get("violations_at_extremes"):
+        out.append(_flag("arm_violations_at_extremes", "simulation",
+                         f"with the heaviest plausible item at the farthest pick point the arm "
+                         f"breaks {sim['summary']['violations_at_extremes']} safety limits"))
     layout = sim.get("layout_optimisation") or {}
     if layout and not layout.get("recommended", layout.get("optimised_violations") == 0):
         out.append(_flag("layout_not_recommended", "simulation",

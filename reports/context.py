@@ -173,6 +173,31 @@ def _deployment_context(dep: dict | None) -> dict | None:
     }
 
 
+def _sim_interval_rows(sim: dict) -> list[dict]:
+    """Energy per pick, cycle time and picks per minute with their 95 % intervals."""
+    iv = sim.get("intervals") or {}
+    if not iv:
+        return []
+    summ, per_class = sim["summary"], sim.get("per_class") or {}
+
+    def row(name, point, ci):
+        return {"name": name, "energy": f"{point['energy_per_pick_j']:.4g}",
+                "energy_ci": _span(ci.get("energy_per_pick_j_ci")),
+                "cycle": f"{point['cycle_time_s']:.3g}",
+                "cycle_ci": _span(ci.get("cycle_time_s_ci")),
+                "ppm": f"{60 / point['cycle_time_s']:.3g}" if point.get("cycle_time_s")
+                else "n/a", "ppm_ci": _span(ci.get("picks_per_minute_ci"))}
+
+    rows = [row("all items", summ, iv.get("overall") or {})]
+    rows += [row(c, per_class[c], iv.get("per_class", {}).get(c) or {})
+             for c in per_class if per_class[c].get("cycle_time_s")]
+    return rows
+
+
+def _span(ci) -> str:
+    return f"{ci[0]:.4g} – {ci[1]:.4g}" if ci else "n/a (fewer than 2 items)"
+
+
 def _group_sections(groups: dict | None) -> list[dict]:
     """One block per metadata column of the group-fairness check."""
     from audit.checks.groups import SUMMARY_KEYS
@@ -280,7 +305,12 @@ def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
             "summary": [{"name": k.replace("_", " "), "value": v if not isinstance(v, float)
                          else f"{v:.4g}"} for k, v in summ.items()],
             "violations": sim.get("violations", [])[:50],
-            "n_violations": len(sim.get("violations", [])),
+            "n_violations": summ.get("violations", len(sim.get("violations", []))),
+            "intervals": _sim_interval_rows(sim),
+            "mode": sim.get("mode", "full"), "distinct_cycles": sim.get("distinct_cycles"),
+            "n_moves": sim.get("n_moves", len(sim.get("moves", []))),
+            "variation": (sim.get("variation") or {}).get("enabled", False),
+            "extremes": sim.get("extremes"),
             "contamination": [{"bin": b, "value": pct(v)}
                               for b, v in (sim.get("contamination") or {}).items()],
             "layout": _layout_rows(sim.get("layout_optimisation")),

@@ -21,6 +21,7 @@ from sim.layouts import Layout
 ARM_JOINTS = list(range(7))
 FINGERS = [9, 10]
 TCP_LINK = 11
+FINGER_OPEN = 0.04
 HOME = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785]
 # 120 Hz with 20 solver iterations: 2.5x faster than PyBullet's 240 Hz / 50 and, on
 # this cell, the same joules per pick within 0.5 % (measured; see the closing notes).
@@ -96,7 +97,12 @@ class Cell:
         for j, q in zip(ARM_JOINTS, HOME):
             p.resetJointState(self.robot, j, q, physicsClientId=cid)
         for j in FINGERS:
-            p.resetJointState(self.robot, j, 0.04, physicsClientId=cid)
+            p.resetJointState(self.robot, j, FINGER_OPEN, physicsClientId=cid)
+        # Fingers are held open: left free they swing with every move and carry the
+        # stream's history from cycle to cycle.
+        p.setJointMotorControlArray(self.robot, FINGERS, p.POSITION_CONTROL,
+                                    targetPositions=[FINGER_OPEN] * 2, forces=[20.0] * 2,
+                                    physicsClientId=cid)
         half = layout.bin_side_m / 2
         shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=[half, half, BIN_HEIGHT / 2],
                                        physicsClientId=cid)
@@ -111,25 +117,41 @@ class Cell:
             if p.getClosestPoints(self.robot, body, 0.0, physicsClientId=cid))
         self.down = p.getQuaternionFromEuler([math.pi, 0, 0])
         self.q = np.array(HOME)
+        self.goal = self.q.copy()  # the pose the controller holds between moves
 
     def close(self) -> None:
         self.p.disconnect(self.client)
+
+    def state(self) -> np.ndarray:
+        """The arm's joint angles (what the next move starts from)."""
+        return self.q.copy()
+
+    def set_state(self, q: np.ndarray) -> None:
+        """Put the arm at joint angles ``q``, at rest."""
+        for j, v in zip(ARM_JOINTS, q):
+            self.p.resetJointState(self.robot, j, float(v), 0.0, physicsClientId=self.client)
+        for j in FINGERS:
+            self.p.resetJointState(self.robot, j, FINGER_OPEN, 0.0, physicsClientId=self.client)
+        self.q = np.array(q, dtype=float)
+        self.goal = self.q.copy()
 
     # -- kinematics ----------------------------------------------------------------
     def ik(self, xyz) -> np.ndarray:
         """Joint angles putting the TCP at ``xyz`` pointing down (refined, within limits).
 
-        PyBullet's IK starts from the current joint state; the solution is
-        refined by re-solving from it a few times, then the state is restored.
+        PyBullet's IK starts from a given joint state; the solution is refined by
+        re-solving from it a few times, then the state is restored. It starts from
+        home turned towards the target, so a waypoint's joint angles do not depend on
+        where the arm came from (a 7-joint arm solved from its current pose drifts in
+        its redundant direction from cycle to cycle); the current pose is the
+        fallback when that does not converge.
         """
         p, cid = self.p, self.client
         rest = list(HOME)
         rest[0] = float(np.clip(math.atan2(xyz[1], xyz[0]), self.lower[0], self.upper[0]))
         saved = p.getJointStates(self.robot, ARM_JOINTS, physicsClientId=cid)
         best, best_err = None, math.inf
-        # First from the current pose (short moves), then from home turned towards the
-        # target, in case the first converged to a far-off or out-of-reach solution.
-        for start in ([s[0] for s in saved], rest):
+        for start in (rest, [s[0] for s in saved]):
             for j, v in zip(ARM_JOINTS, start):
                 p.resetJointState(self.robot, j, v, physicsClientId=cid)
             for _ in range(4):
@@ -183,13 +205,18 @@ class Cell:
         self.p.removeBody(body, physicsClientId=self.client)
 
     def settle_item(self, body: int, steps: int = SETTLE_STEPS) -> None:
+        """Let the released item fall while the arm holds its planned pose; the arm's
+        state is then read back, so the next move starts where the arm came to rest (at
+        the pose the planner chose, whatever the path that led there)."""
         for _ in range(steps):
             self._hold()
             self.p.stepSimulation(physicsClientId=self.client)
+        states = self.p.getJointStates(self.robot, ARM_JOINTS, physicsClientId=self.client)
+        self.q = np.array([s_[0] for s_ in states])
 
     def _hold(self) -> None:
         self.p.setJointMotorControlArray(
-            self.robot, ARM_JOINTS, self.p.POSITION_CONTROL, targetPositions=self.q.tolist(),
+            self.robot, ARM_JOINTS, self.p.POSITION_CONTROL, targetPositions=self.goal.tolist(),
             forces=self.effort.tolist(), positionGains=[POSITION_GAIN] * 7,
             velocityGains=[VELOCITY_GAIN] * 7, physicsClientId=self.client)
 
@@ -267,7 +294,7 @@ class Cell:
             if steps >= budget:
                 exhausted = True
                 break
-        self.q = q
+        self.q, self.goal = q, q1
         err = float(np.linalg.norm(self.tcp() - target))
         return {
             "energy_j": energy, "duration_s": steps * TIMESTEP, "steps": steps,

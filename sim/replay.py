@@ -13,11 +13,19 @@ import numpy as np
 
 from sim.arm import BIN_HEIGHT, PICK_Z, TRAVEL_Z, Cell, Limits
 from sim.layouts import REVIEW, Layout, seed_proxy_energy
+from sim.variation import MASS_MEDIAN_KG
 
-#: Plausible single-item masses, kg.
-MASSES = {"cardboard": 0.15, "glass": 0.35, "metal": 0.05, "paper": 0.04, "plastic": 0.03,
-          "trash": 0.10}
+#: Median single-item masses, kg (the distributions are in :mod:`sim.variation`).
+MASSES = MASS_MEDIAN_KG
 DEFAULT_MASS = 0.10
+#: Start of the first cycle of a stream: the arm at home.
+HOME_START = "home"
+#: Pick-offset samples measured per distinct cycle when item variation is on.
+SAMPLES_PER_CYCLE = 2
+#: Fields of a measured cycle that differ between cycles (the rest is per item).
+CYCLE_FIELDS = ("energy_j", "duration_s", "path_m", "peak_tcp_speed", "peak_joint_speed",
+                "peak_joint_torque", "joint_limit_hits", "collisions", "reach_error_m",
+                "reached", "budget_exhausted", "landed_in_bin", "trace_xy")
 
 
 def route(item: dict, threshold: float | None) -> str:
@@ -32,9 +40,12 @@ def route(item: dict, threshold: float | None) -> str:
     return item["pred"]
 
 
-def _cycle(cell: Cell, layout: Layout, bin_name: str, mass: float) -> dict:
-    """Pick at the pick point, carry to ``bin_name``, release: one item's moves."""
+def _cycle(cell: Cell, layout: Layout, bin_name: str, mass: float,
+           offset: tuple[float, float] = (0.0, 0.0)) -> dict:
+    """Pick at the pick point (plus ``offset`` within the pick zone, m), carry to
+    ``bin_name``, release: one item's moves."""
     px, py = layout.metres(layout.pick)
+    px, py = px + float(offset[0]), py + float(offset[1])
     bx, by = layout.bins_m()[bin_name]
     moves = [cell.move_to([px, py, TRAVEL_Z]), cell.move_to([px, py, PICK_Z])]
     body, constraint = cell.spawn_item(mass)
@@ -64,38 +75,195 @@ def _cycle(cell: Cell, layout: Layout, bin_name: str, mass: float) -> dict:
     }
 
 
+def _item_record(item: dict, bin_name: str, cycle: dict, layout: Layout, mass: float) -> dict:
+    bx, by = layout.bins[bin_name]
+    rec = {k: cycle[k] for k in CYCLE_FIELDS}  # shared lists: never mutated
+    rec.update({"item_id": item["id"], "true": item["true"], "pred": item["pred"],
+                "bin": bin_name, "misrouted": bin_name not in (item["true"], REVIEW),
+                "seed_proxy_energy": seed_proxy_energy(bx, by), "failed": not cycle["reached"],
+                "mass_kg": float(mass)})
+    return rec
+
+
+def _robot(cell: Cell, wall_s: float) -> dict:
+    return {"velocity_limit": cell.vmax.tolist(), "effort_limit": cell.effort.tolist(),
+            "static_collisions": cell.static_collisions, "wall_s": wall_s}
+
+
+def stream_draws(items: list[dict], order, seed: int, vary: bool):
+    """Per item in replay order: the item, its mass (kg) and pick offset (m)."""
+    from audit.accumulators import item_keys
+    from sim.variation import draws
+
+    seq = [items[int(k)] for k in (range(len(items)) if order is None else order)]
+    keys = item_keys([str(i.get("path", i["id"])) for i in seq])
+    mass, offsets = draws(keys, [i["true"] for i in seq], seed, vary)
+    return seq, keys, mass, offsets
+
+
 def replay(items: list[dict], layout: Layout, limits: Limits, threshold: float | None,
-           *, order: np.ndarray | None = None) -> tuple[list[dict], dict]:
+           *, order: np.ndarray | None = None, mode: str = "full", vary: bool = False,
+           seed: int = 0, table: CycleTable | None = None,
+           progress: bool = False) -> tuple[list[dict], dict]:
     """Replay ``items`` (eval records of results.json) in ``order``.
+
+    ``mode="full"`` runs every item's cycle one after another, the arm carrying
+    its state from cycle to cycle. ``mode="distinct"`` measures each distinct
+    cycle (start bin, routed bin, mass bucket; and a pick-offset sample when
+    ``vary``) once, from the arm's state after a cycle into its start bin
+    (:class:`CycleTable`), and gives every item the record of its cycle.
 
     Returns
     -------
     moves : list of dict
-        One record per item: ids, classes, bin, energies (J and the seed's
+        One record per item: ids, classes, bin, mass, energies (J and the seed's
         proxy), duration, path, peaks, collisions, reach error, outcome.
     robot : dict
         The arm's URDF limits (velocity rad/s, effort N m) for the verdict.
     """
-    cell = Cell(layout, limits)
+    seq, keys, mass, offsets = stream_draws(items, order, seed, vary)
     t0 = time.perf_counter()
+    if mode == "distinct":
+        table = table or CycleTable(layout, limits, seed)
+        cycle_keys = distinct_keys(seq, keys, mass, threshold, vary)
+        table.measure(sorted(set(cycle_keys)), progress=progress)
+        moves = [_item_record(item, k[1], table.get(k), layout, mass[i])
+                 for i, (item, k) in enumerate(zip(seq, cycle_keys))]
+        return moves, {**table.robot, "wall_s": time.perf_counter() - t0,
+                       "distinct_cycles": len(set(cycle_keys)),
+                       "cycles_measured": table.n_measured}
+    cell = Cell(layout, limits)
     try:
         moves = []
-        for k in (range(len(items)) if order is None else order):
-            item = items[int(k)]
+        for i, item in enumerate(seq):
             bin_name = route(item, threshold)
-            rec = _cycle(cell, layout, bin_name, MASSES.get(item["true"], DEFAULT_MASS))
-            bx, by = layout.bins[bin_name]
-            rec.update({"item_id": item["id"], "true": item["true"], "pred": item["pred"],
-                        "bin": bin_name, "misrouted": bin_name not in (item["true"], REVIEW),
-                        "seed_proxy_energy": seed_proxy_energy(bx, by),
-                        "failed": not rec["reached"]})
-            moves.append(rec)
-        robot = {"velocity_limit": cell.vmax.tolist(), "effort_limit": cell.effort.tolist(),
-                 "static_collisions": cell.static_collisions,
-                 "wall_s": time.perf_counter() - t0}
+            rec = _cycle(cell, layout, bin_name, mass[i], offsets[i])
+            moves.append(_item_record(item, bin_name, rec, layout, mass[i]))
+        robot = _robot(cell, time.perf_counter() - t0)
     finally:
         cell.close()
     return moves, robot
+
+
+def distinct_keys(seq: list[dict], keys: np.ndarray, mass: np.ndarray,
+                  threshold: float | None, vary: bool) -> list[tuple]:
+    """(start bin, routed bin, mass bucket, offset sample) of each item's cycle; sample
+    -1 is the pick point itself (no item variation)."""
+    from sim.variation import bucket_of
+
+    buckets = bucket_of(mass)
+    samples = (keys % np.uint64(SAMPLES_PER_CYCLE)).astype(int) if vary else np.full(
+        len(seq), -1)
+    out, start = [], HOME_START
+    for item, b, k in zip(seq, buckets, samples):
+        target = route(item, threshold)
+        out.append((start, target, int(b), int(k)))
+        start = target
+    return out
+
+
+class CycleTable:
+    """Measured cycles of one layout, keyed by (start bin, target bin, mass bucket,
+    offset sample); each measured once, in worker processes when there are many.
+
+    A cycle is measured from the arm's state at the end of a cycle from home into
+    its start bin (``canonical``), so a measurement does not depend on which cycle
+    came before it in any stream; the replay's comparison with the full replay
+    (bench/bench_sim.py) shows what that costs.
+    """
+
+    def __init__(self, layout: Layout, limits: Limits, seed: int = 0, workers: int = 1):
+        self.layout, self.limits, self.seed, self.workers = layout, limits, seed, workers
+        self.cycles: dict[tuple, dict] = {}
+        self.robot: dict = {}
+        self.n_measured = 0
+
+    def get(self, key: tuple) -> dict:
+        return self.cycles[key]
+
+    def measure(self, keys: list[tuple], progress: bool = False) -> None:
+        todo = [k for k in keys if k not in self.cycles]
+        if not todo and self.robot:
+            return
+        args = (self.layout, self.limits, self.seed)
+        if self.workers > 1 and len(todo) >= 8 * self.workers:
+            import multiprocessing as mp
+
+            # spawn: the audit's process may hold TensorFlow threads, which fork would copy.
+            ctx = mp.get_context("spawn")
+            chunks = [todo[w::self.workers] for w in range(self.workers)]
+            with ctx.Pool(self.workers) as pool:
+                parts = pool.starmap(_measure, [(*args, c, False) for c in chunks])
+        else:
+            parts = [_measure(*args, todo, progress)]
+        for measured, robot in parts:
+            self.cycles.update(measured)
+            self.robot = robot
+        self.n_measured += len(todo)
+
+
+def _cycle_args(key: tuple, seed: int) -> tuple[float, tuple[float, float]]:
+    """The mass (kg) and pick offset (m) a key's cycle is measured with."""
+    from audit.accumulators import item_keys
+    from sim.variation import PICK_ZONE_M, _uniforms, bucket_mass
+
+    if len(key) == 6:  # an extreme cycle (extreme_keys): offset and mass are in the key
+        return key[5], key[4]
+    if key[3] < 0:
+        return bucket_mass(key[2]), (0.0, 0.0)
+    # Antithetic samples: sample 1 is sample 0 mirrored through the zone's centre, so
+    # the part of the cost linear in the offset averages out over the two.
+    h = item_keys([repr(key[:3])])
+    sign = 1.0 if key[3] % 2 == 0 else -1.0
+    return bucket_mass(key[2]), (sign * float(_uniforms(h, seed, 4)[0] - 0.5) * PICK_ZONE_M[0],
+                                 sign * float(_uniforms(h, seed, 5)[0] - 0.5) * PICK_ZONE_M[1])
+
+
+def _measure(layout: Layout, limits: Limits, seed: int, keys: list[tuple],
+             progress: bool = False) -> tuple[dict, dict]:
+    """Measure cycles in one PyBullet client (a worker process's, or this one's)."""
+    from audit.progress import bar
+
+    cell = Cell(layout, limits)
+    home = cell.state()
+    canonical: dict[str, np.ndarray] = {}
+    out = {}
+    try:
+        with bar(len(keys), "distinct arm cycles", not progress) as advance:
+            for key in keys:
+                start, target = key[:2]
+                if start == HOME_START:
+                    cell.set_state(home)
+                else:
+                    if start not in canonical:
+                        cell.set_state(home)
+                        _cycle(cell, layout, start, DEFAULT_MASS)
+                        canonical[start] = cell.state()
+                    cell.set_state(canonical[start])
+                out[key] = _cycle(cell, layout, target, *_cycle_args(key, seed))
+                advance(1)
+        robot = _robot(cell, 0.0)
+    finally:
+        cell.close()
+    return out, robot
+
+
+def extreme_keys(moves: list[dict], layout: Layout) -> list[tuple]:
+    """One extreme cycle per distinct (start, bin) pair of a stream: the heaviest item
+    routed there (99.9th percentile of its class's mass) picked at the pick-zone corner
+    farthest from the bin. Key: (start, bin, -1, -2, offset, mass)."""
+    from sim.variation import extreme_mass, farthest_corner
+
+    heaviest: dict[tuple, float] = {}
+    start = HOME_START
+    for m in moves:
+        pair = (start, m["bin"])
+        heaviest[pair] = max(heaviest.get(pair, 0.0), extreme_mass(m["true"]))
+        start = m["bin"]
+    pick = layout.metres(layout.pick)
+    bins = layout.bins_m()
+    return [(a, b, -1, -2, farthest_corner(pick, bins[b]), mass)
+            for (a, b), mass in sorted(heaviest.items())]
 
 
 def violations(moves: list[dict], robot: dict, limits: Limits) -> list[dict]:

@@ -129,3 +129,61 @@ def test_audit_run_includes_the_sim_section(tmp_path, tiny_model_file):
     before = res["sim"]["moves"]
     assert main(["sim", "--results", str(tmp_path / "o"), "--quiet"]) == 0
     assert load_results(tmp_path / "o")["sim"]["moves"] == before
+
+
+def _stream(n: int, seed: int = 0) -> list[dict]:
+    import numpy as np
+
+    classes = ["cardboard", "glass", "metal", "paper", "plastic", "trash"]
+    rng = np.random.default_rng(seed)
+    true = rng.integers(0, 6, n)
+    pred = np.where(rng.uniform(size=n) < 0.8, true, rng.integers(0, 6, n))
+    return [{"id": k, "path": f"{classes[t]}/{k}.jpg", "true": classes[t],
+             "pred": classes[p], "confidence_calibrated": float(c)}
+            for k, (t, p, c) in enumerate(zip(true, pred, rng.uniform(0.5, 1, n)))]
+
+
+def test_distinct_cycles_agree_with_the_full_replay():
+    items = _stream(40)
+    full, robot_f = replay(items, SEED, Limits(), 0.6, mode="full")
+    dist, robot_d = replay(items, SEED, Limits(), 0.6, mode="distinct")
+    assert robot_d["distinct_cycles"] < len(items)
+    e_full = sum(m["energy_j"] for m in full)
+    e_dist = sum(m["energy_j"] for m in dist)
+    assert abs(e_dist / e_full - 1) < 0.03
+    assert [m["bin"] for m in full] == [m["bin"] for m in dist]
+    v_full = aggregate(full, robot_f, Limits(), SEED)["summary"]["violations"]
+    v_dist = aggregate(dist, robot_d, Limits(), SEED)["summary"]["violations"]
+    assert v_full == v_dist
+
+
+def test_cycles_measured_in_workers_equal_cycles_measured_here():
+    from sim.replay import CycleTable, distinct_keys, stream_draws
+
+    items = _stream(60, seed=1)
+    seq, keys, mass, _ = stream_draws(items, None, 0, True)
+    wanted = sorted(set(distinct_keys(seq, keys, mass, 0.6, True)))[:20]
+    here, there = CycleTable(SEED, Limits(), 0, 1), CycleTable(SEED, Limits(), 0, 2)
+    here.measure(wanted)
+    there.measure(wanted)
+    for k in wanted:
+        assert here.get(k)["energy_j"] == there.get(k)["energy_j"], k
+
+
+def test_item_variation_gives_intervals_and_extremes():
+    from sim.section import simulate
+
+    res = {"model": {"classes": ["cardboard", "glass", "metal", "paper", "plastic", "trash"]},
+           "items": [{**i, "split": "eval"} for i in _stream(30, seed=2)],
+           "checks": {"calibration": {"reject_threshold": 0.6}}}
+    sec = simulate(res, {"layout": "seed", "optimise_layout": False, "mode": "distinct"}, 0)
+    s, ci = sec["summary"], sec["intervals"]["overall"]
+    lo, hi = ci["energy_per_pick_j_ci"]
+    assert lo < s["energy_per_pick_j"] < hi
+    assert ci["picks_per_minute_ci"][0] < s["picks_per_minute"] < ci["picks_per_minute_ci"][1]
+    assert set(sec["intervals"]["per_class"]) == set(sec["per_class"])
+    masses = {m["mass_kg"] for m in sec["moves"]}
+    assert len(masses) > 10  # seeded per item, not one constant per class
+    assert sec["extremes"]["cycles"] >= 1 and sec["extremes"]["heaviest_kg"] > 0.35
+    again = simulate(res, {"layout": "seed", "optimise_layout": False, "mode": "distinct"}, 0)
+    assert again["summary"]["energy_per_pick_j"] == s["energy_per_pick_j"]
