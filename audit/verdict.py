@@ -25,8 +25,8 @@ def _pct(x: float) -> str:
 
 
 def group_flags(groups: dict | None) -> list[dict]:
-    """Groups (sites, cameras) too small to score, and a worst group whose interval lies
-    wholly below another group's accuracy."""
+    """Groups (sites, cameras) too small to score, and a worst group whose 95 % interval
+    lies wholly below the best group's (chance alone rarely separates them)."""
     out = []
     for column, entry in (groups or {}).items():
         if entry["too_small"]:
@@ -35,14 +35,17 @@ def group_flags(groups: dict | None) -> list[dict]:
                              f"{entry['min_items']} evaluation items and are not scored: "
                              f"{', '.join(entry['too_small'][:5])}", "info"))
         worst = entry.get("worst_group")
-        if worst and entry.get("accuracy_difference"):
-            ci = entry[worst]["accuracy_ci"]
-            best = entry["worst_accuracy"] + entry["accuracy_difference"]
-            if ci and ci[1] is not None and ci[1] < best:
+        scored = {g: v for g, v in entry.items() if isinstance(v, dict) and "accuracy" in v
+                  and v["accuracy"] is not None}
+        if worst and len(scored) >= 2:
+            best = max(scored, key=lambda g: (scored[g]["accuracy"], g))
+            lo_best, hi_worst = scored[best]["accuracy_ci"][0], scored[worst]["accuracy_ci"][1]
+            if lo_best is not None and hi_worst is not None and hi_worst < lo_best:
                 out.append(_flag("group_gap", "groups",
                                  f"{column} {worst} is clearly worse: accuracy "
-                                 f"{_pct(entry['worst_accuracy'])} (95 % interval up to "
-                                 f"{_pct(ci[1])}) against {_pct(best)} for the best group"))
+                                 f"{_pct(scored[worst]['accuracy'])} (95 % interval up to "
+                                 f"{_pct(hi_worst)}) against {_pct(scored[best]['accuracy'])} "
+                                 f"at {best} (interval from {_pct(lo_best)})"))
     return out
 
 
