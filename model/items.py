@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import stat
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -41,6 +42,8 @@ from model.data import (
 MANIFEST_FORMATS = {".csv": "csv", ".jsonl": "jsonl", ".ndjson": "jsonl", ".json": "jsonl",
                     ".parquet": "parquet"}
 RESERVED = ("path", "label", "id")
+#: Larger files are bad files (no image an audit reads comes near it).
+MAX_FILE_BYTES = 512 * 2**20
 
 
 def is_uri(location: str) -> bool:
@@ -63,8 +66,22 @@ def read_bytes(location: str) -> bytes:
                             _BAD_FILE_HINT) from None
     if location.startswith("file://"):
         location = location[len("file://"):]
+    path = Path(location)
     try:
-        return Path(location).read_bytes()
+        st = path.stat()
+    except FileNotFoundError:
+        raise DataError(f"{location}: file does not exist", _BAD_FILE_HINT) from None
+    except OSError as exc:
+        raise DataError(f"{location}: cannot be read ({exc.strerror or exc})",
+                        _BAD_FILE_HINT) from None
+    # A device, a pipe or a folder named by a manifest would hang or fail the read.
+    if not stat.S_ISREG(st.st_mode):
+        raise DataError(f"{location}: not a regular file", _BAD_FILE_HINT)
+    if st.st_size > MAX_FILE_BYTES:
+        raise DataError(f"{location}: {st.st_size / 2**20:.0f} MiB, larger than any image an "
+                        f"audit reads ({MAX_FILE_BYTES // 2**20} MiB)", _BAD_FILE_HINT)
+    try:
+        return path.read_bytes()
     except FileNotFoundError:
         raise DataError(f"{location}: file does not exist", _BAD_FILE_HINT) from None
     except OSError as exc:

@@ -230,3 +230,21 @@ def test_manifest_paths_may_be_uris(folder, tmp_path):
     frame.to_csv(tmp_path / "uris.csv", index=False)
     with pytest.raises(DataError, match="row 1"):
         read_manifest(tmp_path / "uris.csv", classes=["glass", "metal", "paper"])
+
+
+def test_devices_folders_and_unreadable_tables_are_bad_input(folder, tmp_path):
+    from model.items import read_manifest
+
+    (tmp_path / "dev.csv").write_text(f"path,label\n/dev/zero,glass\n{tmp_path},glass\n")
+    with pytest.raises(DataError, match="row 1 .*not a regular file"):
+        read_manifest(tmp_path / "dev.csv", classes=["glass"])
+    data = None
+    with pytest.raises(DataError, match="none of its 2 rows"):
+        data = read_manifest(tmp_path / "dev.csv", classes=["glass"], skip_bad=True)
+    assert data is None
+    (tmp_path / "bin.csv").write_bytes(b"\xff\xfe\x00garbage")
+    with pytest.raises(DataError, match="not a readable csv table"):
+        read_manifest(tmp_path / "bin.csv")
+    (tmp_path / "bad.parquet").write_bytes(b"not parquet")
+    with pytest.raises(DataError, match="not a readable parquet table"):
+        read_manifest(tmp_path / "bad.parquet")
