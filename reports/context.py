@@ -173,6 +173,17 @@ def _deployment_context(dep: dict | None) -> dict | None:
     }
 
 
+def _sim_row(key: str, value) -> dict:
+    """A sim summary value with the catalogue's label and unit."""
+    from audit.metrics import format_value, lookup
+
+    metric = lookup(f"sim.{key}")
+    if metric is None:
+        return {"name": key.replace("_", " "),
+                "value": f"{value:.4g}" if isinstance(value, float) else value}
+    return {"name": metric.label, "value": format_value(value, metric.unit)}
+
+
 def _sim_interval_rows(sim: dict) -> list[dict]:
     """Energy per pick, cycle time and picks per minute with their 95 % intervals."""
     iv = sim.get("intervals") or {}
@@ -302,8 +313,7 @@ def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
         summ = sim.get("summary", {})
         per_class_e = sim.get("per_class", {})
         sim_ctx = {
-            "summary": [{"name": k.replace("_", " "), "value": v if not isinstance(v, float)
-                         else f"{v:.4g}"} for k, v in summ.items()],
+            "summary": [_sim_row(k, v) for k, v in summ.items()],
             "violations": sim.get("violations", [])[:50],
             "n_violations": summ.get("violations", len(sim.get("violations", []))),
             "intervals": _sim_interval_rows(sim),
