@@ -182,24 +182,40 @@ class CycleTable:
         return self.cycles[key]
 
     def measure(self, keys: list[tuple], progress: bool = False) -> None:
+        """Measure the keys not measured yet; a progress bar over them with ``progress``."""
+        from audit.progress import bar
+
         todo = [k for k in keys if k not in self.cycles]
         if not todo and self.robot:
             return
         args = (self.layout, self.limits, self.seed)
-        if self.workers > 1 and len(todo) >= 8 * self.workers:
-            import multiprocessing as mp
+        with bar(len(todo), "distinct arm cycles", not progress) as advance:
+            if self.workers > 1 and len(todo) >= 8 * self.workers:
+                import multiprocessing as mp
 
-            # spawn: the audit's process may hold TensorFlow threads, which fork would copy.
-            ctx = mp.get_context("spawn")
-            chunks = [todo[w::self.workers] for w in range(self.workers)]
-            with ctx.Pool(self.workers) as pool:
-                parts = pool.starmap(_measure, [(*args, c, False) for c in chunks])
-        else:
-            parts = [_measure(*args, todo, progress)]
-        for measured, robot in parts:
-            self.cycles.update(measured)
-            self.robot = robot
+                # spawn: the audit's process may hold TensorFlow threads (fork would copy
+                # them); each worker keeps one PyBullet client for all its chunks.
+                ctx = mp.get_context("spawn")
+                chunks = [todo[i:i + CHUNK] for i in range(0, len(todo), CHUNK)]
+                with ctx.Pool(self.workers, initializer=_worker_cell, initargs=args) as pool:
+                    for measured, robot in pool.imap_unordered(_measure_in_worker, chunks):
+                        self.cycles.update(measured)
+                        self.robot = robot
+                        advance(len(measured))
+            else:
+                measurer = _Measurer(*args)
+                try:
+                    for key in todo:
+                        self.cycles[key] = measurer.cycle(key)
+                        advance(1)
+                    self.robot = measurer.robot()
+                finally:
+                    measurer.close()
         self.n_measured += len(todo)
+
+
+#: Cycles per task of a worker process (the progress bar advances per chunk).
+CHUNK = 16
 
 
 def _cycle_args(key: tuple, seed: int) -> tuple[float, tuple[float, float]]:
@@ -219,33 +235,44 @@ def _cycle_args(key: tuple, seed: int) -> tuple[float, tuple[float, float]]:
                                  sign * float(_uniforms(h, seed, 5)[0] - 0.5) * PICK_ZONE_M[1])
 
 
-def _measure(layout: Layout, limits: Limits, seed: int, keys: list[tuple],
-             progress: bool = False) -> tuple[dict, dict]:
-    """Measure cycles in one PyBullet client (a worker process's, or this one's)."""
-    from audit.progress import bar
+class _Measurer:
+    """One PyBullet client measuring cycles, each from its start bin's canonical state."""
 
-    cell = Cell(layout, limits)
-    home = cell.state()
-    canonical: dict[str, np.ndarray] = {}
-    out = {}
-    try:
-        with bar(len(keys), "distinct arm cycles", not progress) as advance:
-            for key in keys:
-                start, target = key[:2]
-                if start == HOME_START:
-                    cell.set_state(home)
-                else:
-                    if start not in canonical:
-                        cell.set_state(home)
-                        _cycle(cell, layout, start, DEFAULT_MASS)
-                        canonical[start] = cell.state()
-                    cell.set_state(canonical[start])
-                out[key] = _cycle(cell, layout, target, *_cycle_args(key, seed))
-                advance(1)
-        robot = _robot(cell, 0.0)
-    finally:
-        cell.close()
-    return out, robot
+    def __init__(self, layout: Layout, limits: Limits, seed: int):
+        self.layout, self.seed = layout, seed
+        self.cell = Cell(layout, limits)
+        self.home = self.cell.state()
+        self.canonical: dict[str, np.ndarray] = {}
+
+    def cycle(self, key: tuple) -> dict:
+        cell, start = self.cell, key[0]
+        if start == HOME_START:
+            cell.set_state(self.home)
+        else:
+            if start not in self.canonical:
+                cell.set_state(self.home)
+                _cycle(cell, self.layout, start, DEFAULT_MASS)
+                self.canonical[start] = cell.state()
+            cell.set_state(self.canonical[start])
+        return _cycle(cell, self.layout, key[1], *_cycle_args(key, self.seed))
+
+    def robot(self) -> dict:
+        return _robot(self.cell, 0.0)
+
+    def close(self) -> None:
+        self.cell.close()
+
+
+_WORKER: dict = {}
+
+
+def _worker_cell(layout: Layout, limits: Limits, seed: int) -> None:
+    _WORKER["measurer"] = _Measurer(layout, limits, seed)
+
+
+def _measure_in_worker(keys: list[tuple]) -> tuple[dict, dict]:
+    m = _WORKER["measurer"]
+    return {k: m.cycle(k) for k in keys}, m.robot()
 
 
 def extreme_keys(moves: list[dict], layout: Layout) -> list[tuple]:

@@ -242,7 +242,8 @@ def _audit_into(staging, config: dict, rules, args: argparse.Namespace, archive)
         say("replaying the sorting stream on the simulated arm", args.quiet)
         try:
             results["sim"] = to_jsonable(simulate(attach_items(results, staging),
-                                                  config["sim"], config["seed"]))
+                                                  config["sim"], config["seed"],
+                                                  progress=not args.quiet))
         except LayoutClassesError as exc:
             results["warnings"].append(f"arm simulation skipped: {exc}")
             say(f"warning: arm simulation skipped: {exc}", args.quiet)

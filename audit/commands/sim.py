@@ -33,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
         sim_cfg["shuffle"] = True
     with_items = attach_items(results, path.parent)
     say(f"replaying {len(with_items['items'])} items", args.quiet)
-    results["sim"] = simulate(with_items, sim_cfg, results["seed"])
+    results["sim"] = simulate(with_items, sim_cfg, results["seed"], progress=not args.quiet)
     write_results(results, path)
     report = path.parent / "report.html"
     if report.exists():
