@@ -32,22 +32,32 @@ def _data_uri(fig) -> str:
     return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
 
 
+def _text_colour(rgba) -> str:
+    """Black or white, whichever reads on a cell of colour ``rgba`` (relative luminance)."""
+    lin = [c / 12.92 if c <= 0.03928 else ((c + 0.055) / 1.055) ** 2.4 for c in rgba[:3]]
+    return "black" if 0.2126 * lin[0] + 0.7152 * lin[1] + 0.0722 * lin[2] > 0.4 else "white"
+
+
 def heatmap(matrix, row_labels, col_labels, title: str, fmt: str = "{:.2f}",
-            cmap: str = "Blues", vmin=None, vmax=None) -> str:
-    """Annotated heatmap; None cells are blank."""
+            cmap: str = "Blues", vmin=None, vmax=None, xlabel: str | None = None,
+            ylabel: str | None = None) -> str:
+    """Annotated heatmap; None cells are blank; cell text coloured from the cell's
+    luminance."""
     plt = _plt()
     m = np.array([[np.nan if v is None else v for v in row] for row in matrix], float)
     fig, ax = plt.subplots(figsize=(1.0 + 0.75 * len(col_labels), 0.8 + 0.5 * len(row_labels)))
     im = ax.imshow(m, cmap=cmap, vmin=vmin, vmax=vmax, aspect="auto")
     ax.set_xticks(range(len(col_labels)), col_labels, rotation=40, ha="right", fontsize=8)
     ax.set_yticks(range(len(row_labels)), row_labels, fontsize=8)
-    finite = m[np.isfinite(m)]
-    mid = (np.nanmax(finite) + np.nanmin(finite)) / 2 if finite.size else 0
+    if xlabel:
+        ax.set_xlabel(xlabel, fontsize=8)
+    if ylabel:
+        ax.set_ylabel(ylabel, fontsize=8)
     for i in range(m.shape[0]):
         for j in range(m.shape[1]):
             if np.isfinite(m[i, j]):
                 ax.text(j, i, fmt.format(m[i, j]), ha="center", va="center", fontsize=7,
-                        color="white" if m[i, j] > mid else "black")
+                        color=_text_colour(im.cmap(im.norm(m[i, j]))))
     ax.set_title(title, fontsize=9)
     fig.colorbar(im, ax=ax, fraction=0.04)
     return _data_uri(fig)
@@ -59,8 +69,9 @@ def confusion(cm: dict, normalised: bool) -> str:
     if normalised:
         return heatmap(cm["row_normalised"], labels, labels,
                        "Confusion matrix (row-normalised: recall on the diagonal)",
-                       vmin=0, vmax=1)
-    return heatmap(cm["counts"], labels, labels, "Confusion matrix (counts)", fmt="{:.0f}")
+                       vmin=0, vmax=1, xlabel="predicted class", ylabel="true class")
+    return heatmap(cm["counts"], labels, labels, "Confusion matrix (counts)", fmt="{:.0f}",
+                   xlabel="predicted class", ylabel="true class")
 
 
 def per_class_bars(per_class: dict, metric: str = "recall") -> str:
@@ -117,7 +128,8 @@ def class_corruption_heatmap(robustness: dict, classes: list[str]) -> str:
     names = robustness["corruption_names"]
     matrix = [[robustness[n]["per_class_mean_accuracy"].get(c) for n in names] for c in classes]
     return heatmap(matrix, classes, names, "Accuracy per class and corruption (mean over "
-                   "severities)", cmap="RdYlGn", vmin=0, vmax=1)
+                   "severities)", cmap="RdYlGn", vmin=0, vmax=1, xlabel="corruption",
+                   ylabel="true class")
 
 
 def reliability(before: list[dict], after: list[dict]) -> str:
