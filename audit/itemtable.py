@@ -177,7 +177,7 @@ def item_records(results: dict, base: str | Path, splits=("eval", "calibration")
     props = [c for c in frame.columns if c.startswith("prop.")]
     out = []
     for row in frame.to_dict("records"):
-        rec = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in row.items()
+        rec = {k: _plain(v) for k, v in row.items()
                if not k.startswith(("corrupted.", "prop."))}
         if rec["split"] == "eval":
             rec["corrupted"] = {n: [row.get(f"corrupted.{n}.{s}") for s in severities]
@@ -185,6 +185,15 @@ def item_records(results: dict, base: str | Path, splits=("eval", "calibration")
             rec["properties"] = {p[5:]: row[p] for p in props}
         out.append(rec)
     return out
+
+
+def _plain(value):
+    """A table cell as plain Python: arrays to lists, missing values (NaN) to None."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, float) and np.isnan(value):
+        return None
+    return value
 
 
 def attach_items(results: dict, base: str | Path, *, missing_ok: bool = False) -> dict:

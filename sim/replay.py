@@ -18,6 +18,8 @@ from sim.variation import MASS_MEDIAN_KG
 #: Median single-item masses, kg (the distributions are in :mod:`sim.variation`).
 MASSES = MASS_MEDIAN_KG
 DEFAULT_MASS = 0.10
+#: The "true class" of an unlabelled item (its per-class row in the sim section).
+UNLABELLED = "(unlabelled)"
 #: Start of the first cycle of a stream: the arm at home.
 HOME_START = "home"
 #: Pick-offset samples measured per distinct cycle when item variation is on.
@@ -78,8 +80,10 @@ def _cycle(cell: Cell, layout: Layout, bin_name: str, mass: float,
 def _item_record(item: dict, bin_name: str, cycle: dict, layout: Layout, mass: float) -> dict:
     bx, by = layout.bins[bin_name]
     rec = {k: cycle[k] for k in CYCLE_FIELDS}  # shared lists: never mutated
-    rec.update({"item_id": item["id"], "true": item["true"], "pred": item["pred"],
-                "bin": bin_name, "misrouted": bin_name not in (item["true"], REVIEW),
+    known = item["true"] is not None  # an unlabelled manifest row: misroutes unknown
+    rec.update({"item_id": item["id"], "true": item["true"] if known else UNLABELLED,
+                "pred": item["pred"],
+                "bin": bin_name, "misrouted": known and bin_name not in (item["true"], REVIEW),
                 "seed_proxy_energy": seed_proxy_energy(bx, by), "failed": not cycle["reached"],
                 "mass_kg": float(mass)})
     return rec
@@ -97,7 +101,8 @@ def stream_draws(items: list[dict], order, seed: int, vary: bool):
 
     seq = [items[int(k)] for k in (range(len(items)) if order is None else order)]
     keys = item_keys([str(i.get("path", i["id"])) for i in seq])
-    mass, offsets = draws(keys, [i["true"] for i in seq], seed, vary)
+    # An unlabelled item's mass is drawn for the class it was predicted as.
+    mass, offsets = draws(keys, [i["true"] or i["pred"] for i in seq], seed, vary)
     return seq, keys, mass, offsets
 
 
@@ -285,7 +290,8 @@ def extreme_keys(moves: list[dict], layout: Layout) -> list[tuple]:
     start = HOME_START
     for m in moves:
         pair = (start, m["bin"])
-        heaviest[pair] = max(heaviest.get(pair, 0.0), extreme_mass(m["true"]))
+        cls = m["pred"] if m["true"] == UNLABELLED else m["true"]
+        heaviest[pair] = max(heaviest.get(pair, 0.0), extreme_mass(cls))
         start = m["bin"]
     pick = layout.metres(layout.pick)
     bins = layout.bins_m()
@@ -342,7 +348,8 @@ def aggregate(moves: list[dict], robot: dict, limits: Limits, layout: Layout) ->
     contamination, per_bin = {}, {}
     for b in layout.bins:
         ms = [m for m in moves if m["bin"] == b]
-        per_bin[b] = {"n": len(ms), "foreign": sum(m["true"] != b for m in ms)}
+        per_bin[b] = {"n": len(ms), "foreign": sum(m["true"] not in (b, UNLABELLED)
+                                                   for m in ms)}
         if b != REVIEW and ms:
             contamination[b] = per_bin[b]["foreign"] / len(ms)
     peak_v = np.max([m["peak_joint_speed"] for m in moves], axis=0) if n else np.zeros(7)

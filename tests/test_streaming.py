@@ -248,3 +248,25 @@ def test_devices_folders_and_unreadable_tables_are_bad_input(folder, tmp_path):
     (tmp_path / "bad.parquet").write_bytes(b"not parquet")
     with pytest.raises(DataError, match="not a readable parquet table"):
         read_manifest(tmp_path / "bad.parquet")
+
+
+def test_unlabelled_rows_are_predicted_counted_and_replayed(folder, tiny_model_file, tmp_path):
+    from audit.itemtable import attach_items
+    from sim.section import simulate
+
+    path = _manifest(folder, "unl.csv")
+    frame = pd.read_csv(path, keep_default_na=False)
+    frame.loc[frame.index % 5 == 0, "label"] = ""
+    frame.to_csv(path, index=False)
+    cfg = _config(manifest=path)
+    cfg["model"]["path"] = str(tiny_model_file)
+    res = to_jsonable(run_audit(cfg, tmp_path, quiet=True))
+    ev = res["data"]["eval"]
+    assert ev["n_unlabelled_eval"] == int((frame.label == "").sum())
+    assert sum(ev["unlabelled_predicted"].values()) == ev["n_unlabelled_eval"]
+    assert res["checks"]["performance"]["n_items"] == ev["n_eval"]
+    with_items = attach_items(res, tmp_path)
+    assert any(i["true"] is None for i in with_items["items"])
+    sim = simulate(with_items, {"layout": "seed", "optimise_layout": False, "mode": "distinct"})
+    assert sim["summary"]["items"] == ev["n_eval"] + ev["n_unlabelled_eval"]
+    assert sim["per_class"]["(unlabelled)"]["misrouted"] == 0
