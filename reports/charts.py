@@ -203,7 +203,12 @@ def trend(dates: list[str], series: dict[str, list[float | None]]) -> str:
     x = range(len(dates))
     for name, values in series.items():
         ax.plot(x, [np.nan if v is None else v for v in values], marker="o", label=name)
-    ax.set_xticks(list(x), [d[:16] for d in dates], rotation=30, ha="right", fontsize=7)
-    ax.legend(fontsize=7)
+    # One tick per audit, numbered: audits minutes apart must not share a label.
+    ax.set_xticks(list(x), [f"#{k + 1}  {d[:19].replace('T', ' ')}" for k, d in
+                            enumerate(dates)], rotation=30, ha="right", fontsize=7)
+    ax.set_xlabel("archived audit (UTC)", fontsize=8)
+    ax.set_ylabel("fraction (ECE: lower is better)", fontsize=8)
+    ax.set_ylim(0, 1.02)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.set_title("Trend over archived audits", fontsize=9)
     return _data_uri(fig)
