@@ -285,6 +285,13 @@ class TopK:
         self._trim()
         return self
 
+    def would_keep(self, score: float, item_id: str) -> bool:
+        """Whether an item would enter the top k now (so its payload is worth making)."""
+        if len(self.items) < self.k:
+            return True
+        last = self.items[-1]
+        return (-float(score), item_id) < (-last[0], last[1])
+
     def merge(self, other: TopK) -> TopK:
         self.items.extend(other.items)
         self._trim()

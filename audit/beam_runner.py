@@ -76,29 +76,14 @@ def _workers(options: list[str]) -> int:
 
 
 def _elements(prep, batch_size: int) -> list[dict]:
-    """Chunks of item records: everything a worker needs about its items (no pixels)."""
-    data = prep.data
-    out = []
+    """Chunks of items, each its own pixel-less Dataset (no pixels, no file lists)."""
+    import dataclasses
+
     step = batch_size * BATCHES_PER_ELEMENT
-    for b, start in enumerate(range(0, len(prep.eval_idx), step)):
-        pos = prep.eval_idx[start:start + step]
-        out.append({"batch": b, "first_rank": start, "positions": pos.tolist(),
-                    "paths": [data.paths[i] for i in pos],
-                    "locations": [data.location(int(i)) for i in pos],
-                    "labels": data.labels[pos].tolist(),
-                    "sha256": [data.sha256[i] for i in pos],
-                    "meta": {c: [v[i] for i in pos] for c, v in data.meta.items()}})
-    return out
-
-
-def _batch_dataset(element: dict, classes: list[str]):
-    from model.data import Dataset
-
-    n = len(element["paths"])
-    return Dataset(root="", classes=classes, paths=element["paths"],
-                   labels=np.array(element["labels"], np.int64), images=None,
-                   fingerprint="", sha256=element["sha256"], locations=element["locations"],
-                   meta=element["meta"]), np.arange(n)
+    return [{"first_rank": start, "positions": pos.tolist(),
+             "data": dataclasses.replace(prep.data.subset(pos), bad=[], ignored=[], links=[])}
+            for start in range(0, len(prep.eval_idx), step)
+            for pos in [prep.eval_idx[start:start + step]]]
 
 
 def _set_threads(threads: int | None) -> None:
@@ -119,14 +104,12 @@ def _flatbuffer_engine(data: bytes, has_logits: bool, threads: int | None):
     """A LiteRT engine over flatbuffer bytes, kept in the worker's cache by their sha256."""
     import hashlib
 
+    from audit.files import atomic_write_bytes
     from model.engines import Engine, cache_dir, litert_forward
 
     path = cache_dir() / f"worker-{hashlib.sha256(data).hexdigest()[:24]}.tflite"
     if not path.is_file():
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + f".{os.getpid()}.part")
-        tmp.write_bytes(data)
-        tmp.replace(path)
+        atomic_write_bytes(path, data)
     return Engine("litert", litert_forward(path, threads), has_logits)
 
 
@@ -182,7 +165,8 @@ def make_transforms():
             from audit.runner import accumulate_stream, deployed_forward
 
             plan = self.spec.plan
-            data, positions = _batch_dataset(element, plan.classes)
+            data = element["data"]
+            positions = np.arange(len(data.paths))
             deployed = deployed_forward(*self.deployed) if self.deployed is not None else None
             rows: list[dict] = []
             # The local runner's stream over this chunk: decode-ahead, the same stages.

@@ -191,19 +191,24 @@ def _source_classes(config: dict) -> list[str]:
     return scan_folder(config["data"]["eval"])[0]
 
 
-def _engine_for(clf, config: dict, cal_set, files: dict, source: str):
-    """The forward engine, checked on the first calibration items."""
-    from model.engines import choose_engine
+def _check_images(cal_set, image_size: int, files: dict) -> np.ndarray:
+    """The first calibration items' pixels: what an engine is checked against Keras on."""
     from model.items import decode_batch
 
     n = min(len(cal_set.paths), ENGINE_CHECK_ITEMS)
-    images, _, _ = decode_batch(cal_set, np.arange(n), clf.image_size,
-                                skip_bad=files["skip_bad"], max_pixels=files["max_pixels"])
-    return choose_engine(clf, config["run"]["engine"], images, int(config["batch_size"]),
+    return decode_batch(cal_set, np.arange(n), image_size, skip_bad=files["skip_bad"],
+                        max_pixels=files["max_pixels"])[0]
+
+
+def _engine_for(clf, config: dict, check_images: np.ndarray):
+    """The forward engine, checked on the first calibration items."""
+    from model.engines import choose_engine
+
+    return choose_engine(clf, config["run"]["engine"], check_images, int(config["batch_size"]),
                          float(config["run"]["engine_tolerance"]))
 
 
-def _load_deployed(config: dict, clf, cal_set, files: dict):
+def _load_deployed(config: dict, clf, check_images: np.ndarray):
     from audit.errors import ModelError
     from model.store import load_classifier
 
@@ -213,7 +218,7 @@ def _load_deployed(config: dict, clf, cal_set, files: dict):
         raise ModelError(f"{dep.path}: classes {dep.classes} at {dep.image_size} px do not "
                          f"match the source model's {clf.classes} at {clf.image_size} px",
                          "pass the artifact exported from this --model")
-    return dep, _engine_for(dep, config, cal_set, files, dep.path)
+    return dep, _engine_for(dep, config, check_images)
 
 
 def prepare(config: dict, out_dir: Path, *, quiet: bool = False, advance=None) -> Prepared:
@@ -271,10 +276,11 @@ def prepare(config: dict, out_dir: Path, *, quiet: bool = False, advance=None) -
     timings["load_s"] = time.perf_counter() - t0
 
     t = time.perf_counter()
-    engine = _engine_for(clf, config, cal_set, files, clf.path)
+    check_images = _check_images(cal_set, clf.image_size, files)
+    engine = _engine_for(clf, config, check_images)
     if engine.record.get("fallback"):
         warnings.append(f"forward engine: {engine.record['fallback']}; using keras")
-    deployed = _load_deployed(config, clf, cal_set, files) if config["model"]["deployed"] \
+    deployed = _load_deployed(config, clf, check_images) if config["model"]["deployed"] \
         else None
     timings["engine_s"] = time.perf_counter() - t
 

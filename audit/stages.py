@@ -236,7 +236,8 @@ class AuditAccumulator:
         wrong = np.flatnonzero(m & (pred != s.labels))
         conf = s.proba.max(axis=1)
         # Only the batch's own top candidates get a thumbnail (bounded work per batch).
-        order = sorted(wrong.tolist(), key=lambda i: (-conf[i], s.ids[i]))[: self.worst.k]
+        order = [i for i in sorted(wrong.tolist(), key=lambda i: (-conf[i], s.ids[i]))
+                 [: self.worst.k] if self.worst.would_keep(conf[i], s.ids[i])]
         self.worst.add([conf[i] for i in order], [s.ids[i] for i in order],
                        [jpeg(s.pixels[i]) for i in order])
 

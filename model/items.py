@@ -18,6 +18,7 @@ recorded.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import stat
@@ -169,20 +170,29 @@ def scan_items(root: str | os.PathLike, *, classes: list[str] | None = None,
 
 
 def read_table(path: Path):
-    import pandas as pd
-
+    """A manifest as a DataFrame (not to be modified: the last two are kept, since the
+    pre-flight check, the class list and the item list all read the same file)."""
     fmt = MANIFEST_FORMATS.get(path.suffix.lower())
     if fmt is None:
         raise DataError(f"manifest {path}: unknown format {path.suffix or '(no extension)'}",
                         "use a .csv, .jsonl or .parquet file")
     if not path.is_file():
         raise DataError(f"manifest {path} does not exist", "pass the path of a manifest file")
+    st = path.stat()
+    return _parse_table(str(path), str(path.resolve()), fmt, st.st_mtime_ns, st.st_size)
+
+
+@functools.lru_cache(maxsize=2)
+def _parse_table(shown: str, where: str, fmt: str, mtime_ns: int, size: int):
+    import pandas as pd
+
+    path = Path(shown)
     try:
         if fmt == "csv":
-            return pd.read_csv(path, dtype=str, keep_default_na=False)
+            return pd.read_csv(where, dtype=str, keep_default_na=False)
         if fmt == "jsonl":
-            return pd.read_json(path, lines=True, dtype=False)
-        return pd.read_parquet(path)
+            return pd.read_json(where, lines=True, dtype=False)
+        return pd.read_parquet(where)
     except ImportError as exc:
         raise DataError(f"manifest {path}: cannot be read ({exc})",
                         "pip install pyarrow") from None
@@ -203,7 +213,10 @@ def _text(value) -> str | None:
 
 def manifest_classes(manifest: str | os.PathLike) -> list[str]:
     """The class names a manifest's label column holds, sorted."""
-    table = read_table(Path(manifest))
+    return _labels_in(read_table(Path(manifest)))
+
+
+def _labels_in(table) -> list[str]:
     if "label" not in table.columns:
         return []
     return sorted({t for t in map(_text, table["label"]) if t})
@@ -226,8 +239,7 @@ def read_manifest(manifest: str | os.PathLike, *, classes: list[str] | None = No
     if not len(table):
         raise DataError(f"manifest {path} has no rows", "list at least one image")
     base = path.parent
-    names = list(classes) if classes is not None else sorted(
-        {t for t in map(_text, table["label"]) if t}) if "label" in table.columns else []
+    names = list(classes) if classes is not None else _labels_in(table)
     index = {c: i for i, c in enumerate(names)}
     meta_cols = [str(c) for c in table.columns if c not in RESERVED]
     problems: dict[str, str] = {}

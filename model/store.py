@@ -225,6 +225,7 @@ def fetch_model(path: str | os.PathLike) -> Path:
         return Path(text[len("file://"):] if text.startswith("file://") else text)
     import hashlib
 
+    from audit.files import atomic_write_bytes
     from model.engines import cache_dir
 
     try:
@@ -234,7 +235,6 @@ def fetch_model(path: str | os.PathLike) -> Path:
                          "pip install fsspec (and its filesystem, e.g. gcsfs)") from None
     name = text.rstrip("/").rsplit("/", 1)[-1]
     local = cache_dir().parent / "models" / hashlib.sha256(text.encode()).hexdigest()[:16] / name
-    local.parent.mkdir(parents=True, exist_ok=True)
     for src, dst in ((text, local), (text + ".json", Path(str(local) + ".json"))):
         try:
             with fsspec.open(src, "rb") as fh:
@@ -247,9 +247,7 @@ def fetch_model(path: str | os.PathLike) -> Path:
         except (OSError, ValueError) as exc:
             raise ModelError(f"model {src} cannot be read ({str(exc)[:120]})",
                              "check the URI and its credentials") from None
-        tmp = dst.with_name(dst.name + ".part")
-        tmp.write_bytes(data)
-        tmp.replace(dst)
+        atomic_write_bytes(dst, data)
     return local
 
 
