@@ -163,6 +163,9 @@ def apply_overrides(config: dict, **flags) -> dict:
         else:
             section, key = mapping[flag]
             config[section][key] = value
+    if flags.get("manifest") and flags.get("data"):
+        raise ConfigError("both --data and --manifest were given",
+                          "audit one of them: a folder of class folders or a manifest")
     if flags.get("manifest"):  # a flag names the items: it replaces the file's folder
         config["data"]["eval"] = None
     elif flags.get("data"):
@@ -297,6 +300,10 @@ def validate_config(config: dict) -> dict:
         if bad:
             raise ConfigError(f"run.beam_options must be KEY=VALUE (or a flag name). "
                               f"Received `{bad[0]}`")
+    if groups and config["data"]["eval"] and not config["data"]["manifest"]:
+        raise ConfigError(f"fairness.groups = {groups} needs item metadata, and a class "
+                          "folder has none", "list the items in a --manifest with these "
+                          "columns, or drop [fairness] groups")
     if config["data"]["eval"] and config["data"]["manifest"]:
         raise ConfigError("both a data folder ([data].eval / --data) and a manifest "
                           "([data].manifest / --manifest) are set",
