@@ -1,10 +1,16 @@
 """Seeded image corruptions in the style of ImageNet-C, five severities each.
 
 Each corruption maps a batch of raw pixels (n, s, s, 3) in [0, 255] to a
-float32 batch in [0, 255], with TensorFlow ops (vectorised over the batch,
-multi-threaded) so corrupting costs little next to the forward pass. Random
-draws are stateless functions of (seed, corruption, severity, item key): an
-item gets the same pixels in any batch, part or order of the stream.
+float32 batch in [0, 255]. They run on a worker thread beside the forward
+pass, which already keeps both cores busy, so each is the cheapest exact
+implementation measured here (224 px, batch 32): NumPy for the pointwise ones
+and occlusion, Pillow's libjpeg-turbo for JPEG (3x TensorFlow's), a blur
+matrix product for blur (as fast as TensorFlow's depthwise convolution, 5x
+SciPy's). Random draws are stateless
+functions of (seed, corruption, item key): an item gets the same pixels in any
+batch, part or order of the stream. An item's noise pattern is drawn once and
+scaled by each severity's sigma, so its severities differ only in strength
+(ImageNet-C draws afresh per severity; the distribution per severity is the same).
 
 Parameters are ImageNet-C's where it defines the corruption, scaled from its
 224 px images to the image size where they are lengths in pixels.
@@ -12,7 +18,10 @@ Parameters are ImageNet-C's where it defines the corruption, scaled from its
 
 from __future__ import annotations
 
+import io
+import threading
 import zlib
+from functools import lru_cache
 
 import numpy as np
 
@@ -72,26 +81,76 @@ def _gaussian_kernel(sigma: float) -> np.ndarray:
     return (k / k.sum()).astype(np.float32)
 
 
-def blur(x, sigma: float):
-    """Gaussian blur of a float batch (n, s, s, 3), sigma in pixels, reflect-padded."""
-    import tensorflow as tf
-
+@lru_cache(maxsize=32)
+def _blur_matrix(size: int, sigma: float) -> np.ndarray:
+    """(size, size) float32 matrix B with B @ column = the column blurred by a
+    Gaussian of ``sigma`` pixels, reflect-padded (edge not repeated): the same
+    linear map as padding with REFLECT and a valid convolution, as one GEMM."""
     k = _gaussian_kernel(sigma)
     r = len(k) // 2
-    size = int(x.shape[1])
     # Reflect padding needs the pad to be smaller than the side; clip it for tiny images.
     r_pad = min(r, size - 1)
-    k = k[r - r_pad : r + r_pad + 1]
-    k = k / k.sum()
-    x = tf.pad(x, [[0, 0], [r_pad, r_pad], [r_pad, r_pad], [0, 0]], mode="REFLECT")
-    kx = tf.constant(np.tile(k[None, :, None, None], (1, 1, 3, 1)))
-    ky = tf.constant(np.tile(k[:, None, None, None], (1, 1, 3, 1)))
-    x = tf.nn.depthwise_conv2d(x, kx, [1, 1, 1, 1], "VALID")
-    return tf.nn.depthwise_conv2d(x, ky, [1, 1, 1, 1], "VALID")
+    k = k[r - r_pad : r + r_pad + 1].astype(np.float64)
+    k /= k.sum()
+    m = np.zeros((size, size), np.float64)
+    rows = np.arange(size)
+    for t, w in enumerate(k):
+        j = rows + t - r_pad
+        j = np.where(j < 0, -j, j)
+        j = np.where(j >= size, 2 * (size - 1) - j, j)
+        np.add.at(m, (rows, j), w)
+    out = m.astype(np.float32)
+    out.setflags(write=False)
+    return out
 
 
-def corrupt(images, name: str, severity: int, seed: int, keys=None, *,
-            as_numpy: bool = True):
+def blur(x: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian blur of a float batch (n, s, s, 3), sigma in pixels, reflect-padded.
+
+    Two GEMMs per image with the blur matrix (rows, then columns) on a
+    channels-first copy: as fast as a separable depthwise convolution here for
+    any sigma, with no TensorFlow in the stage."""
+    b = _blur_matrix(int(x.shape[1]), float(sigma))
+    xc = np.ascontiguousarray(np.moveaxis(np.asarray(x, np.float32), 3, 1))
+    return np.ascontiguousarray(np.moveaxis(b @ xc @ b.T, 1, 3))
+
+
+_LAST_NOISE = threading.local()
+
+
+def _noise_pattern(seed: int, keys: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """Standard normal noise per item, shape (n, *shape), float32. The last pattern
+    is kept per thread, for the severities of the same images that follow, so
+    each item's pattern is drawn once."""
+    tag = (seed, keys.tobytes(), shape)
+    if getattr(_LAST_NOISE, "tag", None) == tag:
+        return _LAST_NOISE.pattern
+    seeds = _item_seeds(seed, "gaussian_noise", 0, keys)
+    # numpy's SFC64 seeded per item: 5x faster here than per-item stateless TF draws.
+    out = np.empty((len(keys), *shape), np.float32)
+    for i, (a, b) in enumerate(seeds):
+        out[i] = np.random.Generator(np.random.SFC64(int(a) << 32 | int(b))
+                                     ).standard_normal(shape, dtype=np.float32)
+    out.setflags(write=False)
+    _LAST_NOISE.tag, _LAST_NOISE.pattern = tag, out
+    return out
+
+
+def _jpeg(x: np.ndarray, quality: int) -> np.ndarray:
+    from PIL import Image
+
+    out = np.empty(x.shape, np.float32)
+    u8 = np.clip(np.rint(x), 0, 255).astype(np.uint8)
+    for i, im in enumerate(u8):
+        buf = io.BytesIO()
+        Image.fromarray(im).save(buf, "JPEG", quality=quality)
+        buf.seek(0)
+        with Image.open(buf) as decoded:
+            out[i] = np.asarray(decoded.convert("RGB"), np.float32)
+    return out
+
+
+def corrupt(images, name: str, severity: int, seed: int, keys=None) -> np.ndarray:
     """Apply corruption ``name`` at ``severity`` (1-5) to a batch.
 
     Parameters
@@ -106,51 +165,34 @@ def corrupt(images, name: str, severity: int, seed: int, keys=None, *,
         Item keys (:func:`audit.accumulators.item_keys`); with the seed they fix
         each item's random draws (noise, occlusion position). Default: the
         positions 0 .. n-1.
-    as_numpy : bool, default=True
-        False returns the TensorFlow tensor, which a compiled forward pass takes
-        without a round trip through host memory.
 
     Returns
     -------
-    ndarray (or tensor) of shape (n, s, s, 3), float32 in [0, 255].
+    ndarray of shape (n, s, s, 3), float32 in [0, 255].
     """
-    import tensorflow as tf
-
     check_corruptions([name])
     if severity not in (1, 2, 3, 4, 5):
         raise ConfigError(f"severity must be 1-5. Received `{severity=}`")
     v = PARAMETERS[name]["values"][severity - 1]
-    x = tf.cast(images, tf.float32)
-    n, size = int(x.shape[0]), int(x.shape[1])
-    if keys is None:
-        keys = np.arange(n, dtype=np.uint64)
-    seeds = _item_seeds(seed, name, severity, keys)
+    x = np.asarray(images, np.float32)
+    n, size = x.shape[0], x.shape[1]
+    keys = np.arange(n, dtype=np.uint64) if keys is None else np.asarray(keys, np.uint64)
     if name == "gaussian_noise":
-        # numpy's SFC64 seeded per item: 5x faster here than per-item stateless TF draws.
-        shape = tuple(int(d) for d in x.shape[1:])
-        noise = np.stack([np.random.Generator(np.random.SFC64(int(a) << 32 | int(b)))
-                          .standard_normal(shape, dtype=np.float32) for a, b in seeds]) \
-            if n else np.zeros((0, *shape), np.float32)
-        x = x + tf.constant(noise * np.float32(v * 255.0))
+        x = _noise_pattern(seed, keys, x.shape[1:]) * np.float32(v * 255.0) + x
     elif name == "gaussian_blur":
         x = blur(x, v * size / 224)
     elif name == "occlusion":
         side = max(1, int(round(v * size)))
         span = size - side + 1
-        corner = tf.constant(np.stack([seeds[:, 0] % span, seeds[:, 1] % span], 1), tf.int32)
-        r = tf.range(size)
-        rows = (r[None, :] >= corner[:, :1]) & (r[None, :] < corner[:, :1] + side)
-        cols = (r[None, :] >= corner[:, 1:]) & (r[None, :] < corner[:, 1:] + side)
-        mask = tf.cast(rows[:, :, None] & cols[:, None, :], tf.float32)[..., None]
-        x = x * (1 - mask) + 127.5 * mask
+        seeds = _item_seeds(seed, name, severity, keys)
+        x = x.copy()
+        for i, (r, c) in enumerate(zip(seeds[:, 0] % span, seeds[:, 1] % span)):
+            x[i, r : r + side, c : c + side] = 127.5
     elif name == "brightness":
-        x = x + v * 255.0
+        x = x + np.float32(v * 255.0)
     elif name == "contrast":
-        mean = tf.reduce_mean(x, axis=[1, 2, 3], keepdims=True)
-        x = (x - mean) * v + mean
+        mean = x.mean(axis=(1, 2, 3), keepdims=True, dtype=np.float64).astype(np.float32)
+        x = (x - mean) * np.float32(v) + mean
     elif name == "jpeg":
-        u8 = tf.cast(tf.clip_by_value(tf.round(x), 0, 255), tf.uint8)
-        x = tf.cast(tf.map_fn(lambda im: tf.image.adjust_jpeg_quality(im, int(v)), u8),
-                    tf.float32)
-    x = tf.clip_by_value(x, 0.0, 255.0)
-    return x.numpy() if as_numpy else x
+        x = _jpeg(x, int(v))
+    return np.clip(x, 0.0, 255.0, out=x if x is not images else None)

@@ -143,7 +143,7 @@ def _train_if_asked(config: dict, out_dir: Path, quiet: bool) -> str:
     return str(target)
 
 
-#: Calibration items the LiteRT engine is checked against Keras on (decoded first).
+#: Calibration items the LiteRT engine is checked against Keras on (the first ones).
 ENGINE_CHECK_ITEMS = 256
 
 
@@ -191,21 +191,70 @@ def _source_classes(config: dict) -> list[str]:
     return scan_folder(config["data"]["eval"])[0]
 
 
-def _check_images(cal_set, image_size: int, files: dict) -> np.ndarray:
-    """The first calibration items' pixels: what an engine is checked against Keras on."""
-    from model.items import decode_batch
-
-    n = min(len(cal_set.paths), ENGINE_CHECK_ITEMS)
-    return decode_batch(cal_set, np.arange(n), image_size, skip_bad=files["skip_bad"],
-                        max_pixels=files["max_pixels"])[0]
-
-
 def _engine_for(clf, config: dict, check_images: np.ndarray):
-    """The forward engine, checked on the first calibration items."""
+    """The forward engine, checked on ``check_images`` (for a deployed model)."""
     from model.engines import choose_engine
 
     return choose_engine(clf, config["run"]["engine"], check_images, int(config["batch_size"]),
                          float(config["run"]["engine_tolerance"]))
+
+
+def _score_calibration(cal_set, plan, engine, source: str, advance):
+    """The calibration split's scored batches (pixels dropped), and the pixels and raw
+    outputs of its first :data:`ENGINE_CHECK_ITEMS` items: what an engine is checked
+    against Keras on."""
+    parts, pixels, outputs, kept = [], [], [], 0
+    for s in stream(cal_set, np.arange(len(cal_set.paths)), plan, engine, source=source,
+                    corrupt=False, advance=advance):
+        take = min(len(s.ids), ENGINE_CHECK_ITEMS - kept)
+        if take > 0:
+            pixels.append(s.pixels[:take])
+            outputs.append((s.logits if engine.has_logits else s.proba)[:take])
+            kept += take
+        s.pixels = np.zeros((0,), np.uint8)  # the split can be large: keep no pixels
+        parts.append(s)
+    if not pixels:
+        size = plan.image_size
+        return parts, np.zeros((0, size, size, 3), np.uint8), np.zeros((0, len(plan.classes)))
+    return parts, np.concatenate(pixels), np.concatenate(outputs)
+
+
+def _calibration_engine(clf, config: dict, cal_set, plan, advance, warnings: list):
+    """Score the calibration split on the engine the audit will use; the engine, its
+    scored parts and the check pixels.
+
+    LiteRT, when it is a candidate, scores the split first, and its outputs on the
+    first items are compared with Keras' (:func:`model.engines.confirm_engine`),
+    so the check costs one Keras pass and no extra decode or LiteRT pass. If it
+    fails or disagrees, the split is scored again on Keras."""
+    from audit.errors import ConfigError, DataError
+    from model.engines import confirm_engine, engine_candidates, lite_failed
+
+    t = time.perf_counter()
+    engine, lite = engine_candidates(clf, config["run"]["engine"])
+    engine_s = time.perf_counter() - t
+    parts = None
+    if lite is not None:
+        plan.engine = "litert"
+        try:
+            parts, pixels, outputs = _score_calibration(cal_set, plan, lite, clf.path, advance)
+        except (ConfigError, DataError):
+            raise  # the data's fault, not the engine's
+        except Exception as exc:  # the interpreter (and NaN outputs) raise many types
+            engine = lite_failed(engine, exc)
+        else:
+            t = time.perf_counter()
+            engine = confirm_engine(engine, lite, pixels, outputs, plan.batch_size,
+                                    float(config["run"]["engine_tolerance"]))
+            engine_s += time.perf_counter() - t
+            if engine is not lite:
+                parts = None
+    if engine.record.get("fallback"):
+        warnings.append(f"forward engine: {engine.record['fallback']}; using keras")
+    plan.engine = engine.name
+    if parts is None:
+        parts, pixels, _ = _score_calibration(cal_set, plan, engine, clf.path, advance)
+    return engine, parts, pixels, engine_s
 
 
 def _load_deployed(config: dict, clf, check_images: np.ndarray):
@@ -276,24 +325,19 @@ def prepare(config: dict, out_dir: Path, *, quiet: bool = False, advance=None) -
     timings["load_s"] = time.perf_counter() - t0
 
     t = time.perf_counter()
-    check_images = _check_images(cal_set, clf.image_size, files)
-    engine = _engine_for(clf, config, check_images)
-    if engine.record.get("fallback"):
-        warnings.append(f"forward engine: {engine.record['fallback']}; using keras")
-    deployed = _load_deployed(config, clf, check_images) if config["model"]["deployed"] \
-        else None
-    timings["engine_s"] = time.perf_counter() - t
-
-    t = time.perf_counter()
     plan = Plan(classes=clf.classes, image_size=clf.image_size,
                 corruptions=list(config["robustness"]["corruptions"]),
                 severities=list(config["robustness"]["severities"]), seed=seed,
                 batch_size=bs, n_resamples=int(config["fairness"]["bootstrap"]),
                 calibration={}, group_columns=list(config["fairness"]["groups"]),
-                skip_bad=files["skip_bad"], max_pixels=files["max_pixels"],
-                engine=engine.name)
-    parts = list(stream(cal_set, np.arange(len(cal_set.paths)), plan, engine,
-                        source=clf.path, corrupt=False, advance=advance))
+                skip_bad=files["skip_bad"], max_pixels=files["max_pixels"])
+    engine, parts, check_images, engine_s = _calibration_engine(clf, config, cal_set, plan,
+                                                                advance, warnings)
+    t_dep = time.perf_counter()
+    deployed = _load_deployed(config, clf, check_images) if config["model"]["deployed"] \
+        else None
+    engine_s += time.perf_counter() - t_dep
+    timings["engine_s"] = engine_s
     keep = np.concatenate([p.positions for p in parts]) if parts else np.zeros(0, np.int64)
     warnings += bad_file_warnings([b for p in parts for b in p.bad])
     cal_set = cal_set.subset(keep)
@@ -304,7 +348,7 @@ def prepare(config: dict, out_dir: Path, *, quiet: bool = False, advance=None) -
         target_accuracy=float(cal_cfg["target_accuracy"]),
         min_calibration_items=int(cal_cfg["min_items"]))
     warnings += plan.calibration["warnings"]
-    timings["calibration_s"] = time.perf_counter() - t
+    timings["calibration_s"] = time.perf_counter() - t - engine_s
     return Prepared(config=config, clf=clf, data=data, eval_idx=eval_idx, cal_set=cal_set,
                     cal_folder=cal_folder, ood_data=ood_data, source=source, leakage=leakage,
                     plan=plan, engine=engine, deployed=deployed, cal_logits=cal_logits,
@@ -369,9 +413,9 @@ def stream(data, positions: np.ndarray, plan, engine, *, source: str, corrupt: b
            deployed=None, advance=None):
     """Scored batches of ``data`` at ``positions``, in order (a generator).
 
-    The stages of one batch: decode (4 threads) -> clean forward -> corrupted
-    forwards (each next corruption made on a worker thread meanwhile). The next
-    batch is decoded ahead, during this one's forward passes.
+    The stages of one batch: decode (4 threads) -> clean and corrupted forward
+    passes, on the engine's shares of the batch (one per core for LiteRT). The
+    next batch is decoded ahead, during this one's forward passes.
     """
     from concurrent.futures import ThreadPoolExecutor
 
@@ -379,8 +423,7 @@ def stream(data, positions: np.ndarray, plan, engine, *, source: str, corrupt: b
 
     advance = advance or (lambda n: None)
     batches = list(chunks(np.asarray(positions, np.int64), plan.batch_size))
-    with ThreadPoolExecutor(max_workers=1) as corrupt_pool, \
-            ThreadPoolExecutor(max_workers=4) as decode_pool, \
+    with ThreadPoolExecutor(max_workers=4) as decode_pool, \
             ThreadPoolExecutor(max_workers=1) as ahead:
         def decode(pos):
             return decode_stage(data, pos, plan, properties=corrupt, pool=decode_pool)
@@ -389,8 +432,7 @@ def stream(data, positions: np.ndarray, plan, engine, *, source: str, corrupt: b
         for b, pos in enumerate(batches):
             decoded = pending.result()
             pending = ahead.submit(decode, batches[b + 1]) if b + 1 < len(batches) else None
-            yield score_batch(data, pos, plan, engine.forward, engine.has_logits,
-                              source=source, corrupt=corrupt, pool=corrupt_pool,
+            yield score_batch(data, pos, plan, engine, source=source, corrupt=corrupt,
                               deployed=deployed, advance=advance, decoded=decoded)
 
 

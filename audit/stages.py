@@ -63,14 +63,13 @@ def chunks(positions: np.ndarray, batch_size: int) -> Iterator[np.ndarray]:
         yield positions[start : start + batch_size]
 
 
-def predict_logits(forward: Callable, has_logits: bool, images, source: str
-                   ) -> tuple[np.ndarray, np.ndarray]:
-    """(logits, probabilities) of one batch; ModelError when the outputs are not
-    finite (logits) or not probabilities (a softmax model)."""
+def as_logits(out, has_logits: bool, source: str) -> tuple[np.ndarray, np.ndarray]:
+    """(logits, probabilities) of a forward function's raw outputs; ModelError when they
+    are not finite (logits) or not probabilities (a softmax model)."""
     from audit.checks.calibration import softmax
     from model.predict import check_probabilities
 
-    out = np.asarray(forward(images), np.float32)
+    out = np.asarray(out, np.float32)
     if has_logits:
         if not np.all(np.isfinite(out)):
             check_probabilities(out, source)  # raises, naming the first bad item
@@ -81,40 +80,65 @@ def predict_logits(forward: Callable, has_logits: bool, images, source: str
     return logits, softmax(logits)
 
 
+def predict_logits(forward: Callable, has_logits: bool, images, source: str
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """(logits, probabilities) of one batch (:func:`as_logits` of ``forward(images)``)."""
+    return as_logits(forward(images), has_logits, source)
+
+
 def _corruption_jobs(plan: Plan) -> list[tuple[str, int]]:
     return [(name, sev) for name in plan.corruptions for sev in plan.severities]
 
 
-def _corrupt_job(pixels, keys, plan: Plan, job):
+def _score_share(share: slice, forward: Callable, pixels: np.ndarray, keys: np.ndarray,
+                 plan: Plan, jobs: list, step: int | None) -> tuple[np.ndarray, np.ndarray]:
+    """Raw clean outputs (m, k) and predicted classes under each job (J, m) of one share.
+
+    Each corruption is made ``step`` images at a time right before their forward
+    pass, so the images are still in this core's cache: corruptions are stateless
+    per item (:mod:`audit.corruptions`), so the cut changes nothing."""
     from audit.corruptions import corrupt
 
-    return corrupt(pixels, job[0], job[1], plan.seed, keys, as_numpy=False)
+    step = step or max(share.stop - share.start, 1)
+    clean, corrupted = [], []
+    for i in range(share.start, share.stop, step):
+        x, k = pixels[i : min(i + step, share.stop)], keys[i : min(i + step, share.stop)]
+        clean.append(np.asarray(forward(x), np.float32))
+        corrupted.append(np.stack([np.asarray(forward(corrupt(x, name, sev, plan.seed, k)))
+                                   .argmax(axis=1) for name, sev in jobs])
+                         if jobs else np.zeros((0, len(x)), np.int64))
+    if not clean:
+        return np.zeros((0, len(plan.classes)), np.float32), np.zeros((len(jobs), 0), np.int64)
+    return np.concatenate(clean), np.concatenate(corrupted, axis=1)
 
 
-def corrupted_predictions(forward: Callable, pixels: np.ndarray, keys: np.ndarray,
-                          plan: Plan, pool, advance: Callable[[int], None], pending=None
-                          ) -> dict[str, np.ndarray]:
-    """Predicted class under each corruption and severity, name -> (n_severities, n).
+def predict_batch(engine, pixels: np.ndarray, keys: np.ndarray, plan: Plan, *,
+                  corrupt: bool) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Raw clean outputs (n, k), and the predicted class under each corruption and
+    severity (name -> (n_severities, n)) when ``corrupt``.
 
-    The next corruption is computed on ``pool`` (one worker thread) while the
-    network runs on the current one: TensorFlow and LiteRT release the GIL, and
-    the forward pass alone does not keep both cores busy. ``pending`` is the first
-    job's future when the caller submitted it before the clean forward pass.
-    """
-    jobs = _corruption_jobs(plan)
+    The batch is cut into the engine's shares (one per core for LiteRT); each
+    share's clean and corrupted passes run on one worker thread. BLAS (the blur's
+    matrix products) is held to one thread meanwhile: the shares already use
+    every core, and its own pool would fight them (2x slower blur, measured)."""
+    from threadpoolctl import threadpool_limits
+
+    jobs = _corruption_jobs(plan) if corrupt else []
+    with threadpool_limits(1, user_api="blas"):
+        parts = engine.map_shares(
+            lambda share, forward: _score_share(share, forward, pixels, keys, plan, jobs,
+                                                engine.micro_batch), len(pixels))
+    if parts:
+        clean = np.concatenate([c for c, _ in parts])
+        pred = np.concatenate([p for _, p in parts], axis=1)
+    else:
+        clean = np.zeros((0, len(plan.classes)), np.float32)
+        pred = np.zeros((len(jobs), 0), np.int64)
     out = {name: np.zeros((len(plan.severities), len(pixels)), np.int64)
-           for name in plan.corruptions}
-    if not jobs or not len(pixels):
-        return out
-    if pending is None:
-        pending = pool.submit(_corrupt_job, pixels, keys, plan, jobs[0])
-    for k, (name, sev) in enumerate(jobs):
-        x = pending.result()
-        if k + 1 < len(jobs):
-            pending = pool.submit(_corrupt_job, pixels, keys, plan, jobs[k + 1])
-        out[name][plan.severities.index(sev)] = np.asarray(forward(x)).argmax(axis=1)
-        advance(len(pixels))
-    return out
+           for name in plan.corruptions} if corrupt else {}
+    for j, (name, sev) in enumerate(jobs):
+        out[name][plan.severities.index(sev)] = pred[j]
+    return clean, out
 
 
 @dataclass
@@ -143,12 +167,12 @@ def decode_stage(data, positions: np.ndarray, plan: Plan, *, properties: bool,
                    image_properties(pixels) if properties else {})
 
 
-def score_batch(data, positions: np.ndarray, plan: Plan, forward: Callable, has_logits: bool,
-                *, source: str, corrupt: bool, pool, decode_pool=None,
-                deployed: Callable | None = None, advance: Callable[[int], None] = lambda n: None,
+def score_batch(data, positions: np.ndarray, plan: Plan, engine, *, source: str,
+                corrupt: bool, decode_pool=None, deployed: Callable | None = None,
+                advance: Callable[[int], None] = lambda n: None,
                 decoded: Decoded | None = None) -> Scored:
-    """Score one batch of ``data``: clean, corrupted (``corrupt``), image properties and
-    perceptual hashes; the deployed model's probabilities too.
+    """Score one batch of ``data`` on ``engine``: clean, corrupted (``corrupt``), image
+    properties and perceptual hashes; the deployed model's probabilities too.
 
     ``decoded`` is :func:`decode_stage`'s result when a decode-ahead thread already
     read the files; else the batch is decoded here."""
@@ -160,20 +184,16 @@ def score_batch(data, positions: np.ndarray, plan: Plan, forward: Callable, has_
     positions = positions[decoded.ok]
     ids = [data.paths[i] for i in positions]
     keys = item_keys(ids)
-    jobs = _corruption_jobs(plan) if corrupt and len(pixels) else []
-    pending = pool.submit(_corrupt_job, pixels, keys, plan, jobs[0]) if jobs else None
-    logits, proba = predict_logits(forward, has_logits, pixels, source)
-    advance(len(pixels))
+    raw, corrupted = predict_batch(engine, pixels, keys, plan, corrupt=corrupt)
+    logits, proba = as_logits(raw, engine.has_logits, source)
+    advance(len(pixels) * (1 + len(_corruption_jobs(plan)) * corrupt))
     scored = Scored(
         positions=positions, ids=ids, keys=keys, paths=ids,
         sha256=[data.sha256[i] for i in positions] if data.sha256 else [""] * len(ids),
         labels=data.labels[positions], meta={c: [v[i] for i in positions]
                                              for c, v in data.meta.items()},
         pixels=pixels, logits=logits, proba=proba, phash=decoded.phash, bad=decoded.bad,
-        properties=decoded.properties)
-    if corrupt:
-        scored.corrupted = corrupted_predictions(forward, pixels, keys, plan, pool, advance,
-                                                 pending)
+        properties=decoded.properties, corrupted=corrupted)
     if deployed is not None:
         scored.deployed = deployed(pixels)
     return scored

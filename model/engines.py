@@ -4,8 +4,9 @@ An engine maps raw RGB pixels (n, s, s, 3) in [0, 255] to the model's logits
 (or its probabilities when it has no softmax to read under), float32, batch by
 batch. ``keras`` is the model in one ``tf.function``. ``litert`` is the same
 computation (preprocessing included) converted once to a float32 TFLite
-flatbuffer and run by LiteRT's interpreter with XNNPACK on every core, about
-3x faster on this kind of CPU. The flatbuffer is cached by the model's sha256
+flatbuffer and run by LiteRT's interpreter with XNNPACK, about 3x faster on
+this kind of CPU. Each core gets its own single-threaded interpreter and a
+share of every batch (:func:`litert_forward`). The flatbuffer is cached by the model's sha256
 in the user's cache folder, never beside the model.
 
 Before an audit uses ``litert``, :func:`check_agreement` compares it with
@@ -18,7 +19,10 @@ from __future__ import annotations
 
 import hashlib
 import os
+import threading
+import weakref
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -38,6 +42,18 @@ class Engine:
     forward: Callable
     has_logits: bool
     record: dict = field(default_factory=dict)
+
+    @property
+    def micro_batch(self) -> int | None:
+        """Images per forward call that suit this engine; None: any batch."""
+        return getattr(self.forward, "micro_batch", None)
+
+    def map_shares(self, fn: Callable[[slice, Callable], object], n: int) -> list:
+        """``fn(share, forward)`` over shares of a batch of ``n`` items, on the
+        engine's worker threads (:class:`Shares`), or as one share here."""
+        if isinstance(self.forward, Shares):
+            return self.forward.map(fn, n)
+        return [fn(slice(0, n), self.forward)]
 
 
 def cache_dir() -> Path:
@@ -126,17 +142,41 @@ def interpreter(path: Path, threads: int):
     return Interpreter(model_path=str(path), num_threads=threads)
 
 
-def litert_forward(path: Path, threads: int | None = None) -> Callable:
-    """A forward function over a TFLite flatbuffer (resized to each batch's size).
+#: Pixels per interpreter call: images per call = this // (side * side), at least 1.
+#: Measured here with the corruptions made in the same thread: the strong
+#: MobileNetV2 at 224 px runs ~15 % faster one image per call than 32 (its
+#: activations stay in the core's cache), a 96 px network ~50 % faster 4-5 per
+#: call than one (the per-call overhead).
+MICRO_BATCH_PIXELS = 224 * 224
+
+
+def micro_batch_for(side: int) -> int:
+    """Images per interpreter call for ``side`` x ``side`` inputs."""
+    return max(1, MICRO_BATCH_PIXELS // max(1, int(side)) ** 2)
+
+
+def interpreter_forward(path: Path, threads: int = 1, micro_batch: int = 1) -> Callable:
+    """One interpreter over a TFLite flatbuffer as a forward function (not thread-safe):
+    any batch size in, run in calls of ``micro_batch`` images (the last one
+    zero-padded, so the interpreter stays allocated for one shape).
 
     Raw pixels in [0, 255] go in; a uint8 or int8 input (a full-integer model) gets
     them rounded and quantised with the input's own scale and zero point, and an
     integer output is dequantised, so every flatbuffer returns float32 logits.
     """
-    interp = interpreter(path, threads or os.cpu_count() or 1)
+    interp = interpreter(path, threads)
     inp = interp.get_input_details()[0]
     out = interp.get_output_details()[0]
-    state = {"n": None}
+    state = {"shape": None}
+
+    def call(x: np.ndarray) -> np.ndarray:
+        if state["shape"] != x.shape:
+            interp.resize_tensor_input(inp["index"], x.shape, strict=False)
+            interp.allocate_tensors()
+            state["shape"] = x.shape
+        interp.set_tensor(inp["index"], x)
+        interp.invoke()
+        return interp.get_tensor(out["index"]).copy()
 
     def forward(pixels) -> np.ndarray:
         x = np.asarray(pixels, dtype=np.float32)
@@ -145,19 +185,91 @@ def litert_forward(path: Path, threads: int | None = None) -> Callable:
             info = np.iinfo(inp["dtype"])
             q = np.rint(x / (scale or 1.0) + zero)
             x = np.clip(q, info.min, info.max).astype(inp["dtype"])
-        if state["n"] != len(x):
-            interp.resize_tensor_input(inp["index"], x.shape, strict=False)
-            interp.allocate_tensors()
-            state["n"] = len(x)
-        interp.set_tensor(inp["index"], x)
-        interp.invoke()
-        y = interp.get_tensor(out["index"]).copy()
+        n = len(x)
+        if not n:
+            return np.zeros((0, int(out["shape"][-1])), np.float32)
+        if n % micro_batch:
+            pad = np.zeros((micro_batch - n % micro_batch, *x.shape[1:]), x.dtype)
+            x = np.concatenate([x, pad])
+        y = np.concatenate([call(x[i : i + micro_batch])
+                            for i in range(0, len(x), micro_batch)])[:n]
         if out["dtype"] != np.float32:
             scale, zero = out["quantization"]
             y = (y.astype(np.float32) - zero) * scale
         return y.astype(np.float32)
 
     return forward
+
+
+class Shares:
+    """Work over contiguous shares of a batch, one share per worker thread, each
+    thread with its own forward function; called on a whole batch it is a
+    forward function itself.
+
+    Measured here, one single-threaded LiteRT interpreter per core, each given a
+    share of the batch, beats one interpreter with an XNNPACK pool of the same
+    size as soon as other work shares the cores: a pool waits for its slowest
+    thread at every layer, a share only once per batch. :meth:`map` lets that
+    other work (corrupting the share's images) run in the same thread, right
+    before its forward pass, on images still in the core's cache.
+    """
+
+    def __init__(self, make_forward: Callable[[], Callable], workers: int,
+                 micro_batch: int | None):
+        self.workers = max(1, int(workers))
+        self.micro_batch = micro_batch  # images per forward call; None: a whole share
+        self._make = make_forward
+        self._local = threading.local()
+        self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="forward")
+        # The interpreters live in the pool's threads: end them with this object.
+        weakref.finalize(self, self._pool.shutdown, wait=False)
+
+    def _forward(self) -> Callable:
+        if not hasattr(self._local, "forward"):
+            self._local.forward = self._make()
+        return self._local.forward
+
+    def shares(self, n: int) -> list[slice]:
+        """Contiguous slices of ``range(n)``, one per worker, each a whole number of
+        micro-batches (but the last)."""
+        per = -(-n // self.workers)
+        if self.micro_batch:
+            per = max(self.micro_batch, -(-per // self.micro_batch) * self.micro_batch)
+        return [slice(i, min(i + per, n)) for i in range(0, n, max(per, 1))]
+
+    def map(self, fn: Callable[[slice, Callable], object], n: int) -> list:
+        """``fn(share, forward)`` for each share of ``n`` items, in share order."""
+        shares = self.shares(n)
+        return list(self._pool.map(lambda sl: fn(sl, self._forward()), shares))
+
+    def __call__(self, pixels) -> np.ndarray:
+        x = np.asarray(pixels)
+        parts = self.map(lambda sl, forward: forward(x[sl]), len(x))
+        return np.concatenate(parts) if parts else self._forward()(x)
+
+
+def keras_forward(forward: Callable) -> Shares:
+    """The compiled Keras forward function as :class:`Shares` of two halves (or one,
+    on one core). TensorFlow already spreads each call over the cores; two
+    threads let one half's corruptions run during the other's forward pass.
+    Pixels go in as float32 whatever their dtype, so the function is traced once."""
+    def as_float(pixels):
+        return forward(np.asarray(pixels, np.float32))
+
+    return Shares(lambda: as_float, min(2, os.cpu_count() or 1), None)
+
+
+def litert_forward(path: Path, threads: int | None = None,
+                   micro_batch: int | None = None) -> Shares:
+    """A forward function over a TFLite flatbuffer on ``threads`` cores (default all):
+    :class:`Shares` of single-threaded interpreters, called ``micro_batch`` images
+    at a time (default: :func:`micro_batch_for` the input's side). An item's
+    outputs do not depend on the share or the batch it falls in."""
+    if micro_batch is None:
+        shape = interpreter(path, 1).get_input_details()[0]["shape"]
+        micro_batch = micro_batch_for(int(shape[1]) if len(shape) == 4 else 224)
+    return Shares(lambda: interpreter_forward(path, 1, micro_batch),
+                  threads or os.cpu_count() or 1, micro_batch)
 
 
 def export_tflite(clf, representative: np.ndarray | None = None) -> tuple[bytes, bool]:
@@ -220,47 +332,81 @@ def build_engine(clf, name: str, threads: int | None = None) -> Engine:
                       info.get("output") == "logits")
     forward, has_logits = compiled_logits(clf.model, clf.preprocessing)
     if name == "keras":
-        return Engine("keras", forward, has_logits)
+        return Engine("keras", keras_forward(forward), has_logits)
     return Engine("litert", litert_forward(_converted(clf, has_logits), threads), has_logits)
 
 
-def choose_engine(clf, requested: str, check_images: np.ndarray, batch_size: int,
-                  tolerance: float = DEFAULT_TOLERANCE) -> Engine:
-    """The engine an audit runs on: ``litert`` when asked (or ``auto``) and it agrees.
+def engine_candidates(clf, requested: str) -> tuple[Engine, Engine | None]:
+    """(the engine to fall back on, the LiteRT engine still to be checked or None).
 
-    ``check_images`` are the calibration items: both engines score them and
-    must agree (:func:`check_agreement`); any failure falls back to Keras with
-    the reason recorded in ``Engine.record["fallback"]``.
-    """
-    from model.predict import compiled_logits, run_batches
+    A ``.tflite`` artifact has only LiteRT and nothing to compare with; ``keras``
+    asked, or a conversion that failed (the reason in the first engine's
+    ``record["fallback"]``), leaves nothing to check."""
+    from model.predict import compiled_logits
 
-    if clf.model is None:  # a .tflite artifact: LiteRT is the only engine, nothing to compare
+    if clf.model is None:
         info = clf.meta.get("tflite") or {}
         return Engine("litert", litert_forward(Path(clf.path)), info.get("output") == "logits",
                       {"requested": requested, "name": "litert", "artifact": "tflite",
                        "quantization": info.get("quantization"),
-                       "threads": os.cpu_count() or 1})
+                       "threads": os.cpu_count() or 1}), None
     forward, has_logits = compiled_logits(clf.model, clf.preprocessing)
-    keras_engine = Engine("keras", forward, has_logits, {"requested": requested,
-                                                         "name": "keras"})
+    keras_engine = Engine("keras", keras_forward(forward), has_logits,
+                          {"requested": requested, "name": "keras"})
     if requested == "keras":
-        return keras_engine
+        return keras_engine, None
     try:
         path = _converted(clf, has_logits)
         lite = litert_forward(path)
-        reference = run_batches(forward, check_images, batch_size)
-        candidate = run_batches(lite, check_images, batch_size)
     except Exception as exc:  # the converter and interpreter raise many unrelated types
-        reason = f"conversion to LiteRT failed ({type(exc).__name__}: {str(exc)[:120]})"
-        keras_engine.record["fallback"] = reason
-        return keras_engine
-    agreement = check_agreement(reference, candidate, tolerance)
+        keras_engine.record["fallback"] = (f"conversion to LiteRT failed "
+                                           f"({type(exc).__name__}: {str(exc)[:120]})")
+        return keras_engine, None
+    return keras_engine, Engine("litert", lite, has_logits, {
+        "requested": requested, "name": "litert", "flatbuffer": path.name,
+        "threads": os.cpu_count() or 1})
+
+
+def confirm_engine(keras_engine: Engine, lite: Engine, check_images: np.ndarray,
+                   lite_outputs: np.ndarray, batch_size: int,
+                   tolerance: float = DEFAULT_TOLERANCE) -> Engine:
+    """``lite`` if its outputs on ``check_images`` (n, s, s, 3) agree with Keras'
+    (:func:`check_agreement`), else ``keras_engine`` with the reason in
+    ``record["fallback"]``. ``lite_outputs`` (n, k) are what ``lite.forward``
+    returned for them, e.g. while it scored the calibration split."""
+    from model.predict import run_batches
+
+    reference = run_batches(keras_engine.forward, check_images, batch_size)
+    agreement = check_agreement(reference, lite_outputs, tolerance)
     if not agreement["agrees"]:
         keras_engine.record.update(agreement=agreement, fallback=(
             f"LiteRT disagreed with Keras on the calibration items ({agreement['argmax_equal']}"
             f" of {agreement['n']} same class, largest difference "
             f"{agreement['max_abs_diff']:.2g} > {tolerance:g})"))
         return keras_engine
-    return Engine("litert", lite, has_logits, {
-        "requested": requested, "name": "litert", "agreement": agreement,
-        "flatbuffer": path.name, "threads": os.cpu_count() or 1})
+    lite.record["agreement"] = agreement
+    return lite
+
+
+def lite_failed(keras_engine: Engine, exc: Exception) -> Engine:
+    """``keras_engine``, recording that LiteRT raised ``exc`` on the check items."""
+    keras_engine.record["fallback"] = (f"LiteRT failed on the calibration items "
+                                       f"({type(exc).__name__}: {str(exc)[:120]})")
+    return keras_engine
+
+
+def choose_engine(clf, requested: str, check_images: np.ndarray, batch_size: int,
+                  tolerance: float = DEFAULT_TOLERANCE) -> Engine:
+    """The engine an audit runs on: ``litert`` when asked (or ``auto``) and it agrees
+    with Keras on ``check_images`` (:func:`confirm_engine`); any failure falls back to
+    Keras with the reason recorded in ``Engine.record["fallback"]``."""
+    from model.predict import run_batches
+
+    primary, lite = engine_candidates(clf, requested)
+    if lite is None:
+        return primary
+    try:
+        candidate = run_batches(lite.forward, check_images, batch_size)
+    except Exception as exc:  # the interpreter raises many unrelated types
+        return lite_failed(primary, exc)
+    return confirm_engine(primary, lite, check_images, candidate, batch_size, tolerance)

@@ -87,6 +87,46 @@ def test_audit_numbers_do_not_depend_on_the_engine(tmp_path, tiny_model_file):
     assert np.abs(la - lk).max() <= a["model"]["engine"]["agreement"]["tolerance"]
 
 
+def test_an_audit_whose_litert_disagrees_is_rescored_on_keras(tmp_path, tiny_model_file):
+    """LiteRT scores the calibration split first; when the check on it fails, the split is
+    scored again on Keras, so nothing LiteRT computed reaches the results."""
+    data = make_folder(tmp_path / "data", per_class=6, seed=8)
+    outs = {}
+    for name, run in (("strict", '[run]\nengine = "auto"\nengine_tolerance = 0.0\n'),
+                      ("keras", '[run]\nengine = "keras"\n')):
+        cfg = tmp_path / f"{name}.toml"
+        cfg.write_text(run + '[robustness]\ncorruptions = ["occlusion"]\nseverities = [2]\n')
+        assert main(["run", "--config", str(cfg), "--model", str(tiny_model_file), "--data",
+                     str(data), "--out", str(tmp_path / name), *FAST]) == 0
+        outs[name] = load_with_items(tmp_path / name)
+    strict, keras = outs["strict"], outs["keras"]
+    assert strict["model"]["engine"]["name"] == "keras"
+    assert "LiteRT disagreed with Keras" in strict["model"]["engine"]["fallback"]
+    assert any("forward engine: LiteRT disagreed" in w for w in strict["warnings"])
+    for key in ("temperature", "reject_threshold"):
+        assert strict["checks"]["calibration"][key] == keras["checks"]["calibration"][key]
+    cal = [i["logits"] for i in strict["items"] if i["split"] == "calibration"]
+    assert cal == [i["logits"] for i in keras["items"] if i["split"] == "calibration"]
+
+
+def test_shares_cut_a_batch_without_changing_any_item(tiny_model_file):
+    """An item's outputs do not depend on the share, the micro-batch or the batch it is in."""
+    from model.engines import litert_forward
+
+    clf = load_classifier(str(tiny_model_file))
+    engine = choose_engine(clf, "litert", _images(), 8)
+    path = cache_dir() / engine.record["flatbuffer"]
+    images = np.concatenate([_images(4), _images(5)])[:23]  # not a multiple of anything
+    whole = litert_forward(path, 1, 1)(images)
+    for threads, micro in ((2, 4), (3, 5), (2, 1)):
+        forward = litert_forward(path, threads, micro)
+        assert forward.shares(23)[-1].stop == 23
+        np.testing.assert_allclose(forward(images), whole, atol=1e-5)
+        np.testing.assert_allclose(np.concatenate([forward(images[:7]), forward(images[7:])]),
+                                   whole, atol=1e-5)
+    assert litert_forward(path, 2)(images[:0]).shape == (0, whole.shape[1])
+
+
 def test_export_then_audit_the_tflite_and_the_int8_artifact(tmp_path, tiny_model_file):
     from bs4 import BeautifulSoup
 
