@@ -18,6 +18,7 @@ apart by compare and never called better or worse.
 from __future__ import annotations
 
 import difflib
+import math
 import re
 from dataclasses import dataclass
 
@@ -263,8 +264,9 @@ def _segment_regex(segment: str) -> re.Pattern:
     pos = 0
     for m in _PLACEHOLDER.finditer(segment):
         parts.append(re.escape(segment[pos:m.start()]))
-        parts.append({"class": r"[^.]+", "corruption": f"(?:{_corruptions()})",
-                      "s": "[1-5]", "column": r"[^.]+", "group": _group_regex()}[m.group(1)])
+        value = {"class": r"[^.]+?", "corruption": f"(?:{_corruptions()})",
+                 "s": "[1-5]", "column": r"[^.]+", "group": _group_regex()}[m.group(1)]
+        parts.append(f"(?P<{m.group(1)}>{value})")
         pos = m.end()
     parts.append(re.escape(segment[pos:]))
     return re.compile("".join(parts) + r"\Z")
@@ -287,6 +289,21 @@ def _matches(path: str, pattern: str, wildcard: bool = True) -> bool:
 def lookup(path: str) -> Metric | None:
     """The catalogue entry a concrete or wildcard path belongs to, or None."""
     return next((m for m in CATALOGUE if _matches(path, m.pattern)), None)
+
+
+def label_for(path: str) -> str:
+    """The catalogue label of a concrete path with its placeholders filled in
+    (``sim.seed_plastic_proxy`` -> "seed proxy of the paper's plastic bin"); the path
+    itself when the catalogue has no entry."""
+    metric = lookup(path)
+    if metric is None:
+        return path
+    label = metric.label
+    for seg, pat in zip(path.split("."), metric.pattern.split(".")):
+        m = _segment_regex(pat).match(seg)
+        for name, value in (m.groupdict() if m else {}).items():
+            label = label.replace(f"<{name}>", value.replace("_", " "))
+    return label
 
 
 def display_name(pattern: str) -> str:
@@ -331,7 +348,18 @@ def format_value(value, unit: str) -> str:
     if unit in ("count", "bits") and float(value).is_integer():
         return f"{int(value)}"
     suffix = "" if unit in ("1", "ratio", "count", "bits") else f" {unit}"
-    return f"{value:.4g}{suffix}"
+    return f"{_sig4(value)}{suffix}"
+
+
+def _sig4(value: float) -> str:
+    """4 significant digits without an exponent in the range a reader meets
+    (41028.7 -> "41030", 0.0123 -> "0.0123"); an exponent only beyond it."""
+    if value == 0 or not math.isfinite(value) or not 1e-4 <= abs(value) < 1e9:
+        return f"{value:.4g}"
+    digits = 3 - math.floor(math.log10(abs(value)))
+    rounded = round(value, digits)
+    return f"{rounded:.{max(digits, 0)}f}".rstrip("0").rstrip(".") if digits > 0 \
+        else f"{rounded:.0f}"
 
 
 def format_metric(path: str, value) -> str:

@@ -3,36 +3,49 @@
 from __future__ import annotations
 
 
-def _pct(x) -> str:
-    return "n/a" if x is None else f"{100 * x:.1f}%"
-
-
 def summary_table(results: dict) -> str:
-    """A few headline numbers, read from results.json only."""
+    """A few headline numbers, read from results.json only, each with the metric
+    catalogue's label, unit and format (:mod:`audit.metrics`), as in the report."""
+    from audit.metrics import format_metric, lookup
+
     c = results["checks"]
-    perf, fair, cal, rob = c["performance"], c["fairness"], c["calibration"], c["robustness"]
+    space = {**c, "sim": (results.get("sim") or {}).get("summary")}
+
+    def value(path: str):
+        node = space
+        for part in path.split("."):
+            node = node.get(part) if isinstance(node, dict) else None
+        return node
+
+    def value_of(path: str) -> str:
+        return format_metric(path, value(path))
+
+    def row(path: str, extra: str = "") -> tuple[str, str]:
+        return lookup(path).label, value_of(path) + extra
+
+    perf, fair = c["performance"], c["fairness"]
     ci = perf["ci"].get("accuracy") or [None, None]
     rows = [
-        ("items evaluated", str(perf["n_items"])),
-        ("accuracy", f"{_pct(perf['accuracy'])} (95% CI {_pct(ci[0])}-{_pct(ci[1])})"),
-        ("balanced accuracy", _pct(perf["balanced_accuracy"])),
-        ("macro-F1", _pct(perf["macro_f1"])),
-        ("worst-class recall", f"{fair['worst_class']} {_pct(fair['worst_recall'])}"),
-        ("recall ratio (min/max)", f"{fair['recall_ratio']:.3f}" if fair["recall_ratio"]
-         is not None else "n/a"),
-        ("ECE before / after T", f"{cal['ece']:.3f} / {cal['ece_after']:.3f} "
-         f"(T={cal['temperature']:.2f})"),
-        ("review threshold", f"{cal['reject_threshold']:.3f} -> coverage "
-         f"{_pct(cal['coverage_at_threshold'])}, accuracy {_pct(cal['accuracy_at_threshold'])}"),
-        ("mean corruption acc.", _pct(rob["mean_corruption_accuracy"])),
+        row("performance.n_items"),
+        row("performance.accuracy", f" (95 % CI {format_metric('performance.accuracy', ci[0])}"
+                                    f" - {format_metric('performance.accuracy', ci[1])})"),
+        row("performance.balanced_accuracy"),
+        row("performance.macro_f1"),
+        ("worst-class recall", f"{fair['worst_class']} "
+                               f"{format_metric('performance.accuracy', fair['worst_recall'])}"),
+        row("fairness.recall_ratio"),
+        ("ECE before / after scaling",
+         f"{value_of('calibration.ece')} / {value_of('calibration.ece_after')} "
+         f"(T = {value_of('calibration.temperature')})"),
+        row("calibration.reject_threshold",
+            f" -> {value_of('calibration.coverage_at_threshold')} sorted automatically at "
+            f"{value_of('calibration.accuracy_at_threshold')}"),
+        row("robustness.mean_corruption_accuracy"),
     ]
     if c.get("ood"):
-        rows.append(("OOD AUROC (MSP)", f"{c['ood']['auroc']:.3f}"))
+        rows.append(row("ood.auroc"))
     if results.get("sim"):
-        s = results["sim"].get("summary", {})
-        rows.append(("arm violations", str(s.get("violations"))))
-        rows.append(("energy per pick", f"{s['energy_per_pick_j']:.1f} J" if
-                     s.get("energy_per_pick_j") is not None else "n/a"))
+        rows += [row("sim.violations"), row("sim.energy_per_pick_j")]
     leak = c.get("leakage") or {}
     if leak.get("status") in ("complete", "partial"):
         n = leak["counts"]

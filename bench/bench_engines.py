@@ -22,17 +22,27 @@ from _common import TRASHNET, subset
 
 
 def raw_rates(model_path: str, images_dir: Path) -> dict[str, float]:
+    """img/s of each way to run the model on the same 512 images, batch 32."""
     from model.data import load_dataset
-    from model.engines import choose_engine
+    from model.engines import choose_engine, interpreter_forward, keras_forward, micro_batch_for
     from model.predict import compiled_logits, run_batches
     from model.store import load_classifier
 
     clf = load_classifier(model_path)
     images = load_dataset(images_dir, clf.image_size, classes=clf.classes).images[:512]
     lite = choose_engine(clf, "litert", images[:64], 32)
-    engines = [(f"{lite.name} ({lite.record.get('quantization') or 'float32'})", lite.forward)]
+    kind = lite.record.get("quantization") or "float32"
+    path = Path(lite.record.get("flatbuffer") and _cached(lite.record["flatbuffer"]) or
+                clf.path)
+    engines = [
+        (f"litert {kind}, one interpreter, XNNPACK 2 threads", interpreter_forward(path, 2, 32)),
+        (f"litert {kind}, the audit's engine (a single-threaded interpreter per core, "
+         f"{micro_batch_for(clf.image_size)} image(s) per call)", lite.forward)]
     if clf.model is not None:  # a .tflite artifact has no Keras engine to compare with
-        engines.insert(0, ("keras", compiled_logits(clf.model, clf.preprocessing)[0]))
+        compiled = compiled_logits(clf.model, clf.preprocessing)[0]
+        engines[:0] = [("keras, one tf.function", compiled),
+                       ("keras, the audit's engine (two half-batch threads)",
+                        keras_forward(compiled))]
     rates = {}
     for name, forward in engines:
         run_batches(forward, images[:64], 32)  # trace / allocate
@@ -40,6 +50,12 @@ def raw_rates(model_path: str, images_dir: Path) -> dict[str, float]:
         run_batches(forward, images, 32)
         rates[name] = len(images) / (time.perf_counter() - t)
     return rates
+
+
+def _cached(name: str) -> Path:
+    from model.engines import cache_dir
+
+    return cache_dir() / name
 
 
 def audit_times(model_path: str) -> dict:
@@ -75,8 +91,8 @@ def main() -> None:
         images_dir = subset(Path(tmp) / "imgs", 520)
         for m in args.models:
             rates = raw_rates(m, images_dir)
-            print(f"{Path(m).name}: raw img/s " + ", ".join(f"{k} {v:.1f}" for k, v in
-                                                              rates.items()))
+            for k, v in rates.items():
+                print(f"{Path(m).name}: {k}: {v:.1f} img/s")
     if args.audit:
         for m in [m for m in args.models if not m.endswith(".tflite")]:
             a = audit_times(m)

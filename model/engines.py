@@ -142,17 +142,16 @@ def interpreter(path: Path, threads: int):
     return Interpreter(model_path=str(path), num_threads=threads)
 
 
-#: Pixels per interpreter call: images per call = this // (side * side), at least 1.
-#: Measured here with the corruptions made in the same thread: the strong
-#: MobileNetV2 at 224 px runs ~15 % faster one image per call than 32 (its
-#: activations stay in the core's cache), a 96 px network ~50 % faster 4-5 per
-#: call than one (the per-call overhead).
-MICRO_BATCH_PIXELS = 224 * 224
-
-
 def micro_batch_for(side: int) -> int:
-    """Images per interpreter call for ``side`` x ``side`` inputs."""
-    return max(1, MICRO_BATCH_PIXELS // max(1, int(side)) ** 2)
+    """Images per interpreter call for ``side`` x ``side`` inputs.
+
+    Measured here (2 cores, the corruptions made in the same threads): MobileNetV2
+    at 224 px runs fastest one image per call (~15 % over 32: its activations stay
+    in the core's cache); at 128 px four per call; the 96 px tiny model sixteen
+    (below that size the per-call overhead dominates)."""
+    if side >= 192:
+        return 1
+    return 4 if side >= 112 else 16
 
 
 def interpreter_forward(path: Path, threads: int = 1, micro_batch: int = 1) -> Callable:

@@ -11,9 +11,9 @@ import json
 import re
 from collections.abc import Callable
 
-from audit.metrics import format_value
+from audit.metrics import format_metric, format_value, lookup
 from audit.summary import verdict_line
-from reports import charts
+from reports import charts, findings
 
 #: Seed paper numbers the report checks.
 SEED_VAL_ACCURACY = 0.805
@@ -22,20 +22,6 @@ SEED_PLASTIC_PROXY = 8.62
 SEED_SAVING = (0.25, 0.30)
 
 _SECRET = re.compile(r"(token|secret|password|passwd|api[_-]?key)", re.I)
-
-REGULATORY = [
-    ("EU AI Act Art. 13 (transparency, instructions for use)",
-     "Model card, performance per class with intervals, known limits (weak slices, OOD), "
-     "reproducibility"),
-    ("EU AI Act Art. 15 (accuracy, robustness, cybersecurity)",
-     "Performance, robustness under corruption, calibration and review threshold, "
-     "safe-mode model loading"),
-    ("ISO/IEC TR 24027 (bias in AI systems)",
-     "Fairness across material classes, class imbalance, weak slices"),
-    ("ISO/IEC TR 24029-1 (robustness of neural networks)",
-     "Robustness: corruption accuracy, flip rate, CE; out-of-distribution detection"),
-]
-
 
 def _redact(obj):
     if isinstance(obj, dict):
@@ -49,8 +35,9 @@ def pct(x) -> str:
     return "n/a" if x is None else f"{100 * x:.1f} %"
 
 
-def num(x, digits: int = 3) -> str:
-    return "n/a" if x is None else f"{x:.{digits}f}"
+def num(x) -> str:
+    """A plain number at 4 significant digits at most (the report's rule)."""
+    return "n/a" if x is None else f"{x:.4g}"
 
 
 def _interval(ci) -> str:
@@ -119,15 +106,20 @@ def _claims(results: dict) -> list[dict]:
     return out
 
 
-def _layout_rows(opt: dict | None) -> dict | None:
-    """The layout optimisation as table rows (class, given slot, optimised slot)."""
+def _layout_rows(opt: dict | None, n_picks: int | None = None) -> dict | None:
+    """The layout optimisation as table rows (class, given slot, optimised slot); the
+    measured totals also per pick (``n_picks`` replayed), to set beside the model's."""
     if not opt:
         return None
+    per_pick = {k: format_value(v / n_picks, "J") if n_picks else "n/a"
+                for k, v in opt["measured_energy_total_j"].items()}
     return {
+        "measured_per_pick": per_pick,
         "rows": [{"cls": c, "slot": slot, "freq": pct(opt["frequencies"].get(c))}
                  for c, slot in opt["assignment"].items()],
-        "expected": {k: num(v, 1) for k, v in opt["expected_energy_per_pick_j"].items()},
-        "measured": {k: num(v, 0) for k, v in opt["measured_energy_total_j"].items()},
+        "expected": {k: num(v) for k, v in opt["expected_energy_per_pick_j"].items()},
+        "measured": {k: format_value(v / 1000, "kJ")
+                     for k, v in opt["measured_energy_total_j"].items()},
         "saving": pct(opt["measured_saving"]),
         "method": opt["method"],
         "violations": opt["optimised_violations"],
@@ -175,13 +167,13 @@ def _deployment_context(dep: dict | None) -> dict | None:
 
 def _sim_row(key: str, value) -> dict:
     """A sim summary value with the catalogue's label and unit."""
-    from audit.metrics import format_value, lookup
+    from audit.metrics import label_for
 
     metric = lookup(f"sim.{key}")
     if metric is None:
         return {"name": key.replace("_", " "),
                 "value": f"{value:.4g}" if isinstance(value, float) else value}
-    return {"name": metric.label, "value": format_value(value, metric.unit)}
+    return {"name": label_for(f"sim.{key}"), "value": format_value(value, metric.unit)}
 
 
 def _sim_interval_rows(sim: dict) -> list[dict]:
@@ -203,6 +195,27 @@ def _sim_interval_rows(sim: dict) -> list[dict]:
     rows += [row(c, per_class[c], iv.get("per_class", {}).get(c) or {})
              for c in per_class if per_class[c].get("cycle_time_s")]
     return rows
+
+
+#: The unit of each kind of safety violation's value and limit.
+_VIOLATION_UNITS = {"joint velocity": "rad/s", "joint torque": "N·m",
+                    "joint position limit": "rad", "TCP speed": "m/s",
+                    "unreachable / failed move": "m"}
+
+
+def _violation_row(v: dict, items: dict) -> dict:
+    """A safety violation with its item named and its numbers in their unit."""
+    unit = _VIOLATION_UNITS.get(v["kind"], "")
+    item = items.get(v.get("item_id")) if v.get("item_id") is not None else None
+    name = f"{item['path']} (true {item['true']}, routed as {item['pred']})" if item else (
+        "the cell layout" if v.get("item_id") is None else str(v["item_id"]))
+    joint = v.get("joint")
+    if unit:
+        value, limit = (f"{v['value']:.4g} {unit}", f"{v['limit']:.4g} {unit}")
+    else:  # a collision: contact or none
+        value, limit = "contact", "no contact"
+    return {"item": name, "kind": v["kind"], "joint": "" if joint is None else f"joint {joint}",
+            "value": value, "limit": limit}
 
 
 def _span(ci) -> str:
@@ -236,7 +249,8 @@ def _group_sections(groups: dict | None) -> list[dict]:
                          f"difference {pct(entry['recall_difference'])}"
                          if entry["worst_recall_class"] else
                          "n/a (no class has two groups large enough)")],
-            "chart": charts.metric_bars(per_group, "accuracy", f"Accuracy by {column}"),
+            "chart": charts.metric_bars(per_group, "accuracy", f"Accuracy by {column}",
+                                        ylabel="accuracy (share)", xlabel=column),
         })
     return out
 
@@ -244,7 +258,7 @@ def _group_sections(groups: dict | None) -> list[dict]:
 def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
     """Everything the template shows, as plain strings, numbers and data URIs."""
     c = results["checks"]
-    perf, fair, rob, cal = c["performance"], c["fairness"], c["robustness"], c["calibration"]
+    perf, rob, cal = c["performance"], c["robustness"], c["calibration"]
     classes = results["model"]["classes"]
     model = results["model"]
     gate = results.get("gate")
@@ -256,31 +270,19 @@ def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
         for name, r in c["per_class"].items()
     ]
     headline = [
-        {"name": k.replace("_", " "), "value": pct(perf[k]), "ci": _interval(perf["ci"].get(k))}
+        {"name": lookup(f"performance.{k}").label, "value": pct(perf[k]),
+         "ci": _interval(perf["ci"].get(k))}
         for k in ("accuracy", "balanced_accuracy", "macro_f1", "top2_accuracy")
     ]
     if perf.get("train_val_gap") is not None:
         headline.append({"name": "train - validation gap (training history)",
                          "value": pct(perf["train_val_gap"]), "ci": ""})
-    fairness_rows = [
-        {"name": f"{m} difference (max - min)", "value": num(fair[f"{m}_difference"])}
-        for m in ("recall", "precision", "f1")
-    ] + [
-        {"name": f"{m} ratio (min / max)", "value": num(fair[f"{m}_ratio"])}
-        for m in ("recall", "precision", "f1")
-    ] + [
-        {"name": "worst class (recall)", "value": f"{fair['worst_class']} "
-                                                  f"({pct(fair['worst_recall'])})"},
-        {"name": "evaluation imbalance (largest / smallest)",
-         "value": num(fair["eval_imbalance_ratio"], 2)},
-        {"name": "training imbalance (largest / smallest)",
-         "value": num(fair.get("train_imbalance_ratio"), 2)},
-    ]
+    fairness_rows = _fairness_rows(results)
     rob_rows = []
     for name in rob["corruption_names"]:
         e = rob[name]
         rob_rows.append({
-            "name": name, "parameter": rob["parameters"][name]["parameter"],
+            "name": name.replace("_", " "), "parameter": rob["parameters"][name]["parameter"],
             "param_values": ", ".join(str(v) for v in rob["parameters"][name]["values"]),
             "accuracies": [pct(e[f"severity_{s}"]["accuracy"]) for s in rob["severities"]],
             "flip": pct(sum(e[f"severity_{s}"]["flip_rate"] for s in rob["severities"])
@@ -303,8 +305,12 @@ def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
         if w["id"] in items
     ]
     cal_rows = [
-        {"name": k, "before": num(cal["before"][k], 4), "after": num(cal["after"][k], 4)}
-        for k in ("ece", "mce", "classwise_ece", "brier", "nll")
+        {"name": name, "before": format_metric(f"calibration.before.{k}", cal["before"][k]),
+         "after": format_metric(f"calibration.after.{k}", cal["after"][k])}
+        for k, name in (("ece", "expected calibration error (ECE)"),
+                        ("mce", "maximum calibration error (MCE)"),
+                        ("classwise_ece", "class-wise ECE"), ("brier", "Brier score"),
+                        ("nll", "negative log-likelihood (nats per item)"))
     ]
     ood = c.get("ood")
     sim = results.get("sim")
@@ -314,7 +320,7 @@ def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
         per_class_e = sim.get("per_class", {})
         sim_ctx = {
             "summary": [_sim_row(k, v) for k, v in summ.items()],
-            "violations": sim.get("violations", [])[:50],
+            "violations": [_violation_row(v, items) for v in sim.get("violations", [])[:50]],
             "n_violations": summ.get("violations", len(sim.get("violations", []))),
             "intervals": _sim_interval_rows(sim),
             "mode": sim.get("mode", "full"), "distinct_cycles": sim.get("distinct_cycles"),
@@ -323,14 +329,12 @@ def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
             "extremes": sim.get("extremes"),
             "contamination": [{"bin": b, "value": pct(v)}
                               for b, v in (sim.get("contamination") or {}).items()],
-            "layout": _layout_rows(sim.get("layout_optimisation")),
+            "layout": _layout_rows(sim.get("layout_optimisation"),
+                                   sim.get("n_moves", len(sim.get("moves", []))) or None),
             "top_view": charts.top_view(sim["bins"], sim.get("paths", []), sim["pick"])
             if sim.get("bins") else None,
-            "energy_chart": charts.bars(list(per_class_e),
-                                        [per_class_e[k].get("energy_per_pick_j")
-                                         for k in per_class_e],
-                                        "Mechanical energy per pick by true class",
-                                        "J") if per_class_e else None,
+            "energy_chart": charts.per_class_sim(per_class_e, classes) if per_class_e
+            else None,
         }
     data = results["data"]
     config_text = json.dumps(_redact(results["config"]), indent=1, ensure_ascii=False)
@@ -381,8 +385,12 @@ def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
         "charts": {
             "cm_counts": charts.confusion(perf["confusion_matrix"], normalised=False),
             "cm_norm": charts.confusion(perf["confusion_matrix"], normalised=True),
-            "recall": charts.per_class_bars(c["per_class"], "recall"),
-            "severity": charts.severity_curves(rob) if rob["corruption_names"] else None,
+            "recall": charts.per_class_bars(c["per_class"], "recall",
+                                            floor=findings.gate_limit(results, "per_class.")),
+            "severity": charts.severity_curves(rob, findings.robustness_floor(results))
+            if rob["corruption_names"] else None,
+            "shares": charts.prediction_shares(rob, classes, _true_share(c["per_class"]))
+            if rob["corruption_names"] else None,
             "class_corruption": charts.class_corruption_heatmap(rob, classes)
             if rob["corruption_names"] else None,
             "reliability": charts.reliability(cal["before"]["reliability"],
@@ -426,5 +434,53 @@ def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
             "created_at": results["created_at"], "finished_at": results["finished_at"],
             "config": config_text,
         },
-        "regulatory": REGULATORY,
+        "regulatory": findings.regulatory_status(results),
+        "findings": findings.key_findings(results),
+        "leads": findings.section_leads(results),
     }
+
+
+def _true_share(per_class: dict) -> dict[str, float]:
+    total = sum(r["support"] for r in per_class.values()) or 1
+    return {c: r["support"] / total for c, r in per_class.items()}
+
+
+#: Fairness metrics shown, with how to read them.
+_FAIRNESS = (
+    ("recall_ratio", "worst class recall / best class recall: 1 is equal treatment"),
+    ("recall_difference", "best minus worst class recall"),
+    ("precision_ratio", "worst / best precision: low means one stream is polluted by others"),
+    ("precision_difference", "best minus worst class precision"),
+    ("f1_ratio", "worst / best F1"),
+    ("f1_difference", "best minus worst F1"),
+    ("eval_imbalance_ratio", "largest / smallest class in the audited items"),
+    ("train_imbalance_ratio", "largest / smallest class in the training data"),
+)
+
+
+def _fairness_rows(results: dict) -> list[dict]:
+    """Each fairness number with its catalogue label, unit, the gate's limit on it and
+    its reading."""
+    from audit.metrics import lookup
+
+    fair = results["checks"]["fairness"]
+    limits = {r["metric"]: r for r in (results.get("gate") or {}).get("rules") or []
+              if r.get("kind", "absolute") == "absolute"}
+    rows = []
+    for key, reading in _FAIRNESS:
+        if key not in fair:
+            continue
+        path = f"fairness.{key}"
+        metric = lookup(path)
+        unit = metric.unit if metric else "1"
+        rule = limits.get(path)
+        rows.append({"name": metric.label if metric else key.replace("_", " "),
+                     "value": format_value(fair[key], unit),
+                     "limit": f"{rule['op']} {format_value(rule['limit'], unit)} "
+                              f"({rule['status']})" if rule else "no rule",
+                     "reading": reading})
+    worst = fair.get("worst_class")
+    rows.insert(0, {"name": "worst class (recall)",
+                    "value": f"{worst} ({pct(fair.get('worst_recall'))})" if worst else "n/a",
+                    "limit": "", "reading": "the class that sets the line's contamination"})
+    return rows

@@ -268,3 +268,158 @@ def test_report_in_a_real_browser(hostile_audit, tmp_path):
     assert "broken=0" in title and "errors=0" in title, title
     assert int(title.split("images=")[1].split()[0]) >= 8
 
+
+
+#: Probe run in the page: elements wider than the viewport, and (with #print in the URL) the
+#: print stylesheet applied as if on screen at an A4 page's printable width.
+LAYOUT_PROBE = """<script>
+window.addEventListener('load', () => {
+  if (location.hash === '#print') {
+    for (const sheet of document.styleSheets) {
+      for (const rule of [...sheet.cssRules]) {
+        if (rule.media && rule.media.mediaText.includes('print')) {
+          for (const inner of rule.cssRules) sheet.insertRule(inner.cssText, sheet.cssRules.length);
+        }
+      }
+    }
+  }
+  const width = document.documentElement.clientWidth;
+  const wide = [...document.body.querySelectorAll('*')].filter(e => {
+    const r = e.getBoundingClientRect();
+    return r.width > 0 && r.right > width + 1;
+  }).map(e => e.tagName + (e.id ? '#' + e.id : '') + ' '
+             + Math.round(e.getBoundingClientRect().right));
+  const out = document.createElement('pre');
+  out.id = 'probe-result';
+  out.textContent = JSON.stringify({width: width, scroll: document.documentElement.scrollWidth,
+                                    wide: wide.slice(0, 10)});
+  document.body.appendChild(out);
+});
+</script>"""
+
+
+def _probe_layout(report: str, tmp_path, width: int, hash_: str = "") -> dict:
+    probe = tmp_path / f"layout{width}.html"
+    probe.write_text(report.replace("<head>", "<head>" + LAYOUT_PROBE, 1), encoding="utf-8")
+    dom = subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu",
+                          "--hide-scrollbars", f"--window-size={width},2000",
+                          "--virtual-time-budget=5000", "--dump-dom",
+                          probe.as_uri() + hash_], capture_output=True, text=True, timeout=120,
+                         check=False).stdout
+    node = BeautifulSoup(dom, "html.parser").find("pre", id="probe-result")
+    assert node is not None, dom[-500:]
+    return json.loads(node.get_text())
+
+
+def _long_numbers(text: str) -> list[str]:
+    """Numbers with more than 4 significant digits, outside hashes, dates, times and
+    version strings."""
+    import re
+
+    text = re.sub(r"\b[0-9a-f]{8,}\b|\d{4}-\d{2}-\d{2}(T[\d:.]+)?|\b\d+(\.\d+){2,}\b|"
+                  r"\d{2}:\d{2}(:\d{2}(\.\d+)?)?|\b(ISO|TR|TS)\b[ /]?\d+(-\d+)?", " ", text)
+    bad = []
+    for m in re.finditer(r"(?<![\w.])\d+(\.\d+)?(?![\w.]*\w)", text):
+        digits = m.group(0).replace(".", "").lstrip("0")
+        if "." not in m.group(0):
+            digits = digits.rstrip("0")  # 1200 items: two significant digits, exact count
+        if len(digits) > 4:
+            bad.append(m.group(0))
+    return bad
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="headless Chromium not installed (Debian package "
+                    "chromium; .ci/run installs it)")
+def test_report_layout_charts_and_numbers_in_a_real_browser(hostile_audit, tmp_path):
+    """At 1280 px and with the print stylesheet at A4 width nothing overflows sideways;
+    every chart is SVG with its text as text and an alt text naming both axes; no visible
+    number carries more than 4 significant digits."""
+    import base64
+
+    _, out, _, _ = hostile_audit
+    report = (out / "report.html").read_text(encoding="utf-8")
+    screen = _probe_layout(report, tmp_path, 1280)
+    assert screen["scroll"] <= screen["width"] and not screen["wide"], screen
+    printed = _probe_layout(report, tmp_path, 690, "#print")  # 210 mm - 2 x 14 mm at 96 dpi
+    assert printed["scroll"] <= printed["width"] and not printed["wide"], printed
+    soup = BeautifulSoup(report, "html.parser")
+    charts = soup.find_all("img", class_="chart")
+    assert len(charts) >= 8
+    for img in charts:
+        assert img["src"].startswith("data:image/svg+xml;base64,"), img["src"][:40]
+        svg = base64.b64decode(img["src"].split(",", 1)[1]).decode("utf-8")
+        assert "<text" in svg and "<script" not in svg.lower()
+        assert "x axis: " in img["alt"] and "y axis: " in img["alt"], img["alt"]
+    for tag in soup(["pre", "code", "script", "style"]):
+        tag.decompose()
+    assert _long_numbers(soup.get_text(" ")) == []
+
+
+def test_long_numbers_are_found_and_hashes_are_not():
+    assert _long_numbers("energy 41028.69 J, 0.12345 s, 12345 items") == [
+        "41028.69", "0.12345", "12345"]
+    assert _long_numbers("sha 8538e30b0f014a13 at 2026-12-14T12:40:03, numpy 2.3.5, "
+                         "glass286.jpg, 1200 items, 81.57 J, 99.5 %, ISO/TS 15066") == []
+
+
+def test_pdf_without_chromium_is_a_clear_error(hostile_audit, tmp_path, monkeypatch, capsys):
+    _, out, _, _ = hostile_audit
+    monkeypatch.setenv("PATH", str(tmp_path))  # no browser on it
+    code = main(["report", str(out / "results.json"), "--out", str(tmp_path / "r.html"),
+                 "--pdf", str(tmp_path / "r.pdf")])
+    assert code == status_codes.INPUT_ERROR
+    err = capsys.readouterr().err
+    assert "--pdf needs headless Chromium" in err and "apt-get install chromium" in err
+    assert not (tmp_path / "r.pdf").exists() and not (tmp_path / "r.html").exists()
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="headless Chromium not installed")
+def test_report_prints_to_pdf(hostile_audit, tmp_path):
+    _, out, _, _ = hostile_audit
+    assert main(["report", str(out / "results.json"), "--out", str(tmp_path / "r.html"),
+                 "--pdf", str(tmp_path / "r.pdf")]) == 0
+    pdf = (tmp_path / "r.pdf").read_bytes()
+    assert pdf.startswith(b"%PDF") and pdf.count(b"/Type /Page") >= 8  # a page per section
+
+
+def test_findings_and_regulatory_status_come_from_the_results(hostile_audit):
+    """Key findings link to sections of the report and quote results.json's numbers; each
+    requirement's status follows the gate rules on its checks."""
+    from audit.metrics import format_value
+    from reports.findings import key_findings, regulatory_status
+
+    _, out, _, _ = hostile_audit
+    results = load_with_items(out)
+    soup = BeautifulSoup((out / "report.html").read_text(encoding="utf-8"), "html.parser")
+    found = key_findings(results)
+    assert found and all(soup.find("section", id=f["section"]) for f in found)
+    worst = results["checks"]["fairness"]["worst_class"]
+    recall = results["checks"]["per_class"][worst]["recall"]
+    assert any(f"recall {format_value(recall, 'fraction')}" in f["text"] for f in found)
+    listed = soup.find("ul", class_="findings")
+    assert listed is not None and len(listed.find_all("li")) == len(found)
+    status = {r["requirement"].split(" (")[0]: r for r in regulatory_status(results)}
+    # The only rule is performance.accuracy >= 0 (passed): Art. 13 and 15 rest on it.
+    assert status["EU AI Act Art. 15"]["status"] == "met"
+    assert status["ISO/IEC TR 24027"]["status"] == "not assessed"
+    assert "accuracy: " in status["EU AI Act Art. 15"]["evidence"][0]
+    rows = soup.find("section", id="regulatory").find_all("tr")[1:]
+    assert [r.find_all("td")[1].get_text() for r in rows] == [
+        r["status"] for r in regulatory_status(results)]
+
+
+def test_regulatory_status_not_met_when_a_rule_breaks():
+    from reports.findings import regulatory_status
+
+    results = {"gate": {"rules": [
+        {"metric": "per_class.glass.recall", "status": "fail", "value": 0.5, "limit": 0.85,
+         "unit": "fraction", "op": ">="},
+        {"metric": "sim.violations", "status": "skipped", "message": "the arm simulation "
+         "was not run", "value": None, "limit": 0, "unit": "count", "op": "=="}]},
+        "flags": []}
+    status = {r["requirement"].split(" (")[0]: r for r in regulatory_status(results)}
+    assert status["ISO/IEC TR 24027"]["status"] == "not met"
+    assert "recall of glass: 50.0 % (fail, limit >= 85.0 %)" in \
+        status["ISO/IEC TR 24027"]["evidence"]
+    assert status["ISO 10218 / ISO/TS 15066"]["status"] == "not assessed"
+    assert "the arm simulation was not run" in status["ISO 10218 / ISO/TS 15066"]["evidence"][0]

@@ -124,7 +124,7 @@ def test_audit_run_includes_the_sim_section(tmp_path, tiny_model_file):
     assert sim["summary"]["seed_plastic_proxy"] == pytest.approx(8.6163, abs=1e-4)
     assert "measured_saving" in sim["layout_optimisation"]
     html = (tmp_path / "o" / "report.html").read_text()
-    assert "cell top view" in html and "reproduced" in html
+    assert "Cell top view" in html and "reproduced" in html
     # audit sim replays an existing results.json again, identically
     before = res["sim"]["moves"]
     assert main(["sim", "--results", str(tmp_path / "o"), "--quiet"]) == 0

@@ -8,6 +8,9 @@ import argparse
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("results", help="results.json (or the folder holding it)")
     p.add_argument("--out", help="HTML file to write (default: report.html beside results.json)")
+    p.add_argument("--pdf", metavar="OUT.pdf",
+                   help="also print the report to this PDF with headless Chromium (its print "
+                        "stylesheet: no scroll boxes, a page per section)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -20,7 +23,18 @@ def run(args: argparse.Namespace) -> int:
     path = Path(args.results)
     folder = path if path.is_dir() else path.parent
     out = check_output_file(Path(args.out) if args.out else folder / "report.html", "--out")
+    browser = None
+    if args.pdf:
+        from reports.pdf import find_browser
+
+        pdf = check_output_file(Path(args.pdf), "--pdf")
+        browser = find_browser()  # refused before any work when there is none
     results = load_results(path)
     written = write_report(results, folder, out)
     print(f"report: {written.resolve()} ({written.stat().st_size / 1024:.0f} KiB)")
+    if args.pdf:
+        from reports.pdf import print_pdf
+
+        printed = print_pdf(written, pdf, browser)
+        print(f"pdf: {printed.resolve()} ({printed.stat().st_size / 1024:.0f} KiB)")
     return 0
