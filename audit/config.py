@@ -18,6 +18,15 @@ Sections (all optional; see ``audit/default/audit.toml`` for a full example):
   default Pillow's limit).
 - ``[robustness]``: ``corruptions``, ``severities``, ``baseline`` (results.json).
 - ``[calibration]``: ``bins``, ``target_accuracy``, ``min_items``.
+- ``[drift]``: ``reference`` (a results.json, or its folder, of an earlier audit whose
+  item table the audited items are compared with; ``audit run --reference``),
+  ``permutations`` (of the MMD test), ``max_items`` (per side, for MMD and the domain
+  classifier), ``alpha``.
+- ``[ood]``: the out-of-distribution review rule: ``score`` ("msp" | "energy" |
+  "mahalanobis" | "knn": feature-space scores need a model with a Dense head; the
+  rule falls back to "msp" with a warning otherwise), ``k`` (the kNN score's
+  neighbour), ``coverage`` (share of calibration items the rule keeps; below the
+  threshold an item goes to review).
 - ``[fairness]``: ``slice_bins``, ``alpha``, ``bootstrap`` (Poisson-bootstrap
   resamples), ``groups`` (metadata columns to compare groups of, e.g. ["site",
   "camera"]), ``min_group_items`` and ``min_cell_items`` (smaller groups and class x
@@ -75,6 +84,8 @@ DEFAULTS: dict = {
         "baseline": None,
     },
     "calibration": {"bins": 15, "target_accuracy": 0.95, "min_items": 50},
+    "ood": {"score": "mahalanobis", "k": 10, "coverage": 0.95},
+    "drift": {"reference": None, "permutations": 500, "max_items": 1000, "alpha": 0.05},
     "fairness": {"slice_bins": 4, "alpha": 0.05, "bootstrap": 1000, "groups": [],
                  "min_group_items": 30, "min_cell_items": 10},
     "thresholds": {"rules_file": None},
@@ -86,7 +97,7 @@ DEFAULTS: dict = {
 }
 
 _PATH_KEYS = {("model", "path"), ("model", "deployed"), ("data", "eval"), ("data", "ood"),
-              ("data", "manifest"),
+              ("data", "manifest"), ("drift", "reference"),
               ("data", "calibration"), ("robustness", "baseline"), ("thresholds", "rules_file"),
               ("report", "archive")}
 
@@ -146,6 +157,7 @@ def apply_overrides(config: dict, **flags) -> dict:
         "unsafe": ("model", "unsafe"), "data": ("data", "eval"), "ood": ("data", "ood"),
         "manifest": ("data", "manifest"),
         "skip_bad": ("data", "skip_bad"), "baseline": ("robustness", "baseline"),
+        "reference": ("drift", "reference"),
     }
     for flag, value in flags.items():
         if value is None or value is False:
@@ -175,6 +187,8 @@ def apply_overrides(config: dict, **flags) -> dict:
     return validate_config(config)
 
 
+#: Scores the OOD review rule can use (:mod:`audit.checks.feature_ood`).
+OOD_SCORES = ("msp", "energy", "mahalanobis", "knn")
 #: Settings whose default is None and which take a number (else a path or a name: a string).
 _OPTIONAL_NUMBERS = {("sim", "tcp_speed_limit")}
 #: Numeric ranges: (low, high, low is open, high is open); None is unbounded on that side.
@@ -186,6 +200,11 @@ _BOUNDS = {
     ("calibration", "bins"): (2, 1000, False, False),
     ("calibration", "min_items"): (0, None, False, False),
     ("calibration", "target_accuracy"): (0, 1, True, False),
+    ("ood", "k"): (1, 1000, False, False),
+    ("drift", "permutations"): (0, 100_000, False, False),
+    ("drift", "max_items"): (10, 100_000, False, False),
+    ("drift", "alpha"): (0, 1, True, True),
+    ("ood", "coverage"): (0, 1, True, False),
     ("fairness", "slice_bins"): (1, 50, False, False),
     ("fairness", "bootstrap"): (0, 100_000, False, False),
     ("fairness", "alpha"): (0, 1, True, True),
@@ -204,6 +223,7 @@ def _choices() -> dict[tuple[str, ...], tuple[str, ...]]:
     from model.engines import ENGINES
 
     return {("data", "leakage"): ("exclude", "flag", "error"), ("run", "engine"): ENGINES,
+            ("ood", "score"): OOD_SCORES,
             ("run", "runner"): ("local", "beam"), ("sim", "mode"): ("auto", "full", "distinct")}
 
 

@@ -30,11 +30,12 @@ ROW_GROUP = 4096
 
 
 _TYPES = {"int64": "int64", "string": "string", "float64": "float64", "bool": "bool_",
+          "binary": "binary",
           "list<float64>": ("list_", "float64"), "list<float32>": ("list_", "float32")}
 
 
 def arrow_schema(fields: dict[str, str]):
-    """A pyarrow schema from column -> type name (int64, string, float64, bool,
+    """A pyarrow schema from column -> type name (int64, string, float64, bool, binary,
     list<float64>, list<float32>)."""
     import pyarrow as pa
 
@@ -178,13 +179,27 @@ def item_records(results: dict, base: str | Path, splits=("eval", "calibration")
     out = []
     for row in frame.to_dict("records"):
         rec = {k: _plain(v) for k, v in row.items()
-               if not k.startswith(("corrupted.", "prop."))}
+               if not k.startswith(("corrupted.", "prop.", "features"))}
         if rec["split"] == "eval":
             rec["corrupted"] = {n: [row.get(f"corrupted.{n}.{s}") for s in severities]
                                 for n in names}
             rec["properties"] = {p[5:]: row[p] for p in props}
         out.append(rec)
     return out
+
+
+def item_features(results: dict, base: str | Path, split: str = "eval"
+                  ) -> tuple[list[str], np.ndarray | None]:
+    """(item ids, penultimate features (n, d) float32) of one split's items, from the
+    table's float16 ``features`` column; None when the audit stored none."""
+    frame = load_table(results, base)
+    if "features" not in frame.columns:
+        return [], None
+    frame = frame[(frame["split"] == split) & frame["features"].notna()]
+    if not len(frame):
+        return [], None
+    feats = np.stack([np.frombuffer(b, "<f2") for b in frame["features"]]).astype(np.float32)
+    return frame["item_id"].tolist(), feats
 
 
 def _plain(value):

@@ -133,12 +133,35 @@ CATALOGUE: tuple[Metric, ...] = (
     _m("calibration.min_calibration_items", "minimum calibration items", "count", "none"),
     # out-of-distribution
     _m("ood.auroc", "OOD AUROC (max-softmax)", "ratio", compare=True),
-    *(_m(f"ood.{s}.auroc", f"OOD AUROC ({s})", "ratio") for s in ("msp", "energy")),
+    *(_m(f"ood.{s}.auroc", f"OOD AUROC ({s})", "ratio", compare=s in ("mahalanobis", "knn"))
+      for s in ("msp", "energy", "mahalanobis", "knn")),
     *(_m(f"ood.{s}.fpr_at_95_tpr", f"OOD FPR at 95 % TPR ({s})", direction="lower")
-      for s in ("msp", "energy")),
+      for s in ("msp", "energy", "mahalanobis", "knn")),
     _m("ood.caught_by_reject_threshold", "OOD items sent to review", compare=True),
+    _m("ood.review.ood_sent_to_review", "OOD items sent to review by the OOD rule",
+       compare=True),
+    _m("ood.review.id_sent_to_review", "in-distribution items sent to review by the OOD rule",
+       direction="lower"),
+    _m("ood.review.threshold", "OOD rule threshold (its score's units)", "1", "none"),
+    _m("ood.review.coverage", "OOD rule's target calibration coverage", "fraction", "none"),
     _m("ood.reject_threshold", "review threshold (OOD)", "fraction", "none"),
     _m("ood.n_ood", "OOD items", "count", "none"),
+    # drift against a reference audit
+    _m("drift.embedding.p_value", "embedding drift p-value (MMD permutation test)", "1",
+       "higher", True),
+    _m("drift.embedding.mmd2", "embedding MMD squared", "1", "lower"),
+    _m("drift.domain_auroc", "domain classifier AUROC (reference vs audited)", "ratio",
+       "lower", True),
+    _m("drift.class_mix.p_value", "predicted class mix p-value (chi-square)", "1", "higher"),
+    _m("drift.class_mix.chi2", "predicted class mix chi-square", "1", "lower"),
+    *(_m(f"drift.properties.{prop}.{k}", f"{prop.replace('_', ' ')} drift {label}", u, d)
+      for prop in ("brightness", "contrast", "sharpness", "object_area")
+      for k, label, u, d in (("ks", "KS statistic", "ratio", "lower"),
+                             ("p_value", "KS p-value", "1", "higher"),
+                             ("psi", "PSI", "1", "lower"))),
+    _m("drift.n_reference", "reference items (drift)", "count", "none"),
+    _m("drift.n_current", "audited items (drift)", "count", "none"),
+    _m("drift.alpha", "drift test level", "1", "none"),
     _m("ood.n_id", "in-distribution items (OOD check)", "count", "none"),
     # leakage
     _m("leakage.max_distance", "near-duplicate threshold", "bits", "none"),
@@ -240,6 +263,7 @@ SECTION_ABSENT = {
     "sim": "the arm simulation did not run (--no-sim, or it was skipped: see warnings)",
     "leakage": "the leakage check did not run",
     "deployment": "no --deployed model was given",
+    "drift": "no --reference audit was given",
     "groups": "no [fairness] groups were set (or the data has no metadata columns)",
 }
 

@@ -168,6 +168,8 @@ class Prepared:
     cal_phash: np.ndarray
     warnings: list[str]
     timings: dict[str, float]
+    cal_features: np.ndarray | None = None  # (n_cal, d) penultimate features
+    features: dict = field(default_factory=dict)  # how the feature-space scores were fitted
 
 
 def _load_source(config: dict, classes: list[str] | None, files: dict):
@@ -348,13 +350,60 @@ def prepare(config: dict, out_dir: Path, *, quiet: bool = False, advance=None) -
         target_accuracy=float(cal_cfg["target_accuracy"]),
         min_calibration_items=int(cal_cfg["min_items"]))
     warnings += plan.calibration["warnings"]
+    cal_features = np.concatenate([p.features for p in parts]) \
+        if parts and all(p.features is not None for p in parts) else None
+    plan.features, plan.ood_rule, features, ood_warnings = fit_feature_ood(
+        config, cal_features, cal_set.labels, cal_logits, plan.calibration, len(clf.classes))
+    warnings += ood_warnings
     timings["calibration_s"] = time.perf_counter() - t - engine_s
     return Prepared(config=config, clf=clf, data=data, eval_idx=eval_idx, cal_set=cal_set,
                     cal_folder=cal_folder, ood_data=ood_data, source=source, leakage=leakage,
                     plan=plan, engine=engine, deployed=deployed, cal_logits=cal_logits,
                     cal_proba=np.concatenate([p.proba for p in parts]),
                     cal_phash=np.concatenate([p.phash for p in parts]), warnings=warnings,
-                    timings=timings)
+                    timings=timings, cal_features=cal_features, features=features)
+
+
+#: Why feature-space checks may not run.
+NO_FEATURES = ("the forward engine gives no penultimate features (a model without a Dense "
+               "layer, or a .tflite artifact, which is exported with its logits only)")
+
+
+def fit_feature_ood(config: dict, features: np.ndarray | None, labels: np.ndarray,
+                    cal_logits: np.ndarray, calibration: dict, n_classes: int):
+    """Fit the feature-space OOD scores on the calibration items and fix the OOD review
+    rule's threshold: (params or None, rule, the record for results.json, warnings).
+
+    Without features (or too few items to fit) the feature scores are not run, with
+    the reason, and a rule asking for one falls back to max-softmax, with a warning."""
+    from audit.checks import feature_ood
+    from audit.checks.calibration import softmax
+    from audit.checks.ood import msp_score, neg_energy_score
+
+    cfg = config["ood"]
+    params, reason, warnings = None, NO_FEATURES, []
+    if features is not None:
+        try:
+            params = feature_ood.fit(features, labels, n_classes, int(cfg["k"]))
+        except ValueError as exc:
+            reason = str(exc)
+    score = cfg["score"]
+    if score in ("mahalanobis", "knn") and params is None:
+        warnings.append(f"[ood] score = {score!r} needs penultimate features, but {reason}; "
+                        "the OOD review rule uses max-softmax (msp)")
+        score = "msp"
+    cal = {"msp": lambda: msp_score(softmax(cal_logits, calibration["review_temperature"])),
+           "energy": lambda: neg_energy_score(cal_logits),
+           "mahalanobis": lambda: feature_ood.mahalanobis_cross_scores(
+               features, labels, n_classes, seed=int(config["seed"])),
+           "knn": lambda: feature_ood.knn_score(params, features, leave_one_out=True)}[score]()
+    rule = {"score": score, "threshold": feature_ood.review_threshold(cal, float(cfg["coverage"])),
+            "coverage": float(cfg["coverage"])} if len(cal) else None
+    record = {"status": "not_run", "reason": reason} if params is None else {
+        "status": "fitted", "fitted_on": "calibration split", "n_fit": params["n_fit"],
+        "dim": params["dim"], "k": params["k"], "covariance_shrinkage": params["shrinkage"],
+        "layer": "input of the last Dense layer"}
+    return params, rule, record, warnings
 
 
 def bad_file_warnings(bad: list, listed: int = 10) -> list[str]:
@@ -562,7 +611,8 @@ def _calibration_rows(prep: Prepared, first_row: int) -> dict:
     s = Scored(positions=np.arange(n), ids=list(cal.paths), keys=np.zeros(n, np.uint64),
                paths=list(cal.paths), sha256=list(cal.sha256), labels=cal.labels,
                meta={c: list(v) for c, v in cal.meta.items()}, pixels=np.zeros((0,)),
-               logits=prep.cal_logits, proba=prep.cal_proba, phash=prep.cal_phash)
+               logits=prep.cal_logits, proba=prep.cal_proba, phash=prep.cal_phash,
+               features=prep.cal_features)
     return records(s, prep.plan, "calibration", first_row, sorted(prep.data.meta))
 
 
@@ -576,6 +626,78 @@ def _stream_ood(prep: Prepared, acc, writer, row: int, advance) -> int:
         writer.write(records(s, prep.plan, "ood", row, sorted(prep.data.meta)))
         row += len(s.ids)
     return row
+
+
+def load_reference(path: str):
+    """(results, its folder, its item table) of a drift reference; ResultsError or
+    ConfigError naming the file and the fix when it cannot serve as one."""
+    from audit.errors import ConfigError
+    from audit.itemtable import load_table
+    from audit.results import load_results
+
+    folder = Path(path) if Path(path).is_dir() else Path(path).parent
+    results = load_results(path)
+    if not results.get("items_table"):
+        raise ConfigError(f"--reference {path}: this results.json has no item table (an "
+                          "audit from before schema 2.0)",
+                          "re-run that audit with this version, or pass a newer one")
+    return results, folder, load_table(results, folder)
+
+
+def _drift(prep: Prepared, out_dir: Path, table: dict) -> dict | None:
+    """The drift check against ``[drift] reference``: the evaluation items of both item
+    tables compared (see :mod:`audit.checks.drift`)."""
+    from audit.checks import drift
+    from audit.checks.slices import PROPERTIES
+    from audit.itemtable import load_table
+
+    cfg = prep.config["drift"]
+    if not cfg["reference"]:
+        return None
+    _, _, ref = load_reference(cfg["reference"])
+    cur = load_table({"items_table": table}, out_dir)
+    ref, cur = ref[ref["split"] == "eval"], cur[cur["split"] == "eval"]
+    seed = int(prep.config["seed"])
+    out = {"reference": str(cfg["reference"]), "n_reference": int(len(ref)),
+           "n_current": int(len(cur)), "alpha": float(cfg["alpha"])}
+
+    def column(frame, name):
+        return frame[name].to_numpy(float) if name in frame.columns else np.zeros(0)
+
+    out["properties"] = drift.property_drift(
+        {p: column(ref, f"prop.{p}") for p in PROPERTIES},
+        {p: column(cur, f"prop.{p}") for p in PROPERTIES})
+
+    def features(frame):
+        if "features" not in frame.columns or frame["features"].isna().any() or not len(frame):
+            return None
+        return np.stack([np.frombuffer(b, "<f2") for b in frame["features"]]).astype(np.float64)
+
+    fa, fb = features(ref), features(cur)
+    if fa is None or fb is None or fa.shape[1] != fb.shape[1] or min(len(fa), len(fb)) < 5:
+        why = ("the reference or this audit stored no penultimate features (see "
+               "model.features)" if fa is None or fb is None else
+               "their features differ in length (another model)" if fa.shape[1] != fb.shape[1]
+               else "fewer than 5 items on a side")
+        out["embedding"] = {"status": "not_run", "reason": why}
+        out["domain_auroc"] = None
+    else:
+        out["embedding"] = {"status": "complete", **drift.mmd_test(
+            fa, fb, permutations=int(cfg["permutations"]), max_items=int(cfg["max_items"]),
+            seed=seed)}
+        out["domain_auroc"] = drift.domain_auroc(fa, fb, max_items=int(cfg["max_items"]),
+                                                 seed=seed)
+    classes = prep.clf.classes
+    counts = [{c: int(n) for c, n in frame["pred"].value_counts().items()} for frame in (ref, cur)]
+    out["class_mix"] = drift.class_mix({c: counts[0].get(c, 0) for c in classes},
+                                       {c: counts[1].get(c, 0) for c in classes})
+    alpha = out["alpha"]
+    out["drifted"] = {
+        "embedding": bool((out["embedding"].get("p_value") or 1) < alpha),
+        "properties": sorted(p for p, v in out["properties"].items()
+                             if v["p_value"] is not None and v["p_value"] < alpha),
+        "class_mix": bool((out["class_mix"]["p_value"] or 1) < alpha)}
+    return out
 
 
 def _train_counts(meta: dict, classes: list[str]) -> dict[str, int] | None:
@@ -618,11 +740,13 @@ def finish(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict, *,
     checks["calibration"]["logits_available"] = prep.engine.has_logits
     if checks["ood"] is not None:
         checks["ood"]["energy_meaningful"] = prep.engine.has_logits
+        checks["ood"]["features"] = prep.features
     warnings = prep.warnings + bad_file_warnings(side.bad)
     prep.data.bad.extend(side.bad)  # decoded badly mid-stream: listed with the others
     leakage = _leakage_with_near(prep, side)
     checks["leakage"] = leakage
     checks["deployment"] = _deployment(prep, side) if prep.deployed is not None else None
+    checks["drift"] = _drift(prep, out_dir, table)
     unlabelled = int(np.sum(np.array(side.labels) < 0))
     prep.timings["checks_s"] = time.perf_counter() - t2
     worst = [(side.row_of[i], data) for _, i, data in acc.worst.items]
@@ -649,6 +773,7 @@ def finish(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict, *,
             "classes": clf.classes, "image_size": clf.image_size,
             "preprocessing": clf.preprocessing, "logits_available": engine.has_logits,
             "engine": engine.record,
+            "features": prep.features,
             "recipe": clf.meta.get("recipe"), "assumptions": clf.assumptions,
             "training": {k: clf.meta.get(k) for k in ("history", "metrics", "trained_at",
                                                       "weights", "seed", "wall_time_s")},

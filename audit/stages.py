@@ -34,6 +34,10 @@ class Plan:
     skip_bad: bool = False
     max_pixels: int = 89_478_485
     engine: str = "keras"
+    #: Fitted feature-space OOD scores (audit.checks.feature_ood.fit), or None.
+    features: dict | None = None
+    #: The OOD review rule: {"score", "threshold", "coverage"} (fixed before the stream).
+    ood_rule: dict | None = None
 
 
 @dataclass
@@ -55,6 +59,7 @@ class Scored:
     properties: dict[str, np.ndarray] = field(default_factory=dict)
     deployed: np.ndarray | None = None  # (n, k) probabilities of the deployed model
     bad: list = field(default_factory=list)
+    features: np.ndarray | None = None  # (n, d) float32 penultimate features (clean pass)
 
 
 def chunks(positions: np.ndarray, batch_size: int) -> Iterator[np.ndarray]:
@@ -91,30 +96,39 @@ def _corruption_jobs(plan: Plan) -> list[tuple[str, int]]:
 
 
 def _score_share(share: slice, forward: Callable, pixels: np.ndarray, keys: np.ndarray,
-                 plan: Plan, jobs: list, step: int | None) -> tuple[np.ndarray, np.ndarray]:
-    """Raw clean outputs (m, k) and predicted classes under each job (J, m) of one share.
+                 plan: Plan, jobs: list, step: int | None
+                 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """Raw clean outputs (m, k), clean penultimate features (m, d) or None, and the
+    predicted classes under each job (J, m) of one share.
 
     Each corruption is made ``step`` images at a time right before their forward
     pass, so the images are still in this core's cache: corruptions are stateless
     per item (:mod:`audit.corruptions`), so the cut changes nothing."""
     from audit.corruptions import corrupt
 
+    both = getattr(forward, "both", None)
     step = step or max(share.stop - share.start, 1)
-    clean, corrupted = [], []
+    clean, feats, corrupted = [], [], []
     for i in range(share.start, share.stop, step):
         x, k = pixels[i : min(i + step, share.stop)], keys[i : min(i + step, share.stop)]
-        clean.append(np.asarray(forward(x), np.float32))
+        out, f = both(x) if both is not None else (forward(x), None)
+        clean.append(np.asarray(out, np.float32))
+        if f is not None:
+            feats.append(np.asarray(f, np.float32))
         corrupted.append(np.stack([np.asarray(forward(corrupt(x, name, sev, plan.seed, k)))
                                    .argmax(axis=1) for name, sev in jobs])
                          if jobs else np.zeros((0, len(x)), np.int64))
     if not clean:
-        return np.zeros((0, len(plan.classes)), np.float32), np.zeros((len(jobs), 0), np.int64)
-    return np.concatenate(clean), np.concatenate(corrupted, axis=1)
+        return (np.zeros((0, len(plan.classes)), np.float32), None,
+                np.zeros((len(jobs), 0), np.int64))
+    return (np.concatenate(clean), np.concatenate(feats) if feats else None,
+            np.concatenate(corrupted, axis=1))
 
 
 def predict_batch(engine, pixels: np.ndarray, keys: np.ndarray, plan: Plan, *,
-                  corrupt: bool) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """Raw clean outputs (n, k), and the predicted class under each corruption and
+                  corrupt: bool) -> tuple[np.ndarray, np.ndarray | None, dict[str, np.ndarray]]:
+    """Raw clean outputs (n, k), the clean penultimate features (n, d) when the engine
+    gives them (else None), and the predicted class under each corruption and
     severity (name -> (n_severities, n)) when ``corrupt``.
 
     The batch is cut into the engine's shares (one per core for LiteRT); each
@@ -128,17 +142,21 @@ def predict_batch(engine, pixels: np.ndarray, keys: np.ndarray, plan: Plan, *,
         parts = engine.map_shares(
             lambda share, forward: _score_share(share, forward, pixels, keys, plan, jobs,
                                                 engine.micro_batch), len(pixels))
+    parts = [p for p in parts if len(p[0])]
     if parts:
-        clean = np.concatenate([c for c, _ in parts])
-        pred = np.concatenate([p for _, p in parts], axis=1)
+        clean = np.concatenate([c for c, _, _ in parts])
+        feats = np.concatenate([f for _, f, _ in parts]) \
+            if all(f is not None for _, f, _ in parts) else None
+        pred = np.concatenate([p for _, _, p in parts], axis=1)
     else:
         clean = np.zeros((0, len(plan.classes)), np.float32)
+        feats = None
         pred = np.zeros((len(jobs), 0), np.int64)
     out = {name: np.zeros((len(plan.severities), len(pixels)), np.int64)
            for name in plan.corruptions} if corrupt else {}
     for j, (name, sev) in enumerate(jobs):
         out[name][plan.severities.index(sev)] = pred[j]
-    return clean, out
+    return clean, feats, out
 
 
 @dataclass
@@ -184,7 +202,7 @@ def score_batch(data, positions: np.ndarray, plan: Plan, engine, *, source: str,
     positions = positions[decoded.ok]
     ids = [data.paths[i] for i in positions]
     keys = item_keys(ids)
-    raw, corrupted = predict_batch(engine, pixels, keys, plan, corrupt=corrupt)
+    raw, features, corrupted = predict_batch(engine, pixels, keys, plan, corrupt=corrupt)
     logits, proba = as_logits(raw, engine.has_logits, source)
     advance(len(pixels) * (1 + len(_corruption_jobs(plan)) * corrupt))
     scored = Scored(
@@ -193,7 +211,7 @@ def score_batch(data, positions: np.ndarray, plan: Plan, engine, *, source: str,
         labels=data.labels[positions], meta={c: [v[i] for i in positions]
                                              for c, v in data.meta.items()},
         pixels=pixels, logits=logits, proba=proba, phash=decoded.phash, bad=decoded.bad,
-        properties=decoded.properties, corrupted=corrupted)
+        properties=decoded.properties, corrupted=corrupted, features=features)
     if deployed is not None:
         scored.deployed = deployed(pixels)
     return scored
@@ -223,7 +241,7 @@ class AuditAccumulator:
         self.robustness = CorruptionCounts(k, plan.corruptions, plan.severities)
         self.slices = SliceCounts()
         self.groups = GroupCounts(plan.group_columns, k, plan.n_resamples, plan.seed)
-        self.ood = OODCounts(plan.calibration["reject_threshold"])
+        self.ood = OODCounts(plan.calibration["reject_threshold"], plan.features, plan.ood_rule)
         self.worst = TopK(N_WORST)
         self.unlabelled = np.zeros(k, np.int64)
 
@@ -246,7 +264,7 @@ class AuditAccumulator:
             self.groups.add({c: [v for v, keep in zip(s.meta[c], m) if keep]
                              for c in self.plan.group_columns}, y, pred[m], keys)
         self.ood.add(softmax(logits, self.plan.calibration["review_temperature"]), logits,
-                     ood=False)
+                     ood=False, features=None if s.features is None else s.features[m])
         self._add_worst(s, m, pred)
         return self
 
@@ -265,7 +283,7 @@ class AuditAccumulator:
         from audit.checks.calibration import softmax
 
         self.ood.add(softmax(s.logits, self.plan.calibration["review_temperature"]),
-                     s.logits, ood=True)
+                     s.logits, ood=True, features=s.features)
         return self
 
     def unlabelled_counts(self) -> dict[str, int]:
@@ -314,7 +332,7 @@ def table_fields(plan: Plan, meta_columns: list[str], deployed: bool) -> dict[st
               "split": "string", "true": "string", "pred": "string",
               "confidence": "float64", "confidence_calibrated": "float64",
               "confidence_review": "float64", "proba": "list<float64>",
-              "logits": "list<float32>", "engine": "string"}
+              "logits": "list<float32>", "engine": "string", "features": "binary"}
     fields |= {f"corrupted.{n}.{s}": "string" for n in plan.corruptions for s in plan.severities}
     fields |= {f"prop.{p}": "float64" for p in PROPERTIES}
     fields |= {f"meta.{c}": "string" for c in meta_columns}
@@ -340,6 +358,9 @@ def records(s: Scored, plan: Plan, split: str, first_id: int,
         "confidence_calibrated": softmax(s.logits, fit["temperature"]).max(axis=1).tolist(),
         "confidence_review": softmax(s.logits, fit["review_temperature"]).max(axis=1).tolist(),
         "proba": s.proba.tolist(), "logits": s.logits.tolist(), "engine": [plan.engine] * n,
+        # Penultimate features as float16 bytes (little-endian), clean items only.
+        "features": [f.astype("<f2").tobytes() for f in s.features]
+        if s.features is not None and split != "ood" else [None] * n,
     }
     for name in plan.corruptions:
         for j, sev in enumerate(plan.severities):

@@ -112,6 +112,31 @@ def collapse_flags(rob: dict, classes: list[str], eval_counts: dict[str, int]) -
     return out
 
 
+def drift_flags(drift: dict | None) -> list[dict]:
+    """Drift against the reference audit: the tests that reject "same data" at alpha."""
+    if not drift:
+        return []
+    out = []
+    d, alpha = drift["drifted"], drift["alpha"]
+    if d["embedding"]:
+        emb = drift["embedding"]
+        auroc = drift.get("domain_auroc")
+        out.append(_flag("embedding_drift", "drift",
+                         f"the audited items' features differ from the reference audit's "
+                         f"(MMD permutation p = {emb['p_value']:.3g} < {alpha:g}"
+                         + (f"; a classifier tells them apart at AUROC {auroc:.2f}"
+                            if auroc is not None else "") + ")"))
+    if d["properties"]:
+        out.append(_flag("property_drift", "drift",
+                         f"image properties shifted against the reference audit: "
+                         f"{', '.join(d['properties'])} (KS test, p < {alpha:g})"))
+    if d["class_mix"]:
+        out.append(_flag("class_mix_drift", "drift",
+                         f"the predicted class mix changed against the reference audit "
+                         f"(chi-square p = {drift['class_mix']['p_value']:.3g} < {alpha:g})"))
+    return out
+
+
 def verdict_flags(results: dict) -> list[dict]:
     """Every sanity flag of an audit, in report order."""
     checks = results["checks"]
@@ -138,6 +163,7 @@ def verdict_flags(results: dict) -> list[dict]:
                          f"{cal['min_calibration_items']}): temperature and review threshold "
                          "are uncertain"))
     out += group_flags(checks.get("groups"))
+    out += drift_flags(checks.get("drift"))
     fair = checks.get("fairness") or {}
     out += collapse_flags(checks.get("robustness") or {}, results["model"]["classes"],
                           fair.get("eval_class_counts") or {})

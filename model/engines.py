@@ -25,13 +25,17 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from model.predict import TwoOutputs
 
 ENGINES = ("auto", "keras", "litert")
 #: Largest |logit difference| between an engine and Keras that still counts as agreement.
 DEFAULT_TOLERANCE = 1e-3
-CONVERTER_VERSION = 2  # part of the cache key: bump when the conversion changes
+CONVERTER_VERSION = 3  # part of the cache key: bump when the conversion changes
 
 
 @dataclass
@@ -42,6 +46,11 @@ class Engine:
     forward: Callable
     has_logits: bool
     record: dict = field(default_factory=dict)
+
+    @property
+    def feature_dim(self) -> int:
+        """Length of the penultimate features the forward's ``both`` returns (0: none)."""
+        return int(getattr(self.forward, "feature_dim", 0) or 0)
 
     @property
     def micro_batch(self) -> int | None:
@@ -61,8 +70,10 @@ def cache_dir() -> Path:
     return Path(os.environ.get("WASTE_AUDIT_CACHE", Path(base) / "waste-audit")) / "litert"
 
 
-def logits_model(model, preprocessing: str, image_size: int):
-    """A Keras model of raw pixels -> the logits the Keras engine computes.
+def logits_model(model, preprocessing: str, image_size: int, features: bool = False):
+    """A Keras model of raw pixels -> the logits the Keras engine computes (and, with
+    ``features``, a second output: the penultimate features, the input of the last
+    ``Dense`` layer, when there is one).
 
     Preprocessing becomes a ``Rescaling`` layer and a final ``Dense(softmax)``
     becomes the same ``Dense`` without its activation (weights copied), so the
@@ -72,34 +83,41 @@ def logits_model(model, preprocessing: str, image_size: int):
     """
     import keras
 
-    from model.predict import softmax_head
+    from model.predict import feature_layer, softmax_head
     from model.preprocess import SCALING
 
     kind, last = softmax_head(model)
+    dense = feature_layer(model) if features else None
     pixels = keras.Input((image_size, image_size, 3), name="pixels")
     divisor, offset = SCALING[preprocessing]
     x = keras.layers.Rescaling(1 / divisor, offset=offset)(pixels)
+    feats = None
     if kind == "dense":
         z = keras.Model(model.input, last.input)(x)
-        dense = keras.layers.Dense(last.units, use_bias=last.use_bias)
-        out = dense(z)
-        dense.set_weights(last.get_weights())
-    elif kind == "softmax":
-        out = keras.Model(model.input, last.input)(x)
+        layer = keras.layers.Dense(last.units, use_bias=last.use_bias)
+        out = layer(z)
+        layer.set_weights(last.get_weights())
+        feats = z if features else None
     else:
-        out = model(x)
-    return keras.Model(pixels, out)
+        head = keras.Model(model.input, last.input) if kind == "softmax" else model
+        if dense is not None:
+            out, feats = keras.Model(model.input, [head.output, dense.input])(x)
+        else:
+            out = head(x)
+    return keras.Model(pixels, [out, feats] if feats is not None else out)
 
 
 def flatbuffer(model, preprocessing: str, image_size: int,
-               representative: np.ndarray | None = None) -> bytes:
+               representative: np.ndarray | None = None, features: bool = False) -> bytes:
     """:func:`logits_model` converted to TFLite: float32, or full integer with
     ``representative`` images (n, s, s, 3) to calibrate on (int8 weights and
-    activations, uint8 pixel input, float32 logits out)."""
+    activations, uint8 pixel input, float32 logits out). ``features`` adds the
+    penultimate features as a second output (the audit's cached engine; an
+    exported artifact has the logits only, as a robot runs it)."""
     import tensorflow as tf
 
     converter = tf.lite.TFLiteConverter.from_keras_model(
-        logits_model(model, preprocessing, image_size))
+        logits_model(model, preprocessing, image_size, features))
     if representative is not None:
         def samples():
             for k in range(len(representative)):
@@ -126,7 +144,7 @@ def convert(model, preprocessing: str, image_size: int, key: str) -> Path:
     if path.is_file() and digest.is_file() and \
             hashlib.sha256(path.read_bytes()).hexdigest() == digest.read_text().strip():
         return path
-    flat = flatbuffer(model, preprocessing, image_size)
+    flat = flatbuffer(model, preprocessing, image_size, features=True)
     atomic_write_bytes(path, flat)
     atomic_write_bytes(digest, hashlib.sha256(flat).hexdigest().encode())
     return path
@@ -154,30 +172,60 @@ def micro_batch_for(side: int) -> int:
     return 4 if side >= 112 else 16
 
 
-def interpreter_forward(path: Path, threads: int = 1, micro_batch: int = 1) -> Callable:
+def _outputs(interp) -> tuple[dict, dict | None]:
+    """(logits output, features output or None) of an interpreter: in the signature's
+    order (output_0 the logits, output_1 the features, as :func:`logits_model` builds
+    them), by tensor details."""
+    details = interp.get_output_details()
+    if len(details) == 1:
+        return details[0], None
+    try:
+        runner = interp.get_signature_runner()
+        by_name = runner.get_output_details()
+        ordered = [by_name[k] for k in sorted(by_name)]
+        index = {d["index"]: d for d in details}
+        return index[ordered[0]["index"]], index[ordered[1]["index"]]
+    except (ValueError, KeyError, IndexError):  # no signature: the wider one is the features
+        a, b = details[:2]
+        return (a, b) if a["shape"][-1] <= b["shape"][-1] else (b, a)
+
+
+def interpreter_forward(path: Path, threads: int = 1, micro_batch: int = 1) -> TwoOutputs:
     """One interpreter over a TFLite flatbuffer as a forward function (not thread-safe):
     any batch size in, run in calls of ``micro_batch`` images (the last one
-    zero-padded, so the interpreter stays allocated for one shape).
+    zero-padded, so the interpreter stays allocated for one shape). Called, it gives
+    the logits; ``.both`` gives (logits, penultimate features or None) from the same
+    invocation, the features when the flatbuffer has them (the audit's cached
+    conversion does; an exported artifact does not).
 
     Raw pixels in [0, 255] go in; a uint8 or int8 input (a full-integer model) gets
     them rounded and quantised with the input's own scale and zero point, and an
     integer output is dequantised, so every flatbuffer returns float32 logits.
     """
+    from model.predict import TwoOutputs
+
     interp = interpreter(path, threads)
     inp = interp.get_input_details()[0]
-    out = interp.get_output_details()[0]
+    out, feat = _outputs(interp)
     state = {"shape": None}
 
-    def call(x: np.ndarray) -> np.ndarray:
+    def dequantised(details, y: np.ndarray) -> np.ndarray:
+        if details["dtype"] != np.float32:
+            scale, zero = details["quantization"]
+            y = (y.astype(np.float32) - zero) * scale
+        return y.astype(np.float32)
+
+    def call(x: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         if state["shape"] != x.shape:
             interp.resize_tensor_input(inp["index"], x.shape, strict=False)
             interp.allocate_tensors()
             state["shape"] = x.shape
         interp.set_tensor(inp["index"], x)
         interp.invoke()
-        return interp.get_tensor(out["index"]).copy()
+        return (interp.get_tensor(out["index"]).copy(),
+                interp.get_tensor(feat["index"]).copy() if feat is not None else None)
 
-    def forward(pixels) -> np.ndarray:
+    def both(pixels) -> tuple[np.ndarray, np.ndarray | None]:
         x = np.asarray(pixels, dtype=np.float32)
         if inp["dtype"] != np.float32:
             scale, zero = inp["quantization"]
@@ -186,18 +234,18 @@ def interpreter_forward(path: Path, threads: int = 1, micro_batch: int = 1) -> C
             x = np.clip(q, info.min, info.max).astype(inp["dtype"])
         n = len(x)
         if not n:
-            return np.zeros((0, int(out["shape"][-1])), np.float32)
+            return (np.zeros((0, int(out["shape"][-1])), np.float32),
+                    None if feat is None else np.zeros((0, int(feat["shape"][-1])), np.float32))
         if n % micro_batch:
             pad = np.zeros((micro_batch - n % micro_batch, *x.shape[1:]), x.dtype)
             x = np.concatenate([x, pad])
-        y = np.concatenate([call(x[i : i + micro_batch])
-                            for i in range(0, len(x), micro_batch)])[:n]
-        if out["dtype"] != np.float32:
-            scale, zero = out["quantization"]
-            y = (y.astype(np.float32) - zero) * scale
-        return y.astype(np.float32)
+        parts = [call(x[i : i + micro_batch]) for i in range(0, len(x), micro_batch)]
+        logits = dequantised(out, np.concatenate([p[0] for p in parts])[:n])
+        feats = None if feat is None else \
+            dequantised(feat, np.concatenate([p[1] for p in parts])[:n])
+        return logits, feats
 
-    return forward
+    return TwoOutputs(both, 0 if feat is None else int(feat["shape"][-1]))
 
 
 class Shares:
@@ -214,8 +262,9 @@ class Shares:
     """
 
     def __init__(self, make_forward: Callable[[], Callable], workers: int,
-                 micro_batch: int | None):
+                 micro_batch: int | None, feature_dim: int = 0):
         self.workers = max(1, int(workers))
+        self.feature_dim = feature_dim  # of the forward's ``both`` (0: no features)
         self.micro_batch = micro_batch  # images per forward call; None: a whole share
         self._make = make_forward
         self._local = threading.local()
@@ -247,15 +296,13 @@ class Shares:
         return np.concatenate(parts) if parts else self._forward()(x)
 
 
-def keras_forward(forward: Callable) -> Shares:
-    """The compiled Keras forward function as :class:`Shares` of two halves (or one,
-    on one core). TensorFlow already spreads each call over the cores; two
-    threads let one half's corruptions run during the other's forward pass.
-    Pixels go in as float32 whatever their dtype, so the function is traced once."""
-    def as_float(pixels):
-        return forward(np.asarray(pixels, np.float32))
-
-    return Shares(lambda: as_float, min(2, os.cpu_count() or 1), None)
+def keras_forward(forward) -> Shares:
+    """The compiled Keras forward function (:func:`model.predict.compiled_logits_features`)
+    as :class:`Shares` of two halves (or one, on one core). TensorFlow already
+    spreads each call over the cores; two threads let one half's corruptions run
+    during the other's forward pass."""
+    return Shares(lambda: forward, min(2, os.cpu_count() or 1), None,
+                  getattr(forward, "feature_dim", 0))
 
 
 def litert_forward(path: Path, threads: int | None = None,
@@ -264,11 +311,14 @@ def litert_forward(path: Path, threads: int | None = None,
     :class:`Shares` of single-threaded interpreters, called ``micro_batch`` images
     at a time (default: :func:`micro_batch_for` the input's side). An item's
     outputs do not depend on the share or the batch it falls in."""
+    probe = interpreter(path, 1)
     if micro_batch is None:
-        shape = interpreter(path, 1).get_input_details()[0]["shape"]
+        shape = probe.get_input_details()[0]["shape"]
         micro_batch = micro_batch_for(int(shape[1]) if len(shape) == 4 else 224)
+    feat = _outputs(probe)[1]
     return Shares(lambda: interpreter_forward(path, 1, micro_batch),
-                  threads or os.cpu_count() or 1, micro_batch)
+                  threads or os.cpu_count() or 1, micro_batch,
+                  0 if feat is None else int(feat["shape"][-1]))
 
 
 def export_tflite(clf, representative: np.ndarray | None = None) -> tuple[bytes, bool]:
@@ -323,13 +373,13 @@ def _converted(clf, has_logits: bool) -> Path:
 def build_engine(clf, name: str, threads: int | None = None) -> Engine:
     """Engine ``name`` ("keras" or "litert") of ``clf``, not checked again: for a worker
     rebuilding the engine that the launching process chose with :func:`choose_engine`."""
-    from model.predict import compiled_logits
+    from model.predict import compiled_logits_features
 
     if clf.model is None:
         info = clf.meta.get("tflite") or {}
         return Engine("litert", litert_forward(Path(clf.path), threads),
                       info.get("output") == "logits")
-    forward, has_logits = compiled_logits(clf.model, clf.preprocessing)
+    forward, has_logits = compiled_logits_features(clf.model, clf.preprocessing)
     if name == "keras":
         return Engine("keras", keras_forward(forward), has_logits)
     return Engine("litert", litert_forward(_converted(clf, has_logits), threads), has_logits)
@@ -341,7 +391,7 @@ def engine_candidates(clf, requested: str) -> tuple[Engine, Engine | None]:
     A ``.tflite`` artifact has only LiteRT and nothing to compare with; ``keras``
     asked, or a conversion that failed (the reason in the first engine's
     ``record["fallback"]``), leaves nothing to check."""
-    from model.predict import compiled_logits
+    from model.predict import compiled_logits_features
 
     if clf.model is None:
         info = clf.meta.get("tflite") or {}
@@ -349,7 +399,7 @@ def engine_candidates(clf, requested: str) -> tuple[Engine, Engine | None]:
                       {"requested": requested, "name": "litert", "artifact": "tflite",
                        "quantization": info.get("quantization"),
                        "threads": os.cpu_count() or 1}), None
-    forward, has_logits = compiled_logits(clf.model, clf.preprocessing)
+    forward, has_logits = compiled_logits_features(clf.model, clf.preprocessing)
     keras_engine = Engine("keras", keras_forward(forward), has_logits,
                           {"requested": requested, "name": "keras"})
     if requested == "keras":

@@ -47,15 +47,54 @@ def softmax_head(model):
 
 
 def compiled_logits(model, preprocessing: str) -> tuple[Callable, bool]:
-    """A ``tf.function`` mapping raw pixels to pre-softmax logits.
+    """A compiled forward function mapping raw pixels to pre-softmax logits (n, k).
 
     For a model ending in ``Dense(softmax)`` (or a softmax layer) the logits are
     read before the softmax, which energy scores and temperature scaling need.
     Otherwise the model's output is returned as it is and the flag is False.
+    (:func:`compiled_logits_features`, whose ``both`` also gives the features.)
 
     Returns
     -------
     forward : callable
+    has_logits : bool
+    """
+    return compiled_logits_features(model, preprocessing)
+
+
+def feature_layer(model):
+    """The model's last ``Dense`` layer: its input is the penultimate feature vector
+    the feature-space checks read (None when the model has no Dense layer)."""
+    import keras
+
+    return next((layer for layer in reversed(model.layers)
+                 if isinstance(layer, keras.layers.Dense)), None)
+
+
+class TwoOutputs:
+    """A forward function over ``fn(pixels) -> (outputs, features or None)``: called, it
+    returns the outputs (logits) only; :meth:`both` returns both, from the same pass."""
+
+    def __init__(self, fn: Callable, feature_dim: int):
+        self._fn = fn
+        self.feature_dim = feature_dim  # 0: the model gives no features
+
+    def __call__(self, pixels) -> np.ndarray:
+        return self._fn(pixels)[0]
+
+    def both(self, pixels) -> tuple[np.ndarray, np.ndarray | None]:
+        return self._fn(pixels)
+
+
+def compiled_logits_features(model, preprocessing: str) -> tuple[TwoOutputs, bool]:
+    """:func:`compiled_logits` that also returns the penultimate features (the input of
+    the last ``Dense`` layer, (n, d) float32) from the same ``tf.function`` call.
+
+    Returns
+    -------
+    forward : TwoOutputs
+        ``forward(pixels)`` the logits (n, k); ``forward.both(pixels)`` (logits,
+        features or None); ``forward.feature_dim`` 0 when there is no Dense layer.
     has_logits : bool
     """
     import keras
@@ -63,20 +102,36 @@ def compiled_logits(model, preprocessing: str) -> tuple[Callable, bool]:
 
     check_mode(preprocessing)
     kind, last = softmax_head(model)
+    dense = feature_layer(model)
     if kind == "dense":
         hidden = keras.Model(model.input, last.input)
         kernel, bias = last.kernel, last.bias
 
         @tf.function(reduce_retracing=True)
-        def dense_logits(pixels):
+        def dense_both(pixels):
             h = hidden(preprocess_input(pixels, preprocessing), training=False)
             z = tf.matmul(h, kernel)
-            return z + bias if bias is not None else z
+            return (z + bias if bias is not None else z), h
 
-        return dense_logits, True
-    if kind == "softmax":
-        return compiled_forward(keras.Model(model.input, last.input), preprocessing), True
-    return compiled_forward(model, preprocessing), False
+        fn, has_logits, dim = dense_both, True, int(last.input.shape[-1])
+    else:
+        head = keras.Model(model.input, last.input) if kind == "softmax" else model
+        if dense is not None:
+            head = keras.Model(model.input, [head.output, dense.input])
+        compiled = compiled_forward(head, preprocessing)
+
+        def fn(pixels):
+            out = compiled(pixels)
+            return (out[0], out[1]) if dense is not None else (out, None)
+
+        has_logits = kind == "softmax"
+        dim = int(dense.input.shape[-1]) if dense is not None else 0
+
+    def numpy_both(pixels):
+        z, h = fn(np.asarray(pixels, np.float32))
+        return np.asarray(z, np.float32), None if h is None else np.asarray(h, np.float32)
+
+    return TwoOutputs(numpy_both, dim), has_logits
 
 
 def run_batches(

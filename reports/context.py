@@ -416,13 +416,8 @@ def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
             "accuracy": pct(cal["accuracy_at_threshold"]),
             "n_review": cal["n_review_at_threshold"],
         },
-        "ood": None if not ood else {
-            "n": ood["n_ood"], "msp_auroc": num(ood["msp"]["auroc"]),
-            "msp_fpr": pct(ood["msp"]["fpr_at_95_tpr"]),
-            "energy_auroc": num(ood["energy"]["auroc"]),
-            "energy_fpr": pct(ood["energy"]["fpr_at_95_tpr"]),
-            "caught": pct(ood["caught_by_reject_threshold"]),
-        },
+        "ood": None if not ood else _ood_context(ood),
+        "drift": _drift_context(c.get("drift")),
         "sim": sim_ctx,
         "claims": _claims(results),
         "worst": worst,
@@ -438,6 +433,63 @@ def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
         "findings": findings.key_findings(results),
         "leads": findings.section_leads(results),
     }
+
+
+#: The OOD scores, as the report names them.
+_OOD_SCORES = (("msp", "max softmax probability"), ("energy", "energy (logsumexp of the logits)"),
+               ("mahalanobis", "Mahalanobis distance on the penultimate features"),
+               ("knn", "k-th nearest neighbour on the penultimate features"))
+
+
+def _ood_context(ood: dict) -> dict:
+    """The OOD table (every score the audit computed, or why one was not run) and the
+    OOD review rule."""
+    features = ood.get("features") or {}
+    rows = []
+    for key, name in _OOD_SCORES:
+        entry = ood.get(key)
+        if entry:
+            rows.append({"name": name, "auroc": num(entry["auroc"]),
+                         "fpr": pct(entry["fpr_at_95_tpr"]), "note": ""})
+        elif key in ("mahalanobis", "knn"):
+            rows.append({"name": name, "auroc": "not run", "fpr": "",
+                         "note": features.get("reason") or "not computed by this audit"})
+    review = ood.get("review")
+    return {"n": ood["n_ood"], "rows": rows, "caught": pct(ood["caught_by_reject_threshold"]),
+            "features": features,
+            "review": None if not review else {
+                "score": dict(_OOD_SCORES).get(review["score"], review["score"]),
+                "threshold": num(review["threshold"]), "coverage": pct(review["coverage"]),
+                "id": pct(review["id_sent_to_review"]),
+                "ood": pct(review["ood_sent_to_review"])}}
+
+
+def _drift_context(drift: dict | None) -> dict | None:
+    """The drift tests as table rows, each with whether it rejects "same data"."""
+    if not drift:
+        return None
+    alpha = drift["alpha"]
+    rows = []
+    for prop, v in drift["properties"].items():
+        rows.append({"test": f"{prop.replace('_', ' ')}: KS statistic / PSI",
+                     "value": f"{num(v['ks'])} / {num(v['psi'])}", "p": num(v["p_value"]),
+                     "drift": v["p_value"] is not None and v["p_value"] < alpha})
+    emb = drift["embedding"]
+    if emb.get("status") == "complete":
+        rows.append({"test": f"embeddings: MMD² ({emb['permutations']} permutations)",
+                     "value": num(emb["mmd2"]), "p": num(emb["p_value"]),
+                     "drift": emb["p_value"] < alpha})
+        rows.append({"test": "embeddings: domain classifier AUROC (0.5 = same)",
+                     "value": num(drift["domain_auroc"]), "p": "", "drift": None})
+    else:
+        rows.append({"test": "embeddings", "value": "not run", "p": emb.get("reason", ""),
+                     "drift": None})
+    mix = drift["class_mix"]
+    rows.append({"test": "predicted class mix: chi-square", "value": num(mix["chi2"]),
+                 "p": num(mix["p_value"]),
+                 "drift": mix["p_value"] is not None and mix["p_value"] < alpha})
+    return {"reference": drift["reference"], "n_reference": drift["n_reference"],
+            "n_current": drift["n_current"], "alpha": num(alpha), "rows": rows}
 
 
 def _true_share(per_class: dict) -> dict[str, float]:

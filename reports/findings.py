@@ -122,10 +122,26 @@ def key_findings(results: dict) -> list[dict]:
                 "bad" if f.get("severity") == "fail" else "warn")
     ood = c.get("ood")
     if ood:
-        add(f"Unknown materials ({ood['n_ood']} items): max-softmax AUROC "
-            f"{ood['msp']['auroc']:.3g}; {_pct(ood['caught_by_reject_threshold'])} of them are "
-            "sent to review by the threshold.", "ood",
-            "good" if (ood["msp"]["auroc"] or 0) >= 0.9 else "warn")
+        aurocs = {name: (ood.get(key) or {}).get("auroc") for key, name in (
+            ("msp", "max-softmax"), ("knn", "kNN"), ("mahalanobis", "Mahalanobis"))}
+        best = max((v for v in aurocs.values() if v is not None), default=None)
+        review = ood.get("review") or {}
+        add(f"Unknown materials ({ood['n_ood']} items): AUROC " + ", ".join(
+            f"{name} {v:.3g}" for name, v in aurocs.items() if v is not None)
+            + (f"; the OOD review rule ({review['score']}) sends "
+               f"{_pct(review.get('ood_sent_to_review'))} of them to review"
+               if review else "")
+            + f"; the confidence threshold alone {_pct(ood['caught_by_reject_threshold'])}.",
+            "ood", "good" if best is not None and best >= 0.9 else "warn")
+    drift = c.get("drift")
+    if drift:
+        d = drift["drifted"]
+        what = (["features (embeddings)"] if d["embedding"] else []) + [
+            p.replace("_", " ") for p in d["properties"]] + (
+            ["predicted class mix"] if d["class_mix"] else [])
+        add(("Drift against the reference audit in " + ", ".join(what) + ".") if what else
+            "No drift against the reference audit at the tests' level "
+            f"(α = {drift['alpha']:g}).", "drift", "warn" if what else "good")
     dep = c.get("deployment")
     if dep:
         add(f"Deployed artifact agrees with the source model on {_pct(dep.get('agreement'))} "
@@ -167,6 +183,8 @@ def section_leads(results: dict) -> dict[str, str]:
                    "found by content, not by name.",
         "deployment": "The robot runs the exported artifact, not the training file: this is "
                       "what changes between the two.",
+        "drift": "A new camera, light or background changes the input before any label "
+                 "shows it: these tests compare today's items with the reference audit's.",
     }
     return leads
 

@@ -29,6 +29,19 @@ needs_shared = pytest.mark.skipif(
 CLASSES = ("glass", "metal", "paper")
 
 
+def audit_with_config(tmp: Path, name: str, toml: str, model, data, *extra: str) -> Path:
+    """``audit run`` (no sim, no report) with a config file holding ``toml``, into
+    ``tmp / name``; asserts exit 0 and returns the output folder."""
+    from audit.cli import main
+
+    cfg = tmp / f"{name}.toml"
+    cfg.write_text(toml)
+    out = tmp / name
+    assert main(["run", "--config", str(cfg), "--model", str(model), "--data", str(data),
+                 "--out", str(out), "--quiet", "--no-sim", "--no-report", *extra]) == 0
+    return out
+
+
 def load_with_items(folder: Path) -> dict:
     """A results.json with its item table attached as ``items`` / ``ood_items`` records."""
     from audit.itemtable import attach_items

@@ -10,7 +10,7 @@ from audit.cli import main
 from model.engines import cache_dir, check_agreement, choose_engine
 from model.predict import compiled_logits, run_batches
 from model.store import load_classifier
-from tests.conftest import load_with_items, make_folder
+from tests.conftest import audit_with_config, load_with_items, make_folder
 
 FAST = ["--quiet", "--no-sim", "--no-report"]
 
@@ -69,14 +69,10 @@ def test_check_agreement_counts_classes_and_difference():
 
 def test_audit_numbers_do_not_depend_on_the_engine(tmp_path, tiny_model_file):
     data = make_folder(tmp_path / "data", per_class=8, seed=6)
-    outs = {}
-    for engine in ("keras", "auto"):
-        cfg = tmp_path / f"{engine}.toml"
-        cfg.write_text(f'[run]\nengine = "{engine}"\n[robustness]\ncorruptions = '
-                       '["gaussian_noise", "occlusion"]\nseverities = [1, 3]\n')
-        assert main(["run", "--config", str(cfg), "--model", str(tiny_model_file), "--data",
-                     str(data), "--out", str(tmp_path / engine), *FAST]) == 0
-        outs[engine] = load_with_items(tmp_path / engine)
+    outs = {engine: load_with_items(audit_with_config(
+        tmp_path, engine, f'[run]\nengine = "{engine}"\n[robustness]\ncorruptions = '
+        '["gaussian_noise", "occlusion"]\nseverities = [1, 3]\n', tiny_model_file, data))
+        for engine in ("keras", "auto")}
     k, a = outs["keras"], outs["auto"]
     assert k["model"]["engine"]["name"] == "keras" and a["model"]["engine"]["name"] == "litert"
     assert a["checks"]["per_class"] == k["checks"]["per_class"]
@@ -91,14 +87,11 @@ def test_an_audit_whose_litert_disagrees_is_rescored_on_keras(tmp_path, tiny_mod
     """LiteRT scores the calibration split first; when the check on it fails, the split is
     scored again on Keras, so nothing LiteRT computed reaches the results."""
     data = make_folder(tmp_path / "data", per_class=6, seed=8)
-    outs = {}
-    for name, run in (("strict", '[run]\nengine = "auto"\nengine_tolerance = 0.0\n'),
-                      ("keras", '[run]\nengine = "keras"\n')):
-        cfg = tmp_path / f"{name}.toml"
-        cfg.write_text(run + '[robustness]\ncorruptions = ["occlusion"]\nseverities = [2]\n')
-        assert main(["run", "--config", str(cfg), "--model", str(tiny_model_file), "--data",
-                     str(data), "--out", str(tmp_path / name), *FAST]) == 0
-        outs[name] = load_with_items(tmp_path / name)
+    outs = {name: load_with_items(audit_with_config(
+        tmp_path, name, run + '[robustness]\ncorruptions = ["occlusion"]\nseverities = [2]\n',
+        tiny_model_file, data))
+        for name, run in (("strict", '[run]\nengine = "auto"\nengine_tolerance = 0.0\n'),
+                          ("keras", '[run]\nengine = "keras"\n'))}
     strict, keras = outs["strict"], outs["keras"]
     assert strict["model"]["engine"]["name"] == "keras"
     assert "LiteRT disagreed with Keras" in strict["model"]["engine"]["fallback"]

@@ -59,37 +59,63 @@ def detection_from_counts(pair: ScorePair) -> dict:
 
 
 class OODCounts:
-    """Mergeable counts of the OOD check: MSP and energy of ID and OOD items, and
-    OOD items under the review threshold."""
+    """Mergeable counts of the OOD check: MSP and energy (and, with fitted feature
+    scores, Mahalanobis and kNN) of ID and OOD items, OOD items under the
+    confidence threshold, and what the OOD review rule sends to review."""
 
-    def __init__(self, reject_threshold: float | None):
+    def __init__(self, reject_threshold: float | None, features: dict | None = None,
+                 rule: dict | None = None):
+        from audit.checks.feature_ood import SCALES
+
         self.reject_threshold = reject_threshold
         self.msp, self.energy = ScorePair(MSP_SCALE), ScorePair(ENERGY_SCALE)
         self.caught = 0
+        self.feature_params = features
+        self.feature_pairs = {n: ScorePair(sc) for n, sc in SCALES.items()} if features else {}
+        self.rule = rule
+        self.review = {"id": 0, "id_n": 0, "ood": 0, "ood_n": 0}
 
-    def add(self, proba: np.ndarray, logits: np.ndarray, *, ood: bool) -> OODCounts:
+    def add(self, proba: np.ndarray, logits: np.ndarray, *, ood: bool,
+            features: np.ndarray | None = None) -> OODCounts:
         """Items of one batch, all in-distribution or all OOD; ``proba`` after the
-        review temperature."""
-        msp = msp_score(proba)
-        (self.msp.ood if ood else self.msp.id).add(msp)
-        (self.energy.ood if ood else self.energy.id).add(neg_energy_score(logits))
+        review temperature; ``features`` (n, d) their penultimate features."""
+        from audit.checks import feature_ood
+
+        side = "ood" if ood else "id"
+        s = {"msp": msp_score(proba), "energy": neg_energy_score(logits)}
+        getattr(self.msp, side).add(s["msp"])
+        getattr(self.energy, side).add(s["energy"])
         if ood and self.reject_threshold is not None:
-            self.caught += int(np.sum(msp < self.reject_threshold))
+            self.caught += int(np.sum(s["msp"] < self.reject_threshold))
+        if self.feature_params is not None and features is not None and len(features):
+            s.update(feature_ood.scores(self.feature_params, features))
+            for name, pair in self.feature_pairs.items():
+                getattr(pair, side).add(s[name])
+        if self.rule is not None and self.rule["score"] in s:
+            self.review[side] += int(np.sum(s[self.rule["score"]] < self.rule["threshold"]))
+            self.review[f"{side}_n"] += len(s["msp"])
         return self
 
     def merge(self, other: OODCounts) -> OODCounts:
         self.msp.merge(other.msp)
         self.energy.merge(other.energy)
         self.caught += other.caught
+        for name, pair in self.feature_pairs.items():
+            pair.merge(other.feature_pairs[name])
+        for k in self.review:
+            self.review[k] += other.review[k]
         return self
 
     def result(self) -> dict:
-        """The OOD check: ``msp`` and ``energy`` (auroc, fpr_at_95_tpr each), ``n_ood``,
+        """The OOD check: ``msp`` and ``energy`` (auroc, fpr_at_95_tpr each; and
+        ``mahalanobis`` and ``knn`` when the model gives features, else None), ``n_ood``,
         ``caught_by_reject_threshold`` (share of OOD items whose confidence is below
-        the threshold, higher is better) and ``auroc`` (MSP's, for gate rules)."""
+        the threshold, higher is better), ``review`` (the OOD review rule: its score and
+        threshold, the shares of ID and OOD items it sends to review) and ``auroc``
+        (MSP's, for gate rules)."""
         msp = detection_from_counts(self.msp)
         n_ood = self.msp.ood.n
-        return {
+        out = {
             "n_ood": n_ood,
             "n_id": self.msp.id.n,
             "msp": msp,
@@ -100,6 +126,16 @@ class OODCounts:
             "reject_threshold": self.reject_threshold,
             "score_resolution": {"msp": 1 / MSP_SCALE, "energy": 1 / ENERGY_SCALE},
         }
+        for name, pair in self.feature_pairs.items():
+            out[name] = detection_from_counts(pair) if pair.ood.n and pair.id.n else None
+            out["score_resolution"][name] = 1 / pair.id.scale
+        if self.rule is not None:
+            r = self.review
+            out["review"] = {**{k: self.rule[k] for k in ("score", "threshold", "coverage")},
+                             "id_sent_to_review": r["id"] / r["id_n"] if r["id_n"] else None,
+                             "ood_sent_to_review": r["ood"] / r["ood_n"] if r["ood_n"]
+                             else None}
+        return out
 
 
 def fpr_at_tpr(id_scores: np.ndarray, ood_scores: np.ndarray, tpr: float = 0.95) -> float:

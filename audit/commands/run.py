@@ -24,6 +24,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "item metadata (for [fairness] groups)")
     p.add_argument("--ood", help="folder of materials the model never saw")
     p.add_argument("--baseline", help="results.json to normalise corruption errors (CE)")
+    p.add_argument("--reference", help="an earlier audit's results.json (or its folder) to "
+                   "test the audited items for drift against (needs no labels)")
     p.add_argument("--out", default="audit-out", help="output folder (default: audit-out)")
     p.add_argument("--seed", type=int)
     p.add_argument("--skip-bad", action="store_true", help="skip and record unreadable images")
@@ -67,8 +69,9 @@ def resolve_config(args: argparse.Namespace) -> tuple[dict, str]:
     config = apply_overrides(
         config, model_path=args.model_path, recipe=args.recipe, deployed=args.deployed,
         data=args.data, manifest=args.manifest, ood=args.ood,
-        baseline=args.baseline, seed=args.seed, skip_bad=args.skip_bad, unsafe=args.unsafe,
-        archive=args.archive, no_sim=args.no_sim, runner=args.runner,
+        baseline=args.baseline, reference=args.reference, seed=args.seed,
+        skip_bad=args.skip_bad, unsafe=args.unsafe, archive=args.archive,
+        no_sim=args.no_sim, runner=args.runner,
         beam_option=args.beam_option)
     if args.no_report:
         config["report"]["enabled"] = False
@@ -130,6 +133,10 @@ def preflight(config: dict, args: argparse.Namespace) -> None:
         from audit.results import load_results
 
         load_results(config["robustness"]["baseline"])
+    if config["drift"]["reference"]:
+        from audit.runner import load_reference
+
+        load_reference(config["drift"]["reference"])
     if config["sim"]["enabled"]:
         from sim.layouts import LayoutClassesError, layout_from_config
 

@@ -1,0 +1,157 @@
+"""Out-of-distribution scores on the penultimate features (the input of the last Dense
+layer), from the same forward pass as the logits.
+
+- **Mahalanobis** (Lee et al., 2018): class means and one shared covariance fitted on
+  the calibration items' features (Ledoit-Wolf shrinkage: the features have more
+  dimensions than a calibration split has items); score = minus the smallest
+  Mahalanobis distance to a class mean.
+- **kNN** (Sun et al., 2022): features scaled to unit length; score = minus the
+  distance to the k-th nearest calibration item.
+
+Both are "higher = more in-distribution", like max-softmax and energy, so the same
+mergeable counts (:class:`audit.checks.ood.ScorePair`) give their AUROC and FPR at
+95 % TPR. The OOD review rule sends an item to review when its chosen score is
+below the threshold that keeps ``coverage`` of the calibration items, scored out of
+sample: leave-one-out for kNN (an item is not its own neighbour), five-fold
+cross-fitting for Mahalanobis.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from audit.config import OOD_SCORES as SCORES  # noqa: F401  (re-exported)
+from audit.errors import ConfigError
+
+#: Resolution of the mergeable counts: kNN distances lie in [0, 2], Mahalanobis ones
+#: are tens to hundreds of units.
+SCALES = {"mahalanobis": 1e2, "knn": 1e4}
+
+
+def _check(features: np.ndarray, what: str) -> np.ndarray:
+    f = np.asarray(features, np.float64)
+    if f.ndim != 2 or not np.all(np.isfinite(f)):
+        raise ValueError(f"{what}: expected finite features of shape (n, d), got {f.shape}")
+    return f
+
+
+def _shrunk_inverse(centred: np.ndarray) -> dict:
+    """The inverse of the Ledoit-Wolf covariance ``(1 - a) S + a mu I`` of centred rows,
+    in the cheaper of two exact forms: the (d, d) matrix when there are more rows than
+    dimensions, else the Woodbury form over the (n, n) Gram matrix (300 items of 1280
+    features: 0.05 s instead of 1.5 s)."""
+    from sklearn.covariance import ledoit_wolf_shrinkage
+
+    x = np.asarray(centred, np.float64)
+    n, d = x.shape
+    a = float(ledoit_wolf_shrinkage(x, assume_centered=True))
+    mu = float(np.sum(x * x) / (n * d)) or 1.0
+    scale, ridge = (1 - a) / n, a * mu  # covariance = scale * x'x + ridge * I
+    if n >= d or scale == 0:
+        cov = scale * (x.T @ x) + ridge * np.eye(d)
+        return {"shrinkage": a, "precision": np.linalg.inv(cov).astype(np.float32)}
+    gram = x @ x.T + (ridge / scale) * np.eye(n)
+    return {"shrinkage": a, "rows": x.astype(np.float32), "ridge": ridge,
+            "gram_inv": np.linalg.inv(gram).astype(np.float32)}
+
+
+def _quadratic(inv: dict, v: np.ndarray) -> np.ndarray:
+    """``v_i' inverse v_i`` for each row of ``v`` (m, d)."""
+    if "precision" in inv:
+        return np.einsum("nd,nd->n", v @ inv["precision"].astype(np.float64), v)
+    xv = v @ inv["rows"].astype(np.float64).T  # (m, n)
+    inner = np.einsum("mn,mn->m", xv @ inv["gram_inv"].astype(np.float64), xv)
+    return (np.einsum("md,md->m", v, v) - inner) / inv["ridge"]
+
+
+def fit(features: np.ndarray, labels: np.ndarray, n_classes: int, k: int) -> dict:
+    """Fit both scores on labelled in-distribution features.
+
+    Parameters
+    ----------
+    features : ndarray of shape (n, d)
+        Penultimate features of the calibration items.
+    labels : ndarray of shape (n,), int
+        Their classes; -1 (unlabelled) items join the kNN bank only.
+    n_classes : int
+    k : int
+        Neighbour rank of the kNN score (clipped to the bank's size minus one).
+
+    Returns
+    -------
+    dict with ``means`` (C, d), ``present`` (classes with items), the shrunk
+    covariance's inverse (``inverse``), ``bank`` (n, d) unit vectors, ``k``, ``n_fit``,
+    ``dim`` and ``shrinkage``.
+    """
+    if k < 1:
+        raise ConfigError(f"[ood] k must be at least 1. Received `k={k}`")
+    f = _check(features, "calibration features")
+    y = np.asarray(labels)
+    labelled = y >= 0
+    present = [c for c in range(n_classes) if np.any(y == c)]
+    if len(f) < 3 or not present:
+        raise ValueError(f"too few calibration items with features to fit ({len(f)})")
+    means = np.zeros((n_classes, f.shape[1]))
+    for c in present:
+        means[c] = f[y == c].mean(axis=0)
+    inverse = _shrunk_inverse(f[labelled] - means[y[labelled]])
+    bank = f / np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)
+    return {"means": means.astype(np.float32), "present": present, "inverse": inverse,
+            "shrinkage": inverse["shrinkage"], "bank": bank.astype(np.float32),
+            "k": int(min(k, max(1, len(f) - 1))), "n_fit": int(len(f)), "dim": int(f.shape[1])}
+
+
+def mahalanobis_score(params: dict, features: np.ndarray) -> np.ndarray:
+    """Minus the smallest Mahalanobis distance to a class mean, shape (n,)."""
+    f = _check(features, "features")
+    d2 = np.stack([_quadratic(params["inverse"], f - params["means"][c].astype(np.float64))
+                   for c in params["present"]], axis=1)
+    return -np.sqrt(np.maximum(d2.min(axis=1), 0.0))
+
+
+def knn_score(params: dict, features: np.ndarray, *, leave_one_out: bool = False
+              ) -> np.ndarray:
+    """Minus the distance (unit-length features) to the k-th nearest bank item, (n,).
+    ``leave_one_out``: ``features`` are the bank itself, in order; each skips itself."""
+    f = _check(features, "features")
+    f = f / np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)
+    bank = params["bank"].astype(np.float64)
+    k = params["k"] + (1 if leave_one_out else 0)
+    out = np.empty(len(f))
+    for start in range(0, len(f), 1024):  # bounded memory against a large bank
+        sims = f[start:start + 1024] @ bank.T
+        kth = -np.partition(-sims, min(k, sims.shape[1]) - 1, axis=1)[:, min(k, sims.shape[1]) - 1]
+        out[start:start + 1024] = -np.sqrt(np.maximum(2.0 - 2.0 * kth, 0.0))
+    return out
+
+
+def mahalanobis_cross_scores(features: np.ndarray, labels: np.ndarray, n_classes: int,
+                             folds: int = 5, seed: int = 0) -> np.ndarray:
+    """Mahalanobis scores of the fitting items themselves, each from a fit without its
+    fold (n,). In-sample distances are far smaller than a new item's (1280 dimensions,
+    a few hundred items), so a threshold on them would send most new items to review."""
+    f = _check(features, "calibration features")
+    y = np.asarray(labels)
+    folds = max(2, min(folds, len(f)))
+    fold = np.random.default_rng(seed).permutation(len(f)) % folds
+    out = np.empty(len(f))
+    for k in range(folds):
+        test = fold == k
+        params = fit(f[~test], y[~test], n_classes, k=1)
+        out[test] = mahalanobis_score(params, f[test])
+    return out
+
+
+def scores(params: dict, features: np.ndarray) -> dict[str, np.ndarray]:
+    """Both feature scores of a batch, name -> (n,)."""
+    return {"mahalanobis": mahalanobis_score(params, features),
+            "knn": knn_score(params, features)}
+
+
+def review_threshold(calibration_scores: np.ndarray, coverage: float) -> float:
+    """The score under which an item goes to review, keeping ``coverage`` of the
+    calibration items (numpy's "lower" quantile at 1 - coverage)."""
+    if not 0 < coverage <= 1:
+        raise ConfigError(f"[ood] coverage must be in (0, 1]. Received `coverage={coverage}`")
+    return float(np.quantile(np.asarray(calibration_scores, np.float64), 1 - coverage,
+                             method="lower"))

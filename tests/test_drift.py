@@ -1,0 +1,105 @@
+"""Drift against a reference audit: found between a folder and its brightness-shifted copy,
+not between two random halves of one set."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from audit import status_codes
+from audit.checks import drift
+from audit.cli import main
+
+FAST = ["--quiet", "--no-sim", "--no-report"]
+
+
+def test_mmd_keeps_halves_of_one_set_and_rejects_a_shift():
+    """Over several seeds, random halves of one sample pass at alpha = 0.05 (most of
+    them: a level-0.05 test rejects 5 % of the time), a shifted sample never does."""
+    passed = 0
+    for seed in range(6):
+        rng = np.random.default_rng(seed)
+        x = rng.normal(size=(120, 16))
+        half = rng.permutation(120)
+        p = drift.mmd_test(x[half[:60]], x[half[60:]], permutations=200, seed=seed)["p_value"]
+        passed += p > 0.05
+        shifted = drift.mmd_test(x[:60], rng.normal(size=(60, 16)) + 0.8, permutations=200,
+                                 seed=seed)
+        assert shifted["p_value"] < 0.05, seed
+    assert passed >= 5
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(200, 8)), rng.normal(size=(200, 8))
+    assert drift.domain_auroc(a, b) < 0.65 < drift.domain_auroc(a, b + 1.0)
+
+
+def test_property_psi_and_class_mix():
+    rng = np.random.default_rng(1)
+    ref = {"brightness": rng.normal(120, 10, 300)}
+    same = drift.property_drift(ref, {"brightness": rng.normal(120, 10, 300)})["brightness"]
+    moved = drift.property_drift(ref, {"brightness": rng.normal(160, 10, 300)})["brightness"]
+    assert same["p_value"] > 0.01 and same["psi"] < 0.1
+    assert moved["p_value"] < 1e-6 and moved["psi"] > 0.25 and moved["ks"] > 0.8
+    mix = drift.class_mix({"a": 50, "b": 50, "c": 0}, {"a": 90, "b": 10, "c": 0})
+    assert mix["p_value"] < 1e-6 and mix["classes"] == ["a", "b"]
+
+
+@pytest.fixture(scope="module")
+def reference_audit(tmp_path_factory):
+    from audit.config import DEFAULT_DIR, DEFAULT_MODEL
+
+    tmp = tmp_path_factory.mktemp("drift")
+    out = tmp / "ref"
+    assert main(["run", "--model", str(DEFAULT_MODEL), "--data", str(DEFAULT_DIR / "images"),
+                 "--out", str(out), *FAST]) == 0
+    return tmp, out
+
+
+def test_a_brightness_shifted_copy_drifts(reference_audit):
+    from PIL import Image, ImageEnhance
+
+    from audit.config import DEFAULT_DIR, DEFAULT_MODEL
+
+    tmp, ref = reference_audit
+    shifted = tmp / "shifted"
+    for p in sorted((DEFAULT_DIR / "images").rglob("*.jpg")):
+        dst = shifted / p.parent.name / p.name
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        ImageEnhance.Brightness(Image.open(p).convert("RGB")).enhance(0.5).save(dst)
+    out = tmp / "cur"
+    assert main(["run", "--model", str(DEFAULT_MODEL), "--data", str(shifted), "--reference",
+                 str(ref / "results.json"), "--out", str(out), *FAST]) == 0
+    results = json.loads((out / "results.json").read_text())
+    d = results["checks"]["drift"]
+    # Every image property moves; the tiny model's 64-d features are nearly invariant to
+    # brightness (its embedding test is not asserted: measured p = 0.16 here).
+    assert set(d["drifted"]["properties"]) >= {"brightness", "contrast"}
+    assert d["properties"]["brightness"]["psi"] > 0.25
+    assert d["embedding"]["status"] == "complete" and 0 < d["embedding"]["p_value"] <= 1
+    assert "property_drift" in {f["code"] for f in results["flags"]}
+    rules = tmp / "rules.toml"
+    rules.write_text('[[rule]]\nmetric = "drift.properties.brightness.p_value"\nop = ">="\n'
+                     'value = 0.05\n')
+    assert main(["gate", str(out / "results.json"), "--rules", str(rules)]) == 1
+
+
+def test_the_same_items_do_not_drift(reference_audit):
+    from audit.config import DEFAULT_DIR, DEFAULT_MODEL
+
+    tmp, ref = reference_audit
+    out = tmp / "same"
+    assert main(["run", "--model", str(DEFAULT_MODEL), "--data", str(DEFAULT_DIR / "images"),
+                 "--reference", str(ref), "--out", str(out), *FAST]) == 0
+    d = json.loads((out / "results.json").read_text())["checks"]["drift"]
+    assert not d["drifted"]["embedding"] and not d["drifted"]["properties"]
+    assert d["embedding"]["p_value"] > 0.5
+
+
+def test_a_missing_reference_is_refused_before_any_work(tmp_path, capsys):
+    code = main(["run", "--reference", str(tmp_path / "nope.json"), "--out",
+                 str(tmp_path / "o"), *FAST])
+    assert code == status_codes.INPUT_ERROR
+    err = capsys.readouterr().err
+    assert "nope.json" in err and "Traceback" not in err
+    assert not (tmp_path / "o").exists()

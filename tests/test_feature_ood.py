@@ -1,0 +1,132 @@
+"""Feature-space OOD scores: the penultimate features come from the same forward pass
+(either engine), Mahalanobis and kNN catch what max-softmax misses, and the OOD review
+rule's threshold is fixed on the calibration split."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from audit.checks import feature_ood
+from audit.cli import main
+from audit.config import DEFAULTS
+from tests.conftest import audit_with_config
+
+
+def _noise_folder(root, n=16, seed=0):
+    from PIL import Image
+
+    root.mkdir(parents=True)
+    rng = np.random.default_rng(seed)
+    for i in range(n):
+        Image.fromarray(rng.integers(0, 256, (40, 40, 3), dtype=np.uint8)).save(
+            root / f"noise_{i}.png")
+    return root
+
+
+@pytest.fixture(scope="module")
+def ood_audits(tmp_path_factory):
+    """One audit per engine of the shipped tiny model on the embedded TrashNet images,
+    with uniform-noise images as --ood."""
+    from audit.config import DEFAULT_DIR, DEFAULT_MODEL
+
+    tmp = tmp_path_factory.mktemp("featood")
+    data = DEFAULT_DIR / "images"
+    ood = _noise_folder(tmp / "ood")
+    return {engine: audit_with_config(
+        tmp, engine, f'[run]\nengine = "{engine}"\n[ood]\nscore = "knn"\nk = 3\n'
+        '[robustness]\ncorruptions = ["occlusion"]\nseverities = [2]\n', DEFAULT_MODEL, data,
+        "--ood", str(ood)) for engine in ("keras", "auto")}
+
+
+def test_feature_scores_beat_max_softmax_on_unseen_inputs(ood_audits):
+    for engine, folder in ood_audits.items():
+        ood = json.loads((folder / "results.json").read_text())["checks"]["ood"]
+        assert ood["features"]["status"] == "fitted", engine
+        # kNN clearly; Mahalanobis, whose shared covariance rests on ~45 calibration items
+        # here, less so.
+        assert ood["knn"]["auroc"] >= max(0.8, ood["msp"]["auroc"] + 0.2), (engine, ood)
+        assert ood["mahalanobis"]["auroc"] >= ood["msp"]["auroc"] + 0.05, (engine, ood)
+        review = ood["review"]
+        assert review["score"] == "knn" and review["coverage"] == 0.95
+        assert review["ood_sent_to_review"] > review["id_sent_to_review"]
+
+
+def test_features_are_the_same_on_both_engines_and_stored_in_the_item_table(ood_audits):
+    from audit.itemtable import item_features
+    from audit.results import load_results
+
+    feats = {}
+    for engine, folder in ood_audits.items():
+        results = load_results(folder / "results.json")
+        assert results["model"]["features"]["dim"] == results["checks"]["ood"]["features"]["dim"]
+        for split in ("eval", "calibration"):
+            ids, f = item_features(results, folder, split)
+            assert f is not None and f.shape == (len(ids), results["model"]["features"]["dim"])
+            feats[engine, split] = dict(zip(ids, f))
+    for split in ("eval", "calibration"):
+        k, a = feats["keras", split], feats["auto", split]
+        assert set(k) == set(a)
+        diff = max(float(np.max(np.abs(k[i] - a[i]))) for i in k)
+        assert diff < 1e-2  # float16 storage; the engines agree to 1e-3 on the logits
+
+
+def test_gate_reads_the_feature_scores(ood_audits, tmp_path):
+    results = ood_audits["auto"] / "results.json"
+    ood = json.loads(results.read_text())["checks"]["ood"]
+    for slack, code in ((-0.01, 0), (0.01, 1)):
+        rules = tmp_path / f"rules{code}.toml"
+        rules.write_text(
+            f'[[rule]]\nmetric = "ood.knn.auroc"\nop = ">="\n'
+            f'value = {ood["knn"]["auroc"] + slack}\n'
+            f'[[rule]]\nmetric = "ood.review.ood_sent_to_review"\nop = ">="\n'
+            f'value = {max(ood["review"]["ood_sent_to_review"] + slack, 0)}\n')
+        assert main(["gate", str(results), "--rules", str(rules)]) == code
+
+
+def test_mahalanobis_and_knn_on_known_clusters():
+    rng = np.random.default_rng(0)
+    centres = rng.normal(0, 5, (3, 8))
+    labels = np.repeat(np.arange(3), 40)
+    train = centres[labels] + rng.normal(0, 0.5, (120, 8))
+    params = feature_ood.fit(train, labels, 3, k=5)
+    near = centres[labels[:30]] + rng.normal(0, 0.5, (30, 8))
+    far = rng.normal(0, 5, (30, 8)) + 20
+    for name in ("mahalanobis", "knn"):
+        s_near, s_far = (feature_ood.scores(params, x)[name] for x in (near, far))
+        assert s_near.min() > s_far.max(), name  # every unseen item scores lower
+    # Leave-one-out: an item is not its own nearest neighbour.
+    assert np.all(feature_ood.knn_score(params, train, leave_one_out=True)
+                  < feature_ood.knn_score(params, train) + 1e-12)
+    t = feature_ood.review_threshold(np.arange(100.0), 0.9)
+    assert np.mean(np.arange(100.0) >= t) == pytest.approx(0.9, abs=0.011)
+
+
+def test_without_features_the_rule_falls_back_to_max_softmax_and_says_why():
+    from audit.runner import NO_FEATURES, fit_feature_ood
+
+    config = {**DEFAULTS, "ood": {"score": "mahalanobis", "k": 5, "coverage": 0.9}}
+    logits = np.random.default_rng(1).normal(size=(20, 3)).astype(np.float32)
+    params, rule, record, warnings = fit_feature_ood(
+        config, None, np.zeros(20, int), logits, {"review_temperature": 1.0}, 3)
+    assert params is None and record == {"status": "not_run", "reason": NO_FEATURES}
+    assert rule["score"] == "msp" and "needs penultimate features" in warnings[0]
+
+
+def test_the_mahalanobis_rule_keeps_its_coverage_on_new_items():
+    """The rule's threshold comes from cross-fitted calibration scores: in-sample
+    distances are too small in many dimensions and would send new items to review."""
+    rng = np.random.default_rng(0)
+    centres = rng.normal(0, 3, (3, 200))
+    y = np.repeat(np.arange(3), 100)
+    calibration = centres[y] + rng.normal(size=(300, 200))
+    new = centres[np.repeat(np.arange(3), 100)] + rng.normal(size=(300, 200))
+    params = feature_ood.fit(calibration, y, 3, k=10)
+    fresh = feature_ood.mahalanobis_score(params, new)
+    cross = feature_ood.mahalanobis_cross_scores(calibration, y, 3)
+    in_sample = feature_ood.mahalanobis_score(params, calibration)
+    sent = np.mean(fresh < feature_ood.review_threshold(cross, 0.95))
+    assert sent <= 0.1
+    assert sent < np.mean(fresh < feature_ood.review_threshold(in_sample, 0.95))
