@@ -283,5 +283,9 @@ def publish(staging, out) -> None:
             old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:12]}"
             os.rename(out, old)
         os.rename(staging, out)
+        # An earlier run interrupted while removing its old output left it behind.
+        for stale in out.parent.glob(f".{out.name}.old-*"):
+            if stale != old:
+                shutil.rmtree(stale, ignore_errors=True)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
