@@ -459,7 +459,7 @@ class StreamSide:
 
 
 def stream(data, positions: np.ndarray, plan, engine, *, source: str, corrupt: bool,
-           deployed=None, advance=None):
+           deployed=None, advance=None, properties: bool | None = None):
     """Scored batches of ``data`` at ``positions``, in order (a generator).
 
     The stages of one batch: decode (4 threads) -> clean and corrupted forward
@@ -475,7 +475,8 @@ def stream(data, positions: np.ndarray, plan, engine, *, source: str, corrupt: b
     with ThreadPoolExecutor(max_workers=4) as decode_pool, \
             ThreadPoolExecutor(max_workers=1) as ahead:
         def decode(pos):
-            return decode_stage(data, pos, plan, properties=corrupt, pool=decode_pool)
+            return decode_stage(data, pos, plan, pool=decode_pool,
+                                properties=corrupt if properties is None else properties)
 
         pending = ahead.submit(decode, batches[0]) if batches else None
         for b, pos in enumerate(batches):
@@ -628,25 +629,66 @@ def _stream_ood(prep: Prepared, acc, writer, row: int, advance) -> int:
     return row
 
 
-def load_reference(path: str):
-    """(results, its folder, its item table) of a drift reference; ResultsError or
-    ConfigError naming the file and the fix when it cannot serve as one."""
+def load_reference(path: str, files: dict | None = None):
+    """A drift reference: ``("audit", results, folder, item table)`` for an earlier
+    audit's results.json (or its folder), ``("folder", dataset)`` for a folder of images
+    (any layout; scored when the drift check runs). ResultsError, ConfigError or
+    DataError naming the path and the fix when it can serve as neither."""
     from audit.errors import ConfigError
     from audit.itemtable import load_table
     from audit.results import load_results
 
-    folder = Path(path) if Path(path).is_dir() else Path(path).parent
+    ref = Path(path)
+    if ref.is_dir() and not (ref / "results.json").is_file():
+        from model.items import scan_unlabelled
+
+        return ("folder", scan_unlabelled(ref, **(files or {})))
+    folder = ref if ref.is_dir() else ref.parent
     results = load_results(path)
     if not results.get("items_table"):
         raise ConfigError(f"--reference {path}: this results.json has no item table (an "
                           "audit from before schema 2.0)",
                           "re-run that audit with this version, or pass a newer one")
-    return results, folder, load_table(results, folder)
+    return ("audit", results, folder, load_table(results, folder))
+
+
+def _reference_sample(prep: Prepared, ref) -> tuple[dict, np.ndarray | None, dict, int]:
+    """(properties, features or None, predicted-class counts, items) of the reference:
+    read from its item table, or scored now (clean passes only, at most ``max_items``
+    seeded items) when it is a folder."""
+    from audit.checks.slices import PROPERTIES
+
+    if ref[0] == "audit":
+        frame = ref[3][ref[3]["split"] == "eval"]
+        props = {p: frame[f"prop.{p}"].to_numpy(float) if f"prop.{p}" in frame.columns
+                 else np.zeros(0) for p in PROPERTIES}
+        feats = None
+        if "features" in frame.columns and len(frame) and not frame["features"].isna().any():
+            feats = np.stack([np.frombuffer(b, "<f2") for b in frame["features"]])
+        counts = {c: int(n) for c, n in frame["pred"].value_counts().items()}
+        return props, feats, counts, len(frame)
+    data = ref[1]
+    cap = int(prep.config["drift"]["max_items"])
+    rng = np.random.default_rng(int(prep.config["seed"]))
+    positions = np.arange(len(data.paths)) if len(data.paths) <= cap else \
+        np.sort(rng.choice(len(data.paths), cap, replace=False))
+    props, feats, counts, n = {p: [] for p in PROPERTIES}, [], {}, 0
+    for s in stream(data, positions, prep.plan, prep.engine, source="reference",
+                    corrupt=False, properties=True):
+        for p in PROPERTIES:
+            props[p].append(s.properties[p])
+        feats.append(s.features)
+        for i in s.proba.argmax(axis=1):
+            counts[prep.clf.classes[i]] = counts.get(prep.clf.classes[i], 0) + 1
+        n += len(s.ids)
+    has = feats and all(f is not None for f in feats)
+    return ({p: np.concatenate(v) if v else np.zeros(0) for p, v in props.items()},
+            np.concatenate(feats) if has else None, counts, n)
 
 
 def _drift(prep: Prepared, out_dir: Path, table: dict) -> dict | None:
-    """The drift check against ``[drift] reference``: the evaluation items of both item
-    tables compared (see :mod:`audit.checks.drift`)."""
+    """The drift check against ``[drift] reference`` (an earlier audit's evaluation items, or
+    a folder of images scored now): see :mod:`audit.checks.drift`."""
     from audit.checks import drift
     from audit.checks.slices import PROPERTIES
     from audit.itemtable import load_table
@@ -654,26 +696,27 @@ def _drift(prep: Prepared, out_dir: Path, table: dict) -> dict | None:
     cfg = prep.config["drift"]
     if not cfg["reference"]:
         return None
-    _, _, ref = load_reference(cfg["reference"])
+    ref = load_reference(cfg["reference"], {"skip_bad": True})
+    ref_props, fa, ref_counts, n_ref = _reference_sample(prep, ref)
     cur = load_table({"items_table": table}, out_dir)
-    ref, cur = ref[ref["split"] == "eval"], cur[cur["split"] == "eval"]
+    cur = cur[cur["split"] == "eval"]
     seed = int(prep.config["seed"])
-    out = {"reference": str(cfg["reference"]), "n_reference": int(len(ref)),
-           "n_current": int(len(cur)), "alpha": float(cfg["alpha"])}
+    out = {"reference": str(cfg["reference"]), "reference_kind": ref[0],
+           "n_reference": int(n_ref), "n_current": int(len(cur)), "alpha": float(cfg["alpha"])}
 
     def column(frame, name):
         return frame[name].to_numpy(float) if name in frame.columns else np.zeros(0)
 
     out["properties"] = drift.property_drift(
-        {p: column(ref, f"prop.{p}") for p in PROPERTIES},
-        {p: column(cur, f"prop.{p}") for p in PROPERTIES})
+        ref_props, {p: column(cur, f"prop.{p}") for p in PROPERTIES})
 
     def features(frame):
         if "features" not in frame.columns or frame["features"].isna().any() or not len(frame):
             return None
         return np.stack([np.frombuffer(b, "<f2") for b in frame["features"]]).astype(np.float64)
 
-    fa, fb = features(ref), features(cur)
+    fb = features(cur)
+    fa = None if fa is None else np.asarray(fa, np.float64)
     if fa is None or fb is None or fa.shape[1] != fb.shape[1] or min(len(fa), len(fb)) < 5:
         why = ("the reference or this audit stored no penultimate features (see "
                "model.features)" if fa is None or fb is None else
@@ -688,9 +731,9 @@ def _drift(prep: Prepared, out_dir: Path, table: dict) -> dict | None:
         out["domain_auroc"] = drift.domain_auroc(fa, fb, max_items=int(cfg["max_items"]),
                                                  seed=seed)
     classes = prep.clf.classes
-    counts = [{c: int(n) for c, n in frame["pred"].value_counts().items()} for frame in (ref, cur)]
-    out["class_mix"] = drift.class_mix({c: counts[0].get(c, 0) for c in classes},
-                                       {c: counts[1].get(c, 0) for c in classes})
+    cur_counts = {c: int(n) for c, n in cur["pred"].value_counts().items()}
+    out["class_mix"] = drift.class_mix({c: ref_counts.get(c, 0) for c in classes},
+                                       {c: cur_counts.get(c, 0) for c in classes})
     alpha = out["alpha"]
     out["drifted"] = {
         "embedding": bool((out["embedding"].get("p_value") or 1) < alpha),

@@ -56,17 +56,26 @@ def reference_audit(tmp_path_factory):
     return tmp, out
 
 
-def test_a_brightness_shifted_copy_drifts(reference_audit):
+@pytest.fixture(scope="module")
+def shifted_images(reference_audit):
+    """The embedded images at half their brightness."""
     from PIL import Image, ImageEnhance
 
-    from audit.config import DEFAULT_DIR, DEFAULT_MODEL
+    from audit.config import DEFAULT_DIR
 
-    tmp, ref = reference_audit
-    shifted = tmp / "shifted"
+    shifted = reference_audit[0] / "shifted"
     for p in sorted((DEFAULT_DIR / "images").rglob("*.jpg")):
         dst = shifted / p.parent.name / p.name
         dst.parent.mkdir(parents=True, exist_ok=True)
         ImageEnhance.Brightness(Image.open(p).convert("RGB")).enhance(0.5).save(dst)
+    return shifted
+
+
+def test_a_brightness_shifted_copy_drifts(reference_audit, shifted_images):
+    from audit.config import DEFAULT_MODEL
+
+    tmp, ref = reference_audit
+    shifted = shifted_images
     out = tmp / "cur"
     assert main(["run", "--model", str(DEFAULT_MODEL), "--data", str(shifted), "--reference",
                  str(ref / "results.json"), "--out", str(out), *FAST]) == 0
@@ -82,6 +91,21 @@ def test_a_brightness_shifted_copy_drifts(reference_audit):
     rules.write_text('[[rule]]\nmetric = "drift.properties.brightness.p_value"\nop = ">="\n'
                      'value = 0.05\n')
     assert main(["gate", str(out / "results.json"), "--rules", str(rules)]) == 1
+
+
+def test_a_folder_reference_is_scored_then(reference_audit, shifted_images):
+    """A folder of images (the training folder, say) as the reference: its items are
+    scored in the same audit, at most max_items of them."""
+    from audit.config import DEFAULT_DIR, DEFAULT_MODEL
+
+    out = reference_audit[0] / "vs_folder"
+    assert main(["run", "--model", str(DEFAULT_MODEL), "--data", str(shifted_images),
+                 "--reference",
+                 str(DEFAULT_DIR / "images"), "--out", str(out), *FAST]) == 0
+    d = json.loads((out / "results.json").read_text())["checks"]["drift"]
+    assert d["reference_kind"] == "folder" and d["n_reference"] == 150
+    assert set(d["drifted"]["properties"]) >= {"brightness", "contrast"}
+    assert d["embedding"]["status"] == "complete"
 
 
 def test_the_same_items_do_not_drift(reference_audit):

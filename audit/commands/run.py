@@ -24,8 +24,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "item metadata (for [fairness] groups)")
     p.add_argument("--ood", help="folder of materials the model never saw")
     p.add_argument("--baseline", help="results.json to normalise corruption errors (CE)")
-    p.add_argument("--reference", help="an earlier audit's results.json (or its folder) to "
-                   "test the audited items for drift against (needs no labels)")
+    p.add_argument("--reference", help="an earlier audit's results.json (or its folder), or a "
+                   "folder of images (e.g. the training folder), to test the audited items for "
+                   "drift against (needs no labels)")
     p.add_argument("--out", default="audit-out", help="output folder (default: audit-out)")
     p.add_argument("--seed", type=int)
     p.add_argument("--skip-bad", action="store_true", help="skip and record unreadable images")
@@ -136,7 +137,7 @@ def preflight(config: dict, args: argparse.Namespace) -> None:
     if config["drift"]["reference"]:
         from audit.runner import load_reference
 
-        load_reference(config["drift"]["reference"])
+        load_reference(config["drift"]["reference"], {"skip_bad": True})
     if config["sim"]["enabled"]:
         from sim.layouts import LayoutClassesError, layout_from_config
 
