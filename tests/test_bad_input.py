@@ -272,10 +272,13 @@ def test_interrupted_run_leaves_the_previous_output_whole(folder, tiny_model_fil
 
     interrupted = False
     for delay in (1.0, 0.5, 0.2, 0.05, 0.0):
+        # SIGINT back to its default in the child: a test run started in the background
+        # (nohup, &) ignores it, and a child would inherit that.
         proc = subprocess.Popen([sys.executable, "-m", "audit", "run", "--model",
                                  str(tiny_model_file), "--data", str(folder), "--out",
                                  str(out), "--quiet", "--no-sim", "--seed", "3"], cwd=ROOT,
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         deadline = time.monotonic() + 240
         while not list(tmp_path.glob(".o.tmp-*")) and proc.poll() is None \
                 and time.monotonic() < deadline:
