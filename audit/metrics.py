@@ -146,6 +146,13 @@ CATALOGUE: tuple[Metric, ...] = (
     _m("ood.review.coverage", "OOD rule's target calibration coverage", "fraction", "none"),
     _m("ood.reject_threshold", "review threshold (OOD)", "fraction", "none"),
     _m("ood.n_ood", "OOD items", "count", "none"),
+    # saliency (Grad-CAM)
+    _m("saliency.background_share", "Grad-CAM mass on the background (items shown)",
+       direction="lower", compare=True),
+    _m("saliency.per_class.<class>.background_share",
+       "Grad-CAM mass on the background, <class>", direction="lower"),
+    _m("saliency.per_class.<class>.n", "items with Grad-CAM, <class>", "count", "none"),
+    _m("saliency.n_items", "items with Grad-CAM", "count", "none"),
     # drift against a reference audit
     _m("drift.embedding.p_value", "embedding drift p-value (MMD permutation test)", "1",
        "higher", True),
@@ -264,6 +271,7 @@ SECTION_ABSENT = {
     "leakage": "the leakage check did not run",
     "deployment": "no --deployed model was given",
     "drift": "no --reference audit was given",
+    "saliency": "Grad-CAM did not run (a .tflite model, or no convolutional layer)",
     "groups": "no [fairness] groups were set (or the data has no metadata columns)",
 }
 

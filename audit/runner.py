@@ -743,6 +743,76 @@ def _drift(prep: Prepared, out_dir: Path, table: dict) -> dict | None:
     return out
 
 
+#: Correctly classified items per class shown with Grad-CAM beside the worst errors.
+SALIENCY_CORRECT_PER_CLASS = 4
+
+
+def _saliency(prep: Prepared, out_dir: Path, table: dict, worst_ids: list[str],
+              warnings: list[str]) -> dict | None:
+    """Grad-CAM of the worst errors (for their predicted class) and of a few correct items
+    per class, with each map's background share; overlays under ``assets/saliency``.
+    None, with the reason in ``warnings``, when the model has no gradients to read."""
+    import pandas as pd
+
+    from audit.accumulators import item_keys
+    from audit.checks import saliency
+    from audit.itemtable import load_table
+    from model.items import decode_batch
+    from reports.assets import jpeg
+
+    clf = prep.clf
+    if clf.model is None:
+        warnings.append("Grad-CAM not run: a .tflite artifact has no gradients (audit its "
+                        ".keras source for it)")
+        return None
+    layer = saliency.target_layer(clf.model)
+    if layer is None:
+        warnings.append("Grad-CAM not run: the model has no convolutional (4-D) layer")
+        return None
+    frame = load_table({"items_table": table}, out_dir)
+    frame = frame[(frame["split"] == "eval") & frame["true"].notna()]
+    frame = frame.assign(key=item_keys(frame["item_id"].astype(str).tolist()))
+    picked = frame[frame["item_id"].isin(worst_ids)].assign(kind="error")
+    correct = frame[frame["true"] == frame["pred"]].sort_values("key")
+    picked = [picked] + [g.head(SALIENCY_CORRECT_PER_CLASS).assign(kind="correct")
+                         for _, g in correct.groupby("true", sort=True)]
+    picked = pd.concat(picked)
+    if not len(picked):
+        return None
+    position = {p: k for k, p in enumerate(prep.data.paths)}
+    idx = np.array([position[i] for i in picked["item_id"]])
+    pixels, ok, _ = decode_batch(prep.data, idx, clf.image_size, skip_bad=True,
+                                 max_pixels=prep.plan.max_pixels)
+    picked = picked[ok]
+    classes = np.array([clf.classes.index(c) for c in picked["pred"]])
+    cams = saliency.gradcam(clf.model, clf.preprocessing, pixels, classes)
+    share = saliency.background_share(cams, pixels)
+    folder = Path(out_dir) / "assets" / "saliency"
+    folder.mkdir(parents=True, exist_ok=True)
+    items = []
+    for k, (row, cam, img, b) in enumerate(zip(picked.itertuples(), cams, pixels, share)):
+        name = f"assets/saliency/{k:03d}.jpg"
+        (Path(out_dir) / name).write_bytes(jpeg(saliency.overlay(img, cam)))
+        items.append({"id": int(row.id), "item_id": row.item_id, "true": row.true,
+                      "pred": row.pred, "kind": row.kind, "file": name,
+                      "background_share": None if np.isnan(b) else float(b)})
+
+    def mean(values):
+        values = [v for v in values if v is not None]
+        return float(np.mean(values)) if values else None
+
+    return {"method": "Grad-CAM on the last 4-D layer, class score read before the softmax",
+            "layer": layer.name, "n_items": len(items),
+            "object_mask": "pixels differing from the median border colour by more than 40 "
+                           "grey levels (assumes a plain background reaching the border)",
+            "background_share": mean(i["background_share"] for i in items),
+            "per_class": {c: {"n": sum(i["true"] == c for i in items),
+                              "background_share": mean(i["background_share"] for i in items
+                                                       if i["true"] == c)}
+                          for c in clf.classes},
+            "items": items}
+
+
 def _train_counts(meta: dict, classes: list[str]) -> dict[str, int] | None:
     paths = ((meta.get("data") or {}).get("split") or {}).get("paths")
     if not paths:
@@ -798,6 +868,10 @@ def finish(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict, *,
                               config["robustness"]["severities"], int(config["seed"]))
     if leakage.get("status") != "not_run":
         assets["near_duplicates"] = _near_duplicate_thumbnails(out_dir, leakage, prep)
+    t3 = time.perf_counter()
+    checks["saliency"] = _saliency(prep, out_dir, table, [i for _, i, _ in acc.worst.items],
+                                   warnings)
+    prep.timings["saliency_s"] = time.perf_counter() - t3
     timings = prep.timings
     timings["total_s"] = time.perf_counter() - t0
     timings["forward_items"] = n_forward

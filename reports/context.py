@@ -418,6 +418,7 @@ def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
         },
         "ood": None if not ood else _ood_context(ood),
         "drift": _drift_context(c.get("drift")),
+        "saliency": _saliency_context(c.get("saliency"), asset),
         "sim": sim_ctx,
         "claims": _claims(results),
         "worst": worst,
@@ -490,6 +491,19 @@ def _drift_context(drift: dict | None) -> dict | None:
                  "drift": mix["p_value"] is not None and mix["p_value"] < alpha})
     return {"reference": drift["reference"], "n_reference": drift["n_reference"],
             "n_current": drift["n_current"], "alpha": num(alpha), "rows": rows}
+
+
+def _saliency_context(sal: dict | None, asset: Callable[[str], str | None]) -> dict | None:
+    """Grad-CAM overlays and the background share per class."""
+    if not sal:
+        return None
+    return {"layer": sal["layer"], "mask": sal["object_mask"], "overall": pct(
+        sal["background_share"]),
+        "rows": [{"cls": c, "n": v["n"], "share": pct(v["background_share"])}
+                 for c, v in sal["per_class"].items()],
+        "items": [{"src": asset(i["file"]), "path": i["item_id"], "true": i["true"],
+                   "pred": i["pred"], "kind": i["kind"], "share": pct(i["background_share"])}
+                  for i in sal["items"]]}
 
 
 def _true_share(per_class: dict) -> dict[str, float]:

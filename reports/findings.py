@@ -147,6 +147,15 @@ def key_findings(results: dict) -> list[dict]:
         add(f"Deployed artifact agrees with the source model on {_pct(dep.get('agreement'))} "
             f"of items ({dep.get('n_flips', 0)} flips).", "deployment",
             "good" if (dep.get("agreement") or 0) >= 0.99 else "warn")
+    sal = c.get("saliency")
+    if sal and sal.get("background_share") is not None:
+        worst_cls = max(((k, v["background_share"]) for k, v in sal["per_class"].items()
+                         if v["background_share"] is not None), key=lambda kv: kv[1],
+                        default=None)
+        add(f"Grad-CAM: {_pct(sal['background_share'])} of the model's attention falls on the "
+            f"background over the {sal['n_items']} items shown"
+            + (f" ({worst_cls[0]}: {_pct(worst_cls[1])})" if worst_cls else "") + ".",
+            "saliency", "warn" if sal["background_share"] > 0.5 else "good")
     sim = (results.get("sim") or {}).get("summary") or {}
     if "violations" in sim:
         n = sim["violations"]
@@ -183,6 +192,8 @@ def section_leads(results: dict) -> dict[str, str]:
                    "found by content, not by name.",
         "deployment": "The robot runs the exported artifact, not the training file: this is "
                       "what changes between the two.",
+        "saliency": "A model that sorts by the board an item lies on, not by the item, fails "
+                    "the day the board changes: this is where it looks.",
         "drift": "A new camera, light or background changes the input before any label "
                  "shows it: these tests compare today's items with the reference audit's.",
     }

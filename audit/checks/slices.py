@@ -19,6 +19,27 @@ PROPERTIES = {
 }
 
 
+#: Grey levels from the border colour at which a pixel counts as the object.
+OBJECT_CONTRAST = 40
+
+
+def object_mask(grey: np.ndarray) -> np.ndarray:
+    """Where the object is, (n, h, w) bool, from grey images (n, h, w): pixels differing
+    from the median border colour by more than :data:`OBJECT_CONTRAST` levels.
+
+    Limits: it assumes a plain background that reaches the border (TrashNet's white
+    board); an object touching the border, a textured background or an object of the
+    background's colour give a wrong mask."""
+    border = np.concatenate([grey[:, 0, :], grey[:, -1, :], grey[:, :, 0], grey[:, :, -1]],
+                            axis=1)
+    return np.abs(grey - np.median(border, axis=1)[:, None, None]) > OBJECT_CONTRAST
+
+
+def grey_levels(images: np.ndarray) -> np.ndarray:
+    """Luma (ITU-R 601) of RGB images (n, h, w, 3) -> (n, h, w) float32."""
+    return np.asarray(images, np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
+
+
 def image_properties(images: np.ndarray, chunk: int = 128) -> dict[str, np.ndarray]:
     """Per-image properties (see :data:`PROPERTIES`).
 
@@ -34,16 +55,12 @@ def image_properties(images: np.ndarray, chunk: int = 128) -> dict[str, np.ndarr
 
     out = {k: [] for k in PROPERTIES}
     for start in range(0, len(images), chunk):
-        grey = images[start : start + chunk].astype(np.float32) @ np.array(
-            [0.299, 0.587, 0.114], np.float32)
+        grey = grey_levels(images[start : start + chunk])
         out["brightness"].append(grey.mean(axis=(1, 2)))
         out["contrast"].append(grey.std(axis=(1, 2)))
         lap = np.stack([laplace(g) for g in grey])
         out["sharpness"].append(lap.var(axis=(1, 2)))
-        border = np.concatenate([grey[:, 0, :], grey[:, -1, :], grey[:, :, 0], grey[:, :, -1]],
-                                axis=1)
-        bg = np.median(border, axis=1)[:, None, None]
-        out["object_area"].append(np.mean(np.abs(grey - bg) > 40, axis=(1, 2)))
+        out["object_area"].append(np.mean(object_mask(grey), axis=(1, 2)))
     return {k: np.concatenate(v).astype(np.float64) for k, v in out.items()}
 
 
