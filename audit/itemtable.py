@@ -188,6 +188,20 @@ def item_records(results: dict, base: str | Path, splits=("eval", "calibration")
     return out
 
 
+def encode_features(features: np.ndarray) -> list[bytes]:
+    """Rows of penultimate features (n, d) as the table's cells: float16 little-endian."""
+    return [f.astype("<f2").tobytes() for f in features]
+
+
+def decode_features(cells) -> np.ndarray | None:
+    """The table's ``features`` cells back as (n, d) float32; None when a cell is missing
+    (the audit stored no features) or there are none."""
+    cells = list(cells)
+    if not cells or any(c is None or (isinstance(c, float) and np.isnan(c)) for c in cells):
+        return None
+    return np.stack([np.frombuffer(c, "<f2") for c in cells]).astype(np.float32)
+
+
 def item_features(results: dict, base: str | Path, split: str = "eval"
                   ) -> tuple[list[str], np.ndarray | None]:
     """(item ids, penultimate features (n, d) float32) of one split's items, from the
@@ -196,10 +210,8 @@ def item_features(results: dict, base: str | Path, split: str = "eval"
     if "features" not in frame.columns:
         return [], None
     frame = frame[(frame["split"] == split) & frame["features"].notna()]
-    if not len(frame):
-        return [], None
-    feats = np.stack([np.frombuffer(b, "<f2") for b in frame["features"]]).astype(np.float32)
-    return frame["item_id"].tolist(), feats
+    feats = decode_features(frame["features"])
+    return (frame["item_id"].tolist(), feats) if feats is not None else ([], None)
 
 
 def _plain(value):

@@ -657,14 +657,13 @@ def _reference_sample(prep: Prepared, ref) -> tuple[dict, np.ndarray | None, dic
     read from its item table, or scored now (clean passes only, at most ``max_items``
     seeded items) when it is a folder."""
     from audit.checks.slices import PROPERTIES
+    from audit.itemtable import decode_features
 
     if ref[0] == "audit":
         frame = ref[3][ref[3]["split"] == "eval"]
         props = {p: frame[f"prop.{p}"].to_numpy(float) if f"prop.{p}" in frame.columns
                  else np.zeros(0) for p in PROPERTIES}
-        feats = None
-        if "features" in frame.columns and len(frame) and not frame["features"].isna().any():
-            feats = np.stack([np.frombuffer(b, "<f2") for b in frame["features"]])
+        feats = decode_features(frame["features"]) if "features" in frame.columns else None
         counts = {c: int(n) for c, n in frame["pred"].value_counts().items()}
         return props, feats, counts, len(frame)
     data = ref[1]
@@ -691,7 +690,7 @@ def _drift(prep: Prepared, out_dir: Path, table: dict) -> dict | None:
     a folder of images scored now): see :mod:`audit.checks.drift`."""
     from audit.checks import drift
     from audit.checks.slices import PROPERTIES
-    from audit.itemtable import load_table
+    from audit.itemtable import decode_features, load_table
 
     cfg = prep.config["drift"]
     if not cfg["reference"]:
@@ -710,19 +709,14 @@ def _drift(prep: Prepared, out_dir: Path, table: dict) -> dict | None:
     out["properties"] = drift.property_drift(
         ref_props, {p: column(cur, f"prop.{p}") for p in PROPERTIES})
 
-    def features(frame):
-        if "features" not in frame.columns or frame["features"].isna().any() or not len(frame):
-            return None
-        return np.stack([np.frombuffer(b, "<f2") for b in frame["features"]]).astype(np.float64)
-
-    fb = features(cur)
-    fa = None if fa is None else np.asarray(fa, np.float64)
+    fb = decode_features(cur["features"]) if "features" in cur.columns else None
     if fa is None or fb is None or fa.shape[1] != fb.shape[1] or min(len(fa), len(fb)) < 5:
         why = ("the reference or this audit stored no penultimate features (see "
                "model.features)" if fa is None or fb is None else
                "their features differ in length (another model)" if fa.shape[1] != fb.shape[1]
                else "fewer than 5 items on a side")
-        out["embedding"] = {"status": "not_run", "reason": why}
+        # The metrics stay, as null: a gate rule on them is skipped with the reason.
+        out["embedding"] = {"status": "not_run", "reason": why, "mmd2": None, "p_value": None}
         out["domain_auroc"] = None
     else:
         out["embedding"] = {"status": "complete", **drift.mmd_test(
@@ -785,7 +779,12 @@ def _saliency(prep: Prepared, out_dir: Path, table: dict, worst_ids: list[str],
                                  max_pixels=prep.plan.max_pixels)
     picked = picked[ok]
     classes = np.array([clf.classes.index(c) for c in picked["pred"]])
-    cams = saliency.gradcam(clf.model, clf.preprocessing, pixels, classes)
+    try:
+        cams = saliency.gradcam(clf.model, clf.preprocessing, pixels, classes)
+    except Exception as exc:  # Keras raises many types for graphs it cannot cut there
+        warnings.append(f"Grad-CAM not run: its layer {layer.name!r} could not be read "
+                        f"({type(exc).__name__}: {str(exc)[:120]})")
+        return None
     share = saliency.background_share(cams, pixels)
     folder = Path(out_dir) / "assets" / "saliency"
     folder.mkdir(parents=True, exist_ok=True)

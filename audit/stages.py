@@ -345,6 +345,7 @@ def records(s: Scored, plan: Plan, split: str, first_id: int,
             meta_columns: list[str]) -> dict[str, list]:
     """The batch's rows of items.parquet, as columns."""
     from audit.checks.calibration import softmax
+    from audit.itemtable import encode_features
 
     classes = plan.classes
     n = len(s.ids)
@@ -359,7 +360,7 @@ def records(s: Scored, plan: Plan, split: str, first_id: int,
         "confidence_review": softmax(s.logits, fit["review_temperature"]).max(axis=1).tolist(),
         "proba": s.proba.tolist(), "logits": s.logits.tolist(), "engine": [plan.engine] * n,
         # Penultimate features as float16 bytes (little-endian), clean items only.
-        "features": [f.astype("<f2").tobytes() for f in s.features]
+        "features": encode_features(s.features)
         if s.features is not None and split != "ood" else [None] * n,
     }
     for name in plan.corruptions:

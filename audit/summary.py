@@ -6,10 +6,11 @@ from __future__ import annotations
 def summary_table(results: dict) -> str:
     """A few headline numbers, read from results.json only, each with the metric
     catalogue's label, unit and format (:mod:`audit.metrics`), as in the report."""
+    from audit.gate import metric_namespace
     from audit.metrics import format_metric, lookup
 
     c = results["checks"]
-    space = {**c, "sim": (results.get("sim") or {}).get("summary")}
+    space = metric_namespace(results)
 
     def value(path: str):
         node = space

@@ -127,7 +127,7 @@ def show(label: str, res: dict) -> None:
           f"{ood['n_id']} held-out items")
     for score in ("msp", "energy", "mahalanobis", "knn"):
         e = ood.get(score)
-        if e:
+        if e and e.get("auroc") is not None:
             print(f"  {score:12s} AUROC {e['auroc']:.3f}  FPR@95%TPR {e['fpr_at_95_tpr']:.3f}")
     if ood.get("review"):
         r = ood["review"]

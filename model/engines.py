@@ -370,15 +370,23 @@ def _converted(clf, has_logits: bool) -> Path:
     return convert(clf.model, clf.preprocessing, clf.image_size, key)
 
 
+def _artifact_engine(clf, threads: int | None = None) -> Engine:
+    """The engine of a ``.tflite`` artifact: LiteRT only, nothing to compare it with."""
+    info = clf.meta.get("tflite") or {}
+    return Engine("litert", litert_forward(Path(clf.path), threads),
+                  info.get("output") == "logits",
+                  {"name": "litert", "artifact": "tflite",
+                   "quantization": info.get("quantization"),
+                   "threads": threads or os.cpu_count() or 1})
+
+
 def build_engine(clf, name: str, threads: int | None = None) -> Engine:
     """Engine ``name`` ("keras" or "litert") of ``clf``, not checked again: for a worker
     rebuilding the engine that the launching process chose with :func:`choose_engine`."""
     from model.predict import compiled_logits_features
 
     if clf.model is None:
-        info = clf.meta.get("tflite") or {}
-        return Engine("litert", litert_forward(Path(clf.path), threads),
-                      info.get("output") == "logits")
+        return _artifact_engine(clf, threads)
     forward, has_logits = compiled_logits_features(clf.model, clf.preprocessing)
     if name == "keras":
         return Engine("keras", keras_forward(forward), has_logits)
@@ -394,11 +402,9 @@ def engine_candidates(clf, requested: str) -> tuple[Engine, Engine | None]:
     from model.predict import compiled_logits_features
 
     if clf.model is None:
-        info = clf.meta.get("tflite") or {}
-        return Engine("litert", litert_forward(Path(clf.path)), info.get("output") == "logits",
-                      {"requested": requested, "name": "litert", "artifact": "tflite",
-                       "quantization": info.get("quantization"),
-                       "threads": os.cpu_count() or 1}), None
+        engine = _artifact_engine(clf)
+        engine.record.update(requested=requested)
+        return engine, None
     forward, has_logits = compiled_logits_features(clf.model, clf.preprocessing)
     keras_engine = Engine("keras", keras_forward(forward), has_logits,
                           {"requested": requested, "name": "keras"})

@@ -449,7 +449,7 @@ def _ood_context(ood: dict) -> dict:
     rows = []
     for key, name in _OOD_SCORES:
         entry = ood.get(key)
-        if entry:
+        if entry and entry.get("auroc") is not None:
             rows.append({"name": name, "auroc": num(entry["auroc"]),
                          "fpr": pct(entry["fpr_at_95_tpr"]), "note": ""})
         elif key in ("mahalanobis", "knn"):

@@ -238,7 +238,8 @@ def regulatory_status(results: dict) -> list[dict]:
             status = "met"
         else:
             status = "not assessed"
-        evidence = [f"{_rule_label(r)}: {format_value(r.get('value'), r.get('unit', '1'))} "
+        evidence = [f"{label_for(str(r.get('metric', '')))}: "
+                    f"{format_value(r.get('value'), r.get('unit', '1'))} "
                     f"({r['status']}, limit {r.get('op', '')} "
                     f"{format_value(r.get('limit'), r.get('unit', '1'))})"
                     for r in (broken + [r for r in evaluated if r not in broken])[:4]]
@@ -253,8 +254,3 @@ def regulatory_status(results: dict) -> list[dict]:
         out.append({"requirement": requirement, "status": status, "evidence": evidence,
                     "sections": list(sections)})
     return out
-
-
-def _rule_label(rule: dict) -> str:
-    """The catalogue's label of a rule's metric, its placeholders filled from the path."""
-    return label_for(str(rule.get("metric", "")))

@@ -126,9 +126,12 @@ class OODCounts:
             "reject_threshold": self.reject_threshold,
             "score_resolution": {"msp": 1 / MSP_SCALE, "energy": 1 / ENERGY_SCALE},
         }
-        for name, pair in self.feature_pairs.items():
-            out[name] = detection_from_counts(pair) if pair.ood.n and pair.id.n else None
-            out["score_resolution"][name] = 1 / pair.id.scale
+        for name in ("mahalanobis", "knn"):  # null when not run: gate rules skip them
+            pair = self.feature_pairs.get(name)
+            out[name] = detection_from_counts(pair) if pair and pair.ood.n and pair.id.n \
+                else {"auroc": None, "fpr_at_95_tpr": None}
+            if pair:
+                out["score_resolution"][name] = 1 / pair.id.scale
         if self.rule is not None:
             r = self.review
             out["review"] = {**{k: self.rule[k] for k in ("score", "threshold", "coverage")},
