@@ -31,7 +31,7 @@ import operator
 from pathlib import Path
 
 from audit.errors import ConfigError
-from audit.metrics import SECTION_ABSENT, check_metric_path, format_value, lookup
+from audit.metrics import LABEL_FREE, SECTION_ABSENT, check_metric_path, format_value, lookup
 
 DEFAULT_RULES = Path(__file__).parent / "rules" / "default.toml"
 
@@ -43,7 +43,7 @@ OPERATORS = {
 SEVERITIES = ("fail", "warn")
 #: Sections a metric path may start with; one that is null was not run.
 SECTIONS = ("performance", "per_class", "fairness", "slices", "robustness", "calibration",
-            "ood", "leakage", "deployment", "groups", "sim")
+            "ood", "leakage", "deployment", "groups", "drift", "saliency", "sim")
 _NOT_IN_RESULTS = "rule {0!r}: metric {1!r} is not in this results.json"
 
 
@@ -208,6 +208,8 @@ def missing_reason(results: dict, path: str) -> str:
     section = path.split(".")[0]
     space = metric_namespace(results)
     if space.get(section) is None:
+        if (results.get("data") or {}).get("eval", {}).get("label_free"):
+            return SECTION_ABSENT.get(section, LABEL_FREE)
         return SECTION_ABSENT.get(section, f"the {section} check did not run")
     if section == "leakage" and space["leakage"].get("status") == "not_run":
         return "leakage check not run: " + str(space["leakage"].get("reason"))

@@ -10,7 +10,9 @@ OOD), ``item_id`` (the item's id: its path in the folder or manifest),
 ``path``, ``sha256`` (of the file's bytes), ``split`` ("eval", "calibration",
 "ood"), ``true`` (null for unlabelled and OOD items), ``pred``,
 ``confidence``, ``confidence_calibrated``, ``confidence_review``, ``proba``
-and ``logits`` (lists, in class order), ``engine``, ``corrupted.<name>.<s>``
+and ``logits`` (lists, in class order), ``engine``, ``features`` (penultimate
+features, float16 bytes; evaluation and calibration items), ``ood_score`` (the OOD
+review rule's score; evaluation and OOD items), ``corrupted.<name>.<s>``
 (the class predicted under each corruption and severity; evaluation items),
 ``prop.<property>`` (image properties of evaluation items), ``meta.<column>``
 (manifest metadata, as text) and ``pred_deployed`` (with ``--deployed``).

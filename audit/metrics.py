@@ -160,6 +160,14 @@ CATALOGUE: tuple[Metric, ...] = (
     _m("drift.domain_auroc", "domain classifier AUROC (reference vs audited)", "ratio",
        "lower", True),
     _m("drift.class_mix.p_value", "predicted class mix p-value (chi-square)", "1", "higher"),
+    _m("drift.unfamiliar.share", "audited items the OOD review rule sends to review",
+       "fraction", "lower"),
+    _m("drift.unfamiliar.expected", "share the OOD review rule sends on its fitting data",
+       "fraction", "none"),
+    _m("drift.unfamiliar.p_value", "p-value of the unfamiliar share (one-sided binomial)", "1",
+       "higher"),
+    _m("drift.unfamiliar.n", "audited items with an OOD review score", "count", "none"),
+    _m("drift.unfamiliar.threshold", "OOD review rule threshold", "1", "none"),
     _m("drift.class_mix.chi2", "predicted class mix chi-square", "1", "lower"),
     *(_m(f"drift.properties.{prop}.{k}", f"{prop.replace('_', ' ')} drift {label}", u, d)
       for prop in ("brightness", "contrast", "sharpness", "object_area")
@@ -265,6 +273,10 @@ TEXT_METRICS = {
 }
 
 #: Why a section can be absent (null) in a results.json.
+#: Why the checks that need labels are not run in a label-free audit.
+LABEL_FREE = ("label-free audit: the evaluation items have no labels (a manifest without a "
+              "label column), so only drift and out-of-distribution checks run")
+
 SECTION_ABSENT = {
     "ood": "no --ood folder was given",
     "sim": "the arm simulation did not run (--no-sim, or it was skipped: see warnings)",

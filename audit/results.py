@@ -18,7 +18,7 @@ import numpy as np
 from audit.errors import ResultsError
 from audit.files import atomic_write_json
 
-SCHEMA_VERSION = "2.0"
+SCHEMA_VERSION = "2.1"
 #: Major versions every reader accepts (1.x inlines its items; 2.x has items.parquet).
 READABLE_MAJORS = ("1", "2")
 SCHEMA_PATH = Path(__file__).parent / "schema" / "results.schema.json"
@@ -64,7 +64,7 @@ def _too_deep(doc) -> bool:
 def _cross_problems(results: dict) -> list[str]:
     """What the schema cannot say: names that must agree between sections."""
     classes = set(results["model"]["classes"])
-    rob = results["checks"]["robustness"]
+    rob = results["checks"]["robustness"] or {"corruption_names": []}  # null: label-free
     for name in rob["corruption_names"]:
         entry = rob.get(name)
         if not isinstance(entry, dict):

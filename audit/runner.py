@@ -14,6 +14,7 @@ import numpy as np
 
 from audit import __version__
 from audit.errors import ConfigError
+from audit.metrics import LABEL_FREE
 from audit.progress import bar, say
 from audit.results import SCHEMA_VERSION
 
@@ -111,17 +112,30 @@ def choose_items(data, meta: dict, calibration_fraction: float, seed: int
     return ev, labelled[cal], f"{what}, stratified into calibration and evaluation parts"
 
 
-def _check_sizes(n_eval: int, n_cal: int, leaked: bool, source: str) -> None:
-    """Enough items to score and to calibrate on, before any forward pass."""
+def _check_sizes(n_eval: int, n_cal: int, leaked: bool, source: str,
+                 label_free: bool = False) -> None:
+    """Enough items to score and to calibrate on, before any forward pass. A label-free
+    audit needs no calibration split (given one, it needs two items, as any audit)."""
     from audit.errors import DataError
 
-    if n_eval >= 1 and n_cal >= 2:
+    if n_eval >= 1 and (n_cal >= 2 or (label_free and n_cal == 0)):
         return
     why = " after excluding training images" if leaked else ""
     raise DataError(f"too few items to audit{why}: {n_eval} evaluation and {n_cal} "
                     f"calibration items (need >= 1 and >= 2) from the {source}",
                     "audit a larger folder, raise [data].calibration_fraction or give a "
                     "[data].calibration folder")
+
+
+def _label_free_inputs(config: dict, where: str) -> None:
+    """A label-free audit needs something to compare with; refuse one that has nothing."""
+    from audit.errors import DataError
+
+    if not (config["drift"]["reference"] or config["data"]["ood"]):
+        raise DataError(f"{where} has no labelled items, so no performance check can run, and "
+                        "neither --reference nor --ood was given: there is nothing to audit",
+                        "add a label column, or pass --reference BASELINE_RESULTS_OR_TRAIN_DIR "
+                        "for a drift audit (and --ood DIR)")
 
 
 def file_options(config: dict) -> dict:
@@ -170,6 +184,8 @@ class Prepared:
     timings: dict[str, float]
     cal_features: np.ndarray | None = None  # (n_cal, d) penultimate features
     features: dict = field(default_factory=dict)  # how the feature-space scores were fitted
+    reference: object | None = None  # audit.reference.ReferenceSample of [drift] reference
+    label_free: bool = False  # no evaluation item has a label
 
 
 def _load_source(config: dict, classes: list[str] | None, files: dict):
@@ -221,14 +237,21 @@ def _score_calibration(cal_set, plan, engine, source: str, advance):
     return parts, np.concatenate(pixels), np.concatenate(outputs)
 
 
-def _calibration_engine(clf, config: dict, cal_set, plan, advance, warnings: list):
+def _calibration_engine(clf, config: dict, cal_set, plan, advance, warnings: list,
+                        check_set=None):
     """Score the calibration split on the engine the audit will use; the engine, its
     scored parts and the check pixels.
 
     LiteRT, when it is a candidate, scores the split first, and its outputs on the
     first items are compared with Keras' (:func:`model.engines.confirm_engine`),
     so the check costs one Keras pass and no extra decode or LiteRT pass. If it
-    fails or disagrees, the split is scored again on Keras."""
+    fails or disagrees, the split is scored again on Keras. Without calibration items
+    (a label-free audit) the engine is checked on ``check_set`` (the first evaluation
+    items), whose scores are then dropped: ([], ...) is returned for the parts."""
+    if not len(cal_set.paths) and check_set is not None:
+        engine, _, pixels, engine_s = _calibration_engine(clf, config, check_set, plan,
+                                                          lambda n: None, warnings)
+        return engine, [], pixels, engine_s
     from audit.errors import ConfigError, DataError
     from model.engines import confirm_engine, engine_candidates, lite_failed
 
@@ -276,8 +299,9 @@ def prepare(config: dict, out_dir: Path, *, quiet: bool = False, advance=None) -
     """Load the model, list and check the items, exclude leaked ones, pick the engine
     and score the calibration split (kept: it is bounded, and temperature fitting
     needs its logits)."""
-    from audit.checks.calibration import fit_calibration
-    from audit.stages import Plan
+    from audit.checks.calibration import calibration_not_fitted, fit_calibration
+    from audit.reference import load_reference
+    from audit.stages import Plan, Scored
     from model.items import scan_unlabelled
     from model.store import load_classifier
 
@@ -320,48 +344,67 @@ def prepare(config: dict, out_dir: Path, *, quiet: bool = False, advance=None) -
                                                  cal_set)
     eval_idx = eval_idx[keep_eval]
     cal_set = cal_set.subset(keep_cal)
-    _check_sizes(int(np.sum(data.labels[eval_idx] >= 0)), len(cal_set.paths),
-                 bool((leakage.get("counts") or {}).get("excluded")), source)
+    n_labelled = int(np.sum(data.labels[eval_idx] >= 0))
+    label_free = n_labelled == 0 and len(eval_idx) > 0
+    if label_free:
+        _label_free_inputs(config, data.manifest or data.root)
+    _check_sizes(len(eval_idx) if label_free else n_labelled, len(cal_set.paths),
+                 bool((leakage.get("counts") or {}).get("excluded")), source, label_free)
     ood_data = scan_unlabelled(config["data"]["ood"], **files) if config["data"]["ood"] \
         else None
+    reference = load_reference(config["drift"]["reference"], {"skip_bad": True},
+                               clf.classes) if config["drift"]["reference"] else None
     timings["load_s"] = time.perf_counter() - t0
 
     t = time.perf_counter()
     plan = Plan(classes=clf.classes, image_size=clf.image_size,
-                corruptions=list(config["robustness"]["corruptions"]),
+                # Corrupted passes only score labelled items: a label-free audit skips them.
+                corruptions=[] if label_free else list(config["robustness"]["corruptions"]),
                 severities=list(config["robustness"]["severities"]), seed=seed,
                 batch_size=bs, n_resamples=int(config["fairness"]["bootstrap"]),
                 calibration={}, group_columns=list(config["fairness"]["groups"]),
                 skip_bad=files["skip_bad"], max_pixels=files["max_pixels"])
-    engine, parts, check_images, engine_s = _calibration_engine(clf, config, cal_set, plan,
-                                                                advance, warnings)
+    engine, parts, check_images, engine_s = _calibration_engine(
+        clf, config, cal_set, plan, advance, warnings,
+        check_set=data.subset(eval_idx[:ENGINE_CHECK_ITEMS]))
     t_dep = time.perf_counter()
     deployed = _load_deployed(config, clf, check_images) if config["model"]["deployed"] \
         else None
     engine_s += time.perf_counter() - t_dep
     timings["engine_s"] = engine_s
-    keep = np.concatenate([p.positions for p in parts]) if parts else np.zeros(0, np.int64)
+    k = len(clf.classes)
+    parts = parts or [Scored.empty(k)]
     warnings += bad_file_warnings([b for p in parts for b in p.bad])
-    cal_set = cal_set.subset(keep)
+    cal_set = cal_set.subset(np.concatenate([p.positions for p in parts]))
     cal_logits = np.concatenate([p.logits for p in parts])
     cal_cfg = config["calibration"]
-    plan.calibration = fit_calibration(
-        cal_logits, cal_set.labels, n_bins=int(cal_cfg["bins"]),
-        target_accuracy=float(cal_cfg["target_accuracy"]),
-        min_calibration_items=int(cal_cfg["min_items"]))
+    sizes = {"n_bins": int(cal_cfg["bins"]), "target_accuracy": float(cal_cfg["target_accuracy"]),
+             "min_calibration_items": int(cal_cfg["min_items"])}
+    plan.calibration = fit_calibration(cal_logits, cal_set.labels, **sizes) if len(cal_logits) \
+        else calibration_not_fitted(LABEL_FREE + "; no [data].calibration folder", **sizes)
     warnings += plan.calibration["warnings"]
     cal_features = np.concatenate([p.features for p in parts]) \
-        if parts and all(p.features is not None for p in parts) else None
+        if all(p.features is not None for p in parts) else None
+    t_ref = time.perf_counter()
+    sample = _reference_sample(config, clf.classes, plan, engine, reference)
+    timings["reference_s"] = time.perf_counter() - t_ref
+    fit_on = (cal_features, cal_set.labels, cal_logits, "calibration split")
+    if not len(cal_logits) and sample is not None and sample.labelled is not None:
+        lab = sample.labelled
+        fit_on = (lab["features"], lab["labels"], lab["logits"], sample.labelled_from)
+        warnings.append(f"label-free audit: the OOD scores and review threshold are fitted on "
+                        f"{sample.labelled_from} ({len(lab['labels'])} items)")
     plan.features, plan.ood_rule, features, ood_warnings = fit_feature_ood(
-        config, cal_features, cal_set.labels, cal_logits, plan.calibration, len(clf.classes))
+        config, *fit_on[:3], plan.calibration, len(clf.classes), fitted_on=fit_on[3])
     warnings += ood_warnings
-    timings["calibration_s"] = time.perf_counter() - t - engine_s
+    timings["calibration_s"] = time.perf_counter() - t - engine_s - timings["reference_s"]
     return Prepared(config=config, clf=clf, data=data, eval_idx=eval_idx, cal_set=cal_set,
                     cal_folder=cal_folder, ood_data=ood_data, source=source, leakage=leakage,
                     plan=plan, engine=engine, deployed=deployed, cal_logits=cal_logits,
                     cal_proba=np.concatenate([p.proba for p in parts]),
                     cal_phash=np.concatenate([p.phash for p in parts]), warnings=warnings,
-                    timings=timings, cal_features=cal_features, features=features)
+                    timings=timings, cal_features=cal_features, features=features,
+                    reference=sample, label_free=label_free)
 
 
 #: Why feature-space checks may not run.
@@ -370,17 +413,26 @@ NO_FEATURES = ("the forward engine gives no penultimate features (a model withou
 
 
 def fit_feature_ood(config: dict, features: np.ndarray | None, labels: np.ndarray,
-                    cal_logits: np.ndarray, calibration: dict, n_classes: int):
-    """Fit the feature-space OOD scores on the calibration items and fix the OOD review
-    rule's threshold: (params or None, rule, the record for results.json, warnings).
+                    cal_logits: np.ndarray, calibration: dict, n_classes: int, *,
+                    fitted_on: str = "calibration split"):
+    """Fit the feature-space OOD scores on labelled in-distribution items (the
+    calibration split, or ``fitted_on`` in a label-free audit) and fix the OOD review
+    rule's threshold: (params or None, rule or None, the record for results.json,
+    warnings).
 
     Without features (or too few items to fit) the feature scores are not run, with
-    the reason, and a rule asking for one falls back to max-softmax, with a warning."""
+    the reason, and a rule asking for one falls back to max-softmax, with a warning;
+    without any item there is no rule."""
     from audit.checks import feature_ood
     from audit.checks.calibration import softmax
     from audit.checks.ood import msp_score, neg_energy_score
 
     cfg = config["ood"]
+    if not len(labels):
+        reason = (f"{LABEL_FREE}; the scores need labelled in-distribution items: give a "
+                  "[data].calibration folder, or --reference the model's training folder")
+        return None, None, {"status": "not_run", "reason": reason}, [
+            f"OOD review rule not run: {reason}"]
     params, reason, warnings = None, NO_FEATURES, []
     if features is not None:
         try:
@@ -400,7 +452,7 @@ def fit_feature_ood(config: dict, features: np.ndarray | None, labels: np.ndarra
     rule = {"score": score, "threshold": feature_ood.review_threshold(cal, float(cfg["coverage"])),
             "coverage": float(cfg["coverage"])} if len(cal) else None
     record = {"status": "not_run", "reason": reason} if params is None else {
-        "status": "fitted", "fitted_on": "calibration split", "n_fit": params["n_fit"],
+        "status": "fitted", "fitted_on": fitted_on, "n_fit": params["n_fit"],
         "dim": params["dim"], "k": params["k"], "covariance_shrinkage": params["shrinkage"],
         "layer": "input of the last Dense layer"}
     return params, rule, record, warnings
@@ -629,60 +681,22 @@ def _stream_ood(prep: Prepared, acc, writer, row: int, advance) -> int:
     return row
 
 
-def load_reference(path: str, files: dict | None = None):
-    """A drift reference: ``("audit", results, folder, item table)`` for an earlier
-    audit's results.json (or its folder), ``("folder", dataset)`` for a folder of images
-    (any layout; scored when the drift check runs). ResultsError, ConfigError or
-    DataError naming the path and the fix when it can serve as neither."""
-    from audit.errors import ConfigError
-    from audit.itemtable import load_table
-    from audit.results import load_results
+def _reference_sample(config: dict, classes: list[str], plan, engine, ref):
+    """The :class:`audit.reference.ReferenceSample` of ``[drift] reference`` (None
+    without one): read from its item table, or scored now (clean passes, at most
+    ``max_items`` seeded items) when it is a folder."""
+    from audit import reference
 
-    ref = Path(path)
-    if ref.is_dir() and not (ref / "results.json").is_file():
-        from model.items import scan_unlabelled
-
-        return ("folder", scan_unlabelled(ref, **(files or {})))
-    folder = ref if ref.is_dir() else ref.parent
-    results = load_results(path)
-    if not results.get("items_table"):
-        raise ConfigError(f"--reference {path}: this results.json has no item table (an "
-                          "audit from before schema 2.0)",
-                          "re-run that audit with this version, or pass a newer one")
-    return ("audit", results, folder, load_table(results, folder))
-
-
-def _reference_sample(prep: Prepared, ref) -> tuple[dict, np.ndarray | None, dict, int]:
-    """(properties, features or None, predicted-class counts, items) of the reference:
-    read from its item table, or scored now (clean passes only, at most ``max_items``
-    seeded items) when it is a folder."""
-    from audit.checks.slices import PROPERTIES
-    from audit.itemtable import decode_features
-
+    if ref is None:
+        return None
+    path = str(config["drift"]["reference"])
     if ref[0] == "audit":
-        frame = ref[3][ref[3]["split"] == "eval"]
-        props = {p: frame[f"prop.{p}"].to_numpy(float) if f"prop.{p}" in frame.columns
-                 else np.zeros(0) for p in PROPERTIES}
-        feats = decode_features(frame["features"]) if "features" in frame.columns else None
-        counts = {c: int(n) for c, n in frame["pred"].value_counts().items()}
-        return props, feats, counts, len(frame)
+        return reference.from_audit(path, ref[3], classes)
     data = ref[1]
-    cap = int(prep.config["drift"]["max_items"])
-    rng = np.random.default_rng(int(prep.config["seed"]))
-    positions = np.arange(len(data.paths)) if len(data.paths) <= cap else \
-        np.sort(rng.choice(len(data.paths), cap, replace=False))
-    props, feats, counts, n = {p: [] for p in PROPERTIES}, [], {}, 0
-    for s in stream(data, positions, prep.plan, prep.engine, source="reference",
-                    corrupt=False, properties=True):
-        for p in PROPERTIES:
-            props[p].append(s.properties[p])
-        feats.append(s.features)
-        for i in s.proba.argmax(axis=1):
-            counts[prep.clf.classes[i]] = counts.get(prep.clf.classes[i], 0) + 1
-        n += len(s.ids)
-    has = feats and all(f is not None for f in feats)
-    return ({p: np.concatenate(v) if v else np.zeros(0) for p, v in props.items()},
-            np.concatenate(feats) if has else None, counts, n)
+    positions = reference.sample_positions(len(data.paths), int(config["drift"]["max_items"]),
+                                           int(config["seed"]))
+    return reference.from_folder(path, data, classes, stream(
+        data, positions, plan, engine, source="reference", corrupt=False, properties=True))
 
 
 def _drift(prep: Prepared, out_dir: Path, table: dict) -> dict | None:
@@ -693,21 +707,21 @@ def _drift(prep: Prepared, out_dir: Path, table: dict) -> dict | None:
     from audit.itemtable import decode_features, load_table
 
     cfg = prep.config["drift"]
-    if not cfg["reference"]:
+    ref = prep.reference
+    if ref is None:
         return None
-    ref = load_reference(cfg["reference"], {"skip_bad": True})
-    ref_props, fa, ref_counts, n_ref = _reference_sample(prep, ref)
     cur = load_table({"items_table": table}, out_dir)
     cur = cur[cur["split"] == "eval"]
     seed = int(prep.config["seed"])
-    out = {"reference": str(cfg["reference"]), "reference_kind": ref[0],
-           "n_reference": int(n_ref), "n_current": int(len(cur)), "alpha": float(cfg["alpha"])}
+    out = {"reference": ref.path, "reference_kind": ref.kind,
+           "n_reference": int(ref.n), "n_current": int(len(cur)), "alpha": float(cfg["alpha"])}
 
     def column(frame, name):
         return frame[name].to_numpy(float) if name in frame.columns else np.zeros(0)
 
     out["properties"] = drift.property_drift(
-        ref_props, {p: column(cur, f"prop.{p}") for p in PROPERTIES})
+        ref.properties, {p: column(cur, f"prop.{p}") for p in PROPERTIES})
+    fa = ref.features
 
     fb = decode_features(cur["features"]) if "features" in cur.columns else None
     if fa is None or fb is None or fa.shape[1] != fb.shape[1] or min(len(fa), len(fb)) < 5:
@@ -726,10 +740,22 @@ def _drift(prep: Prepared, out_dir: Path, table: dict) -> dict | None:
                                                  seed=seed)
     classes = prep.clf.classes
     cur_counts = {c: int(n) for c, n in cur["pred"].value_counts().items()}
-    out["class_mix"] = drift.class_mix({c: ref_counts.get(c, 0) for c in classes},
+    out["class_mix"] = drift.class_mix({c: ref.counts.get(c, 0) for c in classes},
                                        {c: cur_counts.get(c, 0) for c in classes})
+    rule = prep.plan.ood_rule
+    if rule is not None and "ood_score" in cur.columns and cur["ood_score"].notna().any():
+        out["unfamiliar"] = {"status": "complete", "score": rule["score"],
+                             "threshold": rule["threshold"],
+                             "fitted_on": prep.features.get("fitted_on", "calibration split"),
+                             **drift.unfamiliar_share(cur["ood_score"].to_numpy(float),
+                                                      rule["threshold"], 1 - rule["coverage"])}
+    else:
+        out["unfamiliar"] = {"status": "not_run", "share": None, "p_value": None,
+                             "reason": "no OOD review rule (no calibration items to fix its "
+                                       "threshold on)"}
     alpha = out["alpha"]
     out["drifted"] = {
+        "unfamiliar": bool((out["unfamiliar"].get("p_value") or 1) < alpha),
         "embedding": bool((out["embedding"].get("p_value") or 1) < alpha),
         "properties": sorted(p for p, v in out["properties"].items()
                              if v["p_value"] is not None and v["p_value"] < alpha),
@@ -823,6 +849,22 @@ def _train_counts(meta: dict, classes: list[str]) -> dict[str, int] | None:
     return counts
 
 
+#: Checks that need labels: null in a label-free audit.
+LABELLED_SECTIONS = ("performance", "per_class", "fairness", "slices", "robustness",
+                     "calibration", "groups")
+
+
+def _add_history(perf: dict, meta: dict) -> None:
+    """The train/validation gap of the model's own training history, into ``perf``."""
+    history = meta.get("history") or []
+    if history and "val_accuracy" in history[-1]:
+        perf["train_val_gap"] = history[-1]["accuracy"] - history[-1]["val_accuracy"]
+        perf["train_accuracy_history"] = history[-1]["accuracy"]
+        perf["val_accuracy_history"] = history[-1]["val_accuracy"]
+    else:
+        perf["train_val_gap"] = None
+
+
 def finish(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict, *,
            started: str, t0: float, n_forward: int) -> dict:
     """The results dict from the merged accumulator and the stream's side facts."""
@@ -837,19 +879,16 @@ def finish(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict, *,
         from audit.results import load_results
 
         baseline = load_results(config["robustness"]["baseline"])["checks"]["robustness"]
-    checks = acc.result(config, baseline, _train_counts(clf.meta, clf.classes))
-    perf = checks["performance"]
-    history = clf.meta.get("history") or []
-    if history and "val_accuracy" in history[-1]:
-        perf["train_val_gap"] = history[-1]["accuracy"] - history[-1]["val_accuracy"]
-        perf["train_accuracy_history"] = history[-1]["accuracy"]
-        perf["val_accuracy_history"] = history[-1]["val_accuracy"]
+    if prep.label_free:
+        # Null sections: the gate skips their rules with the reason (fails closed).
+        checks = {name: None for name in LABELLED_SECTIONS} | {"ood": acc.ood_result()}
     else:
-        perf["train_val_gap"] = None
-    rob = checks["robustness"]
-    rob["parameters"] = corr.describe(config["robustness"]["corruptions"], clf.image_size)
-    rob["severities"] = list(config["robustness"]["severities"])
-    checks["calibration"]["logits_available"] = prep.engine.has_logits
+        checks = acc.result(config, baseline, _train_counts(clf.meta, clf.classes))
+        _add_history(checks["performance"], clf.meta)
+        rob = checks["robustness"]
+        rob["parameters"] = corr.describe(config["robustness"]["corruptions"], clf.image_size)
+        rob["severities"] = list(config["robustness"]["severities"])
+        checks["calibration"]["logits_available"] = prep.engine.has_logits
     if checks["ood"] is not None:
         checks["ood"]["energy_meaningful"] = prep.engine.has_logits
         checks["ood"]["features"] = prep.features
@@ -899,7 +938,7 @@ def finish(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict, *,
         "data": {
             "eval": {**data.describe(), "source": prep.source,
                      "n_eval": int(len(side.ids) - unlabelled),
-                     "n_unlabelled_eval": unlabelled,
+                     "n_unlabelled_eval": unlabelled, "label_free": prep.label_free,
                      "unlabelled_predicted": acc.unlabelled_counts(),
                      "n_calibration": int(len(prep.cal_set.paths))},
             "calibration": prep.cal_folder.describe() if prep.cal_folder is not None

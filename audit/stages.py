@@ -60,6 +60,28 @@ class Scored:
     deployed: np.ndarray | None = None  # (n, k) probabilities of the deployed model
     bad: list = field(default_factory=list)
     features: np.ndarray | None = None  # (n, d) float32 penultimate features (clean pass)
+    scores: dict | None = None  # OOD scores, name -> (n,): see ood_scores()
+
+    @staticmethod
+    def empty(n_classes: int) -> Scored:
+        """A batch of no items (what an empty split is scored as)."""
+        return Scored(positions=np.zeros(0, np.int64), ids=[], keys=np.zeros(0, np.uint64),
+                      paths=[], sha256=[], labels=np.zeros(0, np.int64), meta={},
+                      pixels=np.zeros((0,), np.uint8),
+                      logits=np.zeros((0, n_classes), np.float32),
+                      proba=np.zeros((0, n_classes)), phash=np.zeros(0, np.uint64))
+
+
+def ood_scores(s: Scored, plan: Plan) -> dict[str, np.ndarray]:
+    """The batch's OOD scores (:func:`audit.checks.ood.item_scores`), computed once and
+    kept on ``s``: the accumulator and the item table both read them."""
+    from audit.checks.calibration import softmax
+    from audit.checks.ood import item_scores
+
+    if s.scores is None:
+        s.scores = item_scores(softmax(s.logits, plan.calibration["review_temperature"]),
+                               s.logits, s.features, plan.features)
+    return s.scores
 
 
 def chunks(positions: np.ndarray, batch_size: int) -> Iterator[np.ndarray]:
@@ -246,12 +268,13 @@ class AuditAccumulator:
         self.unlabelled = np.zeros(k, np.int64)
 
     def add(self, s: Scored) -> AuditAccumulator:
-        from audit.checks.calibration import softmax
         from audit.checks.performance import top_k_hits
 
         labelled = s.labels >= 0
         pred = s.proba.argmax(axis=1)
         self.unlabelled += np.bincount(pred[~labelled], minlength=len(self.plan.classes))
+        # Every audited item, labelled or not, is the OOD check's in-distribution side.
+        self.ood.add(ood_scores(s, self.plan), ood=False)
         if not labelled.any():
             return self
         m = labelled
@@ -263,8 +286,6 @@ class AuditAccumulator:
         if self.plan.group_columns:
             self.groups.add({c: [v for v, keep in zip(s.meta[c], m) if keep]
                              for c in self.plan.group_columns}, y, pred[m], keys)
-        self.ood.add(softmax(logits, self.plan.calibration["review_temperature"]), logits,
-                     ood=False, features=None if s.features is None else s.features[m])
         self._add_worst(s, m, pred)
         return self
 
@@ -280,10 +301,7 @@ class AuditAccumulator:
                        [jpeg(s.pixels[i]) for i in order])
 
     def add_ood(self, s: Scored) -> AuditAccumulator:
-        from audit.checks.calibration import softmax
-
-        self.ood.add(softmax(s.logits, self.plan.calibration["review_temperature"]),
-                     s.logits, ood=True, features=s.features)
+        self.ood.add(ood_scores(s, self.plan), ood=True)
         return self
 
     def unlabelled_counts(self) -> dict[str, int]:
@@ -321,7 +339,11 @@ class AuditAccumulator:
         return {"performance": perf, "per_class": perf["per_class"],
                 "fairness": fairness_report(perf["per_class"], eval_counts, train_counts),
                 "slices": slices, "robustness": robustness, "calibration": calibration,
-                "ood": self.ood.result() if self.ood.msp.ood.n else None, "groups": groups}
+                "ood": self.ood_result(), "groups": groups}
+
+    def ood_result(self) -> dict | None:
+        """The OOD check (None without OOD items): all a label-free audit reads."""
+        return self.ood.result() if self.ood.msp.ood.n else None
 
 
 def table_fields(plan: Plan, meta_columns: list[str], deployed: bool) -> dict[str, str]:
@@ -332,7 +354,8 @@ def table_fields(plan: Plan, meta_columns: list[str], deployed: bool) -> dict[st
               "split": "string", "true": "string", "pred": "string",
               "confidence": "float64", "confidence_calibrated": "float64",
               "confidence_review": "float64", "proba": "list<float64>",
-              "logits": "list<float32>", "engine": "string", "features": "binary"}
+              "logits": "list<float32>", "engine": "string", "features": "binary",
+              "ood_score": "float64"}
     fields |= {f"corrupted.{n}.{s}": "string" for n in plan.corruptions for s in plan.severities}
     fields |= {f"prop.{p}": "float64" for p in PROPERTIES}
     fields |= {f"meta.{c}": "string" for c in meta_columns}
@@ -362,6 +385,11 @@ def records(s: Scored, plan: Plan, split: str, first_id: int,
         # Penultimate features as float16 bytes (little-endian), clean items only.
         "features": encode_features(s.features)
         if s.features is not None and split != "ood" else [None] * n,
+        # The OOD review rule's score (review below the rule's threshold), from the
+        # parameters the stream used; calibration items fitted them, so none there.
+        "ood_score": ood_scores(s, plan)[plan.ood_rule["score"]].tolist()
+        if plan.ood_rule is not None and split != "calibration"
+        and plan.ood_rule["score"] in ood_scores(s, plan) else [None] * n,
     }
     for name in plan.corruptions:
         for j, sev in enumerate(plan.severities):

@@ -25,24 +25,34 @@ def summary_table(results: dict) -> str:
         return lookup(path).label, value_of(path) + extra
 
     perf, fair = c["performance"], c["fairness"]
-    ci = perf["ci"].get("accuracy") or [None, None]
-    rows = [
-        row("performance.n_items"),
-        row("performance.accuracy", f" (95 % CI {format_metric('performance.accuracy', ci[0])}"
-                                    f" - {format_metric('performance.accuracy', ci[1])})"),
-        row("performance.balanced_accuracy"),
-        row("performance.macro_f1"),
-        ("worst-class recall", f"{fair['worst_class']} "
-                               f"{format_metric('performance.accuracy', fair['worst_recall'])}"),
-        row("fairness.recall_ratio"),
-        ("ECE before / after scaling",
-         f"{value_of('calibration.ece')} / {value_of('calibration.ece_after')} "
-         f"(T = {value_of('calibration.temperature')})"),
-        row("calibration.reject_threshold",
-            f" -> {value_of('calibration.coverage_at_threshold')} sorted automatically at "
-            f"{value_of('calibration.accuracy_at_threshold')}"),
-        row("robustness.mean_corruption_accuracy"),
-    ]
+    if perf is None:
+        rows = [("label-free audit", f"{results['data']['eval']['n_unlabelled_eval']} items "
+                                     "without labels: drift and OOD checks only")]
+    else:
+        ci = perf["ci"].get("accuracy") or [None, None]
+        rows = [
+            row("performance.n_items"),
+            row("performance.accuracy",
+                f" (95 % CI {format_metric('performance.accuracy', ci[0])}"
+                f" - {format_metric('performance.accuracy', ci[1])})"),
+            row("performance.balanced_accuracy"),
+            row("performance.macro_f1"),
+            ("worst-class recall", f"{fair['worst_class']} "
+             + format_metric("performance.accuracy", fair["worst_recall"])),
+            row("fairness.recall_ratio"),
+            ("ECE before / after scaling",
+             f"{value_of('calibration.ece')} / {value_of('calibration.ece_after')} "
+             f"(T = {value_of('calibration.temperature')})"),
+            row("calibration.reject_threshold",
+                f" -> {value_of('calibration.coverage_at_threshold')} sorted automatically at "
+                f"{value_of('calibration.accuracy_at_threshold')}"),
+            row("robustness.mean_corruption_accuracy"),
+        ]
+    drift = c.get("drift")
+    if drift:
+        rows += [row("drift.embedding.p_value"), row("drift.domain_auroc")]
+        if (drift.get("unfamiliar") or {}).get("share") is not None:
+            rows.append(row("drift.unfamiliar.share"))
     if c.get("ood"):
         rows.append(row("ood.auroc"))
     if results.get("sim"):

@@ -134,14 +134,18 @@ def drift_flags(drift: dict | None) -> list[dict]:
         out.append(_flag("class_mix_drift", "drift",
                          f"the predicted class mix changed against the reference audit "
                          f"(chi-square p = {drift['class_mix']['p_value']:.3g} < {alpha:g})"))
+    if d.get("unfamiliar"):
+        u = drift["unfamiliar"]
+        out.append(_flag("unfamiliar_items", "drift",
+                         f"the OOD review rule ({u['score']}) sends {_pct(u['share'])} of the "
+                         f"audited items to review, against {_pct(u['expected'])} on "
+                         f"{u['fitted_on']} (binomial p = {u['p_value']:.3g} < {alpha:g})"))
     return out
 
 
-def verdict_flags(results: dict) -> list[dict]:
-    """Every sanity flag of an audit, in report order."""
-    checks = results["checks"]
-    perf, cal = checks["performance"], checks["calibration"]
-    out = leakage_flags(checks.get("leakage"))
+def _performance_flags(perf: dict, cal: dict) -> list[dict]:
+    """A small evaluation split, and calibration that may mislead."""
+    out = []
     ci = (perf.get("ci") or {}).get("accuracy")
     if ci and None not in ci and ci[1] - ci[0] > WIDE_INTERVAL:
         out.append(_flag("small_split", "performance",
@@ -162,6 +166,21 @@ def verdict_flags(results: dict) -> list[dict]:
                          f"calibration split has {cal['n_calibration']} items (< "
                          f"{cal['min_calibration_items']}): temperature and review threshold "
                          "are uncertain"))
+    return out
+
+
+def verdict_flags(results: dict) -> list[dict]:
+    """Every sanity flag of an audit, in report order."""
+    checks = results["checks"]
+    out = leakage_flags(checks.get("leakage"))
+    if checks["performance"] is None:
+        ev = results["data"]["eval"]
+        out.append(_flag("label_free", "performance",
+                         f"label-free audit of {ev['n_unlabelled_eval']} items without labels: "
+                         "accuracy, fairness, robustness and calibration were not checked "
+                         "(their gate rules are skipped); only drift and OOD checks ran"))
+    else:
+        out += _performance_flags(checks["performance"], checks["calibration"])
     out += group_flags(checks.get("groups"))
     out += drift_flags(checks.get("drift"))
     fair = checks.get("fairness") or {}

@@ -498,17 +498,18 @@ def summarise(results: dict) -> dict:
     c = results["checks"]
     sim = results.get("sim") or {}
     gate = results.get("gate") or {}
+    perf, fair, cal = (c[k] or {} for k in ("performance", "fairness", "calibration"))
     return {
         "created_at": results["created_at"],
         "model": results["model"]["file"],
         "model_sha256": results["model"]["sha256"],
         "data_fingerprint": results["data"]["eval"]["fingerprint"],
         "data_root": results["data"]["eval"]["root"],
-        "accuracy": c["performance"]["accuracy"],
-        "worst_class": c["fairness"]["worst_class"],
-        "worst_recall": c["fairness"]["worst_recall"],
-        "ece": c["calibration"]["ece"],
-        "ece_after": c["calibration"]["ece_after"],
+        "accuracy": perf.get("accuracy"),
+        "worst_class": fair.get("worst_class"),
+        "worst_recall": fair.get("worst_recall"),
+        "ece": cal.get("ece"),
+        "ece_after": cal.get("ece_after"),
         "energy_per_pick_j": (sim.get("summary") or {}).get("energy_per_pick_j"),
         "verdict": gate.get("status"),
         "verdict_enforced": gate.get("enforced", bool(gate)),

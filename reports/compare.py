@@ -63,10 +63,10 @@ class _Items:
         self.conf_cal = np.array([i["confidence_calibrated"] for i in items])
         self.conf_review = np.array([i.get("confidence_review", i["confidence_calibrated"])
                                      for i in items])
-        cal = results["checks"]["calibration"]
+        cal = results["checks"]["calibration"] or {}  # null in a label-free audit
         self.threshold = cal.get("reject_threshold")
         self.corrupted = {}
-        for name in results["checks"]["robustness"].get("corruption_names", []):
+        for name in (results["checks"]["robustness"] or {}).get("corruption_names", []):
             rows = [[classes.index(c) for c in i.get("corrupted", {}).get(name, [])]
                     for i in items]
             if rows and all(len(r) == len(rows[0]) for r in rows):

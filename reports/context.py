@@ -49,11 +49,14 @@ def _interval(ci) -> str:
 def _claims(results: dict) -> list[dict]:
     """The seed paper's claims, each reproduced, refuted or not checked, with the number."""
     checks = results["checks"]
-    perf, fair = checks["performance"], checks["fairness"]
+    perf, fair = checks["performance"] or {}, checks["fairness"] or {}
     recipe = (results["model"].get("recipe") or {}).get("name")
     out = []
     hist_val = perf.get("val_accuracy_history")
-    if recipe == "paper" and hist_val is not None:
+    if not perf:
+        out.append({"claim": "80.5 % validation accuracy", "status": "not checked",
+                    "evidence": "a label-free audit measures no accuracy"})
+    elif recipe == "paper" and hist_val is not None:
         ok = abs(hist_val - SEED_VAL_ACCURACY) <= 0.05
         out.append({"claim": "80.5 % validation accuracy (99.8 % train)",
                     "status": "reproduced" if ok else "refuted",
@@ -255,13 +258,12 @@ def _group_sections(groups: dict | None) -> list[dict]:
     return out
 
 
-def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
-    """Everything the template shows, as plain strings, numbers and data URIs."""
+def _labelled_context(results: dict, asset: Callable[[str], str | None]) -> dict:
+    """The sections that need labels: performance, fairness, slices, robustness,
+    calibration and the worst errors (a label-free audit has none of them)."""
     c = results["checks"]
     perf, rob, cal = c["performance"], c["robustness"], c["calibration"]
     classes = results["model"]["classes"]
-    model = results["model"]
-    gate = results.get("gate")
     per_class_rows = [
         {"name": name, "support": r["support"], "precision": pct(r["precision"]),
          "recall": pct(r["recall"]), "recall_ci": _interval(r.get("recall_ci")),
@@ -277,7 +279,6 @@ def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
     if perf.get("train_val_gap") is not None:
         headline.append({"name": "train - validation gap (training history)",
                          "value": pct(perf["train_val_gap"]), "ci": ""})
-    fairness_rows = _fairness_rows(results)
     rob_rows = []
     for name in rob["corruption_names"]:
         e = rob[name]
@@ -312,8 +313,58 @@ def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
                         ("classwise_ece", "class-wise ECE"), ("brier", "Brier score"),
                         ("nll", "negative log-likelihood (nats per item)"))
     ]
+    return {
+        "headline": headline,
+        "per_class": per_class_rows,
+        "charts": {
+            "cm_counts": charts.confusion(perf["confusion_matrix"], normalised=False),
+            "cm_norm": charts.confusion(perf["confusion_matrix"], normalised=True),
+            "recall": charts.per_class_bars(c["per_class"], "recall",
+                                            floor=findings.gate_limit(results, "per_class.")),
+            "severity": charts.severity_curves(rob, findings.robustness_floor(results))
+            if rob["corruption_names"] else None,
+            "shares": charts.prediction_shares(rob, classes, _true_share(c["per_class"]))
+            if rob["corruption_names"] else None,
+            "class_corruption": charts.class_corruption_heatmap(rob, classes)
+            if rob["corruption_names"] else None,
+            "reliability": charts.reliability(cal["before"]["reliability"],
+                                              cal["after"]["reliability"]),
+            "risk_coverage": charts.risk_coverage(cal["risk_coverage"],
+                                                  cal.get("coverage_at_threshold")),
+        },
+        "fairness": _fairness_rows(results),
+        "weak_slices": c["slices"]["weak_slices"],
+        "slice_properties": c["slices"]["properties"],
+        "robustness": rob_rows,
+        "severities": rob["severities"],
+        "clean_accuracy": pct(rob["clean_accuracy"]),
+        "grid": {"clean": asset(grid["clean"]) if grid else None, "rows": grid_rows},
+        "calibration": {
+            "rows": cal_rows, "temperature": num(cal["temperature"]),
+            "n_calibration": cal["n_calibration"],
+            "threshold": num(cal["reject_threshold"]),
+            "target": pct(cal["reject_target_accuracy"]),
+            "reached": cal["reject_target_reached_on_calibration"],
+            "coverage": pct(cal["coverage_at_threshold"]),
+            "accuracy": pct(cal["accuracy_at_threshold"]),
+            "n_review": cal["n_review_at_threshold"],
+        },
+        "worst": worst,
+    }
+
+
+def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
+    """Everything the template shows, as plain strings, numbers and data URIs."""
+    from audit.metrics import LABEL_FREE
+
+    c = results["checks"]
+    classes = results["model"]["classes"]
+    model = results["model"]
+    gate = results.get("gate")
+    items = {i["id"]: i for i in results["items"] if i["split"] == "eval"}
     ood = c.get("ood")
     sim = results.get("sim")
+
     sim_ctx = None
     if sim:
         summ = sim.get("summary", {})
@@ -338,7 +389,9 @@ def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
         }
     data = results["data"]
     config_text = json.dumps(_redact(results["config"]), indent=1, ensure_ascii=False)
-    return {
+    label_free = c["performance"] is None
+    return ({} if label_free else _labelled_context(results, asset)) | {
+        "label_free": LABEL_FREE if label_free else None,
         "title": f"Trust report: {model['file']}",
         "created_at": results["created_at"],
         "tool_version": results["tool"]["version"],
@@ -380,48 +433,12 @@ def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
                if results.get("items_problem") else []),
             "recipe_notes": list((model.get("recipe") or {}).get("notes") or []),
         },
-        "headline": headline,
-        "per_class": per_class_rows,
-        "charts": {
-            "cm_counts": charts.confusion(perf["confusion_matrix"], normalised=False),
-            "cm_norm": charts.confusion(perf["confusion_matrix"], normalised=True),
-            "recall": charts.per_class_bars(c["per_class"], "recall",
-                                            floor=findings.gate_limit(results, "per_class.")),
-            "severity": charts.severity_curves(rob, findings.robustness_floor(results))
-            if rob["corruption_names"] else None,
-            "shares": charts.prediction_shares(rob, classes, _true_share(c["per_class"]))
-            if rob["corruption_names"] else None,
-            "class_corruption": charts.class_corruption_heatmap(rob, classes)
-            if rob["corruption_names"] else None,
-            "reliability": charts.reliability(cal["before"]["reliability"],
-                                              cal["after"]["reliability"]),
-            "risk_coverage": charts.risk_coverage(cal["risk_coverage"],
-                                                  cal.get("coverage_at_threshold")),
-        },
-        "fairness": fairness_rows,
         "groups": _group_sections(c.get("groups")),
-        "weak_slices": c["slices"]["weak_slices"],
-        "slice_properties": c["slices"]["properties"],
-        "robustness": rob_rows,
-        "severities": rob["severities"],
-        "clean_accuracy": pct(rob["clean_accuracy"]),
-        "grid": {"clean": asset(grid["clean"]) if grid else None, "rows": grid_rows},
-        "calibration": {
-            "rows": cal_rows, "temperature": num(cal["temperature"]),
-            "n_calibration": cal["n_calibration"],
-            "threshold": num(cal["reject_threshold"]),
-            "target": pct(cal["reject_target_accuracy"]),
-            "reached": cal["reject_target_reached_on_calibration"],
-            "coverage": pct(cal["coverage_at_threshold"]),
-            "accuracy": pct(cal["accuracy_at_threshold"]),
-            "n_review": cal["n_review_at_threshold"],
-        },
         "ood": None if not ood else _ood_context(ood),
         "drift": _drift_context(c.get("drift")),
         "saliency": _saliency_context(c.get("saliency"), asset),
         "sim": sim_ctx,
         "claims": _claims(results),
-        "worst": worst,
         "reproducibility": {
             "model_sha256": model["sha256"],
             "eval_fingerprint": data["eval"]["fingerprint"],

@@ -58,15 +58,9 @@ def _falls_below(rob: dict, floor: float) -> list[tuple[str, int, float]]:
     return out
 
 
-def key_findings(results: dict) -> list[dict]:
-    """The few facts a reviewer needs first, each ``{"text", "section", "level"}`` with
-    level ``bad`` / ``warn`` / ``good`` and ``section`` the report anchor it links to."""
+def _labelled_findings(results: dict, add) -> None:
+    """The weakest class, robustness against the gate's floor, collapse, calibration."""
     c = results["checks"]
-    out: list[dict] = []
-
-    def add(text: str, section: str, level: str) -> None:
-        out.append({"text": text, "section": section, "level": level})
-
     fair, per_class = c["fairness"], c["per_class"]
     worst = fair.get("worst_class")
     floor = gate_limit(results, "per_class.")
@@ -116,6 +110,23 @@ def key_findings(results: dict) -> list[dict]:
             "manual review.", "calibration",
             "good" if (cal["accuracy_at_threshold"] or 0) >= cal["reject_target_accuracy"]
             else "warn")
+
+
+def key_findings(results: dict) -> list[dict]:
+    """The few facts a reviewer needs first, each ``{"text", "section", "level"}`` with
+    level ``bad`` / ``warn`` / ``good`` and ``section`` the report anchor it links to."""
+    c = results["checks"]
+    out: list[dict] = []
+
+    def add(text: str, section: str, level: str) -> None:
+        out.append({"text": text, "section": section, "level": level})
+
+    if c["performance"] is None:
+        add("Label-free audit: no item has a label, so accuracy, fairness, robustness and "
+            "calibration were not measured; only drift and out-of-distribution checks ran.",
+            "performance", "warn")
+    else:
+        _labelled_findings(results, add)
     for f in results.get("flags") or []:
         if f.get("section") == "leakage" or f.get("code", "").startswith("leakage"):
             add(f["message"][0].upper() + f["message"][1:] + ".", "leakage",
@@ -138,7 +149,9 @@ def key_findings(results: dict) -> list[dict]:
         d = drift["drifted"]
         what = (["features (embeddings)"] if d["embedding"] else []) + [
             p.replace("_", " ") for p in d["properties"]] + (
-            ["predicted class mix"] if d["class_mix"] else [])
+            ["predicted class mix"] if d["class_mix"] else []) + (
+            [f"unfamiliar items ({_pct(drift['unfamiliar']['share'])} sent to review)"]
+            if d.get("unfamiliar") else [])
         add(("Drift against the reference audit in " + ", ".join(what) + ".") if what else
             "No drift against the reference audit at the tests' level "
             f"(α = {drift['alpha']:g}).", "drift", "warn" if what else "good")
@@ -169,13 +182,14 @@ def key_findings(results: dict) -> list[dict]:
 def section_leads(results: dict) -> dict[str, str]:
     """One sentence per section: what its numbers mean for a sorting line."""
     c = results["checks"]
-    perf, fair = c["performance"], c["fairness"]
+    perf, fair = c["performance"] or {}, c["fairness"] or {}
     acc = perf.get("accuracy")
     worst = fair.get("worst_class")
     wrec = (c["per_class"].get(worst) or {}).get("recall") if worst else None
     leads = {
         "performance": (f"Of every 100 items on the belt, about {round(100 * acc)} go to the "
-                        "right stream" if acc is not None else "No accuracy could be computed")
+                        "right stream" if acc is not None else "No accuracy could be computed"
+                        + (" without labels" if c["performance"] is None else ""))
         + (f"; for {worst}, the weakest class, about {round(100 * (1 - wrec))} in 100 end up in "
            "another stream and contaminate its bale." if wrec is not None else "."),
         "fairness": "A line is only as clean as its worst material: the ratios compare the "

@@ -66,7 +66,8 @@ def simulate(results: dict, sim_cfg: dict, seed: int = 0, *, progress: bool = Fa
     classes = results["model"]["classes"]
     layout = layout_from_config(sim_cfg, classes)
     limits = limits_from_config(sim_cfg)
-    threshold = results["checks"]["calibration"]["reject_threshold"]
+    # A label-free audit has no calibration, so no reject threshold: every item is routed.
+    threshold = (results["checks"]["calibration"] or {}).get("reject_threshold")
     items = [i for i in results["items"] if i["split"] == "eval"]
     order = None
     if sim_cfg.get("shuffle"):

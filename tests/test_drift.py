@@ -127,3 +127,84 @@ def test_a_missing_reference_is_refused_before_any_work(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "nope.json" in err and "Traceback" not in err
     assert not (tmp_path / "o").exists()
+
+
+def _unlabelled_manifest(folder, path):
+    """A manifest of every image under ``folder`` with no label column."""
+    rows = sorted(str(p) for p in folder.rglob("*.jpg"))
+    path.write_text("path,site\n" + "".join(f"{r},north\n" for r in rows))
+    return path
+
+
+def test_a_label_free_manifest_gets_a_drift_and_ood_audit_only(reference_audit, shifted_images):
+    """No label column: performance checks are null with the reason, drift runs, and the
+    OOD review rule is fitted on the reference audit's (labelled) calibration items."""
+    from audit.config import DEFAULT_MODEL
+    from audit.itemtable import load_table
+
+    tmp, ref = reference_audit
+    out = tmp / "label_free"
+    manifest = _unlabelled_manifest(shifted_images, tmp / "unlabelled.csv")
+    assert main(["run", "--model", str(DEFAULT_MODEL), "--manifest", str(manifest),
+                 "--reference", str(ref), "--out", str(out), "--quiet", "--no-sim"]) == 0
+    results = json.loads((out / "results.json").read_text())
+    checks = results["checks"]
+    assert results["data"]["eval"]["label_free"] is True
+    assert all(checks[k] is None for k in ("performance", "per_class", "fairness",
+                                           "robustness", "calibration", "slices"))
+    assert "label_free" in {f["code"] for f in results["flags"]}
+    assert results["model"]["features"]["fitted_on"] == "the reference audit's calibration items"
+    d = checks["drift"]
+    assert set(d["drifted"]["properties"]) >= {"brightness", "contrast"}
+    u = d["unfamiliar"]
+    assert u["status"] == "complete" and u["n"] == 150 and 0 <= u["share"] <= 1
+    table = load_table(results, out)
+    scores = table.loc[table["split"] == "eval", "ood_score"].to_numpy(float)
+    # The unfamiliar share recomputes from the item table.
+    assert u["share"] == np.mean(scores < u["threshold"])
+    assert not [c for c in table.columns if c.startswith("corrupted.")]  # no wasted passes
+    html = (out / "report.html").read_text()
+    assert "Not run: label-free audit" in html and "Traceback" not in html
+    # A performance rule is skipped with the reason; a drift rule is evaluated.
+    rules = tmp / "label_free_rules.toml"
+    rules.write_text('[[rule]]\nmetric = "performance.accuracy"\nop = ">="\nvalue = 0.5\n\n'
+                     '[[rule]]\nmetric = "drift.unfamiliar.share"\nop = "<="\nvalue = 1.0\n')
+    assert main(["gate", str(out / "results.json"), "--rules", str(rules)]) == 0
+    assert main(["gate", str(out / "results.json"), "--rules", str(rules), "--strict"]) == 1
+
+
+def test_a_label_free_audit_of_the_reference_items_keeps_the_expected_share(reference_audit):
+    """The reference's own items, unlabelled: no drift, and about 1 - coverage of them go to
+    review (the rule was fitted on in-distribution items)."""
+    from audit.config import DEFAULT_DIR, DEFAULT_MODEL
+
+    tmp, ref = reference_audit
+    out = tmp / "label_free_same"
+    manifest = _unlabelled_manifest(DEFAULT_DIR / "images", tmp / "same.csv")
+    assert main(["run", "--model", str(DEFAULT_MODEL), "--manifest", str(manifest),
+                 "--reference", str(ref), "--out", str(out), *FAST]) == 0
+    d = json.loads((out / "results.json").read_text())["checks"]["drift"]
+    assert not d["drifted"]["properties"] and not d["drifted"]["embedding"]
+    assert d["unfamiliar"]["share"] <= 0.2 and not d["drifted"]["unfamiliar"]
+
+
+def test_a_label_free_audit_with_nothing_to_compare_is_refused(tmp_path, capsys):
+    from audit.config import DEFAULT_DIR, DEFAULT_MODEL
+
+    manifest = _unlabelled_manifest(DEFAULT_DIR / "images", tmp_path / "m.csv")
+    code = main(["run", "--model", str(DEFAULT_MODEL), "--manifest", str(manifest),
+                 "--out", str(tmp_path / "o"), *FAST])
+    assert code == status_codes.INPUT_ERROR
+    err = capsys.readouterr().err
+    assert "m.csv has no labelled items" in err and "--reference" in err
+    assert "Traceback" not in err and not (tmp_path / "o").exists()
+
+
+def test_a_drift_rule_without_a_reference_is_skipped_not_an_error(reference_audit, tmp_path):
+    tmp, ref = reference_audit
+    rules = tmp_path / "rules.toml"
+    rules.write_text('[[rule]]\nmetric = "drift.embedding.p_value"\nop = ">="\nvalue = 0.05\n'
+                     '\n[[rule]]\nmetric = "saliency.background_share"\nop = "<="\n'
+                     'value = 0.9\n\n[[rule]]\nmetric = "performance.accuracy"\nop = ">="\n'
+                     'value = 0.0\n')
+    assert main(["gate", str(ref / "results.json"), "--rules", str(rules)]) == 0

@@ -259,6 +259,19 @@ def fit_calibration(cal_logits: np.ndarray, cal_true: np.ndarray, *, n_bins: int
             "reject_target_reached_on_calibration": rec["reached"], "warnings": warnings}
 
 
+def calibration_not_fitted(reason: str, *, n_bins: int = 15, target_accuracy: float = 0.95,
+                           min_calibration_items: int = 50) -> dict:
+    """:func:`fit_calibration`'s record when there is no labelled calibration item: no
+    temperature (1.0), no reject threshold, and ``not_fitted`` giving the reason."""
+    return {"n_bins": n_bins, "n_calibration": 0,
+            "min_calibration_items": int(min_calibration_items), "temperature": 1.0,
+            "calibration_split_ece": None, "review_confidence": "raw",
+            "review_temperature": 1.0, "reject_threshold": None,
+            "reject_target_accuracy": target_accuracy,
+            "reject_target_reached_on_calibration": None, "warnings": [],
+            "not_fitted": reason}
+
+
 class EvalCalibration:
     """The evaluation items' side of the calibration check, as mergeable counts."""
 

@@ -130,3 +130,31 @@ def class_mix(reference: dict[str, int], current: dict[str, int]) -> dict:
     return {"chi2": float(chi2), "p_value": float(p), "classes": classes,
             "reference_share": dict(zip(classes, (table[0] / total[0]).tolist())),
             "current_share": dict(zip(classes, (table[1] / total[1]).tolist()))}
+
+
+def unfamiliar_share(scores: np.ndarray, threshold: float, expected: float) -> dict:
+    """How many audited items the OOD review rule sends to review, against what it sends
+    on in-distribution data.
+
+    Parameters
+    ----------
+    scores : ndarray of shape (n,)
+        The rule's score of each audited item (higher = more familiar); NaN ignored.
+    threshold : float
+        The rule's threshold: an item scoring below it goes to review.
+    expected : float
+        The share it sends on the data it was fitted on (1 - coverage).
+
+    Returns
+    -------
+    dict: ``n``, ``share`` (items below the threshold / n), ``expected`` and the
+    one-sided binomial ``p_value`` of seeing at least that many (None when n = 0).
+    """
+    from scipy.stats import binomtest
+
+    s = _finite(scores)
+    if not len(s):
+        return {"n": 0, "share": None, "expected": expected, "p_value": None}
+    k = int(np.sum(s < threshold))
+    p = binomtest(k, len(s), min(max(expected, 1e-12), 1.0), alternative="greater").pvalue
+    return {"n": int(len(s)), "share": k / len(s), "expected": expected, "p_value": float(p)}

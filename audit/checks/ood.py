@@ -58,6 +58,19 @@ def detection_from_counts(pair: ScorePair) -> dict:
     return {"auroc": auroc, "fpr_at_95_tpr": fpr}
 
 
+def item_scores(proba: np.ndarray, logits: np.ndarray, features: np.ndarray | None,
+                params: dict | None) -> dict[str, np.ndarray]:
+    """Every OOD score of a batch (higher = more in-distribution), name -> (n,):
+    ``msp`` of ``proba`` (after the review temperature), ``energy`` of ``logits``, and
+    with fitted feature ``params`` and features (n, d), ``mahalanobis`` and ``knn``."""
+    from audit.checks import feature_ood
+
+    out = {"msp": msp_score(proba), "energy": neg_energy_score(logits)}
+    if params is not None and features is not None and len(features):
+        out.update(feature_ood.scores(params, features))
+    return out
+
+
 class OODCounts:
     """Mergeable counts of the OOD check: MSP and energy (and, with fitted feature
     scores, Mahalanobis and kNN) of ID and OOD items, OOD items under the
@@ -75,25 +88,20 @@ class OODCounts:
         self.rule = rule
         self.review = {"id": 0, "id_n": 0, "ood": 0, "ood_n": 0}
 
-    def add(self, proba: np.ndarray, logits: np.ndarray, *, ood: bool,
-            features: np.ndarray | None = None) -> OODCounts:
-        """Items of one batch, all in-distribution or all OOD; ``proba`` after the
-        review temperature; ``features`` (n, d) their penultimate features."""
-        from audit.checks import feature_ood
-
+    def add(self, scores: dict[str, np.ndarray], *, ood: bool) -> OODCounts:
+        """Items of one batch, all in-distribution or all OOD: their
+        :func:`item_scores` (name -> (n,))."""
         side = "ood" if ood else "id"
-        s = {"msp": msp_score(proba), "energy": neg_energy_score(logits)}
-        getattr(self.msp, side).add(s["msp"])
-        getattr(self.energy, side).add(s["energy"])
+        getattr(self.msp, side).add(scores["msp"])
+        getattr(self.energy, side).add(scores["energy"])
         if ood and self.reject_threshold is not None:
-            self.caught += int(np.sum(s["msp"] < self.reject_threshold))
-        if self.feature_params is not None and features is not None and len(features):
-            s.update(feature_ood.scores(self.feature_params, features))
-            for name, pair in self.feature_pairs.items():
-                getattr(pair, side).add(s[name])
-        if self.rule is not None and self.rule["score"] in s:
-            self.review[side] += int(np.sum(s[self.rule["score"]] < self.rule["threshold"]))
-            self.review[f"{side}_n"] += len(s["msp"])
+            self.caught += int(np.sum(scores["msp"] < self.reject_threshold))
+        for name, pair in self.feature_pairs.items():
+            if name in scores:
+                getattr(pair, side).add(scores[name])
+        if self.rule is not None and self.rule["score"] in scores:
+            self.review[side] += int(np.sum(scores[self.rule["score"]] < self.rule["threshold"]))
+            self.review[f"{side}_n"] += len(scores["msp"])
         return self
 
     def merge(self, other: OODCounts) -> OODCounts:
@@ -161,5 +169,6 @@ def ood_report(
     reject_threshold : float or None
         The calibration check's confidence threshold for manual review.
     """
-    counts = OODCounts(reject_threshold).add(id_proba, id_logits, ood=False)
-    return counts.add(ood_proba, ood_logits, ood=True).result()
+    counts = OODCounts(reject_threshold).add(item_scores(id_proba, id_logits, None, None),
+                                             ood=False)
+    return counts.add(item_scores(ood_proba, ood_logits, None, None), ood=True).result()

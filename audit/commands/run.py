@@ -135,7 +135,7 @@ def preflight(config: dict, args: argparse.Namespace) -> None:
 
         load_results(config["robustness"]["baseline"])
     if config["drift"]["reference"]:
-        from audit.runner import load_reference
+        from audit.reference import load_reference
 
         load_reference(config["drift"]["reference"], {"skip_bad": True})
     if config["sim"]["enabled"]:

@@ -1,0 +1,128 @@
+"""The drift reference of an audit: an earlier audit's item table, or a folder of images.
+
+It is read (and, for a folder, scored) before the evaluation stream starts, because
+a label-free audit fits its feature-space OOD scores and review threshold on the
+reference's labelled items when it has no calibration split of its own.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass
+class ReferenceSample:
+    """What drift compares the audited items with, and what a label-free audit fits on.
+
+    ``properties`` name -> (n,) image properties; ``features`` (n, d) penultimate
+    features or None; ``counts`` predicted class -> items; ``labelled`` the
+    reference's labelled in-distribution items (``features`` (m, d), ``labels``
+    (m,), ``logits`` (m, k)) or None, with ``labelled_from`` saying which they are.
+    """
+
+    path: str
+    kind: str  # "audit" | "folder"
+    n: int
+    properties: dict[str, np.ndarray]
+    features: np.ndarray | None
+    counts: dict[str, int]
+    labelled: dict | None = None
+    labelled_from: str = ""
+    bad: list = field(default_factory=list)
+
+
+def _class_layout(root: Path, classes: list[str]) -> bool:
+    """Whether ``root`` is a class folder of the model's classes (its training folder)."""
+    subdirs = [p.name for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")]
+    return bool(subdirs) and set(subdirs) <= set(classes)
+
+
+def load_reference(path: str, files: dict | None = None, classes: list[str] | None = None):
+    """A drift reference: ``("audit", results, folder, item table)`` for an earlier
+    audit's results.json (or its folder), ``("folder", dataset)`` for a folder of images
+    (labelled when its subfolders are the model's ``classes``, any layout otherwise).
+    ResultsError, ConfigError or DataError naming the path and the fix when it can
+    serve as neither."""
+    from audit.errors import ConfigError
+    from audit.itemtable import load_table
+    from audit.results import load_results
+
+    ref = Path(path)
+    if ref.is_dir() and not (ref / "results.json").is_file():
+        from model.items import scan_items, scan_unlabelled
+
+        if classes and _class_layout(ref, classes):
+            return ("folder", scan_items(ref, classes=classes, **(files or {})))
+        return ("folder", scan_unlabelled(ref, **(files or {})))
+    folder = ref if ref.is_dir() else ref.parent
+    results = load_results(path)
+    if not results.get("items_table"):
+        raise ConfigError(f"--reference {path}: this results.json has no item table (an "
+                          "audit from before schema 2.0)",
+                          "re-run that audit with this version, or pass a newer one")
+    return ("audit", results, folder, load_table(results, folder))
+
+
+def _column(frame, name: str) -> np.ndarray:
+    return frame[name].to_numpy(float) if name in frame.columns else np.zeros(0)
+
+
+def from_audit(path: str, frame, classes: list[str]) -> ReferenceSample:
+    """The sample of an earlier audit's item table: its evaluation rows for drift, its
+    calibration rows (labelled, with features) for fitting."""
+    from audit.checks.slices import PROPERTIES
+    from audit.itemtable import decode_features
+
+    ev = frame[frame["split"] == "eval"]
+    feats = decode_features(ev["features"]) if "features" in ev.columns else None
+    sample = ReferenceSample(
+        path=path, kind="audit", n=len(ev),
+        properties={p: _column(ev, f"prop.{p}") for p in PROPERTIES}, features=feats,
+        counts={c: int(n) for c, n in ev["pred"].value_counts().items()})
+    cal = frame[(frame["split"] == "calibration") & frame["true"].isin(classes)]
+    if "features" in cal.columns and len(cal) and cal["features"].notna().all():
+        sample.labelled = {
+            "features": decode_features(cal["features"]),
+            "labels": np.array([classes.index(c) for c in cal["true"]], np.int64),
+            "logits": np.array(cal["logits"].tolist(), np.float32)}
+        sample.labelled_from = "the reference audit's calibration items"
+    return sample
+
+
+def from_folder(path: str, data, classes: list[str], scored) -> ReferenceSample:
+    """The sample of a folder, from its scored batches (``scored``: an iterable of
+    :class:`audit.stages.Scored`, clean passes with properties)."""
+    from audit.checks.slices import PROPERTIES
+
+    props, feats, labels, logits, counts, bad, n = {p: [] for p in PROPERTIES}, [], [], [], \
+        {}, [], 0
+    for s in scored:
+        for p in PROPERTIES:
+            props[p].append(s.properties[p])
+        feats.append(s.features)
+        labels.append(s.labels)
+        logits.append(s.logits)
+        bad += s.bad
+        for i in s.proba.argmax(axis=1):
+            counts[classes[i]] = counts.get(classes[i], 0) + 1
+        n += len(s.ids)
+    has = bool(feats) and all(f is not None for f in feats)
+    sample = ReferenceSample(
+        path=path, kind="folder", n=n,
+        properties={p: np.concatenate(v) if v else np.zeros(0) for p, v in props.items()},
+        features=np.concatenate(feats) if has else None, counts=counts, bad=bad)
+    if has and n and np.all(np.concatenate(labels) >= 0):
+        sample.labelled = {"features": sample.features, "labels": np.concatenate(labels),
+                           "logits": np.concatenate(logits)}
+        sample.labelled_from = "the reference folder's items (labelled by class folder)"
+    return sample
+
+
+def sample_positions(n: int, cap: int, seed: int) -> np.ndarray:
+    """At most ``cap`` of ``n`` items, seeded, in order."""
+    if n <= cap:
+        return np.arange(n)
+    return np.sort(np.random.default_rng(seed).choice(n, cap, replace=False))
