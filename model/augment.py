@@ -16,7 +16,8 @@ SENSOR_BLUR_SIGMA = 1.0
 
 
 def augment_batch(images: np.ndarray, seed: int, view: int, batch: int, *,
-                  sensor: bool = False) -> np.ndarray:
+                  sensor: bool = False, background: float = 0.0,
+                  masks: tuple | None = None) -> np.ndarray:
     """Randomly crop, flip, rotate and colour-jitter a batch of images.
 
     Parameters
@@ -29,6 +30,11 @@ def augment_batch(images: np.ndarray, seed: int, view: int, batch: int, *,
         Also imitate another camera: Gaussian noise with a sigma drawn up to
         :data:`SENSOR_NOISE_MAX` of 255, and a blur of :data:`SENSOR_BLUR_SIGMA`
         blended in at a random strength.
+    background : float, default=0.0
+        Probability that an image's object is first moved onto another surface under
+        another light (:func:`model.backgrounds.train_views`).
+    masks : tuple, optional
+        :func:`model.backgrounds.object_alpha` of ``images``, when already computed.
 
     Returns
     -------
@@ -51,6 +57,10 @@ def augment_batch(images: np.ndarray, seed: int, view: int, batch: int, *,
     def draw(k: int, shape, lo: float, hi: float):
         return tf.random.stateless_uniform(shape, key(k), lo, hi)
 
+    if background:
+        from model.backgrounds import train_views
+
+        images = train_views(images, seed, view, batch, background, masks)
     x = tf.cast(images, tf.float32)
     side = draw(1, [n], 0.6, 1.0)
     y0 = draw(2, [n], 0.0, 1.0) * (1.0 - side)

@@ -1,4 +1,4 @@
-"""Building and training the MobileNetV2 classifier.
+"""Building and training the classifier (MobileNetV2 or EfficientNet-Lite backbone).
 
 Training never runs the frozen part of the network more than once per image
 view: its output is cached in one forward pass and only the trainable top
@@ -18,7 +18,7 @@ import numpy as np
 from audit.errors import ConfigError, ModelError
 from model.data import Dataset, stratified_split
 from model.predict import compiled_forward, concat_items, run_batches
-from model.recipes import Recipe
+from model.recipes import Recipe, check_image_size
 
 _ALPHAS = (0.35, 0.5, 0.75, 1.0, 1.3, 1.4)
 _WEIGHTS_HINT = (
@@ -29,8 +29,7 @@ _WEIGHTS_HINT = (
 
 
 def _check_build_args(image_size: int, alpha: float, weights: str | None) -> None:
-    if not isinstance(image_size, int) or image_size < 32:
-        raise ConfigError(f"image size must be an integer >= 32. Received `{image_size=}`")
+    check_image_size(image_size)
     if alpha not in _ALPHAS:
         raise ConfigError(f"alpha must be one of {_ALPHAS}. Received `{alpha=}`")
     if weights not in (None, "none", "imagenet"):
@@ -43,7 +42,7 @@ def _check_build_args(image_size: int, alpha: float, weights: str | None) -> Non
             )
 
 
-def build_backbone(image_size: int, alpha: float, weights: str | None):
+def _mobilenet_v2(image_size: int, alpha: float, weights: str | None):
     """MobileNetV2 without its top, at any square input size.
 
     ``weights="imagenet"`` goes through Keras' standard loading path (download,
@@ -80,6 +79,46 @@ def build_backbone(image_size: int, alpha: float, weights: str | None):
         ) from None
 
 
+#: Backbones with their own builder; any other name is a ``keras.applications`` model.
+BACKBONES = ("mobilenet_v2", "efficientnet_lite0", "efficientnet_lite1")
+
+
+def build_backbone(backbone: str, image_size: int, alpha: float, weights: str | None):
+    """The recipe's backbone without its top, at any square input size.
+
+    ``"mobilenet_v2"`` (width ``alpha``) and ``"efficientnet_lite0"`` / ``"_lite1"``
+    (:mod:`model.efficientnet_lite`, from the files in Keras' cache) have their own
+    builders; any other name is looked up in ``keras.applications`` (e.g.
+    ``"EfficientNetB0"``, ``"ConvNeXtTiny"``) and loaded through Keras' normal
+    ``weights="imagenet"`` path (a download, for users with internet)."""
+    if backbone == "mobilenet_v2":
+        return _mobilenet_v2(image_size, alpha, weights)
+    if backbone.startswith("efficientnet_lite"):
+        from model import efficientnet_lite
+
+        return efficientnet_lite.build(backbone, image_size, weights)
+    return _keras_application(backbone, image_size, weights)
+
+
+def _keras_application(name: str, image_size: int, weights: str | None):
+    import keras
+
+    app = getattr(keras.applications, name, None)
+    if not callable(app) or name.startswith("_") or name[0].islower():
+        raise ConfigError(f"unknown backbone; expected one of {BACKBONES} or a "
+                          f"keras.applications model name such as 'EfficientNetB0'. "
+                          f"Received `backbone={name!r}`")
+    check_image_size(image_size)
+    try:
+        return app(input_shape=(image_size, image_size, 3), include_top=False,
+                   weights=None if weights == "none" else weights)
+    except Exception as exc:  # Keras raises bare Exception on a failed download
+        raise ModelError(f"could not build {name} with weights={weights!r} "
+                         f"({str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__})",
+                         "connect to the internet once (Keras caches the file under "
+                         "$KERAS_HOME/models), or pass --weights PATH or none") from None
+
+
 def build_network(recipe: Recipe, n_classes: int, weights: str | None = "imagenet"):
     """Backbone + GlobalAveragePooling -> Dropout -> Dense ReLU -> Dense softmax.
 
@@ -93,7 +132,7 @@ def build_network(recipe: Recipe, n_classes: int, weights: str | None = "imagene
 
     if n_classes < 2:
         raise ConfigError(f"need at least 2 classes to train. Received `{n_classes=}`")
-    base = build_backbone(recipe.image_size, recipe.alpha, weights)
+    base = build_backbone(recipe.backbone, recipe.image_size, recipe.alpha, weights)
     names = [layer.name for layer in base.layers]
     _check_layers(recipe, names)
     x = keras.layers.GlobalAveragePooling2D(name="pool")(base.output)
@@ -120,7 +159,8 @@ def _check_layers(recipe: Recipe, names: list[str]) -> None:
             ("pool_layers", n) for n in recipe.pool_layers]:
         if layer is not None and layer not in names:
             raise ConfigError(
-                f"layer {layer!r} is not in MobileNetV2. Received `{field_name}={layer!r}`")
+                f"layer {layer!r} is not in {recipe.backbone}. "
+                f"Received `{field_name}={layer!r}`")
     cut = names.index(recipe.finetune_from) if recipe.finetune_from else len(names)
     late = [n for n in recipe.pool_layers if names.index(n) > cut]
     if late:
@@ -174,10 +214,14 @@ def _epoch_callback(report: Callable[[int, dict], None]):
         on_epoch_end=lambda epoch, logs: report(epoch + 1, dict(logs or {})))
 
 
-def _features(forward, images, seed, views, progress, sensor=False):
+def _features(forward, images, seed, views, progress, sensor=False, background=0.0):
     """Frozen-part outputs of the images (view 0) and ``views`` augmented copies, stacked."""
     from model.augment import augment_batch
+    from model.backgrounds import object_alpha
 
+    # An image's object mask is the same in every view: found once, before the views.
+    masks = [object_alpha(images[s : s + 64]) for s in range(0, len(images), 64)] \
+        if background and views else None
     out = []
     for view in range(views + 1):
         if view == 0:
@@ -185,7 +229,9 @@ def _features(forward, images, seed, views, progress, sensor=False):
             continue
         out.extend(
             run_batches(forward, augment_batch(images[start : start + 64], seed, view, b,
-                                               sensor=sensor), 64, progress)
+                                               sensor=sensor, background=background,
+                                               masks=masks[b] if masks else None), 64,
+                        progress)
             for b, start in enumerate(range(0, len(images), 64)))
     return concat_items(out)
 
@@ -287,7 +333,7 @@ def train(
         feats = {
             k: _features(frozen, data.images[v], seed,
                          recipe.augment_views if k == "train" else 0, on_items,
-                         recipe.augment_sensor)
+                         recipe.augment_sensor, recipe.augment_background)
             for k, v in idx.items() if len(v)
         }
         timings["features_s"] = time.perf_counter() - t0

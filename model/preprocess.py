@@ -6,15 +6,18 @@ recipe's metadata names how they are scaled before the network:
 - ``"mobilenet"``: to [-1, 1], what Keras' MobileNetV2 ImageNet weights expect
   (``keras.applications.mobilenet_v2.preprocess_input``, mode "tf").
 - ``"unit"``: to [0, 1], what the seed paper's text says it did.
+- ``"raw"``: unchanged [0, 255], for networks that scale their input themselves
+  (EfficientNet-Lite's first layers compute (x - 127) / 128; Keras' EfficientNet,
+  ConvNeXt and RegNet rescale inside too).
 """
 
 from __future__ import annotations
 
 from audit.errors import ConfigError
 
-PREPROCESSING_MODES = ("mobilenet", "unit")
+PREPROCESSING_MODES = ("mobilenet", "unit", "raw")
 #: x -> x / divisor + offset, per mode (also the Rescaling layer of exported flatbuffers).
-SCALING = {"mobilenet": (127.5, -1.0), "unit": (255.0, 0.0)}
+SCALING = {"mobilenet": (127.5, -1.0), "unit": (255.0, 0.0), "raw": (1.0, 0.0)}
 
 
 def check_mode(mode: str) -> str:
@@ -33,8 +36,8 @@ def preprocess_input(pixels, mode: str):
     ----------
     pixels : tensor or ndarray of shape (n, h, w, 3)
         Raw pixels, any numeric dtype.
-    mode : {"mobilenet", "unit"}
-        ``"mobilenet"`` maps to [-1, 1]; ``"unit"`` to [0, 1].
+    mode : {"mobilenet", "unit", "raw"}
+        ``"mobilenet"`` maps to [-1, 1]; ``"unit"`` to [0, 1]; ``"raw"`` keeps [0, 255].
 
     Returns
     -------
@@ -43,5 +46,8 @@ def preprocess_input(pixels, mode: str):
     import tensorflow as tf
 
     divisor, offset = SCALING[check_mode(mode)]
-    x = tf.cast(pixels, tf.float32) / divisor
+    x = tf.cast(pixels, tf.float32)
+    if divisor == 1.0:
+        return x
+    x = x / divisor
     return x + offset if offset else x

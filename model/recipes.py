@@ -26,9 +26,12 @@ class Recipe:
     name : str
     image_size : int
         Square input side, pixels.
+    backbone : str
+        ``"mobilenet_v2"``, ``"efficientnet_lite0"``, ``"efficientnet_lite1"``, or any
+        ``keras.applications`` model name (see :func:`model.classifier.build_backbone`).
     alpha : float
         MobileNetV2 width multiplier (1.0, 0.5 or 0.35 have ImageNet weights here).
-    preprocessing : {"mobilenet", "unit"}
+    preprocessing : {"mobilenet", "unit", "raw"}
         Pixel scaling, see :mod:`model.preprocess`.
     split : tuple of float
         (train, validation, test) fractions of the data folder, stratified.
@@ -51,6 +54,9 @@ class Recipe:
         The views also get mild sensor noise and blur (see
         :func:`model.augment.augment_batch`): another camera should not flip
         the class.
+    augment_background : float
+        Probability that a view's object is moved onto another surface under another
+        light (:mod:`model.backgrounds`): another site should not flip the class.
     label_smoothing : float
     class_weight : bool
         Weight the loss by inverse class frequency ("balanced").
@@ -65,6 +71,7 @@ class Recipe:
 
     name: str
     image_size: int
+    backbone: str = "mobilenet_v2"
     alpha: float = 1.0
     preprocessing: str = "mobilenet"
     split: tuple[float, float, float] = (0.7, 0.15, 0.15)
@@ -77,6 +84,7 @@ class Recipe:
     pool_layers: tuple[str, ...] = ()
     augment_views: int = 0
     augment_sensor: bool = False
+    augment_background: float = 0.0
     label_smoothing: float = 0.0
     class_weight: bool = False
     early_stopping_patience: int | None = None
@@ -165,6 +173,50 @@ RECIPES: dict[str, Recipe] = {
         early_stopping_patience=6,
     ),
 }
+
+
+#: Per backbone: its pixel scaling and the layers a fine-tuning recipe cuts at and pools
+#: (the last residual add before the final block, and mid-level maps at 1/16 and 1/32).
+BACKBONE_LAYERS = {
+    "mobilenet_v2": {"preprocessing": "mobilenet", "finetune_from": "block_15_add",
+                     "pool_layers": ("block_12_add", "block_13_expand_relu", "block_14_add",
+                                     "block_15_add")},
+    "efficientnet_lite0": {"preprocessing": "raw", "finetune_from": "block6d_add",
+                           "pool_layers": ("block5c_add", "block6a_expand_activation",
+                                           "block6c_add", "block6d_add")},
+    "efficientnet_lite1": {"preprocessing": "raw", "finetune_from": "block6e_add",
+                           "pool_layers": ("block5d_add", "block6a_expand_activation",
+                                           "block6d_add", "block6e_add")},
+}
+
+
+def for_backbone(recipe: Recipe, backbone: str | None) -> Recipe:
+    """``recipe`` on another backbone: its preprocessing and, for a recipe that
+    fine-tunes or pools, the matching layers of :data:`BACKBONE_LAYERS` (a
+    ``keras.applications`` name keeps the head-only recipe: no layer names to map)."""
+    if backbone is None or backbone == recipe.backbone:
+        return recipe
+    known = BACKBONE_LAYERS.get(backbone)
+    if known is None:
+        if recipe.finetune_from or recipe.pool_layers:
+            raise ConfigError(f"recipe {recipe.name!r} fine-tunes and pools named layers, "
+                              f"known for {sorted(BACKBONE_LAYERS)} only. Received "
+                              f"`backbone={backbone!r}`",
+                              "use the paper or tiny recipe with this backbone")
+        return dataclasses.replace(recipe, backbone=backbone, preprocessing="raw")
+    changes = {"backbone": backbone, "preprocessing": known["preprocessing"]}
+    if recipe.finetune_from:
+        changes["finetune_from"] = known["finetune_from"]
+    if recipe.pool_layers:
+        changes["pool_layers"] = known["pool_layers"]
+    return dataclasses.replace(recipe, **changes)
+
+
+def check_image_size(image_size) -> int:
+    """``image_size`` if it is an integer side of at least 32 px, else ConfigError."""
+    if not isinstance(image_size, int) or image_size < 32:
+        raise ConfigError(f"image size must be an integer >= 32. Received `{image_size=}`")
+    return image_size
 
 
 def get_recipe(name: str) -> Recipe:

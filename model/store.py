@@ -38,7 +38,7 @@ class Classifier:
         Class of each output column.
     image_size : int
         Square input side, pixels.
-    preprocessing : {"mobilenet", "unit"}
+    preprocessing : {"mobilenet", "unit", "raw"}
     path, sha256 : str
     meta : dict
         The sidecar's content (``{}`` when there is none).
@@ -109,7 +109,7 @@ def save_classifier(model, meta: dict, path: str | os.PathLike) -> dict:
     return full
 
 
-def _read_metadata(path: Path) -> dict:
+def read_metadata(path: Path) -> dict:
     side = metadata_path(path)
     if not side.exists():
         return {}
@@ -300,7 +300,7 @@ def load_classifier(
         Allow models holding Python code (Lambda layers).
     classes : list of str, optional
         Class order to assume when the model has no sidecar.
-    preprocessing : {"mobilenet", "unit"}, optional
+    preprocessing : {"mobilenet", "unit", "raw"}, optional
         Overrides the sidecar; for a model without one it defaults to "unit"
         (the seed paper's scaling), recorded in ``assumptions``.
 
@@ -310,7 +310,7 @@ def load_classifier(
         Missing, unsafe or broken file; a sidecar that does not match it.
     """
     path = check_model_file(path)
-    meta = _read_metadata(path)
+    meta = read_metadata(path)
     digest = sha256_file(path)
     if meta and meta.get("model_sha256") != digest:
         raise ModelError(

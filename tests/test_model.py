@@ -139,9 +139,9 @@ def test_recipe_validation():
     from model.classifier import build_backbone
 
     with pytest.raises(ConfigError, match=re.escape("Received `alpha=0.3`")):
-        build_backbone(96, 0.3, None)
+        build_backbone("mobilenet_v2", 96, 0.3, None)
     with pytest.raises(ConfigError, match=re.escape("Received `image_size=16`")):
-        build_backbone(16, 1.0, None)
+        build_backbone("mobilenet_v2", 16, 1.0, None)
 
 
 def test_paper_recipe_is_the_seed_recipe():

@@ -22,6 +22,8 @@ COMMANDS: dict[str, CommandInfo] = {
     "report": CommandInfo("audit.commands.report", "Render results.json as an HTML report."),
     "gate": CommandInfo("audit.commands.gate", "Check results.json against threshold rules."),
     "compare": CommandInfo("audit.commands.compare", "Compare two audits, flag regressions."),
+    "shift": CommandInfo("audit.commands.shift", "Write the synthetic background-shift test "
+                         "set of a model's held-out items."),
     "export": CommandInfo("audit.commands.export", "Export a model as a TFLite/LiteRT "
                           "flatbuffer (float32 or int8)."),
     "archive": CommandInfo("audit.commands.archive", "List, show, verify or approve archived "

@@ -14,6 +14,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="named recipe (default: strong)")
     p.add_argument("--out", required=True, help="model file to write (.keras)")
     p.add_argument("--epochs", type=int, help="override the recipe's epoch count")
+    p.add_argument("--backbone", help="override the recipe's backbone: mobilenet_v2, "
+                   "efficientnet_lite0, efficientnet_lite1, or a keras.applications name")
+    p.add_argument("--background", type=float, metavar="P",
+                   help="override the recipe's background-shift probability per view (0-1)")
     p.add_argument("--seed", type=int, default=0, help="seed for split, augmentation, init")
     p.add_argument("--weights", default="imagenet",
                    help="backbone weights: imagenet (default), none, or a .h5 path")
@@ -26,11 +30,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from audit.errors import ConfigError
-    from model.recipes import get_recipe
+    from model.recipes import for_backbone, get_recipe
 
     if args.epochs is not None and args.epochs < 1:
         raise ConfigError(f"--epochs must be >= 1. Received `--epochs={args.epochs}`")
-    recipe = get_recipe(args.recipe).with_overrides(epochs=args.epochs)
+    if args.background is not None and not 0 <= args.background <= 1:
+        raise ConfigError(f"--background must be in [0, 1]. Received "
+                          f"`--background={args.background}`")
+    recipe = for_backbone(get_recipe(args.recipe), args.backbone).with_overrides(
+        epochs=args.epochs, augment_background=args.background)
     meta = train_and_save(args.data, recipe, args.out, seed=args.seed, weights=args.weights,
                           skip_bad=args.skip_bad, follow_symlinks=args.follow_symlinks,
                           quiet=args.quiet)
