@@ -251,6 +251,81 @@ def _history(fit, stage: str) -> list[dict]:
              **{k: float(v[e]) for k, v in fit.history.items()}} for e in range(n)]
 
 
+def _optimizer_and_loss(recipe: Recipe):
+    import keras
+
+    if recipe.weight_decay:
+        opt = keras.optimizers.AdamW(recipe.learning_rate, weight_decay=recipe.weight_decay)
+    else:
+        opt = keras.optimizers.Adam(recipe.learning_rate)
+    return opt, keras.losses.CategoricalCrossentropy(label_smoothing=recipe.label_smoothing)
+
+
+def _class_weight(recipe: Recipe, y_train: np.ndarray) -> dict[int, float] | None:
+    from sklearn.utils.class_weight import compute_class_weight
+
+    if not recipe.class_weight:
+        return None
+    present = np.unique(y_train)
+    w = compute_class_weight("balanced", classes=present, y=y_train)
+    return {int(c): float(v) for c, v in zip(present, w)}
+
+
+def _callbacks(recipe: Recipe, has_val: bool, on_epoch) -> list:
+    import keras
+
+    callbacks = [_epoch_callback(on_epoch)] if on_epoch is not None else []
+    if recipe.early_stopping_patience and has_val:
+        callbacks.append(keras.callbacks.EarlyStopping(
+            monitor="val_loss", patience=recipe.early_stopping_patience,
+            restore_best_weights=True))
+    return callbacks
+
+
+def cached_features(model, recipe: Recipe, images: np.ndarray, idx: dict[str, np.ndarray],
+                    seed: int, on_items=None) -> dict:
+    """The frozen part's outputs per split (``idx``: split -> indices into ``images``):
+    the training split with ``recipe.augment_views`` augmented views after the images
+    themselves; what :func:`fit_cached` trains the top on. Any model built from the same
+    recipe and weights gives the same features, so a search over the top's
+    hyper-parameters reuses them."""
+    extractor, _ = _cut(model, recipe)
+    frozen = compiled_forward(extractor, recipe.preprocessing)
+    return {k: _features(frozen, images[v], seed, recipe.augment_views if k == "train" else 0,
+                         on_items, recipe.augment_sensor, recipe.augment_background)
+            for k, v in idx.items() if len(v)}
+
+
+def fit_cached(model, recipe: Recipe, feats: dict, y: dict[str, np.ndarray], n_classes: int,
+               on_epoch=None):
+    """Train ``model``'s top on :func:`cached_features` ``feats`` (labels ``y`` per split):
+    the Keras fit history, and each split's probabilities of its clean items."""
+    import tensorflow as tf
+
+    _, top = _cut(model, recipe)
+    if recipe.pool_layers:
+        # Standardise with the statistics of the training features, as the
+        # cached pooled levels are (views included).
+        model.get_layer("pool_levels_norm").adapt(feats["train"][1])
+    onehot = np.eye(n_classes, dtype=np.float32)
+    has_val = "val" in feats
+    y_train = np.tile(y["train"], recipe.augment_views + 1)
+    opt, loss = _optimizer_and_loss(recipe)
+    # Many small steps per compiled call: on cached features Keras' per-step Python
+    # overhead, not arithmetic, is what costs.
+    top.compile(optimizer=opt, loss=loss, metrics=["accuracy"], steps_per_execution=16)
+    fit = top.fit(
+        _inputs(feats["train"]), onehot[y_train],
+        validation_data=(_inputs(feats["val"]), onehot[y["val"]]) if has_val else None,
+        epochs=recipe.epochs, batch_size=recipe.batch_size, shuffle=True,
+        class_weight=_class_weight(recipe, y["train"]),
+        callbacks=_callbacks(recipe, has_val, on_epoch), verbose=0,
+    )
+    clean = {k: _head(f, len(y[k])) for k, f in feats.items()}
+    top_fwd = tf.function(lambda f: top(_inputs(f), training=False), reduce_retracing=True)
+    return fit, {k: run_batches(top_fwd, f, 256) for k, f in clean.items()}
+
+
 def train(
     data: Dataset,
     recipe: Recipe,
@@ -285,7 +360,6 @@ def train(
     """
     import keras
     import tensorflow as tf
-    from sklearn.utils.class_weight import compute_class_weight
 
     if data.images.shape[1] != recipe.image_size:
         raise ConfigError(
@@ -298,64 +372,17 @@ def train(
     keras.utils.set_random_seed(seed)
     tf.config.experimental.enable_op_determinism()
     n_classes = len(data.classes)
-    parts = stratified_split(data.labels, recipe.split, seed)
-    names = ("train", "val", "test")
-    idx = dict(zip(names, parts))
-    if len(idx["train"]) == 0:
-        raise ConfigError(f"the training split is empty. Received `split={recipe.split}`")
+    idx = split_indices(data, recipe, seed)
     model = build_network(recipe, n_classes, weights)
-    onehot = np.eye(n_classes, dtype=np.float32)
     y = {k: data.labels[v] for k, v in idx.items()}
-    class_weight = None
-    if recipe.class_weight:
-        present = np.unique(y["train"])
-        w = compute_class_weight("balanced", classes=present, y=y["train"])
-        class_weight = {int(c): float(v) for c, v in zip(present, w)}
-    if recipe.weight_decay:
-        opt = keras.optimizers.AdamW(recipe.learning_rate, weight_decay=recipe.weight_decay)
-    else:
-        opt = keras.optimizers.Adam(recipe.learning_rate)
-    loss = keras.losses.CategoricalCrossentropy(label_smoothing=recipe.label_smoothing)
-    callbacks = []
-    if on_epoch is not None:
-        callbacks.append(_epoch_callback(on_epoch))
-    has_val = len(idx["val"]) > 0
-    if recipe.early_stopping_patience and has_val:
-        callbacks.append(keras.callbacks.EarlyStopping(
-            monitor="val_loss", patience=recipe.early_stopping_patience,
-            restore_best_weights=True))
-
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     if cached:
-        extractor, top = _cut(model, recipe)
-        frozen = compiled_forward(extractor, recipe.preprocessing)
-        feats = {
-            k: _features(frozen, data.images[v], seed,
-                         recipe.augment_views if k == "train" else 0, on_items,
-                         recipe.augment_sensor, recipe.augment_background)
-            for k, v in idx.items() if len(v)
-        }
+        feats = cached_features(model, recipe, data.images, idx, seed, on_items)
         timings["features_s"] = time.perf_counter() - t0
-        if recipe.pool_layers:
-            # Standardise with the statistics of the training features, as the
-            # cached pooled levels are (views included).
-            model.get_layer("pool_levels_norm").adapt(feats["train"][1])
-        y_train = np.tile(y["train"], recipe.augment_views + 1)
-        # Many small steps per compiled call: on cached features Keras' per-step Python
-        # overhead, not arithmetic, is what costs.
-        top.compile(optimizer=opt, loss=loss, metrics=["accuracy"], steps_per_execution=16)
         t1 = time.perf_counter()
-        fit = top.fit(
-            _inputs(feats["train"]), onehot[y_train],
-            validation_data=(_inputs(feats["val"]), onehot[y["val"]]) if has_val else None,
-            epochs=recipe.epochs, batch_size=recipe.batch_size, shuffle=True,
-            class_weight=class_weight, callbacks=callbacks, verbose=0,
-        )
+        fit, proba = fit_cached(model, recipe, feats, y, n_classes, on_epoch)
         timings["fit_s"] = time.perf_counter() - t1
-        clean = {k: _head(f, len(idx[k])) for k, f in feats.items()}
-        top_fwd = tf.function(lambda f: top(_inputs(f), training=False), reduce_retracing=True)
-        proba = {k: run_batches(top_fwd, f, 256) for k, f in clean.items()}
     else:
         forward = compiled_forward(model, recipe.preprocessing)
 
@@ -365,12 +392,16 @@ def train(
 
             return preprocess_input(data.images[idx[k]], recipe.preprocessing).numpy()
 
+        onehot = np.eye(n_classes, dtype=np.float32)
+        has_val = len(idx["val"]) > 0
+        opt, loss = _optimizer_and_loss(recipe)
         model.compile(optimizer=opt, loss=loss, metrics=["accuracy"])
         fit = model.fit(
             pixels("train"), onehot[y["train"]],
             validation_data=(pixels("val"), onehot[y["val"]]) if has_val else None,
             epochs=recipe.epochs, batch_size=recipe.batch_size, shuffle=True,
-            class_weight=class_weight, callbacks=callbacks, verbose=0,
+            class_weight=_class_weight(recipe, y["train"]),
+            callbacks=_callbacks(recipe, has_val, on_epoch), verbose=0,
         )
         timings["fit_s"] = time.perf_counter() - t0
         proba = {k: run_batches(forward, data.images[v], 64) for k, v in idx.items() if len(v)}
@@ -382,3 +413,11 @@ def train(
         metrics["train_val_gap"] = metrics["train"]["accuracy"] - metrics["val"]["accuracy"]
     split = {k: [data.paths[i] for i in v] for k, v in idx.items()}
     return TrainResult(model=model, history=history, split=split, metrics=metrics, timings=timings)
+
+
+def split_indices(data: Dataset, recipe: Recipe, seed: int) -> dict[str, np.ndarray]:
+    """train / val / test indices of ``data`` under the recipe's stratified split."""
+    idx = dict(zip(("train", "val", "test"), stratified_split(data.labels, recipe.split, seed)))
+    if len(idx["train"]) == 0:
+        raise ConfigError(f"the training split is empty. Received `split={recipe.split}`")
+    return idx
