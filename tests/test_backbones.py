@@ -183,3 +183,14 @@ def test_the_shift_command_writes_a_class_folder_of_held_out_items(lite_model, c
                  "--quiet", "--no-sim", "--no-report"]) == 0
     assert main(["shift", "--data", str(data), "--out", str(data), "--quiet"]) == 2
     assert "is the --data folder" in capsys.readouterr().err
+
+
+def test_a_model_saved_before_backbones_existed_still_loads():
+    """The embedded default model's sidecar predates the backbone and background fields."""
+    from audit.config import DEFAULT_MODEL
+    from model.store import load_classifier
+
+    meta = json.loads(Path(str(DEFAULT_MODEL) + ".json").read_text())
+    assert "backbone" not in meta["recipe"] and "augment_background" not in meta["recipe"]
+    clf = load_classifier(DEFAULT_MODEL)
+    assert clf.preprocessing == meta["preprocessing"] and clf.model is not None

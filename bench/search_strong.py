@@ -1,0 +1,91 @@
+"""A small search over the strong recipe's top: one feature cache, many tops, several seeds.
+
+    KERAS_HOME=../shared/keras .venv/bin/python bench/search_strong.py \\
+        --backbone efficientnet_lite0 --background 0.5 --seeds 0 1 --json search.json
+
+The frozen part's features of the training split (with its augmented views) and of the
+validation and test splits are computed once (``model.classifier.cached_features``);
+each grid point then trains a fresh top on them (``fit_cached``) once per initialisation
+seed (the split stays seed 0's, so every point sees the same items). Points are ranked by
+mean validation accuracy over the seeds; test accuracy and per-class recall are printed
+beside it, not used to choose.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import time
+
+import numpy as np
+from _common import TRASHNET
+
+#: The default grid: the top's learning rate and label smoothing (the strong recipe's
+#: class weights, dropout, epochs and early stopping stay).
+GRID = {"learning_rate": (1e-4, 3e-4, 1e-3), "label_smoothing": (0.1, 0.2)}
+
+
+def main() -> None:
+    import keras
+    import tensorflow as tf
+
+    from model.classifier import build_network, cached_features, fit_cached, split_indices
+    from model.data import load_dataset
+    from model.recipes import for_backbone, get_recipe
+
+    p = argparse.ArgumentParser()
+    p.add_argument("--backbone", default=None)
+    p.add_argument("--background", type=float, default=None)
+    p.add_argument("--views", type=int, default=None)
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    p.add_argument("--lr", type=float, nargs="+", default=list(GRID["learning_rate"]))
+    p.add_argument("--smoothing", type=float, nargs="+", default=list(GRID["label_smoothing"]))
+    p.add_argument("--json", default="search.json")
+    args = p.parse_args()
+    grid = {"learning_rate": args.lr, "label_smoothing": args.smoothing}
+    base = for_backbone(get_recipe("strong"), args.backbone).with_overrides(
+        augment_background=args.background, augment_views=args.views)
+    data = load_dataset(TRASHNET, base.image_size)
+    idx = split_indices(data, base, 0)
+    y = {k: data.labels[v] for k, v in idx.items()}
+    tf.config.experimental.enable_op_determinism()  # as model.classifier.train does
+    keras.utils.set_random_seed(0)
+    t = time.perf_counter()
+    feats = cached_features(build_network(base, len(data.classes)), base, data.images, idx, 0)
+    print(f"features: {time.perf_counter() - t:.0f} s", flush=True)
+    rows = []
+    for values in itertools.product(*grid.values()):
+        recipe = base.with_overrides(**dict(zip(grid, values)))
+        runs = []
+        for seed in args.seeds:
+            keras.utils.set_random_seed(seed)
+            t = time.perf_counter()
+            fit, proba = fit_cached(build_network(recipe, len(data.classes)), recipe, feats, y,
+                                    len(data.classes))
+            pred = {k: p.argmax(1) for k, p in proba.items()}
+            runs.append({"seed": seed, "fit_s": time.perf_counter() - t,
+                         "epochs": len(fit.history["loss"]),
+                         "val": float(np.mean(pred["val"] == y["val"])),
+                         "test": float(np.mean(pred["test"] == y["test"])),
+                         "test_recall": {c: float(np.mean(pred["test"][y["test"] == k] == k))
+                                         for k, c in enumerate(data.classes)}})
+        row = {**dict(zip(grid, values)), "runs": runs,
+               "val_mean": float(np.mean([r["val"] for r in runs])),
+               "test_mean": float(np.mean([r["test"] for r in runs])),
+               "test_sd": float(np.std([r["test"] for r in runs]))}
+        rows.append(row)
+        worst = min(runs[0]["test_recall"].items(), key=lambda kv: kv[1])
+        print(json.dumps({k: row[k] for k in (*grid, "val_mean", "test_mean", "test_sd")})
+              + f" worst(seed {runs[0]['seed']}) {worst[0]} {worst[1]:.2f} "
+              f"fit {np.mean([r['fit_s'] for r in runs]):.0f} s", flush=True)
+    rows.sort(key=lambda r: -r["val_mean"])
+    with open(args.json, "w") as f:
+        json.dump({"base": base.to_dict(), "grid": grid, "seeds": args.seeds, "rows": rows}, f,
+                  indent=1)
+    print("best by validation:", json.dumps({k: rows[0][k] for k in
+                                             (*grid, "val_mean", "test_mean", "test_sd")}))
+
+
+if __name__ == "__main__":
+    main()
