@@ -450,7 +450,7 @@ def fit_feature_ood(config: dict, features: np.ndarray | None, labels: np.ndarra
                features, labels, n_classes, seed=int(config["seed"])),
            "knn": lambda: feature_ood.knn_score(params, features, leave_one_out=True)}[score]()
     rule = {"score": score, "threshold": feature_ood.review_threshold(cal, float(cfg["coverage"])),
-            "coverage": float(cfg["coverage"])} if len(cal) else None
+            "coverage": float(cfg["coverage"]), "fitted_on": fitted_on} if len(cal) else None
     record = {"status": "not_run", "reason": reason} if params is None else {
         "status": "fitted", "fitted_on": fitted_on, "n_fit": params["n_fit"],
         "dim": params["dim"], "k": params["k"], "covariance_shrinkage": params["shrinkage"],
@@ -746,7 +746,7 @@ def _drift(prep: Prepared, out_dir: Path, table: dict) -> dict | None:
     if rule is not None and "ood_score" in cur.columns and cur["ood_score"].notna().any():
         out["unfamiliar"] = {"status": "complete", "score": rule["score"],
                              "threshold": rule["threshold"],
-                             "fitted_on": prep.features.get("fitted_on", "calibration split"),
+                             "fitted_on": rule["fitted_on"],
                              **drift.unfamiliar_share(cur["ood_score"].to_numpy(float),
                                                       rule["threshold"], 1 - rule["coverage"])}
     else:

@@ -502,6 +502,13 @@ def _drift_context(drift: dict | None) -> dict | None:
     else:
         rows.append({"test": "embeddings", "value": "not run", "p": emb.get("reason", ""),
                      "drift": None})
+    unfamiliar = drift.get("unfamiliar") or {}
+    if unfamiliar.get("share") is not None:
+        rows.append({"test": f"unfamiliar items: share the OOD review rule ({unfamiliar['score']}) "
+                             f"sends to review (expected {pct(unfamiliar['expected'])} on "
+                             f"{unfamiliar['fitted_on']})",
+                     "value": pct(unfamiliar["share"]), "p": num(unfamiliar["p_value"]),
+                     "drift": unfamiliar["p_value"] < alpha})
     mix = drift["class_mix"]
     rows.append({"test": "predicted class mix: chi-square", "value": num(mix["chi2"]),
                  "p": num(mix["p_value"]),

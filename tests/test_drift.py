@@ -158,13 +158,14 @@ def test_a_label_free_manifest_gets_a_drift_and_ood_audit_only(reference_audit, 
     assert set(d["drifted"]["properties"]) >= {"brightness", "contrast"}
     u = d["unfamiliar"]
     assert u["status"] == "complete" and u["n"] == 150 and 0 <= u["share"] <= 1
+    assert u["fitted_on"] == "the reference audit's calibration items"
     table = load_table(results, out)
     scores = table.loc[table["split"] == "eval", "ood_score"].to_numpy(float)
     # The unfamiliar share recomputes from the item table.
     assert u["share"] == np.mean(scores < u["threshold"])
     assert not [c for c in table.columns if c.startswith("corrupted.")]  # no wasted passes
     html = (out / "report.html").read_text()
-    assert "Not run: label-free audit" in html and "Traceback" not in html
+    assert "Not run: label-free audit" in html and "unfamiliar items" in html
     # A performance rule is skipped with the reason; a drift rule is evaluated.
     rules = tmp / "label_free_rules.toml"
     rules.write_text('[[rule]]\nmetric = "performance.accuracy"\nop = ">="\nvalue = 0.5\n\n'
