@@ -22,11 +22,11 @@ from _common import TRASHNET, subset
 from bench_engines import raw_rates
 
 
-def _audit(model: str, data: Path, out: Path) -> dict:
+def _audit(model: str, data: Path, out: Path, *extra: str) -> dict:
     from audit.cli import main
 
     code = main(["run", "--model", model, "--data", str(data), "--out", str(out), "--quiet",
-                 "--no-sim", "--no-report"])
+                 "--no-sim", "--no-report", *extra])
     if code != 0:
         raise SystemExit(f"audit of {model} on {data} failed ({code})")
     return json.loads((out / "results.json").read_text())
@@ -46,7 +46,10 @@ def measure(model: str, tmp: Path, images: Path) -> dict:
     shifted = tmp / f"{name}-shift"
     assert main(["shift", "--data", str(TRASHNET), "--model", model, "--out", str(shifted),
                  "--quiet"]) == 0
-    shift = _audit(model, shifted, tmp / f"{name}-shift-audit")
+    # The shifted copy against the held-out audit: the drift checks should see the shift.
+    shift = _audit(model, shifted, tmp / f"{name}-shift-audit", "--reference",
+                   str(tmp / f"{name}-held"))
+    drift = shift["checks"]["drift"]
     rates = raw_rates(model, images)
     return {
         "model": model, "backbone": recipe.get("backbone", "mobilenet_v2"),
@@ -59,6 +62,13 @@ def measure(model: str, tmp: Path, images: Path) -> dict:
         "shift": {"n": shift["checks"]["performance"]["n_items"],
                   "accuracy": shift["checks"]["performance"]["accuracy"],
                   "recall": _recall(shift)},
+        "shift_drift": {"mmd_p": drift["embedding"]["p_value"],
+                        "domain_auroc": drift["domain_auroc"],
+                        "properties": {k: v for k, v in drift["properties"].items()},
+                        "unfamiliar_share": drift["unfamiliar"].get("share"),
+                        "unfamiliar_expected": drift["unfamiliar"].get("expected")},
+        "saliency_background_share": (held["checks"].get("saliency") or {}).get(
+            "background_share"),
         "audit_s": held["timings"]["total_s"],
         "img_per_s": {"audit_engine": max(v for k, v in rates.items() if "audit's" in k),
                       "keras_tf_function": rates.get("keras, one tf.function")},
@@ -69,12 +79,15 @@ def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("models", nargs="+")
     p.add_argument("--json", default="bench_backbones.json")
+    p.add_argument("--keep", help="keep the audits in this folder (default: a temporary one)")
     args = p.parse_args()
     rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        images = subset(Path(tmp) / "images", 512)
+    with tempfile.TemporaryDirectory() as scratch:
+        tmp = Path(args.keep or scratch)
+        tmp.mkdir(parents=True, exist_ok=True)
+        images = subset(Path(scratch) / "images", 512)
         for model in args.models:
-            rows.append(measure(model, Path(tmp), images))
+            rows.append(measure(model, tmp, images))
             print(json.dumps(rows[-1]), flush=True)
     Path(args.json).write_text(json.dumps(rows, indent=1))
     print("\n| model | backbone | bg | held-out acc | worst recall | shift acc | shift worst "
