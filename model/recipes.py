@@ -104,6 +104,21 @@ class Recipe:
         return dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None})
 
 
+#: Per backbone: its pixel scaling and the layers a fine-tuning recipe cuts at and pools
+#: (the last residual add before the final block, and mid-level maps at 1/16 and 1/32).
+BACKBONE_LAYERS = {
+    "mobilenet_v2": {"preprocessing": "mobilenet", "finetune_from": "block_15_add",
+                     "pool_layers": ("block_12_add", "block_13_expand_relu", "block_14_add",
+                                     "block_15_add")},
+    "efficientnet_lite0": {"preprocessing": "raw", "finetune_from": "block6d_add",
+                           "pool_layers": ("block5c_add", "block6a_expand_activation",
+                                           "block6c_add", "block6d_add")},
+    "efficientnet_lite1": {"preprocessing": "raw", "finetune_from": "block6e_add",
+                           "pool_layers": ("block5d_add", "block6a_expand_activation",
+                                           "block6d_add", "block6e_add")},
+}
+
+
 RECIPES: dict[str, Recipe] = {
     "paper": Recipe(
         name="paper",
@@ -129,32 +144,35 @@ RECIPES: dict[str, Recipe] = {
     "strong": Recipe(
         name="strong",
         image_size=224,
-        alpha=1.0,
-        preprocessing="mobilenet",
+        backbone="efficientnet_lite0",
+        **BACKBONE_LAYERS["efficientnet_lite0"],
         split=(0.7, 0.15, 0.15),
         dense_units=256,
         dropout=0.3,
         epochs=40,
         batch_size=32,
         learning_rate=3e-4,
-        finetune_from="block_15_add",
-        pool_layers=("block_12_add", "block_13_expand_relu", "block_14_add", "block_15_add"),
         augment_views=4,
         augment_sensor=True,
+        augment_background=0.5,
         label_smoothing=0.1,
         class_weight=True,
         early_stopping_patience=6,
         weight_decay=1e-4,
         notes=(
-            "the last backbone block (block_16) and Conv_1 are fine-tuned with the head on "
-            "cached block_15 features of the images and 4 augmented views each; batch-norm "
-            "statistics frozen; early stopping on validation loss",
-            "the pooled outputs of blocks 12-15 (standardised) join the final pooled "
+            "EfficientNet-Lite0 backbone (ImageNet, the shared no-top file); its last block "
+            "(block7a) and top_conv are fine-tuned with the head on cached block6d features "
+            "of the images and 4 augmented views each; batch-norm statistics frozen; early "
+            "stopping on validation loss",
+            "the pooled outputs of blocks 5c-6d (standardised) join the final pooled "
             "features: mid-level texture tells paper, cardboard and plastic apart",
+            "half of the augmented views move the object onto another surface under another "
+            "light (model/backgrounds.py): TrashNet's white board is not the sorting line",
             "the augmented views also carry mild sensor noise (sigma up to 5 % of 255) and "
             "blur (sigma 1 px), milder than the audit's weakest noise and blur corruptions; "
             "the audit's noise and blur results are therefore not those of an unseen "
             "corruption family",
+            "`--backbone mobilenet_v2` trains the earlier MobileNetV2 version of this recipe",
         ),
     ),
     "tiny": Recipe(
@@ -172,21 +190,6 @@ RECIPES: dict[str, Recipe] = {
         class_weight=True,
         early_stopping_patience=6,
     ),
-}
-
-
-#: Per backbone: its pixel scaling and the layers a fine-tuning recipe cuts at and pools
-#: (the last residual add before the final block, and mid-level maps at 1/16 and 1/32).
-BACKBONE_LAYERS = {
-    "mobilenet_v2": {"preprocessing": "mobilenet", "finetune_from": "block_15_add",
-                     "pool_layers": ("block_12_add", "block_13_expand_relu", "block_14_add",
-                                     "block_15_add")},
-    "efficientnet_lite0": {"preprocessing": "raw", "finetune_from": "block6d_add",
-                           "pool_layers": ("block5c_add", "block6a_expand_activation",
-                                           "block6c_add", "block6d_add")},
-    "efficientnet_lite1": {"preprocessing": "raw", "finetune_from": "block6e_add",
-                           "pool_layers": ("block5d_add", "block6a_expand_activation",
-                                           "block6d_add", "block6e_add")},
 }
 
 

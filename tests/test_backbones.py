@@ -194,3 +194,16 @@ def test_a_model_saved_before_backbones_existed_still_loads():
     assert "backbone" not in meta["recipe"] and "augment_background" not in meta["recipe"]
     clf = load_classifier(DEFAULT_MODEL)
     assert clf.preprocessing == meta["preprocessing"] and clf.model is not None
+
+
+def test_train_refuses_a_bad_background_or_backbone_before_any_work(tmp_path, capsys):
+    from audit.cli import main
+
+    data = object_folder(tmp_path / "data", per_class=2)
+    assert main(["train", "--data", str(data), "--out", str(tmp_path / "m.keras"),
+                 "--background", "1.5"]) == 2
+    assert "--background must be in [0, 1]" in capsys.readouterr().err
+    assert main(["train", "--data", str(data), "--out", str(tmp_path / "m.keras"),
+                 "--backbone", "ConvNeXtTiny"]) == 2
+    assert "fine-tunes and pools named layers" in capsys.readouterr().err
+    assert not (tmp_path / "m.keras").exists()
