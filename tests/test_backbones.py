@@ -183,6 +183,13 @@ def test_the_shift_command_writes_a_class_folder_of_held_out_items(lite_model, c
                  "--quiet", "--no-sim", "--no-report"]) == 0
     assert main(["shift", "--data", str(data), "--out", str(data), "--quiet"]) == 2
     assert "is the --data folder" in capsys.readouterr().err
+    # Run again into the same folder: replaced. Into a folder of something else: refused.
+    assert main(["shift", "--data", str(data), "--model", str(model), "--out",
+                 str(shifted), "--quiet"]) == 0
+    precious = tmp / "precious.txt"
+    precious.write_text("keep me")
+    assert main(["shift", "--data", str(data), "--out", str(precious), "--quiet"]) == 2
+    assert precious.read_text() == "keep me" and "is not a shifted set" in capsys.readouterr().err
 
 
 def test_a_model_saved_before_backbones_existed_still_loads():

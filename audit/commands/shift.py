@@ -47,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     from audit.accumulators import item_keys
     from audit.commands.run import publish
     from audit.errors import ConfigError, DataError
-    from audit.files import check_output_dir
+    from audit.files import OutputError, check_output_dir
     from audit.progress import say
     from model.backgrounds import SHIFT_FAMILIES, shifted_copy
     from model.data import load_dataset, scan_folder
@@ -57,6 +57,9 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.resolve() == Path(args.data).resolve():
         raise ConfigError(f"--out {out} is the --data folder", "write the shifted set elsewhere")
+    if out.exists() and not (out / "shift.json").is_file():
+        raise OutputError(f"--out {out} exists and is not a shifted set written by audit shift",
+                          "give --out a new folder (an earlier shifted set is replaced)")
     scan_folder(args.data)
     meta = read_metadata(check_model_file(args.model)) if args.model else {}
     if args.model and not meta:
