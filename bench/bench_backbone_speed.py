@@ -40,8 +40,9 @@ def main() -> None:
         base = statistics.median(rates[first][kind])
         for model in args.models:
             r = statistics.median(rates[model][kind])
+            rounds = ", ".join(f"{v:.0f}" for v in rates[model][kind])
             print(f"{kind:18s} {Path(model).name:20s} {r:6.0f} img/s  {r / base:.2f} x "
-                  f"{Path(first).name}  (rounds: {', '.join(f'{v:.0f}' for v in rates[model][kind])})")
+                  f"{Path(first).name}  (rounds: {rounds})")
 
 
 if __name__ == "__main__":
