@@ -151,7 +151,7 @@ RECIPES: dict[str, Recipe] = {
         dropout=0.3,
         epochs=40,
         batch_size=32,
-        learning_rate=3e-4,
+        learning_rate=1e-4,
         augment_views=4,
         augment_sensor=True,
         augment_background=0.5,
@@ -172,7 +172,10 @@ RECIPES: dict[str, Recipe] = {
             "blur (sigma 1 px), milder than the audit's weakest noise and blur corruptions; "
             "the audit's noise and blur results are therefore not those of an unseen "
             "corruption family",
-            "`--backbone mobilenet_v2` trains the earlier MobileNetV2 version of this recipe",
+            "learning rate 1e-4, chosen on validation accuracy over two seeds among 1e-4 and "
+            "3e-4 (bench/search_strong.py; 3e-4 was the MobileNetV2 recipe's)",
+            "`--backbone mobilenet_v2` trains the earlier MobileNetV2 version of this recipe "
+            "(at this learning rate; it was tuned at 3e-4)",
         ),
     ),
     "tiny": Recipe(
