@@ -115,12 +115,17 @@ def _as_list(values) -> list:
     return list(values)
 
 
-def table_path(results: dict, base: str | Path) -> Path | None:
-    """Where the results' item table is (None for a 1.0 file, which inlines its items)."""
+def table_path(results: dict, base: str | Path, *, must_exist: bool = False) -> Path | None:
+    """Where the results' item table is (None for a 1.0 file, which inlines its items);
+    with ``must_exist``, ResultsError when the file is not there."""
     record = results.get("items_table")
     if not record:
         return None
-    return Path(base) / record["file"]
+    path = Path(base) / record["file"]
+    if must_exist and not path.is_file():
+        raise ResultsError(f"{path}: the item table of this results.json is missing",
+                           "keep items.parquet beside results.json (or re-run the audit)")
+    return path
 
 
 def load_table(results: dict, base: str | Path, *, verify: bool = True):
@@ -131,13 +136,10 @@ def load_table(results: dict, base: str | Path, *, verify: bool = True):
     """
     import pandas as pd
 
-    path = table_path(results, base)
+    path = table_path(results, base, must_exist=True)
     if path is None:
         return _frame_of_items(results.get("items") or [], results.get("ood_items") or [],
                                results)
-    if not path.is_file():
-        raise ResultsError(f"{path}: the item table of this results.json is missing",
-                           "keep items.parquet beside results.json (or re-run the audit)")
     if verify:
         digest = hashlib.sha256(path.read_bytes()).hexdigest()
         if digest != results["items_table"]["sha256"]:

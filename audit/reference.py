@@ -40,47 +40,76 @@ def _class_layout(root: Path, classes: list[str]) -> bool:
     return bool(subdirs) and set(subdirs) <= set(classes)
 
 
-def load_reference(path: str, files: dict | None = None, classes: list[str] | None = None):
-    """A drift reference: ``("audit", results, folder, item table)`` for an earlier
-    audit's results.json (or its folder), ``("folder", dataset)`` for a folder of images
-    (labelled when its subfolders are the model's ``classes``, any layout otherwise).
-    ResultsError, ConfigError or DataError naming the path and the fix when it can
-    serve as neither."""
+def _is_folder(ref: Path) -> bool:
+    return ref.is_dir() and not (ref / "results.json").is_file()
+
+
+def _audit_results(path: str) -> tuple[dict, Path]:
+    """An earlier audit's results and folder, with its item table present (not read)."""
     from audit.errors import ConfigError
-    from audit.itemtable import load_table
+    from audit.itemtable import table_path
     from audit.results import load_results
 
     ref = Path(path)
-    if ref.is_dir() and not (ref / "results.json").is_file():
-        from model.items import scan_items, scan_unlabelled
-
-        if classes and _class_layout(ref, classes):
-            return ("folder", scan_items(ref, classes=classes, **(files or {})))
-        return ("folder", scan_unlabelled(ref, **(files or {})))
     folder = ref if ref.is_dir() else ref.parent
     results = load_results(path)
     if not results.get("items_table"):
         raise ConfigError(f"--reference {path}: this results.json has no item table (an "
                           "audit from before schema 2.0)",
                           "re-run that audit with this version, or pass a newer one")
+    table_path(results, folder, must_exist=True)
+    return results, folder
+
+
+def check_reference(path: str) -> None:
+    """The cheap checks of :func:`load_reference`, before TensorFlow is imported: a folder
+    that holds files, or a results.json whose item table is there. The files' hashes and
+    the table's sha256 are checked when the audit loads it."""
+    from model.data import list_unlabelled
+
+    if _is_folder(Path(path)):
+        list_unlabelled(Path(path))
+    else:
+        _audit_results(path)
+
+
+def load_reference(path: str, files: dict | None = None, classes: list[str] | None = None):
+    """A drift reference: ``("audit", results, folder, item table)`` for an earlier
+    audit's results.json (or its folder), ``("folder", dataset)`` for a folder of images
+    (labelled when its subfolders are the model's ``classes``, any layout otherwise).
+    ResultsError, ConfigError or DataError naming the path and the fix when it can
+    serve as neither."""
+    from audit.itemtable import load_table
+
+    ref = Path(path)
+    if _is_folder(ref):
+        from model.items import scan_items, scan_unlabelled
+
+        if classes and _class_layout(ref, classes):
+            return ("folder", scan_items(ref, classes=classes, **(files or {})))
+        return ("folder", scan_unlabelled(ref, **(files or {})))
+    results, folder = _audit_results(path)
     return ("audit", results, folder, load_table(results, folder))
 
 
-def _column(frame, name: str) -> np.ndarray:
-    return frame[name].to_numpy(float) if name in frame.columns else np.zeros(0)
+def item_properties(frame) -> dict[str, np.ndarray]:
+    """Image property -> (n,) values of an item table's rows (empty when not stored)."""
+    from audit.checks.slices import PROPERTIES
+
+    return {p: frame[f"prop.{p}"].to_numpy(float) if f"prop.{p}" in frame.columns
+            else np.zeros(0) for p in PROPERTIES}
 
 
 def from_audit(path: str, frame, classes: list[str]) -> ReferenceSample:
     """The sample of an earlier audit's item table: its evaluation rows for drift, its
     calibration rows (labelled, with features) for fitting."""
-    from audit.checks.slices import PROPERTIES
     from audit.itemtable import decode_features
 
     ev = frame[frame["split"] == "eval"]
     feats = decode_features(ev["features"]) if "features" in ev.columns else None
     sample = ReferenceSample(
         path=path, kind="audit", n=len(ev),
-        properties={p: _column(ev, f"prop.{p}") for p in PROPERTIES}, features=feats,
+        properties=item_properties(ev), features=feats,
         counts={c: int(n) for c, n in ev["pred"].value_counts().items()})
     cal = frame[(frame["split"] == "calibration") & frame["true"].isin(classes)]
     if "features" in cal.columns and len(cal) and cal["features"].notna().all():

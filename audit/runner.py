@@ -699,30 +699,24 @@ def _reference_sample(config: dict, classes: list[str], plan, engine, ref):
         data, positions, plan, engine, source="reference", corrupt=False, properties=True))
 
 
-def _drift(prep: Prepared, out_dir: Path, table: dict) -> dict | None:
+def _drift(prep: Prepared, frame) -> dict | None:
     """The drift check against ``[drift] reference`` (an earlier audit's evaluation items, or
-    a folder of images scored now): see :mod:`audit.checks.drift`."""
+    a folder of images scored now): see :mod:`audit.checks.drift`. ``frame`` is this
+    audit's item table."""
     from audit.checks import drift
-    from audit.checks.slices import PROPERTIES
-    from audit.itemtable import decode_features, load_table
+    from audit.itemtable import decode_features
+    from audit.reference import item_properties
 
     cfg = prep.config["drift"]
     ref = prep.reference
     if ref is None:
         return None
-    cur = load_table({"items_table": table}, out_dir)
-    cur = cur[cur["split"] == "eval"]
+    cur = frame[frame["split"] == "eval"]
     seed = int(prep.config["seed"])
     out = {"reference": ref.path, "reference_kind": ref.kind,
            "n_reference": int(ref.n), "n_current": int(len(cur)), "alpha": float(cfg["alpha"])}
-
-    def column(frame, name):
-        return frame[name].to_numpy(float) if name in frame.columns else np.zeros(0)
-
-    out["properties"] = drift.property_drift(
-        ref.properties, {p: column(cur, f"prop.{p}") for p in PROPERTIES})
+    out["properties"] = drift.property_drift(ref.properties, item_properties(cur))
     fa = ref.features
-
     fb = decode_features(cur["features"]) if "features" in cur.columns else None
     if fa is None or fb is None or fa.shape[1] != fb.shape[1] or min(len(fa), len(fb)) < 5:
         why = ("the reference or this audit stored no penultimate features (see "
@@ -767,16 +761,16 @@ def _drift(prep: Prepared, out_dir: Path, table: dict) -> dict | None:
 SALIENCY_CORRECT_PER_CLASS = 4
 
 
-def _saliency(prep: Prepared, out_dir: Path, table: dict, worst_ids: list[str],
+def _saliency(prep: Prepared, out_dir: Path, frame, worst_ids: list[str],
               warnings: list[str]) -> dict | None:
     """Grad-CAM of the worst errors (for their predicted class) and of a few correct items
-    per class, with each map's background share; overlays under ``assets/saliency``.
-    None, with the reason in ``warnings``, when the model has no gradients to read."""
+    per class (``frame``: the item table), with each map's background share; overlays
+    under ``assets/saliency``. None, with the reason in ``warnings``, when the model has
+    no gradients to read."""
     import pandas as pd
 
     from audit.accumulators import item_keys
     from audit.checks import saliency
-    from audit.itemtable import load_table
     from model.items import decode_batch
     from reports.assets import jpeg
 
@@ -789,7 +783,6 @@ def _saliency(prep: Prepared, out_dir: Path, table: dict, worst_ids: list[str],
     if layer is None:
         warnings.append("Grad-CAM not run: the model has no convolutional (4-D) layer")
         return None
-    frame = load_table({"items_table": table}, out_dir)
     frame = frame[(frame["split"] == "eval") & frame["true"].notna()]
     frame = frame.assign(key=item_keys(frame["item_id"].astype(str).tolist()))
     picked = frame[frame["item_id"].isin(worst_ids)].assign(kind="error")
@@ -869,6 +862,7 @@ def finish(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict, *,
            started: str, t0: float, n_forward: int) -> dict:
     """The results dict from the merged accumulator and the stream's side facts."""
     from audit import corruptions as corr
+    from audit.itemtable import load_table
     from audit.provenance import library_versions, utc_now
     from reports.assets import write_thumbnails
 
@@ -897,7 +891,8 @@ def finish(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict, *,
     leakage = _leakage_with_near(prep, side)
     checks["leakage"] = leakage
     checks["deployment"] = _deployment(prep, side) if prep.deployed is not None else None
-    checks["drift"] = _drift(prep, out_dir, table)
+    frame = load_table({"items_table": table}, out_dir)  # read once, for drift and Grad-CAM
+    checks["drift"] = _drift(prep, frame)
     unlabelled = int(np.sum(np.array(side.labels) < 0))
     prep.timings["checks_s"] = time.perf_counter() - t2
     worst = [(side.row_of[i], data) for _, i, data in acc.worst.items]
@@ -907,7 +902,7 @@ def finish(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict, *,
     if leakage.get("status") != "not_run":
         assets["near_duplicates"] = _near_duplicate_thumbnails(out_dir, leakage, prep)
     t3 = time.perf_counter()
-    checks["saliency"] = _saliency(prep, out_dir, table, [i for _, i, _ in acc.worst.items],
+    checks["saliency"] = _saliency(prep, out_dir, frame, [i for _, i, _ in acc.worst.items],
                                    warnings)
     prep.timings["saliency_s"] = time.perf_counter() - t3
     timings = prep.timings

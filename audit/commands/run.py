@@ -135,9 +135,9 @@ def preflight(config: dict, args: argparse.Namespace) -> None:
 
         load_results(config["robustness"]["baseline"])
     if config["drift"]["reference"]:
-        from audit.reference import load_reference
+        from audit.reference import check_reference
 
-        load_reference(config["drift"]["reference"], {"skip_bad": True})
+        check_reference(config["drift"]["reference"])
     if config["sim"]["enabled"]:
         from sim.layouts import LayoutClassesError, layout_from_config
 
