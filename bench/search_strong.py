@@ -38,6 +38,10 @@ def main() -> None:
     p.add_argument("--backbone", default=None)
     p.add_argument("--background", type=float, default=None)
     p.add_argument("--views", type=int, default=None)
+    p.add_argument("--finetune-from", default=None,
+                   help="cut the backbone here instead (a deeper or shallower fine-tuning)")
+    p.add_argument("--pool-layers", nargs="+", default=None,
+                   help="pooled mid-level layers, all before --finetune-from")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     p.add_argument("--lr", type=float, nargs="+", default=list(GRID["learning_rate"]))
     p.add_argument("--smoothing", type=float, nargs="+", default=list(GRID["label_smoothing"]))
@@ -45,7 +49,9 @@ def main() -> None:
     args = p.parse_args()
     grid = {"learning_rate": args.lr, "label_smoothing": args.smoothing}
     base = for_backbone(get_recipe("strong"), args.backbone).with_overrides(
-        augment_background=args.background, augment_views=args.views)
+        augment_background=args.background, augment_views=args.views,
+        finetune_from=args.finetune_from,
+        pool_layers=tuple(args.pool_layers) if args.pool_layers else None)
     data = load_dataset(TRASHNET, base.image_size)
     idx = split_indices(data, base, 0)
     y = {k: data.labels[v] for k, v in idx.items()}
@@ -79,10 +85,11 @@ def main() -> None:
         print(json.dumps({k: row[k] for k in (*grid, "val_mean", "test_mean", "test_sd")})
               + f" worst(seed {runs[0]['seed']}) {worst[0]} {worst[1]:.2f} "
               f"fit {np.mean([r['fit_s'] for r in runs]):.0f} s", flush=True)
-    rows.sort(key=lambda r: -r["val_mean"])
-    with open(args.json, "w") as f:
-        json.dump({"base": base.to_dict(), "grid": grid, "seeds": args.seeds, "rows": rows}, f,
-                  indent=1)
+        # Written after every point: a search of hours should not lose what it measured.
+        rows.sort(key=lambda r: -r["val_mean"])
+        with open(args.json, "w") as f:
+            json.dump({"base": base.to_dict(), "grid": grid, "seeds": args.seeds, "rows": rows},
+                      f, indent=1)
     print("best by validation:", json.dumps({k: rows[0][k] for k in
                                              (*grid, "val_mean", "test_mean", "test_sd")}))
 
