@@ -173,7 +173,9 @@ RECIPES: dict[str, Recipe] = {
             "the audit's noise and blur results are therefore not those of an unseen "
             "corruption family",
             "learning rate 1e-4, chosen on validation accuracy over two seeds among 1e-4 and "
-            "3e-4 (bench/search_strong.py; 3e-4 was the MobileNetV2 recipe's)",
+            "3e-4 (bench/search_strong.py; 3e-4 was the MobileNetV2 recipe's); on the same "
+            "search, fine-tuning from block6b lost 1.3 points and 8 views tied at about twice "
+            "the training time, over the 20-minute budget",
             "`--backbone mobilenet_v2` trains the earlier MobileNetV2 version of this recipe "
             "(at this learning rate; it was tuned at 3e-4)",
         ),
