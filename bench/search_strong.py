@@ -26,6 +26,36 @@ from _common import TRASHNET
 GRID = {"learning_rate": (1e-4, 3e-4, 1e-3), "label_smoothing": (0.1, 0.2)}
 
 
+#: Recipe fields the cached features depend on; the others only change the top.
+FEATURE_FIELDS = ("image_size", "backbone", "alpha", "preprocessing", "split", "finetune_from",
+                  "pool_layers", "augment_views", "augment_sensor", "augment_background")
+
+
+def _feature_key(recipe) -> str:
+    d = recipe.to_dict()
+    return json.dumps({k: d[k] for k in FEATURE_FIELDS}, sort_keys=True)
+
+
+def _save_cache(path: str, recipe, feats: dict) -> None:
+    arrays = {f"{k}_{i}": a for k, f in feats.items()
+              for i, a in enumerate(f if isinstance(f, tuple) else (f,))}
+    np.save(path + ".key.npy", np.array(_feature_key(recipe)))
+    np.savez(path, **arrays)
+
+
+def _load_cache(path: str, recipe) -> dict | None:
+    try:
+        if str(np.load(path + ".key.npy")) != _feature_key(recipe):
+            return None
+        with np.load(path) as z:
+            parts: dict[str, list] = {}
+            for name in sorted(z.files, key=lambda n: int(n.rsplit("_", 1)[1])):
+                parts.setdefault(name.rsplit("_", 1)[0], []).append(z[name])
+    except FileNotFoundError:
+        return None
+    return {k: tuple(v) if len(v) > 1 else v[0] for k, v in parts.items()}
+
+
 def main() -> None:
     import keras
     import tensorflow as tf
@@ -45,9 +75,18 @@ def main() -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     p.add_argument("--lr", type=float, nargs="+", default=list(GRID["learning_rate"]))
     p.add_argument("--smoothing", type=float, nargs="+", default=list(GRID["label_smoothing"]))
+    p.add_argument("--views-per-epoch", type=int, nargs="+", default=[None],
+                   help="train each epoch on a fresh draw of this many of the cached views")
+    p.add_argument("--patience", type=int, nargs="+", default=[None],
+                   help="early-stopping patience, epochs")
     p.add_argument("--json", default="search.json")
+    p.add_argument("--cache", default=None,
+                   help="an .npz of the features: read when it was made for the same frozen "
+                        "part and views, else computed and written")
     args = p.parse_args()
-    grid = {"learning_rate": args.lr, "label_smoothing": args.smoothing}
+    grid = {"learning_rate": args.lr, "label_smoothing": args.smoothing,
+            "views_per_epoch": args.views_per_epoch,
+            "early_stopping_patience": args.patience}
     base = for_backbone(get_recipe("strong"), args.backbone).with_overrides(
         augment_background=args.background, augment_views=args.views,
         finetune_from=args.finetune_from,
@@ -58,17 +97,22 @@ def main() -> None:
     tf.config.experimental.enable_op_determinism()  # as model.classifier.train does
     keras.utils.set_random_seed(0)
     t = time.perf_counter()
-    feats = cached_features(build_network(base, len(data.classes)), base, data.images, idx, 0)
+    feats = _load_cache(args.cache, base) if args.cache else None
+    if feats is None:
+        feats = cached_features(build_network(base, len(data.classes)), base, data.images, idx, 0)
+        if args.cache:
+            _save_cache(args.cache, base, feats)
     print(f"features: {time.perf_counter() - t:.0f} s", flush=True)
     rows = []
     for values in itertools.product(*grid.values()):
+        # with_overrides ignores None: a None keeps the base's value (all views, its patience).
         recipe = base.with_overrides(**dict(zip(grid, values)))
         runs = []
         for seed in args.seeds:
             keras.utils.set_random_seed(seed)
             t = time.perf_counter()
             fit, proba = fit_cached(build_network(recipe, len(data.classes)), recipe, feats, y,
-                                    len(data.classes))
+                                    len(data.classes), seed=seed)
             pred = {k: p.argmax(1) for k, p in proba.items()}
             runs.append({"seed": seed, "fit_s": time.perf_counter() - t,
                          "epochs": len(fit.history["loss"]),

@@ -296,10 +296,60 @@ def cached_features(model, recipe: Recipe, images: np.ndarray, idx: dict[str, np
             for k, v in idx.items() if len(v)}
 
 
+def view_rows(n_items: int, views: int, per_epoch: int, seed: int, epoch: int) -> np.ndarray:
+    """Rows of the cached training features one epoch trains on, in training order.
+
+    The cache holds view 0 (the images) and then each augmented view, every view over
+    all ``n_items`` items (row ``view * n_items + item``). An epoch takes every item's
+    view 0 and ``per_epoch`` of its ``views`` augmented views, drawn without
+    replacement, shuffled; a pure function of (seed, epoch).
+
+    Returns
+    -------
+    ndarray of shape (n_items * (per_epoch + 1),), int64
+    """
+    rng = np.random.default_rng([seed, epoch, 0x5EED])
+    chosen = np.argsort(rng.random((n_items, views)), axis=1)[:, :per_epoch] + 1
+    rows = np.concatenate([np.arange(n_items), (chosen * n_items + np.arange(n_items)[:, None])
+                           .ravel()])
+    return rows[rng.permutation(len(rows))]
+
+
+def _view_epochs(x, y: np.ndarray, n_items: int, recipe: Recipe, seed: int):
+    """A ``keras.utils.PyDataset`` of :func:`view_rows` batches, a fresh draw each epoch."""
+    import keras
+
+    class ViewEpochs(keras.utils.PyDataset):
+        def __init__(self):
+            super().__init__()
+            self.epoch = 0
+            self.rows = view_rows(n_items, recipe.augment_views, recipe.views_per_epoch,
+                                  seed, 0)
+
+        @property
+        def num_batches(self) -> int:
+            return -(-len(self.rows) // recipe.batch_size)
+
+        def on_epoch_begin(self) -> None:
+            # Keras calls this before it starts reading the epoch's batches.
+            self.rows = view_rows(n_items, recipe.augment_views, recipe.views_per_epoch,
+                                  seed, self.epoch)
+            self.epoch += 1
+
+        def __getitem__(self, i: int):
+            rows = np.sort(self.rows[i * recipe.batch_size:(i + 1) * recipe.batch_size])
+            # Several inputs as a tuple: tf.data, which carries the batches, takes no lists.
+            return (tuple(a[rows] for a in x) if isinstance(x, tuple) else x[rows]), y[rows]
+
+    return ViewEpochs()
+
+
 def fit_cached(model, recipe: Recipe, feats: dict, y: dict[str, np.ndarray], n_classes: int,
-               on_epoch=None):
+               on_epoch=None, seed: int = 0):
     """Train ``model``'s top on :func:`cached_features` ``feats`` (labels ``y`` per split):
-    the Keras fit history, and each split's probabilities of its clean items."""
+    the Keras fit history, and each split's probabilities of its clean items. ``seed``
+    fixes which views an epoch trains on when ``recipe.views_per_epoch`` is set (the
+    initialisation and shuffling come from Keras' global seed)."""
     import tensorflow as tf
 
     _, top = _cut(model, recipe)
@@ -314,11 +364,16 @@ def fit_cached(model, recipe: Recipe, feats: dict, y: dict[str, np.ndarray], n_c
     # Many small steps per compiled call: on cached features Keras' per-step Python
     # overhead, not arithmetic, is what costs.
     top.compile(optimizer=opt, loss=loss, metrics=["accuracy"], steps_per_execution=16)
+    if recipe.views_per_epoch is not None and recipe.views_per_epoch < recipe.augment_views:
+        data = {"x": _view_epochs(feats["train"], onehot[y_train], len(y["train"]), recipe,
+                                  seed)}
+    else:
+        data = {"x": _inputs(feats["train"]), "y": onehot[y_train],
+                "batch_size": recipe.batch_size, "shuffle": True}
     fit = top.fit(
-        _inputs(feats["train"]), onehot[y_train],
+        **data,
         validation_data=(_inputs(feats["val"]), onehot[y["val"]]) if has_val else None,
-        epochs=recipe.epochs, batch_size=recipe.batch_size, shuffle=True,
-        class_weight=_class_weight(recipe, y["train"]),
+        epochs=recipe.epochs, class_weight=_class_weight(recipe, y["train"]),
         callbacks=_callbacks(recipe, has_val, on_epoch), verbose=0,
     )
     clean = {k: _head(f, len(y[k])) for k, f in feats.items()}
@@ -381,7 +436,7 @@ def train(
         feats = cached_features(model, recipe, data.images, idx, seed, on_items)
         timings["features_s"] = time.perf_counter() - t0
         t1 = time.perf_counter()
-        fit, proba = fit_cached(model, recipe, feats, y, n_classes, on_epoch)
+        fit, proba = fit_cached(model, recipe, feats, y, n_classes, on_epoch, seed)
         timings["fit_s"] = time.perf_counter() - t1
     else:
         forward = compiled_forward(model, recipe.preprocessing)

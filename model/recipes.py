@@ -50,6 +50,10 @@ class Recipe:
     augment_views : int
         Augmented copies of each training image whose features are cached
         (0 = the training images as they are, no augmentation).
+    views_per_epoch : int or None
+        Each epoch trains on the images and this many of their cached views, a fresh
+        seeded draw per image and epoch; ``None`` trains on all views every epoch.
+        Many views cost feature time once, not fit time every epoch.
     augment_sensor : bool
         The views also get mild sensor noise and blur (see
         :func:`model.augment.augment_batch`): another camera should not flip
@@ -83,6 +87,7 @@ class Recipe:
     finetune_from: str | None = None
     pool_layers: tuple[str, ...] = ()
     augment_views: int = 0
+    views_per_epoch: int | None = None
     augment_sensor: bool = False
     augment_background: float = 0.0
     label_smoothing: float = 0.0
@@ -90,6 +95,13 @@ class Recipe:
     early_stopping_patience: int | None = None
     weight_decay: float = 0.0
     notes: tuple[str, ...] = field(default_factory=tuple)
+
+    def __post_init__(self) -> None:
+        per = self.views_per_epoch
+        if per is not None and not (isinstance(per, int) and 1 <= per <= self.augment_views):
+            raise ConfigError(f"views_per_epoch must be an integer from 1 to augment_views "
+                              f"({self.augment_views}), or None. "
+                              f"Received `views_per_epoch={per!r}`")
 
     def to_dict(self) -> dict:
         """JSON-ready hyper-parameters."""

@@ -199,3 +199,36 @@ def test_augmentation_is_seeded_and_sensor_views_add_noise():
     assert noisy.std(axis=(1, 2, 3)).max() > 1.0
     assert noisy.min() >= 0.0 and noisy.max() <= 255.0
     np.testing.assert_array_equal(noisy, augment_batch(flat, 0, 1, 0, sensor=True))
+
+
+def test_view_rows_take_every_image_and_distinct_views_each_epoch():
+    from model.classifier import view_rows
+
+    n, views, per = 7, 5, 2
+    rows = view_rows(n, views, per, seed=0, epoch=0)
+    assert rows.shape == (n * (per + 1),) and len(set(rows)) == len(rows)
+    item, view = rows % n, rows // n
+    assert sorted(item[view == 0]) == list(range(n))  # every image once, as it is
+    assert np.bincount(item, minlength=n).tolist() == [per + 1] * n
+    assert view.max() <= views
+    np.testing.assert_array_equal(rows, view_rows(n, views, per, seed=0, epoch=0))
+    later = view_rows(n, views, per, seed=0, epoch=1)
+    assert set(rows) != set(later)  # another epoch, other views
+    with pytest.raises(ConfigError, match=re.escape("Received `views_per_epoch=3`")):
+        get_recipe("tiny").with_overrides(augment_views=2, views_per_epoch=3)
+
+
+def test_training_on_a_draw_of_views_is_deterministic(tmp_path, image_folder):
+    from audit.commands.train import train_and_save
+    from tests.conftest import tiny_recipe
+
+    # Fine-tuned with pooled levels: the top has two inputs.
+    recipe = tiny_recipe().with_overrides(augment_views=3, views_per_epoch=1,
+                                          finetune_from="block_15_add",
+                                          pool_layers=("block_12_add",))
+    a = train_and_save(image_folder, recipe, tmp_path / "a.keras", weights="none")
+    b = train_and_save(image_folder, recipe, tmp_path / "b.keras", weights="none")
+    assert a["history"] == b["history"] and a["recipe"]["views_per_epoch"] == 1
+    full = train_and_save(image_folder, recipe.with_overrides(views_per_epoch=3),
+                          tmp_path / "c.keras", weights="none")
+    assert full["history"] != a["history"]  # the draw changed what was trained on
