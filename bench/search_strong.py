@@ -27,25 +27,26 @@ GRID = {"learning_rate": (1e-4, 3e-4, 1e-3), "label_smoothing": (0.1, 0.2)}
 
 
 #: Recipe fields the cached features depend on; the others only change the top.
-FEATURE_FIELDS = ("image_size", "backbone", "alpha", "preprocessing", "split", "finetune_from",
-                  "pool_layers", "augment_views", "augment_sensor", "augment_background")
+FEATURE_FIELDS = ("split_seed", "image_size", "backbone", "alpha", "preprocessing", "split",
+                  "finetune_from", "pool_layers", "augment_views", "augment_sensor",
+                  "augment_background")
 
 
-def _feature_key(recipe) -> str:
-    d = recipe.to_dict()
+def _feature_key(recipe, split_seed: int) -> str:
+    d = {**recipe.to_dict(), "split_seed": split_seed}
     return json.dumps({k: d[k] for k in FEATURE_FIELDS}, sort_keys=True)
 
 
-def _save_cache(path: str, recipe, feats: dict) -> None:
+def _save_cache(path: str, recipe, split_seed: int, feats: dict) -> None:
     arrays = {f"{k}_{i}": a for k, f in feats.items()
               for i, a in enumerate(f if isinstance(f, tuple) else (f,))}
-    np.save(path + ".key.npy", np.array(_feature_key(recipe)))
+    np.save(path + ".key.npy", np.array(_feature_key(recipe, split_seed)))
     np.savez(path, **arrays)
 
 
-def _load_cache(path: str, recipe) -> dict | None:
+def _load_cache(path: str, recipe, split_seed: int) -> dict | None:
     try:
-        if str(np.load(path + ".key.npy")) != _feature_key(recipe):
+        if str(np.load(path + ".key.npy")) != _feature_key(recipe, split_seed):
             return None
         with np.load(path) as z:
             parts: dict[str, list] = {}
@@ -72,7 +73,10 @@ def main() -> None:
                    help="cut the backbone here instead (a deeper or shallower fine-tuning)")
     p.add_argument("--pool-layers", nargs="+", default=None,
                    help="pooled mid-level layers, all before --finetune-from")
-    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1],
+                   help="initialisation seeds of the top, each point trained once per seed")
+    p.add_argument("--split-seed", type=int, default=0,
+                   help="the seed of the split and of the augmented views")
     p.add_argument("--lr", type=float, nargs="+", default=list(GRID["learning_rate"]))
     p.add_argument("--smoothing", type=float, nargs="+", default=list(GRID["label_smoothing"]))
     p.add_argument("--views-per-epoch", type=int, nargs="+", default=[None],
@@ -92,16 +96,17 @@ def main() -> None:
         finetune_from=args.finetune_from,
         pool_layers=tuple(args.pool_layers) if args.pool_layers else None)
     data = load_dataset(TRASHNET, base.image_size)
-    idx = split_indices(data, base, 0)
+    idx = split_indices(data, base, args.split_seed)
     y = {k: data.labels[v] for k, v in idx.items()}
     tf.config.experimental.enable_op_determinism()  # as model.classifier.train does
-    keras.utils.set_random_seed(0)
+    keras.utils.set_random_seed(args.split_seed)
     t = time.perf_counter()
-    feats = _load_cache(args.cache, base) if args.cache else None
+    feats = _load_cache(args.cache, base, args.split_seed) if args.cache else None
     if feats is None:
-        feats = cached_features(build_network(base, len(data.classes)), base, data.images, idx, 0)
+        feats = cached_features(build_network(base, len(data.classes)), base, data.images, idx,
+                                args.split_seed)
         if args.cache:
-            _save_cache(args.cache, base, feats)
+            _save_cache(args.cache, base, args.split_seed, feats)
     print(f"features: {time.perf_counter() - t:.0f} s", flush=True)
     rows = []
     for values in itertools.product(*grid.values()):
@@ -132,8 +137,8 @@ def main() -> None:
         # Written after every point: a search of hours should not lose what it measured.
         rows.sort(key=lambda r: -r["val_mean"])
         with open(args.json, "w") as f:
-            json.dump({"base": base.to_dict(), "grid": grid, "seeds": args.seeds, "rows": rows},
-                      f, indent=1)
+            json.dump({"base": base.to_dict(), "split_seed": args.split_seed, "grid": grid,
+                       "seeds": args.seeds, "rows": rows}, f, indent=1)
     print("best by validation:", json.dumps({k: rows[0][k] for k in
                                              (*grid, "val_mean", "test_mean", "test_sd")}))
 
