@@ -17,6 +17,7 @@ import argparse
 import itertools
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 from _common import TRASHNET
@@ -40,8 +41,11 @@ def _feature_key(recipe, split_seed: int) -> str:
 def _save_cache(path: str, recipe, split_seed: int, feats: dict) -> None:
     arrays = {f"{k}_{i}": a for k, f in feats.items()
               for i, a in enumerate(f if isinstance(f, tuple) else (f,))}
-    np.save(path + ".key.npy", np.array(_feature_key(recipe, split_seed)))
+    # The old key first, the new one last: a write cut short leaves no key that vouches
+    # for a partial file.
+    Path(path + ".key.npy").unlink(missing_ok=True)
     np.savez(path, **arrays)
+    np.save(path + ".key.npy", np.array(_feature_key(recipe, split_seed)))
 
 
 def _load_cache(path: str, recipe, split_seed: int) -> dict | None:
