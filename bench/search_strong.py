@@ -87,6 +87,8 @@ def main() -> None:
                    help="train each epoch on a fresh draw of this many of the cached views")
     p.add_argument("--patience", type=int, nargs="+", default=[None],
                    help="early-stopping patience, epochs")
+    p.add_argument("--ema", type=float, nargs="+", default=[None],
+                   help="weight-averaging momentum per step (ema_momentum)")
     p.add_argument("--json", default="search.json")
     p.add_argument("--cache", default=None,
                    help="an .npz of the features: read when it was made for the same frozen "
@@ -94,7 +96,7 @@ def main() -> None:
     args = p.parse_args()
     grid = {"learning_rate": args.lr, "label_smoothing": args.smoothing,
             "views_per_epoch": args.views_per_epoch,
-            "early_stopping_patience": args.patience}
+            "early_stopping_patience": args.patience, "ema_momentum": args.ema}
     base = for_backbone(get_recipe("strong"), args.backbone).with_overrides(
         augment_background=args.background, augment_views=args.views,
         finetune_from=args.finetune_from,
@@ -116,12 +118,13 @@ def main() -> None:
     for values in itertools.product(*grid.values()):
         # with_overrides ignores None: a None keeps the base's value (all views, its patience).
         recipe = base.with_overrides(**dict(zip(grid, values)))
-        runs = []
+        runs, probas = [], []
         for seed in args.seeds:
             keras.utils.set_random_seed(seed)
             t = time.perf_counter()
             fit, proba = fit_cached(build_network(recipe, len(data.classes)), recipe, feats, y,
                                     len(data.classes), seed=seed)
+            probas.append(proba)
             pred = {k: p.argmax(1) for k, p in proba.items()}
             runs.append({"seed": seed, "fit_s": time.perf_counter() - t,
                          "epochs": len(fit.history["loss"]),
@@ -129,13 +132,20 @@ def main() -> None:
                          "test": float(np.mean(pred["test"] == y["test"])),
                          "test_recall": {c: float(np.mean(pred["test"][y["test"] == k] == k))
                                          for k, c in enumerate(data.classes)}})
+        # The seeds' tops as one ensemble (mean probability): what averaging would buy.
+        ens = {k: np.mean([p[k] for p in probas], axis=0).argmax(1) for k in ("val", "test")}
         row = {**dict(zip(grid, values)), "runs": runs,
                "val_mean": float(np.mean([r["val"] for r in runs])),
                "test_mean": float(np.mean([r["test"] for r in runs])),
-               "test_sd": float(np.std([r["test"] for r in runs]))}
+               "test_sd": float(np.std([r["test"] for r in runs])),
+               "ens_val": float(np.mean(ens["val"] == y["val"])),
+               "ens_test": float(np.mean(ens["test"] == y["test"])),
+               "ens_test_recall": {c: float(np.mean(ens["test"][y["test"] == k] == k))
+                                   for k, c in enumerate(data.classes)}}
         rows.append(row)
         worst = min(runs[0]["test_recall"].items(), key=lambda kv: kv[1])
-        print(json.dumps({k: row[k] for k in (*grid, "val_mean", "test_mean", "test_sd")})
+        print(json.dumps({k: row[k] for k in (*grid, "val_mean", "test_mean", "test_sd",
+                                              "ens_val", "ens_test")})
               + f" worst(seed {runs[0]['seed']}) {worst[0]} {worst[1]:.2f} "
               f"fit {np.mean([r['fit_s'] for r in runs]):.0f} s", flush=True)
         # Written after every point: a search of hours should not lose what it measured.

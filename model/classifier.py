@@ -254,10 +254,13 @@ def _history(fit, stage: str) -> list[dict]:
 def _optimizer_and_loss(recipe: Recipe):
     import keras
 
+    ema = {"use_ema": True, "ema_momentum": recipe.ema_momentum} \
+        if recipe.ema_momentum is not None else {}
     if recipe.weight_decay:
-        opt = keras.optimizers.AdamW(recipe.learning_rate, weight_decay=recipe.weight_decay)
+        opt = keras.optimizers.AdamW(recipe.learning_rate, weight_decay=recipe.weight_decay,
+                                     **ema)
     else:
-        opt = keras.optimizers.Adam(recipe.learning_rate)
+        opt = keras.optimizers.Adam(recipe.learning_rate, **ema)
     return opt, keras.losses.CategoricalCrossentropy(label_smoothing=recipe.label_smoothing)
 
 
@@ -275,6 +278,10 @@ def _callbacks(recipe: Recipe, has_val: bool, on_epoch) -> list:
     import keras
 
     callbacks = [_epoch_callback(on_epoch)] if on_epoch is not None else []
+    if recipe.ema_momentum is not None:
+        # First, so that validation and early stopping's snapshot of the best epoch
+        # (taken in on_epoch_end, after this swap) see the averaged weights.
+        callbacks.insert(0, keras.callbacks.SwapEMAWeights(swap_on_epoch=True))
     if recipe.early_stopping_patience and has_val:
         callbacks.append(keras.callbacks.EarlyStopping(
             monitor="val_loss", patience=recipe.early_stopping_patience,

@@ -69,6 +69,10 @@ class Recipe:
         keep the best epoch; ``None`` runs every epoch.
     weight_decay : float
         AdamW decoupled weight decay; 0 means plain Adam.
+    ema_momentum : float or None
+        Keep an exponential moving average of the trained weights (Polyak averaging,
+        this momentum per step): validation, early stopping and the saved model use
+        the average. ``None`` uses the weights as trained.
     notes : tuple of str
         Choices made where the source was ambiguous.
     """
@@ -94,6 +98,7 @@ class Recipe:
     class_weight: bool = False
     early_stopping_patience: int | None = None
     weight_decay: float = 0.0
+    ema_momentum: float | None = None
     notes: tuple[str, ...] = field(default_factory=tuple)
 
     def __post_init__(self) -> None:
@@ -102,6 +107,10 @@ class Recipe:
             raise ConfigError(f"views_per_epoch must be an integer from 1 to augment_views "
                               f"({self.augment_views}), or None. "
                               f"Received `views_per_epoch={per!r}`")
+        ema = self.ema_momentum
+        if ema is not None and not (isinstance(ema, float) and 0.0 < ema < 1.0):
+            raise ConfigError("ema_momentum must be a float between 0 and 1 (exclusive), or "
+                              f"None. Received `ema_momentum={ema!r}`")
 
     def to_dict(self) -> dict:
         """JSON-ready hyper-parameters."""

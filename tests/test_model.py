@@ -232,3 +232,23 @@ def test_training_on_a_draw_of_views_is_deterministic(tmp_path, image_folder):
     full = train_and_save(image_folder, recipe.with_overrides(views_per_epoch=3),
                           tmp_path / "c.keras", weights="none")
     assert full["history"] != a["history"]  # the draw changed what was trained on
+
+
+def test_weight_averaging_changes_what_is_kept_not_how_it_trains(tmp_path, image_folder):
+    import keras
+
+    from audit.commands.train import train_and_save
+    from tests.conftest import tiny_recipe
+
+    recipe = tiny_recipe().with_overrides(early_stopping_patience=0)  # every epoch, no restore
+    raw = train_and_save(image_folder, recipe, tmp_path / "raw.keras", weights="none")
+    ema = train_and_save(image_folder, recipe.with_overrides(ema_momentum=0.5),
+                         tmp_path / "ema.keras", weights="none")
+    # The trained trajectory is the same; validation reads the averaged weights.
+    assert [h["loss"] for h in raw["history"]] == [h["loss"] for h in ema["history"]]
+    assert [h["val_loss"] for h in raw["history"]] != [h["val_loss"] for h in ema["history"]]
+    kept = [keras.saving.load_model(tmp_path / f, compile=False).get_layer("predictions")
+            .get_weights()[0] for f in ("raw.keras", "ema.keras")]
+    assert not np.allclose(*kept)  # the average was saved, not the last step's weights
+    with pytest.raises(ConfigError, match=re.escape("Received `ema_momentum=1.0`")):
+        recipe.with_overrides(ema_momentum=1.0)
