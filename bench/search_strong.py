@@ -33,24 +33,26 @@ FEATURE_FIELDS = ("split_seed", "image_size", "backbone", "alpha", "preprocessin
                   "augment_background")
 
 
-def _feature_key(recipe, split_seed: int) -> str:
-    d = {**recipe.to_dict(), "split_seed": split_seed}
-    return json.dumps({k: d[k] for k in FEATURE_FIELDS}, sort_keys=True)
+def _feature_key(recipe, split_seed: int, merged: bool = False) -> str:
+    d = {**recipe.to_dict(), "split_seed": split_seed, "merged": True}
+    # "merged" only when set, so caches written before it existed keep their key.
+    fields = FEATURE_FIELDS + (("merged",) if merged else ())
+    return json.dumps({k: d[k] for k in fields}, sort_keys=True)
 
 
-def _save_cache(path: str, recipe, split_seed: int, feats: dict) -> None:
+def _save_cache(path: str, recipe, split_seed: int, feats: dict, merged: bool) -> None:
     arrays = {f"{k}_{i}": a for k, f in feats.items()
               for i, a in enumerate(f if isinstance(f, tuple) else (f,))}
     # The old key first, the new one last: a write cut short leaves no key that vouches
     # for a partial file.
     Path(path + ".key.npy").unlink(missing_ok=True)
     np.savez(path, **arrays)
-    np.save(path + ".key.npy", np.array(_feature_key(recipe, split_seed)))
+    np.save(path + ".key.npy", np.array(_feature_key(recipe, split_seed, merged)))
 
 
-def _load_cache(path: str, recipe, split_seed: int) -> dict | None:
+def _load_cache(path: str, recipe, split_seed: int, merged: bool) -> dict | None:
     try:
-        if str(np.load(path + ".key.npy")) != _feature_key(recipe, split_seed):
+        if str(np.load(path + ".key.npy")) != _feature_key(recipe, split_seed, merged):
             return None
         with np.load(path) as z:
             parts: dict[str, list] = {}
@@ -59,6 +61,11 @@ def _load_cache(path: str, recipe, split_seed: int) -> dict | None:
     except FileNotFoundError:
         return None
     return {k: tuple(v) if len(v) > 1 else v[0] for k, v in parts.items()}
+
+
+def _accuracy(pred: dict, y: dict, split: str) -> float | None:
+    """Accuracy of ``pred[split]`` (None when the split was merged into training)."""
+    return float(np.mean(pred[split] == y[split])) if split in pred else None
 
 
 def main() -> None:
@@ -89,6 +96,10 @@ def main() -> None:
                    help="early-stopping patience, epochs")
     p.add_argument("--ema", type=float, nargs="+", default=[None],
                    help="weight-averaging momentum per step (ema_momentum)")
+    p.add_argument("--epochs", type=int, nargs="+", default=[None])
+    p.add_argument("--merge-val", action="store_true",
+                   help="train on the training and validation splits together, for --epochs "
+                        "epochs (no validation, so no early stopping); the test split stays")
     p.add_argument("--json", default="search.json")
     p.add_argument("--cache", default=None,
                    help="an .npz of the features: read when it was made for the same frozen "
@@ -96,23 +107,26 @@ def main() -> None:
     args = p.parse_args()
     grid = {"learning_rate": args.lr, "label_smoothing": args.smoothing,
             "views_per_epoch": args.views_per_epoch,
-            "early_stopping_patience": args.patience, "ema_momentum": args.ema}
+            "early_stopping_patience": args.patience, "ema_momentum": args.ema,
+            "epochs": args.epochs}
     base = for_backbone(get_recipe("strong"), args.backbone).with_overrides(
         augment_background=args.background, augment_views=args.views,
         finetune_from=args.finetune_from,
         pool_layers=tuple(args.pool_layers) if args.pool_layers else None)
     data = load_dataset(TRASHNET, base.image_size)
     idx = split_indices(data, base, args.split_seed)
+    if args.merge_val:
+        idx = {"train": np.sort(np.concatenate([idx["train"], idx["val"]])), "test": idx["test"]}
     y = {k: data.labels[v] for k, v in idx.items()}
     tf.config.experimental.enable_op_determinism()  # as model.classifier.train does
     keras.utils.set_random_seed(args.split_seed)
     t = time.perf_counter()
-    feats = _load_cache(args.cache, base, args.split_seed) if args.cache else None
+    feats = _load_cache(args.cache, base, args.split_seed, args.merge_val) if args.cache else None
     if feats is None:
         feats = cached_features(build_network(base, len(data.classes)), base, data.images, idx,
                                 args.split_seed)
         if args.cache:
-            _save_cache(args.cache, base, args.split_seed, feats)
+            _save_cache(args.cache, base, args.split_seed, feats, args.merge_val)
     print(f"features: {time.perf_counter() - t:.0f} s", flush=True)
     rows = []
     for values in itertools.product(*grid.values()):
@@ -128,17 +142,17 @@ def main() -> None:
             pred = {k: p.argmax(1) for k, p in proba.items()}
             runs.append({"seed": seed, "fit_s": time.perf_counter() - t,
                          "epochs": len(fit.history["loss"]),
-                         "val": float(np.mean(pred["val"] == y["val"])),
+                         "val": _accuracy(pred, y, "val"),
                          "test": float(np.mean(pred["test"] == y["test"])),
                          "test_recall": {c: float(np.mean(pred["test"][y["test"] == k] == k))
                                          for k, c in enumerate(data.classes)}})
         # The seeds' tops as one ensemble (mean probability): what averaging would buy.
-        ens = {k: np.mean([p[k] for p in probas], axis=0).argmax(1) for k in ("val", "test")}
+        ens = {k: np.mean([p[k] for p in probas], axis=0).argmax(1) for k in probas[0]}
         row = {**dict(zip(grid, values)), "runs": runs,
-               "val_mean": float(np.mean([r["val"] for r in runs])),
+               "val_mean": None if args.merge_val else float(np.mean([r["val"] for r in runs])),
                "test_mean": float(np.mean([r["test"] for r in runs])),
                "test_sd": float(np.std([r["test"] for r in runs])),
-               "ens_val": float(np.mean(ens["val"] == y["val"])),
+               "ens_val": _accuracy(ens, y, "val"),
                "ens_test": float(np.mean(ens["test"] == y["test"])),
                "ens_test_recall": {c: float(np.mean(ens["test"][y["test"] == k] == k))
                                    for k, c in enumerate(data.classes)}}
@@ -149,7 +163,8 @@ def main() -> None:
               + f" worst(seed {runs[0]['seed']}) {worst[0]} {worst[1]:.2f} "
               f"fit {np.mean([r['fit_s'] for r in runs]):.0f} s", flush=True)
         # Written after every point: a search of hours should not lose what it measured.
-        rows.sort(key=lambda r: -r["val_mean"])
+        if not args.merge_val:  # nothing to rank merged runs by but the test split
+            rows.sort(key=lambda r: -r["val_mean"])
         with open(args.json, "w") as f:
             json.dump({"base": base.to_dict(), "split_seed": args.split_seed, "grid": grid,
                        "seeds": args.seeds, "rows": rows}, f, indent=1)

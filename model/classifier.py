@@ -388,6 +388,37 @@ def fit_cached(model, recipe: Recipe, feats: dict, y: dict[str, np.ndarray], n_c
     return fit, {k: run_batches(top_fwd, f, 256) for k, f in clean.items()}
 
 
+def _fit_members(model, recipe: Recipe, feats: dict, y: dict[str, np.ndarray],
+                 n_classes: int, on_epoch, seed: int, weights):
+    """:func:`fit_cached` once per ``recipe.members`` (member ``j`` from seed ``seed + j``;
+    member 0 is ``model``, as trained without members), then :func:`model.ensemble.assemble`:
+    the model, the members' histories in order (stage ``cached``, or ``member j``) and
+    each split's probabilities."""
+    import keras
+    import tensorflow as tf
+
+    if recipe.members == 1:
+        fit, proba = fit_cached(model, recipe, feats, y, n_classes, on_epoch, seed)
+        return model, _history(fit, "cached"), proba
+    from model.ensemble import assemble
+
+    members, history = [], []
+    for j in range(recipe.members):
+        if j:
+            keras.utils.set_random_seed(seed + j)
+            model = build_network(recipe, n_classes, weights)
+        report = None if on_epoch is None else (
+            lambda epoch, logs, j=j: on_epoch(epoch, {**logs, "member": j + 1}))
+        fit, _ = fit_cached(model, recipe, feats, y, n_classes, report, seed + j)
+        members.append(model)
+        history += _history(fit, f"member {j}")
+    joined = assemble(members, recipe)
+    _, top = _cut(joined, recipe)
+    top_fwd = tf.function(lambda f: top(_inputs(f), training=False), reduce_retracing=True)
+    clean = {k: _head(f, len(y[k])) for k, f in feats.items()}
+    return joined, history, {k: run_batches(top_fwd, f, 256) for k, f in clean.items()}
+
+
 def train(
     data: Dataset,
     recipe: Recipe,
@@ -412,7 +443,8 @@ def train(
         Train the top on cached features (fast). ``False`` runs plain
         ``model.fit`` over images (kept for the benchmark; no augmentation).
     on_items, on_epoch : callable, optional
-        Progress: items forwarded, and (epoch, logs) after each epoch.
+        Progress: items forwarded, and (epoch, logs) after each epoch (with
+        ``logs["member"]``, 1-based, when the recipe has several members).
 
     Returns
     -------
@@ -428,9 +460,9 @@ def train(
             f"data decoded at {data.images.shape[1]} px but recipe {recipe.name!r} "
             f"needs {recipe.image_size} px"
         )
-    if not cached and (recipe.augment_views or recipe.pool_layers):
+    if not cached and (recipe.augment_views or recipe.pool_layers or recipe.members > 1):
         raise ConfigError(
-            "plain fit supports recipes without augmentation or pooled levels only")
+            "plain fit supports recipes without augmentation, pooled levels or members only")
     keras.utils.set_random_seed(seed)
     tf.config.experimental.enable_op_determinism()
     n_classes = len(data.classes)
@@ -443,7 +475,8 @@ def train(
         feats = cached_features(model, recipe, data.images, idx, seed, on_items)
         timings["features_s"] = time.perf_counter() - t0
         t1 = time.perf_counter()
-        fit, proba = fit_cached(model, recipe, feats, y, n_classes, on_epoch, seed)
+        model, history, proba = _fit_members(model, recipe, feats, y, n_classes, on_epoch,
+                                             seed, weights)
         timings["fit_s"] = time.perf_counter() - t1
     else:
         forward = compiled_forward(model, recipe.preprocessing)
@@ -467,7 +500,7 @@ def train(
         )
         timings["fit_s"] = time.perf_counter() - t0
         proba = {k: run_batches(forward, data.images[v], 64) for k, v in idx.items() if len(v)}
-    history = _history(fit, "cached" if cached else "plain")
+        history = _history(fit, "plain")
     timings["total_s"] = time.perf_counter() - t0
 
     metrics = {k: _accuracy_report(p, y[k], data.classes) for k, p in proba.items()}

@@ -69,6 +69,11 @@ class Recipe:
         keep the best epoch; ``None`` runs every epoch.
     weight_decay : float
         AdamW decoupled weight decay; 0 means plain Adam.
+    members : int
+        Tops trained from seeds ``seed, seed + 1, ...`` on the same cached features and
+        joined into one model whose logits are their mean (:mod:`model.ensemble`);
+        needs ``finetune_from``. Each member costs one fit and one fine-tuned block in
+        the forward pass.
     ema_momentum : float or None
         Keep an exponential moving average of the trained weights (Polyak averaging,
         this momentum per step): validation, early stopping and the saved model use
@@ -98,6 +103,7 @@ class Recipe:
     class_weight: bool = False
     early_stopping_patience: int | None = None
     weight_decay: float = 0.0
+    members: int = 1
     ema_momentum: float | None = None
     notes: tuple[str, ...] = field(default_factory=tuple)
 
@@ -107,6 +113,12 @@ class Recipe:
             raise ConfigError(f"views_per_epoch must be an integer from 1 to augment_views "
                               f"({self.augment_views}), or None. "
                               f"Received `views_per_epoch={per!r}`")
+        members = self.members
+        if not (isinstance(members, int) and members >= 1) or (
+                members > 1 and not self.finetune_from):
+            raise ConfigError("members must be an integer >= 1, and 1 without finetune_from "
+                              "(members differ in the fine-tuned block). Received "
+                              f"`members={members!r}`, `finetune_from={self.finetune_from!r}`")
         ema = self.ema_momentum
         if ema is not None and not (isinstance(ema, float) and 0.0 < ema < 1.0):
             raise ConfigError("ema_momentum must be a float between 0 and 1 (exclusive), or "

@@ -187,3 +187,21 @@ def test_a_run_without_gate_still_has_a_verdict(audited):
     assert "not gated: would" in banner and "not enforced" in banner
     assert f"would {gate['status'].upper()}" in banner
     assert isinstance(res["flags"], list)
+
+
+def test_an_ensemble_model_is_audited_like_any_other(tmp_path):
+    from audit.commands.train import train_and_save
+    from tests.conftest import tiny_recipe
+
+    recipe = tiny_recipe().with_overrides(finetune_from="block_15_add", members=2,
+                                          pool_layers=("block_12_add", "block_14_add"))
+    train_and_save(make_folder(tmp_path / "train", per_class=10), recipe,
+                   tmp_path / "e.keras", weights="none")
+    data = make_folder(tmp_path / "eval", per_class=12, seed=5)
+    assert main(["run", "--model", str(tmp_path / "e.keras"), "--data", str(data),
+                 "--out", str(tmp_path / "out"), *FAST]) == 0
+    res = load_with_items(tmp_path / "out")
+    engine = res["model"]["engine"]
+    assert engine["name"] == "litert" and engine["agreement"]["agrees"]
+    assert res["checks"]["saliency"]["layer"] == "member_maps"
+    assert res["model"]["recipe"]["members"] == 2

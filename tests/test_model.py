@@ -225,7 +225,7 @@ def test_training_on_a_draw_of_views_is_deterministic(tmp_path, image_folder):
     # Fine-tuned with pooled levels: the top has two inputs.
     recipe = tiny_recipe().with_overrides(augment_views=3, views_per_epoch=1,
                                           finetune_from="block_15_add",
-                                          pool_layers=("block_12_add",))
+                                          pool_layers=("block_12_add", "block_14_add"))
     a = train_and_save(image_folder, recipe, tmp_path / "a.keras", weights="none")
     b = train_and_save(image_folder, recipe, tmp_path / "b.keras", weights="none")
     assert a["history"] == b["history"] and a["recipe"]["views_per_epoch"] == 1
@@ -252,3 +252,70 @@ def test_weight_averaging_changes_what_is_kept_not_how_it_trains(tmp_path, image
     assert not np.allclose(*kept)  # the average was saved, not the last step's weights
     with pytest.raises(ConfigError, match=re.escape("Received `ema_momentum=1.0`")):
         recipe.with_overrides(ema_momentum=1.0)
+
+
+def _tiny_top_recipe():
+    from tests.conftest import tiny_recipe
+
+    return tiny_recipe().with_overrides(finetune_from="block_15_add",
+                                        pool_layers=("block_12_add", "block_14_add"))
+
+
+def test_an_ensemble_is_one_model_with_the_mean_of_its_members_logits(tmp_path):
+    import keras
+
+    from audit.checks.saliency import target_layer
+    from model.classifier import build_network
+    from model.ensemble import assemble
+    from model.predict import feature_layer
+
+    recipe = _tiny_top_recipe()
+    members = [build_network(recipe, 3, weights=None) for _ in range(3)]
+    x = np.random.default_rng(0).uniform(0, 255, (4, 32, 32, 3)).astype(np.float32)
+    levels = keras.Model(members[0].input, members[0].get_layer("pool_levels").output)(x)
+    for m in members:  # as fit_cached does: every member adapts on the first's features
+        m.get_layer("pool_levels_norm").adapt(levels)
+
+    def logits(m, frozen):
+        """m's logits on the features of ``frozen``'s frozen part."""
+        cut = recipe.finetune_from
+        top = keras.Model([m.get_layer(cut).output, m.get_layer("pool_levels").output],
+                          m.get_layer("predictions").input)
+        f = keras.Model(frozen.input, [frozen.get_layer(cut).output,
+                                       frozen.get_layer("pool_levels").output])(x)
+        last = m.get_layer("predictions")
+        return top(f).numpy() @ last.kernel.numpy() + last.bias.numpy()
+
+    joined = assemble(members, recipe)
+    mean = np.mean([logits(m, members[0]) for m in members], axis=0)
+    np.testing.assert_allclose(logits(joined, joined), mean, atol=1e-5)
+    assert np.abs(mean - logits(members[0], members[0])).max() > 1e-3  # members differ
+    joined.save(tmp_path / "e.keras")
+    again = keras.saving.load_model(tmp_path / "e.keras", compile=False)
+    np.testing.assert_allclose(again(x).numpy(), joined(x).numpy(), atol=1e-6)
+    assert target_layer(again).name == "member_maps"  # Grad-CAM sees every member
+    assert feature_layer(again).input.shape[-1] == 3 * recipe.dense_units
+    with pytest.raises(ConfigError, match=re.escape("Received `members=2`")):
+        get_recipe("tiny").with_overrides(members=2)  # a head-only recipe
+    with pytest.raises(ConfigError, match=re.escape("Received `members=0`")):
+        recipe.with_overrides(members=0)
+
+
+def test_training_members_keeps_the_first_as_trained_alone(tmp_path, image_folder):
+    import keras
+
+    from audit.commands.train import train_and_save
+
+    recipe = _tiny_top_recipe()
+    one = train_and_save(image_folder, recipe, tmp_path / "one.keras", weights="none")
+    two = train_and_save(image_folder, recipe.with_overrides(members=2), tmp_path / "two.keras",
+                         weights="none")
+    n = len(one["history"])
+    assert [h["stage"] for h in two["history"]] == ["member 0"] * n + ["member 1"] * n
+    assert [h["loss"] for h in two["history"][:n]] == [h["loss"] for h in one["history"]]
+    alone = keras.saving.load_model(tmp_path / "one.keras", compile=False)
+    joined = keras.saving.load_model(tmp_path / "two.keras", compile=False)
+    for layer in joined.get_layer("member_0").layers[1:]:
+        for a, b in zip(layer.get_weights(), alone.get_layer(layer.name).get_weights()):
+            np.testing.assert_array_equal(a, b)
+    assert two["metrics"]["test"]["accuracy"] is not None

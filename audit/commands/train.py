@@ -89,7 +89,8 @@ def train_and_save(data_dir, recipe, out, *, seed=0, weights="imagenet", skip_ba
     def on_epoch(epoch: int, logs: dict) -> None:
         if not quiet:
             val = f" val_acc {logs['val_accuracy']:.3f}" if "val_accuracy" in logs else ""
-            say(f"epoch {epoch}/{recipe.epochs} loss {logs['loss']:.4f} "
+            member = f"member {logs['member']}/{recipe.members} " if "member" in logs else ""
+            say(f"{member}epoch {epoch}/{recipe.epochs} loss {logs['loss']:.4f} "
                 f"acc {logs['accuracy']:.3f}{val}")
 
     with bar(total, "backbone features", quiet) as advance:
