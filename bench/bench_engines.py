@@ -21,15 +21,17 @@ from pathlib import Path
 from _common import TRASHNET, subset
 
 
-def raw_rates(model_path: str, images_dir: Path) -> dict[str, float]:
-    """img/s of each way to run the model on the same 512 images, batch 32."""
+def raw_rates(model_path: str, images_dir: Path, n: int = 512,
+              audit_engine_only: bool = False) -> dict[str, float]:
+    """img/s of each way to run the model on the same ``n`` images, batch 32 (or of the
+    audit's LiteRT engine alone)."""
     from model.data import load_dataset
     from model.engines import choose_engine, interpreter_forward, keras_forward, micro_batch_for
     from model.predict import compiled_logits, run_batches
     from model.store import load_classifier
 
     clf = load_classifier(model_path)
-    images = load_dataset(images_dir, clf.image_size, classes=clf.classes).images[:512]
+    images = load_dataset(images_dir, clf.image_size, classes=clf.classes).images[:n]
     lite = choose_engine(clf, "litert", images[:64], 32)
     kind = lite.record.get("quantization") or "float32"
     path = Path(lite.record.get("flatbuffer") and _cached(lite.record["flatbuffer"]) or
@@ -38,7 +40,9 @@ def raw_rates(model_path: str, images_dir: Path) -> dict[str, float]:
         (f"litert {kind}, one interpreter, XNNPACK 2 threads", interpreter_forward(path, 2, 32)),
         (f"litert {kind}, the audit's engine (a single-threaded interpreter per core, "
          f"{micro_batch_for(clf.image_size)} image(s) per call)", lite.forward)]
-    if clf.model is not None:  # a .tflite artifact has no Keras engine to compare with
+    if audit_engine_only:
+        engines = engines[1:]
+    elif clf.model is not None:  # a .tflite artifact has no Keras engine to compare with
         compiled = compiled_logits(clf.model, clf.preprocessing)[0]
         engines[:0] = [("keras, one tf.function", compiled),
                        ("keras, the audit's engine (two half-batch threads)",

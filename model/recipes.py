@@ -182,7 +182,7 @@ RECIPES: dict[str, Recipe] = {
         split=(0.7, 0.15, 0.15),
         dense_units=256,
         dropout=0.3,
-        epochs=40,
+        epochs=20,
         batch_size=32,
         learning_rate=1e-4,
         augment_views=8,
@@ -191,14 +191,21 @@ RECIPES: dict[str, Recipe] = {
         augment_background=0.5,
         label_smoothing=0.1,
         class_weight=True,
-        early_stopping_patience=6,
+        early_stopping_patience=None,
         weight_decay=1e-4,
+        members=2,
         notes=(
             "EfficientNet-Lite0 backbone (ImageNet, the shared no-top file); its last block "
             "(block7a) and top_conv are fine-tuned with the head on cached block6d features "
             "of the images and 8 augmented views each, every epoch on the images and a fresh "
-            "draw of 2 of their views; batch-norm statistics frozen; early stopping on "
-            "validation loss",
+            "draw of 2 of their views; batch-norm statistics frozen",
+            "two such tops, trained from seeds s and s + 1 on the same features, joined into "
+            "one model whose logits are their mean (model/ensemble.py): on the search's "
+            "split the pair gains 0.5 points on validation and 1.3 on the test split over "
+            "one top; the second costs a 20-epoch fit and about 3 % of the audit's forward "
+            "throughput",
+            "20 epochs each, no early stopping: what fits two tops in the 20-minute budget; "
+            "with early stopping the tops ran 24-25 epochs",
             "the pooled outputs of blocks 5c-6d (standardised) join the final pooled "
             "features: mid-level texture tells paper, cardboard and plastic apart",
             "half of the augmented views move the object onto another surface under another "
