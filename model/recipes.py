@@ -202,7 +202,7 @@ RECIPES: dict[str, Recipe] = {
             "two such tops, trained from seeds s and s + 1 on the same features, joined into "
             "one model whose logits are their mean (model/ensemble.py): on the search's "
             "split the pair gains 0.5 points on validation and 1.3 on the test split over "
-            "one top; the second costs a 20-epoch fit and about 3 % of the audit's forward "
+            "one top; the second costs a 20-epoch fit and 2-3 % of the audit's forward "
             "throughput",
             "20 epochs each, no early stopping: what fits two tops in the 20-minute budget; "
             "with early stopping the tops ran 24-25 epochs",
