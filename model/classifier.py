@@ -357,7 +357,6 @@ def fit_cached(model, recipe: Recipe, feats: dict, y: dict[str, np.ndarray], n_c
     the Keras fit history, and each split's probabilities of its clean items. ``seed``
     fixes which views an epoch trains on when ``recipe.views_per_epoch`` is set (the
     initialisation and shuffling come from Keras' global seed)."""
-    import tensorflow as tf
 
     _, top = _cut(model, recipe)
     if recipe.pool_layers:
@@ -383,9 +382,17 @@ def fit_cached(model, recipe: Recipe, feats: dict, y: dict[str, np.ndarray], n_c
         epochs=recipe.epochs, class_weight=_class_weight(recipe, y["train"]),
         callbacks=_callbacks(recipe, has_val, on_epoch), verbose=0,
     )
+    return fit, _clean_probabilities(top, feats, y)
+
+
+def _clean_probabilities(top, feats: dict, y: dict[str, np.ndarray]) -> dict:
+    """Each split's probabilities of its clean items (the rows before the views), by
+    ``top`` (a model of the cached features) in inference mode."""
+    import tensorflow as tf
+
     clean = {k: _head(f, len(y[k])) for k, f in feats.items()}
     top_fwd = tf.function(lambda f: top(_inputs(f), training=False), reduce_retracing=True)
-    return fit, {k: run_batches(top_fwd, f, 256) for k, f in clean.items()}
+    return {k: run_batches(top_fwd, f, 256) for k, f in clean.items()}
 
 
 def _fit_members(model, recipe: Recipe, feats: dict, y: dict[str, np.ndarray],
@@ -395,7 +402,6 @@ def _fit_members(model, recipe: Recipe, feats: dict, y: dict[str, np.ndarray],
     the model, the members' histories in order (stage ``cached``, or ``member j``) and
     each split's probabilities."""
     import keras
-    import tensorflow as tf
 
     if recipe.members == 1:
         fit, proba = fit_cached(model, recipe, feats, y, n_classes, on_epoch, seed)
@@ -413,10 +419,7 @@ def _fit_members(model, recipe: Recipe, feats: dict, y: dict[str, np.ndarray],
         members.append(model)
         history += _history(fit, f"member {j}")
     joined = assemble(members, recipe)
-    _, top = _cut(joined, recipe)
-    top_fwd = tf.function(lambda f: top(_inputs(f), training=False), reduce_retracing=True)
-    clean = {k: _head(f, len(y[k])) for k, f in feats.items()}
-    return joined, history, {k: run_batches(top_fwd, f, 256) for k, f in clean.items()}
+    return joined, history, _clean_probabilities(_cut(joined, recipe)[1], feats, y)
 
 
 def train(
