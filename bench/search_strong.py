@@ -63,16 +63,22 @@ def _load_cache(path: str, recipe, split_seed: int, merged: bool) -> dict | None
     return {k: tuple(v) if len(v) > 1 else v[0] for k, v in parts.items()}
 
 
-def _accuracy(pred: dict, y: dict, split: str) -> float | None:
-    """Accuracy of ``pred[split]`` (None when the split was merged into training)."""
-    return float(np.mean(pred[split] == y[split])) if split in pred else None
+def _accuracy(proba: dict, y: dict, split: str) -> float | None:
+    """Accuracy of ``proba[split]`` (None when the split was merged into training)."""
+    return float(np.mean(proba[split].argmax(1) == y[split])) if split in proba else None
 
 
 def main() -> None:
     import keras
     import tensorflow as tf
 
-    from model.classifier import build_network, cached_features, fit_cached, split_indices
+    from model.classifier import (
+        _accuracy_report,
+        build_network,
+        cached_features,
+        fit_cached,
+        split_indices,
+    )
     from model.data import load_dataset
     from model.recipes import for_backbone, get_recipe
 
@@ -139,23 +145,20 @@ def main() -> None:
             fit, proba = fit_cached(build_network(recipe, len(data.classes)), recipe, feats, y,
                                     len(data.classes), seed=seed)
             probas.append(proba)
-            pred = {k: p.argmax(1) for k, p in proba.items()}
+            test = _accuracy_report(proba["test"], y["test"], data.classes)
             runs.append({"seed": seed, "fit_s": time.perf_counter() - t,
                          "epochs": len(fit.history["loss"]),
-                         "val": _accuracy(pred, y, "val"),
-                         "test": float(np.mean(pred["test"] == y["test"])),
-                         "test_recall": {c: float(np.mean(pred["test"][y["test"] == k] == k))
-                                         for k, c in enumerate(data.classes)}})
+                         "val": _accuracy(proba, y, "val"),
+                         "test": test["accuracy"], "test_recall": test["recall"]})
         # The seeds' tops as one ensemble (mean probability): what averaging would buy.
-        ens = {k: np.mean([p[k] for p in probas], axis=0).argmax(1) for k in probas[0]}
+        ens = {k: np.mean([p[k] for p in probas], axis=0) for k in probas[0]}
+        ens_test = _accuracy_report(ens["test"], y["test"], data.classes)
         row = {**dict(zip(grid, values)), "runs": runs,
                "val_mean": None if args.merge_val else float(np.mean([r["val"] for r in runs])),
                "test_mean": float(np.mean([r["test"] for r in runs])),
                "test_sd": float(np.std([r["test"] for r in runs])),
                "ens_val": _accuracy(ens, y, "val"),
-               "ens_test": float(np.mean(ens["test"] == y["test"])),
-               "ens_test_recall": {c: float(np.mean(ens["test"][y["test"] == k] == k))
-                                   for k, c in enumerate(data.classes)}}
+               "ens_test": ens_test["accuracy"], "ens_test_recall": ens_test["recall"]}
         rows.append(row)
         worst = min(runs[0]["test_recall"].items(), key=lambda kv: kv[1])
         print(json.dumps({k: row[k] for k in (*grid, "val_mean", "test_mean", "test_sd",

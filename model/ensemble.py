@@ -13,15 +13,14 @@ a single Keras model that the rest of the tool reads like any other:
 so its logits are exactly the mean of the members' logits, its last 4-D layer (the
 concatenated maps, Grad-CAM's) and its penultimate features (the members' ``fc`` units
 side by side) exist, and the forward pass runs the frozen part once. Each member's block
-is a nested model (``member_0`` ...). Each extra member
-costs one fine-tuned block in the forward pass.
+is a nested model (``member_0`` ...); each extra member costs one fine-tuned block in the
+forward pass.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from audit.errors import ConfigError
 from model.recipes import Recipe
 
 
@@ -36,8 +35,8 @@ def assemble(members: list, recipe: Recipe):
         (:func:`model.classifier.fit_cached` on one ``cached_features``). Only the first
         member's frozen part is used.
     recipe : Recipe
-        With ``finetune_from`` set: members that differ in their head only would
-        share everything but a Dense layer.
+        With ``finetune_from`` set, which :class:`~model.recipes.Recipe` requires of a
+        recipe with several members.
 
     Returns
     -------
@@ -46,9 +45,6 @@ def assemble(members: list, recipe: Recipe):
     """
     import keras
 
-    if not recipe.finetune_from:
-        raise ConfigError("an ensemble of tops needs a fine-tuned block (finetune_from). "
-                          f"Received `finetune_from={recipe.finetune_from!r}`")
     first, k = members[0], len(members)
     cut = first.get_layer(recipe.finetune_from).output
     # Each member's block as a model of its own, called on the shared cut: the members
