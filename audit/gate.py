@@ -220,7 +220,8 @@ def missing_reason(results: dict, path: str) -> str:
     if section == "robustness" and leaf in ("ce", "relative_ce", "mce", "relative_mce"):
         return "no --baseline audit (corruption error is relative to one)"
     if path == "performance.train_val_gap":
-        return "the model's metadata has no training history"
+        return ("the model's metadata has no validation history (trained without a "
+                "validation split, or no history recorded)")
     if path.startswith("fairness.train_"):
         return "the model's metadata has no training split"
     if section == "groups":

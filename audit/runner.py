@@ -87,8 +87,8 @@ def choose_items(data, meta: dict, calibration_fraction: float, seed: int
 
     When the data folder is the one the model was trained on (same fingerprint),
     only its held-out items are used: the test split for evaluation and the
-    validation split for calibration (or, without a test split, the validation
-    split divided in two). Otherwise the labelled items are split, stratified;
+    validation split for calibration (or, when only one of them is there, that one
+    divided by ``calibration_fraction``). Otherwise the labelled items are split, stratified;
     unlabelled items (manifest rows without a label) are all evaluation items.
     """
     from model.data import stratified_split
@@ -99,11 +99,15 @@ def choose_items(data, meta: dict, calibration_fraction: float, seed: int
         paths = split["paths"]
         test = np.array([where[p] for p in paths.get("test", []) if p in where], np.int64)
         val = np.array([where[p] for p in paths.get("val", []) if p in where], np.int64)
-        if len(test):
+        if len(test) and len(val):
             return test, val, "held-out test split of the model's training data (val = calibration)"
-        cal, ev = stratified_split(data.labels[val], (calibration_fraction,
-                                                      1 - calibration_fraction), seed)
-        return val[ev], val[cal], "held-out validation split of the model's training data, halved"
+        # One held-out part (a model trained on its validation split too, or one without
+        # a test split): divided, as a folder the model never saw would be.
+        part, name = (test, "test") if len(test) else (val, "validation")
+        cal, ev = stratified_split(data.labels[part], (calibration_fraction,
+                                                       1 - calibration_fraction), seed)
+        return part[ev], part[cal], (f"held-out {name} split of the model's training data, "
+                                     "stratified into calibration and evaluation parts")
     labelled = np.flatnonzero(data.labels >= 0)
     cal, ev = stratified_split(data.labels[labelled],
                                (calibration_fraction, 1 - calibration_fraction), seed)

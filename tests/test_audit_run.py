@@ -205,3 +205,29 @@ def test_an_ensemble_model_is_audited_like_any_other(tmp_path):
     assert engine["name"] == "litert" and engine["agreement"]["agrees"]
     assert res["checks"]["saliency"]["layer"] == "member_maps"
     assert res["model"]["recipe"]["members"] == 2
+
+
+@pytest.mark.parametrize("held", [("test", "val"), ("test",), ("val",)])
+def test_a_model_s_one_held_out_split_is_divided_into_calibration_and_evaluation(held):
+    from types import SimpleNamespace
+
+    from audit.runner import choose_items
+
+    labels = np.repeat(np.arange(3), 20)
+    paths = [f"c{k}/{i}.png" for i, k in enumerate(labels)]
+    data = SimpleNamespace(paths=paths, labels=labels, fingerprint="f", manifest=None)
+    parts = {"train": paths[0::3], "val": paths[1::3], "test": paths[2::3]}
+    if held == ("test",):  # trained on its validation split too
+        parts = {"train": parts["train"] + parts["val"], "val": [], "test": parts["test"]}
+    elif held == ("val",):
+        parts = {"train": parts["train"] + parts["test"], "val": parts["val"], "test": []}
+    meta = {"data": {"fingerprint": "f", "split": {"paths": parts}}}
+    ev, cal, source = choose_items(data, meta, 0.5, seed=0)
+    chosen = {paths[i] for i in np.concatenate([ev, cal])}
+    assert not chosen & set(parts["train"])  # never a training image
+    if len(held) == 2:
+        assert [paths[i] for i in ev] == parts["test"] and [paths[i] for i in cal] == parts["val"]
+    else:
+        name = {"test": "test", "val": "validation"}[held[0]]
+        assert chosen == set(parts[held[0]]) and min(len(ev), len(cal)) >= 9
+        assert not set(ev) & set(cal) and source.startswith(f"held-out {name} split")
