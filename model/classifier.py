@@ -251,16 +251,18 @@ def _history(fit, stage: str) -> list[dict]:
              **{k: float(v[e]) for k, v in fit.history.items()}} for e in range(n)]
 
 
-def _optimizer_and_loss(recipe: Recipe):
+def _optimizer_and_loss(recipe: Recipe, steps_per_epoch: int):
     import keras
 
     ema = {"use_ema": True, "ema_momentum": recipe.ema_momentum} \
         if recipe.ema_momentum is not None else {}
+    lr = recipe.learning_rate
+    if recipe.lr_schedule == "cosine":
+        lr = keras.optimizers.schedules.CosineDecay(lr, recipe.epochs * steps_per_epoch)
     if recipe.weight_decay:
-        opt = keras.optimizers.AdamW(recipe.learning_rate, weight_decay=recipe.weight_decay,
-                                     **ema)
+        opt = keras.optimizers.AdamW(lr, weight_decay=recipe.weight_decay, **ema)
     else:
-        opt = keras.optimizers.Adam(recipe.learning_rate, **ema)
+        opt = keras.optimizers.Adam(lr, **ema)
     return opt, keras.losses.CategoricalCrossentropy(label_smoothing=recipe.label_smoothing)
 
 
@@ -366,16 +368,17 @@ def fit_cached(model, recipe: Recipe, feats: dict, y: dict[str, np.ndarray], n_c
     onehot = np.eye(n_classes, dtype=np.float32)
     has_val = "val" in feats
     y_train = np.tile(y["train"], recipe.augment_views + 1)
-    opt, loss = _optimizer_and_loss(recipe)
-    # Many small steps per compiled call: on cached features Keras' per-step Python
-    # overhead, not arithmetic, is what costs.
-    top.compile(optimizer=opt, loss=loss, metrics=["accuracy"], steps_per_execution=16)
     if recipe.views_per_epoch is not None and recipe.views_per_epoch < recipe.augment_views:
-        data = {"x": _view_epochs(feats["train"], onehot[y_train], len(y["train"]), recipe,
-                                  seed)}
+        epochs = _view_epochs(feats["train"], onehot[y_train], len(y["train"]), recipe, seed)
+        data, steps = {"x": epochs}, epochs.num_batches
     else:
         data = {"x": _inputs(feats["train"]), "y": onehot[y_train],
                 "batch_size": recipe.batch_size, "shuffle": True}
+        steps = -(-len(y_train) // recipe.batch_size)
+    opt, loss = _optimizer_and_loss(recipe, steps)
+    # Many small steps per compiled call: on cached features Keras' per-step Python
+    # overhead, not arithmetic, is what costs.
+    top.compile(optimizer=opt, loss=loss, metrics=["accuracy"], steps_per_execution=16)
     fit = top.fit(
         **data,
         validation_data=(_inputs(feats["val"]), onehot[y["val"]]) if has_val else None,
@@ -492,7 +495,7 @@ def train(
 
         onehot = np.eye(n_classes, dtype=np.float32)
         has_val = len(idx["val"]) > 0
-        opt, loss = _optimizer_and_loss(recipe)
+        opt, loss = _optimizer_and_loss(recipe, -(-len(idx["train"]) // recipe.batch_size))
         model.compile(optimizer=opt, loss=loss, metrics=["accuracy"])
         fit = model.fit(
             pixels("train"), onehot[y["train"]],

@@ -16,6 +16,9 @@ from dataclasses import dataclass, field
 
 from audit.errors import ConfigError
 
+#: Learning-rate schedules a recipe can name.
+LR_SCHEDULES = ("constant", "cosine")
+
 
 @dataclass(frozen=True)
 class Recipe:
@@ -78,6 +81,9 @@ class Recipe:
         Keep an exponential moving average of the trained weights (Polyak averaging,
         this momentum per step): validation, early stopping and the saved model use
         the average. ``None`` uses the weights as trained.
+    lr_schedule : {"constant", "cosine"}
+        ``"cosine"`` decays the learning rate from ``learning_rate`` to 0 along half a
+        cosine over all ``epochs`` (early stopping may end it sooner).
     notes : tuple of str
         Choices made where the source was ambiguous.
     """
@@ -105,6 +111,7 @@ class Recipe:
     weight_decay: float = 0.0
     members: int = 1
     ema_momentum: float | None = None
+    lr_schedule: str = "constant"
     notes: tuple[str, ...] = field(default_factory=tuple)
 
     def __post_init__(self) -> None:
@@ -123,6 +130,9 @@ class Recipe:
         if ema is not None and not (isinstance(ema, float) and 0.0 < ema < 1.0):
             raise ConfigError("ema_momentum must be a float between 0 and 1 (exclusive), or "
                               f"None. Received `ema_momentum={ema!r}`")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ConfigError(f"lr_schedule must be one of {list(LR_SCHEDULES)}. "
+                              f"Received `lr_schedule={self.lr_schedule!r}`")
 
     def to_dict(self) -> dict:
         """JSON-ready hyper-parameters."""

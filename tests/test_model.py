@@ -319,3 +319,21 @@ def test_training_members_keeps_the_first_as_trained_alone(tmp_path, image_folde
         for a, b in zip(layer.get_weights(), alone.get_layer(layer.name).get_weights()):
             np.testing.assert_array_equal(a, b)
     assert two["metrics"]["test"]["accuracy"] is not None
+
+
+def test_a_cosine_schedule_runs_the_learning_rate_down_to_zero_over_the_recipe_s_epochs():
+    from model.classifier import _optimizer_and_loss
+    from tests.conftest import tiny_recipe
+
+    recipe = tiny_recipe().with_overrides(lr_schedule="cosine", epochs=3)
+    opt, _ = _optimizer_and_loss(recipe, steps_per_epoch=10)
+    at = {}
+    for step in (0, 15, 30):
+        opt.iterations.assign(step)
+        at[step] = float(opt.learning_rate)
+    assert at == pytest.approx({0: recipe.learning_rate, 15: recipe.learning_rate / 2, 30: 0.0})
+    constant, _ = _optimizer_and_loss(recipe.with_overrides(lr_schedule="constant"), 10)
+    constant.iterations.assign(30)
+    assert float(constant.learning_rate) == pytest.approx(recipe.learning_rate)
+    with pytest.raises(ConfigError, match=re.escape("Received `lr_schedule='step'`")):
+        recipe.with_overrides(lr_schedule="step")
