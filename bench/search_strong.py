@@ -104,6 +104,7 @@ def main() -> None:
                    help="weight-averaging momentum per step (ema_momentum)")
     p.add_argument("--epochs", type=int, nargs="+", default=[None])
     p.add_argument("--schedule", nargs="+", default=[None], help="lr_schedule values")
+    p.add_argument("--mixup", type=float, nargs="+", default=[None], help="mixup values")
     p.add_argument("--merge-val", action="store_true",
                    help="train on the training and validation splits together, for --epochs "
                         "epochs (no validation, so no early stopping); the test split stays")
@@ -115,7 +116,8 @@ def main() -> None:
     grid = {"learning_rate": args.lr, "label_smoothing": args.smoothing,
             "views_per_epoch": args.views_per_epoch,
             "early_stopping_patience": args.patience, "ema_momentum": args.ema,
-            "epochs": args.epochs, "lr_schedule": args.schedule}
+            "epochs": args.epochs, "lr_schedule": args.schedule,
+            "mixup": args.mixup}
     base = for_backbone(get_recipe("strong"), args.backbone).with_overrides(
         augment_background=args.background, augment_views=args.views,
         finetune_from=args.finetune_from,

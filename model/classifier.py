@@ -324,6 +324,20 @@ def view_rows(n_items: int, views: int, per_epoch: int, seed: int, epoch: int) -
     return rows[rng.permutation(len(rows))]
 
 
+def _mixup(xs: tuple, y: np.ndarray, alpha: float, key: list[int]) -> tuple[tuple, np.ndarray]:
+    """Each row of every array in ``xs`` and of ``y`` blended with a partner row of the
+    batch, weights ~ Beta(alpha, alpha), drawn from ``key``; float32."""
+    rng = np.random.default_rng(key)
+    lam = rng.beta(alpha, alpha, len(y)).astype(np.float32)
+    partner = rng.permutation(len(y))
+
+    def blend(a):
+        w = lam.reshape((-1,) + (1,) * (a.ndim - 1))
+        return w * a + (1 - w) * a[partner]
+
+    return tuple(blend(a) for a in xs), blend(y)
+
+
 def _view_epochs(x, y: np.ndarray, n_items: int, recipe: Recipe, seed: int):
     """A ``keras.utils.PyDataset`` of :func:`view_rows` batches, a fresh draw each epoch."""
     import keras
@@ -347,8 +361,11 @@ def _view_epochs(x, y: np.ndarray, n_items: int, recipe: Recipe, seed: int):
 
         def __getitem__(self, i: int):
             rows = np.sort(self.rows[i * recipe.batch_size:(i + 1) * recipe.batch_size])
+            xs, ys = tuple(a[rows] for a in x) if isinstance(x, tuple) else (x[rows],), y[rows]
+            if recipe.mixup:
+                xs, ys = _mixup(xs, ys, recipe.mixup, [seed, self.epoch, i, 0x313])
             # Several inputs as a tuple: tf.data, which carries the batches, takes no lists.
-            return (tuple(a[rows] for a in x) if isinstance(x, tuple) else x[rows]), y[rows]
+            return (xs if isinstance(x, tuple) else xs[0]), ys
 
     return ViewEpochs()
 

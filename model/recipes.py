@@ -81,6 +81,10 @@ class Recipe:
         Keep an exponential moving average of the trained weights (Polyak averaging,
         this momentum per step): validation, early stopping and the saved model use
         the average. ``None`` uses the weights as trained.
+    mixup : float
+        Manifold mixup of the cached features: each training pair is blended with
+        another of its batch, weight drawn from Beta(mixup, mixup), labels likewise;
+        0 turns it off. Needs ``views_per_epoch``.
     lr_schedule : {"constant", "cosine"}
         ``"cosine"`` decays the learning rate from ``learning_rate`` to 0 along half a
         cosine over all ``epochs`` (early stopping may end it sooner).
@@ -112,6 +116,7 @@ class Recipe:
     members: int = 1
     ema_momentum: float | None = None
     lr_schedule: str = "constant"
+    mixup: float = 0.0
     notes: tuple[str, ...] = field(default_factory=tuple)
 
     def __post_init__(self) -> None:
@@ -130,6 +135,10 @@ class Recipe:
         if ema is not None and not (isinstance(ema, float) and 0.0 < ema < 1.0):
             raise ConfigError("ema_momentum must be a float between 0 and 1 (exclusive), or "
                               f"None. Received `ema_momentum={ema!r}`")
+        if not (isinstance(self.mixup, (int, float)) and self.mixup >= 0) or (
+                self.mixup and per is None):
+            raise ConfigError("mixup must be a number >= 0, and 0 without views_per_epoch. "
+                              f"Received `mixup={self.mixup!r}`, `views_per_epoch={per!r}`")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ConfigError(f"lr_schedule must be one of {list(LR_SCHEDULES)}. "
                               f"Received `lr_schedule={self.lr_schedule!r}`")

@@ -232,6 +232,30 @@ def test_training_on_a_draw_of_views_is_deterministic(tmp_path, image_folder):
     full = train_and_save(image_folder, recipe.with_overrides(views_per_epoch=3),
                           tmp_path / "c.keras", weights="none")
     assert full["history"] != a["history"]  # the draw changed what was trained on
+    mixed = train_and_save(image_folder, recipe.with_overrides(mixup=0.4),
+                           tmp_path / "d.keras", weights="none")
+    assert mixed["history"] != a["history"] and mixed["recipe"]["mixup"] == 0.4
+
+
+def test_mixup_blends_each_row_and_its_label_with_one_partner_and_weight():
+    from model.classifier import _mixup
+
+    rng = np.random.default_rng(3)
+    maps, pooled, y = rng.random((6, 2, 2, 3)), rng.random((6, 4)), np.eye(6)
+    (m, p), ym = _mixup((maps, pooled), y, 0.4, [0, 1, 2])
+    np.testing.assert_allclose(ym.sum(axis=1), 1.0, rtol=1e-6)
+    for i in range(6):
+        partner = [k for k in np.flatnonzero(ym[i] > 0) if k != i] or [i]
+        lam = ym[i, i]
+        np.testing.assert_allclose(m[i], lam * maps[i] + (1 - lam) * maps[partner[0]], rtol=1e-5)
+        np.testing.assert_allclose(p[i], lam * pooled[i] + (1 - lam) * pooled[partner[0]],
+                                   rtol=1e-5)
+    again = _mixup((maps, pooled), y, 0.4, [0, 1, 2])
+    np.testing.assert_array_equal(again[1], ym)
+    assert not np.array_equal(_mixup((maps, pooled), y, 0.4, [0, 1, 3])[1], ym)
+    bad = "Received `mixup=0.2`, `views_per_epoch=None`"
+    with pytest.raises(ConfigError, match=re.escape(bad)):
+        get_recipe("tiny").with_overrides(mixup=0.2)
 
 
 def test_weight_averaging_changes_what_is_kept_not_how_it_trains(tmp_path, image_folder):
