@@ -214,3 +214,18 @@ def test_train_refuses_a_bad_background_or_backbone_before_any_work(tmp_path, ca
                  "--backbone", "ConvNeXtTiny"]) == 2
     assert "fine-tunes and pools named layers" in capsys.readouterr().err
     assert not (tmp_path / "m.keras").exists()
+
+
+def test_every_background_family_is_a_repeatable_surface_and_training_never_sees_the_shift():
+    from model.backgrounds import SHIFT_FAMILIES, TRAIN_FAMILIES, surface
+
+    assert not set(TRAIN_FAMILIES) & set(SHIFT_FAMILIES)
+    for family in TRAIN_FAMILIES + SHIFT_FAMILIES:
+        x = surface(family, np.random.default_rng(4), 48)
+        assert x.shape == (48, 48, 3) and x.dtype == np.float32, family
+        assert x.min() >= 0.0 and x.max() <= 255.0, family
+        np.testing.assert_array_equal(x, surface(family, np.random.default_rng(4), 48))
+        if family != "solid":
+            assert x.std() > 1.0, family  # a pattern, not one colour
+    with pytest.raises(ValueError, match="'carpet'"):
+        surface("carpet", np.random.default_rng(0), 8)
