@@ -5,8 +5,7 @@ learn the board; at another site (conveyor belt, floor, other light) it fails. T
 disjoint sets of procedural surfaces attack and measure this:
 
 - :data:`TRAIN_FAMILIES` (solid colours, two-colour gradients, smooth cloudy
-  noise, stripes; and fine textures: pixel speckle, woven cloth, scattered spots of
-  other colours) are what training views are pasted on;
+  noise, stripes) are what training views are pasted on;
 - :data:`SHIFT_FAMILIES` (marble veins, gravel, a dark belt with cleats, tiles
   with grout) are never used in training: the synthetic shifted test set
   (:func:`shifted_copy`) uses them, with stronger light changes, so its accuracy
@@ -26,9 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
-#: The textured ones are there because a model trained on smooth surfaces alone read the
-#: shifted set's gravel and tiles as metal (its texture).
-TRAIN_FAMILIES = ("solid", "gradient", "clouds", "stripes", "speckle", "weave", "spots")
+TRAIN_FAMILIES = ("solid", "gradient", "clouds", "stripes")
 SHIFT_FAMILIES = ("marble", "gravel", "belt", "tiles")
 #: An object mask covering less or more of the image than this is not trusted.
 MASK_AREA = (0.02, 0.90)
@@ -117,11 +114,7 @@ def _colour(rng: np.random.Generator, lo: float = 0.0, hi: float = 255.0) -> np.
 
 
 def surface(family: str, rng: np.random.Generator, size: int) -> np.ndarray:
-    """One procedural background (size, size, 3) float32 in [0, 255]."""
-    return np.clip(_pattern(family, rng, size), 0, 255).astype(np.float32)
-
-
-def _pattern(family: str, rng: np.random.Generator, size: int) -> np.ndarray:
+    """One procedural background (size, size, 3), floats in [0, 255]."""
     yy, xx = np.mgrid[0:size, 0:size].astype(np.float32) / size
     angle = rng.uniform(0, np.pi)
     along = np.cos(angle) * xx + np.sin(angle) * yy
@@ -138,29 +131,6 @@ def _pattern(family: str, rng: np.random.Generator, size: int) -> np.ndarray:
         period = rng.uniform(0.04, 0.2)
         t = (np.sin(2 * np.pi * along / period) > rng.uniform(-0.5, 0.5)).astype(np.float32)
         return a + t[..., None] * (b - a)
-    if family == "speckle":
-        from scipy import ndimage
-
-        fine = ndimage.gaussian_filter(rng.random((size, size)), rng.uniform(0.3, 1.2))
-        t = 0.5 * _smooth_noise(rng, size, int(rng.integers(2, 6))) + fine
-        return a + ((t - t.min()) / (np.ptp(t) + 1e-6))[..., None] * (b - a)
-    if family == "weave":
-        across = -np.sin(angle) * xx + np.cos(angle) * yy
-        period = rng.uniform(0.015, 0.05)
-        t = 0.5 + 0.25 * (np.sin(2 * np.pi * along / period)
-                          + np.sin(2 * np.pi * across / (period * rng.uniform(0.7, 1.4))))
-        return a + t[..., None] * (b - a)
-    if family == "spots":
-        from PIL import Image, ImageDraw
-
-        canvas = Image.new("RGB", (size, size), tuple(int(v) for v in a))
-        draw = ImageDraw.Draw(canvas)
-        for _ in range(int(rng.integers(15, 60))):
-            cx, cy = rng.uniform(0, size, 2)
-            rx, ry = size * rng.uniform(0.005, 0.06, 2)
-            draw.ellipse((cx - rx, cy - ry, cx + rx, cy + ry),
-                         fill=tuple(int(v) for v in _colour(rng)))
-        return np.asarray(canvas, np.float32)
     if family == "marble":
         veins = np.abs(np.sin(2 * np.pi * (along * rng.uniform(2, 6)
                                            + 2.5 * _smooth_noise(rng, size, 4))))

@@ -385,7 +385,10 @@ def fit_cached(model, recipe: Recipe, feats: dict, y: dict[str, np.ndarray], n_c
     onehot = np.eye(n_classes, dtype=np.float32)
     has_val = "val" in feats
     y_train = np.tile(y["train"], recipe.augment_views + 1)
-    if recipe.views_per_epoch is not None and recipe.views_per_epoch < recipe.augment_views:
+    if recipe.mixup or (recipe.views_per_epoch is not None
+                        and recipe.views_per_epoch < recipe.augment_views):
+        # The draw of views (all of them when views_per_epoch = augment_views) and mixup
+        # happen per batch.
         epochs = _view_epochs(feats["train"], onehot[y_train], len(y["train"]), recipe, seed)
         data, steps = {"x": epochs}, epochs.num_batches
     else:

@@ -222,7 +222,7 @@ def test_every_background_family_is_a_repeatable_surface_and_training_never_sees
     assert not set(TRAIN_FAMILIES) & set(SHIFT_FAMILIES)
     for family in TRAIN_FAMILIES + SHIFT_FAMILIES:
         x = surface(family, np.random.default_rng(4), 48)
-        assert x.shape == (48, 48, 3) and x.dtype == np.float32, family
+        assert x.shape == (48, 48, 3) and np.issubdtype(x.dtype, np.floating), family
         assert x.min() >= 0.0 and x.max() <= 255.0, family
         np.testing.assert_array_equal(x, surface(family, np.random.default_rng(4), 48))
         if family != "solid":

@@ -235,6 +235,9 @@ def test_training_on_a_draw_of_views_is_deterministic(tmp_path, image_folder):
     mixed = train_and_save(image_folder, recipe.with_overrides(mixup=0.4),
                            tmp_path / "d.keras", weights="none")
     assert mixed["history"] != a["history"] and mixed["recipe"]["mixup"] == 0.4
+    every_view_mixed = train_and_save(image_folder, recipe.with_overrides(
+        views_per_epoch=3, mixup=0.4), tmp_path / "e.keras", weights="none")
+    assert every_view_mixed["history"] != full["history"]  # mixed with every view drawn too
 
 
 def test_mixup_blends_each_row_and_its_label_with_one_partner_and_weight():
