@@ -855,9 +855,14 @@ def _add_history(perf: dict, meta: dict) -> None:
     """The train/validation gap of the model's own training history, into ``perf``."""
     history = meta.get("history") or []
     if history and "val_accuracy" in history[-1]:
-        perf["train_val_gap"] = history[-1]["accuracy"] - history[-1]["val_accuracy"]
-        perf["train_accuracy_history"] = history[-1]["accuracy"]
-        perf["val_accuracy_history"] = history[-1]["val_accuracy"]
+        # A model of several members (model.ensemble) trained them one after another:
+        # the last epoch of each, averaged, not the last member's alone.
+        last = [r for k, r in enumerate(history) if str(r.get("stage", "")).startswith(
+            "member ") and (k + 1 == len(history) or history[k + 1].get("stage") != r["stage"])
+            ] or history[-1:]
+        perf["train_accuracy_history"] = float(np.mean([r["accuracy"] for r in last]))
+        perf["val_accuracy_history"] = float(np.mean([r["val_accuracy"] for r in last]))
+        perf["train_val_gap"] = perf["train_accuracy_history"] - perf["val_accuracy_history"]
     else:
         perf["train_val_gap"] = None
 

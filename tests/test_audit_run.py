@@ -231,3 +231,22 @@ def test_a_model_s_one_held_out_split_is_divided_into_calibration_and_evaluation
         name = {"test": "test", "val": "validation"}[held[0]]
         assert chosen == set(parts[held[0]]) and min(len(ev), len(cal)) >= 9
         assert not set(ev) & set(cal) and source.startswith(f"held-out {name} split")
+
+
+def test_the_train_validation_gap_of_several_members_averages_each_member_s_last_epoch():
+    from audit.runner import _add_history
+
+    def epochs(stage, accs, vals):
+        return [{"epoch": e + 1, "stage": stage, "accuracy": a, "val_accuracy": v}
+                for e, (a, v) in enumerate(zip(accs, vals))]
+
+    perf: dict = {}
+    _add_history(perf, {"history": epochs("member 0", [0.5, 0.9], [0.5, 0.8])
+                        + epochs("member 1", [0.6, 1.0], [0.6, 0.7])})
+    assert perf["train_accuracy_history"] == pytest.approx(0.95)
+    assert perf["val_accuracy_history"] == pytest.approx(0.75)
+    assert perf["train_val_gap"] == pytest.approx(0.2)
+    _add_history(perf, {"history": epochs("cached", [0.5, 0.9], [0.5, 0.8])})
+    assert perf["train_val_gap"] == pytest.approx(0.1)
+    _add_history(perf, {"history": [{"epoch": 1, "stage": "cached", "accuracy": 0.9}]})
+    assert perf["train_val_gap"] is None
