@@ -242,7 +242,7 @@ def _out_of_bounds(value, lo, hi, lo_open: bool, hi_open: bool) -> bool:
 
 def _check_types(value, default, where: str) -> None:
     """Each setting has its default's type (int for float allowed; bool never a number)."""
-    import math
+    from audit.metrics import finite_number
 
     if isinstance(default, dict):
         if not isinstance(value, dict):
@@ -259,8 +259,7 @@ def _check_types(value, default, where: str) -> None:
     elif isinstance(default, int):
         ok, kind = isinstance(value, int) and not isinstance(value, bool), "an integer"
     elif isinstance(default, float):
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool) \
-            and math.isfinite(value)
+        ok = finite_number(value)
         kind = "a finite number"
     elif isinstance(default, list):
         item = type(default[0]) if default else str

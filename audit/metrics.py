@@ -413,22 +413,29 @@ def format_metric(path: str, value) -> str:
     return format_value(value, metric.unit if metric else "1")
 
 
+def finite_number(value) -> bool:
+    """Whether ``value`` is an int or float (not a bool) that a float can hold, finitely."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an int beyond a float's range (JSON allows 10**400)
+        return False
+
+
 def type_problems(space: dict, limit: int = 1) -> list[str]:
     """Paths of the catalogue whose value in ``space`` is not a number (or null).
 
     ``space`` is :func:`audit.gate.metric_namespace` of a results.json. Every reader
     (gate, report, compare) may then do arithmetic on any catalogue metric present.
     """
-    import math
-
     problems: list[str] = []
 
     def walk(node, segments: list[str], where: str) -> None:
         if len(problems) >= limit:
             return
         if not segments:
-            ok = node is None or (isinstance(node, (int, float)) and not isinstance(node, bool)
-                                  and math.isfinite(node))
+            ok = node is None or finite_number(node)
             if not ok:
                 problems.append(f"{where} must be a number or null, not {str(node)[:40]!r}")
             return

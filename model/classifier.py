@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -222,17 +223,25 @@ def _features(forward, images, seed, views, progress, sensor=False, background=0
     # An image's object mask is the same in every view: found once, before the views.
     masks = [object_alpha(images[s : s + 64]) for s in range(0, len(images), 64)] \
         if background and views else None
-    out = []
-    for view in range(views + 1):
-        if view == 0:
-            out.append(run_batches(forward, images, 64, progress))
-            continue
-        out.extend(
-            run_batches(forward, augment_batch(images[start : start + 64], seed, view, b,
-                                               sensor=sensor, background=background,
-                                               masks=masks[b] if masks else None), 64,
-                        progress)
-            for b, start in enumerate(range(0, len(images), 64)))
+    jobs = [(view, b, start) for view in range(1, views + 1)
+            for b, start in enumerate(range(0, len(images), 64))]
+
+    def augmented(job):
+        view, b, start = job
+        return augment_batch(images[start : start + 64], seed, view, b, sensor=sensor,
+                             background=background, masks=masks[b] if masks else None)
+
+    out = [run_batches(forward, images, 64, progress)]
+    # The next batch is augmented (much of it single-threaded numpy) while this one runs
+    # through the network; every draw is keyed by (seed, view, batch), so the order of
+    # work cannot change a view.
+    with ThreadPoolExecutor(1) as pool:
+        pending = pool.submit(augmented, jobs[0]) if jobs else None
+        for k in range(len(jobs)):
+            batch = pending.result()
+            if k + 1 < len(jobs):
+                pending = pool.submit(augmented, jobs[k + 1])
+            out.append(run_batches(forward, batch, 64, progress))
     return concat_items(out)
 
 

@@ -218,3 +218,14 @@ def test_run_with_gate_stores_outcome(tmp_path, tiny_model_file, audited_results
     res = load_results(tmp_path / "o")
     assert res["gate"]["status"] == "fail"
     assert res["gate"]["rules"][0]["status"] == "fail"
+
+
+def test_a_metric_too_large_for_a_float_is_named_as_not_a_number():
+    from audit.metrics import finite_number, type_problems
+
+    res = _results()
+    res["checks"]["per_class"]["metal"]["support"] = 10 ** 400  # valid JSON, no float holds it
+    assert not finite_number(10 ** 400) and finite_number(10 ** 300) and not finite_number(True)
+    assert type_problems({"per_class": res["checks"]["per_class"]}) == [
+        "per_class.metal.support must be a number or null, not '1000000000000000000000000000000"
+        "000000000'"]
