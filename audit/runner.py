@@ -853,13 +853,17 @@ LABELLED_SECTIONS = ("performance", "per_class", "fairness", "slices", "robustne
 
 def _add_history(perf: dict, meta: dict) -> None:
     """The train/validation gap of the model's own training history, into ``perf``."""
-    history = meta.get("history") or []
-    if history and "val_accuracy" in history[-1]:
-        # A model of several members (model.ensemble) trained them one after another:
-        # the last epoch of each, averaged, not the last member's alone.
-        last = [r for k, r in enumerate(history) if str(r.get("stage", "")).startswith(
-            "member ") and (k + 1 == len(history) or history[k + 1].get("stage") != r["stage"])
-            ] or history[-1:]
+    from audit.metrics import finite_number
+
+    history = meta.get("history")
+    # A sidecar is user input: only epochs that carry both accuracies as numbers count.
+    epochs = [r for r in history if isinstance(r, dict) and finite_number(r.get("accuracy"))
+              and finite_number(r.get("val_accuracy"))] if isinstance(history, list) else []
+    members = {r["stage"]: r for r in epochs if str(r.get("stage", "")).startswith("member ")}
+    # A model of several members (model.ensemble) trained them one after another: the
+    # last epoch of each (the dict keeps each stage's last), averaged.
+    last = list(members.values()) or epochs[-1:]
+    if last:
         perf["train_accuracy_history"] = float(np.mean([r["accuracy"] for r in last]))
         perf["val_accuracy_history"] = float(np.mean([r["val_accuracy"] for r in last]))
         perf["train_val_gap"] = perf["train_accuracy_history"] - perf["val_accuracy_history"]

@@ -248,5 +248,8 @@ def test_the_train_validation_gap_of_several_members_averages_each_member_s_last
     assert perf["train_val_gap"] == pytest.approx(0.2)
     _add_history(perf, {"history": epochs("cached", [0.5, 0.9], [0.5, 0.8])})
     assert perf["train_val_gap"] == pytest.approx(0.1)
-    _add_history(perf, {"history": [{"epoch": 1, "stage": "cached", "accuracy": 0.9}]})
-    assert perf["train_val_gap"] is None
+    for hostile in ([{"epoch": 1, "stage": "cached", "accuracy": 0.9}], {"accuracy": 1},
+                    "history", [{"accuracy": "0.9", "val_accuracy": 0.8}, 3, None]):
+        perf = {}
+        _add_history(perf, {"history": hostile})
+        assert perf == {"train_val_gap": None}, hostile
