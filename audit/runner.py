@@ -14,7 +14,7 @@ import numpy as np
 
 from audit import __version__
 from audit.errors import ConfigError
-from audit.metrics import LABEL_FREE
+from audit.metrics import LABEL_FREE, finite_number
 from audit.progress import bar, say
 from audit.results import SCHEMA_VERSION
 
@@ -853,8 +853,6 @@ LABELLED_SECTIONS = ("performance", "per_class", "fairness", "slices", "robustne
 
 def _add_history(perf: dict, meta: dict) -> None:
     """The train/validation gap of the model's own training history, into ``perf``."""
-    from audit.metrics import finite_number
-
     history = meta.get("history")
     # A sidecar is user input: only epochs that carry both accuracies as numbers count.
     epochs = [r for r in history if isinstance(r, dict) and finite_number(r.get("accuracy"))

@@ -15,6 +15,7 @@ import dataclasses
 from dataclasses import dataclass, field
 
 from audit.errors import ConfigError
+from audit.metrics import finite_number
 
 #: Learning-rate schedules a recipe can name.
 LR_SCHEDULES = ("constant", "cosine")
@@ -135,7 +136,7 @@ class Recipe:
         if ema is not None and not (isinstance(ema, float) and 0.0 < ema < 1.0):
             raise ConfigError("ema_momentum must be a float between 0 and 1 (exclusive), or "
                               f"None. Received `ema_momentum={ema!r}`")
-        if not (isinstance(self.mixup, (int, float)) and self.mixup >= 0) or (
+        if not (finite_number(self.mixup) and self.mixup >= 0) or (
                 self.mixup and per is None):
             raise ConfigError("mixup must be a number >= 0, and 0 without views_per_epoch. "
                               f"Received `mixup={self.mixup!r}`, `views_per_epoch={per!r}`")
