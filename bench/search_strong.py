@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import os
 import time
 from pathlib import Path
 
@@ -46,7 +47,11 @@ def _save_cache(path: str, recipe, split_seed: int, feats: dict, merged: bool) -
     # The old key first, the new one last: a write cut short leaves no key that vouches
     # for a partial file.
     Path(path + ".key.npy").unlink(missing_ok=True)
-    np.savez(path, **arrays)
+    # Written aside and renamed: a second search reading the same cache meanwhile sees
+    # the old file or the new one, never half of one.
+    part = f"{path}.{os.getpid()}.part.npz"
+    np.savez(part, **arrays)
+    os.replace(part, path)
     np.save(path + ".key.npy", np.array(_feature_key(recipe, split_seed, merged)))
 
 
@@ -105,6 +110,10 @@ def main() -> None:
     p.add_argument("--epochs", type=int, nargs="+", default=[None])
     p.add_argument("--schedule", nargs="+", default=[None], help="lr_schedule values")
     p.add_argument("--mixup", type=float, nargs="+", default=[None], help="mixup values")
+    p.add_argument("--dropout", type=float, nargs="+", default=[None],
+                   help="dropout before the top's dense layer")
+    p.add_argument("--weight-decay", type=float, nargs="+", default=[None],
+                   help="AdamW's decoupled weight decay")
     p.add_argument("--merge-val", action="store_true",
                    help="train on the training and validation splits together, for --epochs "
                         "epochs (no validation, so no early stopping); the test split stays")
@@ -117,7 +126,7 @@ def main() -> None:
             "views_per_epoch": args.views_per_epoch,
             "early_stopping_patience": args.patience, "ema_momentum": args.ema,
             "epochs": args.epochs, "lr_schedule": args.schedule,
-            "mixup": args.mixup}
+            "mixup": args.mixup, "dropout": args.dropout, "weight_decay": args.weight_decay}
     base = for_backbone(get_recipe("strong"), args.backbone).with_overrides(
         augment_background=args.background, augment_views=args.views,
         finetune_from=args.finetune_from,

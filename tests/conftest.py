@@ -79,8 +79,7 @@ def image_folder(tmp_path: Path) -> Path:
     return make_folder(tmp_path / "data")
 
 
-TEST_RECIPE_CHANGES = dict(image_size=32, epochs=3, augment_views=1,
-                           early_stopping_patience=None)
+TEST_RECIPE_CHANGES = dict(image_size=32, epochs=3, augment_views=1)
 
 
 def tiny_recipe():
