@@ -49,10 +49,11 @@ def _save_cache(path: str, recipe, split_seed: int, feats: dict, merged: bool) -
     Path(path + ".key.npy").unlink(missing_ok=True)
     # Written aside and renamed: a second search reading the same cache meanwhile sees
     # the old file or the new one, never half of one.
-    part = f"{path}.{os.getpid()}.part.npz"
-    np.savez(part, **arrays)
-    os.replace(part, path)
-    np.save(path + ".key.npy", np.array(_feature_key(recipe, split_seed, merged)))
+    part = f"{path}.{os.getpid()}.part"
+    np.savez(part + ".npz", **arrays)
+    os.replace(part + ".npz", path)
+    np.save(part + ".npy", np.array(_feature_key(recipe, split_seed, merged)))
+    os.replace(part + ".npy", path + ".key.npy")
 
 
 def _load_cache(path: str, recipe, split_seed: int, merged: bool) -> dict | None:
