@@ -36,6 +36,14 @@ def item_keys(ids: Sequence[str]) -> np.ndarray:
                      for i in ids], dtype=np.uint64)
 
 
+def content_keys(sha256: Sequence[str], ids: Sequence[str]) -> np.ndarray:
+    """Item keys from what an item *is*, not how it was listed: the sha256 of its file's
+    bytes (the id only where no hash is known). A folder and a manifest of the same files,
+    with relative or absolute paths, so draw the same corruption noise, bootstrap weights
+    and calibration split."""
+    return item_keys([h or i for h, i in zip(sha256, ids)])
+
+
 def splitmix64(x: np.ndarray) -> np.ndarray:
     """The splitmix64 finaliser, element-wise on uint64 (a good 64-bit mixer)."""
     with np.errstate(over="ignore"):

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import difflib
 import importlib
 import logging
 import os
+import signal
 import sys
 
 from audit import __version__, status_codes
@@ -46,6 +48,35 @@ def _quiet_broken_pipe() -> int:
     return status_codes.SUCCESS
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP arrived: unwind like Ctrl-C (staging folders are removed), then
+    exit 128 + the signal's number."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _on_signal(signum: int, frame) -> None:
+    # Once: a second signal must not cut the clean-up of the first short.
+    for sig in (signal.SIGTERM, signal.SIGHUP, signal.SIGINT):
+        with contextlib.suppress(ValueError, OSError):
+            signal.signal(sig, signal.SIG_IGN)
+    if signum == signal.SIGINT:
+        raise KeyboardInterrupt
+    raise Terminated(signum)
+
+
+def _install_signal_handlers() -> None:
+    """SIGTERM and SIGHUP unwind like SIGINT; a signal the caller ignores (nohup, a
+    background job's SIGINT) stays ignored."""
+    for sig in (signal.SIGTERM, signal.SIGHUP, signal.SIGINT):
+        current = signal.getsignal(sig)
+        if current in (signal.SIG_DFL, signal.default_int_handler):
+            with contextlib.suppress(ValueError, OSError):  # not the main thread
+                signal.signal(sig, _on_signal)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv and not argv[0].startswith("-") and argv[0] not in COMMANDS:
@@ -68,8 +99,9 @@ def main(argv: list[str] | None = None) -> int:
         os.environ["WASTE_AUDIT_DEBUG"] = "1"
     logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING,
                         format="%(message)s")
-    module = importlib.import_module(COMMANDS[args.command].module)
+    _install_signal_handlers()
     try:
+        module = importlib.import_module(COMMANDS[args.command].module)
         code = int(module.run(args))
         sys.stdout.flush()
         return code
@@ -79,12 +111,19 @@ def main(argv: list[str] | None = None) -> int:
         return status_codes.INPUT_ERROR
     except BrokenPipeError:
         return _quiet_broken_pipe()
+    except Terminated as exc:
+        name = signal.Signals(exc.signum).name
+        print(f"audit: terminated by {name}; nothing half-written was left behind",
+              file=sys.stderr)
+        return 128 + exc.signum
     except KeyboardInterrupt:
         print("audit: operation cancelled by user", file=sys.stderr)
         return status_codes.INTERRUPTED
     except Exception as exc:
-        if args.debug:
-            raise
+        if args.debug:  # the traceback, but still the crash's own exit code (never 1)
+            import traceback
+
+            traceback.print_exc()
         print(f"audit: internal error (a bug in waste-audit): {type(exc).__name__}: "
               f"{_one_line(str(exc))[:200]}. Please report it with the output of "
               f"`audit --debug {args.command} ...`", file=sys.stderr)

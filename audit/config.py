@@ -336,3 +336,29 @@ def validate_config(config: dict) -> dict:
 
         check_mode(config["model"]["preprocessing"])
     return config
+
+
+#: Settings that only act when another one is on: (what turns them on, test, keys).
+_DEPENDENT = (
+    ("[sim] layout = \"custom\"", lambda c: c["sim"]["layout"] == "custom", ("sim", "custom")),
+    ("[run] runner = \"beam\"", lambda c: c["run"]["runner"] == "beam",
+     ("run", "beam_options")),
+    ("[drift] reference (--reference)", lambda c: bool(c["drift"]["reference"]),
+     ("drift", "permutations"), ("drift", "max_items"), ("drift", "alpha")),
+    ("[fairness] groups", lambda c: bool(c["fairness"]["groups"]),
+     ("fairness", "min_group_items"), ("fairness", "min_cell_items")),
+)
+
+
+def unused_settings(config: dict) -> list[str]:
+    """Warnings for settings changed from their defaults that this audit never reads
+    (e.g. ``[sim.custom]`` with the seed layout): a typo or a forgotten switch."""
+    out = []
+    for what, active, *keys in _DEPENDENT:
+        if active(config):
+            continue
+        changed = [".".join(k) for k in keys if _at(config, k) != _at(DEFAULTS, k)]
+        if changed:
+            out.append(f"{', '.join(changed)} {'is' if len(changed) == 1 else 'are'} set but "
+                       f"not used: only read with {what}")
+    return out

@@ -31,7 +31,14 @@ import operator
 from pathlib import Path
 
 from audit.errors import ConfigError
-from audit.metrics import LABEL_FREE, SECTION_ABSENT, check_metric_path, format_value, lookup
+from audit.metrics import (
+    LABEL_FREE,
+    SECTION_ABSENT,
+    check_metric_path,
+    finite_number,
+    format_value,
+    lookup,
+)
 
 DEFAULT_RULES = Path(__file__).parent / "rules" / "default.toml"
 
@@ -136,8 +143,9 @@ def _check_rule(rule: dict, where: str) -> dict:
             raise ConfigError(f"{where}: mode must be absolute or relative. "
                               f"Received `mode={mode!r}`")
         limit = rule.get("max_drop", rule.get("max_rise"))
-        if not isinstance(limit, (int, float)) or limit < 0:
-            raise ConfigError(f"{where}: max_drop/max_rise must be a number >= 0")
+        if not finite_number(limit) or limit < 0:
+            raise ConfigError(f"{where}: max_drop/max_rise must be a finite number >= 0. "
+                              f"Received `{limit!r}`")
         kind = "drop" if "max_drop" in rule else "rise"
         name = rule.get("name") or f"{rule['metric']} {kind} <= {limit} ({mode}) vs baseline"
         return {"kind": "change", "name": name, "metric": rule["metric"], "direction": kind,
@@ -145,8 +153,9 @@ def _check_rule(rule: dict, where: str) -> dict:
     op = rule.get("op")
     if op not in OPERATORS:
         raise ConfigError(f"{where}: op must be one of {list(OPERATORS)}. Received `op={op!r}`")
-    if not isinstance(rule.get("value"), (int, float)) or isinstance(rule.get("value"), bool):
-        raise ConfigError(f"{where}: value must be a number")
+    if not finite_number(rule.get("value")):
+        raise ConfigError(f"{where}: value must be a finite number (nan and inf make a rule "
+                          f"that always or never holds). Received `value={rule.get('value')!r}`")
     name = rule.get("name") or f"{rule['metric']} {op} {rule['value']}"
     return {"kind": "absolute", "name": name, "metric": rule["metric"], "op": op,
             "limit": rule["value"], "severity": severity}

@@ -147,10 +147,81 @@ def load_table(results: dict, base: str | Path, *, verify: bool = True):
                                f"{results['items_table']['sha256'][:12]} results.json records",
                                "the table was changed or replaced; re-run the audit")
     try:
-        return pd.read_parquet(path)
+        check_table_schema(path, results)
+        frame = pd.read_parquet(path)
+    except ResultsError:
+        raise
     except Exception as exc:  # pyarrow raises several types for a damaged file
         raise ResultsError(f"{path}: not a readable Parquet file ({str(exc)[:100]})",
                            "re-run the audit to regenerate it") from None
+    check_table_values(frame, results, path)
+    return frame
+
+
+#: Columns every reader needs, and the Arrow type of every column the audit writes
+#: (prefixed families by their prefix).
+REQUIRED_COLUMNS = ("id", "item_id", "split", "true", "pred")
+_COLUMN_TYPES = {"id": "int64", "item_id": "string", "path": "string", "sha256": "string",
+                 "split": "string", "true": "string", "pred": "string",
+                 "confidence": "double", "confidence_calibrated": "double",
+                 "confidence_review": "double", "proba": "list<element: double>",
+                 "logits": "list<element: float>", "engine": "string", "features": "binary",
+                 "ood_score": "double", "pred_deployed": "string"}
+_PREFIX_TYPES = {"corrupted.": "string", "prop.": "double", "meta.": "string"}
+SPLITS = ("eval", "calibration", "ood", "reference")
+
+
+def _expected_type(column: str) -> str | None:
+    if column in _COLUMN_TYPES:
+        return _COLUMN_TYPES[column]
+    return next((t for p, t in _PREFIX_TYPES.items() if column.startswith(p)), None)
+
+
+def _written_by(results: dict) -> str:
+    tool = results.get("tool") or {}
+    return (f"written by waste-audit {tool.get('version', '?')} at "
+            f"{results.get('created_at', '?')}")
+
+
+def check_table_schema(path: Path, results: dict) -> None:
+    """The table's columns and their types against what results.json records and what
+    readers need, before any row is read (ResultsError naming the column)."""
+    import pyarrow.parquet as pq
+
+    schema = pq.read_schema(path)
+    types = {f.name: str(f.type).replace("large_", "") for f in schema}
+    recorded = (results.get("items_table") or {}).get("columns") or []
+    hint = "the table was altered; re-run the audit to regenerate it"
+    for column in [*REQUIRED_COLUMNS, *recorded]:
+        if column not in types:
+            raise ResultsError(f"{path}: column {column!r} is missing (the table was "
+                               f"{_written_by(results)})", hint)
+    for column, typ in types.items():
+        want = _expected_type(column)
+        if want is not None and typ != want and typ != "null":
+            raise ResultsError(f"{path}: column {column!r} holds {typ}, not {want} (the table "
+                               f"was {_written_by(results)})", hint)
+
+
+def check_table_values(frame, results: dict, path: Path | str) -> None:
+    """Class and split names in the table are the model's (a reader indexes by them)."""
+    classes = set((results.get("model") or {}).get("classes") or [])
+    hint = "the table was altered; re-run the audit to regenerate it"
+    bad_split = set(frame["split"].dropna().unique()) - set(SPLITS)
+    if bad_split or frame["split"].isna().any():
+        shown = sorted(map(str, bad_split))[:3] or [None]
+        raise ResultsError(f"{path}: column 'split' holds {shown}, not one of {list(SPLITS)}",
+                           hint)
+    for column in frame.columns:
+        if column in ("true", "pred", "pred_deployed") or column.startswith("corrupted."):
+            names = set(frame[column].dropna().unique())
+            if not names <= classes:
+                extra = sorted(map(str, names - classes))[:3]
+                raise ResultsError(f"{path}: column {column!r} holds {extra}, which are not "
+                                   f"the model's classes {sorted(classes)}", hint)
+    ids = frame["id"]
+    if ids.isna().any() or ids.duplicated().any():
+        raise ResultsError(f"{path}: column 'id' has missing or repeated row numbers", hint)
 
 
 def _frame_of_items(items: list[dict], ood_items: list[dict], results: dict):

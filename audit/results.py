@@ -18,7 +18,7 @@ import numpy as np
 from audit.errors import ResultsError
 from audit.files import atomic_write_json
 
-SCHEMA_VERSION = "2.1"
+SCHEMA_VERSION = "2.2"
 #: Major versions every reader accepts (1.x inlines its items; 2.x has items.parquet).
 READABLE_MAJORS = ("1", "2")
 SCHEMA_PATH = Path(__file__).parent / "schema" / "results.schema.json"
@@ -29,10 +29,29 @@ def schema() -> dict:
     return json.loads(SCHEMA_PATH.read_text(encoding="utf-8"))
 
 
+#: Longest text kept in results.json: a user's value (a manifest cell, a label, a path) is
+#: cut beyond it, with a marker and a hash, so one input cannot grow every reader's work.
+MAX_TEXT = 4096
+
+
+def cut_text(text: str, limit: int = MAX_TEXT) -> str:
+    """``text`` itself, or its start, its length and a short hash (distinct values stay
+    distinct) when it is longer than ``limit``."""
+    if len(text) <= limit:
+        return text
+    import hashlib
+
+    digest = hashlib.sha256(text.encode("utf-8", "surrogatepass")).hexdigest()[:8]
+    return f"{text[:max(limit - 32, 8)]}…[{len(text)} chars, sha256 {digest}]"
+
+
 def to_jsonable(obj):
-    """Numpy scalars and arrays to plain Python; NaN and inf to None."""
+    """Numpy scalars and arrays to plain Python; NaN and inf to None; text bounded
+    (:data:`MAX_TEXT`)."""
+    if isinstance(obj, str):
+        return cut_text(obj)
     if isinstance(obj, dict):
-        return {str(k): to_jsonable(v) for k, v in obj.items()}
+        return {cut_text(str(k)): to_jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
         return [to_jsonable(v) for v in obj]
     if isinstance(obj, np.ndarray):

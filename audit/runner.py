@@ -91,8 +91,10 @@ def choose_items(data, meta: dict, calibration_fraction: float, seed: int
     divided by ``calibration_fraction``). Otherwise the labelled items are split, stratified;
     unlabelled items (manifest rows without a label) are all evaluation items.
     """
+    from audit.accumulators import content_keys
     from model.data import stratified_split
 
+    keys = content_keys(data.sha256 or [""] * len(data.paths), data.paths)
     split = (meta.get("data") or {}).get("split") or {}
     if meta.get("data", {}).get("fingerprint") == data.fingerprint and split.get("paths"):
         where = {p: i for i, p in enumerate(data.paths)}
@@ -105,12 +107,14 @@ def choose_items(data, meta: dict, calibration_fraction: float, seed: int
         # a test split): divided, as a folder the model never saw would be.
         part, name = (test, "test") if len(test) else (val, "validation")
         cal, ev = stratified_split(data.labels[part], (calibration_fraction,
-                                                       1 - calibration_fraction), seed)
+                                                       1 - calibration_fraction), seed,
+                                   keys[part])
         return part[ev], part[cal], (f"held-out {name} split of the model's training data, "
                                      "stratified into calibration and evaluation parts")
     labelled = np.flatnonzero(data.labels >= 0)
     cal, ev = stratified_split(data.labels[labelled],
-                               (calibration_fraction, 1 - calibration_fraction), seed)
+                               (calibration_fraction, 1 - calibration_fraction), seed,
+                               keys[labelled])
     ev = np.sort(np.concatenate([labelled[ev], np.flatnonzero(data.labels < 0)]))
     what = "manifest" if data.manifest else "whole data folder"
     return ev, labelled[cal], f"{what}, stratified into calibration and evaluation parts"
@@ -190,6 +194,7 @@ class Prepared:
     features: dict = field(default_factory=dict)  # how the feature-space scores were fitted
     reference: object | None = None  # audit.reference.ReferenceSample of [drift] reference
     label_free: bool = False  # no evaluation item has a label
+    unreadable: set = field(default_factory=set)  # listed, then failed to decode
 
 
 def _load_source(config: dict, classes: list[str] | None, files: dict):
@@ -200,6 +205,36 @@ def _load_source(config: dict, classes: list[str] | None, files: dict):
         return read_manifest(config["data"]["manifest"], classes=classes,
                              skip_bad=files["skip_bad"], max_pixels=files["max_pixels"])
     return scan_items(config["data"]["eval"], classes=classes, **files)
+
+
+@dataclass
+class Listed:
+    """The audit's files, listed, header-checked and hashed before any model is loaded."""
+
+    classes: list[str]
+    data: object  # model.data.Dataset without pixels
+    cal_folder: object | None
+    ood: object | None
+
+
+def list_items(config: dict, *, quiet: bool = False) -> Listed:
+    """List and check every input file against the model's classes (read from its
+    sidecar, else the data's), with no TensorFlow: a bad file, an unknown class folder or
+    an unlabelled manifest with nothing to compare it with is refused in this step."""
+    from model.items import scan_items, scan_unlabelled
+    from model.store import peek_classes
+
+    classes = peek_classes(config["model"]["path"]) or _source_classes(config)
+    files = file_options(config)
+    say("listing and checking the input files", quiet)
+    data = _load_source(config, classes, files)
+    if len(data.labels) and not np.any(data.labels >= 0):
+        _label_free_inputs(config, data.manifest or data.root)
+    cal_dir = config["data"]["calibration"]
+    cal_folder = scan_items(cal_dir, classes=classes, **files) \
+        if cal_dir and cal_dir != "split" else None
+    ood = scan_unlabelled(config["data"]["ood"], **files) if config["data"]["ood"] else None
+    return Listed(classes, data, cal_folder, ood)
 
 
 def _source_classes(config: dict) -> list[str]:
@@ -270,7 +305,7 @@ def _calibration_engine(clf, config: dict, cal_set, plan, advance, warnings: lis
         except (ConfigError, DataError):
             raise  # the data's fault, not the engine's
         except Exception as exc:  # the interpreter (and NaN outputs) raise many types
-            engine = lite_failed(engine, exc)
+            engine = lite_failed(engine, exc, lite)
         else:
             t = time.perf_counter()
             engine = confirm_engine(engine, lite, pixels, outputs, plan.batch_size,
@@ -280,6 +315,7 @@ def _calibration_engine(clf, config: dict, cal_set, plan, advance, warnings: lis
                 parts = None
     if engine.record.get("fallback"):
         warnings.append(f"forward engine: {engine.record['fallback']}; using keras")
+        say(f"warning: {warnings[-1]}")  # shown even with --quiet: the audit runs slower
     plan.engine = engine.name
     if parts is None:
         parts, pixels, _ = _score_calibration(cal_set, plan, engine, clf.path, advance)
@@ -299,10 +335,12 @@ def _load_deployed(config: dict, clf, check_images: np.ndarray):
     return dep, _engine_for(dep, config, check_images)
 
 
-def prepare(config: dict, out_dir: Path, *, quiet: bool = False, advance=None) -> Prepared:
+def prepare(config: dict, out_dir: Path, *, quiet: bool = False, advance=None,
+            listed: Listed | None = None) -> Prepared:
     """Load the model, list and check the items, exclude leaked ones, pick the engine
     and score the calibration split (kept: it is bounded, and temperature fitting
-    needs its logits)."""
+    needs its logits). ``listed`` (:func:`list_items`) is reused when its classes are
+    the loaded model's."""
     from audit.checks.calibration import calibration_not_fitted, fit_calibration
     from audit.reference import load_reference
     from audit.stages import Plan, Scored
@@ -325,7 +363,9 @@ def prepare(config: dict, out_dir: Path, *, quiet: bool = False, advance=None) -
                           preprocessing=config["model"]["preprocessing"])
     warnings: list[str] = list(clf.assumptions)
     files = file_options(config)
-    data = _load_source(config, clf.classes, files)
+    if listed is not None and listed.classes != clf.classes:
+        listed = None  # a model trained by --recipe, or a sidecar that changed meanwhile
+    data = listed.data if listed is not None else _load_source(config, clf.classes, files)
     warnings += bad_file_warnings(data.bad)
     _check_groups(config, data)
     eval_idx, cal_idx, source = choose_items(
@@ -335,7 +375,8 @@ def prepare(config: dict, out_dir: Path, *, quiet: bool = False, advance=None) -
     if cal_dir and cal_dir != "split":
         from model.items import scan_items
 
-        cal_folder = scan_items(cal_dir, classes=clf.classes, **files)
+        cal_folder = listed.cal_folder if listed is not None else \
+            scan_items(cal_dir, classes=clf.classes, **files)
         if source.startswith("held-out"):
             eval_idx = np.sort(np.concatenate([eval_idx, cal_idx]))
             source = "held-out items of the model's training data; calibration folder given"
@@ -354,8 +395,9 @@ def prepare(config: dict, out_dir: Path, *, quiet: bool = False, advance=None) -
         _label_free_inputs(config, data.manifest or data.root)
     _check_sizes(len(eval_idx) if label_free else n_labelled, len(cal_set.paths),
                  bool((leakage.get("counts") or {}).get("excluded")), source, label_free)
-    ood_data = scan_unlabelled(config["data"]["ood"], **files) if config["data"]["ood"] \
-        else None
+    ood_data = (listed.ood if listed is not None else scan_unlabelled(config["data"]["ood"],
+                                                                       **files)) \
+        if config["data"]["ood"] else None
     reference = load_reference(config["drift"]["reference"], {"skip_bad": True},
                                clf.classes) if config["drift"]["reference"] else None
     timings["load_s"] = time.perf_counter() - t0
@@ -367,6 +409,7 @@ def prepare(config: dict, out_dir: Path, *, quiet: bool = False, advance=None) -
                 severities=list(config["robustness"]["severities"]), seed=seed,
                 batch_size=bs, n_resamples=int(config["fairness"]["bootstrap"]),
                 calibration={}, group_columns=list(config["fairness"]["groups"]),
+                min_group_items=int(config["fairness"]["min_group_items"]),
                 skip_bad=files["skip_bad"], max_pixels=files["max_pixels"])
     engine, parts, check_images, engine_s = _calibration_engine(
         clf, config, cal_set, plan, advance, warnings,
@@ -378,7 +421,11 @@ def prepare(config: dict, out_dir: Path, *, quiet: bool = False, advance=None) -
     timings["engine_s"] = engine_s
     k = len(clf.classes)
     parts = parts or [Scored.empty(k)]
-    warnings += bad_file_warnings([b for p in parts for b in p.bad])
+    cal_bad = [b for p in parts for b in p.bad]
+    warnings += bad_file_warnings(cal_bad)
+    # Decoded badly: listed among the bad files of the set they came from (subsets share
+    # their parent's list), so each item is counted exactly once.
+    cal_set.bad.extend(cal_bad)
     cal_set = cal_set.subset(np.concatenate([p.positions for p in parts]))
     cal_logits = np.concatenate([p.logits for p in parts])
     cal_cfg = config["calibration"]
@@ -408,7 +455,8 @@ def prepare(config: dict, out_dir: Path, *, quiet: bool = False, advance=None) -
                     cal_proba=np.concatenate([p.proba for p in parts]),
                     cal_phash=np.concatenate([p.phash for p in parts]), warnings=warnings,
                     timings=timings, cal_features=cal_features, features=features,
-                    reference=sample, label_free=label_free)
+                    reference=sample, label_free=label_free,
+                    unreadable={b.path for b in cal_bad})
 
 
 #: Why feature-space checks may not run.
@@ -448,11 +496,18 @@ def fit_feature_ood(config: dict, features: np.ndarray | None, labels: np.ndarra
         warnings.append(f"[ood] score = {score!r} needs penultimate features, but {reason}; "
                         "the OOD review rule uses max-softmax (msp)")
         score = "msp"
-    cal = {"msp": lambda: msp_score(softmax(cal_logits, calibration["review_temperature"])),
-           "energy": lambda: neg_energy_score(cal_logits),
-           "mahalanobis": lambda: feature_ood.mahalanobis_cross_scores(
-               features, labels, n_classes, seed=int(config["seed"])),
-           "knn": lambda: feature_ood.knn_score(params, features, leave_one_out=True)}[score]()
+    scorers = {"msp": lambda: msp_score(softmax(cal_logits, calibration["review_temperature"])),
+               "energy": lambda: neg_energy_score(cal_logits),
+               "mahalanobis": lambda: feature_ood.mahalanobis_cross_scores(
+                   features, labels, n_classes, seed=int(config["seed"])),
+               "knn": lambda: feature_ood.knn_score(params, features, leave_one_out=True)}
+    try:
+        cal = scorers[score]()
+    except ValueError as exc:  # a cross-fitting fold with too few distinct items
+        warnings.append(f"[ood] score = {score!r} could not be scored out of sample on the "
+                        f"calibration split ({exc}); the OOD review rule uses max-softmax (msp)")
+        score = "msp"
+        cal = scorers[score]()
     rule = {"score": score, "threshold": feature_ood.review_threshold(cal, float(cfg["coverage"])),
             "coverage": float(cfg["coverage"]), "fitted_on": fitted_on} if len(cal) else None
     record = {"status": "not_run", "reason": reason} if params is None else {
@@ -596,7 +651,8 @@ def accumulate_stream(data, positions: np.ndarray, plan, engine, *, source: str,
     return acc, side
 
 
-def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict:
+def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False,
+              listed: Listed | None = None) -> dict:
     """Run every check; write items.parquet and thumbnails into ``out_dir``; return the
     results dict (not yet written).
 
@@ -621,7 +677,7 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False) -> dict
     out_dir.mkdir(parents=True, exist_ok=True)
     names = config["robustness"]["corruptions"]
     severities = config["robustness"]["severities"]
-    prep = prepare(config, out_dir, quiet=quiet)
+    prep = prepare(config, out_dir, quiet=quiet, listed=listed)
     n_eval = len(prep.eval_idx)
     n_ood = len(prep.ood_data.paths) if prep.ood_data else 0
     total = n_eval * (1 + len(names) * len(severities)) + n_ood
@@ -773,7 +829,7 @@ def _saliency(prep: Prepared, out_dir: Path, frame, worst_ids: list[str],
     no gradients to read."""
     import pandas as pd
 
-    from audit.accumulators import item_keys
+    from audit.accumulators import content_keys
     from audit.checks import saliency
     from model.items import decode_batch
     from reports.assets import jpeg
@@ -788,7 +844,8 @@ def _saliency(prep: Prepared, out_dir: Path, frame, worst_ids: list[str],
         warnings.append("Grad-CAM not run: the model has no convolutional (4-D) layer")
         return None
     frame = frame[(frame["split"] == "eval") & frame["true"].notna()]
-    frame = frame.assign(key=item_keys(frame["item_id"].astype(str).tolist()))
+    frame = frame.assign(key=content_keys(frame["sha256"].fillna("").astype(str).tolist(),
+                                          frame["item_id"].astype(str).tolist()))
     picked = frame[frame["item_id"].isin(worst_ids)].assign(kind="error")
     correct = frame[frame["true"] == frame["pred"]].sort_values("key")
     picked = [picked] + [g.head(SALIENCY_CORRECT_PER_CLASS).assign(kind="correct")
@@ -899,10 +956,12 @@ def finish(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict, *,
         checks["ood"]["features"] = prep.features
     warnings = prep.warnings + bad_file_warnings(side.bad)
     prep.data.bad.extend(side.bad)  # decoded badly mid-stream: listed with the others
+    prep.unreadable |= {b.path for b in side.bad}
     leakage = _leakage_with_near(prep, side)
     checks["leakage"] = leakage
     checks["deployment"] = _deployment(prep, side) if prep.deployed is not None else None
-    frame = load_table({"items_table": table}, out_dir)  # read once, for drift and Grad-CAM
+    # Read once, for drift and Grad-CAM.
+    frame = load_table({"items_table": table, "model": {"classes": clf.classes}}, out_dir)
     checks["drift"] = _drift(prep, frame)
     unlabelled = int(np.sum(np.array(side.labels) < 0))
     prep.timings["checks_s"] = time.perf_counter() - t2
@@ -942,13 +1001,15 @@ def finish(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict, *,
                               if k != "split"} or None,
         },
         "data": {
-            "eval": {**data.describe(), "source": prep.source,
+            "eval": {**data.describe(prep.unreadable), "source": prep.source,
+                     "accounting": _accounting(prep, data.describe(prep.unreadable),
+                                               len(side.ids)),
                      "n_eval": int(len(side.ids) - unlabelled),
                      "n_unlabelled_eval": unlabelled, "label_free": prep.label_free,
                      "unlabelled_predicted": acc.unlabelled_counts(),
                      "n_calibration": int(len(prep.cal_set.paths))},
-            "calibration": prep.cal_folder.describe() if prep.cal_folder is not None
-            else None,
+            "calibration": prep.cal_folder.describe(prep.unreadable)
+            if prep.cal_folder is not None else None,
             "ood": prep.ood_data.describe() if prep.ood_data is not None else None,
         },
         "libraries": library_versions(),
@@ -960,6 +1021,19 @@ def finish(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict, *,
         "gate": None,
         "sim": None,
     }
+
+
+def _accounting(prep: Prepared, described: dict, n_streamed: int) -> dict:
+    """Where every listed item of the evaluation source went; the parts sum to ``listed``."""
+    n_cal = len(prep.cal_set.paths) if prep.cal_folder is None else 0
+    counts = prep.leakage.get("counts") or {}
+    excluded = int(counts.get("excluded") or 0)
+    if prep.cal_folder is not None and excluded:  # those of the calibration folder are its own
+        excluded = int(counts.get("exact_train_eval") or 0)
+    readable = described["n_items"]
+    return {"listed": readable + described["n_bad_files"], "bad": described["n_bad_files"],
+            "excluded_leakage": excluded, "evaluated": n_streamed, "calibration": n_cal,
+            "not_selected": readable - n_streamed - n_cal - excluded}
 
 
 def _leakage_with_near(prep: Prepared, side: StreamSide) -> dict:

@@ -31,6 +31,8 @@ class Plan:
     n_resamples: int
     calibration: dict  # audit.checks.calibration.fit_calibration(...)
     group_columns: list[str] = field(default_factory=list)
+    #: A group's bootstrap starts once it has this many items (smaller ones are unscored).
+    min_group_items: int = 0
     skip_bad: bool = False
     max_pixels: int = 89_478_485
     engine: str = "keras"
@@ -216,20 +218,20 @@ def score_batch(data, positions: np.ndarray, plan: Plan, engine, *, source: str,
 
     ``decoded`` is :func:`decode_stage`'s result when a decode-ahead thread already
     read the files; else the batch is decoded here."""
-    from audit.accumulators import item_keys
+    from audit.accumulators import content_keys
 
     if decoded is None:
         decoded = decode_stage(data, positions, plan, properties=corrupt, pool=decode_pool)
     pixels = decoded.pixels
     positions = positions[decoded.ok]
     ids = [data.paths[i] for i in positions]
-    keys = item_keys(ids)
+    sha256 = [data.sha256[i] for i in positions] if data.sha256 else [""] * len(ids)
+    keys = content_keys(sha256, ids)
     raw, features, corrupted = predict_batch(engine, pixels, keys, plan, corrupt=corrupt)
     logits, proba = as_logits(raw, engine.has_logits, source)
     advance(len(pixels) * (1 + len(_corruption_jobs(plan)) * corrupt))
     scored = Scored(
-        positions=positions, ids=ids, keys=keys, paths=ids,
-        sha256=[data.sha256[i] for i in positions] if data.sha256 else [""] * len(ids),
+        positions=positions, ids=ids, keys=keys, paths=ids, sha256=sha256,
         labels=data.labels[positions], meta={c: [v[i] for i in positions]
                                              for c, v in data.meta.items()},
         pixels=pixels, logits=logits, proba=proba, phash=decoded.phash, bad=decoded.bad,
@@ -262,7 +264,8 @@ class AuditAccumulator:
         self.calibration = EvalCalibration(plan.calibration, k)
         self.robustness = CorruptionCounts(k, plan.corruptions, plan.severities)
         self.slices = SliceCounts()
-        self.groups = GroupCounts(plan.group_columns, k, plan.n_resamples, plan.seed)
+        self.groups = GroupCounts(plan.group_columns, k, plan.n_resamples, plan.seed,
+                                  promote_at=plan.min_group_items)
         self.ood = OODCounts(plan.calibration["reject_threshold"], plan.features, plan.ood_rule)
         self.worst = TopK(N_WORST)
         self.unlabelled = np.zeros(k, np.int64)

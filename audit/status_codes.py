@@ -9,3 +9,5 @@ INPUT_ERROR = 2
 UNKNOWN_ERROR = 3
 #: Interrupted by the user (Ctrl-C).
 INTERRUPTED = 130
+#: Terminated by SIGTERM (128 + 15; SIGHUP gives 129), after removing what it had staged.
+TERMINATED = 143

@@ -125,10 +125,16 @@ class Dataset:
         """Where item ``k`` is read from."""
         return self.locations[k] if self.locations else str(Path(self.root, self.paths[k]))
 
-    def describe(self) -> dict:
-        """A JSON-ready summary: root, fingerprint, counts, bad and ignored files."""
+    def describe(self, unreadable: set[str] | None = None) -> dict:
+        """A JSON-ready summary: root, fingerprint, counts, bad and ignored files.
+
+        ``unreadable``: listed items that failed to decode later (they are among ``bad``):
+        not counted in ``n_items`` or the class counts, so every item counts once."""
         from audit.checks.fairness import imbalance_ratio
 
+        if unreadable:
+            keep = [i for i, p in enumerate(self.paths) if p not in unreadable]
+            return self.subset(np.array(keep, np.int64)).describe()
         counts = self.class_counts
         return {
             "root": self.root,
@@ -454,7 +460,8 @@ def load_unlabelled(root: str | os.PathLike, image_size: int, *, skip_bad: bool 
 
 
 def stratified_split(
-    labels: np.ndarray, fractions: tuple[float, ...], seed: int
+    labels: np.ndarray, fractions: tuple[float, ...], seed: int,
+    keys: np.ndarray | None = None,
 ) -> list[np.ndarray]:
     """Split item indices into parts with the same class mix, deterministically.
 
@@ -466,6 +473,10 @@ def stratified_split(
         Share of items per part, e.g. ``(0.7, 0.15, 0.15)``; must sum to 1.
     seed : int
         The same seed and labels always give the same parts.
+    keys : ndarray of shape (n_items,), uint64, optional
+        Item keys (:func:`audit.accumulators.content_keys`): each class is put in key
+        order before it is shuffled, so the parts do not depend on the order the items
+        were listed in (a folder and a manifest of the same files split alike).
 
     Returns
     -------
@@ -483,6 +494,8 @@ def stratified_split(
     labels = np.asarray(labels)
     for c in np.unique(labels):
         members = np.flatnonzero(labels == c)
+        if keys is not None:
+            members = members[np.argsort(np.asarray(keys)[members], kind="stable")]
         members = members[rng.permutation(len(members))]
         exact = np.array(fractions) * len(members)
         sizes = np.floor(exact).astype(int)

@@ -437,16 +437,30 @@ def confirm_engine(keras_engine: Engine, lite: Engine, check_images: np.ndarray,
         keras_engine.record.update(agreement=agreement, fallback=(
             f"LiteRT disagreed with Keras on the calibration items ({agreement['argmax_equal']}"
             f" of {agreement['n']} same class, largest difference "
-            f"{agreement['max_abs_diff']:.2g} > {tolerance:g})"))
+            f"{agreement['max_abs_diff']:.2g} > {tolerance:g})" + discard_cached(lite)))
         return keras_engine
     lite.record["agreement"] = agreement
     return lite
 
 
-def lite_failed(keras_engine: Engine, exc: Exception) -> Engine:
+def discard_cached(lite: Engine) -> str:
+    """Remove the cached flatbuffer of an engine that failed its check (a damaged or
+    substituted cache file must not be used again, nor block the next conversion);
+    what was done, for the fallback message."""
+    name = lite.record.get("flatbuffer")
+    if not name:
+        return ""
+    path = cache_dir() / name
+    for p in (path, path.with_suffix(".sha256")):
+        p.unlink(missing_ok=True)
+    return f"; its cached flatbuffer {path} was removed (converted afresh next time)"
+
+
+def lite_failed(keras_engine: Engine, exc: Exception, lite: Engine | None = None) -> Engine:
     """``keras_engine``, recording that LiteRT raised ``exc`` on the check items."""
     keras_engine.record["fallback"] = (f"LiteRT failed on the calibration items "
-                                       f"({type(exc).__name__}: {str(exc)[:120]})")
+                                       f"({type(exc).__name__}: {str(exc)[:120]})"
+                                       + (discard_cached(lite) if lite is not None else ""))
     return keras_engine
 
 
@@ -463,5 +477,5 @@ def choose_engine(clf, requested: str, check_images: np.ndarray, batch_size: int
     try:
         candidate = run_batches(lite.forward, check_images, batch_size)
     except Exception as exc:  # the interpreter raises many unrelated types
-        return lite_failed(primary, exc)
+        return lite_failed(primary, exc, lite)
     return confirm_engine(primary, lite, check_images, candidate, batch_size, tolerance)

@@ -43,12 +43,30 @@ from model.data import (
 MANIFEST_FORMATS = {".csv": "csv", ".jsonl": "jsonl", ".ndjson": "jsonl", ".json": "jsonl",
                     ".parquet": "parquet"}
 RESERVED = ("path", "label", "id")
+#: Files header-checked per round of the listing's thread pool.
+_CHECK_CHUNK = 256
 #: Larger files are bad files (no image an audit reads comes near it).
 MAX_FILE_BYTES = 512 * 2**20
 
 
 def is_uri(location: str) -> bool:
-    return "://" in location and not location.startswith("file://")
+    """A remote location (read through fsspec); ``file://`` URIs are local files."""
+    return "://" in location and not location.startswith("file:")
+
+
+def local_path(written: str, base: Path) -> str:
+    """Where a manifest's local path points: a ``file://`` URI decoded (percent escapes,
+    an optional ``localhost`` host), a relative path joined to the manifest's folder."""
+    if written.startswith("file:"):
+        from urllib.parse import unquote, urlparse
+        from urllib.request import url2pathname
+
+        parsed = urlparse(written)
+        if parsed.netloc not in ("", "localhost"):
+            raise DataError(f"{written}: a file:// URI on another host ({parsed.netloc})",
+                            "use a local path, or mount the share and list its local path")
+        return url2pathname(unquote(parsed.path))
+    return str(Path(written) if Path(written).is_absolute() else base / written)
 
 
 def read_bytes(location: str) -> bytes:
@@ -65,8 +83,8 @@ def read_bytes(location: str) -> bytes:
         except (OSError, ValueError, ImportError) as exc:
             raise DataError(f"{location}: cannot be read ({str(exc)[:120]})",
                             _BAD_FILE_HINT) from None
-    if location.startswith("file://"):
-        location = location[len("file://"):]
+    if location.startswith("file:"):
+        location = local_path(location, Path("."))
     path = Path(location)
     try:
         st = path.stat()
@@ -122,8 +140,12 @@ def _check_all(jobs: list[tuple[str, str]], skip_bad: bool, workers: int, max_pi
                 raise
             return BadFile(name, exc.message.split(": ", 1)[-1])
 
+    out = []
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        out = list(pool.map(one, jobs))
+        # In chunks: without skip_bad the first bad file stops the listing at once, not
+        # after every other file of a large folder was read.
+        for start in range(0, len(jobs), _CHECK_CHUNK):
+            out += pool.map(one, jobs[start:start + _CHECK_CHUNK])
     return ([None if isinstance(h, BadFile) else h for h in out],
             [h for h in out if isinstance(h, BadFile)])
 
@@ -248,9 +270,12 @@ def read_manifest(manifest: str | os.PathLike, *, classes: list[str] | None = No
         written = _text(record["path"])
         name = f"{path.name} row {row}" + (f" ({written})" if written else "")
         location = written or ""
-        if written and not is_uri(written):
-            location = str(Path(written) if Path(written).is_absolute() else base / written)
         label = _text(record.get("label"))
+        try:
+            if written and not is_uri(written):
+                location = local_path(written, base)
+        except DataError as exc:
+            problems[name] = exc.message
         if not written:
             problems[name] = "empty path"
         elif location in seen:

@@ -251,9 +251,18 @@ def fetch_model(path: str | os.PathLike) -> Path:
     return local
 
 
+_HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+
+
 def check_model_file(path: str | os.PathLike) -> Path:
-    """A model path that exists, is readable and has a known suffix (no TensorFlow needed)."""
+    """A model path that exists, is readable, has a known suffix and holds what that suffix
+    promises (a Keras zip with its config, an HDF5 file, a TFLite flatbuffer): all read
+    from the file's first and last bytes, with no TensorFlow, so a text file named
+    ``.keras`` is refused in milliseconds."""
     path = fetch_model(path)
+    if path.is_dir():
+        raise ModelError(f"--model {path} is a folder, not a model file",
+                         "pass the model file itself (.keras, .h5 or .tflite)")
     if not path.is_file():
         raise ModelError(f"model file {path} does not exist",
                          "train one with `audit train` or pass the right --model path")
@@ -263,7 +272,57 @@ def check_model_file(path: str | os.PathLike) -> Path:
     if not os.access(path, os.R_OK):
         raise ModelError(f"model file {path} is not readable (permission denied)",
                          "check its permissions")
+    _check_format(path)
     return path
+
+
+def _check_format(path: Path) -> None:
+    """The file's content matches its suffix (ModelError naming what it is instead)."""
+    import zipfile
+
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(8)
+    except OSError as exc:
+        raise ModelError(f"model file {path} cannot be read ({exc.strerror})",
+                         "check the path and its permissions") from None
+    if path.suffix == ".keras":
+        why = None
+        try:
+            with zipfile.ZipFile(path) as zf:
+                if "config.json" not in zf.namelist():
+                    why = "a zip archive without the config.json a Keras 3 model holds"
+        except (zipfile.BadZipFile, OSError, ValueError, EOFError):
+            why = ("an empty file" if not head else "truncated or not a zip archive"
+                   if head.startswith(b"PK") else "not a zip archive")
+        if why:
+            raise ModelError(f"{path}: not a Keras model file ({why})",
+                             "pass a model saved by Keras 3 with model.save('m.keras'), "
+                             "or re-save it")
+    elif path.suffix in (".h5", ".hdf5") and head != _HDF5_SIGNATURE:
+        raise ModelError(f"{path}: not an HDF5 model file (no HDF5 signature)",
+                         "pass a legacy model saved with model.save('m.h5')")
+    elif path.suffix == ".tflite":
+        with open(path, "rb") as fh:
+            first = fh.read(8)
+        if len(first) < 8 or first[4:8] != b"TFL3":
+            raise ModelError(f"{path}: not a TFLite flatbuffer (no TFL3 identifier)",
+                             "export it with `audit export MODEL --tflite OUT`")
+
+
+def peek_classes(path: str | os.PathLike) -> list[str] | None:
+    """The model's classes from its sidecar, checked against the file's sha256, without
+    TensorFlow; None when there is no sidecar (the data's classes are assumed)."""
+    path = check_model_file(path)
+    meta = read_metadata(path)
+    if not meta:
+        return None
+    if meta.get("model_sha256") != sha256_file(path):
+        raise ModelError(
+            f"{path}: file does not match its metadata {metadata_path(path).name} "
+            "(sha256 differs; the model was replaced after training)",
+            "delete the stale .json sidecar or restore the original model file")
+    return list(meta["classes"])
 
 
 def _check_meta(meta: dict, side: Path) -> None:

@@ -2,23 +2,30 @@
 
 Layout of an archive folder::
 
-    DIR/chain.jsonl                     append-only log, one line per archived audit
+    DIR/chain.jsonl                     append-only log: one line per archived audit,
+                                        approval, revocation and signers change
     DIR/000042-<UTC time>-<model sha8>/ results.json, report.html, assets/, entry.json,
-                                        manifest.json
-    DIR/approved.json                   the approved baseline (entry, time, user)
-    DIR/index.html                      regenerated after every change
+                                        manifest.json (and attestation.intoto.json)
+    DIR/allowed_signers                 who may approve (a copy of the log's latest
+                                        signers record; :mod:`reports.approvals`)
+    DIR/index.html                      derived: regenerated after every change, or by
+                                        ``audit archive index``; never trusted
     DIR/.lock                           the cross-process lock of appends
 
 What the chain proves. Each entry's ``manifest.json`` holds the sha256 of every
-file in the entry (entry.json's summary included). Line ``seq`` of the log
-holds the entry's name, the sha256 of its manifest and
-``link = sha256(seq, entry, manifest sha256, previous link)``. :meth:`verify`
-recomputes every file hash and every link, so it finds an edited, added or
-missing file in any entry, an entry removed, re-ordered or added outside the
-tool, and a log cut short or edited. Nothing ever rewrites an earlier line.
+file in the entry (entry.json's summary included). Every line of the log holds
+``v = 2``, its ``seq``, its ``kind`` and its fields, ``previous`` (the line
+before's link) and ``link = sha256`` of the line's canonical JSON without the
+link: every field is covered. :meth:`verify` recomputes every file hash and every
+link, so it finds an edited, added or missing file in any entry, an entry
+removed, re-ordered or added outside the tool, and a log cut short or edited.
+Nothing ever rewrites an earlier line. Lines of the format before (no ``v``;
+their link covered seq, entry, manifest and previous only) are accepted only
+before the first v2 line, so a line cannot be downgraded to dodge the wider link.
 Someone who can rewrite every file *and* the whole log consistently is not
 caught from inside the archive: compare the head link that ``verify`` prints
-with one written down elsewhere (``verify --head HASH``).
+with one written down elsewhere (``verify --head HASH``), and keep the
+allowed_signers file outside the archive too (``--allowed-signers``).
 
 Crash safety. An append holds the lock for all of it: pick the next sequence
 number, write the entry under ``.tmp-<entry>`` and fsync it, append the log
@@ -33,10 +40,10 @@ verified the old way; the first append converts them, keeping their history.
 
 from __future__ import annotations
 
-import getpass
 import hashlib
 import json
 import os
+import re
 import shutil
 import signal
 from pathlib import Path
@@ -50,10 +57,15 @@ _MANIFEST = "manifest.json"
 _LOG = "chain.jsonl"
 _LEGACY_CHAIN = "chain.json"
 _TMP = ".tmp-"
+#: An entry's attestation (``audit run --sign``), covered by its manifest.
+ATTESTATION = "attestation.intoto.json"
 GENESIS = "0" * 64
+LOG_VERSION = 2
 #: Test hook: SIGKILL the process at this step of an append (see the tests).
 CRASH_ENV = "WASTE_AUDIT_ARCHIVE_CRASH_AT"
 STEPS = ("entry_written", "log_appended", "renamed")
+KINDS = ("entry", "approval", "revocation", "signers")
+_HEX64 = re.compile(r"^[0-9a-f]{64}$")
 
 
 class ArchiveError(AuditError):
@@ -74,9 +86,43 @@ def _fsync_dir(path: Path) -> None:
 
 
 def link_hash(seq: int, entry: str, manifest_sha256: str, previous: str) -> str:
-    """The chain link of one log line."""
+    """The chain link of a line of the format before v2 (four fields covered)."""
     text = f"{seq}\n{entry}\n{manifest_sha256}\n{previous}"
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def canonical(record: dict, *drop: str) -> bytes:
+    """The bytes a link (and a signature) covers: sorted, compact JSON without ``drop``."""
+    return json.dumps({k: v for k, v in record.items() if k not in drop}, sort_keys=True,
+                      separators=(",", ":"), ensure_ascii=False).encode("utf-8")
+
+
+def record_link(record: dict) -> str:
+    """The link of a v2 line: the sha256 of every field but the link itself."""
+    return hashlib.sha256(canonical(record, "link")).hexdigest()
+
+
+def _line_problem(rec) -> str | None:
+    """Why a parsed log line is not a well-formed line (types included), or None."""
+    if not isinstance(rec, dict):
+        return "not a JSON object"
+    for key, kind in (("seq", int), ("previous", str), ("link", str)):
+        if not isinstance(rec.get(key), kind) or isinstance(rec.get(key), bool):
+            return f"field {key!r} is missing or not a{'n integer' if kind is int else ' string'}"
+    for key in ("previous", "link"):
+        if not _HEX64.match(rec[key]):
+            return f"field {key!r} is not a sha256"
+    kind = rec.get("kind", "entry")
+    if "v" in rec and (rec["v"] != LOG_VERSION or kind not in KINDS):
+        return f"unknown version {rec.get('v')!r} or kind {kind!r}"
+    if kind in ("entry", "approval", "revocation") and (
+            not isinstance(rec.get("entry"), str) or not rec["entry"]
+            or "/" in rec["entry"] or rec["entry"].startswith(".")):
+        return "field 'entry' is missing or not an entry name"
+    if kind in ("entry", "approval") and (not isinstance(rec.get("manifest_sha256"), str) \
+                or not _HEX64.match(rec["manifest_sha256"])):
+        return "field 'manifest_sha256' is not a sha256"
+    return None
 
 
 def _file_hashes(folder: Path) -> dict[str, str]:
@@ -97,11 +143,12 @@ class Archive:
     def log_path(self) -> Path:
         return self.root / _LOG
 
-    def log(self) -> tuple[list[dict], list[str]]:
-        """The log's complete lines, and problems reading it.
+    def records(self) -> tuple[list[dict], list[str]]:
+        """Every well-formed line of the log, and problems reading it.
 
         A last line without its newline is an append that was interrupted before
-        its fsync returned: ignored (the archive is as before it).
+        its fsync returned: ignored (the archive is as before it). A line that is not
+        JSON, or whose fields have the wrong types, is a problem, and left out.
         """
         if not self.log_path.is_file():
             return [], []
@@ -114,13 +161,20 @@ class Archive:
         for n, chunk in enumerate(chunks[:-1], start=1):  # the last chunk has no newline
             try:
                 rec = json.loads(chunk.decode("utf-8"))
-                if not isinstance(rec, dict) or not {"seq", "entry", "manifest_sha256",
-                                                     "previous", "link"} <= set(rec):
-                    raise ValueError("fields missing")
-                lines.append(rec)
-            except (ValueError, UnicodeDecodeError) as exc:
-                problems.append(f"{_LOG} line {n} is not a valid log line ({exc})")
+            except (ValueError, UnicodeDecodeError, RecursionError) as exc:
+                problems.append(f"{_LOG} line {n} is not a valid log line ({str(exc)[:80]})")
+                continue
+            why = _line_problem(rec)
+            if why:
+                problems.append(f"{_LOG} line {n} is not a valid log line ({why})")
+                continue
+            lines.append(rec)
         return lines, problems
+
+    def log(self) -> tuple[list[dict], list[str]]:
+        """The entry lines of the log (archived audits), and problems reading it."""
+        lines, problems = self.records()
+        return [r for r in lines if r.get("kind", "entry") == "entry"], problems
 
     def is_legacy(self) -> bool:
         """An archive of the format before the log (chain.json), not yet converted."""
@@ -148,7 +202,8 @@ class Archive:
                 if self._folder(rec["entry"]).is_dir()]
 
     def entry(self, name: str) -> Path:
-        """The entry called ``name`` (a unique prefix is enough; 'latest' works)."""
+        """The entry called ``name``: its full name, a unique prefix, its sequence number
+        (``2`` for ``000002-...``) or 'latest'."""
         entries = self.entries()
         if name == "latest" and entries:
             return entries[-1]
@@ -158,6 +213,9 @@ class Archive:
 
         matches = [p for p in entries if plain(p) == name] or [
             p for p in entries if plain(p).startswith(name)]
+        if not matches and name.isdigit():
+            matches = [p for p in entries if plain(p).split("-", 1)[0].lstrip("0")
+                       == name.lstrip("0")]
         if len(matches) != 1:
             names = ", ".join(plain(p) for p in entries[-5:]) or "none"
             raise ArchiveError(f"no single archive entry {name!r} in {self.root} "
@@ -168,25 +226,9 @@ class Archive:
         entries = self.entries()
         return entries[-1] if entries else None
 
-    def approved_record(self) -> dict | None:
-        path = self.root / "approved.json"
-        if not path.is_file():
-            return None
-        try:
-            rec = json.loads(path.read_text(encoding="utf-8"))
-            return rec if isinstance(rec, dict) and isinstance(rec.get("entry"), str) else None
-        except (OSError, ValueError):
-            return None
-
-    def approved(self) -> Path | None:
-        """The approved baseline entry, or None (none approved, or it no longer exists)."""
-        rec = self.approved_record()
-        if rec is None:
-            return None
-        try:
-            return self.entry(rec["entry"])
-        except ArchiveError:
-            return None
+    def entry_record(self, name: str) -> dict | None:
+        """The log line that archived entry ``name``."""
+        return next((r for r in self.log()[0] if r["entry"] == name), None)
 
     @staticmethod
     def summary(entry: Path) -> dict | None:
@@ -204,61 +246,91 @@ class Archive:
         self.root.mkdir(parents=True, exist_ok=True)
         return FileLock(str(self.root / ".lock"), timeout=300)
 
-    def add(self, audit_dir: str | Path, results: dict) -> Path:
-        """Copy an audit folder (results.json, its item table, report.html, assets/) in as a
-        new entry."""
+    def locked(self, what: str):
+        """The archive's lock, with one-line errors for a lock held too long or a folder
+        that is not writable."""
+        import contextlib
+
         from filelock import Timeout
 
+        @contextlib.contextmanager
+        def held():
+            try:
+                with self._lock():
+                    yield
+            except Timeout:
+                raise ArchiveError(f"archive {self.root} is locked by another audit ({what})",
+                                   f"wait, or remove {self.root / '.lock'} if no audit runs") \
+                    from None
+            except PermissionError as exc:
+                raise ArchiveError(f"archive {self.root} is not writable ({exc.strerror}: "
+                                   f"{exc.filename})", "pass a writable --archive folder") \
+                    from None
+
+        return held()
+
+    def add(self, audit_dir: str | Path, results: dict) -> Path:
+        """Copy an audit folder (results.json, its item table, report.html, assets/, the
+        attestation) in as a new entry."""
         audit_dir = Path(audit_dir)
-        try:
-            with self._lock():
-                notes = self._prepare()
-                lines, problems = self.log()
-                logged = {rec["entry"] for rec in lines}
-                unlogged = [p.name for p in self.root.iterdir() if p.is_dir()
-                            and not p.name.startswith(".") and p.name not in logged]
-                if unlogged and not problems:
-                    problems = [f"entry folder {unlogged[0]} is not in {_LOG} (the log was "
-                                "deleted or cut short, or the folder added by hand)"]
-                if problems:
-                    raise ArchiveError(f"archive {self.root}: {problems[0]}",
-                                       "run `audit archive verify` and restore the log")
-                seq = lines[-1]["seq"] + 1 if lines else 1
-                previous = lines[-1]["link"] if lines else GENESIS
-                stamp = results["created_at"].replace(":", "").replace("-", "")
-                name = f"{seq:06d}-{stamp}-{results['model']['sha256'][:8]}"
-                tmp = self.root / f"{_TMP}{name}"
-                try:
-                    manifest_sha = self._write_entry(tmp, audit_dir, results, seq, name)
-                except BaseException:
-                    shutil.rmtree(tmp, ignore_errors=True)
-                    raise
-                _crash_point("entry_written")
-                self._append({"seq": seq, "entry": name, "manifest_sha256": manifest_sha,
-                              "previous": previous,
-                              "link": link_hash(seq, name, manifest_sha, previous),
-                              "archived_at": utc_now()})
-                _crash_point("log_appended")
-                os.rename(tmp, self.root / name)
-                _fsync_dir(self.root)
-                _crash_point("renamed")
-                self.write_index()
-        except Timeout:
-            raise ArchiveError(f"archive {self.root} is locked by another audit",
-                               f"wait, or remove {self.root / '.lock'} if no audit runs") from None
-        except PermissionError as exc:
-            raise ArchiveError(f"archive {self.root} is not writable ({exc.strerror}: "
-                               f"{exc.filename})", "pass a writable --archive folder") from None
+        with self.locked("append"):
+            notes = self._prepare()
+            lines, problems = self.records()
+            logged = {rec["entry"] for rec in lines if rec.get("kind", "entry") == "entry"}
+            unlogged = [p.name for p in self.root.iterdir() if p.is_dir()
+                        and not p.name.startswith(".") and p.name not in logged]
+            if unlogged and not problems:
+                problems = [f"entry folder {unlogged[0]} is not in {_LOG} (the log was "
+                            "deleted or cut short, or the folder added by hand)"]
+            if problems:
+                raise ArchiveError(f"archive {self.root}: {problems[0]}",
+                                   "run `audit archive verify` and restore the log")
+            seq, previous = self._next(lines)
+            stamp = results["created_at"].replace(":", "").replace("-", "")
+            name = f"{seq:06d}-{stamp}-{results['model']['sha256'][:8]}"
+            tmp = self.root / f"{_TMP}{name}"
+            try:
+                manifest_sha = self._write_entry(tmp, audit_dir, results, seq, name)
+            except BaseException:
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise
+            _crash_point("entry_written")
+            self.append({"kind": "entry", "entry": name, "manifest_sha256": manifest_sha,
+                         "archived_at": utc_now()}, lines)
+            _crash_point("log_appended")
+            os.rename(tmp, self.root / name)
+            _fsync_dir(self.root)
+            _crash_point("renamed")
+            self.write_index()
         for note in notes:
             print(note)
         return self.root / name
+
+    @staticmethod
+    def _next(lines: list[dict]) -> tuple[int, str]:
+        return (lines[-1]["seq"] + 1, lines[-1]["link"]) if lines else (1, GENESIS)
+
+    def append(self, fields: dict, lines: list[dict] | None = None,
+               sign=None) -> dict:
+        """Append a v2 line holding ``fields`` (under the lock, which the caller holds).
+
+        ``sign(message) -> signature`` signs the line's canonical JSON without its link
+        and signature (so the signature covers the previous link too)."""
+        lines = self.records()[0] if lines is None else lines
+        seq, previous = self._next(lines)
+        record = {"v": LOG_VERSION, "seq": seq, **fields, "previous": previous}
+        if sign is not None:
+            record["signature"] = sign(canonical(record, "link", "signature"))
+        record["link"] = record_link(record)
+        self._append(record)
+        return record
 
     def _write_entry(self, tmp: Path, audit_dir: Path, results: dict, seq: int,
                      name: str) -> str:
         """Fill ``tmp`` with the entry and its manifest, all fsynced; the manifest's sha256."""
         tmp.mkdir()
         table = (results.get("items_table") or {}).get("file")
-        for item in ("results.json", "report.html", *([table] if table else [])):
+        for item in ("results.json", "report.html", ATTESTATION, *([table] if table else [])):
             if (audit_dir / item).is_file():
                 shutil.copy2(audit_dir / item, tmp / item)
         if (audit_dir / "assets").is_dir():
@@ -280,7 +352,7 @@ class Archive:
         return sha256_file(folder / _MANIFEST)
 
     def _append(self, record: dict) -> None:
-        line = (json.dumps(record, sort_keys=True) + "\n").encode("utf-8")
+        line = (json.dumps(record, sort_keys=True, ensure_ascii=False) + "\n").encode("utf-8")
         fd = os.open(self.log_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
         try:
             os.write(fd, line)
@@ -309,7 +381,7 @@ class Archive:
                 os.rename(p, self.root / name)  # logged, then killed before the rename
             elif p.is_dir():
                 shutil.rmtree(p, ignore_errors=True)  # killed before its log line
-        for p in self.root.glob(".*.tmp"):  # atomic writes (index, approval) cut short
+        for p in self.root.glob(".*.tmp"):  # atomic writes (index, signers) cut short
             if p.is_file():
                 p.unlink(missing_ok=True)
         if self._legacy():
@@ -322,77 +394,78 @@ class Archive:
             raise ArchiveError(f"archive {self.root} (old format) cannot be converted: "
                                f"{problems[0]}", "restore it from a backup or start a new "
                                "archive folder")
-        previous = GENESIS
         entries = self.entries()
-        for seq, folder in enumerate(entries, start=1):
+        lines: list[dict] = []
+        for folder in entries:
             manifest_sha = self._seal(folder)
-            link = link_hash(seq, folder.name, manifest_sha, previous)
-            self._append({"seq": seq, "entry": folder.name, "manifest_sha256": manifest_sha,
-                          "previous": previous, "link": link, "archived_at": utc_now(),
-                          "converted_from": _LEGACY_CHAIN})
-            previous = link
+            lines.append(self.append({"kind": "entry", "entry": folder.name,
+                                      "manifest_sha256": manifest_sha,
+                                      "archived_at": utc_now(),
+                                      "converted_from": _LEGACY_CHAIN}, lines))
         os.replace(self.root / _LEGACY_CHAIN, self.root / f".{_LEGACY_CHAIN}.converted")
         return (f"archive {self.root}: converted {len(entries)} entries from chain.json to "
                 f"the append-only log {_LOG} (history kept)")
 
-    def approve(self, name: str) -> dict:
-        """Mark an entry as the approved baseline (time and user recorded)."""
-        with self._lock():
-            entry = self.entry(name)
-            record = {"entry": entry.name.removeprefix(_TMP), "approved_at": utc_now(),
-                      "approved_by": os.environ.get("USER") or os.environ.get("LOGNAME")
-                      or _user(),
-                      "results_sha256": sha256_file(entry / "results.json")}
-            atomic_write_json(self.root / "approved.json", record)
-            self.write_index()
-        return record
-
     # -- checking ------------------------------------------------------------------
     def head(self) -> str | None:
-        lines, _ = self.log()
+        lines, _ = self.records()
         return lines[-1]["link"] if lines else None
 
-    def verify(self, head: str | None = None) -> list[str]:
-        """Problems found (empty when the archive is intact).
+    def verify(self, head: str | None = None, allowed_signers: str | None = None
+               ) -> list[str]:
+        """Problems found (empty when the archive is intact): the entries and their files,
+        the log's links, and every approval, revocation and signers change
+        (:mod:`reports.approvals`).
 
         ``head`` is a link written down earlier: the archive must still extend it.
+        ``allowed_signers`` is a file kept outside the archive; it wins over the log's.
         """
+        from reports.approvals import approval_problems
+
         if not self.root.is_dir():
             return [f"archive folder {self.root} does not exist"]
         problems = self._verify_legacy() if self._legacy() else self._verify_log(head)
-        rec = self.approved_record()
-        if (self.root / "approved.json").is_file() and rec is None:
-            problems.append("approved.json is damaged")
-        elif rec is not None:
-            try:
-                entry = self.entry(rec["entry"])
-                if rec.get("results_sha256") != _sha_or_none(entry / "results.json"):
-                    problems.append(f"approved entry {rec['entry']}: results.json differs from "
-                                    "the one approved")
-            except ArchiveError:
-                problems.append(f"approved.json names entry {rec['entry']!r}, which is not in "
-                                "the archive")
-        return problems
+        return problems + approval_problems(self, allowed_signers)
+
+    def notes(self) -> list[str]:
+        """What verify does not cover, said plainly."""
+        out = [f"index.html is derived (regenerated from the entries by `audit archive index "
+               f"{self.root}`) and not verified"]
+        lines, _ = self.records()
+        old = sum("v" not in r for r in lines)
+        if old:
+            out.append(f"{old} log line(s) of the format before v2: their link covers seq, "
+                       "entry, manifest and previous link, not archived_at")
+        return out
 
     def _verify_log(self, head: str | None) -> list[str]:
-        lines, problems = self.log()
-        previous, links = GENESIS, set()
+        lines, problems = self.records()
+        previous, links, seen_v2 = GENESIS, set(), False
         for n, rec in enumerate(lines, start=1):
-            name = rec["entry"]
+            name = rec.get("entry") or rec.get("kind")
             if rec["seq"] != n:
                 problems.append(f"{_LOG} line {n}: sequence number {rec['seq']} (lines were "
                                 "removed, re-ordered or added)")
             if rec["previous"] != previous:
                 problems.append(f"{_LOG} line {n} ({name}): does not link to the line before "
                                 "it (a line was removed, re-ordered or inserted)")
-            if rec["link"] != link_hash(rec["seq"], name, rec["manifest_sha256"],
-                                        rec["previous"]):
+            if "v" in rec:
+                seen_v2 = True
+                expected = record_link(rec)
+            else:
+                expected = link_hash(rec["seq"], rec["entry"], rec["manifest_sha256"],
+                                     rec["previous"])
+                if seen_v2:
+                    problems.append(f"{_LOG} line {n} ({name}): a line of the older format "
+                                    "after v2 lines (a line was rewritten)")
+            if rec["link"] != expected:
                 problems.append(f"{_LOG} line {n} ({name}): link hash does not match its "
                                 "fields (the line was edited)")
             previous = rec["link"]
             links.add(rec["link"])
-            problems += [f"{name}: {p}" for p in self._verify_entry(name, rec)]
-        logged = {rec["entry"] for rec in lines}
+            if rec.get("kind", "entry") == "entry":
+                problems += [f"{name}: {p}" for p in self._verify_entry(rec["entry"], rec)]
+        logged = {rec["entry"] for rec in lines if rec.get("kind", "entry") == "entry"}
         for p in sorted(self.root.iterdir()):
             if p.is_dir() and not p.name.startswith(".") and p.name not in logged:
                 problems.append(f"{p.name}: entry folder not in {_LOG} (added outside the tool, "
@@ -401,6 +474,18 @@ class Archive:
             problems.append(f"head {head[:16]}… is not in {_LOG}: the log was rewritten or "
                             "cut short since that head was written down")
         return problems
+
+    def manifest_files(self, name: str) -> dict[str, str] | None:
+        """An entry's manifest (file -> sha256) when it matches the log, else None."""
+        rec = self.entry_record(name)
+        folder = self._folder(name)
+        try:
+            if rec is None or sha256_file(folder / _MANIFEST) != rec["manifest_sha256"]:
+                return None
+            files = json.loads((folder / _MANIFEST).read_text(encoding="utf-8"))["files"]
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+        return files if isinstance(files, dict) else None
 
     def _verify_entry(self, name: str, rec: dict) -> list[str]:
         folder = self._folder(name)
@@ -413,6 +498,9 @@ class Archive:
             return ["manifest.json was edited (sha256 differs from the log)"]
         try:
             files = json.loads(manifest.read_text(encoding="utf-8"))["files"]
+            if not isinstance(files, dict) or not all(
+                    isinstance(k, str) and isinstance(v, str) for k, v in files.items()):
+                raise TypeError("files")
         except (OSError, ValueError, KeyError, TypeError):
             return ["manifest.json is unreadable"]
         problems = []
@@ -462,18 +550,22 @@ class Archive:
             problems.append("chain.json is unreadable")
         return problems
 
-    def write_index(self) -> Path:
-        """Regenerate index.html: every entry with its headline numbers and trends."""
+    def write_index(self, allowed_signers: str | None = None) -> Path:
+        """Regenerate index.html (derived, never trusted): every entry with its headline
+        numbers and trends, and which one is the approved baseline."""
+        from reports.approvals import approval_state
         from reports.index import render_index
 
         rows = []
-        approved = (self.approved_record() or {}).get("entry")
+        state = approval_state(self, allowed_signers)
+        approved = state.entry if state.valid else None
         for e in self.entries():
             name = e.name.removeprefix(_TMP)
             summary = self.summary(e)
             needed = ("created_at", "model", "model_sha256", "data_fingerprint", "worst_class")
             damaged = summary is None or not all(isinstance(summary.get(k), str) for k in needed)
             rows.append({"entry": name, "approved": name == approved,
+                         "approved_by": state.approved_by if name == approved else None,
                          "has_report": (e / "report.html").is_file(), "damaged": damaged,
                          **({} if damaged else summary)})
         return atomic_write_text(self.root / "index.html", render_index(rows, str(self.root)))
@@ -484,13 +576,6 @@ def _sha_or_none(path: Path) -> str | None:
         return sha256_file(path)
     except OSError:
         return None
-
-
-def _user() -> str:
-    try:
-        return getpass.getuser()
-    except (KeyError, OSError):
-        return "unknown"
 
 
 def summarise(results: dict) -> dict:
@@ -513,4 +598,11 @@ def summarise(results: dict) -> dict:
         "energy_per_pick_j": (sim.get("summary") or {}).get("energy_per_pick_j"),
         "verdict": gate.get("status"),
         "verdict_enforced": gate.get("enforced", bool(gate)),
+        "config_sha256": config_hash(results.get("config")),
     }
+
+
+def config_hash(config) -> str | None:
+    from reports.attestation import config_sha256
+
+    return config_sha256(config) if isinstance(config, dict) else None

@@ -8,13 +8,29 @@ from pathlib import Path
 
 from audit.files import atomic_write_text
 
+#: Bidirectional controls (embeddings, overrides, isolates, marks): in a user's text (a
+#: manifest cell, a file name) they would reorder what the page shows around them.
+_BIDI = dict.fromkeys([0x061C, 0x200E, 0x200F, *range(0x202A, 0x202F),
+                       *range(0x2066, 0x206A)])
+
+
+def strip_bidi(value):
+    """Every text the templates print, without bidirectional control characters (a
+    trusted ``|safe`` fragment stays trusted)."""
+    if not isinstance(value, str):
+        return value
+    from markupsafe import Markup
+
+    clean = value.translate(_BIDI)
+    return Markup(clean) if isinstance(value, Markup) else clean
+
 
 def _environment():
     from jinja2 import Environment, PackageLoader, StrictUndefined, select_autoescape
 
     return Environment(loader=PackageLoader("reports", "templates"),
                        autoescape=select_autoescape(enabled_extensions=("jinja2", "html")),
-                       undefined=StrictUndefined)
+                       undefined=StrictUndefined, finalize=strip_bidi)
 
 
 def asset_loader(results_dir: Path):

@@ -85,7 +85,7 @@ def _item_record(item: dict, bin_name: str, cycle: dict, layout: Layout, mass: f
                 "pred": item["pred"],
                 "bin": bin_name, "misrouted": known and bin_name not in (item["true"], REVIEW),
                 "seed_proxy_energy": seed_proxy_energy(bx, by), "failed": not cycle["reached"],
-                "mass_kg": float(mass)})
+                "mass_kg": float(mass), "sha256": item.get("sha256") or ""})
     return rec
 
 
@@ -96,11 +96,12 @@ def _robot(cell: Cell, wall_s: float) -> dict:
 
 def stream_draws(items: list[dict], order, seed: int, vary: bool):
     """Per item in replay order: the item, its mass (kg) and pick offset (m)."""
-    from audit.accumulators import item_keys
+    from audit.accumulators import content_keys
     from sim.variation import draws
 
     seq = [items[int(k)] for k in (range(len(items)) if order is None else order)]
-    keys = item_keys([str(i.get("path", i["id"])) for i in seq])
+    keys = content_keys([i.get("sha256") or "" for i in seq],
+                        [str(i.get("path", i["id"])) for i in seq])
     # An unlabelled item's mass is drawn for the class it was predicted as.
     mass, offsets = draws(keys, [i["true"] or i["pred"] for i in seq], seed, vary)
     return seq, keys, mass, offsets

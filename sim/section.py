@@ -123,14 +123,15 @@ def _variation_record(vary: bool) -> dict:
 def _bootstrap(moves: list[dict], seed: int, mask: np.ndarray | None = None) -> dict:
     """95 % Poisson-bootstrap intervals of energy per pick, cycle time and picks per
     minute over the items (``mask``: a subset, e.g. one class)."""
-    from audit.accumulators import item_keys, poisson_weights
+    from audit.accumulators import content_keys, poisson_weights
 
     idx = np.arange(len(moves)) if mask is None else np.flatnonzero(mask)
     if len(idx) < 2:
         return {}
     e = np.array([moves[i]["energy_j"] for i in idx])
     t = np.array([moves[i]["duration_s"] for i in idx])
-    keys = item_keys([str(moves[i]["item_id"]) for i in idx])
+    keys = content_keys([moves[i].get("sha256") or "" for i in idx],
+                        [str(moves[i]["item_id"]) for i in idx])
     se, st, sw = (np.zeros(SIM_RESAMPLES) for _ in range(3))
     for start in range(0, len(idx), 4096):  # bounded memory for long streams
         w = poisson_weights(keys[start:start + 4096], seed, SIM_RESAMPLES).astype(float)

@@ -79,6 +79,23 @@ def image_folder(tmp_path: Path) -> Path:
     return make_folder(tmp_path / "data")
 
 
+def make_key(folder: Path, name: str, passphrase: str | None = None) -> tuple[Path, str]:
+    """A fresh OpenSSH ed25519 private key file, and its allowed_signers line."""
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    key = Ed25519PrivateKey.generate()
+    crypt = serialization.BestAvailableEncryption(passphrase.encode()) if passphrase \
+        else serialization.NoEncryption()
+    path = folder / name
+    folder.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(key.private_bytes(serialization.Encoding.PEM,
+                                       serialization.PrivateFormat.OpenSSH, crypt))
+    public = key.public_key().public_bytes(serialization.Encoding.OpenSSH,
+                                           serialization.PublicFormat.OpenSSH).decode()
+    return path, f"{name}@example.org {public}"
+
+
 TEST_RECIPE_CHANGES = dict(image_size=32, epochs=3, augment_views=1)
 
 

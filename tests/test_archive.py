@@ -179,18 +179,24 @@ def test_a_kill_at_any_step_leaves_a_consistent_archive(archive, step):
     assert not [p for p in arch.root.iterdir() if p.name.startswith(".tmp")]
 
 
-def test_damage_is_reported_and_list_still_lists(archive, capsys):
+def test_damage_is_reported_and_list_still_lists(archive, capsys, tmp_path):
+    from tests.conftest import make_key
+
     arch, _, _ = archive
     first, second, _ = arch.entries()
-    assert main(["archive", "approve", str(arch.root), first.name]) == 0
+    key, line = make_key(tmp_path / "keys", "rev")
+    (tmp_path / "signers").write_text(line + "\n")
+    assert main(["archive", "init", str(arch.root), "--allowed-signers",
+                 str(tmp_path / "signers")]) == 0
+    assert main(["archive", "approve", str(arch.root), first.name, "--key", str(key)]) == 0
     (second / "entry.json").write_text('{"trunc')
     shutil.rmtree(first)
     capsys.readouterr()
     assert main(["archive", "list", str(arch.root)]) == 0
     out = capsys.readouterr().out
-    assert "DAMAGED" in out and f"approved entry {first.name} is missing" in out
+    assert "DAMAGED" in out and "approval cannot be trusted" in out
     rc, text = verify(arch)
-    assert rc == 1 and f"approved.json names entry {first.name!r}" in text
+    assert rc == 1 and f"approved entry {first.name}: its manifest is missing" in text
     assert f"{second.name}: entry.json was changed" in text
 
 

@@ -280,7 +280,7 @@ def test_interrupted_run_leaves_the_previous_output_whole(folder, tiny_model_fil
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                 preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         deadline = time.monotonic() + 240
-        while not list(tmp_path.glob(".o.tmp-*")) and proc.poll() is None \
+        while not list(tmp_path.glob(".o.waste-audit-tmp-*")) and proc.poll() is None \
                 and time.monotonic() < deadline:
             time.sleep(0.005)
         time.sleep(delay)
@@ -293,7 +293,7 @@ def test_interrupted_run_leaves_the_previous_output_whole(folder, tiny_model_fil
         assert proc.returncode in (0, status_codes.INTERRUPTED), proc.stderr.read()
         before = after  # it finished first: the new audit is the previous output now
     assert interrupted, "every run finished before the interrupt landed"
-    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".o.") and p.suffix != ".lock"]
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".o.")]
 
 
 @pytest.fixture(scope="module")

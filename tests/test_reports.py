@@ -117,9 +117,16 @@ def test_approve_then_gate_against_approved(hostile_audit, tmp_path, capsys):
     arch = tmp_path / "arch"
     assert main(["run", "--model", str(model), "--data", str(data), "--out",
                  str(tmp_path / "o1"), "--quiet", "--no-sim", "--archive", str(arch)]) == 0
-    assert main(["archive", "approve", str(arch), "latest"]) == 0
-    approved = json.loads((arch / "approved.json").read_text())
-    assert approved["approved_by"] and approved["approved_at"]
+    from tests.conftest import make_key
+
+    key, line = make_key(tmp_path / "keys", "rev")
+    (tmp_path / "signers").write_text(line + "\n")
+    assert main(["archive", "init", str(arch), "--allowed-signers",
+                 str(tmp_path / "signers")]) == 0
+    assert main(["archive", "approve", str(arch), "latest", "--key", str(key)]) == 0
+    approval = json.loads((arch / "chain.jsonl").read_text().splitlines()[-1])
+    assert approval["kind"] == "approval" and approval["signer"]["identity"] == \
+        "rev@example.org"
     rules = tmp_path / "r.toml"
     rules.write_text('[[rule]]\nmetric = "performance.accuracy"\nmax_drop = 0.0\n')
     capsys.readouterr()

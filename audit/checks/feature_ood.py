@@ -45,14 +45,25 @@ def _shrunk_inverse(centred: np.ndarray) -> dict:
     x = np.asarray(centred, np.float64)
     n, d = x.shape
     a = float(ledoit_wolf_shrinkage(x, assume_centered=True))
+    a = a if np.isfinite(a) else 1.0
     mu = float(np.sum(x * x) / (n * d)) or 1.0
-    scale, ridge = (1 - a) / n, a * mu  # covariance = scale * x'x + ridge * I
+    # A ridge of zero (no shrinkage on duplicated or constant rows) makes the covariance
+    # singular; a floor keeps it invertible without moving a well-posed fit.
+    scale, ridge = (1 - a) / n, max(a * mu, 1e-6 * mu)  # covariance = scale * x'x + ridge * I
     if n >= d or scale == 0:
         cov = scale * (x.T @ x) + ridge * np.eye(d)
-        return {"shrinkage": a, "precision": np.linalg.inv(cov).astype(np.float32)}
+        return {"shrinkage": a, "precision": _inverse(cov).astype(np.float32)}
     gram = x @ x.T + (ridge / scale) * np.eye(n)
     return {"shrinkage": a, "rows": x.astype(np.float32), "ridge": ridge,
-            "gram_inv": np.linalg.inv(gram).astype(np.float32)}
+            "gram_inv": _inverse(gram).astype(np.float32)}
+
+
+def _inverse(m: np.ndarray) -> np.ndarray:
+    """The inverse, or the pseudo-inverse of a matrix that is singular to working precision."""
+    try:
+        return np.linalg.inv(m)
+    except np.linalg.LinAlgError:
+        return np.linalg.pinv(m, hermitian=True)
 
 
 def _quadratic(inv: dict, v: np.ndarray) -> np.ndarray:
@@ -89,8 +100,13 @@ def fit(features: np.ndarray, labels: np.ndarray, n_classes: int, k: int) -> dic
     y = np.asarray(labels)
     labelled = y >= 0
     present = [c for c in range(n_classes) if np.any(y == c)]
-    if len(f) < 3 or not present:
-        raise ValueError(f"too few calibration items with features to fit ({len(f)})")
+    distinct = len(np.unique(f, axis=0)) if len(f) else 0
+    if distinct < 3 or not present:
+        raise ValueError(f"too few distinct calibration items with features to fit "
+                         f"({distinct} distinct of {len(f)}; need 3)")
+    if not np.any(np.ptp(f, axis=0) > 0):
+        raise ValueError(f"the {len(f)} calibration items' features are all equal (constant "
+                         "features): nothing to fit")
     means = np.zeros((n_classes, f.shape[1]))
     for c in present:
         means[c] = f[y == c].mean(axis=0)

@@ -17,42 +17,83 @@ import numpy as np
 #: Keys of a column's entry; a group may not be called one of these.
 SUMMARY_KEYS = ("n_groups", "min_items", "min_cell_items", "accuracy_difference",
                 "accuracy_ratio", "worst_group", "worst_accuracy", "recall_ratio",
-                "recall_difference", "worst_recall_class", "too_small", "labels")
+                "recall_difference", "worst_recall_class", "too_small", "labels",
+                "n_too_small", "n_unlisted")
 MISSING = "(missing)"
+
+
+#: Longest group key and label kept in results.json (longer values are cut, with a hash,
+#: so two long values stay apart); the full value stays in the item table.
+MAX_KEY_CHARS = 64
+MAX_LABEL_CHARS = 200
+#: Groups listed per column in results.json: every scored group up to this many (largest
+#: first), then at most this many too-small ones; the rest are counted.
+MAX_SCORED_LISTED = 100
+MAX_SMALL_LISTED = 20
+
+
+def _cut(text: str, limit: int) -> str:
+    from audit.results import cut_text
+
+    return cut_text(text, limit)
 
 
 def group_key(value) -> str:
     """The key of a metadata value in results.json (dots would split a gate path)."""
     if value is None or (isinstance(value, float) and np.isnan(value)) or str(value) == "":
         return MISSING
-    key = str(value).replace(".", "_")
+    key = _cut(str(value), MAX_KEY_CHARS).replace(".", "_")
     return f"group_{key}" if key in SUMMARY_KEYS else key
 
 
 class GroupCounts:
-    """Mergeable counts: one :class:`~audit.accumulators.Confusion` per column and group."""
+    """Mergeable counts: one :class:`~audit.accumulators.Confusion` per column and group.
 
-    def __init__(self, columns: list[str], n_classes: int, n_resamples: int, seed: int):
+    A group's items are buffered (true class, prediction, key) until it has
+    ``promote_at`` of them, and only then get a Confusion with its bootstrap
+    (``n_resamples`` x k x k counts): a column with thousands of groups too small to
+    score costs a few numbers per item, not a bootstrap per group. The weights are a
+    function of each item's key, so when a group is promoted does not change its counts.
+    """
+
+    def __init__(self, columns: list[str], n_classes: int, n_resamples: int, seed: int,
+                 promote_at: int = 0):
         self.columns = list(columns)
         self.n_classes, self.n_resamples, self.seed = n_classes, n_resamples, seed
+        self.promote_at = int(promote_at)
         self.by: dict[str, dict] = {c: {} for c in self.columns}
+        self.small: dict[str, dict[str, tuple[list, list, list]]] = {c: {} for c in self.columns}
         self.labels: dict[str, dict[str, str]] = {c: {} for c in self.columns}
+
+    def _add_group(self, col: str, g: str, y: np.ndarray, p: np.ndarray, k: np.ndarray) -> None:
+        from audit.accumulators import Confusion
+
+        if g in self.by[col]:
+            self.by[col][g].add(y, p, k)
+            return
+        buf = self.small[col].setdefault(g, ([], [], []))
+        buf[0].extend(np.asarray(y).tolist())
+        buf[1].extend(np.asarray(p).tolist())
+        buf[2].extend(np.asarray(k, np.uint64).tolist())
+        if len(buf[0]) >= self.promote_at:
+            del self.small[col][g]
+            self.by[col][g] = Confusion(self.n_classes, self.n_resamples, self.seed).add(
+                np.array(buf[0], np.int64), np.array(buf[1], np.int64),
+                np.array(buf[2], np.uint64))
 
     def add(self, meta: dict[str, list], y_true: np.ndarray, y_pred: np.ndarray,
             keys: np.ndarray) -> GroupCounts:
         """``meta[column]`` holds each item's value (n,)."""
-        from audit.accumulators import Confusion
-
         for col in self.columns:
             values = [group_key(v) for v in meta[col]]
             for v, raw in zip(values, meta[col]):
-                self.labels[col].setdefault(v, str(raw) if v != MISSING else MISSING)
+                if v not in self.labels[col]:
+                    self.labels[col][v] = _cut(str(raw), MAX_LABEL_CHARS) \
+                        if v != MISSING else MISSING
             values_arr = np.array(values, dtype=object)
             for g in sorted(set(values)):
                 m = values_arr == g
-                acc = self.by[col].setdefault(
-                    g, Confusion(self.n_classes, self.n_resamples, self.seed))
-                acc.add(y_true[m], y_pred[m], keys[m])
+                self._add_group(col, g, y_true[m], y_pred[m], keys[m])
         return self
 
     def merge(self, other: GroupCounts) -> GroupCounts:
@@ -60,15 +101,64 @@ class GroupCounts:
             for g, acc in other.by[col].items():
                 if g in self.by[col]:
                     self.by[col][g].merge(acc)
-                else:
-                    self.by[col][g] = acc
+                    continue
+                mine = self.small[col].pop(g, None)
+                self.by[col][g] = acc
+                if mine is not None:
+                    acc.add(np.array(mine[0], np.int64), np.array(mine[1], np.int64),
+                            np.array(mine[2], np.uint64))
+            for g, (y, p, k) in other.small[col].items():
+                self._add_group(col, g, np.array(y, np.int64), np.array(p, np.int64),
+                                np.array(k, np.uint64))
             for g, raw in other.labels[col].items():
                 self.labels[col].setdefault(g, raw)
         return self
 
+    def counts_of(self, col: str) -> dict[str, np.ndarray]:
+        """Every group's (k, k) confusion counts, promoted or buffered."""
+        k = self.n_classes
+        out = {g: acc.counts for g, acc in self.by[col].items()}
+        for g, (y, p, _) in self.small[col].items():
+            codes = np.array(y, np.int64) * k + np.array(p, np.int64)
+            out[g] = np.bincount(codes, minlength=k * k).reshape(k, k)
+        return out
+
 
 def _ratio(lo: float, hi: float) -> float | None:
     return lo / hi if hi > 0 else None
+
+
+def _group_record(confusion: np.ndarray, boot: np.ndarray | None, classes: list[str],
+                  min_items: int, min_cell_items: int, level: float) -> dict:
+    """One group's entry from its (k, k) counts and (B, k, k) bootstrap counts."""
+    from audit.checks.performance import percentile_interval, rates_from_confusion
+
+    n = int(confusion.sum())
+    support = confusion.sum(axis=1)
+    small = n < min_items
+    rec = rates_from_confusion(confusion)["recall"]
+    boot_rec = rates_from_confusion(boot)["recall"] if boot is not None else None
+    per_class = {}
+    for j, c in enumerate(classes):
+        cell_small = small or support[j] < min_cell_items
+        per_class[c] = {
+            "n": int(support[j]), "too_small": bool(cell_small),
+            "recall": None if cell_small else float(rec[j]),
+            "recall_ci": (percentile_interval(boot_rec[:, j], level)
+                          if boot_rec is not None and not cell_small else [None, None]),
+        }
+    accuracy = None if small else float(np.trace(confusion) / n)
+    ci = [None, None]
+    if not small and boot is not None:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            boot_acc = np.trace(boot, axis1=1, axis2=2) / boot.sum(axis=(1, 2))
+        ci = percentile_interval(boot_acc, level)
+    present = [v for v in per_class.values() if v["n"] > 0]
+    # Macro recall only when every class present is large enough to score.
+    complete = present and all(v["recall"] is not None for v in present)
+    return {"n": n, "too_small": small, "accuracy": accuracy, "accuracy_ci": ci,
+            "macro_recall": float(np.mean([v["recall"] for v in present]))
+            if complete else None, "per_class": per_class}
 
 
 def groups_report(counts: GroupCounts, classes: list[str], *, min_items: int = 30,
@@ -94,51 +184,42 @@ def groups_report(counts: GroupCounts, classes: list[str], *, min_items: int = 3
     ``worst_accuracy``, ``recall_ratio`` and ``recall_difference`` (of the class
     whose recall varies most across groups, named in ``worst_recall_class``),
     ``n_groups``, ``too_small`` (groups not scored) and ``labels`` (group key ->
-    value as written in the manifest)}.
+    value as written in the manifest)}. At most :data:`MAX_SCORED_LISTED` scored and
+    :data:`MAX_SMALL_LISTED` too-small groups are listed (largest first); the
+    differences and the worst group are over every scored group, and ``n_too_small``
+    and ``n_unlisted`` count the rest.
     """
-    from audit.checks.performance import percentile_interval, rates_from_confusion
-
     out: dict = {}
     for col in counts.columns:
         entry: dict = {}
         acc_by_group: dict[str, float] = {}
         recall_by_class: dict[str, dict[str, float]] = {c: {} for c in classes}
-        for g in sorted(counts.by[col]):
-            acc = counts.by[col][g]
-            n = acc.n
-            support = acc.counts.sum(axis=1)
-            small = n < min_items
-            rec = rates_from_confusion(acc.counts)["recall"]
-            boot_rec = rates_from_confusion(acc.boot)["recall"] if acc.n_resamples else None
-            per_class = {}
-            for j, c in enumerate(classes):
-                cell_small = small or support[j] < min_cell_items
-                per_class[c] = {
-                    "n": int(support[j]), "too_small": bool(cell_small),
-                    "recall": None if cell_small else float(rec[j]),
-                    "recall_ci": (percentile_interval(boot_rec[:, j], level)
-                                  if boot_rec is not None and not cell_small else [None, None]),
-                }
-                if not cell_small:
-                    recall_by_class[c][g] = float(rec[j])
-            accuracy = None if small else float(np.trace(acc.counts) / n)
-            ci = [None, None]
-            if not small and acc.n_resamples:
-                with np.errstate(invalid="ignore", divide="ignore"):
-                    boot_acc = np.trace(acc.boot, axis1=1, axis2=2) / acc.boot.sum(axis=(1, 2))
-                ci = percentile_interval(boot_acc, level)
-            present = [v for v in per_class.values() if v["n"] > 0]
-            # Macro recall only when every class present is large enough to score.
-            complete = present and all(v["recall"] is not None for v in present)
-            entry[g] = {"n": n, "too_small": small, "accuracy": accuracy, "accuracy_ci": ci,
-                        "macro_recall": float(np.mean([v["recall"] for v in present]))
-                        if complete else None, "per_class": per_class}
-            if accuracy is not None:
-                acc_by_group[g] = accuracy
-        entry["n_groups"] = len(counts.by[col])
+        cells = counts.counts_of(col)
+        scored = sorted((g for g in cells if cells[g].sum() >= min_items),
+                        key=lambda g: (-int(cells[g].sum()), g))
+        small = sorted((g for g in cells if cells[g].sum() < min_items),
+                       key=lambda g: (-int(cells[g].sum()), g))
+        records = {}
+        for g in sorted(scored + small[:MAX_SMALL_LISTED]):
+            boot = counts.by[col][g].boot if g in counts.by[col] and counts.n_resamples \
+                else None
+            records[g] = record = _group_record(cells[g], boot, classes, min_items,
+                                                min_cell_items, level)
+            if record["accuracy"] is not None:
+                acc_by_group[g] = record["accuracy"]
+                for c, v in record["per_class"].items():
+                    if v["recall"] is not None:
+                        recall_by_class[c][g] = v["recall"]
+        listed = set(scored[:MAX_SCORED_LISTED]) | set(small[:MAX_SMALL_LISTED])
+        if acc_by_group:  # the worst group is always listed
+            listed.add(min(acc_by_group, key=lambda g: (acc_by_group[g], g)))
+        entry.update({g: records[g] for g in sorted(listed)})
+        entry["n_groups"] = len(cells)
         entry["min_items"], entry["min_cell_items"] = int(min_items), int(min_cell_items)
-        entry["too_small"] = sorted(g for g in counts.by[col] if g not in acc_by_group)
-        entry["labels"] = dict(sorted(counts.labels[col].items()))
+        entry["too_small"] = sorted(small[:MAX_SMALL_LISTED])
+        entry["n_too_small"] = len(small)
+        entry["n_unlisted"] = len(cells) - len(listed)
+        entry["labels"] = {g: v for g, v in sorted(counts.labels[col].items()) if g in listed}
         if len(acc_by_group) >= 2:
             lo, hi = min(acc_by_group.values()), max(acc_by_group.values())
             worst = min(acc_by_group, key=lambda g: (acc_by_group[g], g))

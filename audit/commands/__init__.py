@@ -26,6 +26,8 @@ COMMANDS: dict[str, CommandInfo] = {
                          "set of a model's held-out items."),
     "export": CommandInfo("audit.commands.export", "Export a model as a TFLite/LiteRT "
                           "flatbuffer (float32 or int8)."),
-    "archive": CommandInfo("audit.commands.archive", "List, show, verify or approve archived "
-                           "audits."),
+    "archive": CommandInfo("audit.commands.archive", "List, show, verify, approve or revoke "
+                           "archived audits."),
+    "attest": CommandInfo("audit.commands.attest", "Sign an audit's attestation, or verify "
+                          "that a model file was audited (and passed)."),
 }

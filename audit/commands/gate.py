@@ -11,41 +11,64 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--baseline", help="baseline results.json for change rules, or 'approved' "
                    "for the approved entry of --archive")
     p.add_argument("--archive", help="archive folder (for --baseline approved)")
+    add_approval_arguments(p)
     p.add_argument("--junit", help="write JUnit XML here, one test case per rule")
     p.add_argument("--strict", action="store_true", help="warnings fail the gate too")
     p.add_argument("--list-metrics", action="store_true",
                    help="print the metric paths this results.json offers and exit")
 
 
-def load_baseline(spec: str | None, archive: str | None) -> dict | None:
-    """The baseline results: a file, or the archive's approved entry."""
+def add_approval_arguments(p: argparse.ArgumentParser) -> None:
+    """The flags that say which approvals of an archive are trusted (gate and run)."""
+    p.add_argument("--allowed-signers", help="allowed_signers file kept outside the archive "
+                   "(ssh-keygen format): only approvals signed by these keys count; wins "
+                   "over the archive's own list")
+    p.add_argument("--accept-unsigned", action="store_true",
+                   help="use an unsigned approval of the older format (approved.json) as "
+                   "the baseline; the gate's output says so")
+
+
+def load_baseline(spec: str | None, archive: str | None, allowed_signers: str | None = None,
+                  accept_unsigned: bool = False) -> tuple[dict | None, str | None]:
+    """The baseline results (a file, or the archive's approved entry) and a note on it.
+
+    An approval that exists but does not verify is an ArchiveError (exit 2), never
+    "no baseline": see :func:`reports.approvals.trusted_baseline`."""
     from audit.errors import ConfigError
     from audit.results import load_results
 
     if not spec:
-        return None
+        return None, None
     if spec == "approved":
         if not archive:
             raise ConfigError("--baseline approved needs --archive DIR")
-        from reports.archive import Archive
+        from reports.approvals import trusted_baseline
 
-        entry = Archive(archive).approved()
+        entry, note = trusted_baseline(archive, allowed_signers, accept_unsigned)
         if entry is None:
-            return None
-        return load_results(entry / "results.json")
-    return load_results(spec)
+            return None, None
+        return load_results(entry / "results.json"), f"baseline {entry.name}: {note}"
+    return load_results(spec), None
 
 
 def apply_gate(results: dict, rules: tuple[list[dict], str], baseline_spec, archive,
-               strict: bool) -> dict:
-    """Evaluate ``rules`` (from :func:`audit.gate.load_rules`); the outcome for results.json."""
+               strict: bool, allowed_signers: str | None = None,
+               accept_unsigned: bool = False, baseline=None) -> dict:
+    """Evaluate ``rules`` (from :func:`audit.gate.load_rules`); the outcome for results.json.
+
+    ``baseline`` is :func:`load_baseline`'s answer when the caller has it already."""
     from audit.gate import evaluate
 
     rules, source = rules
-    baseline = load_baseline(baseline_spec, archive)
-    outcome = evaluate(results, rules, baseline, strict=strict)
+    base, note = baseline if baseline is not None else load_baseline(
+        baseline_spec, archive, allowed_signers, accept_unsigned)
+    outcome = evaluate(results, rules, base, strict=strict)
     outcome["rules_file"] = source
-    if baseline_spec and baseline is None:
+    if note:
+        outcome["baseline_note"] = note
+        if "UNSIGNED" in note:
+            outcome["warnings"].append(note)
+    if baseline_spec and base is None:
         outcome["warnings"].append("no approved baseline in the archive; change rules skipped")
     return outcome
 
@@ -74,7 +97,8 @@ def run(args: argparse.Namespace) -> int:
     if rules is None:
         print("\n".join(metric_names(metric_namespace(results))))
         return status_codes.SUCCESS
-    outcome = apply_gate(results, rules, args.baseline, args.archive, args.strict)
+    outcome = apply_gate(results, rules, args.baseline, args.archive, args.strict,
+                         args.allowed_signers, args.accept_unsigned)
     print(format_table(outcome))
     if args.junit:
         write_junit(outcome, args.junit)

@@ -4,9 +4,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import os
-import shutil
-import uuid
 from pathlib import Path
 
 
@@ -49,6 +46,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="where the evaluation stream runs (default: [run].runner, local)")
     p.add_argument("--beam-option", action="append", metavar="KEY=VALUE",
                    help="an Apache Beam pipeline option, e.g. direct_num_workers=2 (repeatable)")
+    p.add_argument("--sign", metavar="KEYFILE", help="sign an in-toto attestation of this "
+                   "audit (model and results sha256, verdict) with this OpenSSH ed25519 key: "
+                   "OUT/attestation.intoto.json, archived with the entry")
+    from audit.commands.gate import add_approval_arguments
+
+    add_approval_arguments(p)
     p.add_argument("--quiet", action="store_true", help="no progress bars (for CI)")
 
 
@@ -94,19 +97,16 @@ def preflight(config: dict, args: argparse.Namespace) -> None:
     """
     from audit.errors import ConfigError, DataError
     from audit.files import OutputError, check_output_dir, check_output_file
+    from audit.outdir import check_replaceable
     from model.data import scan_folder
     from model.store import check_model_file
 
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise OutputError(f"--out {out} is a file", "give --out a folder (created when missing)")
     if out.resolve() == Path.cwd().resolve() or out.resolve() in Path.cwd().resolve().parents:
         raise OutputError(f"--out {out} is the current folder or one above it",
                           "give --out a folder of its own, e.g. --out audit-out")
-    if out.is_dir() and any(out.iterdir()) and not (out / "results.json").is_file():
-        raise OutputError(f"--out {out} exists, is not empty and holds no earlier audit "
-                          "(results.json); it is replaced whole by the new audit",
-                          "give a new folder or an earlier audit's folder")
+    check_inputs_outside(out, config, args)
+    check_replaceable(out)
     check_output_dir(out.parent if str(out.parent) else Path("."), "--out's parent folder")
     if config["report"]["archive"]:
         check_output_dir(config["report"]["archive"], "--archive")
@@ -146,8 +146,33 @@ def preflight(config: dict, args: argparse.Namespace) -> None:
             layout_from_config(config["sim"], [])
 
 
+def check_inputs_outside(out: Path, config: dict, args: argparse.Namespace) -> None:
+    """Refuse an ``--out`` that is, or holds, one of the audit's inputs: publishing
+    replaces ``--out`` whole, and an input inside it would be lost with it."""
+    from audit.files import OutputError
+
+    inputs = {"--data": config["data"]["eval"], "--manifest": config["data"]["manifest"],
+              "--ood": config["data"]["ood"], "--model": config["model"]["path"],
+              "--deployed": config["model"]["deployed"],
+              "--baseline": config["robustness"]["baseline"],
+              "--reference": config["drift"]["reference"], "--config": args.config,
+              "--rules": args.rules, "--archive": config["report"]["archive"]}
+    cal = config["data"]["calibration"]
+    if cal and cal != "split":
+        inputs["[data] calibration"] = cal
+    target = out.resolve()
+    for flag, value in inputs.items():
+        if not value:
+            continue
+        where = Path(value).resolve()
+        if where == target or target in where.parents:
+            raise OutputError(f"{flag} {value} is inside --out {out}, which the audit replaces "
+                              "whole", "give --out a folder of its own, outside the inputs")
+
+
 def unchanged_since(config: dict) -> str | None:
-    """The latest archive entry if its model file and data match this config's, else None.
+    """The latest archive entry if its model file, data and config match this audit's and
+    its files are intact, else None.
 
     Cheap on purpose (hashes files, imports no TensorFlow), so a frequent
     re-audit schedule costs little when nothing changed.
@@ -157,12 +182,19 @@ def unchanged_since(config: dict) -> str | None:
     from audit.provenance import sha256_file
     from model.data import file_fingerprint, scan_folder
     from reports.archive import Archive
+    from reports.attestation import config_sha256
 
-    latest = Archive(config["report"]["archive"]).latest()
+    archive = Archive(config["report"]["archive"])
+    latest = archive.latest()
     model_path = config["model"]["path"]
     if latest is None or not model_path or not config["data"]["eval"]:  # manifests: always run
         return None
     summary = Archive.summary(latest) or {}
+    files = archive.manifest_files(latest.name.removeprefix(".tmp-"))
+    if files is None or files.get("results.json") != _sha_or_none(latest / "results.json"):
+        return None  # a damaged entry is not a reason to skip: audit again
+    if summary.get("config_sha256") not in (None, config_sha256(config)):
+        return None
     if not Path(model_path).is_file() or sha256_file(model_path) != summary.get("model_sha256"):
         return None
     _, files, _ = scan_folder(config["data"]["eval"])
@@ -171,6 +203,44 @@ def unchanged_since(config: dict) -> str | None:
     except OSError:  # an unreadable file or a dangling link: audit, and report it there
         return None
     return latest.name if fingerprint == summary.get("data_fingerprint") else None
+
+
+def _sha_or_none(path: Path) -> str | None:
+    from audit.provenance import sha256_file
+
+    try:
+        return sha256_file(path)
+    except OSError:
+        return None
+
+
+def _restate(entry_name: str, config: dict, rules, args: argparse.Namespace) -> int:
+    """``--if-changed`` found the latest archived audit of this model and data: say so,
+    and with ``--gate`` judge its results.json with the current rules (the JUnit file
+    too), so an unchanged failing model still fails the job."""
+    from audit import status_codes
+    from audit.results import load_results
+    from reports.archive import Archive
+
+    entry = Archive(config["report"]["archive"]).entry(entry_name)
+    results = load_results(entry / "results.json")
+    archived = (results.get("gate") or {}).get("status") or "not gated"
+    print(f"unchanged since archived audit {entry.name} (same model sha256, data fingerprint "
+          f"and config); not audited again; its archived verdict: {archived}")
+    if not args.gate:
+        return status_codes.SUCCESS
+    from audit.commands.gate import apply_gate, load_baseline, write_junit
+    from audit.gate import format_table
+
+    spec = config["robustness"]["baseline"] or "approved"
+    outcome = apply_gate(results, rules, spec, config["report"]["archive"], args.strict,
+                         baseline=load_baseline(spec, config["report"]["archive"],
+                                                args.allowed_signers, args.accept_unsigned))
+    print(format_table(outcome))
+    print(f"gate re-applied to archived audit {entry.name}")
+    if args.junit:
+        write_junit(outcome, args.junit)
+    return status_codes.GATE_FAILED if outcome["status"] == "fail" else status_codes.SUCCESS
 
 
 def run(args: argparse.Namespace) -> int:
@@ -185,6 +255,10 @@ def run(args: argparse.Namespace) -> int:
     rules = load_rules(args.rules or config["thresholds"]["rules_file"])
     preflight(config, args)
     say(f"config: {source}", args.quiet)
+    from audit.config import unused_settings
+
+    for warning in unused_settings(config):
+        say(f"warning: {warning}")
     if args.if_changed:
         from audit.errors import ConfigError
 
@@ -192,22 +266,40 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError("--if-changed needs --archive DIR (or [report].archive)")
         same = unchanged_since(config)
         if same:
-            print(f"unchanged since archived audit {same} (same model sha256 and data "
-                  "fingerprint); skipped")
-            return 0
+            return _restate(same, config, rules, args)
+    from audit.commands.gate import load_baseline
+
+    # Before any work: a baseline approval that does not verify refuses the audit now.
+    baseline = load_baseline(config["robustness"]["baseline"] or ("approved" if archive
+                                                                  else None),
+                             archive, args.allowed_signers, args.accept_unsigned)
+    key = None
+    if args.sign:
+        from audit.signing import load_signing_key
+
+        key = load_signing_key(args.sign)
+    listed = None
+    if config["model"]["path"]:
+        from audit.runner import list_items
+
+        # Every file listed, header-checked and hashed against the model's classes (from
+        # its sidecar) before TensorFlow is imported; the audit reuses the listing.
+        listed = list_items(config, quiet=args.quiet)
+    from audit.outdir import Staging
+
     out = Path(args.out)
-    staging = out.parent / f".{out.name}.tmp-{uuid.uuid4().hex[:12]}"
-    try:
-        results = _audit_into(staging, config, rules, args, archive)
+    with Staging(out, "audit") as staging:
+        results = _audit_into(staging.path, config, rules, args, archive, listed, baseline)
+        if key is not None:
+            from reports.attestation import write_attestation
+
+            write_attestation(staging.path / "results.json", key)
         if archive:  # from the finished staging folder: exactly this audit's files
             from reports.archive import Archive
 
-            entry = Archive(archive).add(staging, results)
+            entry = Archive(archive).add(staging.path, results)
             say(f"archived as {entry}", args.quiet)
-        publish(staging, out)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
+        staging.publish()
     path = out / "results.json"
     outcome = results["gate"]
     if config["report"]["enabled"]:
@@ -219,7 +311,10 @@ def run(args: argparse.Namespace) -> int:
 
         print(format_table(outcome))
         if args.junit:
+            from audit.outdir import adopt
+
             write_junit(outcome, args.junit)
+            adopt(args.junit)  # a JUnit file inside --out is the audit's, not a user's
     print(f"results: {path.resolve()}")
     if args.gate and outcome["status"] == "fail":
         from audit import status_codes
@@ -228,18 +323,22 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _audit_into(staging, config: dict, rules, args: argparse.Namespace, archive) -> dict:
+def _audit_into(staging, config: dict, rules, args: argparse.Namespace, archive,
+                listed=None, baseline=(None, None)) -> dict:
     """The whole audit, written into ``staging``; the results (plain JSON types)."""
     from audit.commands.gate import apply_gate
+
+    # Plain JSON types from here on: the sim, the gate, the report and the archive all read
+    # exactly what results.json will hold.
+    from audit.config import unused_settings
     from audit.itemtable import attach_items
     from audit.progress import say
     from audit.results import to_jsonable, write_results
     from audit.runner import run_audit
     from audit.verdict import verdict_flags
 
-    # Plain JSON types from here on: the sim, the gate, the report and the archive all read
-    # exactly what results.json will hold.
-    results = to_jsonable(run_audit(config, staging, quiet=args.quiet))
+    results = to_jsonable(run_audit(config, staging, quiet=args.quiet, listed=listed))
+    results["warnings"] += unused_settings(config)
     model_path = results["model"]["path"]
     if model_path.startswith(str(staging)):  # a model trained by --recipe travels with out
         results["model"]["path"] = str(Path(args.out) / Path(model_path).name)
@@ -255,8 +354,9 @@ def _audit_into(staging, config: dict, rules, args: argparse.Namespace, archive)
         except LayoutClassesError as exc:
             results["warnings"].append(f"arm simulation skipped: {exc}")
             say(f"warning: arm simulation skipped: {exc}", args.quiet)
-    baseline = config["robustness"]["baseline"] or ("approved" if archive else None)
-    outcome = to_jsonable(apply_gate(results, rules, baseline, archive, args.strict))
+    spec = config["robustness"]["baseline"] or ("approved" if archive else None)
+    outcome = to_jsonable(apply_gate(results, rules, spec, archive, args.strict,
+                                     baseline=baseline))
     outcome["enforced"] = bool(args.gate)
     results["gate"] = outcome
     results["flags"] = verdict_flags(results)
@@ -266,27 +366,3 @@ def _audit_into(staging, config: dict, rules, args: argparse.Namespace, archive)
 
         write_report(results, staging, staging / "report.html")
     return results
-
-
-def publish(staging, out) -> None:
-    """Put a finished audit folder in place of ``out``, keeping the old one until then.
-
-    Two renames: the old output moves aside, the new one takes its name, the old one
-    is removed. A reader sees the old audit or the new one, never a mix of both.
-    """
-    from filelock import FileLock
-
-    out = Path(out)
-    old = None
-    # Two audits finishing into the same --out at once: one after the other, last one wins.
-    with FileLock(str(out.parent / f".{out.name}.lock"), timeout=120):
-        if out.exists():
-            old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:12]}"
-            os.rename(out, old)
-        os.rename(staging, out)
-        # An earlier run interrupted while removing its old output left it behind.
-        for stale in out.parent.glob(f".{out.name}.old-*"):
-            if stale != old:
-                shutil.rmtree(stale, ignore_errors=True)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)

@@ -37,17 +37,15 @@ def held_out(meta: dict, fingerprint: str) -> tuple[list[str] | None, str]:
 
 def run(args: argparse.Namespace) -> int:
     import json
-    import shutil
-    import uuid
     from pathlib import Path
 
     import numpy as np
     from PIL import Image
 
     from audit.accumulators import item_keys
-    from audit.commands.run import publish
     from audit.errors import ConfigError, DataError
-    from audit.files import OutputError, check_output_dir
+    from audit.files import check_output_dir
+    from audit.outdir import Staging, check_replaceable
     from audit.progress import say
     from model.backgrounds import SHIFT_FAMILIES, shifted_copy
     from model.data import load_dataset, scan_folder
@@ -57,9 +55,11 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.resolve() == Path(args.data).resolve():
         raise ConfigError(f"--out {out} is the --data folder", "write the shifted set elsewhere")
-    if out.exists() and not (out / "shift.json").is_file():
-        raise OutputError(f"--out {out} exists and is not a shifted set written by audit shift",
-                          "give --out a new folder (an earlier shifted set is replaced)")
+    data_dir = Path(args.data).resolve()
+    if out.resolve() in data_dir.parents or data_dir in out.resolve().parents:
+        raise ConfigError(f"--out {out} and --data {args.data} are inside one another",
+                          "write the shifted set to a folder of its own")
+    check_replaceable(out, what="shifted set")
     scan_folder(args.data)
     meta = read_metadata(check_model_file(args.model)) if args.model else {}
     if args.model and not meta:
@@ -74,9 +74,9 @@ def run(args: argparse.Namespace) -> int:
     if not len(index):
         raise DataError(f"no items of {args.data} to shift", "check --data and --model")
     say(f"shifting {len(index)} items of {source} onto unseen surfaces", args.quiet)
-    staging = out.parent / f".{out.name}.tmp-{uuid.uuid4().hex[:12]}"
     written, kept_out = [], []
-    try:
+    with Staging(out, "shifted set") as stage:
+        staging = stage.path
         for start in range(0, len(index), 64):
             part = index[start : start + 64]
             rels = [data.paths[i] for i in part]
@@ -97,9 +97,7 @@ def run(args: argparse.Namespace) -> int:
             "image_size": size, "seed": args.seed, "families": list(SHIFT_FAMILIES),
             "light_change": 0.5, "written": len(written), "left_out": kept_out,
             "left_out_reason": "object mask under 2 % or over 90 % of the image"}, indent=1))
-        publish(staging, out)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
+        stage.publish()
     say(f"wrote {len(written)} shifted images to {out} ({len(kept_out)} left out: mask not "
         "trusted); audit them with `audit run --model M --data " + str(out) + "`", args.quiet)
     return 0

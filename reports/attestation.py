@@ -1,0 +1,146 @@
+"""Signed audit attestations: an in-toto Statement in a DSSE envelope.
+
+``audit run --sign KEY`` (or ``audit attest RESULTS --key KEY``) writes
+``attestation.intoto.json`` beside results.json: a DSSE envelope (payload type
+``application/vnd.in-toto+json``) around an in-toto Statement v1 whose subjects are the
+model file and the results.json (by sha256) and whose predicate
+(:data:`PREDICATE_TYPE`) holds the verdict, the gate outcome, the data fingerprint, the
+tool version and the config's hash. ``audit attest verify MODEL --attestation FILE
+--allowed-signers FILE`` tells a robot's update job whether this exact model file was
+audited, by whom, and whether its gate passed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+from audit.errors import AuditError
+from audit.files import atomic_write_json
+from audit.signing import Signer, SigningKey, dsse_sign, dsse_verify
+
+FILE = "attestation.intoto.json"
+PAYLOAD_TYPE = "application/vnd.in-toto+json"
+STATEMENT_TYPE = "https://in-toto.io/Statement/v1"
+PREDICATE_TYPE = "https://waste-audit.dev/attestation/audit/v1"
+
+
+class AttestationError(AuditError):
+    """An attestation file that cannot be read."""
+
+
+def config_sha256(config: dict) -> str:
+    """sha256 of the effective config as canonical JSON."""
+    text = json.dumps(config, sort_keys=True, separators=(",", ":"), ensure_ascii=False)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def statement(results: dict, results_sha256: str) -> dict:
+    """The in-toto Statement of one audit (read from its results.json only)."""
+    gate = results.get("gate") or {}
+    return {
+        "_type": STATEMENT_TYPE,
+        "subject": [
+            {"name": results["model"]["file"], "digest": {"sha256": results["model"]["sha256"]}},
+            {"name": "results.json", "digest": {"sha256": results_sha256}},
+        ],
+        "predicateType": PREDICATE_TYPE,
+        "predicate": {
+            "verdict": gate.get("status"),
+            "gate": {k: gate.get(k) for k in ("status", "enforced", "strict", "counts",
+                                                "rules_file", "fail_reasons")},
+            "data_fingerprint": results["data"]["eval"]["fingerprint"],
+            "tool": results.get("tool"),
+            "schema_version": results.get("schema_version"),
+            "config_sha256": config_sha256(results.get("config") or {}),
+            "audited_at": results.get("created_at"),
+            "flags": sorted({f.get("code", "") for f in results.get("flags") or []}),
+        },
+    }
+
+
+def write_attestation(results_path: str | Path, key: SigningKey,
+                      out: str | Path | None = None) -> Path:
+    """Sign the Statement of the audit at ``results_path``; the file written."""
+    from audit.results import load_results
+
+    results_path = Path(results_path)
+    if results_path.is_dir():
+        results_path = results_path / "results.json"
+    results = load_results(results_path)
+    digest = hashlib.sha256(results_path.read_bytes()).hexdigest()
+    payload = json.dumps(statement(results, digest), sort_keys=True,
+                         separators=(",", ":")).encode("utf-8")
+    target = Path(out) if out else results_path.parent / FILE
+    return atomic_write_json(target, dsse_sign(key, PAYLOAD_TYPE, payload))
+
+
+def read_envelope(path: str | Path) -> dict:
+    path = Path(path)
+    try:
+        env = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise AttestationError(f"attestation {path} does not exist",
+                               "pass the attestation.intoto.json written by `audit run "
+                               "--sign`") from None
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise AttestationError(f"attestation {path} is not JSON ({str(exc)[:80]})",
+                               "pass the attestation.intoto.json written by `audit run "
+                               "--sign`") from None
+    if not isinstance(env, dict) or not {"payload", "payloadType", "signatures"} <= set(env):
+        raise AttestationError(f"attestation {path} is not a DSSE envelope",
+                               "pass the attestation.intoto.json written by `audit run "
+                               "--sign`")
+    return env
+
+
+def check(envelope: dict, signers: list[Signer]) -> tuple[dict | None, Signer | None, str]:
+    """(the Statement, its signer, "") when an allowed signer signed a waste-audit
+    Statement, else (None, None, why)."""
+    verified = dsse_verify(envelope, signers)
+    if verified is None:
+        return None, None, ("not signed by a key in allowed_signers (or edited after "
+                            "signing)")
+    payload, signer = verified
+    if envelope.get("payloadType") != PAYLOAD_TYPE:
+        return None, None, f"payload type {envelope.get('payloadType')!r} is not in-toto"
+    try:
+        st = json.loads(payload.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError):
+        return None, None, "its payload is not JSON"
+    if not isinstance(st, dict) or st.get("_type") != STATEMENT_TYPE \
+            or st.get("predicateType") != PREDICATE_TYPE \
+            or not isinstance(st.get("subject"), list) \
+            or not isinstance(st.get("predicate"), dict):
+        return None, None, "it is not a waste-audit Statement"
+    return st, signer, ""
+
+
+def subject_digests(st: dict) -> dict[str, str]:
+    """name -> sha256 of a Statement's subjects."""
+    out = {}
+    for s in st["subject"]:
+        if isinstance(s, dict) and isinstance(s.get("digest"), dict):
+            out[str(s.get("name"))] = str(s["digest"].get("sha256"))
+    return out
+
+
+def entry_problems(folder: Path, results_sha256: str | None,
+                   signers: list[Signer] | None) -> list[str]:
+    """What is wrong with an archive entry's attestation (none when it has none)."""
+    path = folder / FILE
+    if not path.is_file():
+        return []
+    try:
+        env = read_envelope(path)
+    except AttestationError as exc:
+        return [f"{FILE}: {exc.message}"]
+    if signers is None:
+        return []  # nothing to check the signature with: verify's notes say so
+    st, _, why = check(env, signers)
+    if st is None:
+        return [f"{FILE}: {why}"]
+    if subject_digests(st).get("results.json") != results_sha256:
+        return [f"{FILE}: does not cover this entry's results.json"]
+    return []
