@@ -36,6 +36,7 @@ from audit.metrics import (
     SECTION_ABSENT,
     check_metric_path,
     finite_number,
+    format_change,
     format_value,
     lookup,
 )
@@ -154,8 +155,9 @@ def _check_rule(rule: dict, where: str) -> dict:
     if op not in OPERATORS:
         raise ConfigError(f"{where}: op must be one of {list(OPERATORS)}. Received `op={op!r}`")
     if not finite_number(rule.get("value")):
-        raise ConfigError(f"{where}: value must be a finite number (nan and inf make a rule "
-                          f"that always or never holds). Received `value={rule.get('value')!r}`")
+        raise ConfigError(f"{where}: value must be a number, and finite (nan and inf make a "
+                          "rule that always or never holds). "
+                          f"Received `value={rule.get('value')!r}`")
     name = rule.get("name") or f"{rule['metric']} {op} {rule['value']}"
     return {"kind": "absolute", "name": name, "metric": rule["metric"], "op": op,
             "limit": rule["value"], "severity": severity}
@@ -350,9 +352,10 @@ def _judge_change(rec: dict, rule: dict, value, base_space: dict | None, path: s
     unit = rec["unit"] if rule["mode"] == "absolute" else "1"
     rel = "" if rule["mode"] == "absolute" else " (relative)"
     rec.update(status="pass" if ok else _broken(rec),
-               message=f"{rule['direction']} of {format_value(max(moved, 0), unit)}{rel} from "
-                       f"baseline {format_value(base, rec['unit'])}; allowed "
-                       f"{format_value(rule['limit'], unit)}")
+               message=f"{rule['direction']} of {format_change(max(moved, 0), unit)}{rel} from "
+                       f"baseline {format_value(base, rec['unit'])} to "
+                       f"{format_value(value, rec['unit'])}; allowed "
+                       f"{format_change(rule['limit'], unit)}")
 
 
 def junit_xml(outcome: dict) -> str:

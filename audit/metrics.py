@@ -393,8 +393,19 @@ def format_value(value, unit: str) -> str:
         return f"{100 * value:.1f} %"
     if unit in ("count", "bits") and float(value).is_integer():
         return f"{int(value)}"
+    if unit == "ratio" and abs(value) < 1000:
+        return f"{value:.3f}"  # one width for every ratio: "0.500" beside "0.615"
     suffix = "" if unit in ("1", "ratio", "count", "bits") else f" {unit}"
     return f"{_sig4(value)}{suffix}"
+
+
+def format_change(value, unit: str) -> str:
+    """A difference of two values of ``unit``: fractions in percentage points ("pp")."""
+    if value is None:
+        return "n/a"
+    if unit == "fraction":
+        return f"{100 * value:.1f} pp"
+    return format_value(value, unit)
 
 
 def _sig4(value: float) -> str:

@@ -42,7 +42,8 @@ def cut_text(text: str, limit: int = MAX_TEXT) -> str:
     import hashlib
 
     digest = hashlib.sha256(text.encode("utf-8", "surrogatepass")).hexdigest()[:8]
-    return f"{text[:max(limit - 32, 8)]}…[{len(text)} chars, sha256 {digest}]"
+    marker = f"…[{len(text)} chars, sha256 {digest}]"
+    return text[:max(limit - len(marker), 8)] + marker
 
 
 def to_jsonable(obj):

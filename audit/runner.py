@@ -94,7 +94,7 @@ def choose_items(data, meta: dict, calibration_fraction: float, seed: int
     from audit.accumulators import content_keys
     from model.data import stratified_split
 
-    keys = content_keys(data.sha256 or [""] * len(data.paths), data.paths)
+    keys = content_keys(getattr(data, "sha256", None) or [""] * len(data.paths), data.paths)
     split = (meta.get("data") or {}).get("split") or {}
     if meta.get("data", {}).get("fingerprint") == data.fingerprint and split.get("paths"):
         where = {p: i for i, p in enumerate(data.paths)}
@@ -508,8 +508,11 @@ def fit_feature_ood(config: dict, features: np.ndarray | None, labels: np.ndarra
                         f"calibration split ({exc}); the OOD review rule uses max-softmax (msp)")
         score = "msp"
         cal = scorers[score]()
-    rule = {"score": score, "threshold": feature_ood.review_threshold(cal, float(cfg["coverage"])),
-            "coverage": float(cfg["coverage"]), "fitted_on": fitted_on} if len(cal) else None
+    coverage = float(cfg["coverage"])
+    rule = {"score": score, "threshold": feature_ood.review_threshold(cal, coverage),
+            "coverage": coverage, "fitted_on": fitted_on, "n_fit": int(len(cal)),
+            # numpy's "lower" quantile: the threshold is this order statistic of the scores
+            "rank": int(np.floor((1 - coverage) * (len(cal) - 1))) + 1} if len(cal) else None
     record = {"status": "not_run", "reason": reason} if params is None else {
         "status": "fitted", "fitted_on": fitted_on, "n_fit": params["n_fit"],
         "dim": params["dim"], "k": params["k"], "covariance_shrinkage": params["shrinkage"],
@@ -802,7 +805,8 @@ def _drift(prep: Prepared, frame) -> dict | None:
                              "threshold": rule["threshold"],
                              "fitted_on": rule["fitted_on"],
                              **drift.unfamiliar_share(cur["ood_score"].to_numpy(float),
-                                                      rule["threshold"], 1 - rule["coverage"])}
+                                                      rule["threshold"], 1 - rule["coverage"],
+                                                      rule.get("n_fit"), rule.get("rank"))}
     else:
         out["unfamiliar"] = {"status": "not_run", "share": None, "p_value": None,
                              "reason": "no OOD review rule (no calibration items to fix its "

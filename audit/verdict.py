@@ -24,6 +24,12 @@ def _pct(x: float) -> str:
     return format_value(x, "fraction")
 
 
+def format_metric(path: str, value) -> str:
+    from audit.metrics import format_metric as fmt
+
+    return fmt(path, value)
+
+
 def group_flags(groups: dict | None) -> list[dict]:
     """Groups (sites, cameras) too small to score, and a worst group whose 95 % interval
     lies wholly below the best group's (chance alone rarely separates them)."""
@@ -154,13 +160,16 @@ def _performance_flags(perf: dict, cal: dict) -> list[dict]:
     if cal["ece_after"] > cal["ece"]:
         out.append(_flag("calibration_worse", "calibration",
                          f"temperature scaling worsened ECE on the evaluation split "
-                         f"({cal['ece']:.3f} -> {cal['ece_after']:.3f})"))
+                         f"({format_metric('calibration.ece', cal['ece'])} -> "
+                         f"{format_metric('calibration.ece', cal['ece_after'])})"))
     if cal.get("review_confidence") == "raw":
         split = cal.get("calibration_split_ece") or {}
         out.append(_flag("review_uses_raw_confidence", "calibration",
                          f"the review threshold applies to the raw confidence: scaling worsened "
-                         f"ECE on the calibration split ({split.get('raw', 0):.3f} -> "
-                         f"{split.get('calibrated', 0):.3f})", "info"))
+                         f"ECE on the calibration split ("
+                         f"{format_metric('calibration.ece', split.get('raw'))} -> "
+                         f"{format_metric('calibration.ece', split.get('calibrated'))})",
+                         "info"))
     if cal["n_calibration"] < cal.get("min_calibration_items", 0):
         out.append(_flag("calibration_small", "calibration",
                          f"calibration split has {cal['n_calibration']} items (< "

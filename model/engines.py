@@ -358,6 +358,10 @@ def check_agreement(reference: np.ndarray, candidate: np.ndarray, tolerance: flo
     """
     reference = np.asarray(reference, np.float64)
     candidate = np.asarray(candidate, np.float64)
+    if reference.shape != candidate.shape:  # another model's flatbuffer (a poisoned cache)
+        return {"n": int(len(reference)), "argmax_equal": 0, "max_abs_diff": float("inf"),
+                "tolerance": tolerance, "agrees": False,
+                "shape": [list(reference.shape), list(candidate.shape)]}
     same = int(np.sum(reference.argmax(1) == candidate.argmax(1))) if len(reference) else 0
     diff = float(np.max(np.abs(reference - candidate))) if len(reference) else 0.0
     return {"n": int(len(reference)), "argmax_equal": same, "max_abs_diff": diff,

@@ -296,7 +296,7 @@ def _check_format(path: Path) -> None:
             why = ("an empty file" if not head else "truncated or not a zip archive"
                    if head.startswith(b"PK") else "not a zip archive")
         if why:
-            raise ModelError(f"{path}: not a Keras model file ({why})",
+            raise ModelError(f"{path}: not a loadable Keras model ({why})",
                              "pass a model saved by Keras 3 with model.save('m.keras'), "
                              "or re-save it")
     elif path.suffix in (".h5", ".hdf5") and head != _HDF5_SIGNATURE:
@@ -306,7 +306,7 @@ def _check_format(path: Path) -> None:
         with open(path, "rb") as fh:
             first = fh.read(8)
         if len(first) < 8 or first[4:8] != b"TFL3":
-            raise ModelError(f"{path}: not a TFLite flatbuffer (no TFL3 identifier)",
+            raise ModelError(f"{path}: not a loadable TFLite flatbuffer (no TFL3 identifier)",
                              "export it with `audit export MODEL --tflite OUT`")
 
 

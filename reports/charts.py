@@ -66,6 +66,14 @@ def _alt(fig) -> Chart:
     return " | ".join(parts)
 
 
+def _percent(ax, *axes: str) -> None:
+    """Shares (0-1) shown as percent on the given axes, as every table shows them."""
+    from matplotlib.ticker import PercentFormatter
+
+    for name in axes or ("y",):
+        getattr(ax, f"{name}axis").set_major_formatter(PercentFormatter(1.0, decimals=0))
+
+
 def _chart(fig) -> Chart:
     plt = _plt()
     buf = io.BytesIO()
@@ -103,7 +111,9 @@ def heatmap(matrix, row_labels, col_labels, title: str, fmt: str = "{:.2f}",
                 ax.text(j, i, fmt.format(m[i, j]), ha="center", va="center", fontsize=_FONT - 1,
                         color=_text_colour(im.cmap(im.norm(m[i, j]))))
     ax.set_title(title)
-    fig.colorbar(im, ax=ax, fraction=0.04)
+    bar = fig.colorbar(im, ax=ax, fraction=0.04)
+    if "%" in fmt:
+        _percent(bar.ax)
     return _chart(fig)
 
 
@@ -113,7 +123,8 @@ def confusion(cm: dict, normalised: bool) -> Chart:
     if normalised:
         return heatmap(cm["row_normalised"], labels, labels,
                        "Confusion matrix (row-normalised: recall on the diagonal)",
-                       vmin=0, vmax=1, xlabel="predicted class", ylabel="true class")
+                       fmt="{:.0%}", vmin=0, vmax=1, xlabel="predicted class",
+                       ylabel="true class")
     return heatmap(cm["counts"], labels, labels, "Confusion matrix (counts)", fmt="{:.0f}",
                    xlabel="predicted class", ylabel="true class")
 
@@ -122,7 +133,7 @@ def per_class_bars(per_class: dict, metric: str = "recall", floor: float | None 
                    ylabel: str | None = None) -> Chart:
     """Bars of a per-class metric with its bootstrap interval, and the gate's floor."""
     return metric_bars(per_class, metric, f"Per-class {metric}", floor=floor,
-                       ylabel=ylabel or metric.replace("_", " ") + " (share of items)",
+                       ylabel=ylabel or metric.replace("_", " ") + " (%)",
                        colours=class_colours(list(per_class)))
 
 
@@ -157,7 +168,8 @@ def metric_bars(records: dict, metric: str, title: str, *, floor: float | None =
         ax.axhline(floor, color="#b00", ls="--", lw=1.2, label=f"gate floor {floor:.0%}")
         ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.set_ylim(0, 1.05)
-    ax.set_ylabel(ylabel or metric.replace("_", " "))
+    _percent(ax)
+    ax.set_ylabel(ylabel or metric.replace("_", " ") + " (%)")
     ax.set_xlabel(xlabel or "class")
     ax.set_title(f"{title} (whiskers: 95 % bootstrap interval)")
     return _chart(fig)
@@ -187,11 +199,12 @@ def severity_curves(robustness: dict, floor: float | None = None) -> Chart:
             ax.axhline(floor, color="#b00", lw=0.8, label=f"gate {floor:.0%}")
         ax.set_title(name.replace("_", " "))
         ax.set_ylim(0, 1.02)
+        _percent(ax)
         ax.set_xticks(sev)
     for ax in axes[-1]:
         ax.set_xlabel("severity (1-5)")
     for ax in axes[:, 0]:
-        ax.set_ylabel("accuracy (share)")
+        ax.set_ylabel("accuracy (%)")
     handles, labels = axes.flat[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="outside right upper")
     fig.suptitle("Accuracy under corruption, by severity", fontsize=_FONT + 1)
@@ -223,11 +236,12 @@ def prediction_shares(robustness: dict, classes: list[str], true_share: dict[str
             bottom += np.array(shares)
         ax.set_title(name.replace("_", " "))
         ax.set_ylim(0, 1.0)
+        _percent(ax)
         ax.tick_params(axis="x", labelsize=_FONT - 2)
     for ax in axes[-1]:
         ax.set_xlabel("true mix, then severity")
     for ax in axes[:, 0]:
-        ax.set_ylabel("share of items predicted")
+        ax.set_ylabel("items predicted (%)")
     handles, names_ = axes.flat[0].get_legend_handles_labels()
     fig.legend(handles, names_, loc="outside right upper", title="predicted class")
     fig.suptitle("Predicted-class mix under each corruption (collapse: one colour takes over)",
@@ -262,7 +276,8 @@ def class_corruption_heatmap(robustness: dict, classes: list[str]) -> Chart:
     matrix = [[robustness[n]["per_class_mean_accuracy"].get(c) for n in names] for c in classes]
     return heatmap(matrix, classes, [n.replace("_", " ") for n in names],
                    "Accuracy per class and corruption (mean over "
-                   "severities)", vmin=0, vmax=1, xlabel="corruption", ylabel="true class")
+                   "severities)", fmt="{:.0%}", vmin=0, vmax=1, xlabel="corruption",
+                   ylabel="true class")
 
 
 def reliability(before: list[dict], after: list[dict]) -> Chart:
@@ -275,11 +290,12 @@ def reliability(before: list[dict], after: list[dict]) -> Chart:
         width = bins[0]["hi"] - bins[0]["lo"]
         ax.bar(centers, acc, width=width, edgecolor="black", color="#55a868", label="accuracy")
         ax.plot([0, 1], [0, 1], "k--", lw=1, label="perfect")
-        ax.set_xlabel("confidence")
+        ax.set_xlabel("confidence (%)")
         ax.set_title(f"Reliability ({title})")
         ax.set_xlim(0, 1)
         ax.set_ylim(0, 1)
-    axes[0].set_ylabel("accuracy (share correct)")
+        _percent(ax, "x", "y")
+    axes[0].set_ylabel("accuracy (%)")
     axes[0].legend(loc="upper left", fontsize=_FONT - 2)
     return _chart(fig)
 
@@ -292,8 +308,9 @@ def risk_coverage(curve: dict, threshold_coverage: float | None) -> Chart:
     if threshold_coverage is not None:
         ax.axvline(threshold_coverage, color="grey", ls="--", label="review threshold")
         ax.legend()
-    ax.set_xlabel("coverage (share not sent to review)")
-    ax.set_ylabel("risk (error rate)")
+    _percent(ax, "x", "y")
+    ax.set_xlabel("coverage (% not sent to review)")
+    ax.set_ylabel("risk (error rate, %)")
     ax.set_title("Risk-coverage")
     return _chart(fig)
 

@@ -342,7 +342,10 @@ def _labelled_context(results: dict, asset: Callable[[str], str | None]) -> dict
         "calibration": {
             "rows": cal_rows, "temperature": num(cal["temperature"]),
             "n_calibration": cal["n_calibration"],
-            "threshold": num(cal["reject_threshold"]),
+            "threshold": format_metric("calibration.reject_threshold", cal["reject_threshold"]),
+            "confidence_kind": "calibrated confidence" if cal.get("review_confidence",
+                                                                   "calibrated") == "calibrated"
+            else "raw confidence: temperature scaling worsened ECE on the calibration split",
             "target": pct(cal["reject_target_accuracy"]),
             "reached": cal["reject_target_reached_on_calibration"],
             "coverage": pct(cal["coverage_at_threshold"]),

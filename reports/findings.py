@@ -68,11 +68,13 @@ def _labelled_findings(results: dict, add) -> None:
         rec = per_class[worst]["recall"]
         ci = per_class[worst].get("recall_ci") or [None, None]
         conf = _most_confused(c["performance"]["confusion_matrix"], worst)
-        text = (f"Weakest class: {worst}, recall {_pct(rec)}"
+        tied = [k for k, v in per_class.items() if k != worst and v.get("recall") == rec]
+        name = worst if not tied else " and ".join([worst, *tied]) + " (tied)"
+        text = (f"Weakest class: {name}, recall {_pct(rec)}"
                 + (f" (95 % interval {_pct(ci[0])} – {_pct(ci[1])})" if ci[0] is not None
                    else "")
-                + (f"; most often mistaken for {conf[0]} ({conf[1]} of {conf[2]} items)"
-                   if conf else "") + ".")
+                + (f"; {worst} is most often mistaken for {conf[0]} ({conf[1]} of "
+                   f"{conf[2]} items)" if conf else "") + ".")
         if floor is not None:
             text += f" The gate's floor is {_pct(floor)}."
         add(text, "fairness", "bad" if floor is not None and rec < floor else "warn"
@@ -98,12 +100,17 @@ def _labelled_findings(results: dict, add) -> None:
             "robustness", "warn")
     cal = c["calibration"]
     if cal.get("ece") is not None and cal.get("ece_after") is not None:
-        add(f"Confidence: expected calibration error {format_metric('calibration.ece', cal['ece'])}"
-            f" before and {format_metric('calibration.ece_after', cal['ece_after'])} after "
-            f"temperature scaling (T = {cal['temperature']:.3g}).", "calibration",
+        add(f"Confidence: on the evaluation split, expected calibration error "
+            f"{format_metric('calibration.ece', cal['ece'])} before and "
+            f"{format_metric('calibration.ece_after', cal['ece_after'])} after temperature "
+            f"scaling (T = {format_metric('calibration.temperature', cal['temperature'])}, "
+            "fitted on the calibration split).", "calibration",
             "good" if cal["ece_after"] <= 0.05 else "warn")
     if cal.get("coverage_at_threshold") is not None:
-        add(f"At the review threshold {cal['reject_threshold']:.3g}, "
+        kind = "calibrated" if cal.get("review_confidence", "calibrated") == "calibrated" \
+            else "raw"
+        threshold = format_metric("calibration.reject_threshold", cal["reject_threshold"])
+        add(f"At the review threshold {threshold} ({kind} confidence), "
             f"{_pct(cal['coverage_at_threshold'])} of items are sorted automatically at "
             f"{_pct(cal['accuracy_at_threshold'])} accuracy (target "
             f"{_pct(cal['reject_target_accuracy'])}); {cal['n_review_at_threshold']} items go to "
@@ -239,8 +246,11 @@ def regulatory_status(results: dict) -> list[dict]:
     evaluated passed."""
     rules = (results.get("gate") or {}).get("rules") or []
     flags = results.get("flags") or []
+    # Link only to sections this report has (the groups section exists when groups ran).
+    absent = set() if results["checks"].get("groups") else {"groups"}
     out = []
-    for requirement, prefixes, sections in REQUIREMENTS:
+    for requirement, prefixes, all_sections in REQUIREMENTS:
+        sections = tuple(s for s in all_sections if s not in absent)
         related = [r for r in rules if str(r.get("metric", "")).startswith(prefixes)]
         evaluated = [r for r in related if r.get("status") not in ("skipped", None)]
         broken = [r for r in evaluated if r["status"] in ("fail", "warn")]

@@ -106,7 +106,7 @@ def test_data_classes_the_model_does_not_know(tmp_path, tiny_model_file, capsys)
 
 
 def test_bad_image_fails_then_skip_bad_records_it(tmp_path, tiny_model_file, capsys):
-    data = make_folder(tmp_path / "eval", per_class=6)
+    data = make_folder(tmp_path / "eval", per_class=6, seed=7)  # not the model's training images
     (data / "metal" / "broken.jpg").write_bytes(b"\xff\xd8\xff garbage")
     args = ["run", "--model", str(tiny_model_file), "--data", str(data),
             "--out", str(tmp_path / "o"), *FAST]
@@ -136,7 +136,7 @@ def test_other_schema_version_is_refused(tmp_path, audited):
 
 
 def test_config_file_and_unknown_setting(tmp_path, tiny_model_file, capsys):
-    make_folder(tmp_path / "eval", per_class=6)
+    make_folder(tmp_path / "eval", per_class=6, seed=7)
     shutil.copy(tiny_model_file, tmp_path / "m.keras")
     shutil.copy(str(tiny_model_file) + ".json", tmp_path / "m.keras.json")
     cfg = tmp_path / "audit.toml"

@@ -189,7 +189,13 @@ def test_the_shift_command_writes_a_class_folder_of_held_out_items(lite_model, c
     precious = tmp / "precious.txt"
     precious.write_text("keep me")
     assert main(["shift", "--data", str(data), "--out", str(precious), "--quiet"]) == 2
-    assert precious.read_text() == "keep me" and "is not a shifted set" in capsys.readouterr().err
+    assert precious.read_text() == "keep me" and "is a file" in capsys.readouterr().err
+    # A shifted set holding a user's file beside its shift.json is not replaced either.
+    (shifted / "thesis.txt").write_text("mine")
+    assert main(["shift", "--data", str(data), "--model", str(model), "--out",
+                 str(shifted), "--quiet"]) == 2
+    assert "'thesis.txt', which no shifted set wrote" in capsys.readouterr().err
+    assert (shifted / "thesis.txt").read_text() == "mine"
 
 
 def test_a_model_saved_before_backbones_existed_still_loads():

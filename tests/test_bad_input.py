@@ -130,7 +130,7 @@ def test_out_is_a_file_or_read_only_before_any_work(folder, tiny_model_file, tmp
     (keep / "notes.txt").write_text("mine")
     rc, _, err = run_cli("run", "--model", str(tiny_model_file), "--data", str(folder),
                          "--out", str(keep), *FAST)
-    one_line_error(rc, err, "holds no earlier audit")
+    one_line_error(rc, err, "not an audit folder written by waste-audit")
     assert (keep / "notes.txt").read_text() == "mine"
 
 

@@ -36,7 +36,9 @@ def ood_audits(tmp_path_factory):
     data = DEFAULT_DIR / "images"
     ood = _noise_folder(tmp / "ood")
     return {engine: audit_with_config(
-        tmp, engine, f'[run]\nengine = "{engine}"\n[ood]\nscore = "knn"\nk = 3\n'
+        # Coverage 0.8: the threshold at 0.95 would be the 2nd-lowest of ~48 calibration
+        # scores, too noisy for the claims below.
+        tmp, engine, f'[run]\nengine = "{engine}"\n[ood]\nscore = "knn"\nk = 3\ncoverage = 0.8\n'
         '[robustness]\ncorruptions = ["occlusion"]\nseverities = [2]\n', DEFAULT_MODEL, data,
         "--ood", str(ood)) for engine in ("keras", "auto")}
 
@@ -50,7 +52,7 @@ def test_feature_scores_beat_max_softmax_on_unseen_inputs(ood_audits):
         assert ood["knn"]["auroc"] >= max(0.8, ood["msp"]["auroc"] + 0.2), (engine, ood)
         assert ood["mahalanobis"]["auroc"] >= ood["msp"]["auroc"] + 0.05, (engine, ood)
         review = ood["review"]
-        assert review["score"] == "knn" and review["coverage"] == 0.95
+        assert review["score"] == "knn" and review["coverage"] == 0.8
         assert review["ood_sent_to_review"] > review["id_sent_to_review"]
 
 

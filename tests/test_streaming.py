@@ -129,9 +129,10 @@ def test_every_number_recomputes_from_the_item_table(folder, tiny_model_file, tm
     props = {p[5:]: ev[p].to_numpy() for p in ev.columns if p.startswith("prop.")}
     assert slice_report(props, pred == y)["slices"] == checks["slices"]["slices"]
     counts = GroupCounts(["site"], 3, 200, 0)
-    from audit.accumulators import item_keys
+    from audit.accumulators import content_keys
 
-    counts.add({"site": ev["meta.site"].tolist()}, y, pred, item_keys(ev["item_id"].tolist()))
+    counts.add({"site": ev["meta.site"].tolist()}, y, pred,
+               content_keys(ev["sha256"].tolist(), ev["item_id"].tolist()))
     assert to_jsonable(groups_report(counts, classes, min_items=3, min_cell_items=2)) == \
         to_jsonable(checks["groups"])
     site = checks["groups"]["site"]

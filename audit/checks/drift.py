@@ -132,7 +132,8 @@ def class_mix(reference: dict[str, int], current: dict[str, int]) -> dict:
             "current_share": dict(zip(classes, (table[1] / total[1]).tolist()))}
 
 
-def unfamiliar_share(scores: np.ndarray, threshold: float, expected: float) -> dict:
+def unfamiliar_share(scores: np.ndarray, threshold: float, expected: float,
+                     n_fit: int | None = None, rank: int | None = None) -> dict:
     """How many audited items the OOD review rule sends to review, against what it sends
     on in-distribution data.
 
@@ -144,17 +145,32 @@ def unfamiliar_share(scores: np.ndarray, threshold: float, expected: float) -> d
         The rule's threshold: an item scoring below it goes to review.
     expected : float
         The share it sends on the data it was fitted on (1 - coverage).
+    n_fit, rank : int, optional
+        The threshold is the ``rank``-th smallest of ``n_fit`` scores of
+        in-distribution items. With them the test accounts for the threshold's own
+        sampling noise: for exchangeable scores the count below the ``rank``-th order
+        statistic of ``n_fit`` is beta-binomial(n, rank, n_fit - rank + 1), with mean
+        share rank / (n_fit + 1). A plain binomial at ``expected`` treats the threshold
+        as exact and flags drift far too often when it rests on a few dozen items.
 
     Returns
     -------
-    dict: ``n``, ``share`` (items below the threshold / n), ``expected`` and the
-    one-sided binomial ``p_value`` of seeing at least that many (None when n = 0).
+    dict: ``n``, ``share`` (items below the threshold / n), ``expected``, the one-sided
+    ``p_value`` of seeing at least that many (None when n = 0), and ``test``.
     """
-    from scipy.stats import binomtest
+    from scipy.stats import betabinom, binomtest
 
     s = _finite(scores)
     if not len(s):
-        return {"n": 0, "share": None, "expected": expected, "p_value": None}
+        return {"n": 0, "share": None, "expected": expected, "p_value": None, "test": None}
     k = int(np.sum(s < threshold))
-    p = binomtest(k, len(s), min(max(expected, 1e-12), 1.0), alternative="greater").pvalue
-    return {"n": int(len(s)), "share": k / len(s), "expected": expected, "p_value": float(p)}
+    if n_fit and rank and 1 <= rank <= n_fit:
+        p = float(betabinom.sf(k - 1, len(s), rank, n_fit - rank + 1))
+        test = (f"beta-binomial: the threshold is order statistic {rank} of {n_fit} "
+                "in-distribution scores")
+        expected = rank / (n_fit + 1)
+    else:
+        p = binomtest(k, len(s), min(max(expected, 1e-12), 1.0), alternative="greater").pvalue
+        test = "binomial at 1 - coverage (the threshold's own noise not known)"
+    return {"n": int(len(s)), "share": k / len(s), "expected": expected,
+            "p_value": float(min(max(p, 0.0), 1.0)), "test": test}

@@ -14,6 +14,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import sys
     from pathlib import Path
 
     from audit.files import check_output_file
@@ -30,6 +31,12 @@ def run(args: argparse.Namespace) -> int:
         pdf = check_output_file(Path(args.pdf), "--pdf")
         browser = find_browser()  # refused before any work when there is none
     results = load_results(path)
+    from audit.itemtable import attach_items
+
+    problem = attach_items(results, folder, missing_ok=True).get("items_problem")
+    if problem:  # the report still renders the aggregates, and says why the rest is missing
+        print(f"audit: warning: item table unavailable, per-item views left out: {problem}",
+              file=sys.stderr)
     written = write_report(results, folder, out)
     print(f"report: {written.resolve()} ({written.stat().st_size / 1024:.0f} KiB)")
     if args.pdf:

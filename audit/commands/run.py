@@ -226,7 +226,7 @@ def _restate(entry_name: str, config: dict, rules, args: argparse.Namespace) -> 
     results = load_results(entry / "results.json")
     archived = (results.get("gate") or {}).get("status") or "not gated"
     print(f"unchanged since archived audit {entry.name} (same model sha256, data fingerprint "
-          f"and config); not audited again; its archived verdict: {archived}")
+          f"and config); skipped, not audited again; its archived verdict: {archived}")
     if not args.gate:
         return status_codes.SUCCESS
     from audit.commands.gate import apply_gate, load_baseline, write_junit
