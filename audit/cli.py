@@ -18,9 +18,18 @@ from audit.errors import AuditError
 log = logging.getLogger("audit")
 
 
+class _Parser(argparse.ArgumentParser):
+    """Usage errors in two lines (where to look, what was wrong), not the whole usage."""
+
+    def error(self, message: str):
+        print(f"usage: {self.prog} ... (see `{self.prog} --help`)\n{self.prog}: error: "
+              f"{message}", file=sys.stderr)
+        raise SystemExit(status_codes.INPUT_ERROR)
+
+
 def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParser]]:
     """The top-level parser and each subcommand's (for errors with that usage)."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="audit",
         description="Audit image classifiers for waste-sorting robots: fairness across "
         "material classes, robustness, calibration, and the arm that acts on them.",
@@ -28,7 +37,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.Argument
     )
     parser.add_argument("--version", action="version", version=f"waste-audit {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     subparsers = {}
     for name, info in COMMANDS.items():
         p = sub.add_parser(name, help=info.summary, description=info.summary,
@@ -87,18 +96,21 @@ def main(argv: list[str] | None = None) -> int:
     parser, subparsers = build_parser()
     try:
         args, extra = parser.parse_known_args(argv)
-        if extra:  # reported with the subcommand's usage, not the top-level one
-            target = subparsers.get(getattr(args, "command", None), parser)
-            target.error(f"unrecognized arguments: {' '.join(extra)}")
     except SystemExit as exc:  # argparse exits 2 on usage errors, 0 on --help
         return int(exc.code or 0)
+    if extra:  # one line with a suggestion, not the whole usage
+        target = subparsers.get(getattr(args, "command", None), parser)
+        print(f"usage: {target.prog} ... (see `{target.prog} --help`)\n"
+              f"{target.prog}: error: {_unrecognised(extra, target)}", file=sys.stderr)
+        return status_codes.INPUT_ERROR
     if args.command is None:
         parser.print_help(sys.stderr)
         return status_codes.INPUT_ERROR
     if args.debug:
         os.environ["WASTE_AUDIT_DEBUG"] = "1"
-    logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING,
-                        format="%(message)s")
+    # --debug: this tool's own debug lines and tracebacks, not every library's.
+    logging.basicConfig(level=logging.WARNING, format="%(message)s")
+    log.setLevel(logging.DEBUG if args.debug else logging.WARNING)
     _install_signal_handlers()
     try:
         module = importlib.import_module(COMMANDS[args.command].module)
@@ -128,6 +140,19 @@ def main(argv: list[str] | None = None) -> int:
               f"{_one_line(str(exc))[:200]}. Please report it with the output of "
               f"`audit --debug {args.command} ...`", file=sys.stderr)
         return status_codes.UNKNOWN_ERROR
+
+
+def _unrecognised(extra: list[str], parser: argparse.ArgumentParser) -> str:
+    """``unrecognized arguments: --dat; did you mean --data?``"""
+    options = [o for a in parser._actions for o in a.option_strings]
+    hints = []
+    for arg in extra:
+        if arg.startswith("-"):
+            close = difflib.get_close_matches(arg.split("=", 1)[0], options, n=1, cutoff=0.6)
+            if close:
+                hints.append(f"{arg.split('=', 1)[0]}: did you mean {close[0]}?")
+    return f"unrecognized arguments: {' '.join(extra)}" + ("; " + "; ".join(hints)
+                                                           if hints else "")
 
 
 def _one_line(text: str, limit: int = 280) -> str:

@@ -387,15 +387,36 @@ def junit_xml(outcome: dict) -> str:
 
 
 def format_table(outcome: dict) -> str:
-    """The terminal table: rule, value (in its unit), limit, status; then the summary."""
-    rows = [("rule", "value", "limit", "status")]
+    """The terminal table: rule, value (in its unit), baseline and change for change rules,
+    limit, status; then the summary. Rule names are never cut (the class is at their end):
+    a long one takes a line of its own."""
+    rows = [("rule", "value", "baseline", "limit", "status")]
     for r in outcome["rules"]:
         unit = r.get("unit", "1")
-        limit_unit = unit if r.get("mode", "absolute") == "absolute" else "1"
-        limit = f"{r.get('op', r.get('direction', ''))} {format_value(r['limit'], limit_unit)}"
-        rows.append((r["name"], format_value(r["value"], unit), limit, r["status"].upper()))
-    widths = [min(60, max(len(row[i]) for row in rows)) for i in range(4)]
-    lines = ["  ".join(cell[:60].ljust(w) for cell, w in zip(row, widths)) for row in rows]
+        relative = r.get("mode", "absolute") != "absolute"
+        limit_unit = "1" if relative else unit
+        if r["kind"] == "change":
+            limit = f"{r['direction']} <= " + (format_value(r["limit"], "1") + " (relative)"
+                                                if relative else format_change(r["limit"], unit))
+            base = format_value(r.get("baseline_value"), unit)
+            if r.get("change") is not None:
+                base += f" ({format_change(r['change'], limit_unit)})" if not relative \
+                    else f" ({100 * r['change']:+.1f} %)"
+        else:
+            limit = f"{r.get('op', '')} {format_value(r['limit'], limit_unit)}"
+            base = ""
+        rows.append((r["name"], format_value(r["value"], unit), base, limit,
+                     r["status"].upper()))
+    widths = [max(len(row[i]) for row in rows) for i in range(5)]
+    widths[0] = min(widths[0], 48)
+    lines = []
+    for row in rows:
+        name, rest = row[0], "  ".join(c.ljust(w) for c, w in zip(row[1:], widths[1:]))
+        if len(name) > widths[0]:
+            lines += [name, " " * widths[0] + "  " + rest]
+        else:
+            lines.append(name.ljust(widths[0]) + "  " + rest)
+    lines = [ln.rstrip() for ln in lines]
     lines.append(summary_line(outcome))
     lines += [f"  skipped {n}: {why}" for why, n in (outcome.get("skip_reasons") or {}).items()]
     lines += [f"warning: {w}" for w in outcome["warnings"]]

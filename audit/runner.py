@@ -358,9 +358,12 @@ def prepare(config: dict, out_dir: Path, *, quiet: bool = False, advance=None,
         if not config["model"]["recipe"]:
             raise ConfigError("no model: pass --model FILE or --recipe NAME")
         model_path = _train_if_asked(config, out_dir, quiet)
-    clf = load_classifier(model_path, unsafe=config["model"]["unsafe"],
-                          classes=_source_classes(config),
-                          preprocessing=config["model"]["preprocessing"])
+    from audit.progress import working
+
+    with working(f"loading the model {Path(model_path).name}", quiet):
+        clf = load_classifier(model_path, unsafe=config["model"]["unsafe"],
+                              classes=_source_classes(config),
+                              preprocessing=config["model"]["preprocessing"])
     warnings: list[str] = list(clf.assumptions)
     files = file_options(config)
     if listed is not None and listed.classes != clf.classes:
@@ -411,9 +414,11 @@ def prepare(config: dict, out_dir: Path, *, quiet: bool = False, advance=None,
                 calibration={}, group_columns=list(config["fairness"]["groups"]),
                 min_group_items=int(config["fairness"]["min_group_items"]),
                 skip_bad=files["skip_bad"], max_pixels=files["max_pixels"])
-    engine, parts, check_images, engine_s = _calibration_engine(
-        clf, config, cal_set, plan, advance, warnings,
-        check_set=data.subset(eval_idx[:ENGINE_CHECK_ITEMS]))
+    with bar(len(cal_set.paths), "calibration split (and the forward engine's check)",
+             quiet or advance is not None) as own:
+        engine, parts, check_images, engine_s = _calibration_engine(
+            clf, config, cal_set, plan, advance or own, warnings,
+            check_set=data.subset(eval_idx[:ENGINE_CHECK_ITEMS]))
     t_dep = time.perf_counter()
     deployed = _load_deployed(config, clf, check_images) if config["model"]["deployed"] \
         else None
@@ -670,12 +675,14 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False,
         No progress bars or messages.
     """
     from audit.itemtable import TABLE_FILE, ItemTableWriter
+    from audit.progress import working
     from audit.provenance import utc_now
     from audit.stages import table_fields
     from audit.tf_quiet import import_tensorflow
 
     started, t0 = utc_now(), time.perf_counter()
-    import_tensorflow()
+    with working("starting TensorFlow", quiet):
+        import_tensorflow()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     names = config["robustness"]["corruptions"]
@@ -701,8 +708,9 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False,
             row = _stream_ood(prep, acc, writer, row, advance)
     prep.timings["forward_s"] = time.perf_counter() - t1
     table = writer.close()
-    return finish(prep, acc, side, out_dir, table, started=started, t0=t0,
-                  n_forward=total + len(prep.cal_set.paths))
+    with working("checks after the stream (leakage, drift, thumbnails, Grad-CAM)", quiet):
+        return finish(prep, acc, side, out_dir, table, started=started, t0=t0,
+                      n_forward=total + len(prep.cal_set.paths))
 
 
 def _beam_stream(prep: Prepared, out_dir: Path, writer, quiet: bool):

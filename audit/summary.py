@@ -48,6 +48,34 @@ def summary_table(results: dict) -> str:
                 f"{value_of('calibration.accuracy_at_threshold')}"),
             row("robustness.mean_corruption_accuracy"),
         ]
+    for column, entry in (c.get("groups") or {}).items():
+        worst = entry.get("worst_group")
+        label = (entry.get("labels") or {}).get(worst, worst)
+        rows.append((f"groups by {column}",
+                     f"{entry['n_groups']} groups ({entry.get('n_too_small', 0)} too small); "
+                     f"worst {label} "
+                     f"{format_metric('performance.accuracy', entry.get('worst_accuracy'))}, "
+                     "accuracy difference "
+                     f"{format_metric('performance.accuracy', entry.get('accuracy_difference'))}"
+                     if worst else f"{entry['n_groups']} groups, fewer than two large enough "
+                                   "to score"))
+    dep = c.get("deployment")
+    if dep:
+        acc_d = format_metric("deployment.accuracy_deployed", dep["accuracy_deployed"])
+        acc_s = format_metric("deployment.accuracy_source", dep["accuracy_source"])
+        rows.append(("deployed model", f"{(dep.get('deployed_model') or {}).get('file')}: "
+                     f"agrees on {format_metric('deployment.agreement', dep['agreement'])}, "
+                     f"{dep['n_flips']} of {dep['n_items']} items flip class, accuracy "
+                     f"{acc_d} (source {acc_s})"))
+    ev = results["data"]["eval"]
+    if ev.get("n_bad_files"):
+        shown = ", ".join(b["path"] for b in ev["bad_files"][:3])
+        rows.append(("skipped bad files", f"{ev['n_bad_files']} ({shown}"
+                     + (", ..." if ev["n_bad_files"] > 3 else "") + "; listed in results.json "
+                     "data.eval.bad_files)"))
+    fallback = (results["model"].get("engine") or {}).get("fallback")
+    if fallback:
+        rows.append(("forward engine", f"keras (LiteRT not used: {fallback})"))
     drift = c.get("drift")
     if drift:
         rows += [row("drift.embedding.p_value"), row("drift.domain_auroc")]

@@ -157,7 +157,12 @@ def interpreter(path: Path, threads: int):
         import tensorflow as tf
 
         Interpreter = tf.lite.Interpreter  # noqa: N806
-    return Interpreter(model_path=str(path), num_threads=threads)
+    from audit.tf_quiet import quiet_call
+
+    interp = quiet_call(Interpreter, model_path=str(path), num_threads=threads)
+    allocate = interp.allocate_tensors
+    interp.allocate_tensors = lambda: quiet_call(allocate)  # where the delegate is created
+    return interp
 
 
 def micro_batch_for(side: int) -> int:

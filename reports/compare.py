@@ -24,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 
 from audit.gate import metric_names, metric_namespace, resolve
-from audit.metrics import format_value, lookup
+from audit.metrics import format_value, label_for, lookup
 
 TOLERANCE = 0.005
 RELATIVE_TOLERANCE = 0.05
@@ -201,7 +201,7 @@ def compare(a: dict, b: dict) -> tuple[list[dict], str]:
         else:
             significant = abs(delta) > max(TOLERANCE, RELATIVE_TOLERANCE * abs(va))
         worse = delta is not None and (delta < 0 if metric.direction == "higher" else delta > 0)
-        rows.append({"metric": name, "label": metric.label, "unit": metric.unit,
+        rows.append({"metric": name, "label": label_for(name), "unit": metric.unit,
                      "direction": metric.direction, "kind": metric.kind, "a": va, "b": vb,
                      "delta": delta, "interval": interval, "significant": significant,
                      "regression": significant and worse,

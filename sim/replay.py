@@ -138,13 +138,18 @@ def replay(items: list[dict], layout: Layout, limits: Limits, threshold: float |
         return moves, {**table.robot, "wall_s": time.perf_counter() - t0,
                        "distinct_cycles": len(set(cycle_keys)),
                        "cycles_measured": table.n_measured}
+    from audit.progress import bar
+
     cell = Cell(layout, limits)
     try:
         moves = []
-        for i, item in enumerate(seq):
-            bin_name = route(item, threshold)
-            rec = _cycle(cell, layout, bin_name, mass[i], offsets[i])
-            moves.append(_item_record(item, bin_name, rec, layout, mass[i]))
+        with bar(len(seq), f"arm cycles ({layout.name} layout)", not progress,
+                 unit="pick") as advance:
+            for i, item in enumerate(seq):
+                bin_name = route(item, threshold)
+                rec = _cycle(cell, layout, bin_name, mass[i], offsets[i])
+                moves.append(_item_record(item, bin_name, rec, layout, mass[i]))
+                advance(1)
         robot = _robot(cell, time.perf_counter() - t0)
     finally:
         cell.close()

@@ -105,7 +105,8 @@ def simulate(results: dict, sim_cfg: dict, seed: int = 0, *, progress: bool = Fa
     section["violations"] = section["violations"][:VIOLATIONS_KEPT]
     if sim_cfg.get("optimise_layout", True):
         section["layout_optimisation"] = _optimise(items, threshold, layout, limits, classes,
-                                                   section, order, mode, vary, seed, table)
+                                                   section, order, mode, vary, seed, table,
+                                                   progress)
     section["summary"]["wall_s"] = time.perf_counter() - t0
     return section
 
@@ -194,12 +195,16 @@ def _start_costs(items, threshold, layout, classes, table, order, seed: int,
     routed = [route(i, threshold) for i in seq]
     starts = [HOME_START, *routed[:-1]]
     med = {c: int(bucket_of(np.array([MASSES.get(c, DEFAULT_MASS)]))[0]) for c in classes}
-    need = sorted({(a, slot, med[b], -1) for a, b in zip(starts, routed) if b in med
+    # A class never routed in this stream is costed from home: exactly the keys the loop
+    # below reads are measured (a class with no items once asked for an unmeasured one).
+    before_of = {c: [a for a, b in zip(starts, routed) if b == c] or [HOME_START]
+                 for c in classes}
+    need = sorted({(a, slot, med[c], -1) for c in classes for a in before_of[c]
                    for slot in classes})
     table.measure(need)
     costs = np.zeros((len(classes), len(classes)))
     for i, c in enumerate(classes):
-        before = [a for a, b in zip(starts, routed) if b == c] or [HOME_START]
+        before = before_of[c]
         for j, slot in enumerate(classes):
             costs[i, j] = float(np.mean([table.get((a, slot, med[c], -1))["energy_j"]
                                          for a in before]))
@@ -207,7 +212,7 @@ def _start_costs(items, threshold, layout, classes, table, order, seed: int,
 
 
 def _optimise(items, threshold, layout, limits, classes, seed_section, order, mode, vary,
-              seed, table) -> dict:
+              seed, table, progress: bool = False) -> dict:
     routed = [route(i, threshold) for i in items]
     counts = {c: sum(r == c for r in routed) for c in classes}
     total = sum(counts.values()) or 1
@@ -230,7 +235,7 @@ def _optimise(items, threshold, layout, limits, classes, seed_section, order, mo
         best = layout.with_assignment(assignment, f"{layout.name}-optimised")
         opt_table = CycleTable(best, limits, seed, table.workers) if table else None
         moves, robot = replay(items, best, limits, threshold, order=order, mode=mode,
-                              vary=vary, seed=seed, table=opt_table)
+                              vary=vary, seed=seed, table=opt_table, progress=progress)
         opt = aggregate(moves, robot, limits, best)
         n_viol = opt["summary"]["violations"]
         if n_viol == 0:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from audit.errors import ConfigError
@@ -187,3 +188,25 @@ def test_item_variation_gives_intervals_and_extremes():
     assert sec["extremes"]["cycles"] >= 1 and sec["extremes"]["heaviest_kg"] > 0.35
     again = simulate(res, {"layout": "seed", "optimise_layout": False, "mode": "distinct"}, 0)
     assert again["summary"]["energy_per_pick_j"] == s["energy_per_pick_j"]
+
+
+@pytest.mark.parametrize("mode, vary", [("distinct", True), ("distinct", False),
+                                        ("full", False)])
+def test_layout_optimisation_on_a_real_audits_records(tmp_path, tiny_model_file, mode, vary):
+    """A real audit's stream, where some classes are never routed (the tiny model predicts
+    few classes): every cycle the optimiser costs is measured, in both modes."""
+    from audit.cli import main
+    from sim.section import simulate
+    from tests.conftest import load_with_items, make_folder
+
+    data = make_folder(tmp_path / "eval", per_class=5, seed=3)
+    assert main(["run", "--model", str(tiny_model_file), "--data", str(data), "--out",
+                 str(tmp_path / "o"), "--quiet", "--no-sim", "--no-report"]) == 0
+    res = load_with_items(tmp_path / "o")
+    sec = simulate(res, {"layout": "seed", "optimise_layout": True, "mode": mode,
+                         "variation": vary, "workers": 1}, 0)
+    opt = sec["layout_optimisation"]
+    assert set(opt["assignment"]) == set(res["model"]["classes"])
+    assert all(np.isfinite(v) for row in opt["slot_cycle_energy_j"].values()
+               for v in row.values())
+    assert sec["intervals"]["overall"]["energy_per_pick_j_ci"][0] is not None

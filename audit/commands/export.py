@@ -13,6 +13,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--calibration", help="image folder (class sub-folders) for int8 ranges")
     p.add_argument("--max-images", type=int, default=200,
                    help="representative images used for int8 calibration (default 200)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument("--unsafe", action="store_true",
                    help="allow model files holding Python code (Lambda layers)")
 
@@ -38,14 +39,17 @@ def run(args: argparse.Namespace) -> int:
     check_model_file(args.model)
     if args.calibration:
         scan_folder(args.calibration)
+    from audit.progress import working
     from audit.tf_quiet import import_tensorflow
 
-    import_tensorflow()
+    with working("starting TensorFlow", args.quiet):
+        import_tensorflow()
     from model.data import load_dataset
     from model.engines import export_tflite
     from model.store import load_classifier
 
-    clf = load_classifier(args.model, unsafe=args.unsafe)
+    with working(f"loading {args.model}", args.quiet):
+        clf = load_classifier(args.model, unsafe=args.unsafe)
     representative = None
     if args.int8:
         import numpy as np
@@ -58,7 +62,11 @@ def run(args: argparse.Namespace) -> int:
         pick = stratified_split(data.labels, (share, 1 - share), 0)[0] if share < 1 else \
             np.arange(len(data.paths))
         representative = data.images[pick]
-    flat, has_logits = export_tflite(clf, representative)
+    what = (f"converting to an int8 TFLite flatbuffer, ranges calibrated on "
+            f"{len(representative)} images" if representative is not None
+            else "converting to a float32 TFLite flatbuffer")
+    with working(what + " (a minute or two on 2 cores)", args.quiet):
+        flat, has_logits = export_tflite(clf, representative)
     atomic_write_bytes(out, flat)
     meta = {k: v for k, v in clf.meta.items() if k not in ("model_file", "model_sha256")}
     meta.update({

@@ -95,7 +95,16 @@ def run(args: argparse.Namespace) -> int:
         check_output_file(args.junit, "--junit")
     results = load_results(args.results)
     if rules is None:
-        print("\n".join(metric_names(metric_namespace(results))))
+        from audit.metrics import lookup
+
+        names = metric_names(metric_namespace(results))
+        width = max([len(n) for n in names] + [6])
+        print(f"{'metric':<{width}}  {'unit':<8}  {'better':<7}  label")
+        for name in names:
+            m = lookup(name)
+            unit = {"fraction": "%", "1": "-"}.get(m.unit, m.unit) if m else "?"
+            better = {"higher": "higher", "lower": "lower"}.get(m.direction, "-") if m else "?"
+            print(f"{name:<{width}}  {unit:<8}  {better:<7}  {m.label if m else ''}")
         return status_codes.SUCCESS
     outcome = apply_gate(results, rules, args.baseline, args.archive, args.strict,
                          args.allowed_signers, args.accept_unsigned)

@@ -10,7 +10,8 @@ from pathlib import Path
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="audit.toml (default: ./audit.toml if present, else the "
                    "embedded default)")
-    p.add_argument("--model", dest="model_path", help="model file (.keras or .h5)")
+    p.add_argument("--model", dest="model_path", help="model file: .keras, legacy .h5, or a "
+                   ".tflite flatbuffer with its sidecar (from `audit export`)")
     p.add_argument("--recipe", help="train a model with this recipe on --data first")
     p.add_argument("--deployed", help="the deployed artifact of --model (e.g. an int8 .tflite "
                    "from `audit export`): scored on the same items, agreement and per-class "
@@ -25,7 +26,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "folder of images (e.g. the training folder), to test the audited items for "
                    "drift against (needs no labels)")
     p.add_argument("--out", default="audit-out", help="output folder (default: audit-out)")
-    p.add_argument("--seed", type=int)
+    p.add_argument("--seed", type=int, help="seed of the calibration split, corruption noise "
+                   "and bootstrap (default: [seed] of the config, 0): same seed, same data, "
+                   "same model -> same results")
     p.add_argument("--skip-bad", action="store_true", help="skip and record unreadable images")
     p.add_argument("--unsafe", action="store_true",
                    help="allow model files holding Python code (Lambda layers)")
@@ -33,8 +36,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="apply the gate rules at the end; exit 1 when a fail rule breaks")
     p.add_argument("--rules", help="gate rules TOML (default: [thresholds].rules_file or the "
                    "shipped rules)")
-    p.add_argument("--strict", action="store_true", help="with --gate: warnings fail too")
-    p.add_argument("--junit", help="with --gate: write JUnit XML here")
+    p.add_argument("--strict", action="store_true", help="the verdict fails on a broken warn "
+                   "rule or a skipped fail rule too (enforced, exit 1, only with --gate)")
+    p.add_argument("--junit", help="with --gate: write the gate's JUnit XML here (one test "
+                   "case per rule)")
     p.add_argument("--archive", help="archive folder to store this audit in "
                    "(default: [report].archive)")
     p.add_argument("--if-changed", action="store_true",
@@ -248,6 +253,11 @@ def run(args: argparse.Namespace) -> int:
     from audit.progress import say
     from audit.summary import summary_table
 
+    if args.junit and not args.gate:
+        from audit.errors import ConfigError
+
+        raise ConfigError("--junit writes the gate's outcome, and is only used with --gate",
+                          "add --gate (exit 1 when a fail rule breaks), or drop --junit")
     config, source = resolve_config(args)
     archive = config["report"]["archive"]
     # The rules are read (and every metric checked) before the audit: the verdict is

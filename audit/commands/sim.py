@@ -32,7 +32,8 @@ def run(args: argparse.Namespace) -> int:
     if args.shuffle:
         sim_cfg["shuffle"] = True
     with_items = attach_items(results, path.parent)
-    say(f"replaying {len(with_items['items'])} items", args.quiet)
+    n_eval = sum(i.get("split") == "eval" for i in with_items["items"])
+    say(f"replaying the {n_eval} evaluation items on the simulated arm", args.quiet)
     results["sim"] = simulate(with_items, sim_cfg, results["seed"], progress=not args.quiet)
     write_results(results, path)
     report = path.parent / "report.html"
