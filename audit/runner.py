@@ -83,6 +83,19 @@ def check_leakage(config: dict, meta: dict, eval_set, cal_set,
 
 def choose_items(data, meta: dict, calibration_fraction: float, seed: int
                  ) -> tuple[np.ndarray, np.ndarray, str]:
+    """Evaluation and calibration indices into ``data`` (:func:`_choose_items`), the
+    calibration items in content-key order: the temperature fit sums over them, and a
+    float sum depends on its order, so a manifest listed in another order fits the same
+    temperature to the last digit."""
+    from audit.accumulators import content_keys
+
+    keys = content_keys(getattr(data, "sha256", None) or [""] * len(data.paths), data.paths)
+    ev, cal, source = _choose_items(data, meta, calibration_fraction, seed, keys)
+    return ev, cal[np.argsort(keys[cal], kind="stable")], source
+
+
+def _choose_items(data, meta: dict, calibration_fraction: float, seed: int,
+                  keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, str]:
     """Evaluation and calibration indices into ``data``, and where they came from.
 
     When the data folder is the one the model was trained on (same fingerprint),
@@ -91,10 +104,8 @@ def choose_items(data, meta: dict, calibration_fraction: float, seed: int
     divided by ``calibration_fraction``). Otherwise the labelled items are split, stratified;
     unlabelled items (manifest rows without a label) are all evaluation items.
     """
-    from audit.accumulators import content_keys
     from model.data import stratified_split
 
-    keys = content_keys(getattr(data, "sha256", None) or [""] * len(data.paths), data.paths)
     split = (meta.get("data") or {}).get("split") or {}
     if meta.get("data", {}).get("fingerprint") == data.fingerprint and split.get("paths"):
         where = {p: i for i, p in enumerate(data.paths)}
