@@ -189,8 +189,10 @@ def _files_problem(archive: Archive, rec: dict) -> str | None:
     return None
 
 
-def approval_problems(archive: Archive, allowed_signers: str | None = None) -> list[str]:
-    """What :meth:`Archive.verify` reports about approvals (empty when they all hold)."""
+def approval_problems(archive: Archive, allowed_signers: str | None = None,
+                      attestation_signers: str | None = None) -> list[str]:
+    """What :meth:`Archive.verify` reports about approvals and attestations (empty when
+    they all hold)."""
     try:
         state = approval_state(archive, allowed_signers)
     except SigningError as exc:
@@ -203,11 +205,12 @@ def approval_problems(archive: Archive, allowed_signers: str | None = None) -> l
                         "it again with `audit archive approve DIR ENTRY --key KEY`")
     from reports.attestation import entry_problems
 
+    attesters, _ = _external(attestation_signers)
     for folder in archive.entries():
         name = folder.name.removeprefix(".tmp-")
         files = archive.manifest_files(name) or {}
         problems += [f"{name}: {p}" for p in entry_problems(folder, files.get("results.json"),
-                                                            state.signers)]
+                                                            attesters)]
     copy = archive.root / SIGNERS_FILE
     if state.signers_text is not None and copy.is_file():
         try:

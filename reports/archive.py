@@ -411,26 +411,29 @@ class Archive:
         lines, _ = self.records()
         return lines[-1]["link"] if lines else None
 
-    def verify(self, head: str | None = None, allowed_signers: str | None = None
-               ) -> list[str]:
+    def verify(self, head: str | None = None, allowed_signers: str | None = None,
+               attestation_signers: str | None = None) -> list[str]:
         """Problems found (empty when the archive is intact): the entries and their files,
         the log's links, and every approval, revocation and signers change
         (:mod:`reports.approvals`).
 
         ``head`` is a link written down earlier: the archive must still extend it.
         ``allowed_signers`` is a file kept outside the archive; it wins over the log's.
+        ``attestation_signers``: the keys that sign attestations (checked when given).
         """
         from reports.approvals import approval_problems
 
         if not self.root.is_dir():
             return [f"archive folder {self.root} does not exist"]
         problems = self._verify_legacy() if self._legacy() else self._verify_log(head)
-        return problems + approval_problems(self, allowed_signers)
+        return problems + approval_problems(self, allowed_signers, attestation_signers)
 
     def notes(self) -> list[str]:
         """What verify does not cover, said plainly."""
         out = [f"index.html is derived (regenerated from the entries by `audit archive index "
-               f"{self.root}`) and not verified"]
+               f"{self.root}`) and not verified",
+               "attestations are checked for the results.json they cover; their signatures "
+               "only with --attestation-signers FILE"]
         lines, _ = self.records()
         old = sum("v" not in r for r in lines)
         if old:

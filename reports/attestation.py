@@ -126,9 +126,21 @@ def subject_digests(st: dict) -> dict[str, str]:
     return out
 
 
+def _unverified_statement(envelope: dict) -> dict | None:
+    import base64
+
+    try:
+        st = json.loads(base64.b64decode(envelope["payload"], validate=True).decode("utf-8"))
+    except (KeyError, TypeError, ValueError, UnicodeDecodeError):
+        return None
+    return st if isinstance(st, dict) and isinstance(st.get("subject"), list) else None
+
+
 def entry_problems(folder: Path, results_sha256: str | None,
                    signers: list[Signer] | None) -> list[str]:
-    """What is wrong with an archive entry's attestation (none when it has none)."""
+    """What is wrong with an archive entry's attestation (none when it has none): it must
+    cover the entry's results.json and, with ``signers`` (``--attestation-signers``: the
+    keys of the jobs that sign audits, not the reviewers'), be signed by one of them."""
     path = folder / FILE
     if not path.is_file():
         return []
@@ -136,11 +148,14 @@ def entry_problems(folder: Path, results_sha256: str | None,
         env = read_envelope(path)
     except AttestationError as exc:
         return [f"{FILE}: {exc.message}"]
-    if signers is None:
-        return []  # nothing to check the signature with: verify's notes say so
-    st, _, why = check(env, signers)
-    if st is None:
-        return [f"{FILE}: {why}"]
+    if signers is not None:
+        st, _, why = check(env, signers)
+        if st is None:
+            return [f"{FILE}: {why}"]
+    else:
+        st = _unverified_statement(env)
+        if st is None:
+            return [f"{FILE}: its payload is not an in-toto Statement"]
     if subject_digests(st).get("results.json") != results_sha256:
         return [f"{FILE}: does not cover this entry's results.json"]
     return []

@@ -44,6 +44,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         elif name in ("list", "show", "verify", "approve", "revoke", "index"):
             a.add_argument("--allowed-signers", help=_SIGNERS_HELP)
         if name == "verify":
+            a.add_argument("--attestation-signers", help="the keys that sign attestations "
+                           "(`audit run --sign`): each entry's attestation must be signed by "
+                           "one of them")
             a.add_argument("--head", help="a head hash printed by an earlier verify (or by CI): "
                            "check that the archive still extends it")
 
@@ -160,7 +163,8 @@ def run(args: argparse.Namespace) -> int:
         return status_codes.SUCCESS
     if args.action == "show":
         return _show(archive, state, args.entry)
-    problems = archive.verify(head=args.head, allowed_signers=signers_file)
+    problems = archive.verify(head=args.head, allowed_signers=signers_file,
+                              attestation_signers=args.attestation_signers)
     for p in problems:
         print(f"TAMPERED: {p}")
     n = len(archive.entries())

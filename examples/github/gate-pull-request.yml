@@ -9,11 +9,17 @@ jobs:
     runs-on: ubuntu-latest
     steps:
       - uses: actions/checkout@v4
+      - name: Check out waste-audit (pinned)
+        uses: actions/checkout@v4
+        with:
+          repository: your-org/waste-audit
+          ref: main
+          path: .waste-audit
       - uses: actions/setup-python@v5
         with:
           python-version: "3.11"
-      - name: Install waste-audit
-        run: pip install waste-audit
+      - name: Install waste-audit from its repository
+        run: pip install ./.waste-audit
       - name: Audit and gate
         run: >
           audit run --config audit.toml --out audit-out --quiet

@@ -1,30 +1,59 @@
-# Re-audit nightly and whenever a new model is pushed; cheap when nothing changed
-# (--if-changed compares the model's sha256 and the data fingerprint with the archive).
+# Re-audit nightly and whenever a new model is pushed, against the approved baseline.
+# Copy to .github/workflows/ of the model's repository, which holds audit.toml, the model,
+# audit-rules.toml and allowed_signers (the reviewers' public keys), and this folder's
+# archive-branch.sh. The archive lives on the branch `audit-archive`, so --if-changed and
+# the approved baseline carry over from run to run. A reviewer approves an entry with their
+# own key (`audit archive approve audit-archive/archive ENTRY --key ~/.ssh/id_ed25519`,
+# then commits and pushes the branch); this job can never approve anything itself.
 name: trust-reaudit
 on:
   schedule:
     - cron: "17 3 * * *"
   push:
     branches: [main]
-    paths: ["models/**"]
+    paths: ["models/**", "audit.toml", "audit-rules.toml"]
   workflow_dispatch: {}
+permissions:
+  contents: write          # push the audit-archive branch
+concurrency:
+  group: trust-reaudit     # one re-audit at a time appends to the archive
 jobs:
   reaudit:
     runs-on: ubuntu-latest
     steps:
       - uses: actions/checkout@v4
+      - name: Check out waste-audit (pinned)
+        uses: actions/checkout@v4
+        with:
+          repository: your-org/waste-audit
+          ref: main
+          path: .waste-audit
       - uses: actions/setup-python@v5
         with:
           python-version: "3.11"
-      - run: pip install waste-audit
+      - name: Install waste-audit from its repository
+        run: pip install ./.waste-audit
+      - name: Restore the archive from the audit-archive branch
+        run: >
+          bash archive-branch.sh restore audit-archive
+          "https://x-access-token:${{ github.token }}@github.com/${{ github.repository }}"
+      - name: Signing key of this job (attestations only; not in allowed_signers)
+        env:
+          KEY: ${{ secrets.AUDIT_ATTESTATION_KEY }}
+        run: printf '%s\n' "$KEY" > "$RUNNER_TEMP/attest_key" && chmod 600 "$RUNNER_TEMP/attest_key"
       - name: Re-audit against the approved baseline
         run: >
-          audit run --config audit.toml --out audit-out --quiet --archive audit-archive
-          --if-changed --gate --junit audit-out/gate.xml
-      - name: Verify the archive's hash chain
-        run: audit archive verify audit-archive
+          audit run --config audit.toml --rules audit-rules.toml --out audit-out --quiet
+          --archive audit-archive/archive --allowed-signers allowed_signers
+          --if-changed --gate --junit audit-out/gate.xml --sign "$RUNNER_TEMP/attest_key"
+      - name: Verify the archive (files, log, every approval's signature)
+        if: always()
+        run: audit archive verify audit-archive/archive --allowed-signers allowed_signers
+      - name: Save the archive to the audit-archive branch
+        if: always()
+        run: bash archive-branch.sh save audit-archive
       - uses: actions/upload-artifact@v4
         if: always()
         with:
-          name: audit-archive
-          path: audit-archive/
+          name: trust-audit
+          path: audit-out/
