@@ -22,11 +22,10 @@ from model.predict import compiled_forward, concat_items, run_batches
 from model.recipes import Recipe, check_image_size
 
 _ALPHAS = (0.35, 0.5, 0.75, 1.0, 1.3, 1.4)
-_WEIGHTS_HINT = (
-    "offline: put mobilenet_v2_weights_tf_dim_ordering_tf_kernels_{alpha}_224_no_top.h5 in "
-    "$KERAS_HOME/models/ (default ~/.keras/models/) and set KERAS_HOME to that cache, or "
-    "connect to the internet once; `audit train` also takes --weights PATH"
-)
+_WEIGHTS_FILE = "mobilenet_v2_weights_tf_dim_ordering_tf_kernels_{alpha}_224_no_top.h5"
+#: The file name first: a long message is cut at its end, never before the name.
+_WEIGHTS_HINT = ("offline: put it in $KERAS_HOME/models/ (default ~/.keras/models/), or "
+                 "connect once; `audit train` also takes --weights PATH")
 
 
 def _check_build_args(image_size: int, alpha: float, weights: str | None) -> None:
@@ -62,9 +61,10 @@ def _mobilenet_v2(image_size: int, alpha: float, weights: str | None):
             ref = app(input_shape=(224, 224, 3), alpha=alpha, include_top=False, weights="imagenet")
         except Exception as exc:  # Keras raises bare Exception on a failed download.
             raise ModelError(
-                f"could not load ImageNet weights for MobileNetV2 alpha {alpha} "
-                f"({str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__})",
-                _WEIGHTS_HINT.format(alpha=alpha),
+                f"ImageNet weights {_WEIGHTS_FILE.format(alpha=alpha)} (MobileNetV2 alpha "
+                f"{alpha}) could not be loaded "
+                f"({str(exc).splitlines()[0][:80] if str(exc) else type(exc).__name__})",
+                _WEIGHTS_HINT,
             ) from None
         if image_size == 224:
             return ref

@@ -182,4 +182,4 @@ def test_a_corrupt_tflite_is_exit_2(tmp_path, tiny_model_file, capsys):
     bare.write_bytes(b"\x00" * 64)
     assert main(["run", "--model", str(bare), "--data", str(data), "--out", str(tmp_path / "o"),
                  *FAST]) == 2
-    assert "needs its sidecar" in capsys.readouterr().err
+    assert "not a loadable TFLite flatbuffer" in capsys.readouterr().err  # before its sidecar

@@ -150,12 +150,17 @@ def test_if_changed_skips_then_runs(hostile_audit, tmp_path, capsys):
     assert time.perf_counter() - t < 1.0
     assert "skipped" in capsys.readouterr().out
     assert len(list(arch.glob("0*"))) == 1
-    shutil.copy(next(iter(sorted((data / "glass").iterdir()))), data / "glass" / "new.jpg")
+    from tests.conftest import COLOURS, write_image
+
+    # New photos (not copies of training images, which the audit would leave out).
+    new = [write_image(data / cls / f"new_{i}.jpg", list(COLOURS.values())[k], seed=500 + i)
+           for k, cls in enumerate(sorted(p.name for p in data.iterdir())) for i in range(4)]
     try:
         assert main(args) == 0
         assert len(list(arch.glob("0*"))) == 2
     finally:
-        (data / "glass" / "new.jpg").unlink()
+        for p in new:
+            p.unlink()
 
 
 def test_compare_flags_a_regression(hostile_audit, tmp_path, capsys):
@@ -423,7 +428,7 @@ def test_regulatory_status_not_met_when_a_rule_breaks():
          "unit": "fraction", "op": ">="},
         {"metric": "sim.violations", "status": "skipped", "message": "the arm simulation "
          "was not run", "value": None, "limit": 0, "unit": "count", "op": "=="}]},
-        "flags": []}
+        "flags": [], "checks": {"groups": None}}
     status = {r["requirement"].split(" (")[0]: r for r in regulatory_status(results)}
     assert status["ISO/IEC TR 24027"]["status"] == "not met"
     assert "recall of glass: 50.0 % (fail, limit >= 85.0 %)" in \
