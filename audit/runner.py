@@ -696,12 +696,12 @@ def run_audit(config: dict, out_dir: str | Path, *, quiet: bool = False,
         import_tensorflow()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    names = config["robustness"]["corruptions"]
     severities = config["robustness"]["severities"]
     prep = prepare(config, out_dir, quiet=quiet, listed=listed)
     n_eval = len(prep.eval_idx)
     n_ood = len(prep.ood_data.paths) if prep.ood_data else 0
-    total = n_eval * (1 + len(names) * len(severities)) + n_ood
+    # The plan's corruptions: none in a label-free audit (its bar must reach 100 %).
+    total = n_eval * (1 + len(prep.plan.corruptions) * len(severities)) + n_ood
     writer = ItemTableWriter(out_dir / TABLE_FILE,
                              table_fields(prep.plan, sorted(prep.data.meta),
                                           prep.deployed is not None))

@@ -424,8 +424,10 @@ def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
                             "items, safety decisions without human review.",
             "training_data": (model.get("training_data") or {}).get("class_counts"),
             "training_fingerprint": (model.get("training_data") or {}).get("fingerprint"),
-            "eval_data": f"{data['eval']['n_eval']} evaluation items from {data['eval']['root']}"
-                         f" ({data['eval']['source']}); fingerprint "
+            "eval_data": (f"{data['eval']['n_unlabelled_eval']} unlabelled items (a label-free "
+                          "audit)" if label_free else
+                          f"{data['eval']['n_eval']} evaluation items ({data['eval']['source']})")
+                         + f" from {data['eval']['root']}; fingerprint "
                          f"{data['eval']['fingerprint'][:16]}…",
             "ethical": "Errors shift work and risk onto sorting staff (contaminated bales, "
                        "hazardous items in the wrong stream). The worst class, not the "
@@ -491,6 +493,7 @@ def _drift_context(drift: dict | None) -> dict | None:
         return None
     alpha = drift["alpha"]
     rows = []
+    kind = "audit" if drift.get("reference_kind") == "audit" else "folder"
     for prop, v in drift["properties"].items():
         rows.append({"test": f"{prop.replace('_', ' ')}: KS statistic / PSI",
                      "value": f"{num(v['ks'])} / {num(v['psi'])}", "p": num(v["p_value"]),
@@ -517,7 +520,8 @@ def _drift_context(drift: dict | None) -> dict | None:
                  "p": num(mix["p_value"]),
                  "drift": mix["p_value"] is not None and mix["p_value"] < alpha})
     return {"reference": drift["reference"], "n_reference": drift["n_reference"],
-            "n_current": drift["n_current"], "alpha": num(alpha), "rows": rows}
+            "n_current": drift["n_current"], "alpha": num(alpha), "rows": rows,
+            "kind": f"reference {kind}"}
 
 
 def _saliency_context(sal: dict | None, asset: Callable[[str], str | None]) -> dict | None:

@@ -159,8 +159,10 @@ def key_findings(results: dict) -> list[dict]:
             ["predicted class mix"] if d["class_mix"] else []) + (
             [f"unfamiliar items ({_pct(drift['unfamiliar']['share'])} sent to review)"]
             if d.get("unfamiliar") else [])
-        add(("Drift against the reference audit in " + ", ".join(what) + ".") if what else
-            "No drift against the reference audit at the tests' level "
+        ref = "reference audit" if drift.get("reference_kind") == "audit" else \
+            "reference folder"
+        add((f"Drift against the {ref} in " + ", ".join(what) + ".") if what else
+            f"No drift against the {ref} at the tests' level "
             f"(α = {drift['alpha']:g}).", "drift", "warn" if what else "good")
     dep = c.get("deployment")
     if dep:
@@ -216,7 +218,7 @@ def section_leads(results: dict) -> dict[str, str]:
         "saliency": "A model that sorts by the board an item lies on, not by the item, fails "
                     "the day the board changes: this is where it looks.",
         "drift": "A new camera, light or background changes the input before any label "
-                 "shows it: these tests compare today's items with the reference audit's.",
+                 "shows it: these tests compare today's items with the reference ones.",
     }
     return leads
 
