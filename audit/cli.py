@@ -13,7 +13,7 @@ import sys
 
 from audit import __version__, status_codes
 from audit.commands import COMMANDS
-from audit.errors import AuditError
+from audit.core.errors import AuditError
 
 log = logging.getLogger("audit")
 

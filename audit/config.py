@@ -1,61 +1,27 @@
-"""The audit configuration: TOML file, embedded defaults, command-line overrides.
+"""The audit configuration: typed, frozen sections parsed once from TOML and flags.
 
-Sections (all optional; see ``audit/default/audit.toml`` for a full example):
+Every setting is a field of a frozen dataclass below, with its default, its unit or
+choices, its bounds and one line saying what it does, beside it: the validator, the
+README's configuration table (:func:`settings_table`) and ``audit/default/audit.toml``
+all read these declarations. Code reads ``cfg.robustness.severities``, never a dict.
 
-- ``[model]``: ``path`` (a .keras/.h5/.tflite file) or ``recipe`` (train one first),
-  ``unsafe``, ``preprocessing``, ``deployed`` (the artifact a robot runs, e.g. an int8
-  .tflite from ``audit export``, scored beside the source model).
-- ``[data]``: ``eval`` (image folder, one sub-folder per class), ``manifest`` (a CSV,
-  JSON Lines or Parquet table of items instead: ``path``, optional ``label`` and ``id``,
-  any other column is item metadata), ``calibration`` ("split" or a folder),
-  ``calibration_fraction``, ``ood`` (folder of materials the model never saw),
-  ``skip_bad``, ``leakage`` ("exclude" | "flag" | "error": what to do with items
-  whose content equals a training image of the model), ``near_duplicate_distance``
-  (perceptual-hash bits, of 64, at or below which two images are near-duplicates;
-  -1 turns the near-duplicate search off), ``follow_symlinks`` (symbolic links
-  leaving the data folder are bad files unless true; then they are recorded),
-  ``max_image_pixels`` (larger images are bad files: decompression bombs;
-  default Pillow's limit).
-- ``[robustness]``: ``corruptions``, ``severities``, ``baseline`` (results.json).
-- ``[calibration]``: ``bins``, ``target_accuracy``, ``min_items``.
-- ``[drift]``: ``reference`` (a results.json, or its folder, of an earlier audit whose
-  item table the audited items are compared with; ``audit run --reference``),
-  ``permutations`` (of the MMD test), ``max_items`` (per side, for MMD and the domain
-  classifier), ``alpha``.
-- ``[ood]``: the out-of-distribution review rule: ``score`` ("msp" | "energy" |
-  "mahalanobis" | "knn": feature-space scores need a model with a Dense head; the
-  rule falls back to "msp" with a warning otherwise), ``k`` (the kNN score's
-  neighbour), ``coverage`` (share of calibration items the rule keeps; below the
-  threshold an item goes to review).
-- ``[fairness]``: ``slice_bins``, ``alpha``, ``bootstrap`` (Poisson-bootstrap
-  resamples), ``groups`` (metadata columns to compare groups of, e.g. ["site",
-  "camera"]), ``min_group_items`` and ``min_cell_items`` (smaller groups and class x
-  group cells are reported as too small).
-- ``[thresholds]``: ``rules_file`` for ``audit run --gate`` (default: the shipped rules).
-- ``[sim]``: the arm replay: ``enabled``, ``layout`` ("seed" or "custom" with
-  ``[sim.custom]`` pick/bins/unit_m), ``shuffle``, ``speed_factor`` (share of joint
-  velocity limits), ``tcp_speed_limit`` (m/s, none by default), ``reach_tolerance`` (m),
-  ``max_steps_per_move``, ``optimise_layout``, ``mode`` ("full": every item's cycle in
-  turn; "distinct": each distinct cycle (start bin, routed bin, mass bucket) measured once
-  and counted; "auto": distinct above 300 items), ``variation`` (seeded item masses and
-  pick points, with intervals), ``workers`` (processes measuring distinct cycles).
-- ``[report]``: ``enabled``, ``archive`` (folder).
-- ``[run]``: ``engine`` ("auto" | "keras" | "litert": the forward engine; auto uses
-  LiteRT when it agrees with Keras on the calibration items), ``engine_tolerance``
-  (largest logit difference that still agrees), ``runner`` ("local", or "beam": the
-  evaluation stream on Apache Beam, ``pip install waste-audit[beam]``) and
-  ``beam_options`` (``["runner=FlinkRunner", ...]``, passed to Beam's PipelineOptions;
-  the in-process ``FnApiRunner`` when no runner is named).
-
-Relative paths in a file are relative to that file's folder.
+Where it comes from, in order (later wins): the defaults, a TOML file (``--config``, or
+``./audit.toml``, or the embedded default), and the ``audit run`` flags
+(:data:`FLAGS`: each flag mapped to its setting in one place). Relative paths in a file
+are relative to that file's folder. Bad values are refused before any work, repeating
+the value: ``seed must be an integer. Received `seed='abc'```.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
-from audit.errors import ConfigError
+from audit.core.errors import ConfigError
+from model.engines import ENGINES
 
 try:
     import tomllib
@@ -65,41 +31,239 @@ except ModuleNotFoundError:  # Python 3.10
 DEFAULT_DIR = Path(__file__).parent / "default"
 DEFAULT_CONFIG = DEFAULT_DIR / "audit.toml"
 DEFAULT_MODEL = DEFAULT_DIR / "model" / "tiny.keras"
+#: Scores the OOD review rule can use (:mod:`audit.checks.feature_ood`).
+OOD_SCORES = ("msp", "energy", "mahalanobis", "knn")
+CORRUPTIONS_DEFAULT = ("gaussian_noise", "gaussian_blur", "occlusion", "brightness",
+                       "contrast", "jpeg")
 
-DEFAULTS: dict = {
-    "seed": 0,
-    "batch_size": 64,
-    "run": {"engine": "auto", "engine_tolerance": 1e-3, "runner": "local",
-            "beam_options": []},
-    "model": {"path": None, "recipe": None, "unsafe": False, "preprocessing": None,
-              "deployed": None},
-    "data": {"eval": None, "manifest": None, "calibration": "split",
-             "calibration_fraction": 0.3, "ood": None,
-             "skip_bad": False, "leakage": "exclude", "near_duplicate_distance": 4,
-             "follow_symlinks": False, "max_image_pixels": 89_478_485},
-    "robustness": {
-        "corruptions": ["gaussian_noise", "gaussian_blur", "occlusion", "brightness",
-                        "contrast", "jpeg"],
-        "severities": [1, 2, 3, 4, 5],
-        "baseline": None,
-    },
-    "calibration": {"bins": 15, "target_accuracy": 0.95, "min_items": 50},
-    "ood": {"score": "mahalanobis", "k": 10, "coverage": 0.95},
-    "drift": {"reference": None, "permutations": 500, "max_items": 1000, "alpha": 0.05},
-    "fairness": {"slice_bins": 4, "alpha": 0.05, "bootstrap": 1000, "groups": [],
-                 "min_group_items": 30, "min_cell_items": 10},
-    "thresholds": {"rules_file": None},
-    "sim": {"enabled": True, "layout": "seed", "shuffle": False, "speed_factor": 0.5,
-            "tcp_speed_limit": None, "reach_tolerance": 0.02, "max_steps_per_move": 1200,
-            "optimise_layout": True, "custom": {}, "mode": "auto", "variation": True,
-            "workers": 2},
-    "report": {"enabled": True, "archive": None},
-}
 
-_PATH_KEYS = {("model", "path"), ("model", "deployed"), ("data", "eval"), ("data", "ood"),
-              ("data", "manifest"), ("drift", "reference"),
-              ("data", "calibration"), ("robustness", "baseline"), ("thresholds", "rules_file"),
-              ("report", "archive")}
+def setting(default, doc: str, *, bounds: tuple | None = None, choices: tuple | None = None,
+            path: bool = False, number: bool = False):
+    """A field with its documentation and checks beside it.
+
+    ``bounds`` is ``(low, high, low is open, high is open)`` (None: unbounded on that
+    side); ``choices`` the allowed values; ``path`` a file or folder (relative to the
+    TOML file it is written in); ``number`` an optional number (default None).
+    """
+    meta = {"doc": doc, "bounds": bounds, "choices": choices, "path": path,
+            "number": number}
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda: copy.deepcopy(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    engine: str = setting("auto", "forward engine: auto uses LiteRT when it agrees with "
+                          "Keras on the calibration items", choices=ENGINES)
+    engine_tolerance: float = setting(1e-3, "largest logit difference that still agrees",
+                                      bounds=(0, 1, False, True))
+    runner: str = setting("local", "where the evaluation stream runs (beam: Apache Beam, "
+                          "`pip install waste-audit[beam]`)", choices=("local", "beam"))
+    beam_options: list = setting([], "Beam pipeline options, e.g. [\"runner=FlinkRunner\"]; "
+                                 "the in-process FnApiRunner when no runner is named")
+
+
+@dataclass(frozen=True)
+class ModelSettings:
+    path: str | None = setting(None, "the model file (.keras, .h5, or .tflite with its "
+                               "sidecar)", path=True)
+    recipe: str | None = setting(None, "instead of path: train this recipe on the data first")
+    unsafe: bool = setting(False, "allow model files holding Python code (Lambda layers)")
+    preprocessing: str | None = setting(None, "override the sidecar's pixel scaling "
+                                        "(mobilenet, unit, raw)")
+    deployed: str | None = setting(None, "the artifact the robot runs (e.g. an int8 .tflite "
+                                   "from `audit export`), scored beside the model", path=True)
+
+
+@dataclass(frozen=True)
+class DataSettings:
+    eval: str | None = setting(None, "image folder, one sub-folder per class", path=True)
+    manifest: str | None = setting(None, "CSV, JSON Lines or Parquet table of items instead: "
+                                   "path, optional label and id, other columns metadata",
+                                   path=True)
+    calibration: str = setting("split", "\"split\" (a share of the items) or a folder with "
+                               "the same class sub-folders", path=True)
+    calibration_fraction: float = setting(0.3, "share of the labelled items held out to "
+                                          "calibrate on", bounds=(0, 1, True, True))
+    ood: str | None = setting(None, "folder of materials the model never saw", path=True)
+    skip_bad: bool = setting(False, "skip and record unreadable files instead of refusing")
+    leakage: str = setting("exclude", "items identical to a training image of the model: "
+                           "left out, flagged, or refused", choices=("exclude", "flag",
+                                                                     "error"))
+    near_duplicate_distance: int = setting(4, "perceptual-hash bits (of 64) at or below "
+                                           "which two images are near-duplicates; -1 off",
+                                           bounds=(-1, 32, False, False))
+    follow_symlinks: bool = setting(False, "follow symbolic links leaving the data folder "
+                                    "(recorded) instead of treating them as bad files")
+    max_image_pixels: int = setting(89_478_485, "larger images are bad files "
+                                    "(decompression bombs; Pillow's limit)",
+                                    bounds=(1, None, False, False))
+
+
+@dataclass(frozen=True)
+class RobustnessSettings:
+    corruptions: list = setting(list(CORRUPTIONS_DEFAULT), "corruptions scored on every "
+                                "labelled item")
+    severities: list = setting([1, 2, 3, 4, 5], "severities of each corruption (increasing, "
+                               "1-5)")
+    baseline: str | None = setting(None, "an earlier results.json: corruption error (CE) "
+                                   "relative to it; the gate's change rules too", path=True)
+
+
+@dataclass(frozen=True)
+class CalibrationSettings:
+    bins: int = setting(15, "equal-width confidence bins (ECE, MCE, reliability)",
+                        bounds=(2, 1000, False, False))
+    target_accuracy: float = setting(0.95, "accuracy wanted on items not sent to manual "
+                                     "review (sets the review threshold)",
+                                     bounds=(0, 1, True, False))
+    min_items: int = setting(50, "a smaller calibration split is flagged as uncertain",
+                             bounds=(0, None, False, False))
+
+
+@dataclass(frozen=True)
+class OODSettings:
+    score: str = setting("mahalanobis", "score of the OOD review rule (feature scores need "
+                         "a Dense head; else msp, with a warning)", choices=OOD_SCORES)
+    k: int = setting(10, "neighbour rank of the kNN score", bounds=(1, 1000, False, False))
+    coverage: float = setting(0.95, "share of calibration items the review rule keeps",
+                              bounds=(0, 1, True, False))
+
+
+@dataclass(frozen=True)
+class DriftSettings:
+    reference: str | None = setting(None, "an earlier audit (results.json or its folder) or "
+                                    "a folder of images to test for drift against", path=True)
+    permutations: int = setting(500, "permutations of the MMD test",
+                                bounds=(0, 100_000, False, False))
+    max_items: int = setting(1000, "items per side for MMD and the domain classifier",
+                             bounds=(10, 100_000, False, False))
+    alpha: float = setting(0.05, "significance level of the drift tests",
+                           bounds=(0, 1, True, True))
+
+
+@dataclass(frozen=True)
+class FairnessSettings:
+    slice_bins: int = setting(4, "quantile bins of each image property (weak slices)",
+                              bounds=(1, 50, False, False))
+    alpha: float = setting(0.05, "significance level of the weak-slice tests",
+                           bounds=(0, 1, True, True))
+    bootstrap: int = setting(1000, "Poisson-bootstrap resamples of every interval",
+                             bounds=(0, 100_000, False, False))
+    groups: list = setting([], "metadata columns to compare groups of, e.g. [\"site\", "
+                           "\"camera\"] (manifests only)")
+    min_group_items: int = setting(30, "smaller groups are reported as too small",
+                                   bounds=(1, None, False, False))
+    min_cell_items: int = setting(10, "smaller class x group cells are too small",
+                                  bounds=(1, None, False, False))
+
+
+@dataclass(frozen=True)
+class ThresholdSettings:
+    rules_file: str | None = setting(None, "gate rules TOML (default: the shipped rules)",
+                                     path=True)
+
+
+@dataclass(frozen=True)
+class SimSettings:
+    enabled: bool = setting(True, "replay the sorting stream on the simulated arm")
+    layout: str = setting("seed", "\"seed\" (the paper's bins) or \"custom\" ([sim.custom])")
+    shuffle: bool = setting(False, "replay in a seeded random order")
+    speed_factor: float = setting(0.5, "share of the joint velocity limits",
+                                  bounds=(0, 1, True, False))
+    tcp_speed_limit: float | None = setting(None, "TCP speed limit, m/s (none by default)",
+                                            bounds=(1e-6, None, False, False), number=True)
+    reach_tolerance: float = setting(0.02, "distance to a target that counts as reached, m",
+                                     bounds=(1e-6, 1.0, False, False))
+    max_steps_per_move: int = setting(1200, "simulation steps a move may take",
+                                      bounds=(1, 100_000, False, False))
+    optimise_layout: bool = setting(True, "recommend an energy-optimised bin layout (only "
+                                    "one whose own replay breaks no limit)")
+    custom: dict = setting({}, "[sim.custom]: pick, bins, unit_m of your own cell")
+    mode: str = setting("auto", "full: every cycle in turn; distinct: each distinct cycle "
+                        "once; auto: distinct above 300 items", choices=("auto", "full",
+                                                                          "distinct"))
+    variation: bool = setting(True, "seeded item masses and pick points, with intervals")
+    workers: int = setting(2, "processes measuring distinct cycles",
+                           bounds=(1, 64, False, False))
+
+
+@dataclass(frozen=True)
+class ReportSettings:
+    enabled: bool = setting(True, "write report.html")
+    archive: str | None = setting(None, "archive folder every audit is stored in", path=True)
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole configuration (see each section)."""
+
+    seed: int = setting(0, "seed of the calibration split, corruption noise and bootstrap",
+                        bounds=(0, 2**32 - 1, False, False))
+    batch_size: int = setting(64, "images per forward batch (results do not depend on it)",
+                              bounds=(1, 4096, False, False))
+    run: RunSettings = field(default_factory=RunSettings)
+    model: ModelSettings = field(default_factory=ModelSettings)
+    data: DataSettings = field(default_factory=DataSettings)
+    robustness: RobustnessSettings = field(default_factory=RobustnessSettings)
+    calibration: CalibrationSettings = field(default_factory=CalibrationSettings)
+    ood: OODSettings = field(default_factory=OODSettings)
+    drift: DriftSettings = field(default_factory=DriftSettings)
+    fairness: FairnessSettings = field(default_factory=FairnessSettings)
+    thresholds: ThresholdSettings = field(default_factory=ThresholdSettings)
+    sim: SimSettings = field(default_factory=SimSettings)
+    report: ReportSettings = field(default_factory=ReportSettings)
+
+    def to_dict(self) -> dict:
+        """Plain nested dicts (what results.json records as ``config``)."""
+        return dataclasses.asdict(self)
+
+    def replace(self, **changes) -> Config:
+        """A copy with ``changes`` applied: ``section__key=value`` or ``key=value``; the
+        result is validated like a file."""
+        doc = self.to_dict()
+        for name, value in changes.items():
+            section, _, key = name.partition("__")
+            if key:
+                doc[section][key] = value
+            else:
+                doc[section] = value
+        return from_dict(doc)
+
+
+def _sections() -> dict[str, type | None]:
+    """Section name -> its dataclass (None for a top-level scalar setting)."""
+    return {f.name: (f.default_factory if dataclasses.is_dataclass(f.default_factory)
+                     else None) if f.default is dataclasses.MISSING else None
+            for f in dataclasses.fields(Config)}
+
+
+def _field_specs():
+    """(path, field, default) of every setting, in declaration order."""
+    for f in dataclasses.fields(Config):
+        cls = f.default_factory if f.default is dataclasses.MISSING else None
+        if cls is not None and dataclasses.is_dataclass(cls):
+            for g in dataclasses.fields(cls):
+                default = g.default if g.default is not dataclasses.MISSING \
+                    else g.default_factory()
+                yield (f.name, g.name), g, default
+        else:
+            yield (f.name,), f, f.default
+
+
+DEFAULTS: dict = Config().to_dict()
+
+
+def read_toml(path: Path, what: str, flag: str) -> dict:
+    """Parse a TOML file; ConfigError naming it (``what``) and the flag that sets it."""
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{what} {path} does not exist",
+                          f"pass {flag} with an existing TOML file") from None
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})", "fix the file") from None
 
 
 def _merge(base: dict, extra: dict, where: str) -> dict:
@@ -116,122 +280,68 @@ def _merge(base: dict, extra: dict, where: str) -> dict:
     return out
 
 
-def read_toml(path: Path, what: str, flag: str) -> dict:
-    """Parse a TOML file; ConfigError naming it (``what``) and the flag that sets it."""
-    try:
-        return tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"{what} {path} does not exist",
-                          f"pass {flag} with an existing TOML file") from None
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})", "fix the file") from None
-
-
-def load_config(path: str | Path | None) -> dict:
-    """The defaults, updated by the TOML file at ``path`` (if any).
+def load_config(path: str | Path | None) -> Config:
+    """The defaults, updated by the TOML file at ``path`` (if any), validated.
 
     Raises
     ------
     ConfigError
-        A missing or unparsable file, or an unknown setting (named).
+        A missing or unparsable file, an unknown setting (named) or a bad value.
     """
-    config = copy.deepcopy(DEFAULTS)
+    doc = copy.deepcopy(DEFAULTS)
     if path is None:
-        return config
+        return from_dict(doc)
     path = Path(path)
-    config = _merge(config, read_toml(path, "config file", "--config"), str(path))
-    for section, key in _PATH_KEYS:
-        value = config[section].get(key)
+    doc = _merge(doc, read_toml(path, "config file", "--config"), str(path))
+    for keys, spec, _ in _field_specs():
+        if not spec.metadata.get("path") or len(keys) != 2:
+            continue
+        value = doc[keys[0]].get(keys[1])
         if isinstance(value, str) and value != "split" and "://" not in value \
                 and not Path(value).is_absolute():
-            config[section][key] = str((path.parent / value).resolve())
-    return config
+            doc[keys[0]][keys[1]] = str((path.parent / value).resolve())
+    return from_dict(doc)
 
 
-def apply_overrides(config: dict, **flags) -> dict:
-    """Command-line flags win over the file: ``model_path=...`` sets [model].path."""
-    config = copy.deepcopy(config)
-    mapping = {
-        "model_path": ("model", "path"), "recipe": ("model", "recipe"),
-        "deployed": ("model", "deployed"),
-        "unsafe": ("model", "unsafe"), "data": ("data", "eval"), "ood": ("data", "ood"),
-        "manifest": ("data", "manifest"),
-        "skip_bad": ("data", "skip_bad"), "baseline": ("robustness", "baseline"),
-        "reference": ("drift", "reference"),
-    }
+#: ``audit run`` flags -> the setting each one sets (the one place they are mapped).
+#: A value of None or False leaves the setting alone; ``append`` adds to a list.
+FLAGS: dict[str, tuple[str, str | None, str]] = {
+    "model_path": ("model", "path", "set"), "recipe": ("model", "recipe", "set"),
+    "deployed": ("model", "deployed", "set"), "unsafe": ("model", "unsafe", "set"),
+    "data": ("data", "eval", "set"), "manifest": ("data", "manifest", "set"),
+    "ood": ("data", "ood", "set"), "skip_bad": ("data", "skip_bad", "set"),
+    "baseline": ("robustness", "baseline", "set"), "reference": ("drift", "reference", "set"),
+    "seed": ("seed", None, "set"), "archive": ("report", "archive", "set"),
+    "runner": ("run", "runner", "set"), "beam_option": ("run", "beam_options", "append"),
+    "no_sim": ("sim", "enabled", "clear"), "no_report": ("report", "enabled", "clear"),
+}
+
+
+def apply_overrides(config: Config, **flags) -> Config:
+    """Command-line flags win over the file (see :data:`FLAGS`)."""
+    doc = config.to_dict()
     for flag, value in flags.items():
         if value is None or value is False:
             continue
-        if flag == "seed":
-            config["seed"] = int(value)
-        elif flag == "no_sim":
-            config["sim"]["enabled"] = False
-        elif flag == "archive":
-            config["report"]["archive"] = value
-        elif flag == "runner":
-            config["run"]["runner"] = value
-        elif flag == "beam_option":
-            config["run"]["beam_options"] = [*config["run"]["beam_options"], *value]
+        section, key, how = FLAGS[flag]
+        if key is None:
+            doc[section] = value
+        elif how == "append":
+            doc[section][key] = [*doc[section][key], *value]
+        elif how == "clear":
+            doc[section][key] = False
         else:
-            section, key = mapping[flag]
-            config[section][key] = value
+            doc[section][key] = value
     if flags.get("manifest") and flags.get("data"):
         raise ConfigError("both --data and --manifest were given",
                           "audit one of them: a folder of class folders or a manifest")
     if flags.get("manifest"):  # a flag names the items: it replaces the file's folder
-        config["data"]["eval"] = None
+        doc["data"]["eval"] = None
     elif flags.get("data"):
-        config["data"]["manifest"] = None
-    if config["model"]["path"] and config["model"]["recipe"] and flags.get("model_path"):
-        config["model"]["recipe"] = None  # an explicit --model wins over a file's recipe
-    return validate_config(config)
-
-
-#: Scores the OOD review rule can use (:mod:`audit.checks.feature_ood`).
-OOD_SCORES = ("msp", "energy", "mahalanobis", "knn")
-#: Settings whose default is None and which take a number (else a path or a name: a string).
-_OPTIONAL_NUMBERS = {("sim", "tcp_speed_limit")}
-#: Numeric ranges: (low, high, low is open, high is open); None is unbounded on that side.
-_BOUNDS = {
-    ("seed",): (0, 2**32 - 1, False, False), ("batch_size",): (1, 4096, False, False),
-    ("data", "near_duplicate_distance"): (-1, 32, False, False),
-    ("data", "max_image_pixels"): (1, None, False, False),
-    ("data", "calibration_fraction"): (0, 1, True, True),
-    ("calibration", "bins"): (2, 1000, False, False),
-    ("calibration", "min_items"): (0, None, False, False),
-    ("calibration", "target_accuracy"): (0, 1, True, False),
-    ("ood", "k"): (1, 1000, False, False),
-    ("drift", "permutations"): (0, 100_000, False, False),
-    ("drift", "max_items"): (10, 100_000, False, False),
-    ("drift", "alpha"): (0, 1, True, True),
-    ("ood", "coverage"): (0, 1, True, False),
-    ("fairness", "slice_bins"): (1, 50, False, False),
-    ("fairness", "bootstrap"): (0, 100_000, False, False),
-    ("fairness", "alpha"): (0, 1, True, True),
-    ("fairness", "min_group_items"): (1, None, False, False),
-    ("fairness", "min_cell_items"): (1, None, False, False),
-    ("run", "engine_tolerance"): (0, 1, False, True),
-    ("sim", "max_steps_per_move"): (1, 100_000, False, False),
-    ("sim", "reach_tolerance"): (1e-6, 1.0, False, False),
-    ("sim", "tcp_speed_limit"): (1e-6, None, False, False),
-    ("sim", "speed_factor"): (0, 1, True, False),
-    ("sim", "workers"): (1, 64, False, False),
-}
-
-
-def _choices() -> dict[tuple[str, ...], tuple[str, ...]]:
-    from model.engines import ENGINES
-
-    return {("data", "leakage"): ("exclude", "flag", "error"), ("run", "engine"): ENGINES,
-            ("ood", "score"): OOD_SCORES,
-            ("run", "runner"): ("local", "beam"), ("sim", "mode"): ("auto", "full", "distinct")}
-
-
-def _at(config: dict, path: tuple[str, ...]):
-    node = config
-    for k in path:
-        node = node.get(k) if isinstance(node, dict) else None
-    return node
+        doc["data"]["manifest"] = None
+    if doc["model"]["path"] and doc["model"]["recipe"] and flags.get("model_path"):
+        doc["model"]["recipe"] = None  # an explicit --model wins over a file's recipe
+    return from_dict(doc)
 
 
 def _out_of_bounds(value, lo, hi, lo_open: bool, hi_open: bool) -> bool:
@@ -240,27 +350,22 @@ def _out_of_bounds(value, lo, hi, lo_open: bool, hi_open: bool) -> bool:
     return below or above
 
 
-def _check_types(value, default, where: str) -> None:
+def _check_type(value, default, where: str, number: bool) -> None:
     """Each setting has its default's type (int for float allowed; bool never a number)."""
-    from audit.metrics import finite_number
+    from audit.core.metrics import finite_number
 
-    if isinstance(default, dict):
-        if not isinstance(value, dict):
-            raise ConfigError(f"{where} must be a table. Received `{where}={value!r}`")
-        if default:
-            for k, v in value.items():
-                _check_types(v, default[k], f"{where}.{k}")
-        return
-    if default is None:
-        ok = value is None or isinstance(value, str)
-        kind = "a string (a path or a name)"
+    if number:
+        ok, kind = value is None or finite_number(value), "a finite number"
+    elif isinstance(default, dict):
+        ok, kind = isinstance(value, dict), "a table"
+    elif default is None:
+        ok, kind = value is None or isinstance(value, str), "a string (a path or a name)"
     elif isinstance(default, bool):
         ok, kind = isinstance(value, bool), "true or false"
     elif isinstance(default, int):
         ok, kind = isinstance(value, int) and not isinstance(value, bool), "an integer"
     elif isinstance(default, float):
-        ok = finite_number(value)
-        kind = "a finite number"
+        ok, kind = finite_number(value), "a finite number"
     elif isinstance(default, list):
         item = type(default[0]) if default else str
         ok = isinstance(value, list) and all(
@@ -272,93 +377,130 @@ def _check_types(value, default, where: str) -> None:
         raise ConfigError(f"{where} must be {kind}. Received `{where}={value!r}`"[:300])
 
 
-def validate_config(config: dict) -> dict:
-    """Check every value's type and range before any work (nothing fails deep inside)."""
-    from audit.corruptions import check_corruptions
-
-    for key, default in DEFAULTS.items():
-        if key in config:
-            if (key,) in _OPTIONAL_NUMBERS or not isinstance(default, dict):
-                _check_types(config[key], default, key)
-            else:
-                for sub, d in default.items():
-                    value = config[key].get(sub, d)
-                    if (key, sub) in _OPTIONAL_NUMBERS:
-                        d = 1.0 if value is not None else None
-                    _check_types(value, d, f"{key}.{sub}")
-    for path, (lo, hi, lo_open, hi_open) in _BOUNDS.items():
-        value = _at(config, path)
-        if value is not None and _out_of_bounds(value, lo, hi, lo_open, hi_open):
-            name = ".".join(path)
+def _check_values(doc: dict) -> None:
+    """Types, bounds and choices of every setting, as each field declares them."""
+    for keys, spec, default in _field_specs():
+        node = doc
+        for k in keys:
+            node = node.get(k, default) if isinstance(node, dict) else default
+        name = ".".join(keys)
+        _check_type(node, default, name, spec.metadata.get("number", False))
+        bounds, choices = spec.metadata.get("bounds"), spec.metadata.get("choices")
+        if bounds and node is not None and _out_of_bounds(node, *bounds):
+            lo, hi, lo_open, hi_open = bounds
             span = (f"{'(' if lo_open else '['}{lo}, {'inf' if hi is None else hi}"
                     f"{')' if hi_open or hi is None else ']'}")
-            raise ConfigError(f"{name} must be in {span}. Received `{name}={value!r}`")
-    check_corruptions(config["robustness"]["corruptions"])
-    sev = config["robustness"]["severities"]
+            raise ConfigError(f"{name} must be in {span}. Received `{name}={node!r}`")
+        if choices and node not in choices:
+            raise ConfigError(f"{name} must be one of {list(choices)}. "
+                              f"Received `{name}={node!r}`")
+
+
+def _check_together(doc: dict) -> None:
+    """What no single field can say: settings that must agree with each other."""
+    from audit.core.corruptions import check_corruptions
+
+    check_corruptions(doc["robustness"]["corruptions"])
+    sev = doc["robustness"]["severities"]
     if not sev or any(s not in (1, 2, 3, 4, 5) for s in sev) or sorted(set(sev)) != list(sev):
         raise ConfigError(f"robustness.severities must be increasing values in 1-5. "
                           f"Received `severities={sev}`")
-    for path, options in _choices().items():
-        value = _at(config, path)
-        if value not in options:
-            name = ".".join(path)
-            raise ConfigError(f"{name} must be one of {list(options)}. "
-                              f"Received `{name}={value!r}`")
-    groups = config["fairness"]["groups"]
+    groups = doc["fairness"]["groups"]
     if len(set(groups)) != len(groups) or any(not g or "." in g for g in groups):
         raise ConfigError(f"fairness.groups must be distinct metadata column names without "
                           f"dots. Received `groups={groups}`")
-    if config["run"]["runner"] == "beam":
+    if doc["run"]["runner"] == "beam":
         import importlib.util
 
         if importlib.util.find_spec("apache_beam") is None:
             raise ConfigError("[run] runner = \"beam\" needs Apache Beam, which is not "
                               "installed", "pip install 'waste-audit[beam]'")
-        bad = [o for o in config["run"]["beam_options"] if "=" not in o.lstrip("-")
+        bad = [o for o in doc["run"]["beam_options"] if "=" not in o.lstrip("-")
                and not o.lstrip("-").isidentifier()]
         if bad:
             raise ConfigError(f"run.beam_options must be KEY=VALUE (or a flag name). "
                               f"Received `{bad[0]}`")
-    if groups and config["data"]["eval"] and not config["data"]["manifest"]:
+    if groups and doc["data"]["eval"] and not doc["data"]["manifest"]:
         raise ConfigError(f"fairness.groups = {groups} needs item metadata, and a class "
                           "folder has none", "list the items in a --manifest with these "
                           "columns, or drop [fairness] groups")
-    if config["data"]["eval"] and config["data"]["manifest"]:
+    if doc["data"]["eval"] and doc["data"]["manifest"]:
         raise ConfigError("both a data folder ([data].eval / --data) and a manifest "
                           "([data].manifest / --manifest) are set",
                           "audit one of them: a folder of class folders or a manifest")
-    if config["model"]["recipe"] is not None:
+    if doc["model"]["recipe"] is not None:
         from model.recipes import get_recipe
 
-        get_recipe(config["model"]["recipe"])
-    if config["model"]["preprocessing"] is not None:
+        get_recipe(doc["model"]["recipe"])
+    if doc["model"]["preprocessing"] is not None:
         from model.preprocess import check_mode
 
-        check_mode(config["model"]["preprocessing"])
-    return config
+        check_mode(doc["model"]["preprocessing"])
+
+
+def from_dict(doc: dict) -> Config:
+    """A validated :class:`Config` from nested dicts (defaults filled in)."""
+    doc = _merge(DEFAULTS, doc, "config")
+    _check_values(doc)
+    _check_together(doc)
+    built = {}
+    for name, cls in _sections().items():
+        built[name] = cls(**doc[name]) if cls is not None else doc[name]
+    return Config(**built)
+
+
+def validate_config(config: Config | dict) -> Config:
+    """Check every value's type and range before any work (nothing fails deep inside)."""
+    return from_dict(config.to_dict() if isinstance(config, Config) else config)
 
 
 #: Settings that only act when another one is on: (what turns them on, test, keys).
 _DEPENDENT = (
-    ("[sim] layout = \"custom\"", lambda c: c["sim"]["layout"] == "custom", ("sim", "custom")),
-    ("[run] runner = \"beam\"", lambda c: c["run"]["runner"] == "beam",
-     ("run", "beam_options")),
-    ("[drift] reference (--reference)", lambda c: bool(c["drift"]["reference"]),
+    ("[sim] layout = \"custom\"", lambda c: c.sim.layout == "custom", ("sim", "custom")),
+    ("[run] runner = \"beam\"", lambda c: c.run.runner == "beam", ("run", "beam_options")),
+    ("[drift] reference (--reference)", lambda c: bool(c.drift.reference),
      ("drift", "permutations"), ("drift", "max_items"), ("drift", "alpha")),
-    ("[fairness] groups", lambda c: bool(c["fairness"]["groups"]),
+    ("[fairness] groups", lambda c: bool(c.fairness.groups),
      ("fairness", "min_group_items"), ("fairness", "min_cell_items")),
 )
 
 
-def unused_settings(config: dict) -> list[str]:
+def unused_settings(config: Config) -> list[str]:
     """Warnings for settings changed from their defaults that this audit never reads
     (e.g. ``[sim.custom]`` with the seed layout): a typo or a forgotten switch."""
+    doc = config.to_dict()
     out = []
     for what, active, *keys in _DEPENDENT:
         if active(config):
             continue
-        changed = [".".join(k) for k in keys if _at(config, k) != _at(DEFAULTS, k)]
+        changed = [".".join(k) for k in keys if doc[k[0]][k[1]] != DEFAULTS[k[0]][k[1]]]
         if changed:
             out.append(f"{', '.join(changed)} {'is' if len(changed) == 1 else 'are'} set but "
                        f"not used: only read with {what}")
     return out
+
+
+def settings_table() -> str:
+    """The README's table of every setting, from the declarations above."""
+    rows = ["| setting | default | what it does |", "|---|---|---|"]
+    for keys, spec, default in _field_specs():
+        name = ".".join(keys) if len(keys) == 1 else f"[{keys[0]}] {keys[1]}"
+        shown = "none" if default is None else repr(default).replace("'", '"') \
+            if not isinstance(default, bool) else str(default).lower()
+        extra = []
+        if spec.metadata.get("choices"):
+            extra.append("one of " + ", ".join(spec.metadata["choices"]))
+        bounds = spec.metadata.get("bounds")
+        if bounds:
+            lo, hi, lo_open, hi_open = bounds
+            extra.append(f"in {'(' if lo_open else '['}{lo}, {'∞' if hi is None else hi}"
+                         f"{')' if hi_open or hi is None else ']'}")
+        doc = spec.metadata.get("doc", "") + (f" ({'; '.join(extra)})" if extra else "")
+        rows.append(f"| `{name}` | `{shown}` | {doc} |")
+    return "\n".join(rows)
+
+
+def as_dict(config: Any) -> dict:
+    """A section (or the whole config) as plain dicts, for code that takes a mapping
+    (the arm replay reads ``[sim]`` from results.json too)."""
+    return dataclasses.asdict(config)

@@ -15,7 +15,7 @@ level, so ``per_class.*.recall`` is one rule per class.
 The gate fails closed:
 
 - every rule's metric is checked against the catalogue of metrics results.json
-  can hold (:mod:`audit.metrics`) when the rules are loaded, before any value
+  can hold (:mod:`audit.core.metrics`) when the rules are loaded, before any value
   is read: an unknown path, a text field or a whole section is a
   :class:`ConfigError` (exit 2) naming the rule and close metric names;
 - a rule whose metric is not available (a check that did not run, no
@@ -30,8 +30,9 @@ import math
 import operator
 from pathlib import Path
 
-from audit.errors import ConfigError
-from audit.metrics import (
+from audit.core.errors import ConfigError
+from audit.core.gate_text import summary_line
+from audit.core.metrics import (
     LABEL_FREE,
     SECTION_ABSENT,
     check_metric_path,
@@ -40,8 +41,10 @@ from audit.metrics import (
     format_value,
     lookup,
 )
+from audit.core.paths import SECTIONS, metric_names, metric_namespace, resolve
 
 DEFAULT_RULES = Path(__file__).parent / "rules" / "default.toml"
+_NOT_IN_RESULTS = "rule {0!r}: metric {1!r} is not in this results.json"
 
 OPERATORS = {
     ">=": operator.ge, "<=": operator.le, ">": operator.gt, "<": operator.lt,
@@ -49,63 +52,6 @@ OPERATORS = {
     "!=": lambda a, b: not math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-12),
 }
 SEVERITIES = ("fail", "warn")
-#: Sections a metric path may start with; one that is null was not run.
-SECTIONS = ("performance", "per_class", "fairness", "slices", "robustness", "calibration",
-            "ood", "leakage", "deployment", "groups", "drift", "saliency", "sim")
-_NOT_IN_RESULTS = "rule {0!r}: metric {1!r} is not in this results.json"
-
-
-def metric_namespace(results: dict) -> dict:
-    """What metric paths resolve against: the checks, plus ``sim`` = the sim summary."""
-    space = dict(results["checks"])
-    sim = results.get("sim")
-    space["sim"] = sim.get("summary") if isinstance(sim, dict) else None
-    return space
-
-
-def metric_names(space: dict) -> list[str]:
-    """Every dotted path to a number, with per-class names folded into ``*``."""
-    names: set[str] = set()
-
-    def walk(node, prefix):
-        if isinstance(node, bool):
-            return
-        if isinstance(node, (int, float)):
-            names.add(prefix)
-        elif isinstance(node, dict):
-            for k, v in node.items():
-                walk(v, f"{prefix}.{k}" if prefix else str(k))
-
-    for section, node in space.items():
-        if section == "per_class" and isinstance(node, dict):
-            for record in node.values():
-                walk(record, "per_class.*")
-        elif section in SECTIONS:
-            walk(node, section)
-    return sorted(names)
-
-
-def resolve(space: dict, path: str) -> list[tuple[str, object]]:
-    """Expand ``path`` (with ``*``) into (concrete path, value) pairs.
-
-    Raises KeyError if a component does not exist; values may be None.
-    """
-    parts = path.split(".")
-    found = [("", space)]
-    for part in parts:
-        nxt = []
-        for prefix, node in found:
-            if not isinstance(node, dict):
-                raise KeyError(path)
-            keys = list(node) if part == "*" else [part]
-            for k in keys:
-                if k not in node:
-                    raise KeyError(path)
-                nxt.append((f"{prefix}.{k}" if prefix else k, node[k]))
-        found = nxt
-    return found
-
-
 def load_rules(path: str | Path | None) -> tuple[list[dict], str]:
     """Parse and check a rules file (the shipped defaults when ``path`` is None)."""
     from audit.config import read_toml
@@ -187,7 +133,7 @@ def _unaudited(rob: dict, path: str) -> str | None:
     """Why a robustness path names a corruption or severity this audit did not run."""
     parts = path.split(".")
     if len(parts) > 1 and parts[1] != "*" and parts[1] not in rob:
-        from audit.corruptions import CORRUPTIONS
+        from audit.core.corruptions import CORRUPTIONS
 
         if parts[1] in CORRUPTIONS:
             return f"{parts[1]} was not among the audited corruptions ([robustness] corruptions)"
@@ -421,12 +367,3 @@ def format_table(outcome: dict) -> str:
     lines += [f"  skipped {n}: {why}" for why, n in (outcome.get("skip_reasons") or {}).items()]
     lines += [f"warning: {w}" for w in outcome["warnings"]]
     return "\n".join(lines)
-
-
-def summary_line(outcome: dict, prefix: str = "gate") -> str:
-    """``gate: FAIL (3 passed, 2 failed, 1 warnings, 4 skipped; no rule could be evaluated)``."""
-    c = outcome["counts"]
-    why = "; ".join(outcome.get("fail_reasons") or [])
-    sep = " " if prefix.endswith("would") else ": "
-    return (f"{prefix}{sep}{outcome['status'].upper()} ({c['pass']} passed, {c['fail']} failed, "
-            f"{c['warn']} warnings, {c['skipped']} skipped{'; ' + why if why else ''})")

@@ -46,9 +46,9 @@ def _is_folder(ref: Path) -> bool:
 
 def _audit_results(path: str) -> tuple[dict, Path]:
     """An earlier audit's results and folder, with its item table present (not read)."""
-    from audit.errors import ConfigError
-    from audit.itemtable import table_path
-    from audit.results import load_results
+    from audit.core.errors import ConfigError
+    from audit.core.itemtable import table_path
+    from audit.core.results import load_results
 
     ref = Path(path)
     folder = ref if ref.is_dir() else ref.parent
@@ -79,7 +79,7 @@ def load_reference(path: str, files: dict | None = None, classes: list[str] | No
     (labelled when its subfolders are the model's ``classes``, any layout otherwise).
     ResultsError, ConfigError or DataError naming the path and the fix when it can
     serve as neither."""
-    from audit.itemtable import load_table
+    from audit.core.itemtable import load_table
 
     ref = Path(path)
     if _is_folder(ref):
@@ -103,7 +103,7 @@ def item_properties(frame) -> dict[str, np.ndarray]:
 def from_audit(path: str, frame, classes: list[str]) -> ReferenceSample:
     """The sample of an earlier audit's item table: its evaluation rows for drift, its
     calibration rows (labelled, with features) for fitting."""
-    from audit.itemtable import decode_features
+    from audit.core.itemtable import decode_features
 
     ev = frame[frame["split"] == "eval"]
     feats = decode_features(ev["features"]) if "features" in ev.columns else None
@@ -123,7 +123,7 @@ def from_audit(path: str, frame, classes: list[str]) -> ReferenceSample:
 
 def from_folder(path: str, data, classes: list[str], scored) -> ReferenceSample:
     """The sample of a folder, from its scored batches (``scored``: an iterable of
-    :class:`audit.stages.Scored`, clean passes with properties)."""
+    :class:`audit.pipeline.stages.Scored`, clean passes with properties)."""
     from audit.checks.slices import PROPERTIES
 
     props, feats, labels, logits, counts, bad, n = {p: [] for p in PROPERTIES}, [], [], [], \

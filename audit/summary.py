@@ -5,9 +5,10 @@ from __future__ import annotations
 
 def summary_table(results: dict) -> str:
     """A few headline numbers, read from results.json only, each with the metric
-    catalogue's label, unit and format (:mod:`audit.metrics`), as in the report."""
-    from audit.gate import metric_namespace
-    from audit.metrics import format_metric, lookup
+    catalogue's label, unit and format (:mod:`audit.core.metrics`), as in the report."""
+    from audit.core.gate_text import verdict_line
+    from audit.core.metrics import format_metric, lookup
+    from audit.core.paths import metric_namespace
 
     c = results["checks"]
     space = metric_namespace(results)
@@ -98,11 +99,3 @@ def summary_table(results: dict) -> str:
     lines += [f"  {f['severity']}: {f['message']}" for f in results.get("flags") or []]
     return "\n".join(lines)
 
-
-def verdict_line(gate: dict) -> str:
-    """``gate: FAIL (...)`` when enforced, ``not gated: would FAIL (...)`` otherwise."""
-    from audit.gate import summary_line
-
-    if gate.get("enforced", True):
-        return summary_line(gate)
-    return summary_line(gate, prefix="not gated: would")

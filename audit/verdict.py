@@ -19,13 +19,13 @@ def _flag(code: str, section: str, message: str, severity: str = "warn") -> dict
 
 
 def _pct(x: float) -> str:
-    from audit.metrics import format_value
+    from audit.core.metrics import format_value
 
     return format_value(x, "fraction")
 
 
 def format_metric(path: str, value) -> str:
-    from audit.metrics import format_metric as fmt
+    from audit.core.metrics import format_metric as fmt
 
     return fmt(path, value)
 

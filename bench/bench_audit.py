@@ -22,9 +22,9 @@ def main() -> None:
     args = ap.parse_args()
     import numpy as np
 
-    from audit.config import DEFAULTS, apply_overrides
-    from audit.runner import run_audit
-    from audit.tf_quiet import import_tensorflow
+    from audit.config import Config, apply_overrides
+    from audit.core.tf_quiet import import_tensorflow
+    from audit.pipeline.run import run_audit
     from model.data import load_dataset
     from model.predict import compiled_logits, run_batches
     from model.store import load_classifier
@@ -33,11 +33,10 @@ def main() -> None:
     frac = 0.3
     with tempfile.TemporaryDirectory() as tmp:
         data_dir = subset(Path(tmp) / "data", int(round(args.n_eval / (1 - frac))))
-        config = apply_overrides(DEFAULTS, model_path=args.model, data=str(data_dir))
-        config["robustness"]["corruptions"] = ["gaussian_noise", "gaussian_blur", "occlusion"]
-        config["data"]["calibration_fraction"] = frac
-        config["sim"]["enabled"] = False
-        config["report"]["enabled"] = False
+        config = apply_overrides(Config(), model_path=args.model, data=str(data_dir),
+                                 no_sim=True, no_report=True).replace(
+            robustness__corruptions=["gaussian_noise", "gaussian_blur", "occlusion"],
+            data__calibration_fraction=frac)
         t = time.perf_counter()
         results = run_audit(config, Path(tmp) / "out", quiet=True)
         audit_s = time.perf_counter() - t

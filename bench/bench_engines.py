@@ -13,7 +13,6 @@ quiet machine: the engines share the 2 cores.
 from __future__ import annotations
 
 import argparse
-import copy
 import tempfile
 import time
 from pathlib import Path
@@ -63,16 +62,15 @@ def _cached(name: str) -> Path:
 
 
 def audit_times(model_path: str) -> dict:
-    from audit.config import DEFAULTS, apply_overrides
-    from audit.runner import run_audit
+    from audit.config import Config, apply_overrides
+    from audit.pipeline.run import run_audit
 
     out = {}
     for engine in ("keras", "auto"):
-        config = apply_overrides(copy.deepcopy(DEFAULTS), model_path=model_path,
+        config = apply_overrides(Config(), model_path=model_path,
                                  data=str(TRASHNET))
-        config["run"]["engine"] = engine
-        config["sim"]["enabled"] = False
-        config["report"]["enabled"] = False
+        config = config.replace(run__engine=engine, sim__enabled=False,
+                                report__enabled=False)
         with tempfile.TemporaryDirectory() as tmp:
             t = time.perf_counter()
             res = run_audit(config, Path(tmp), quiet=True)
@@ -88,7 +86,7 @@ def main() -> None:
     ap.add_argument("models", nargs="+")
     ap.add_argument("--audit", action="store_true", help="also a full audit with each engine")
     args = ap.parse_args()
-    from audit.tf_quiet import import_tensorflow
+    from audit.core.tf_quiet import import_tensorflow
 
     import_tensorflow()
     with tempfile.TemporaryDirectory() as tmp:

@@ -34,7 +34,7 @@ SKIMAGE = ("astronaut", "coffee", "chelsea", "rocket", "camera", "coins", "moon"
 ONE_RUN = r"""
 import json, sys, tempfile, time
 from pathlib import Path
-from audit.tf_quiet import import_tensorflow
+from audit.core.tf_quiet import import_tensorflow
 import_tensorflow()
 from audit.cli import main
 out = Path(tempfile.mkdtemp())

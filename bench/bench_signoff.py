@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT))
 
 def main() -> None:
     from audit.config import DEFAULT_MODEL
-    from audit.signing import load_signing_key
+    from audit.core.signing import load_signing_key
     from reports import approvals
     from reports.archive import Archive
     from reports.attestation import PAYLOAD_TYPE, statement
@@ -68,8 +68,8 @@ def main() -> None:
         state = approvals.approval_state(arch, str(signers))
         state_s = time.perf_counter() - t
         # An attestation of the shipped model, checked by the CLI in a fresh process.
-        from audit.provenance import sha256_file
-        from audit.signing import dsse_sign
+        from audit.core.provenance import sha256_file
+        from audit.core.signing import dsse_sign
 
         st = statement({"model": {"file": DEFAULT_MODEL.name,
                                   "sha256": sha256_file(DEFAULT_MODEL)},

@@ -41,7 +41,7 @@ def synthetic_results(n: int, seed: int, confusion: np.ndarray | None = None,
 
 
 def from_audit(path: str, n: int, seed: int) -> dict:
-    from audit.results import load_results
+    from audit.core.results import load_results
 
     res = load_results(path)
     cm = res["checks"]["performance"]["confusion_matrix"]

@@ -25,14 +25,12 @@ from _common import ROOT, TRASHNET
 ONE_RUN = r"""
 import copy, json, sys, tempfile, time
 from pathlib import Path
-from audit.tf_quiet import import_tensorflow
+from audit.core.tf_quiet import import_tensorflow
 import_tensorflow()
-from audit.config import DEFAULTS, apply_overrides
-from audit.runner import run_audit
-config = apply_overrides(copy.deepcopy(DEFAULTS), model_path=sys.argv[1], data=sys.argv[2])
-config["run"]["engine"] = sys.argv[3]
-config["sim"]["enabled"] = False
-config["report"]["enabled"] = False
+from audit.config import Config, apply_overrides
+from audit.pipeline.run import run_audit
+config = apply_overrides(Config(), model_path=sys.argv[1], data=sys.argv[2], no_sim=True,
+                         no_report=True).replace(run__engine=sys.argv[3])
 with tempfile.TemporaryDirectory() as tmp:
     t = time.perf_counter()
     res = run_audit(config, Path(tmp), quiet=True)

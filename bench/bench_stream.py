@@ -79,11 +79,11 @@ def raw_rates(manifest: Path, batch: int = 64, n_items: int = 4000) -> tuple[str
 
     import numpy as np
 
-    from audit.tf_quiet import import_tensorflow
+    from audit.core.tf_quiet import import_tensorflow
 
     import_tensorflow()
-    from audit.accumulators import item_keys
-    from audit.corruptions import corrupt
+    from audit.core.accumulators import item_keys
+    from audit.core.corruptions import corrupt
     from model.engines import choose_engine
     from model.items import decode_batch, read_manifest
     from model.store import load_classifier

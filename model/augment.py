@@ -46,7 +46,7 @@ def augment_batch(images: np.ndarray, seed: int, view: int, batch: int, *,
     """
     import tensorflow as tf
 
-    from audit.corruptions import blur
+    from audit.core.corruptions import blur
 
     n, size = images.shape[0], images.shape[1]
     base = tf.constant([seed, view * 100_003 + batch], dtype=tf.int64)

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from audit.errors import ConfigError, ModelError
+from audit.core.errors import ConfigError, ModelError
 from model.data import Dataset, stratified_split
 from model.predict import compiled_forward, concat_items, run_batches
 from model.recipes import Recipe, check_image_size

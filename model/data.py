@@ -10,7 +10,7 @@ Files that cannot be used are never dropped silently: a corrupt, truncated,
 zero-byte, unreadable or non-image file, an image over the pixel limit (a
 decompression bomb), a dangling or looping symbolic link, and a link to a file
 outside the data folder (unless ``follow_symlinks=True``, which records it)
-raises :class:`~audit.errors.DataError` naming it, or, with ``skip_bad=True``,
+raises :class:`~audit.core.errors.DataError` naming it, or, with ``skip_bad=True``,
 is left out and recorded in ``Dataset.bad``.
 Hidden files (``.DS_Store``) and nested folders are recorded in
 ``Dataset.ignored``.
@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from audit.errors import DataError
+from audit.core.errors import DataError
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".webp")
 
@@ -130,7 +130,7 @@ class Dataset:
 
         ``unreadable``: listed items that failed to decode later (they are among ``bad``):
         not counted in ``n_items`` or the class counts, so every item counts once."""
-        from audit.checks.fairness import imbalance_ratio
+        from audit.core.stats import imbalance_ratio
 
         if unreadable:
             keep = [i for i, p in enumerate(self.paths) if p not in unreadable]
@@ -474,7 +474,7 @@ def stratified_split(
     seed : int
         The same seed and labels always give the same parts.
     keys : ndarray of shape (n_items,), uint64, optional
-        Item keys (:func:`audit.accumulators.content_keys`): each class is put in key
+        Item keys (:func:`audit.core.accumulators.content_keys`): each class is put in key
         order before it is shuffled, so the parts do not depend on the order the items
         were listed in (a folder and a manifest of the same files split alike).
 

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from audit.errors import ConfigError, ModelError
+from audit.core.errors import ConfigError, ModelError
 from model.recipes import check_image_size
 
 #: variant -> (width, depth, native resolution, dropout of the original top).

@@ -137,7 +137,7 @@ def convert(model, preprocessing: str, image_size: int, key: str) -> Path:
     ``key`` names the model (its sha256 and how it is read); a cached file whose
     own sha256 no longer matches its record is converted again.
     """
-    from audit.files import atomic_write_bytes
+    from audit.core.files import atomic_write_bytes
 
     path = cache_dir() / f"{key}-v{CONVERTER_VERSION}.tflite"
     digest = path.with_suffix(".sha256")
@@ -157,7 +157,7 @@ def interpreter(path: Path, threads: int):
         import tensorflow as tf
 
         Interpreter = tf.lite.Interpreter  # noqa: N806
-    from audit.tf_quiet import quiet_call
+    from audit.core.tf_quiet import quiet_call
 
     interp = quiet_call(Interpreter, model_path=str(path), num_threads=threads)
     allocate = interp.allocate_tensors

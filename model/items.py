@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from audit.errors import DataError
+from audit.core.errors import DataError
 from model.data import (
     _BAD_FILE_HINT,
     _EMPTY_CLASS,

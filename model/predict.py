@@ -11,7 +11,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from audit.errors import ModelError
+from audit.core.errors import ModelError
 from model.preprocess import check_mode, preprocess_input
 
 #: Rows of a probability matrix must sum to 1 within this tolerance.

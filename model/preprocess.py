@@ -13,7 +13,7 @@ recipe's metadata names how they are scaled before the network:
 
 from __future__ import annotations
 
-from audit.errors import ConfigError
+from audit.core.errors import ConfigError
 
 PREPROCESSING_MODES = ("mobilenet", "unit", "raw")
 #: x -> x / divisor + offset, per mode (also the Rescaling layer of exported flatbuffers).

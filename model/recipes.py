@@ -14,8 +14,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from audit.errors import ConfigError
-from audit.metrics import finite_number
+from audit.core.errors import ConfigError
+from audit.core.metrics import finite_number
 
 #: Learning-rate schedules a recipe can name.
 LR_SCHEDULES = ("constant", "cosine")

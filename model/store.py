@@ -15,9 +15,9 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from audit.errors import ModelError
-from audit.files import atomic_write_text
-from audit.provenance import sha256_file
+from audit.core.errors import ModelError
+from audit.core.files import atomic_write_text
+from audit.core.provenance import sha256_file
 from model.preprocess import check_mode
 
 METADATA_VERSION = 1
@@ -79,7 +79,7 @@ def save_classifier(model, meta: dict, path: str | os.PathLike) -> dict:
             f"{path}: model files must end in .keras (or .h5 for the legacy format)",
             "choose an --out name like model.keras",
         )
-    from audit.files import OutputError
+    from audit.core.files import OutputError
 
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -225,7 +225,7 @@ def fetch_model(path: str | os.PathLike) -> Path:
         return Path(text[len("file://"):] if text.startswith("file://") else text)
     import hashlib
 
-    from audit.files import atomic_write_bytes
+    from audit.core.files import atomic_write_bytes
     from model.engines import cache_dir
 
     try:

@@ -3,7 +3,7 @@
 An approval is never a file that is overwritten: it is a line of the archive's
 append-only log (:mod:`reports.archive`), of kind ``approval``, holding the entry, its
 manifest and results.json sha256, the signer (identity, key fingerprint, public key),
-the time and a note, and an SSHSIG signature (:mod:`audit.signing`) over all of them
+the time and a note, and an SSHSIG signature (:mod:`audit.core.signing`) over all of them
 and the previous line's link. ``revocation`` lines withdraw an approval; ``signers``
 lines set who may approve: the first (``audit archive init``) is the trust anchor, each
 later one must be signed by a signer of the set before it. An ``--allowed-signers``
@@ -23,8 +23,8 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from audit.provenance import sha256_file, utc_now
-from audit.signing import (
+from audit.core.provenance import sha256_file, utc_now
+from audit.core.signing import (
     Signer,
     SigningError,
     SigningKey,
@@ -322,7 +322,7 @@ def set_signers(archive: Archive, allowed_signers: str, key: SigningKey) -> dict
 
 
 def _write_copy(archive: Archive, text: str) -> None:
-    from audit.files import atomic_write_text
+    from audit.core.files import atomic_write_text
 
     atomic_write_text(archive.root / SIGNERS_FILE, text)
 

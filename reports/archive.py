@@ -48,9 +48,9 @@ import shutil
 import signal
 from pathlib import Path
 
-from audit.errors import AuditError
-from audit.files import atomic_write_json, atomic_write_text
-from audit.provenance import sha256_file, utc_now
+from audit.core.errors import AuditError
+from audit.core.files import atomic_write_json, atomic_write_text
+from audit.core.provenance import sha256_file, utc_now
 
 _ENTRY_FILE = "entry.json"
 _MANIFEST = "manifest.json"

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from audit.files import atomic_write_bytes
+from audit.core.files import atomic_write_bytes
 
 THUMB_SIDE = 80
 N_WORST = 8
@@ -49,7 +49,7 @@ def write_thumbnails(out_dir: str | Path, worst: list[tuple[int, bytes]],
     -------
     dict for ``results["assets"]`` with paths relative to ``out_dir``.
     """
-    from audit.corruptions import corrupt
+    from audit.core.corruptions import corrupt
 
     assets = Path(out_dir) / "assets"
     files = []
@@ -99,7 +99,7 @@ def write_pair_thumbnails(out_dir: str | Path, pairs: list[dict], pixels,
     """
     import hashlib
 
-    from audit.errors import DataError
+    from audit.core.errors import DataError
     from model.data import decode_image
 
     out = []

@@ -16,9 +16,9 @@ import hashlib
 import json
 from pathlib import Path
 
-from audit.errors import AuditError
-from audit.files import atomic_write_json
-from audit.signing import Signer, SigningKey, dsse_sign, dsse_verify
+from audit.core.errors import AuditError
+from audit.core.files import atomic_write_json
+from audit.core.signing import Signer, SigningKey, dsse_sign, dsse_verify
 
 FILE = "attestation.intoto.json"
 PAYLOAD_TYPE = "application/vnd.in-toto+json"
@@ -63,7 +63,7 @@ def statement(results: dict, results_sha256: str) -> dict:
 def write_attestation(results_path: str | Path, key: SigningKey,
                       out: str | Path | None = None) -> Path:
     """Sign the Statement of the audit at ``results_path``; the file written."""
-    from audit.results import load_results
+    from audit.core.results import load_results
 
     results_path = Path(results_path)
     if results_path.is_dir():

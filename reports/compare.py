@@ -1,6 +1,6 @@
 """Two audits side by side: which headline metrics changed beyond their noise.
 
-Which way is better comes from one table, :data:`audit.metrics.CATALOGUE`
+Which way is better comes from one table, :data:`audit.core.metrics.CATALOGUE`
 (higher, lower, or none for settings, fitted parameters and counts of items);
 timings are listed apart and never called better or worse.
 
@@ -23,8 +23,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from audit.gate import metric_names, metric_namespace, resolve
-from audit.metrics import format_value, label_for, lookup
+from audit.core.metrics import format_value, label_for, lookup
+from audit.core.paths import metric_names, metric_namespace, resolve
 
 TOLERANCE = 0.005
 RELATIVE_TOLERANCE = 0.05
@@ -130,7 +130,7 @@ class _Items:
 
 
 def _ece(w: np.ndarray, conf: np.ndarray, correct: np.ndarray) -> np.ndarray:
-    from audit.checks.calibration import confidence_bin
+    from audit.core.stats import confidence_bin
 
     which = confidence_bin(conf, _ECE_BINS)  # the calibration check's own bins
     onehot = np.eye(_ECE_BINS)[which]  # (n, bins)

@@ -11,8 +11,8 @@ import json
 import re
 from collections.abc import Callable
 
-from audit.metrics import format_metric, format_value, lookup
-from audit.summary import verdict_line
+from audit.core.gate_text import verdict_line
+from audit.core.metrics import format_metric, format_value, lookup
 from reports import charts, findings
 
 #: Seed paper numbers the report checks.
@@ -170,7 +170,7 @@ def _deployment_context(dep: dict | None) -> dict | None:
 
 def _sim_row(key: str, value) -> dict:
     """A sim summary value with the catalogue's label and unit."""
-    from audit.metrics import label_for
+    from audit.core.metrics import label_for
 
     metric = lookup(f"sim.{key}")
     if metric is None:
@@ -227,11 +227,11 @@ def _span(ci) -> str:
 
 def _group_sections(groups: dict | None) -> list[dict]:
     """One block per metadata column of the group-fairness check."""
-    from audit.checks.groups import SUMMARY_KEYS
+    from audit.core.paths import GROUP_SUMMARY_KEYS
 
     out = []
     for column, entry in (groups or {}).items():
-        per_group = {g: v for g, v in entry.items() if g not in SUMMARY_KEYS}
+        per_group = {g: v for g, v in entry.items() if g not in GROUP_SUMMARY_KEYS}
         labels = entry.get("labels") or {}
         rows = [{"group": labels.get(g, g), "n": v["n"], "accuracy": pct(v["accuracy"]),
                  "ci": _interval(v["accuracy_ci"]), "macro_recall": pct(v["macro_recall"]),
@@ -358,7 +358,7 @@ def _labelled_context(results: dict, asset: Callable[[str], str | None]) -> dict
 
 def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
     """Everything the template shows, as plain strings, numbers and data URIs."""
-    from audit.metrics import LABEL_FREE
+    from audit.core.metrics import LABEL_FREE
 
     c = results["checks"]
     classes = results["model"]["classes"]
@@ -558,7 +558,7 @@ _FAIRNESS = (
 def _fairness_rows(results: dict) -> list[dict]:
     """Each fairness number with its catalogue label, unit, the gate's limit on it and
     its reading."""
-    from audit.metrics import lookup
+    from audit.core.metrics import lookup
 
     fair = results["checks"]["fairness"]
     limits = {r["metric"]: r for r in (results.get("gate") or {}).get("rules") or []

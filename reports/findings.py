@@ -4,13 +4,13 @@ with a status per requirement.
 
 Pure functions of results.json (and its gate verdict): every number they quote
 is a field there, formatted through the metric catalogue
-(:func:`audit.metrics.format_metric`), so the report says nothing its data
+(:func:`audit.core.metrics.format_metric`), so the report says nothing its data
 does not hold.
 """
 
 from __future__ import annotations
 
-from audit.metrics import format_metric, format_value, label_for
+from audit.core.metrics import format_metric, format_value, label_for
 
 
 def _pct(x) -> str:

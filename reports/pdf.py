@@ -13,8 +13,8 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-from audit.errors import ConfigError
-from audit.files import OutputError, atomic_write_bytes
+from audit.core.errors import ConfigError
+from audit.core.files import OutputError, atomic_write_bytes
 
 BROWSERS = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
 #: Seconds one print may take (a 3 MB report prints in about 3 s here).

@@ -6,7 +6,7 @@ import base64
 import mimetypes
 from pathlib import Path
 
-from audit.files import atomic_write_text
+from audit.core.files import atomic_write_text
 
 #: Bidirectional controls (embeddings, overrides, isolates, marks): in a user's text (a
 #: manifest cell, a file name) they would reorder what the page shows around them.
@@ -49,7 +49,7 @@ def asset_loader(results_dir: Path):
 
 def render_report(results: dict, results_dir: str | Path) -> str:
     """The HTML text: the context built from ``results`` rendered in one call."""
-    from audit.itemtable import attach_items
+    from audit.core.itemtable import attach_items
     from reports.context import build_context
 
     results = attach_items(results, results_dir, missing_ok=True)

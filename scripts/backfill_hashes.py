@@ -17,10 +17,10 @@ from pathlib import Path
 
 
 def main() -> None:
-    from audit.commands.train import split_hashes
-    from audit.files import atomic_write_text
+    from audit.core.files import atomic_write_text
     from model.data import Dataset, decode_image, file_fingerprint
     from model.store import metadata_path
+    from model.training import split_hashes
 
     ap = argparse.ArgumentParser()
     ap.add_argument("model")

@@ -25,9 +25,9 @@ DEFAULT = ROOT / "audit" / "default"
 def main() -> None:
     from PIL import Image, ImageOps
 
-    from audit.commands.train import train_and_save
     from model.data import scan_folder
     from model.recipes import get_recipe
+    from model.training import train_and_save
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--trashnet", required=True)

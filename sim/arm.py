@@ -71,7 +71,7 @@ class Cell:
     def __init__(self, layout: Layout, limits: Limits) -> None:
         import pybullet_data
 
-        from audit.tf_quiet import quiet_import
+        from audit.core.tf_quiet import quiet_import
 
         p = quiet_import("pybullet")
 

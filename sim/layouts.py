@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from audit.errors import ConfigError
+from audit.core.errors import ConfigError
 
 REVIEW = "review"
 

@@ -96,7 +96,7 @@ def _robot(cell: Cell, wall_s: float) -> dict:
 
 def stream_draws(items: list[dict], order, seed: int, vary: bool):
     """Per item in replay order: the item, its mass (kg) and pick offset (m)."""
-    from audit.accumulators import content_keys
+    from audit.core.accumulators import content_keys
     from sim.variation import draws
 
     seq = [items[int(k)] for k in (range(len(items)) if order is None else order)]
@@ -138,7 +138,7 @@ def replay(items: list[dict], layout: Layout, limits: Limits, threshold: float |
         return moves, {**table.robot, "wall_s": time.perf_counter() - t0,
                        "distinct_cycles": len(set(cycle_keys)),
                        "cycles_measured": table.n_measured}
-    from audit.progress import bar
+    from audit.core.progress import bar
 
     cell = Cell(layout, limits)
     try:
@@ -194,7 +194,7 @@ class CycleTable:
 
     def measure(self, keys: list[tuple], progress: bool = False) -> None:
         """Measure the keys not measured yet; a progress bar over them with ``progress``."""
-        from audit.progress import bar
+        from audit.core.progress import bar
 
         todo = [k for k in keys if k not in self.cycles]
         if not todo and self.robot:
@@ -231,7 +231,7 @@ CHUNK = 16
 
 def _cycle_args(key: tuple, seed: int) -> tuple[float, tuple[float, float]]:
     """The mass (kg) and pick offset (m) a key's cycle is measured with."""
-    from audit.accumulators import item_keys
+    from audit.core.accumulators import item_keys
     from sim.variation import PICK_ZONE_M, _uniforms, bucket_mass
 
     if len(key) == 6:  # an extreme cycle (extreme_keys): offset and mass are in the key

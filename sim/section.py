@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 
-from audit.errors import ConfigError
+from audit.core.errors import ConfigError
 from sim.arm import Limits
 from sim.layouts import REVIEW, layout_from_config
 from sim.replay import (
@@ -124,7 +124,7 @@ def _variation_record(vary: bool) -> dict:
 def _bootstrap(moves: list[dict], seed: int, mask: np.ndarray | None = None) -> dict:
     """95 % Poisson-bootstrap intervals of energy per pick, cycle time and picks per
     minute over the items (``mask``: a subset, e.g. one class)."""
-    from audit.accumulators import content_keys, poisson_weights
+    from audit.core.accumulators import content_keys, poisson_weights
 
     idx = np.arange(len(moves)) if mask is None else np.flatnonzero(mask)
     if len(idx) < 2:

@@ -44,7 +44,7 @@ EXTREME_QUANTILE = 0.999
 
 
 def _uniforms(keys: np.ndarray, seed: int, stream: int) -> np.ndarray:
-    from audit.accumulators import mix
+    from audit.core.accumulators import mix
 
     h = mix(np.asarray(keys, np.uint64), seed, stream)
     return ((h >> np.uint64(11)).astype(np.float64) + 0.5) * 2.0**-53

@@ -44,8 +44,8 @@ def audit_with_config(tmp: Path, name: str, toml: str, model, data, *extra: str)
 
 def load_with_items(folder: Path) -> dict:
     """A results.json with its item table attached as ``items`` / ``ood_items`` records."""
-    from audit.itemtable import attach_items
-    from audit.results import load_results
+    from audit.core.itemtable import attach_items
+    from audit.core.results import load_results
 
     return attach_items(load_results(folder), folder if folder.is_dir() else folder.parent)
 
@@ -109,7 +109,7 @@ def tiny_recipe():
 @pytest.fixture(scope="session")
 def tiny_model_file(tmp_path_factory) -> Path:
     """A tiny trained classifier (random backbone, 32 px) saved with its sidecar."""
-    from audit.commands.train import train_and_save
+    from model.training import train_and_save
 
     tmp = tmp_path_factory.mktemp("tiny")
     data = make_folder(tmp / "data", per_class=10)

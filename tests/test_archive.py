@@ -91,7 +91,7 @@ def _edit_json(path: Path, change) -> None:
 
 
 def test_results_edited_with_manifest_recomputed_is_caught_by_the_log(archive):
-    from audit.provenance import sha256_file
+    from audit.core.provenance import sha256_file
 
     arch, _, _ = archive
     last = arch.entries()[-1]
@@ -202,8 +202,8 @@ def test_damage_is_reported_and_list_still_lists(archive, capsys, tmp_path):
 
 def test_a_legacy_archive_is_verified_then_converted_once(tmp_path, capsys):
     # The format before the log: <time>-<sha8>/ folders, entry.json linking by name.
-    from audit.files import atomic_write_json
-    from audit.provenance import sha256_file
+    from audit.core.files import atomic_write_json
+    from audit.core.provenance import sha256_file
     from reports.archive import summarise
 
     root = tmp_path / "arch"

@@ -11,7 +11,7 @@ import pytest
 from audit import status_codes
 from audit.checks.calibration import expected_calibration_error, softmax
 from audit.cli import main
-from audit.results import load_results, validate
+from audit.core.results import load_results, validate
 from tests.conftest import load_with_items, make_folder
 
 FAST = ["--quiet", "--no-sim"]
@@ -128,7 +128,7 @@ def test_other_schema_version_is_refused(tmp_path, audited):
     bad = {k: v for k, v in res.items() if k not in ("items", "ood_items")}
     bad["schema_version"] = "3.0"
     (tmp_path / "r.json").write_text(json.dumps(bad))
-    from audit.errors import ResultsError
+    from audit.core.errors import ResultsError
 
     with pytest.raises(ResultsError, match=r"schema_version '3.0' is not one this version "
                        r"reads \(1.x, 2.x\)"):
@@ -190,7 +190,7 @@ def test_a_run_without_gate_still_has_a_verdict(audited):
 
 
 def test_an_ensemble_model_is_audited_like_any_other(tmp_path):
-    from audit.commands.train import train_and_save
+    from model.training import train_and_save
     from tests.conftest import tiny_recipe
 
     recipe = tiny_recipe().with_overrides(finetune_from="block_15_add", members=2,
@@ -211,7 +211,7 @@ def test_an_ensemble_model_is_audited_like_any_other(tmp_path):
 def test_a_model_s_one_held_out_split_is_divided_into_calibration_and_evaluation(held):
     from types import SimpleNamespace
 
-    from audit.runner import choose_items
+    from audit.pipeline.items import choose_items
 
     labels = np.repeat(np.arange(3), 20)
     paths = [f"c{k}/{i}.png" for i, k in enumerate(labels)]
@@ -226,7 +226,9 @@ def test_a_model_s_one_held_out_split_is_divided_into_calibration_and_evaluation
     chosen = {paths[i] for i in np.concatenate([ev, cal])}
     assert not chosen & set(parts["train"])  # never a training image
     if len(held) == 2:
-        assert [paths[i] for i in ev] == parts["test"] and [paths[i] for i in cal] == parts["val"]
+        # Evaluation items in stream order; calibration items in content-key order.
+        assert [paths[i] for i in ev] == parts["test"]
+        assert sorted(paths[i] for i in cal) == sorted(parts["val"])
     else:
         name = {"test": "test", "val": "validation"}[held[0]]
         assert chosen == set(parts[held[0]]) and min(len(ev), len(cal)) >= 9
@@ -234,22 +236,22 @@ def test_a_model_s_one_held_out_split_is_divided_into_calibration_and_evaluation
 
 
 def test_the_train_validation_gap_of_several_members_averages_each_member_s_last_epoch():
-    from audit.runner import _add_history
+    from audit.pipeline.assemble import add_history
 
     def epochs(stage, accs, vals):
         return [{"epoch": e + 1, "stage": stage, "accuracy": a, "val_accuracy": v}
                 for e, (a, v) in enumerate(zip(accs, vals))]
 
     perf: dict = {}
-    _add_history(perf, {"history": epochs("member 0", [0.5, 0.9], [0.5, 0.8])
+    add_history(perf, {"history": epochs("member 0", [0.5, 0.9], [0.5, 0.8])
                         + epochs("member 1", [0.6, 1.0], [0.6, 0.7])})
     assert perf["train_accuracy_history"] == pytest.approx(0.95)
     assert perf["val_accuracy_history"] == pytest.approx(0.75)
     assert perf["train_val_gap"] == pytest.approx(0.2)
-    _add_history(perf, {"history": epochs("cached", [0.5, 0.9], [0.5, 0.8])})
+    add_history(perf, {"history": epochs("cached", [0.5, 0.9], [0.5, 0.8])})
     assert perf["train_val_gap"] == pytest.approx(0.1)
     for hostile in ([{"epoch": 1, "stage": "cached", "accuracy": 0.9}], {"accuracy": 1},
                     "history", [{"accuracy": "0.9", "val_accuracy": 0.8}, 3, None]):
         perf = {}
-        _add_history(perf, {"history": hostile})
+        add_history(perf, {"history": hostile})
         assert perf == {"train_val_gap": None}, hostile

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from audit.errors import ConfigError, ModelError
+from audit.core.errors import ConfigError, ModelError
 from tests.conftest import COLOURS, KERAS_CACHE, needs_shared
 
 
@@ -135,8 +135,8 @@ def test_background_views_move_the_object_and_repeat_with_the_seed():
 @pytest.fixture(scope="module")
 def lite_model(tmp_path_factory):
     """A tiny EfficientNet-Lite0 classifier (random backbone, 32 px) on object photos."""
-    from audit.commands.train import train_and_save
     from model.recipes import for_backbone
+    from model.training import train_and_save
     from tests.conftest import tiny_recipe
 
     tmp = tmp_path_factory.mktemp("lite")

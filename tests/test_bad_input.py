@@ -219,7 +219,7 @@ def test_deeply_nested_results(tmp_path):
 
 
 def test_model_trained_on_a_tiny_folder_audited_on_it(tmp_path):
-    from audit.commands.train import train_and_save
+    from model.training import train_and_save
     from tests.conftest import tiny_recipe
 
     data = make_folder(tmp_path / "data", per_class=4)

@@ -7,7 +7,7 @@ import json
 import pytest
 
 from audit.cli import main
-from audit.errors import ConfigError
+from audit.core.errors import ConfigError
 from tests.conftest import make_folder
 
 pytest.importorskip("apache_beam")
@@ -48,7 +48,7 @@ def test_beam_gives_the_local_aggregates_and_item_table(runs, name):
 
 
 def test_bad_beam_option_is_a_config_error():
-    from audit.config import DEFAULTS, apply_overrides
+    from audit.config import Config, apply_overrides
 
     with pytest.raises(ConfigError, match="KEY=VALUE"):
-        apply_overrides(DEFAULTS, runner="beam", beam_option=["not an option"])
+        apply_overrides(Config(), runner="beam", beam_option=["not an option"])

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 from sklearn.metrics import roc_auc_score
 
-from audit import corruptions
 from audit.checks.ood import fpr_at_tpr, neg_energy_score, ood_report
 from audit.checks.robustness import robustness_report
 from audit.checks.slices import image_properties, slice_report
-from audit.errors import ConfigError
+from audit.core import corruptions
+from audit.core.errors import ConfigError
 
 
 def test_robustness_hand_case_and_ce():

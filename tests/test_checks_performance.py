@@ -6,14 +6,15 @@ import numpy as np
 import pytest
 from sklearn import metrics as skm
 
-from audit.checks.fairness import fairness_report, imbalance_ratio
+from audit.checks.fairness import fairness_report
 from audit.checks.performance import (
     bootstrap_index,
     confusion_matrices,
     performance_report,
     top_k_accuracy,
 )
-from audit.errors import AuditError
+from audit.core.errors import AuditError
+from audit.core.stats import imbalance_ratio
 
 CLASSES = ["glass", "metal", "paper"]
 

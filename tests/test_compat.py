@@ -5,8 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from audit.cli import main
+from audit.core.results import load_results
 from audit.gate import evaluate, load_rules
-from audit.results import load_results
 from reports.compare import compare
 from reports.render import render_report
 

@@ -7,7 +7,7 @@ import re
 import numpy as np
 import pytest
 
-from audit.errors import DataError
+from audit.core.errors import DataError
 from model.data import load_dataset, stratified_split
 from tests.conftest import make_folder, write_image
 

@@ -140,7 +140,7 @@ def test_a_label_free_manifest_gets_a_drift_and_ood_audit_only(reference_audit, 
     """No label column: performance checks are null with the reason, drift runs, and the
     OOD review rule is fitted on the reference audit's (labelled) calibration items."""
     from audit.config import DEFAULT_MODEL
-    from audit.itemtable import load_table
+    from audit.core.itemtable import load_table
 
     tmp, ref = reference_audit
     out = tmp / "label_free"

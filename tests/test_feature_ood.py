@@ -11,7 +11,7 @@ import pytest
 
 from audit.checks import feature_ood
 from audit.cli import main
-from audit.config import DEFAULTS
+from audit.config import DEFAULTS, validate_config
 from tests.conftest import audit_with_config
 
 
@@ -57,8 +57,8 @@ def test_feature_scores_beat_max_softmax_on_unseen_inputs(ood_audits):
 
 
 def test_features_are_the_same_on_both_engines_and_stored_in_the_item_table(ood_audits):
-    from audit.itemtable import item_features
-    from audit.results import load_results
+    from audit.core.itemtable import item_features
+    from audit.core.results import load_results
 
     feats = {}
     for engine, folder in ood_audits.items():
@@ -107,9 +107,10 @@ def test_mahalanobis_and_knn_on_known_clusters():
 
 
 def test_without_features_the_rule_falls_back_to_max_softmax_and_says_why():
-    from audit.runner import NO_FEATURES, fit_feature_ood
+    from audit.pipeline.prepare import NO_FEATURES, fit_feature_ood
 
-    config = {**DEFAULTS, "ood": {"score": "mahalanobis", "k": 5, "coverage": 0.9}}
+    config = validate_config({**DEFAULTS, "ood": {"score": "mahalanobis", "k": 5,
+                                                  "coverage": 0.9}})
     logits = np.random.default_rng(1).normal(size=(20, 3)).astype(np.float32)
     params, rule, record, warnings = fit_feature_ood(
         config, None, np.zeros(20, int), logits, {"review_temperature": 1.0}, 3)

@@ -23,7 +23,7 @@ from hypothesis import given  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from audit.cli import main  # noqa: E402
-from audit.metrics import CATALOGUE, display_name  # noqa: E402
+from audit.core.metrics import CATALOGUE, display_name  # noqa: E402
 from tests.conftest import make_folder  # noqa: E402
 
 
@@ -212,7 +212,7 @@ FILE_KINDS = ["png", "truncated", "random", "empty", "dangling", "outside", "fol
                                 st.binary(max_size=40)), min_size=1, max_size=8),
        skip_bad=st.booleans())
 def test_hostile_image_folders_are_bad_files_not_crashes(files, skip_bad):
-    from audit.errors import DataError
+    from audit.core.errors import DataError
     from model.data import load_dataset
     from tests.test_bad_input import write_bomb
 

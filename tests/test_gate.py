@@ -9,7 +9,7 @@ import pytest
 
 from audit import status_codes
 from audit.cli import main
-from audit.errors import ConfigError
+from audit.core.errors import ConfigError
 from audit.gate import evaluate, load_rules
 
 
@@ -206,7 +206,7 @@ def audited_results(tmp_path_factory, tiny_model_file):
 
 
 def test_run_with_gate_stores_outcome(tmp_path, tiny_model_file, audited_results):
-    from audit.results import load_results
+    from audit.core.results import load_results
     from tests.conftest import make_folder
 
     data = make_folder(tmp_path / "eval", per_class=6, seed=3)
@@ -221,7 +221,7 @@ def test_run_with_gate_stores_outcome(tmp_path, tiny_model_file, audited_results
 
 
 def test_a_metric_too_large_for_a_float_is_named_as_not_a_number():
-    from audit.metrics import finite_number, type_problems
+    from audit.core.metrics import finite_number, type_problems
 
     res = _results()
     res["checks"]["per_class"]["metal"]["support"] = 10 ** 400  # valid JSON, no float holds it

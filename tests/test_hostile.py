@@ -58,15 +58,15 @@ def test_an_earlier_audit_is_replaced_but_a_file_added_to_it_is_not(folder, tiny
 
 def test_degenerate_features_degrade_to_not_run_with_the_reason():
     from audit.checks import feature_ood
-    from audit.config import DEFAULTS
-    from audit.runner import fit_feature_ood
+    from audit.config import Config
+    from audit.pipeline.prepare import fit_feature_ood
 
     same = np.ones((6, 8))
     labels = np.array([0, 0, 1, 1, 2, 2])
     with pytest.raises(ValueError, match="too few distinct"):
         feature_ood.fit(same, labels, 3, 2)
     params, rule, record, warnings = fit_feature_ood(
-        DEFAULTS, same, labels, np.zeros((6, 3)), {"review_temperature": 1.0}, 3)
+        Config(), same, labels, np.zeros((6, 3)), {"review_temperature": 1.0}, 3)
     assert params is None and record["status"] == "not_run"
     assert "too few distinct" in record["reason"] and rule["score"] == "msp"
     # Duplicated rows (a folder of copies): the covariance is singular without a floor.
@@ -183,11 +183,12 @@ def test_one_huge_cell_and_many_groups_stay_bounded(folder, tiny_model_file, tmp
     assert time.perf_counter() - t < 120
     assert (out / "results.json").stat().st_size < 2_000_000
     groups = json.loads((out / "results.json").read_text())["checks"]["groups"]
-    from audit.checks.groups import SUMMARY_KEYS
+    from audit.core.paths import GROUP_SUMMARY_KEYS
 
     site = groups["site"]
     assert site["n_too_small"] >= 10 and len(site["too_small"]) <= 20
-    assert site["n_unlisted"] == site["n_groups"] - sum(1 for k in site if k not in SUMMARY_KEYS)
+    listed = sum(1 for k in site if k not in GROUP_SUMMARY_KEYS)
+    assert site["n_unlisted"] == site["n_groups"] - listed
     assert all(len(k) <= 64 for k in groups["camera"])
     html = (out / "report.html").read_text(encoding="utf-8")
     assert "\u202e" not in html
@@ -236,12 +237,12 @@ def test_a_signal_mid_audit_leaves_nothing_behind(folder, tiny_model_file, tmp_p
 
 def test_a_killed_runs_leftovers_are_cleared_by_the_next_run(folder, tiny_model_file,
                                                              tmp_path):
-    from audit.outdir import Staging
+    from audit.core.outdir import Staging
 
     out = tmp_path / "o"
     # What SIGKILL leaves: a staging folder whose process is gone, a folder moved aside.
     dead = subprocess.run([sys.executable, "-c", (
-        "import sys, os; sys.path.insert(0, sys.argv[2]); from audit.outdir import Staging; "
+        "import sys, os; sys.path.insert(0, sys.argv[2]); from audit.core.outdir import Staging; "
         "s = Staging(sys.argv[1]).__enter__(); open(s.path / 'items.parquet', 'w'); "
         "os._exit(0)"), str(out), str(ROOT)], capture_output=True, text=True)
     assert dead.returncode == 0, dead.stderr

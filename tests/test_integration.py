@@ -13,8 +13,8 @@ from tests.conftest import TRASHNET, needs_shared
 @needs_shared
 @pytest.mark.integration
 def test_paper_recipe_trains_on_real_trashnet_subset(tmp_path):
-    from audit.commands.train import train_and_save
     from model.recipes import get_recipe
+    from model.training import train_and_save
 
     subset = tmp_path / "trashnet"
     for cls_dir in sorted(TRASHNET.iterdir()):
@@ -37,7 +37,7 @@ def test_paper_recipe_trains_on_real_trashnet_subset(tmp_path):
 @pytest.mark.integration
 def test_audit_run_can_train_its_model_first(tmp_path):
     from audit.cli import main
-    from audit.results import load_results
+    from audit.core.results import load_results
     from tests.conftest import make_folder
 
     data = make_folder(tmp_path / "data", classes=("glass", "metal", "paper"), per_class=10)

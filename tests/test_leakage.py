@@ -11,15 +11,10 @@ import pytest
 from PIL import Image
 
 from audit import status_codes
-from audit.checks.leakage import (
-    Reference,
-    hamming,
-    leakage_report,
-    near_pairs,
-    perceptual_hash,
-)
+from audit.checks.leakage import Reference, leakage_report, near_pairs
 from audit.cli import main
-from audit.results import load_results
+from audit.core.imagehash import hamming, perceptual_hash
+from audit.core.results import load_results
 from model.data import load_dataset
 from tests.conftest import load_with_items, make_folder
 
@@ -82,7 +77,7 @@ def test_old_sidecar_without_hashes_is_a_partial_check():
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """A tiny model trained on a folder whose images are all distinct photos."""
-    from audit.commands.train import train_and_save
+    from model.training import train_and_save
     from tests.conftest import tiny_recipe
 
     tmp = tmp_path_factory.mktemp("leak")

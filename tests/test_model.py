@@ -8,7 +8,7 @@ import re
 import numpy as np
 import pytest
 
-from audit.errors import ConfigError, ModelError
+from audit.core.errors import ConfigError, ModelError
 from model.data import load_dataset
 from model.predict import check_probabilities, predict_proba
 from model.recipes import get_recipe
@@ -44,7 +44,7 @@ def test_save_load_gives_identical_predictions(tiny_model_file, image_folder):
 
 
 def test_training_is_deterministic(tmp_path, image_folder):
-    from audit.commands.train import train_and_save
+    from model.training import train_and_save
     from tests.conftest import tiny_recipe
 
     a = train_and_save(image_folder, tiny_recipe(), tmp_path / "a.keras", weights="none")
@@ -154,7 +154,7 @@ def test_paper_recipe_is_the_seed_recipe():
 def test_finetuned_top_with_pooled_levels_is_the_saved_model(tmp_path, image_folder):
     """The top trained on cached features is part of the saved model: the full
     model reloaded from disk scores the held-out images exactly as training did."""
-    from audit.commands.train import train_and_save
+    from model.training import train_and_save
     from tests.conftest import tiny_recipe
 
     recipe = tiny_recipe().with_overrides(
@@ -219,7 +219,7 @@ def test_view_rows_take_every_image_and_distinct_views_each_epoch():
 
 
 def test_training_on_a_draw_of_views_is_deterministic(tmp_path, image_folder):
-    from audit.commands.train import train_and_save
+    from model.training import train_and_save
     from tests.conftest import tiny_recipe
 
     # Fine-tuned with pooled levels: the top has two inputs.
@@ -264,7 +264,7 @@ def test_mixup_blends_each_row_and_its_label_with_one_partner_and_weight():
 def test_weight_averaging_changes_what_is_kept_not_how_it_trains(tmp_path, image_folder):
     import keras
 
-    from audit.commands.train import train_and_save
+    from model.training import train_and_save
     from tests.conftest import tiny_recipe
 
     recipe = tiny_recipe().with_overrides(early_stopping_patience=0)  # every epoch, no restore
@@ -331,7 +331,7 @@ def test_an_ensemble_is_one_model_with_the_mean_of_its_members_logits(tmp_path):
 def test_training_members_keeps_the_first_as_trained_alone(tmp_path, image_folder):
     import keras
 
-    from audit.commands.train import train_and_save
+    from model.training import train_and_save
 
     recipe = _tiny_top_recipe()
     one = train_and_save(image_folder, recipe, tmp_path / "one.keras", weights="none")

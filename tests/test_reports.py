@@ -11,7 +11,7 @@ from bs4 import BeautifulSoup
 
 from audit import status_codes
 from audit.cli import main
-from audit.results import load_results
+from audit.core.results import load_results
 from tests.conftest import load_with_items
 
 SECTIONS = ["verdict", "model-card", "performance", "fairness", "robustness", "calibration",
@@ -23,7 +23,7 @@ HOSTILE = "<img src=x onerror=alert(1)>"
 @pytest.fixture(scope="module")
 def hostile_audit(tmp_path_factory):
     """An audit whose class folder and file names are hostile strings."""
-    from audit.commands.train import train_and_save
+    from model.training import train_and_save
     from tests.conftest import COLOURS, tiny_recipe, write_image
 
     tmp = tmp_path_factory.mktemp("hostile")
@@ -397,7 +397,7 @@ def test_report_prints_to_pdf(hostile_audit, tmp_path):
 def test_findings_and_regulatory_status_come_from_the_results(hostile_audit):
     """Key findings link to sections of the report and quote results.json's numbers; each
     requirement's status follows the gate rules on its checks."""
-    from audit.metrics import format_value
+    from audit.core.metrics import format_value
     from reports.findings import key_findings, regulatory_status
 
     _, out, _, _ = hostile_audit

@@ -75,7 +75,7 @@ def test_a_valid_signed_approval_is_the_baseline(signed, arch, capsys):
 
 
 def test_a_hand_written_approved_json_is_not_used_and_verify_names_it(signed, arch, capsys):
-    from audit.provenance import sha256_file
+    from audit.core.provenance import sha256_file
 
     e = Archive(arch).entries()[0]
     (arch / "approved.json").write_text(json.dumps({
@@ -95,7 +95,7 @@ def test_a_key_not_on_the_list_cannot_approve_nor_be_forged_in(signed, arch, cap
     assert approve(arch, "1", signed["mallory"]) == status_codes.INPUT_ERROR
     assert "not in allowed_signers" in capsys.readouterr().err
     # Forged: mallory writes a well-formed, correctly signed and linked line by hand.
-    from audit.signing import load_signing_key, sshsig_sign
+    from audit.core.signing import load_signing_key, sshsig_sign
 
     a = Archive(arch)
     key = load_signing_key(signed["mallory"])
@@ -272,7 +272,7 @@ def test_a_bad_allowed_signers_file_is_exit_2(signed, arch, tmp_path, capsys):
 @pytest.mark.skipif(shutil.which("ssh-keygen") is None, reason="ssh-keygen not installed")
 def test_approvals_verify_with_ssh_keygen(signed, arch, tmp_path):
     """An approval's signature is plain SSHSIG: OpenSSH itself accepts it."""
-    from audit.signing import armor
+    from audit.core.signing import armor
 
     assert approve(arch, "1", signed["alice"]) == 0
     rec = lines(arch)[-1]

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from audit.errors import ConfigError
+from audit.core.errors import ConfigError
 from sim.arm import Cell, Limits
 from sim.layouts import REVIEW, SEED, Layout, seed_proxy_energy, validate_layout
 from sim.replay import aggregate, optimal_assignment, replay, route
@@ -112,7 +112,7 @@ def test_cell_urdf_limits_are_read():
 
 def test_audit_run_includes_the_sim_section(tmp_path, tiny_model_file):
     from audit.cli import main
-    from audit.results import load_results
+    from audit.core.results import load_results
     from tests.conftest import load_with_items, make_folder
 
     data = make_folder(tmp_path / "eval", per_class=5, seed=2)

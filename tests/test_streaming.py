@@ -9,11 +9,13 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from audit.config import DEFAULTS, validate_config
-from audit.errors import DataError
-from audit.itemtable import load_table
-from audit.results import to_jsonable
-from audit.runner import accumulate, prepare, run_audit
+from audit.config import DEFAULTS
+from audit.core.errors import DataError
+from audit.core.itemtable import load_table
+from audit.core.results import to_jsonable
+from audit.pipeline.prepare import prepare
+from audit.pipeline.run import run_audit
+from audit.pipeline.stream import accumulate
 from tests.conftest import make_folder
 
 SITES = ("north", "south", "east")
@@ -27,7 +29,7 @@ def _config(**data) -> dict:
     config["sim"]["enabled"] = False
     config["report"]["enabled"] = False
     config["data"].update(data)
-    return validate_config(config)
+    return config
 
 
 def _grouped_config(folder, model) -> dict:
@@ -94,8 +96,8 @@ def test_parts_merged_equal_one_stream(folder, tiny_model_file, tmp_path):
     merged, _ = accumulate(prep, parts[0])
     for part in parts[1:]:
         merged.merge(accumulate(prep, part)[0])
-    assert json.dumps(to_jsonable(whole.result(cfg)), sort_keys=True) == \
-        json.dumps(to_jsonable(merged.result(cfg)), sort_keys=True)
+    assert json.dumps(to_jsonable(whole.result(prep.config)), sort_keys=True) == \
+        json.dumps(to_jsonable(merged.result(prep.config)), sort_keys=True)
 
 
 def test_every_number_recomputes_from_the_item_table(folder, tiny_model_file, tmp_path):
@@ -129,7 +131,7 @@ def test_every_number_recomputes_from_the_item_table(folder, tiny_model_file, tm
     props = {p[5:]: ev[p].to_numpy() for p in ev.columns if p.startswith("prop.")}
     assert slice_report(props, pred == y)["slices"] == checks["slices"]["slices"]
     counts = GroupCounts(["site"], 3, 200, 0)
-    from audit.accumulators import content_keys
+    from audit.core.accumulators import content_keys
 
     counts.add({"site": ev["meta.site"].tolist()}, y, pred,
                content_keys(ev["sha256"].tolist(), ev["item_id"].tolist()))
@@ -200,7 +202,7 @@ def test_unknown_manifest_format_and_missing_group_column(folder, tiny_model_fil
 
 
 def test_poisson_weights_do_not_depend_on_the_batch():
-    from audit.accumulators import item_keys, poisson_weights
+    from audit.core.accumulators import item_keys, poisson_weights
 
     keys = item_keys([f"glass/{k}.jpg" for k in range(300)])
     whole = poisson_weights(keys, 7, 50)
@@ -252,7 +254,7 @@ def test_devices_folders_and_unreadable_tables_are_bad_input(folder, tmp_path):
 
 
 def test_unlabelled_rows_are_predicted_counted_and_replayed(folder, tiny_model_file, tmp_path):
-    from audit.itemtable import attach_items
+    from audit.core.itemtable import attach_items
     from sim.section import simulate
 
     path = _manifest(folder, "unl.csv")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from audit.errors import AuditError
+from audit.core.errors import AuditError
 
 _LENGTH_MISMATCH = "y_true has {0} items but y_prob has {1} rows"
 _LABEL_RANGE = "y_true holds class index {0}, outside [0, {1})"

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from audit.checks._validation import check_predictions
+from audit.core.stats import bin_edges
 
 
 def softmax(logits: np.ndarray, temperature: float = 1.0) -> np.ndarray:
@@ -21,27 +22,18 @@ def softmax(logits: np.ndarray, temperature: float = 1.0) -> np.ndarray:
     return e / e.sum(axis=1, keepdims=True)
 
 
-def _bin_edges(n_bins: int) -> np.ndarray:
-    return np.linspace(0.0, 1.0, n_bins + 1)
-
-
-def confidence_bin(conf: np.ndarray, n_bins: int) -> np.ndarray:
-    """The equal-width bin of each confidence, shape (n,): right-closed, 0 in the first."""
-    return np.clip(np.ceil(conf * n_bins).astype(int) - 1, 0, n_bins - 1)
-
-
 def reliability(y_true, y_prob, n_bins: int = 15):
-    """The :class:`~audit.accumulators.Reliability` counts of in-memory predictions."""
-    from audit.accumulators import Reliability
+    """The :class:`~audit.core.accumulators.Reliability` counts of in-memory predictions."""
+    from audit.core.accumulators import Reliability
 
     y_true, y_prob, _ = check_predictions(y_true, y_prob)
     return Reliability(y_prob.shape[1], n_bins).add(y_true, y_prob)
 
 
 def _bins_of(acc) -> list[dict]:
-    from audit.accumulators import FIXED
+    from audit.core.accumulators import FIXED
 
-    edges = _bin_edges(acc.n_bins)
+    edges = bin_edges(acc.n_bins)
     return [
         {
             "lo": float(edges[b]),
@@ -64,7 +56,7 @@ def metrics_from_reliability(acc) -> dict:
     sum_j (p_j - 1[y = j])^2 in [0, 2]; NLL the mean -log p(true class) in
     nats, p clipped at 1e-12. Lower is better for all.
     """
-    from audit.accumulators import FIXED
+    from audit.core.accumulators import FIXED
 
     bins = _bins_of(acc)
     n = acc.n
@@ -204,7 +196,7 @@ def apply_threshold(y_true, y_prob, threshold: float) -> dict:
 
 
 def risk_coverage_from_histogram(hist) -> dict:
-    """The risk-coverage curve of a :class:`~audit.accumulators.ConfidenceHistogram`.
+    """The risk-coverage curve of a :class:`~audit.core.accumulators.ConfidenceHistogram`.
 
     Items are accepted from the most confident bin down; ``threshold`` is the
     lower edge of the last accepted bin (confidence resolution ``1 / n_bins``),
@@ -276,7 +268,7 @@ class EvalCalibration:
     """The evaluation items' side of the calibration check, as mergeable counts."""
 
     def __init__(self, fit: dict, n_classes: int):
-        from audit.accumulators import ConfidenceHistogram, Reliability
+        from audit.core.accumulators import ConfidenceHistogram, Reliability
 
         self.fit = fit
         self.raw = Reliability(n_classes, fit["n_bins"])

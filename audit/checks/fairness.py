@@ -8,13 +8,9 @@ class imbalance of the evaluation and training data.
 
 from __future__ import annotations
 
+from audit.core.stats import imbalance_ratio
+
 _METRICS = ("recall", "precision", "f1")
-
-
-def imbalance_ratio(counts: dict[str, int]) -> float | None:
-    """Largest / smallest class count among classes present (None if none)."""
-    present = [n for n in counts.values() if n > 0]
-    return max(present) / min(present) if present else None
 
 
 def fairness_report(

@@ -14,11 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
-#: Keys of a column's entry; a group may not be called one of these.
-SUMMARY_KEYS = ("n_groups", "min_items", "min_cell_items", "accuracy_difference",
-                "accuracy_ratio", "worst_group", "worst_accuracy", "recall_ratio",
-                "recall_difference", "worst_recall_class", "too_small", "labels",
-                "n_too_small", "n_unlisted")
+from audit.core.paths import GROUP_SUMMARY_KEYS
+
 MISSING = "(missing)"
 
 
@@ -33,7 +30,7 @@ MAX_SMALL_LISTED = 20
 
 
 def _cut(text: str, limit: int) -> str:
-    from audit.results import cut_text
+    from audit.core.results import cut_text
 
     return cut_text(text, limit)
 
@@ -43,11 +40,11 @@ def group_key(value) -> str:
     if value is None or (isinstance(value, float) and np.isnan(value)) or str(value) == "":
         return MISSING
     key = _cut(str(value), MAX_KEY_CHARS).replace(".", "_")
-    return f"group_{key}" if key in SUMMARY_KEYS else key
+    return f"group_{key}" if key in GROUP_SUMMARY_KEYS else key
 
 
 class GroupCounts:
-    """Mergeable counts: one :class:`~audit.accumulators.Confusion` per column and group.
+    """Mergeable counts: one :class:`~audit.core.accumulators.Confusion` per column and group.
 
     A group's items are buffered (true class, prediction, key) until it has
     ``promote_at`` of them, and only then get a Confusion with its bootstrap
@@ -66,7 +63,7 @@ class GroupCounts:
         self.labels: dict[str, dict[str, str]] = {c: {} for c in self.columns}
 
     def _add_group(self, col: str, g: str, y: np.ndarray, p: np.ndarray, k: np.ndarray) -> None:
-        from audit.accumulators import Confusion
+        from audit.core.accumulators import Confusion
 
         if g in self.by[col]:
             self.by[col][g].add(y, p, k)

@@ -32,7 +32,7 @@ class ScorePair:
     """Counts of one score over in-distribution and OOD items."""
 
     def __init__(self, scale: float):
-        from audit.accumulators import ScoreCounts
+        from audit.core.accumulators import ScoreCounts
 
         self.id, self.ood = ScoreCounts(scale), ScoreCounts(scale)
 

@@ -137,9 +137,9 @@ def performance_report(
     Returns
     -------
     See :func:`performance_from_confusion`; the streaming audit feeds the same
-    :class:`~audit.accumulators.Confusion` batch by batch.
+    :class:`~audit.core.accumulators.Confusion` batch by batch.
     """
-    from audit.accumulators import Confusion, item_keys
+    from audit.core.accumulators import Confusion, item_keys
 
     y_true, y_prob, y_pred = check_predictions(y_true, y_prob, len(classes))
     keys = item_keys(ids if ids is not None else [str(i) for i in range(len(y_true))])
@@ -149,7 +149,7 @@ def performance_report(
 
 
 def performance_from_confusion(acc, classes: list[str], level: float = 0.95) -> dict:
-    """Performance metrics from a :class:`~audit.accumulators.Confusion`.
+    """Performance metrics from a :class:`~audit.core.accumulators.Confusion`.
 
     Returns
     -------
@@ -159,7 +159,7 @@ def performance_from_confusion(acc, classes: list[str], level: float = 0.95) -> 
     and false-positive rate, and recall's interval, per class name) and
     ``confusion_matrix`` (counts and row-normalised).
     """
-    from audit.errors import AuditError
+    from audit.core.errors import AuditError
 
     k = len(classes)
     cm = acc.counts

@@ -90,7 +90,7 @@ class SliceCounts:
     """Mergeable counts of the weak-slice check: items and correct items per fine bin."""
 
     def __init__(self, names: list[str] | None = None):
-        from audit.accumulators import Histogram
+        from audit.core.accumulators import Histogram
 
         self.hist = {name: Histogram(FINE_EDGES[name]) for name in names or FINE_EDGES}
 

@@ -137,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
                            "create one with `audit run --archive DIR`")
     signers_file = getattr(args, "allowed_signers", None)
     if args.action in ("approve", "revoke", "signers"):
-        from audit.signing import load_signing_key
+        from audit.core.signing import load_signing_key
 
         key = load_signing_key(args.key)
         if args.action == "approve":

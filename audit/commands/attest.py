@@ -22,7 +22,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from audit import status_codes
-    from audit.errors import ConfigError
+    from audit.core.errors import ConfigError
 
     if args.target[0] == "verify":
         if len(args.target) != 2 or not args.attestation or not args.allowed_signers:
@@ -31,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
         return _verify(args.target[1], args)
     if len(args.target) != 1 or not args.key:
         raise ConfigError("usage: audit attest RESULTS --key KEYFILE [--out FILE]")
-    from audit.signing import load_signing_key
+    from audit.core.signing import load_signing_key
     from reports.attestation import write_attestation
 
     key = load_signing_key(args.key)
@@ -44,9 +44,9 @@ def _verify(model: str, args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from audit import status_codes
-    from audit.errors import ModelError
-    from audit.provenance import sha256_file
-    from audit.signing import read_allowed_signers
+    from audit.core.errors import ModelError
+    from audit.core.provenance import sha256_file
+    from audit.core.signing import read_allowed_signers
     from reports.attestation import check, read_envelope, subject_digests
 
     signers, _ = read_allowed_signers(args.allowed_signers)

@@ -17,13 +17,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from audit import status_codes
-    from audit.files import atomic_write_text
-    from audit.itemtable import attach_items, results_folder
-    from audit.results import load_results
+    from audit.core.files import atomic_write_text
+    from audit.core.itemtable import attach_items, results_folder
+    from audit.core.results import load_results
     from reports.compare import compare, format_table, render_html
 
     if args.html:
-        from audit.files import check_output_file
+        from audit.core.files import check_output_file
 
         check_output_file(args.html, "--html")
     a, b = (attach_items(load_results(p), results_folder(p), missing_ok=True)

@@ -22,9 +22,9 @@ def run(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from audit.errors import ConfigError
-    from audit.files import atomic_write_bytes, atomic_write_text, check_output_file
-    from audit.provenance import sha256_file, utc_now
+    from audit.core.errors import ConfigError
+    from audit.core.files import atomic_write_bytes, atomic_write_text, check_output_file
+    from audit.core.provenance import sha256_file, utc_now
     from model.data import scan_folder
     from model.store import check_model_file, metadata_path
 
@@ -39,8 +39,8 @@ def run(args: argparse.Namespace) -> int:
     check_model_file(args.model)
     if args.calibration:
         scan_folder(args.calibration)
-    from audit.progress import working
-    from audit.tf_quiet import import_tensorflow
+    from audit.core.progress import working
+    from audit.core.tf_quiet import import_tensorflow
 
     with working("starting TensorFlow", args.quiet):
         import_tensorflow()

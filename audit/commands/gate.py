@@ -34,8 +34,8 @@ def load_baseline(spec: str | None, archive: str | None, allowed_signers: str | 
 
     An approval that exists but does not verify is an ArchiveError (exit 2), never
     "no baseline": see :func:`reports.approvals.trusted_baseline`."""
-    from audit.errors import ConfigError
-    from audit.results import load_results
+    from audit.core.errors import ConfigError
+    from audit.core.results import load_results
 
     if not spec:
         return None, None
@@ -76,7 +76,7 @@ def apply_gate(results: dict, rules: tuple[list[dict], str], baseline_spec, arch
 def write_junit(outcome: dict, path) -> None:
     from pathlib import Path
 
-    from audit.files import atomic_write_text
+    from audit.core.files import atomic_write_text
     from audit.gate import junit_xml
 
     atomic_write_text(Path(path), junit_xml(outcome))
@@ -84,18 +84,19 @@ def write_junit(outcome: dict, path) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from audit import status_codes
-    from audit.gate import format_table, load_rules, metric_names, metric_namespace
-    from audit.results import load_results
+    from audit.core.paths import metric_names, metric_namespace
+    from audit.core.results import load_results
+    from audit.gate import format_table, load_rules
 
     # The rules first: a bad rules file is refused before any results are read.
     rules = None if args.list_metrics else load_rules(args.rules)
     if args.junit:
-        from audit.files import check_output_file
+        from audit.core.files import check_output_file
 
         check_output_file(args.junit, "--junit")
     results = load_results(args.results)
     if rules is None:
-        from audit.metrics import lookup
+        from audit.core.metrics import lookup
 
         names = metric_names(metric_namespace(results))
         width = max([len(n) for n in names] + [6])

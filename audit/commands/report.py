@@ -17,8 +17,8 @@ def run(args: argparse.Namespace) -> int:
     import sys
     from pathlib import Path
 
-    from audit.files import check_output_file
-    from audit.results import load_results
+    from audit.core.files import check_output_file
+    from audit.core.results import load_results
     from reports.render import write_report
 
     path = Path(args.results)
@@ -31,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
         pdf = check_output_file(Path(args.pdf), "--pdf")
         browser = find_browser()  # refused before any work when there is none
     results = load_results(path)
-    from audit.itemtable import attach_items
+    from audit.core.itemtable import attach_items
 
     problem = attach_items(results, folder, missing_ok=True).get("items_problem")
     if problem:  # the report still renders the aggregates, and says why the rest is missing

@@ -5,6 +5,10 @@ from __future__ import annotations
 import argparse
 import contextlib
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from audit.config import Config
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -60,7 +64,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars (for CI)")
 
 
-def resolve_config(args: argparse.Namespace) -> tuple[dict, str]:
+def resolve_config(args: argparse.Namespace):
     """The effective config and where it came from."""
     from pathlib import Path
 
@@ -80,29 +84,27 @@ def resolve_config(args: argparse.Namespace) -> tuple[dict, str]:
         data=args.data, manifest=args.manifest, ood=args.ood,
         baseline=args.baseline, reference=args.reference, seed=args.seed,
         skip_bad=args.skip_bad, unsafe=args.unsafe, archive=args.archive,
-        no_sim=args.no_sim, runner=args.runner,
+        no_sim=args.no_sim, no_report=args.no_report, runner=args.runner,
         beam_option=args.beam_option)
-    if args.no_report:
-        config["report"]["enabled"] = False
-    if not (config["model"]["path"] or config["model"]["recipe"]) and (
-            config["data"]["eval"] or config["data"]["manifest"]):
+    if not (config.model.path or config.model.recipe) and (
+            config.data.eval or config.data.manifest):
         # A data folder alone is audited with the shipped model (and says so).
-        config["model"]["path"] = str(DEFAULT_MODEL)
+        config = config.replace(model__path=str(DEFAULT_MODEL))
         source = (source or "(defaults and flags)") + (
             f"; no --model given, using the shipped model {DEFAULT_MODEL} (tiny recipe, "
             "MobileNetV2 0.35 at 96 px)")
     return config, source or "(defaults and flags)"
 
 
-def preflight(config: dict, args: argparse.Namespace) -> None:
+def preflight(config, args: argparse.Namespace) -> None:
     """Every path and value checked before TensorFlow is imported or an image decoded.
 
     Cheap on purpose: a usage error answers in well under a second, not after
     minutes of work.
     """
-    from audit.errors import ConfigError, DataError
-    from audit.files import OutputError, check_output_dir, check_output_file
-    from audit.outdir import check_replaceable
+    from audit.core.errors import ConfigError, DataError
+    from audit.core.files import OutputError, check_output_dir, check_output_file
+    from audit.core.outdir import check_replaceable
     from model.data import scan_folder
     from model.store import check_model_file
 
@@ -113,56 +115,58 @@ def preflight(config: dict, args: argparse.Namespace) -> None:
     check_inputs_outside(out, config, args)
     check_replaceable(out)
     check_output_dir(out.parent if str(out.parent) else Path("."), "--out's parent folder")
-    if config["report"]["archive"]:
-        check_output_dir(config["report"]["archive"], "--archive")
+    if config.report.archive:
+        check_output_dir(config.report.archive, "--archive")
     if args.junit:
         check_output_file(args.junit, "--junit")
-    if config["data"]["manifest"]:
+    if config.data.manifest:
         from model.items import read_table
 
-        read_table(Path(config["data"]["manifest"]))
-    elif not config["data"]["eval"]:
+        read_table(Path(config.data.manifest))
+    elif not config.data.eval:
         raise ConfigError("no evaluation data: pass --data DIR or --manifest FILE, or set "
                           "[data].eval")
     else:
-        scan_folder(config["data"]["eval"])
-    cal = config["data"]["calibration"]
+        scan_folder(config.data.eval)
+    cal = config.data.calibration
     if cal and cal != "split":
         scan_folder(cal)
-    if config["data"]["ood"] and not Path(config["data"]["ood"]).is_dir():
-        raise DataError(f"--ood folder {config['data']['ood']} does not exist",
+    if config.data.ood and not Path(config.data.ood).is_dir():
+        raise DataError(f"--ood folder {config.data.ood} does not exist",
                         "pass a folder of images of materials the model never saw")
     for key in ("path", "deployed"):
-        if config["model"][key]:
-            check_model_file(config["model"][key])
-    if config["robustness"]["baseline"]:
-        from audit.results import load_results
+        if getattr(config.model, key):
+            check_model_file(getattr(config.model, key))
+    if config.robustness.baseline:
+        from audit.core.results import load_results
 
-        load_results(config["robustness"]["baseline"])
-    if config["drift"]["reference"]:
+        load_results(config.robustness.baseline)
+    if config.drift.reference:
         from audit.reference import check_reference
 
-        check_reference(config["drift"]["reference"])
-    if config["sim"]["enabled"]:
+        check_reference(config.drift.reference)
+    if config.sim.enabled:
         from sim.layouts import LayoutClassesError, layout_from_config
 
         # Which classes need a bin is known once the model is loaded.
         with contextlib.suppress(LayoutClassesError):
-            layout_from_config(config["sim"], [])
+            from audit.config import as_dict
+
+            layout_from_config(as_dict(config.sim), [])
 
 
-def check_inputs_outside(out: Path, config: dict, args: argparse.Namespace) -> None:
+def check_inputs_outside(out: Path, config: Config, args: argparse.Namespace) -> None:
     """Refuse an ``--out`` that is, or holds, one of the audit's inputs: publishing
     replaces ``--out`` whole, and an input inside it would be lost with it."""
-    from audit.files import OutputError
+    from audit.core.files import OutputError
 
-    inputs = {"--data": config["data"]["eval"], "--manifest": config["data"]["manifest"],
-              "--ood": config["data"]["ood"], "--model": config["model"]["path"],
-              "--deployed": config["model"]["deployed"],
-              "--baseline": config["robustness"]["baseline"],
-              "--reference": config["drift"]["reference"], "--config": args.config,
-              "--rules": args.rules, "--archive": config["report"]["archive"]}
-    cal = config["data"]["calibration"]
+    inputs = {"--data": config.data.eval, "--manifest": config.data.manifest,
+              "--ood": config.data.ood, "--model": config.model.path,
+              "--deployed": config.model.deployed,
+              "--baseline": config.robustness.baseline,
+              "--reference": config.drift.reference, "--config": args.config,
+              "--rules": args.rules, "--archive": config.report.archive}
+    cal = config.data.calibration
     if cal and cal != "split":
         inputs["[data] calibration"] = cal
     target = out.resolve()
@@ -175,7 +179,7 @@ def check_inputs_outside(out: Path, config: dict, args: argparse.Namespace) -> N
                               "whole", "give --out a folder of its own, outside the inputs")
 
 
-def unchanged_since(config: dict) -> str | None:
+def unchanged_since(config: Config) -> str | None:
     """The latest archive entry if its model file, data and config match this audit's and
     its files are intact, else None.
 
@@ -184,34 +188,34 @@ def unchanged_since(config: dict) -> str | None:
     """
     from pathlib import Path
 
-    from audit.provenance import sha256_file
+    from audit.core.provenance import sha256_file
     from model.data import file_fingerprint, scan_folder
     from reports.archive import Archive
     from reports.attestation import config_sha256
 
-    archive = Archive(config["report"]["archive"])
+    archive = Archive(config.report.archive)
     latest = archive.latest()
-    model_path = config["model"]["path"]
-    if latest is None or not model_path or not config["data"]["eval"]:  # manifests: always run
+    model_path = config.model.path
+    if latest is None or not model_path or not config.data.eval:  # manifests: always run
         return None
     summary = Archive.summary(latest) or {}
     files = archive.manifest_files(latest.name.removeprefix(".tmp-"))
     if files is None or files.get("results.json") != _sha_or_none(latest / "results.json"):
         return None  # a damaged entry is not a reason to skip: audit again
-    if summary.get("config_sha256") not in (None, config_sha256(config)):
+    if summary.get("config_sha256") not in (None, config_sha256(config.to_dict())):
         return None
     if not Path(model_path).is_file() or sha256_file(model_path) != summary.get("model_sha256"):
         return None
-    _, files, _ = scan_folder(config["data"]["eval"])
+    _, files, _ = scan_folder(config.data.eval)
     try:
-        fingerprint = file_fingerprint(config["data"]["eval"], [rel for rel, _ in files])
+        fingerprint = file_fingerprint(config.data.eval, [rel for rel, _ in files])
     except OSError:  # an unreadable file or a dangling link: audit, and report it there
         return None
     return latest.name if fingerprint == summary.get("data_fingerprint") else None
 
 
 def _sha_or_none(path: Path) -> str | None:
-    from audit.provenance import sha256_file
+    from audit.core.provenance import sha256_file
 
     try:
         return sha256_file(path)
@@ -219,15 +223,15 @@ def _sha_or_none(path: Path) -> str | None:
         return None
 
 
-def _restate(entry_name: str, config: dict, rules, args: argparse.Namespace) -> int:
+def _restate(entry_name: str, config: Config, rules, args: argparse.Namespace) -> int:
     """``--if-changed`` found the latest archived audit of this model and data: say so,
     and with ``--gate`` judge its results.json with the current rules (the JUnit file
     too), so an unchanged failing model still fails the job."""
     from audit import status_codes
-    from audit.results import load_results
+    from audit.core.results import load_results
     from reports.archive import Archive
 
-    entry = Archive(config["report"]["archive"]).entry(entry_name)
+    entry = Archive(config.report.archive).entry(entry_name)
     results = load_results(entry / "results.json")
     archived = (results.get("gate") or {}).get("status") or "not gated"
     print(f"unchanged since archived audit {entry.name} (same model sha256, data fingerprint "
@@ -237,9 +241,9 @@ def _restate(entry_name: str, config: dict, rules, args: argparse.Namespace) -> 
     from audit.commands.gate import apply_gate, load_baseline, write_junit
     from audit.gate import format_table
 
-    spec = config["robustness"]["baseline"] or "approved"
-    outcome = apply_gate(results, rules, spec, config["report"]["archive"], args.strict,
-                         baseline=load_baseline(spec, config["report"]["archive"],
+    spec = config.robustness.baseline or "approved"
+    outcome = apply_gate(results, rules, spec, config.report.archive, args.strict,
+                         baseline=load_baseline(spec, config.report.archive,
                                                 args.allowed_signers, args.accept_unsigned))
     print(format_table(outcome))
     print(f"gate re-applied to archived audit {entry.name}")
@@ -249,20 +253,20 @@ def _restate(entry_name: str, config: dict, rules, args: argparse.Namespace) -> 
 
 
 def run(args: argparse.Namespace) -> int:
+    from audit.core.progress import say
     from audit.gate import load_rules
-    from audit.progress import say
     from audit.summary import summary_table
 
     if args.junit and not args.gate:
-        from audit.errors import ConfigError
+        from audit.core.errors import ConfigError
 
         raise ConfigError("--junit writes the gate's outcome, and is only used with --gate",
                           "add --gate (exit 1 when a fail rule breaks), or drop --junit")
     config, source = resolve_config(args)
-    archive = config["report"]["archive"]
+    archive = config.report.archive
     # The rules are read (and every metric checked) before the audit: the verdict is
     # always evaluated, and enforced (exit 1) only with --gate.
-    rules = load_rules(args.rules or config["thresholds"]["rules_file"])
+    rules = load_rules(args.rules or config.thresholds.rules_file)
     preflight(config, args)
     say(f"config: {source}", args.quiet)
     from audit.config import unused_settings
@@ -270,7 +274,7 @@ def run(args: argparse.Namespace) -> int:
     for warning in unused_settings(config):
         say(f"warning: {warning}")
     if args.if_changed:
-        from audit.errors import ConfigError
+        from audit.core.errors import ConfigError
 
         if not archive:
             raise ConfigError("--if-changed needs --archive DIR (or [report].archive)")
@@ -280,22 +284,22 @@ def run(args: argparse.Namespace) -> int:
     from audit.commands.gate import load_baseline
 
     # Before any work: a baseline approval that does not verify refuses the audit now.
-    baseline = load_baseline(config["robustness"]["baseline"] or ("approved" if archive
+    baseline = load_baseline(config.robustness.baseline or ("approved" if archive
                                                                   else None),
                              archive, args.allowed_signers, args.accept_unsigned)
     key = None
     if args.sign:
-        from audit.signing import load_signing_key
+        from audit.core.signing import load_signing_key
 
         key = load_signing_key(args.sign)
     listed = None
-    if config["model"]["path"]:
-        from audit.runner import list_items
+    if config.model.path:
+        from audit.pipeline.items import list_items
 
         # Every file listed, header-checked and hashed against the model's classes (from
         # its sidecar) before TensorFlow is imported; the audit reuses the listing.
         listed = list_items(config, quiet=args.quiet)
-    from audit.outdir import Staging
+    from audit.core.outdir import Staging
 
     out = Path(args.out)
     with Staging(out, "audit") as staging:
@@ -312,7 +316,7 @@ def run(args: argparse.Namespace) -> int:
         staging.publish()
     path = out / "results.json"
     outcome = results["gate"]
-    if config["report"]["enabled"]:
+    if config.report.enabled:
         say(f"report: {(out / 'report.html').resolve()}", args.quiet)
     print(summary_table(results))
     if args.gate:
@@ -321,7 +325,7 @@ def run(args: argparse.Namespace) -> int:
 
         print(format_table(outcome))
         if args.junit:
-            from audit.outdir import adopt
+            from audit.core.outdir import adopt
 
             write_junit(outcome, args.junit)
             adopt(args.junit)  # a JUnit file inside --out is the audit's, not a user's
@@ -333,18 +337,18 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _audit_into(staging, config: dict, rules, args: argparse.Namespace, archive,
+def _audit_into(staging, config: Config, rules, args: argparse.Namespace, archive,
                 listed=None, baseline=(None, None)) -> dict:
     """The whole audit, written into ``staging``; the results (plain JSON types)."""
     from audit.commands.gate import apply_gate
 
     # Plain JSON types from here on: the sim, the gate, the report and the archive all read
     # exactly what results.json will hold.
-    from audit.config import unused_settings
-    from audit.itemtable import attach_items
-    from audit.progress import say
-    from audit.results import to_jsonable, write_results
-    from audit.runner import run_audit
+    from audit.config import as_dict, unused_settings
+    from audit.core.itemtable import attach_items
+    from audit.core.progress import say
+    from audit.core.results import to_jsonable, write_results
+    from audit.pipeline.run import run_audit
     from audit.verdict import verdict_flags
 
     results = to_jsonable(run_audit(config, staging, quiet=args.quiet, listed=listed))
@@ -352,26 +356,26 @@ def _audit_into(staging, config: dict, rules, args: argparse.Namespace, archive,
     model_path = results["model"]["path"]
     if model_path.startswith(str(staging)):  # a model trained by --recipe travels with out
         results["model"]["path"] = str(Path(args.out) / Path(model_path).name)
-    if config["sim"]["enabled"]:
+    if config.sim.enabled:
         from sim.layouts import LayoutClassesError
         from sim.section import simulate
 
         say("replaying the sorting stream on the simulated arm", args.quiet)
         try:
             results["sim"] = to_jsonable(simulate(attach_items(results, staging),
-                                                  config["sim"], config["seed"],
+                                                  as_dict(config.sim), config.seed,
                                                   progress=not args.quiet))
         except LayoutClassesError as exc:
             results["warnings"].append(f"arm simulation skipped: {exc}")
             say(f"warning: arm simulation skipped: {exc}", args.quiet)
-    spec = config["robustness"]["baseline"] or ("approved" if archive else None)
+    spec = config.robustness.baseline or ("approved" if archive else None)
     outcome = to_jsonable(apply_gate(results, rules, spec, archive, args.strict,
                                      baseline=baseline))
     outcome["enforced"] = bool(args.gate)
     results["gate"] = outcome
     results["flags"] = verdict_flags(results)
     write_results(results, staging / "results.json")
-    if config["report"]["enabled"]:
+    if config.report.enabled:
         from reports.render import write_report
 
         write_report(results, staging, staging / "report.html")

@@ -42,11 +42,11 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
     from PIL import Image
 
-    from audit.accumulators import item_keys
-    from audit.errors import ConfigError, DataError
-    from audit.files import check_output_dir
-    from audit.outdir import Staging, check_replaceable
-    from audit.progress import say
+    from audit.core.accumulators import item_keys
+    from audit.core.errors import ConfigError, DataError
+    from audit.core.files import check_output_dir
+    from audit.core.outdir import Staging, check_replaceable
+    from audit.core.progress import say
     from model.backgrounds import SHIFT_FAMILIES, shifted_copy
     from model.data import load_dataset, scan_folder
     from model.recipes import check_image_size

@@ -16,17 +16,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from audit.config import load_config
-    from audit.itemtable import attach_items
-    from audit.progress import say
-    from audit.results import load_results, write_results
+    from audit.config import as_dict, load_config
+    from audit.core.itemtable import attach_items
+    from audit.core.progress import say
+    from audit.core.results import load_results, write_results
     from audit.summary import summary_table
     from sim.section import simulate
 
     path = Path(args.results)
     path = path / "results.json" if path.is_dir() else path
     results = load_results(path)
-    sim_cfg = load_config(args.config)["sim"] if args.config else dict(results["config"]["sim"])
+    sim_cfg = as_dict(load_config(args.config).sim) if args.config else \
+        dict(results["config"]["sim"])
     if args.layout:
         sim_cfg["layout"] = args.layout
     if args.shuffle:

@@ -1,6 +1,6 @@
 """results.json: the contract between the audit and the gate, report and archive.
 
-The schema is ``audit/schema/results.schema.json`` (JSON Schema 2020-12); its
+The schema is ``audit/core/schema/results.schema.json`` (JSON Schema 2020-12); its
 ``schema_version`` is :data:`SCHEMA_VERSION`. Readers refuse any other major
 version with a clear error. Files are written atomically (temp file + rename),
 so a reader never sees half a file.
@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from audit.errors import ResultsError
-from audit.files import atomic_write_json
+from audit.core.errors import ResultsError
+from audit.core.files import atomic_write_json
 
 SCHEMA_VERSION = "2.2"
 #: Major versions every reader accepts (1.x inlines its items; 2.x has items.parquet).
@@ -121,8 +121,8 @@ def validate(results: dict, source: str = "results") -> None:
         raise ResultsError(f"{source}: does not match the results schema at {where}: "
                            f"{error.message[:120]}", "re-run the audit to regenerate it")
     # Beyond the schema file: every metric of the catalogue present is a number or null.
-    from audit.gate import metric_namespace
-    from audit.metrics import type_problems
+    from audit.core.metrics import type_problems
+    from audit.core.paths import metric_namespace
 
     problems = type_problems(metric_namespace(results)) + _cross_problems(results)
     if problems:

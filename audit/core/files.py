@@ -12,7 +12,7 @@ import os
 import tempfile
 from pathlib import Path
 
-from audit.errors import AuditError
+from audit.core.errors import AuditError
 
 _UMASK = os.umask(0)
 os.umask(_UMASK)

@@ -22,7 +22,7 @@ import math
 import re
 from dataclasses import dataclass
 
-from audit.errors import ConfigError
+from audit.core.errors import ConfigError
 
 
 @dataclass(frozen=True)
@@ -293,16 +293,16 @@ _PLACEHOLDER = re.compile(r"<(class|corruption|s|column|group)>")
 
 
 def _corruptions() -> str:
-    from audit.corruptions import CORRUPTIONS
+    from audit.core.corruptions import CORRUPTIONS
 
     return "|".join(re.escape(c) for c in CORRUPTIONS)
 
 
 def _group_regex() -> str:
     """A group value: any segment but the column entry's own summary keys."""
-    from audit.checks.groups import SUMMARY_KEYS
+    from audit.core.paths import GROUP_SUMMARY_KEYS
 
-    return "(?!(?:" + "|".join(SUMMARY_KEYS) + r")\Z)[^.]+"
+    return "(?!(?:" + "|".join(GROUP_SUMMARY_KEYS) + r")\Z)[^.]+"
 
 
 def _segment_regex(segment: str) -> re.Pattern:

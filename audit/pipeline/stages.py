@@ -11,8 +11,12 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from audit.config import Config
 
 #: Worst misclassified evaluation items kept (with a thumbnail) for the report.
 N_WORST = 8
@@ -127,8 +131,8 @@ def _score_share(share: slice, forward: Callable, pixels: np.ndarray, keys: np.n
 
     Each corruption is made ``step`` images at a time right before their forward
     pass, so the images are still in this core's cache: corruptions are stateless
-    per item (:mod:`audit.corruptions`), so the cut changes nothing."""
-    from audit.corruptions import corrupt
+    per item (:mod:`audit.core.corruptions`), so the cut changes nothing."""
+    from audit.core.corruptions import corrupt
 
     both = getattr(forward, "both", None)
     step = step or max(share.stop - share.start, 1)
@@ -199,8 +203,8 @@ def decode_stage(data, positions: np.ndarray, plan: Plan, *, properties: bool,
     """Decode a batch and compute its perceptual hashes (and image properties): all of
     it without the network, so a decode-ahead thread can run it during the forward
     passes of the batch before."""
-    from audit.checks.leakage import perceptual_hash
     from audit.checks.slices import image_properties
+    from audit.core.imagehash import perceptual_hash
     from model.items import decode_batch
 
     pixels, ok, bad = decode_batch(data, positions, plan.image_size, skip_bad=plan.skip_bad,
@@ -218,7 +222,7 @@ def score_batch(data, positions: np.ndarray, plan: Plan, engine, *, source: str,
 
     ``decoded`` is :func:`decode_stage`'s result when a decode-ahead thread already
     read the files; else the batch is decoded here."""
-    from audit.accumulators import content_keys
+    from audit.core.accumulators import content_keys
 
     if decoded is None:
         decoded = decode_stage(data, positions, plan, properties=corrupt, pool=decode_pool)
@@ -251,12 +255,12 @@ class AuditAccumulator:
     """
 
     def __init__(self, plan: Plan):
-        from audit.accumulators import Confusion, TopK
         from audit.checks.calibration import EvalCalibration
         from audit.checks.groups import GroupCounts
         from audit.checks.ood import OODCounts
         from audit.checks.robustness import CorruptionCounts
         from audit.checks.slices import SliceCounts
+        from audit.core.accumulators import Confusion, TopK
 
         k = len(plan.classes)
         self.plan = plan
@@ -318,7 +322,7 @@ class AuditAccumulator:
         self.unlabelled += other.unlabelled
         return self
 
-    def result(self, config: dict, baseline: dict | None = None,
+    def result(self, config: Config, baseline: dict | None = None,
                train_counts: dict[str, int] | None = None) -> dict:
         """The checks of results.json (``performance`` .. ``groups``), from the counts."""
         from audit.checks.fairness import fairness_report
@@ -328,17 +332,17 @@ class AuditAccumulator:
         from audit.checks.slices import slices_from_counts
 
         classes = self.plan.classes
-        fair = config["fairness"]
+        fair = config.fairness
         perf = performance_from_confusion(self.performance, classes)
         robustness = robustness_from_counts(self.robustness, classes, baseline)
-        slices = slices_from_counts(self.slices, n_bins=int(fair["slice_bins"]),
-                                    alpha=float(fair["alpha"]))
+        slices = slices_from_counts(self.slices, n_bins=int(fair.slice_bins),
+                                    alpha=float(fair.alpha))
         calibration = self.calibration.result()
         eval_counts = {c: int(n) for c, n in zip(classes, self.performance.counts.sum(axis=1))}
         groups = None
         if self.plan.group_columns:
-            groups = groups_report(self.groups, classes, min_items=int(fair["min_group_items"]),
-                                   min_cell_items=int(fair["min_cell_items"]))
+            groups = groups_report(self.groups, classes, min_items=int(fair.min_group_items),
+                                   min_cell_items=int(fair.min_cell_items))
         return {"performance": perf, "per_class": perf["per_class"],
                 "fairness": fairness_report(perf["per_class"], eval_counts, train_counts),
                 "slices": slices, "robustness": robustness, "calibration": calibration,
@@ -350,7 +354,7 @@ class AuditAccumulator:
 
 
 def table_fields(plan: Plan, meta_columns: list[str], deployed: bool) -> dict[str, str]:
-    """Column -> type of items.parquet (see :mod:`audit.itemtable`)."""
+    """Column -> type of items.parquet (see :mod:`audit.core.itemtable`)."""
     from audit.checks.slices import PROPERTIES
 
     fields = {"id": "int64", "item_id": "string", "path": "string", "sha256": "string",
@@ -371,7 +375,7 @@ def records(s: Scored, plan: Plan, split: str, first_id: int,
             meta_columns: list[str]) -> dict[str, list]:
     """The batch's rows of items.parquet, as columns."""
     from audit.checks.calibration import softmax
-    from audit.itemtable import encode_features
+    from audit.core.itemtable import encode_features
 
     classes = plan.classes
     n = len(s.ids)

@@ -134,7 +134,7 @@ class Confusion:
 class Reliability:
     """Binned top-label confidence, classwise probability bins, Brier and NLL sums.
 
-    Equal-width confidence bins as :func:`audit.checks.calibration.confidence_bin`.
+    Equal-width confidence bins as :func:`audit.core.stats.confidence_bin`.
     """
 
     def __init__(self, n_classes: int, n_bins: int):
@@ -151,7 +151,7 @@ class Reliability:
         self.n = 0
 
     def add(self, y_true: np.ndarray, y_prob: np.ndarray) -> Reliability:
-        from audit.checks.calibration import confidence_bin
+        from audit.core.stats import confidence_bin
 
         y_true = np.asarray(y_true, np.int64)
         y_prob = np.asarray(y_prob, np.float64)
@@ -204,7 +204,7 @@ class ConfidenceHistogram:
         self.kept_correct = 0
 
     def add(self, confidence: np.ndarray, correct: np.ndarray) -> ConfidenceHistogram:
-        from audit.checks.calibration import confidence_bin
+        from audit.core.stats import confidence_bin
 
         confidence = np.asarray(confidence, np.float64)
         correct = np.asarray(correct, bool)

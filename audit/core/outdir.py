@@ -29,7 +29,7 @@ import uuid
 from collections.abc import Iterator
 from pathlib import Path
 
-from audit.files import OutputError, atomic_write_json
+from audit.core.files import OutputError, atomic_write_json
 
 #: The ownership record inside every folder the tool publishes.
 MARKER = ".waste-audit-output.json"

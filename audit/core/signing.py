@@ -28,7 +28,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from audit.errors import AuditError
+from audit.core.errors import AuditError
 
 NAMESPACE = "waste-audit"
 PASSPHRASE_ENV = "WASTE_AUDIT_KEY_PASSPHRASE"

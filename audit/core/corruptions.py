@@ -25,7 +25,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from audit.errors import ConfigError
+from audit.core.errors import ConfigError
 
 #: Per-severity parameter of each corruption (severity 1 .. 5).
 PARAMETERS: dict[str, dict] = {
@@ -66,7 +66,7 @@ def describe(names, image_size: int) -> dict:
 
 def _item_seeds(seed: int, name: str, severity: int, keys: np.ndarray) -> np.ndarray:
     """One stateless seed pair per item, shape (n, 2), int64."""
-    from audit.accumulators import mix
+    from audit.core.accumulators import mix
 
     salt = zlib.crc32(name.encode()) * 16 + severity
     h = mix(np.asarray(keys, np.uint64), seed, salt)
@@ -162,7 +162,7 @@ def corrupt(images, name: str, severity: int, seed: int, keys=None) -> np.ndarra
     severity : int in [1, 5]
     seed : int
     keys : ndarray of shape (n,), uint64, optional
-        Item keys (:func:`audit.accumulators.item_keys`); with the seed they fix
+        Item keys (:func:`audit.core.accumulators.item_keys`); with the seed they fix
         each item's random draws (noise, occlusion position). Default: the
         positions 0 .. n-1.
 

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from audit.errors import ResultsError
+from audit.core.errors import ResultsError
 
 TABLE_FILE = "items.parquet"
 ROW_GROUP = 4096

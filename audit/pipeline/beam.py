@@ -11,8 +11,8 @@ leakage, engine, calibration: :func:`audit.runner.prepare`), then the pipeline
                                                                              (SideCombineFn)
 
 ``ScoreBatch`` loads the model once per worker in ``setup()`` (only paths and the
-plan are pickled) and runs :func:`audit.stages.score_batch` on each batch into a
-fresh :class:`~audit.stages.AuditAccumulator`; ``AuditCombineFn`` merges them with
+plan are pickled) and runs :func:`audit.pipeline.stages.score_batch` on each batch into a
+fresh :class:`~audit.pipeline.stages.AuditAccumulator`; ``AuditCombineFn`` merges them with
 the accumulators' own ``merge``, so the aggregates equal the local runner's. The
 merged accumulator and side facts leave the pipeline through files (a Beam
 function's side effects never reach the launching process), the Parquet shards
@@ -29,8 +29,12 @@ import os
 import pickle
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from audit.config import Config
 
 #: What the launching process passes when no runner is named: the in-process runner
 #: (recent Beam otherwise tries to download its Prism runner first).
@@ -50,7 +54,7 @@ class WorkerSpec:
     engine: str
     deployed_path: str | None
     deployed_engine: str | None
-    plan: object  # audit.stages.Plan
+    plan: object  # audit.pipeline.stages.Plan
     threads: int | None
     #: The checked LiteRT flatbuffer when the engine is litert: a worker then needs
     #: neither the Keras model nor a conversion (1.4 s of start-up per worker). Its path
@@ -60,9 +64,9 @@ class WorkerSpec:
     has_logits: bool = True
 
 
-def beam_options(config: dict) -> list[str]:
+def beam_options(config: Config) -> list[str]:
     """``[run] beam_options`` as ``--key=value`` arguments, the in-process runner by default."""
-    opts = [o if o.startswith("--") else f"--{o}" for o in config["run"]["beam_options"]]
+    opts = [o if o.startswith("--") else f"--{o}" for o in config.run.beam_options]
     if not any(o.split("=")[0] == "--runner" for o in opts):
         opts = [*DEFAULT_OPTIONS, *opts]
     return opts
@@ -104,7 +108,7 @@ def _flatbuffer_engine(data: bytes, has_logits: bool, threads: int | None):
     """A LiteRT engine over flatbuffer bytes, kept in the worker's cache by their sha256."""
     import hashlib
 
-    from audit.files import atomic_write_bytes
+    from audit.core.files import atomic_write_bytes
     from model.engines import Engine, cache_dir, litert_forward
 
     path = cache_dir() / f"worker-{hashlib.sha256(data).hexdigest()[:24]}.tflite"
@@ -137,7 +141,7 @@ def make_transforms():
             self.spec = spec
 
         def setup(self):
-            from audit.tf_quiet import import_tensorflow
+            from audit.core.tf_quiet import import_tensorflow
             from model.engines import build_engine
             from model.store import load_classifier
 
@@ -162,7 +166,7 @@ def make_transforms():
                 self.deployed = (dep, build_engine(dep, s.deployed_engine, s.threads))
 
         def process(self, element):
-            from audit.runner import accumulate_stream, deployed_forward
+            from audit.pipeline.stream import accumulate_stream, deployed_forward
 
             plan = self.spec.plan
             data = element["data"]
@@ -181,14 +185,14 @@ def make_transforms():
                 yield beam.pvalue.TaggedOutput("rows", r)
 
     class AuditCombineFn(beam.CombineFn):
-        """Wraps :class:`~audit.stages.AuditAccumulator`: each input is one batch's
+        """Wraps :class:`~audit.pipeline.stages.AuditAccumulator`: each input is one batch's
         accumulator (the DoFn ``add``-ed the batch), merged with ``merge``."""
 
         def __init__(self, plan):
             self.plan = plan
 
         def create_accumulator(self):
-            from audit.stages import AuditAccumulator
+            from audit.pipeline.stages import AuditAccumulator
 
             return AuditAccumulator(self.plan)
 
@@ -264,8 +268,8 @@ def stream_on_beam(prep, out_dir: Path, options: list[str]):
     from apache_beam.io.filesystems import FileSystems
     from apache_beam.options.pipeline_options import PipelineOptions
 
-    from audit.itemtable import arrow_schema
-    from audit.stages import table_fields
+    from audit.core.itemtable import arrow_schema
+    from audit.pipeline.stages import table_fields
 
     work = work_location(options, out_dir)
     if not FileSystems.exists(work):
@@ -274,7 +278,7 @@ def stream_on_beam(prep, out_dir: Path, options: list[str]):
     threads = max(1, (os.cpu_count() or 1) // workers) if workers > 1 else None
     plan = prep.plan
     deployed = prep.deployed
-    spec = WorkerSpec(model_path=prep.clf.path, unsafe=prep.config["model"]["unsafe"],
+    spec = WorkerSpec(model_path=prep.clf.path, unsafe=prep.config.model.unsafe,
                       preprocessing=prep.clf.preprocessing, classes=prep.clf.classes,
                       engine=prep.engine.name,
                       deployed_path=deployed[0].path if deployed else None,
@@ -302,7 +306,7 @@ def stream_on_beam(prep, out_dir: Path, options: list[str]):
     acc, parts = _read_pickle(f"{work}/acc.pkl"), _read_pickle(f"{work}/side.pkl")
     matched = FileSystems.match([f"{work}/items*.parquet"])[0].metadata_list
     shards = sorted(m.path for m in matched)
-    from audit.runner import StreamSide
+    from audit.pipeline.stream import StreamSide
 
     return acc, StreamSide.concatenate(parts), shards, work
 

@@ -1,0 +1,68 @@
+"""Metric paths into results.json: what a dotted path like ``per_class.*.recall`` resolves
+against, and every path to a number an audit holds (the gate, compare, the report and
+the schema's type check read results.json through these)."""
+
+from __future__ import annotations
+
+#: Keys of a group column's entry in ``checks.groups``; a group may not be called one.
+GROUP_SUMMARY_KEYS = ("n_groups", "min_items", "min_cell_items", "accuracy_difference",
+                      "accuracy_ratio", "worst_group", "worst_accuracy", "recall_ratio",
+                      "recall_difference", "worst_recall_class", "too_small", "labels",
+                      "n_too_small", "n_unlisted")
+
+#: Sections a metric path may start with; one that is null was not run.
+SECTIONS = ("performance", "per_class", "fairness", "slices", "robustness", "calibration",
+            "ood", "leakage", "deployment", "groups", "drift", "saliency", "sim")
+
+
+def metric_namespace(results: dict) -> dict:
+    """What metric paths resolve against: the checks, plus ``sim`` = the sim summary."""
+    space = dict(results["checks"])
+    sim = results.get("sim")
+    space["sim"] = sim.get("summary") if isinstance(sim, dict) else None
+    return space
+
+
+def metric_names(space: dict) -> list[str]:
+    """Every dotted path to a number, with per-class names folded into ``*``."""
+    names: set[str] = set()
+
+    def walk(node, prefix):
+        if isinstance(node, bool):
+            return
+        if isinstance(node, (int, float)):
+            names.add(prefix)
+        elif isinstance(node, dict):
+            for k, v in node.items():
+                walk(v, f"{prefix}.{k}" if prefix else str(k))
+
+    for section, node in space.items():
+        if section == "per_class" and isinstance(node, dict):
+            for record in node.values():
+                walk(record, "per_class.*")
+        elif section in SECTIONS:
+            walk(node, section)
+    return sorted(names)
+
+
+def resolve(space: dict, path: str) -> list[tuple[str, object]]:
+    """Expand ``path`` (with ``*``) into (concrete path, value) pairs.
+
+    Raises KeyError if a component does not exist; values may be None.
+    """
+    parts = path.split(".")
+    found = [("", space)]
+    for part in parts:
+        nxt = []
+        for prefix, node in found:
+            if not isinstance(node, dict):
+                raise KeyError(path)
+            keys = list(node) if part == "*" else [part]
+            for k in keys:
+                if k not in node:
+                    raise KeyError(path)
+                nxt.append((f"{prefix}.{k}" if prefix else k, node[k]))
+        found = nxt
+    return found
+
+

@@ -1,0 +1,362 @@
+"""After the stream: the checks that read the whole item table (leakage with near
+duplicates, drift, deployment, Grad-CAM), thumbnails, and the results dict."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from audit import __version__
+from audit.core.metrics import finite_number
+from audit.core.results import SCHEMA_VERSION
+from audit.pipeline.items import bad_file_warnings, check_leakage
+
+if TYPE_CHECKING:  # annotations only: the stages import each other at run time lazily
+    from audit.pipeline.prepare import Prepared
+    from audit.pipeline.stream import StreamSide
+
+
+def drift_check(prep: Prepared, frame) -> dict | None:
+    """The drift check against ``[drift] reference`` (an earlier audit's evaluation items, or
+    a folder of images scored now): see :mod:`audit.checks.drift`. ``frame`` is this
+    audit's item table."""
+    from audit.checks import drift
+    from audit.core.itemtable import decode_features
+    from audit.reference import item_properties
+
+    cfg = prep.config.drift
+    ref = prep.reference
+    if ref is None:
+        return None
+    cur = frame[frame["split"] == "eval"]
+    seed = int(prep.config.seed)
+    out = {"reference": ref.path, "reference_kind": ref.kind,
+           "n_reference": int(ref.n), "n_current": int(len(cur)), "alpha": float(cfg.alpha)}
+    out["properties"] = drift.property_drift(ref.properties, item_properties(cur))
+    fa = ref.features
+    fb = decode_features(cur["features"]) if "features" in cur.columns else None
+    if fa is None or fb is None or fa.shape[1] != fb.shape[1] or min(len(fa), len(fb)) < 5:
+        why = ("the reference or this audit stored no penultimate features (see "
+               "model.features)" if fa is None or fb is None else
+               "their features differ in length (another model)" if fa.shape[1] != fb.shape[1]
+               else "fewer than 5 items on a side")
+        # The metrics stay, as null: a gate rule on them is skipped with the reason.
+        out["embedding"] = {"status": "not_run", "reason": why, "mmd2": None, "p_value": None}
+        out["domain_auroc"] = None
+    else:
+        out["embedding"] = {"status": "complete", **drift.mmd_test(
+            fa, fb, permutations=int(cfg.permutations), max_items=int(cfg.max_items),
+            seed=seed)}
+        out["domain_auroc"] = drift.domain_auroc(fa, fb, max_items=int(cfg.max_items),
+                                                 seed=seed)
+    classes = prep.clf.classes
+    cur_counts = {c: int(n) for c, n in cur["pred"].value_counts().items()}
+    out["class_mix"] = drift.class_mix({c: ref.counts.get(c, 0) for c in classes},
+                                       {c: cur_counts.get(c, 0) for c in classes})
+    rule = prep.plan.ood_rule
+    if rule is not None and "ood_score" in cur.columns and cur["ood_score"].notna().any():
+        out["unfamiliar"] = {"status": "complete", "score": rule["score"],
+                             "threshold": rule["threshold"],
+                             "fitted_on": rule["fitted_on"],
+                             **drift.unfamiliar_share(cur["ood_score"].to_numpy(float),
+                                                      rule["threshold"], 1 - rule["coverage"],
+                                                      rule.get("n_fit"), rule.get("rank"))}
+    else:
+        out["unfamiliar"] = {"status": "not_run", "share": None, "p_value": None,
+                             "reason": "no OOD review rule (no calibration items to fix its "
+                                       "threshold on)"}
+    alpha = out["alpha"]
+    out["drifted"] = {
+        "unfamiliar": bool((out["unfamiliar"].get("p_value") or 1) < alpha),
+        "embedding": bool((out["embedding"].get("p_value") or 1) < alpha),
+        "properties": sorted(p for p, v in out["properties"].items()
+                             if v["p_value"] is not None and v["p_value"] < alpha),
+        "class_mix": bool((out["class_mix"]["p_value"] or 1) < alpha)}
+    return out
+
+
+#: Correctly classified items per class shown with Grad-CAM beside the worst errors.
+SALIENCY_CORRECT_PER_CLASS = 4
+
+
+def saliency_check(prep: Prepared, out_dir: Path, frame, worst_ids: list[str],
+              warnings: list[str]) -> dict | None:
+    """Grad-CAM of the worst errors (for their predicted class) and of a few correct items
+    per class (``frame``: the item table), with each map's background share; overlays
+    under ``assets/saliency``. None, with the reason in ``warnings``, when the model has
+    no gradients to read."""
+    import pandas as pd
+
+    from audit.checks import saliency
+    from audit.core.accumulators import content_keys
+    from model.items import decode_batch
+    from reports.assets import jpeg
+
+    clf = prep.clf
+    if clf.model is None:
+        warnings.append("Grad-CAM not run: a .tflite artifact has no gradients (audit its "
+                        ".keras source for it)")
+        return None
+    layer = saliency.target_layer(clf.model)
+    if layer is None:
+        warnings.append("Grad-CAM not run: the model has no convolutional (4-D) layer")
+        return None
+    frame = frame[(frame["split"] == "eval") & frame["true"].notna()]
+    frame = frame.assign(key=content_keys(frame["sha256"].fillna("").astype(str).tolist(),
+                                          frame["item_id"].astype(str).tolist()))
+    picked = frame[frame["item_id"].isin(worst_ids)].assign(kind="error")
+    correct = frame[frame["true"] == frame["pred"]].sort_values("key")
+    picked = [picked] + [g.head(SALIENCY_CORRECT_PER_CLASS).assign(kind="correct")
+                         for _, g in correct.groupby("true", sort=True)]
+    picked = pd.concat(picked)
+    if not len(picked):
+        return None
+    position = {p: k for k, p in enumerate(prep.data.paths)}
+    idx = np.array([position[i] for i in picked["item_id"]])
+    pixels, ok, _ = decode_batch(prep.data, idx, clf.image_size, skip_bad=True,
+                                 max_pixels=prep.plan.max_pixels)
+    picked = picked[ok]
+    classes = np.array([clf.classes.index(c) for c in picked["pred"]])
+    try:
+        cams = saliency.gradcam(clf.model, clf.preprocessing, pixels, classes)
+    except Exception as exc:  # Keras raises many types for graphs it cannot cut there
+        warnings.append(f"Grad-CAM not run: its layer {layer.name!r} could not be read "
+                        f"({type(exc).__name__}: {str(exc)[:120]})")
+        return None
+    share = saliency.background_share(cams, pixels)
+    folder = Path(out_dir) / "assets" / "saliency"
+    folder.mkdir(parents=True, exist_ok=True)
+    items = []
+    for k, (row, cam, img, b) in enumerate(zip(picked.itertuples(), cams, pixels, share)):
+        name = f"assets/saliency/{k:03d}.jpg"
+        (Path(out_dir) / name).write_bytes(jpeg(saliency.overlay(img, cam)))
+        items.append({"id": int(row.id), "item_id": row.item_id, "true": row.true,
+                      "pred": row.pred, "kind": row.kind, "file": name,
+                      "background_share": None if np.isnan(b) else float(b)})
+
+    def mean(values):
+        values = [v for v in values if v is not None]
+        return float(np.mean(values)) if values else None
+
+    return {"method": "Grad-CAM on the last 4-D layer, class score read before the softmax",
+            "layer": layer.name, "n_items": len(items),
+            "object_mask": "pixels differing from the median border colour by more than 40 "
+                           "grey levels (assumes a plain background reaching the border)",
+            "background_share": mean(i["background_share"] for i in items),
+            "per_class": {c: {"n": sum(i["true"] == c for i in items),
+                              "background_share": mean(i["background_share"] for i in items
+                                                       if i["true"] == c)}
+                          for c in clf.classes},
+            "items": items}
+
+
+def _train_counts(meta: dict, classes: list[str]) -> dict[str, int] | None:
+    paths = ((meta.get("data") or {}).get("split") or {}).get("paths")
+    if not paths:
+        return None
+    counts = {c: 0 for c in classes}
+    for p in paths["train"]:
+        cls = p.split("/", 1)[0]
+        counts[cls] = counts.get(cls, 0) + 1
+    return counts
+
+
+#: Checks that need labels: null in a label-free audit.
+LABELLED_SECTIONS = ("performance", "per_class", "fairness", "slices", "robustness",
+                     "calibration", "groups")
+
+
+def add_history(perf: dict, meta: dict) -> None:
+    """The train/validation gap of the model's own training history, into ``perf``."""
+    history = meta.get("history")
+    # A sidecar is user input: only epochs that carry both accuracies as numbers count.
+    epochs = [r for r in history if isinstance(r, dict) and finite_number(r.get("accuracy"))
+              and finite_number(r.get("val_accuracy"))] if isinstance(history, list) else []
+    members = {r["stage"]: r for r in epochs if str(r.get("stage", "")).startswith("member ")}
+    # A model of several members (model.ensemble) trained them one after another: the
+    # last epoch of each (the dict keeps each stage's last), averaged.
+    last = list(members.values()) or epochs[-1:]
+    if last:
+        perf["train_accuracy_history"] = float(np.mean([r["accuracy"] for r in last]))
+        perf["val_accuracy_history"] = float(np.mean([r["val_accuracy"] for r in last]))
+        perf["train_val_gap"] = perf["train_accuracy_history"] - perf["val_accuracy_history"]
+    else:
+        perf["train_val_gap"] = None
+
+
+def finish(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict, *,
+           started: str, t0: float, n_forward: int) -> dict:
+    """The results dict from the merged accumulator and the stream's side facts."""
+    from audit.core import corruptions as corr
+    from audit.core.itemtable import load_table
+    from audit.core.provenance import library_versions, utc_now
+    from reports.assets import write_thumbnails
+
+    config, clf = prep.config, prep.clf
+    t2 = time.perf_counter()
+    baseline = None
+    if config.robustness.baseline:
+        from audit.core.results import load_results
+
+        baseline = load_results(config.robustness.baseline)["checks"]["robustness"]
+    if prep.label_free:
+        # Null sections: the gate skips their rules with the reason (fails closed).
+        checks = {name: None for name in LABELLED_SECTIONS} | {"ood": acc.ood_result()}
+    else:
+        checks = acc.result(config, baseline, _train_counts(clf.meta, clf.classes))
+        add_history(checks["performance"], clf.meta)
+        rob = checks["robustness"]
+        rob["parameters"] = corr.describe(config.robustness.corruptions, clf.image_size)
+        rob["severities"] = list(config.robustness.severities)
+        checks["calibration"]["logits_available"] = prep.engine.has_logits
+    if checks["ood"] is not None:
+        checks["ood"]["energy_meaningful"] = prep.engine.has_logits
+        checks["ood"]["features"] = prep.features
+    warnings = prep.warnings + bad_file_warnings(side.bad)
+    prep.data.bad.extend(side.bad)  # decoded badly mid-stream: listed with the others
+    prep.unreadable |= {b.path for b in side.bad}
+    leakage = _leakage_with_near(prep, side)
+    checks["leakage"] = leakage
+    checks["deployment"] = deployment_check(prep, side) if prep.deployed is not None else None
+    # Read once, for drift and Grad-CAM.
+    frame = load_table({"items_table": table, "model": {"classes": clf.classes}}, out_dir)
+    checks["drift"] = drift_check(prep, frame)
+    unlabelled = int(np.sum(np.array(side.labels) < 0))
+    prep.timings["checks_s"] = time.perf_counter() - t2
+    worst = [(side.row_of[i], data) for _, i, data in acc.worst.items]
+    assets = write_thumbnails(out_dir, worst, side.first, side.first_key,
+                              config.robustness.corruptions,
+                              config.robustness.severities, int(config.seed))
+    if leakage.get("status") != "not_run":
+        assets["near_duplicates"] = _near_duplicate_thumbnails(out_dir, leakage, prep)
+    t3 = time.perf_counter()
+    checks["saliency"] = saliency_check(prep, out_dir, frame, [i for _, i, _ in acc.worst.items],
+                                   warnings)
+    prep.timings["saliency_s"] = time.perf_counter() - t3
+    timings = prep.timings
+    timings["total_s"] = time.perf_counter() - t0
+    timings["forward_items"] = n_forward
+    timings["items_per_s"] = n_forward / timings["total_s"]
+    engine = prep.engine
+    data = prep.data
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "tool": {"name": "waste-audit", "version": __version__},
+        "created_at": started,
+        "finished_at": utc_now(),
+        "seed": int(config.seed),
+        "config": config.to_dict(),
+        "model": {
+            "path": clf.path, "file": Path(clf.path).name, "sha256": clf.sha256,
+            "classes": clf.classes, "image_size": clf.image_size,
+            "preprocessing": clf.preprocessing, "logits_available": engine.has_logits,
+            "engine": engine.record,
+            "features": prep.features,
+            "recipe": clf.meta.get("recipe"), "assumptions": clf.assumptions,
+            "training": {k: clf.meta.get(k) for k in ("history", "metrics", "trained_at",
+                                                      "weights", "seed", "wall_time_s")},
+            "training_data": {k: v for k, v in (clf.meta.get("data") or {}).items()
+                              if k != "split"} or None,
+        },
+        "data": {
+            "eval": {**data.describe(prep.unreadable), "source": prep.source,
+                     "accounting": _accounting(prep, data.describe(prep.unreadable),
+                                               len(side.ids)),
+                     "n_eval": int(len(side.ids) - unlabelled),
+                     "n_unlabelled_eval": unlabelled, "label_free": prep.label_free,
+                     "unlabelled_predicted": acc.unlabelled_counts(),
+                     "n_calibration": int(len(prep.cal_set.paths))},
+            "calibration": prep.cal_folder.describe(prep.unreadable)
+            if prep.cal_folder is not None else None,
+            "ood": prep.ood_data.describe() if prep.ood_data is not None else None,
+        },
+        "libraries": library_versions(),
+        "warnings": warnings,
+        "timings": timings,
+        "checks": checks,
+        "items_table": table,
+        "assets": assets,
+        "gate": None,
+        "sim": None,
+    }
+
+
+def _accounting(prep: Prepared, described: dict, n_streamed: int) -> dict:
+    """Where every listed item of the evaluation source went; the parts sum to ``listed``."""
+    n_cal = len(prep.cal_set.paths) if prep.cal_folder is None else 0
+    counts = prep.leakage.get("counts") or {}
+    excluded = int(counts.get("excluded") or 0)
+    if prep.cal_folder is not None and excluded:  # those of the calibration folder are its own
+        excluded = int(counts.get("exact_train_eval") or 0)
+    readable = described["n_items"]
+    return {"listed": readable + described["n_bad_files"], "bad": described["n_bad_files"],
+            "excluded_leakage": excluded, "evaluated": n_streamed, "calibration": n_cal,
+            "not_selected": readable - n_streamed - n_cal - excluded}
+
+
+def _leakage_with_near(prep: Prepared, side: StreamSide) -> dict:
+    """The leakage check again, now with every streamed item's perceptual hash."""
+    if prep.leakage.get("status") == "not_run":
+        return prep.leakage
+    eval_set = prep.data.subset(prep.eval_idx)
+    where = {int(p): h for p, h in zip(side.positions, side.phash)}
+    phash = np.array([where.get(int(p), 0) for p in prep.eval_idx]
+                     + prep.cal_phash.tolist(), np.uint64)
+    report, _, _ = check_leakage(prep.config, prep.clf.meta, eval_set, prep.cal_set, phash)
+    # Items excluded before the stream were counted then; keep that record.
+    report["counts"]["excluded"] = prep.leakage["counts"]["excluded"]
+    report["counts"]["audited"] = prep.leakage["counts"]["audited"]
+    for key in ("exact_train", "path_matches"):
+        report[key] = prep.leakage[key]
+        report["counts"][key] = prep.leakage["counts"][key]
+    report["counts"]["exact_train_eval"] = prep.leakage["counts"]["exact_train_eval"]
+    return report
+
+
+def deployment_check(prep: Prepared, side: StreamSide) -> dict:
+    from audit.checks.deployment import deployment_report
+
+    dep, engine = prep.deployed
+    labels = np.array(side.labels)
+    m = labels >= 0
+    source = np.concatenate(side.source_proba)[m]
+    deployed = np.concatenate(side.deployed_proba)[m]
+    config = prep.config
+    report = deployment_report(labels[m], source, deployed, prep.clf.classes,
+                               [i for i, k in zip(side.ids, m) if k],
+                               n_resamples=int(config.fairness.bootstrap) or 1000,
+                               seed=int(config.seed))
+    report["deployed_model"] = {"path": dep.path, "file": Path(dep.path).name,
+                                "sha256": dep.sha256, "engine": engine.record,
+                                "format": dep.meta.get("format", "keras"),
+                                "quantization": (dep.meta.get("tflite") or {}).get(
+                                    "quantization")}
+    return report
+
+
+def _near_duplicate_thumbnails(out_dir: Path, leakage: dict, prep: Prepared) -> list[dict]:
+    """Pair thumbnails of the listed near-duplicates (their few files decoded again)."""
+    from model.data import decode_image
+    from model.items import read_bytes
+    from reports.assets import write_pair_thumbnails
+
+    sets = [prep.data, prep.cal_set]
+    where = {p: (d, k) for d in sets for k, p in enumerate(d.paths)}
+
+    def pixels(path: str) -> np.ndarray:
+        d, k = where[path]
+        location = d.location(k)
+        return decode_image(location, prep.clf.image_size, data=read_bytes(location))
+
+    meta = prep.clf.meta
+    split = (meta.get("data") or {}).get("split") or {}
+    reference_sha = {p: h for part in ("train", "val")
+                     for p, h in zip((split.get("paths") or {}).get(part, []),
+                                     (split.get("sha256") or {}).get(part, []))}
+    roots = [r for r in ((meta.get("data") or {}).get("root"), prep.data.root) if r]
+    return write_pair_thumbnails(out_dir, leakage["near_train"] + leakage["near_val"], pixels,
+                                 roots, reference_sha)
+

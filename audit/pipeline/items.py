@@ -1,0 +1,232 @@
+"""Which items are audited: listing and checking the files (before any model is loaded),
+the evaluation and calibration split, leakage exclusion, and the size checks."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from audit.core.progress import say
+
+if TYPE_CHECKING:
+    from audit.config import Config
+
+
+def _reference(meta: dict, part: str):
+    """The model's record of one split (paths, and hashes when the sidecar has them)."""
+    from audit.checks.leakage import Reference
+    from audit.core.imagehash import hex_to_hash
+
+    split = (meta.get("data") or {}).get("split") or {}
+    paths = list((split.get("paths") or {}).get(part) or [])
+    sha = list((split.get("sha256") or {}).get(part) or [])
+    phash = list((split.get("phash") or {}).get(part) or [])
+    return Reference(paths, sha if len(sha) == len(paths) else [],
+                     hex_to_hash(phash) if len(phash) == len(paths) else np.zeros(0, np.uint64))
+
+
+def check_leakage(config: Config, meta: dict, eval_set, cal_set,
+                  phash: np.ndarray | None = None) -> tuple[dict, np.ndarray, np.ndarray]:
+    """Run the leakage check on the audited items; the report and the kept indices.
+
+    ``eval_set`` and ``cal_set`` are Datasets (already the chosen items; their
+    pixels are not needed). Without ``phash`` (before the stream) only exact
+    matches are looked for, which is what decides exclusion; with the
+    perceptual hashes gathered during the stream (0 for excluded items) the
+    near-duplicate search runs too. With ``[data].leakage = "exclude"`` (the
+    default) items identical to a training image are dropped from both;
+    ``"error"`` refuses to audit them.
+    """
+    from audit.checks.leakage import leakage_report
+    from audit.core.errors import DataError
+
+    mode = config.data.leakage
+    train, val = _reference(meta, "train"), _reference(meta, "val")
+    n_eval, n_cal = len(eval_set.paths), len(cal_set.paths)
+    everything = np.arange(n_eval), np.arange(n_cal)
+    if not train.paths:
+        return {"status": "not_run", "mode": mode,
+                "reason": "the model's metadata does not list its training images (no "
+                          "sidecar, or one written without a split)"}, *everything
+    near = int(config.data.near_duplicate_distance) if phash is not None else -1
+    report = leakage_report(eval_set.sha256 + cal_set.sha256,
+                            phash if phash is not None else np.zeros(n_eval + n_cal, np.uint64),
+                            eval_set.paths + cal_set.paths,
+                            ["eval"] * n_eval + ["calibration"] * n_cal, train, val,
+                            max_distance=near, mode=mode)
+    exclude = report.pop("exclude")
+    if report["status"] == "partial":
+        report["reason"] = ("the model's metadata has no content hashes (an older sidecar): "
+                            "items were matched by relative path only and not excluded")
+    if exclude and mode == "error":
+        first = report["exact_train"][0]
+        raise DataError(f"{len(exclude)} audited items are training images of this model, "
+                        f"e.g. {first['path']} = training image {first['matches']}",
+                        'audit held-out data, or set [data] leakage = "exclude"')
+    if mode != "exclude":
+        return report, *everything
+    drop = set(exclude)
+    keep_eval = np.array([k for k in range(n_eval) if k not in drop], np.int64)
+    keep_cal = np.array([k for k in range(n_cal) if k + n_eval not in drop], np.int64)
+    if not len(keep_eval):
+        raise DataError(f"all {n_eval} evaluation items are training images of this model "
+                        f"(same content as files of its training split; first: "
+                        f"{eval_set.paths[0]})", "audit images the model was not trained on")
+    return report, keep_eval, keep_cal
+
+
+def choose_items(data, meta: dict, calibration_fraction: float, seed: int
+                 ) -> tuple[np.ndarray, np.ndarray, str]:
+    """Evaluation and calibration indices into ``data`` (:func:`_choose_items`), the
+    calibration items in content-key order: the temperature fit sums over them, and a
+    float sum depends on its order, so a manifest listed in another order fits the same
+    temperature to the last digit."""
+    from audit.core.accumulators import content_keys
+
+    keys = content_keys(getattr(data, "sha256", None) or [""] * len(data.paths), data.paths)
+    ev, cal, source = _choose_items(data, meta, calibration_fraction, seed, keys)
+    return ev, cal[np.argsort(keys[cal], kind="stable")], source
+
+
+def _choose_items(data, meta: dict, calibration_fraction: float, seed: int,
+                  keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, str]:
+    """Evaluation and calibration indices into ``data``, and where they came from.
+
+    When the data folder is the one the model was trained on (same fingerprint),
+    only its held-out items are used: the test split for evaluation and the
+    validation split for calibration (or, when only one of them is there, that one
+    divided by ``calibration_fraction``). Otherwise the labelled items are split, stratified;
+    unlabelled items (manifest rows without a label) are all evaluation items.
+    """
+    from model.data import stratified_split
+
+    split = (meta.get("data") or {}).get("split") or {}
+    if meta.get("data", {}).get("fingerprint") == data.fingerprint and split.get("paths"):
+        where = {p: i for i, p in enumerate(data.paths)}
+        paths = split["paths"]
+        test = np.array([where[p] for p in paths.get("test", []) if p in where], np.int64)
+        val = np.array([where[p] for p in paths.get("val", []) if p in where], np.int64)
+        if len(test) and len(val):
+            return test, val, "held-out test split of the model's training data (val = calibration)"
+        # One held-out part (a model trained on its validation split too, or one without
+        # a test split): divided, as a folder the model never saw would be.
+        part, name = (test, "test") if len(test) else (val, "validation")
+        cal, ev = stratified_split(data.labels[part], (calibration_fraction,
+                                                       1 - calibration_fraction), seed,
+                                   keys[part])
+        return part[ev], part[cal], (f"held-out {name} split of the model's training data, "
+                                     "stratified into calibration and evaluation parts")
+    labelled = np.flatnonzero(data.labels >= 0)
+    cal, ev = stratified_split(data.labels[labelled],
+                               (calibration_fraction, 1 - calibration_fraction), seed,
+                               keys[labelled])
+    ev = np.sort(np.concatenate([labelled[ev], np.flatnonzero(data.labels < 0)]))
+    what = "manifest" if data.manifest else "whole data folder"
+    return ev, labelled[cal], f"{what}, stratified into calibration and evaluation parts"
+
+
+def check_sizes(n_eval: int, n_cal: int, leaked: bool, source: str,
+                 label_free: bool = False) -> None:
+    """Enough items to score and to calibrate on, before any forward pass. A label-free
+    audit needs no calibration split (given one, it needs two items, as any audit)."""
+    from audit.core.errors import DataError
+
+    if n_eval >= 1 and (n_cal >= 2 or (label_free and n_cal == 0)):
+        return
+    why = " after excluding training images" if leaked else ""
+    raise DataError(f"too few items to audit{why}: {n_eval} evaluation and {n_cal} "
+                    f"calibration items (need >= 1 and >= 2) from the {source}",
+                    "audit a larger folder, raise [data].calibration_fraction or give a "
+                    "[data].calibration folder")
+
+
+def require_comparison(config: Config, where: str) -> None:
+    """A label-free audit needs something to compare with; refuse one that has nothing."""
+    from audit.core.errors import DataError
+
+    if not (config.drift.reference or config.data.ood):
+        raise DataError(f"{where} has no labelled items, so no performance check can run, and "
+                        "neither --reference nor --ood was given: there is nothing to audit",
+                        "add a label column, or pass --reference BASELINE_RESULTS_OR_TRAIN_DIR "
+                        "for a drift audit (and --ood DIR)")
+
+
+def file_options(config: Config) -> dict:
+    """How image files are read: the bad-file rules of ``[data]``."""
+    d = config.data
+    return {"skip_bad": bool(d.skip_bad), "follow_symlinks": bool(d.follow_symlinks),
+            "max_pixels": int(d.max_image_pixels)}
+
+
+def load_source(config: Config, classes: list[str] | None, files: dict):
+    """The evaluation items: a class folder or a manifest, listed and checked, not decoded."""
+    from model.items import read_manifest, scan_items
+
+    if config.data.manifest:
+        return read_manifest(config.data.manifest, classes=classes,
+                             skip_bad=files["skip_bad"], max_pixels=files["max_pixels"])
+    return scan_items(config.data.eval, classes=classes, **files)
+
+
+@dataclass
+class Listed:
+    """The audit's files, listed, header-checked and hashed before any model is loaded."""
+
+    classes: list[str]
+    data: object  # model.data.Dataset without pixels
+    cal_folder: object | None
+    ood: object | None
+
+
+def list_items(config: Config, *, quiet: bool = False) -> Listed:
+    """List and check every input file against the model's classes (read from its
+    sidecar, else the data's), with no TensorFlow: a bad file, an unknown class folder or
+    an unlabelled manifest with nothing to compare it with is refused in this step."""
+    from model.items import scan_items, scan_unlabelled
+    from model.store import peek_classes
+
+    classes = peek_classes(config.model.path) or source_classes(config)
+    files = file_options(config)
+    say("listing and checking the input files", quiet)
+    data = load_source(config, classes, files)
+    if len(data.labels) and not np.any(data.labels >= 0):
+        require_comparison(config, data.manifest or data.root)
+    cal_dir = config.data.calibration
+    cal_folder = scan_items(cal_dir, classes=classes, **files) \
+        if cal_dir and cal_dir != "split" else None
+    ood = scan_unlabelled(config.data.ood, **files) if config.data.ood else None
+    return Listed(classes, data, cal_folder, ood)
+
+
+def source_classes(config: Config) -> list[str]:
+    """Class names the data holds (for a model file without its own list)."""
+    from model.data import scan_folder
+
+    if config.data.manifest:
+        from model.items import manifest_classes
+
+        return manifest_classes(config.data.manifest)
+    return scan_folder(config.data.eval)[0]
+
+
+def bad_file_warnings(bad: list, listed: int = 10) -> list[str]:
+    """One warning per skipped file, up to ``listed``, then one line counting the rest."""
+    out = [f"skipped unreadable {b.path}: {b.reason}" for b in bad[:listed]]
+    if len(bad) > listed:
+        out.append(f"skipped {len(bad) - listed} more unreadable files (listed under "
+                   "data.eval.bad_files)")
+    return out
+
+
+def check_groups(config: Config, data) -> None:
+    from audit.core.errors import DataError
+
+    missing = [g for g in config.fairness.groups if g not in data.meta]
+    if missing:
+        where = data.manifest or data.root
+        raise DataError(f"[fairness] groups names {missing}, which {where} has no column for "
+                        f"(metadata columns: {sorted(data.meta) or 'none'})",
+                        "audit a manifest with these columns, or drop them from groups")
+

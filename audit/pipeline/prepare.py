@@ -1,0 +1,374 @@
+"""Everything fixed before the evaluation stream: the model loaded (or trained), the
+forward engine chosen and checked, the calibration split scored, temperature and the OOD
+review rule fitted."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from audit.core.errors import ConfigError
+from audit.core.metrics import LABEL_FREE
+from audit.core.progress import bar, say
+from audit.pipeline.items import (
+    Listed,
+    bad_file_warnings,
+    check_groups,
+    check_leakage,
+    check_sizes,
+    choose_items,
+    file_options,
+    load_source,
+    require_comparison,
+    source_classes,
+)
+from audit.pipeline.stream import stream
+
+if TYPE_CHECKING:
+    from audit.config import Config
+
+
+def train_if_asked(config: Config, out_dir: Path, quiet: bool) -> str:
+    from model.recipes import get_recipe
+    from model.training import train_and_save
+
+    recipe = get_recipe(config.model.recipe)
+    target = out_dir / f"model-{recipe.name}.keras"
+    say(f"training recipe {recipe.name!r} on {config.data.eval} -> {target}", quiet)
+    train_and_save(config.data.eval, recipe, target, seed=config.seed, quiet=quiet,
+                   **file_options(config))
+    return str(target)
+
+
+#: Calibration items the LiteRT engine is checked against Keras on (the first ones).
+ENGINE_CHECK_ITEMS = 256
+
+
+@dataclass
+class Prepared:
+    """Everything fixed before the evaluation stream starts."""
+
+    config: Config
+    clf: object
+    data: object  # model.data.Dataset without pixels: the evaluation source
+    eval_idx: np.ndarray
+    cal_set: object  # Dataset of the calibration items (pixels not kept)
+    cal_folder: object | None
+    ood_data: object | None
+    source: str
+    leakage: dict
+    plan: object  # audit.pipeline.stages.Plan
+    engine: object
+    deployed: object | None  # (classifier, engine) of --deployed
+    cal_logits: np.ndarray
+    cal_proba: np.ndarray
+    cal_phash: np.ndarray
+    warnings: list[str]
+    timings: dict[str, float]
+    cal_features: np.ndarray | None = None  # (n_cal, d) penultimate features
+    features: dict = field(default_factory=dict)  # how the feature-space scores were fitted
+    reference: object | None = None  # audit.reference.ReferenceSample of [drift] reference
+    label_free: bool = False  # no evaluation item has a label
+    unreadable: set = field(default_factory=set)  # listed, then failed to decode
+
+
+def _engine_for(clf, config: Config, check_images: np.ndarray):
+    """The forward engine, checked on ``check_images`` (for a deployed model)."""
+    from model.engines import choose_engine
+
+    return choose_engine(clf, config.run.engine, check_images, int(config.batch_size),
+                         float(config.run.engine_tolerance))
+
+
+def _score_calibration(cal_set, plan, engine, source: str, advance):
+    """The calibration split's scored batches (pixels dropped), and the pixels and raw
+    outputs of its first :data:`ENGINE_CHECK_ITEMS` items: what an engine is checked
+    against Keras on."""
+    parts, pixels, outputs, kept = [], [], [], 0
+    for s in stream(cal_set, np.arange(len(cal_set.paths)), plan, engine, source=source,
+                    corrupt=False, advance=advance):
+        take = min(len(s.ids), ENGINE_CHECK_ITEMS - kept)
+        if take > 0:
+            pixels.append(s.pixels[:take])
+            outputs.append((s.logits if engine.has_logits else s.proba)[:take])
+            kept += take
+        s.pixels = np.zeros((0,), np.uint8)  # the split can be large: keep no pixels
+        parts.append(s)
+    if not pixels:
+        size = plan.image_size
+        return parts, np.zeros((0, size, size, 3), np.uint8), np.zeros((0, len(plan.classes)))
+    return parts, np.concatenate(pixels), np.concatenate(outputs)
+
+
+def _calibration_engine(clf, config: Config, cal_set, plan, advance, warnings: list,
+                        check_set=None):
+    """Score the calibration split on the engine the audit will use; the engine, its
+    scored parts and the check pixels.
+
+    LiteRT, when it is a candidate, scores the split first, and its outputs on the
+    first items are compared with Keras' (:func:`model.engines.confirm_engine`),
+    so the check costs one Keras pass and no extra decode or LiteRT pass. If it
+    fails or disagrees, the split is scored again on Keras. Without calibration items
+    (a label-free audit) the engine is checked on ``check_set`` (the first evaluation
+    items), whose scores are then dropped: ([], ...) is returned for the parts."""
+    if not len(cal_set.paths) and check_set is not None:
+        engine, _, pixels, engine_s = _calibration_engine(clf, config, check_set, plan,
+                                                          lambda n: None, warnings)
+        return engine, [], pixels, engine_s
+    from audit.core.errors import ConfigError, DataError
+    from model.engines import confirm_engine, engine_candidates, lite_failed
+
+    t = time.perf_counter()
+    engine, lite = engine_candidates(clf, config.run.engine)
+    engine_s = time.perf_counter() - t
+    parts = None
+    if lite is not None:
+        plan.engine = "litert"
+        try:
+            parts, pixels, outputs = _score_calibration(cal_set, plan, lite, clf.path, advance)
+        except (ConfigError, DataError):
+            raise  # the data's fault, not the engine's
+        except Exception as exc:  # the interpreter (and NaN outputs) raise many types
+            engine = lite_failed(engine, exc, lite)
+        else:
+            t = time.perf_counter()
+            engine = confirm_engine(engine, lite, pixels, outputs, plan.batch_size,
+                                    float(config.run.engine_tolerance))
+            engine_s += time.perf_counter() - t
+            if engine is not lite:
+                parts = None
+    if engine.record.get("fallback"):
+        warnings.append(f"forward engine: {engine.record['fallback']}; using keras")
+        say(f"warning: {warnings[-1]}")  # shown even with --quiet: the audit runs slower
+    plan.engine = engine.name
+    if parts is None:
+        parts, pixels, _ = _score_calibration(cal_set, plan, engine, clf.path, advance)
+    return engine, parts, pixels, engine_s
+
+
+def _load_deployed(config: Config, clf, check_images: np.ndarray):
+    from audit.core.errors import ModelError
+    from model.store import load_classifier
+
+    dep = load_classifier(config.model.deployed, unsafe=config.model.unsafe,
+                          classes=clf.classes)
+    if dep.classes != clf.classes or dep.image_size != clf.image_size:
+        raise ModelError(f"{dep.path}: classes {dep.classes} at {dep.image_size} px do not "
+                         f"match the source model's {clf.classes} at {clf.image_size} px",
+                         "pass the artifact exported from this --model")
+    return dep, _engine_for(dep, config, check_images)
+
+
+def prepare(config: Config, out_dir: Path, *, quiet: bool = False, advance=None,
+            listed: Listed | None = None) -> Prepared:
+    """Load the model, list and check the items, exclude leaked ones, pick the engine
+    and score the calibration split (kept: it is bounded, and temperature fitting
+    needs its logits). ``listed`` (:func:`list_items`) is reused when its classes are
+    the loaded model's."""
+    from audit.checks.calibration import calibration_not_fitted, fit_calibration
+    from audit.config import validate_config
+    from audit.pipeline.stages import Plan, Scored
+    from audit.reference import load_reference
+    from model.items import scan_unlabelled
+    from model.store import load_classifier
+
+    config = validate_config(config)  # a Config, or nested dicts (the Python API)
+    t0 = time.perf_counter()
+    timings: dict[str, float] = {}
+    seed, bs = int(config.seed), int(config.batch_size)
+    if not (config.data.eval or config.data.manifest):
+        raise ConfigError("no evaluation data: pass --data DIR, --manifest FILE or set "
+                          "[data].eval")
+    model_path = config.model.path
+    if not model_path:
+        if not config.model.recipe:
+            raise ConfigError("no model: pass --model FILE or --recipe NAME")
+        model_path = train_if_asked(config, out_dir, quiet)
+    from audit.core.progress import working
+
+    with working(f"loading the model {Path(model_path).name}", quiet):
+        clf = load_classifier(model_path, unsafe=config.model.unsafe,
+                              classes=source_classes(config),
+                              preprocessing=config.model.preprocessing)
+    warnings: list[str] = list(clf.assumptions)
+    files = file_options(config)
+    if listed is not None and listed.classes != clf.classes:
+        listed = None  # a model trained by --recipe, or a sidecar that changed meanwhile
+    data = listed.data if listed is not None else load_source(config, clf.classes, files)
+    warnings += bad_file_warnings(data.bad)
+    check_groups(config, data)
+    eval_idx, cal_idx, source = choose_items(
+        data, clf.meta, config.data.calibration_fraction, seed)
+    cal_dir = config.data.calibration
+    cal_folder = None
+    if cal_dir and cal_dir != "split":
+        from model.items import scan_items
+
+        cal_folder = listed.cal_folder if listed is not None else \
+            scan_items(cal_dir, classes=clf.classes, **files)
+        if source.startswith("held-out"):
+            eval_idx = np.sort(np.concatenate([eval_idx, cal_idx]))
+            source = "held-out items of the model's training data; calibration folder given"
+        else:
+            eval_idx = np.arange(len(data.paths))
+            source = "whole data folder; calibration from a separate folder"
+        cal_idx = np.array([], np.int64)
+    cal_set = data.subset(cal_idx) if cal_folder is None else cal_folder
+    leakage, keep_eval, keep_cal = check_leakage(config, clf.meta, data.subset(eval_idx),
+                                                 cal_set)
+    eval_idx = eval_idx[keep_eval]
+    cal_set = cal_set.subset(keep_cal)
+    n_labelled = int(np.sum(data.labels[eval_idx] >= 0))
+    label_free = n_labelled == 0 and len(eval_idx) > 0
+    if label_free:
+        require_comparison(config, data.manifest or data.root)
+    check_sizes(len(eval_idx) if label_free else n_labelled, len(cal_set.paths),
+                 bool((leakage.get("counts") or {}).get("excluded")), source, label_free)
+    ood_data = (listed.ood if listed is not None else scan_unlabelled(config.data.ood,
+                                                                       **files)) \
+        if config.data.ood else None
+    reference = load_reference(config.drift.reference, {"skip_bad": True},
+                               clf.classes) if config.drift.reference else None
+    timings["load_s"] = time.perf_counter() - t0
+
+    t = time.perf_counter()
+    plan = Plan(classes=clf.classes, image_size=clf.image_size,
+                # Corrupted passes only score labelled items: a label-free audit skips them.
+                corruptions=[] if label_free else list(config.robustness.corruptions),
+                severities=list(config.robustness.severities), seed=seed,
+                batch_size=bs, n_resamples=int(config.fairness.bootstrap),
+                calibration={}, group_columns=list(config.fairness.groups),
+                min_group_items=int(config.fairness.min_group_items),
+                skip_bad=files["skip_bad"], max_pixels=files["max_pixels"])
+    with bar(len(cal_set.paths), "calibration split (and the forward engine's check)",
+             quiet or advance is not None) as own:
+        engine, parts, check_images, engine_s = _calibration_engine(
+            clf, config, cal_set, plan, advance or own, warnings,
+            check_set=data.subset(eval_idx[:ENGINE_CHECK_ITEMS]))
+    t_dep = time.perf_counter()
+    deployed = _load_deployed(config, clf, check_images) if config.model.deployed \
+        else None
+    engine_s += time.perf_counter() - t_dep
+    timings["engine_s"] = engine_s
+    k = len(clf.classes)
+    parts = parts or [Scored.empty(k)]
+    cal_bad = [b for p in parts for b in p.bad]
+    warnings += bad_file_warnings(cal_bad)
+    # Decoded badly: listed among the bad files of the set they came from (subsets share
+    # their parent's list), so each item is counted exactly once.
+    cal_set.bad.extend(cal_bad)
+    cal_set = cal_set.subset(np.concatenate([p.positions for p in parts]))
+    cal_logits = np.concatenate([p.logits for p in parts])
+    cal_cfg = config.calibration
+    sizes = {"n_bins": int(cal_cfg.bins), "target_accuracy": float(cal_cfg.target_accuracy),
+             "min_calibration_items": int(cal_cfg.min_items)}
+    plan.calibration = fit_calibration(cal_logits, cal_set.labels, **sizes) if len(cal_logits) \
+        else calibration_not_fitted(LABEL_FREE + "; no [data].calibration folder", **sizes)
+    warnings += plan.calibration["warnings"]
+    cal_features = np.concatenate([p.features for p in parts]) \
+        if all(p.features is not None for p in parts) else None
+    t_ref = time.perf_counter()
+    sample = reference_sample(config, clf.classes, plan, engine, reference)
+    timings["reference_s"] = time.perf_counter() - t_ref
+    fit_on = (cal_features, cal_set.labels, cal_logits, "calibration split")
+    if not len(cal_logits) and sample is not None and sample.labelled is not None:
+        lab = sample.labelled
+        fit_on = (lab["features"], lab["labels"], lab["logits"], sample.labelled_from)
+        warnings.append(f"label-free audit: the OOD scores and review threshold are fitted on "
+                        f"{sample.labelled_from} ({len(lab['labels'])} items)")
+    plan.features, plan.ood_rule, features, ood_warnings = fit_feature_ood(
+        config, *fit_on[:3], plan.calibration, len(clf.classes), fitted_on=fit_on[3])
+    warnings += ood_warnings
+    timings["calibration_s"] = time.perf_counter() - t - engine_s - timings["reference_s"]
+    return Prepared(config=config, clf=clf, data=data, eval_idx=eval_idx, cal_set=cal_set,
+                    cal_folder=cal_folder, ood_data=ood_data, source=source, leakage=leakage,
+                    plan=plan, engine=engine, deployed=deployed, cal_logits=cal_logits,
+                    cal_proba=np.concatenate([p.proba for p in parts]),
+                    cal_phash=np.concatenate([p.phash for p in parts]), warnings=warnings,
+                    timings=timings, cal_features=cal_features, features=features,
+                    reference=sample, label_free=label_free,
+                    unreadable={b.path for b in cal_bad})
+
+
+#: Why feature-space checks may not run.
+NO_FEATURES = ("the forward engine gives no penultimate features (a model without a Dense "
+               "layer, or a .tflite artifact, which is exported with its logits only)")
+
+
+def fit_feature_ood(config: Config, features: np.ndarray | None, labels: np.ndarray,
+                    cal_logits: np.ndarray, calibration: dict, n_classes: int, *,
+                    fitted_on: str = "calibration split"):
+    """Fit the feature-space OOD scores on labelled in-distribution items (the
+    calibration split, or ``fitted_on`` in a label-free audit) and fix the OOD review
+    rule's threshold: (params or None, rule or None, the record for results.json,
+    warnings).
+
+    Without features (or too few items to fit) the feature scores are not run, with
+    the reason, and a rule asking for one falls back to max-softmax, with a warning;
+    without any item there is no rule."""
+    from audit.checks import feature_ood
+    from audit.checks.calibration import softmax
+    from audit.checks.ood import msp_score, neg_energy_score
+
+    cfg = config.ood
+    if not len(labels):
+        reason = (f"{LABEL_FREE}; the scores need labelled in-distribution items: give a "
+                  "[data].calibration folder, or --reference the model's training folder")
+        return None, None, {"status": "not_run", "reason": reason}, [
+            f"OOD review rule not run: {reason}"]
+    params, reason, warnings = None, NO_FEATURES, []
+    if features is not None:
+        try:
+            params = feature_ood.fit(features, labels, n_classes, int(cfg.k))
+        except ValueError as exc:
+            reason = str(exc)
+    score = cfg.score
+    if score in ("mahalanobis", "knn") and params is None:
+        warnings.append(f"[ood] score = {score!r} needs penultimate features, but {reason}; "
+                        "the OOD review rule uses max-softmax (msp)")
+        score = "msp"
+    scorers = {"msp": lambda: msp_score(softmax(cal_logits, calibration["review_temperature"])),
+               "energy": lambda: neg_energy_score(cal_logits),
+               "mahalanobis": lambda: feature_ood.mahalanobis_cross_scores(
+                   features, labels, n_classes, seed=int(config.seed)),
+               "knn": lambda: feature_ood.knn_score(params, features, leave_one_out=True)}
+    try:
+        cal = scorers[score]()
+    except ValueError as exc:  # a cross-fitting fold with too few distinct items
+        warnings.append(f"[ood] score = {score!r} could not be scored out of sample on the "
+                        f"calibration split ({exc}); the OOD review rule uses max-softmax (msp)")
+        score = "msp"
+        cal = scorers[score]()
+    coverage = float(cfg.coverage)
+    rule = {"score": score, "threshold": feature_ood.review_threshold(cal, coverage),
+            "coverage": coverage, "fitted_on": fitted_on, "n_fit": int(len(cal)),
+            # numpy's "lower" quantile: the threshold is this order statistic of the scores
+            "rank": int(np.floor((1 - coverage) * (len(cal) - 1))) + 1} if len(cal) else None
+    record = {"status": "not_run", "reason": reason} if params is None else {
+        "status": "fitted", "fitted_on": fitted_on, "n_fit": params["n_fit"],
+        "dim": params["dim"], "k": params["k"], "covariance_shrinkage": params["shrinkage"],
+        "layer": "input of the last Dense layer"}
+    return params, rule, record, warnings
+
+
+def reference_sample(config: Config, classes: list[str], plan, engine, ref):
+    """The :class:`audit.reference.ReferenceSample` of ``[drift] reference`` (None
+    without one): read from its item table, or scored now (clean passes, at most
+    ``max_items`` seeded items) when it is a folder."""
+    from audit import reference
+
+    if ref is None:
+        return None
+    path = str(config.drift.reference)
+    if ref[0] == "audit":
+        return reference.from_audit(path, ref[3], classes)
+    data = ref[1]
+    positions = reference.sample_positions(len(data.paths), int(config.drift.max_items),
+                                           int(config.seed))
+    return reference.from_folder(path, data, classes, stream(
+        data, positions, plan, engine, source="reference", corrupt=False, properties=True))
+

@@ -1,0 +1,88 @@
+"""``run_audit``: prepare -> stream (local or Beam) -> item table -> assemble."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from audit.core.progress import bar, say
+from audit.pipeline.assemble import finish
+from audit.pipeline.items import Listed
+from audit.pipeline.prepare import Prepared, prepare
+from audit.pipeline.stream import accumulate, calibration_rows, stream_ood
+
+if TYPE_CHECKING:
+    from audit.config import Config
+
+
+def run_audit(config: Config, out_dir: str | Path, *, quiet: bool = False,
+              listed: Listed | None = None) -> dict:
+    """Run every check; write items.parquet and thumbnails into ``out_dir``; return the
+    results dict (not yet written).
+
+    Parameters
+    ----------
+    config : dict
+        From :func:`audit.config.load_config` and ``apply_overrides``.
+    out_dir : path
+        Where items.parquet, thumbnails (``assets/``) and a model trained from
+        ``[model].recipe`` are written.
+    quiet : bool
+        No progress bars or messages.
+    """
+    from audit.config import validate_config
+    from audit.core.itemtable import TABLE_FILE, ItemTableWriter
+    from audit.core.progress import working
+
+    config = validate_config(config)  # a Config, or nested dicts (the Python API)
+    from audit.core.provenance import utc_now
+    from audit.core.tf_quiet import import_tensorflow
+    from audit.pipeline.stages import table_fields
+
+    started, t0 = utc_now(), time.perf_counter()
+    with working("starting TensorFlow", quiet):
+        import_tensorflow()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    severities = config.robustness.severities
+    prep = prepare(config, out_dir, quiet=quiet, listed=listed)
+    n_eval = len(prep.eval_idx)
+    n_ood = len(prep.ood_data.paths) if prep.ood_data else 0
+    # The plan's corruptions: none in a label-free audit (its bar must reach 100 %).
+    total = n_eval * (1 + len(prep.plan.corruptions) * len(severities)) + n_ood
+    writer = ItemTableWriter(out_dir / TABLE_FILE,
+                             table_fields(prep.plan, sorted(prep.data.meta),
+                                          prep.deployed is not None))
+    t1 = time.perf_counter()
+    runner = config.run.runner
+    with bar(total, "forward passes", quiet or runner == "beam") as advance:
+        if runner == "beam":
+            acc, side = beam_stream(prep, out_dir, writer, quiet)
+        else:
+            acc, side = accumulate(prep, prep.eval_idx, sink=writer.write, advance=advance)
+        row = len(side.ids)
+        writer.write(calibration_rows(prep, row))
+        row += len(prep.cal_set.paths)
+        if prep.ood_data is not None:
+            row = stream_ood(prep, acc, writer, row, advance)
+    prep.timings["forward_s"] = time.perf_counter() - t1
+    table = writer.close()
+    with working("checks after the stream (leakage, drift, thumbnails, Grad-CAM)", quiet):
+        return finish(prep, acc, side, out_dir, table, started=started, t0=t0,
+                      n_forward=total + len(prep.cal_set.paths))
+
+
+def beam_stream(prep: Prepared, out_dir: Path, writer, quiet: bool):
+    """The evaluation stream on Apache Beam (``[run] runner = "beam"``)."""
+    from audit.pipeline.beam import beam_options, clean_up, merge_shards, stream_on_beam
+
+    options = beam_options(prep.config)
+    say(f"streaming {len(prep.eval_idx)} items on Apache Beam ({' '.join(options)})", quiet)
+    t = time.perf_counter()
+    acc, side, shards, work = stream_on_beam(prep, out_dir, options)
+    merge_shards(shards, writer)
+    clean_up(work)
+    prep.timings["beam_s"] = time.perf_counter() - t
+    return acc, side
+

@@ -1,0 +1,153 @@
+"""The evaluation stream: decode -> clean and corrupted forward passes -> accumulate,
+batch by batch (the same stages run on Apache Beam workers)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:  # an annotation only: prepare imports this module
+    from audit.pipeline.prepare import Prepared
+
+
+
+@dataclass
+class StreamSide:
+    """Per-item facts gathered during the stream that are not aggregates: what the
+    leakage search and the deployed-model comparison need (hashes, probabilities;
+    never pixels), the first item's pixels for the corruption grid."""
+
+    positions: list = field(default_factory=list)
+    phash: list = field(default_factory=list)
+    source_proba: list = field(default_factory=list)
+    deployed_proba: list = field(default_factory=list)
+    labels: list = field(default_factory=list)
+    ids: list = field(default_factory=list)
+    bad: list = field(default_factory=list)
+    first: np.ndarray | None = None
+    first_key: int = 0
+    row_of: dict = field(default_factory=dict)
+    first_row: int = 0
+
+    @staticmethod
+    def concatenate(parts: list[StreamSide]) -> StreamSide:
+        """Parts of one stream (e.g. from Beam workers), joined in item order."""
+        out = StreamSide()
+        for p in sorted(parts, key=lambda p: p.first_row):
+            for name in ("positions", "phash", "labels", "ids", "bad", "source_proba",
+                         "deployed_proba"):
+                getattr(out, name).extend(getattr(p, name))
+            if out.first is None and p.first is not None:
+                out.first, out.first_key = p.first, p.first_key
+        out.row_of = {i: k for k, i in enumerate(out.ids)}
+        return out
+
+
+def stream(data, positions: np.ndarray, plan, engine, *, source: str, corrupt: bool,
+           deployed=None, advance=None, properties: bool | None = None):
+    """Scored batches of ``data`` at ``positions``, in order (a generator).
+
+    The stages of one batch: decode (4 threads) -> clean and corrupted forward
+    passes, on the engine's shares of the batch (one per core for LiteRT). The
+    next batch is decoded ahead, during this one's forward passes.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    from audit.pipeline.stages import chunks, decode_stage, score_batch
+
+    advance = advance or (lambda n: None)
+    batches = list(chunks(np.asarray(positions, np.int64), plan.batch_size))
+    with ThreadPoolExecutor(max_workers=4) as decode_pool, \
+            ThreadPoolExecutor(max_workers=1) as ahead:
+        def decode(pos):
+            return decode_stage(data, pos, plan, pool=decode_pool,
+                                properties=corrupt if properties is None else properties)
+
+        pending = ahead.submit(decode, batches[0]) if batches else None
+        for b, pos in enumerate(batches):
+            decoded = pending.result()
+            pending = ahead.submit(decode, batches[b + 1]) if b + 1 < len(batches) else None
+            yield score_batch(data, pos, plan, engine, source=source, corrupt=corrupt,
+                              deployed=deployed, advance=advance, decoded=decoded)
+
+
+def accumulate(prep: Prepared, positions: np.ndarray, *, sink=None, advance=None,
+               first_row: int = 0):
+    """Stream the evaluation items at ``positions`` (into ``prep.data``) through the
+    stages; the :class:`~audit.pipeline.stages.AuditAccumulator` and the :class:`StreamSide`.
+
+    ``sink`` receives each batch's item-table rows.
+    """
+    deployed = None
+    if prep.deployed is not None:
+        deployed = deployed_forward(*prep.deployed)
+    return accumulate_stream(prep.data, positions, prep.plan, prep.engine,
+                             source=prep.clf.path, deployed=deployed, sink=sink,
+                             advance=advance, first_row=first_row)
+
+
+def deployed_forward(dep, engine):
+    """Pixels -> the deployed model's probabilities."""
+    from audit.pipeline.stages import predict_logits
+
+    def forward(pixels):
+        return predict_logits(engine.forward, engine.has_logits, pixels, dep.path)[1]
+
+    return forward
+
+
+def accumulate_stream(data, positions: np.ndarray, plan, engine, *, source: str,
+                      deployed=None, sink=None, advance=None, first_row: int = 0):
+    """:func:`accumulate` for any Dataset and engine (a Beam worker calls this too)."""
+    from audit.pipeline.stages import AuditAccumulator, records
+
+    acc, side = AuditAccumulator(plan), StreamSide(first_row=first_row)
+    meta_columns = sorted(data.meta)
+    row = first_row
+    for s in stream(data, positions, plan, engine, source=source, corrupt=True,
+                    deployed=deployed, advance=advance):
+        acc.add(s)
+        side.bad += s.bad
+        side.positions += s.positions.tolist()
+        side.phash += s.phash.tolist()
+        side.labels += s.labels.tolist()
+        side.ids += s.ids
+        for k, item_id in enumerate(s.ids):
+            side.row_of[item_id] = row + k
+        if s.deployed is not None:
+            side.source_proba.append(s.proba)
+            side.deployed_proba.append(s.deployed)
+        if side.first is None and len(s.pixels):
+            side.first, side.first_key = s.pixels[0], int(s.keys[0])
+        if sink is not None:
+            sink(records(s, plan, "eval", row, meta_columns))
+        row += len(s.ids)
+    return acc, side
+
+
+def calibration_rows(prep: Prepared, first_row: int) -> dict:
+    from audit.pipeline.stages import Scored, records
+
+    cal = prep.cal_set
+    n = len(cal.paths)
+    s = Scored(positions=np.arange(n), ids=list(cal.paths), keys=np.zeros(n, np.uint64),
+               paths=list(cal.paths), sha256=list(cal.sha256), labels=cal.labels,
+               meta={c: list(v) for c, v in cal.meta.items()}, pixels=np.zeros((0,)),
+               logits=prep.cal_logits, proba=prep.cal_proba, phash=prep.cal_phash,
+               features=prep.cal_features)
+    return records(s, prep.plan, "calibration", first_row, sorted(prep.data.meta))
+
+
+def stream_ood(prep: Prepared, acc, writer, row: int, advance) -> int:
+    from audit.pipeline.stages import records
+
+    ood = prep.ood_data
+    for s in stream(ood, np.arange(len(ood.paths)), prep.plan, prep.engine, source="ood",
+                    corrupt=False, advance=advance):
+        acc.add_ood(s)
+        writer.write(records(s, prep.plan, "ood", row, sorted(prep.data.meta)))
+        row += len(s.ids)
+    return row
+
