@@ -34,14 +34,14 @@ from audit.core.errors import ConfigError
 from audit.core.gate_text import summary_line
 from audit.core.metrics import (
     LABEL_FREE,
-    SECTION_ABSENT,
     check_metric_path,
     finite_number,
     format_change,
     format_value,
     lookup,
+    section_absent,
 )
-from audit.core.paths import SECTIONS, metric_names, metric_namespace, resolve
+from audit.core.paths import metric_names, metric_namespace, resolve, sections
 
 DEFAULT_RULES = Path(__file__).parent / "rules" / "default.toml"
 _NOT_IN_RESULTS = "rule {0!r}: metric {1!r} is not in this results.json"
@@ -114,7 +114,7 @@ def _expand(space: dict, rule: dict) -> list[tuple[str, object]]:
         return resolve(space, rule["metric"])
     except KeyError:
         section = rule["metric"].split(".")[0]
-        if section in SECTIONS and space.get(section) is None:
+        if section in sections() and space.get(section) is None:
             return [(rule["metric"], None)]
         if section == "leakage" and space["leakage"].get("status") == "not_run":
             return [(rule["metric"], None)]
@@ -166,8 +166,8 @@ def missing_reason(results: dict, path: str) -> str:
     space = metric_namespace(results)
     if space.get(section) is None:
         if (results.get("data") or {}).get("eval", {}).get("label_free"):
-            return SECTION_ABSENT.get(section, LABEL_FREE)
-        return SECTION_ABSENT.get(section, f"the {section} check did not run")
+            return section_absent(section) or LABEL_FREE
+        return section_absent(section) or f"the {section} check did not run"
     if section == "leakage" and space["leakage"].get("status") == "not_run":
         return "leakage check not run: " + str(space["leakage"].get("reason"))
     leaf = path.split(".")[-1]

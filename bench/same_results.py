@@ -4,6 +4,9 @@ Used across a refactor (issue 32): run before and after, the hashes must match. 
 fields are dropped before hashing: wall-clock times (``created_at``, ``finished_at``,
 ``timings``, the arm's ``wall_s`` and ``real_time_factor``) and the output folder's path.
 
+Volatile fields are dropped, and the folders of the checkout and of the work are named,
+so two checkouts compare.
+
 1. the embedded default audit (``audit run``, sim and report on);
 2. the whole TrashNet folder (2022 images) with the shipped tiny model, --ood of a few
    other images, sim in distinct mode;
@@ -28,13 +31,16 @@ VOLATILE = {"created_at", "finished_at", "timings", "wall_s", "real_time_factor"
             "archived_at", "cycles_per_s"}
 
 
-def canonical(doc, out: str):
+def canonical(doc, places: dict[str, str]):
+    """``doc`` without volatile fields, with machine-specific folders named."""
     if isinstance(doc, dict):
-        return {k: canonical(v, out) for k, v in doc.items() if k not in VOLATILE}
+        return {k: canonical(v, places) for k, v in doc.items() if k not in VOLATILE}
     if isinstance(doc, list):
-        return [canonical(v, out) for v in doc]
+        return [canonical(v, places) for v in doc]
     if isinstance(doc, str):
-        return doc.replace(out, "<OUT>")
+        for where, name in places.items():
+            doc = doc.replace(where, name)
+        return doc
     return doc
 
 
@@ -44,7 +50,8 @@ def audit(args: list[str], out: Path) -> dict:
     if proc.returncode not in (0, 1):
         raise SystemExit(f"audit failed: {proc.stderr[-2000:]}")
     doc = json.loads((out / "results.json").read_text())
-    text = json.dumps(canonical(doc, str(out)), sort_keys=True)
+    places = {str(out): "<OUT>", str(out.parent): "<WORK>", str(ROOT): "<ROOT>"}
+    text = json.dumps(canonical(doc, places), sort_keys=True)
     return {"results": hashlib.sha256(text.encode()).hexdigest(),
             "items_parquet": hashlib.sha256((out / "items.parquet").read_bytes()).hexdigest()}
 
@@ -67,8 +74,13 @@ def main() -> None:
             Image.open(p).rotate(90).save(ood / f"rot_{k}.png")
     hashes["trashnet"] = audit(["--data", str(TRASHNET), "--ood", str(ood), "--no-report"],
                                work / "trashnet")
+    import shutil
+
+    copy = work / "images"  # inside the work folder: the manifest's rows name the same paths
+    if not copy.exists():
+        shutil.copytree(images, copy)
     manifest = work / "items.csv"
-    files = sorted(p for p in images.rglob("*.*") if p.parent.parent == images)
+    files = sorted(p for p in copy.rglob("*.*") if p.parent.parent == copy)
     manifest.write_text("path,label,site\n" + "".join(
         f"{p},{p.parent.name},{('north', 'south', 'east')[k % 3]}\n"
         for k, p in enumerate(files)))

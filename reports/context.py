@@ -12,7 +12,8 @@ import re
 from collections.abc import Callable
 
 from audit.core.gate_text import verdict_line
-from audit.core.metrics import format_metric, format_value, lookup
+from audit.core.metrics import format_value, lookup
+from audit.core.text import num, pct
 from reports import charts, findings
 
 #: Seed paper numbers the report checks.
@@ -29,21 +30,6 @@ def _redact(obj):
     if isinstance(obj, list):
         return [_redact(v) for v in obj]
     return obj
-
-
-def pct(x) -> str:
-    return "n/a" if x is None else f"{100 * x:.1f} %"
-
-
-def num(x) -> str:
-    """A plain number at 4 significant digits at most (the report's rule)."""
-    return "n/a" if x is None else f"{x:.4g}"
-
-
-def _interval(ci) -> str:
-    if not ci or ci[0] is None:
-        return ""
-    return f"{pct(ci[0])} – {pct(ci[1])}"
 
 
 def _claims(results: dict) -> list[dict]:
@@ -131,43 +117,6 @@ def _layout_rows(opt: dict | None, n_picks: int | None = None) -> dict | None:
     }
 
 
-def _leakage_context(leak: dict | None, assets: dict, asset: Callable[[str], str | None]
-                     ) -> dict | None:
-    """The leakage section: status, counts, listed matches and near-duplicate thumbnails."""
-    if not leak:
-        return None
-    pairs = [{**p, "src": asset(p["file"]),
-              "match_src": asset(p["match_file"]) if p.get("match_file") else None}
-             for p in assets.get("near_duplicates") or []]
-    return {"status": leak["status"], "mode": leak["mode"], "reason": leak.get("reason"),
-            "counts": leak.get("counts") or {}, "max_distance": leak.get("max_distance"),
-            "exact": (leak.get("exact_train") or []) + (leak.get("path_matches") or []),
-            "exact_val": leak.get("exact_val") or [],
-            "near": (leak.get("near_train") or []) + (leak.get("near_val") or []),
-            "within": leak.get("within_eval") or [], "pairs": pairs,
-            "truncated": leak.get("truncated", False)}
-
-
-def _deployment_context(dep: dict | None) -> dict | None:
-    """The deployed artifact beside its source: agreement, per-class recall drops, flips."""
-    if not dep:
-        return None
-    model = dep.get("deployed_model") or {}
-    return {
-        "file": model.get("file"), "quantization": model.get("quantization") or "float32",
-        "format": model.get("format"), "agreement": pct(dep["agreement"]),
-        "n_flips": dep["n_flips"], "n_items": dep.get("n_items"),
-        "accuracy": (pct(dep.get("accuracy_source")), pct(dep.get("accuracy_deployed")),
-                     pct(dep["accuracy_drop"]), _interval(dep.get("accuracy_drop_ci"))),
-        "ece": (num(dep.get("ece_source")), num(dep.get("ece_deployed"))),
-        "rows": [{"cls": c, "support": r.get("support"), "source": pct(r.get("recall_source")),
-                  "deployed": pct(r.get("recall_deployed")), "drop": pct(r.get("recall_drop")),
-                  "ci": _interval(r.get("recall_drop_ci"))}
-                 for c, r in dep["per_class"].items()],
-        "flips": dep["flips"][:30],
-    }
-
-
 def _sim_row(key: str, value) -> dict:
     """A sim summary value with the catalogue's label and unit."""
     from audit.core.metrics import label_for
@@ -225,135 +174,30 @@ def _span(ci) -> str:
     return f"{ci[0]:.4g} – {ci[1]:.4g}" if ci else "n/a (fewer than 2 items)"
 
 
-def _group_sections(groups: dict | None) -> list[dict]:
-    """One block per metadata column of the group-fairness check."""
-    from audit.core.paths import GROUP_SUMMARY_KEYS
+def _check_sections(results: dict, asset: Callable[[str], str | None]) -> list[dict]:
+    """Each registered check with a report partial: its anchor, title, template and data
+    (:mod:`audit.core.registry`); the navigation and the body are built from this list."""
+    from audit.core.registry import checks
 
     out = []
-    for column, entry in (groups or {}).items():
-        per_group = {g: v for g, v in entry.items() if g not in GROUP_SUMMARY_KEYS}
-        labels = entry.get("labels") or {}
-        rows = [{"group": labels.get(g, g), "n": v["n"], "accuracy": pct(v["accuracy"]),
-                 "ci": _interval(v["accuracy_ci"]), "macro_recall": pct(v["macro_recall"]),
-                 "too_small": v["too_small"],
-                 "small_cells": sum(c["too_small"] and c["n"] > 0
-                                    for c in v["per_class"].values())}
-                for g, v in per_group.items()]
-        out.append({
-            "column": column, "rows": rows, "min_items": entry["min_items"],
-            "min_cell_items": entry["min_cell_items"],
-            "summary": [("accuracy difference (max - min)", pct(entry["accuracy_difference"])),
-                        ("accuracy ratio (min / max)", num(entry["accuracy_ratio"])),
-                        ("worst group", f"{labels.get(entry['worst_group'], entry['worst_group'])}"
-                                        f" ({pct(entry['worst_accuracy'])})"
-                         if entry["worst_group"] else "n/a"),
-                        ("largest per-class recall spread",
-                         f"{entry['worst_recall_class']}: ratio {num(entry['recall_ratio'])}, "
-                         f"difference {pct(entry['recall_difference'])}"
-                         if entry["worst_recall_class"] else
-                         "n/a (no class has two groups large enough)")],
-            "chart": charts.metric_bars(per_group, "accuracy", f"Accuracy by {column}",
-                                        ylabel="accuracy (share)", xlabel=column),
-        })
+    for check in checks():
+        if not check.partial:
+            continue
+        data = check.context(results, asset) if check.context else None
+        out.append({"id": check.section, "title": check.title,
+                    "template": f"checks/{check.partial}", "data": data,
+                    "shown": data is not None or not check.hidden_when_absent})
     return out
 
 
-def _labelled_context(results: dict, asset: Callable[[str], str | None]) -> dict:
-    """The sections that need labels: performance, fairness, slices, robustness,
-    calibration and the worst errors (a label-free audit has none of them)."""
-    c = results["checks"]
-    perf, rob, cal = c["performance"], c["robustness"], c["calibration"]
-    classes = results["model"]["classes"]
-    per_class_rows = [
-        {"name": name, "support": r["support"], "precision": pct(r["precision"]),
-         "recall": pct(r["recall"]), "recall_ci": _interval(r.get("recall_ci")),
-         "f1": pct(r["f1"]), "fnr": pct(r["false_negative_rate"]),
-         "fpr": pct(r["false_positive_rate"])}
-        for name, r in c["per_class"].items()
-    ]
-    headline = [
-        {"name": lookup(f"performance.{k}").label, "value": pct(perf[k]),
-         "ci": _interval(perf["ci"].get(k))}
-        for k in ("accuracy", "balanced_accuracy", "macro_f1", "top2_accuracy")
-    ]
-    if perf.get("train_val_gap") is not None:
-        headline.append({"name": "train - validation gap (training history)",
-                         "value": pct(perf["train_val_gap"]), "ci": ""})
-    rob_rows = []
-    for name in rob["corruption_names"]:
-        e = rob[name]
-        rob_rows.append({
-            "name": name.replace("_", " "), "parameter": rob["parameters"][name]["parameter"],
-            "param_values": ", ".join(str(v) for v in rob["parameters"][name]["values"]),
-            "accuracies": [pct(e[f"severity_{s}"]["accuracy"]) for s in rob["severities"]],
-            "flip": pct(sum(e[f"severity_{s}"]["flip_rate"] for s in rob["severities"])
-                        / len(rob["severities"])),
-            "mean": pct(e["mean_accuracy"]), "worst": f"{e['worst_class']} "
-                                                     f"({pct(e['worst_class_mean_accuracy'])})",
-            "ce": num(e.get("ce")), "rce": num(e.get("relative_ce")),
-        })
-    grid = (results.get("assets") or {}).get("corruption_grid") or {}
-    grid_rows = []
-    if grid:
-        for name, files in grid["corruptions"].items():
-            grid_rows.append({"name": name, "images": [asset(f) for f in files]})
+def _worst(results: dict, asset: Callable[[str], str | None]) -> list[dict]:
+    """Thumbnails of the worst misclassified items, with their classes and confidence."""
     items = {i["id"]: i for i in results["items"] if i["split"] == "eval"}
-    worst = [
-        {"src": asset(w["file"]), "true": items[w["id"]]["true"],
-         "pred": items[w["id"]]["pred"], "confidence": pct(items[w["id"]]["confidence"]),
-         "path": items[w["id"]]["path"]}
-        for w in (results.get("assets") or {}).get("worst_misclassified", [])
-        if w["id"] in items
-    ]
-    cal_rows = [
-        {"name": name, "before": format_metric(f"calibration.before.{k}", cal["before"][k]),
-         "after": format_metric(f"calibration.after.{k}", cal["after"][k])}
-        for k, name in (("ece", "expected calibration error (ECE)"),
-                        ("mce", "maximum calibration error (MCE)"),
-                        ("classwise_ece", "class-wise ECE"), ("brier", "Brier score"),
-                        ("nll", "negative log-likelihood (nats per item)"))
-    ]
-    return {
-        "headline": headline,
-        "per_class": per_class_rows,
-        "charts": {
-            "cm_counts": charts.confusion(perf["confusion_matrix"], normalised=False),
-            "cm_norm": charts.confusion(perf["confusion_matrix"], normalised=True),
-            "recall": charts.per_class_bars(c["per_class"], "recall",
-                                            floor=findings.gate_limit(results, "per_class.")),
-            "severity": charts.severity_curves(rob, findings.robustness_floor(results))
-            if rob["corruption_names"] else None,
-            "shares": charts.prediction_shares(rob, classes, _true_share(c["per_class"]))
-            if rob["corruption_names"] else None,
-            "class_corruption": charts.class_corruption_heatmap(rob, classes)
-            if rob["corruption_names"] else None,
-            "reliability": charts.reliability(cal["before"]["reliability"],
-                                              cal["after"]["reliability"]),
-            "risk_coverage": charts.risk_coverage(cal["risk_coverage"],
-                                                  cal.get("coverage_at_threshold")),
-        },
-        "fairness": _fairness_rows(results),
-        "weak_slices": c["slices"]["weak_slices"],
-        "slice_properties": c["slices"]["properties"],
-        "robustness": rob_rows,
-        "severities": rob["severities"],
-        "clean_accuracy": pct(rob["clean_accuracy"]),
-        "grid": {"clean": asset(grid["clean"]) if grid else None, "rows": grid_rows},
-        "calibration": {
-            "rows": cal_rows, "temperature": num(cal["temperature"]),
-            "n_calibration": cal["n_calibration"],
-            "threshold": format_metric("calibration.reject_threshold", cal["reject_threshold"]),
-            "confidence_kind": "calibrated confidence" if cal.get("review_confidence",
-                                                                   "calibrated") == "calibrated"
-            else "raw confidence: temperature scaling worsened ECE on the calibration split",
-            "target": pct(cal["reject_target_accuracy"]),
-            "reached": cal["reject_target_reached_on_calibration"],
-            "coverage": pct(cal["coverage_at_threshold"]),
-            "accuracy": pct(cal["accuracy_at_threshold"]),
-            "n_review": cal["n_review_at_threshold"],
-        },
-        "worst": worst,
-    }
+    return [{"src": asset(w["file"]), "true": items[w["id"]]["true"],
+             "pred": items[w["id"]]["pred"], "confidence": pct(items[w["id"]]["confidence"]),
+             "path": items[w["id"]]["path"]}
+            for w in (results.get("assets") or {}).get("worst_misclassified", [])
+            if w["id"] in items]
 
 
 def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
@@ -365,7 +209,6 @@ def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
     model = results["model"]
     gate = results.get("gate")
     items = {i["id"]: i for i in results["items"] if i["split"] == "eval"}
-    ood = c.get("ood")
     sim = results.get("sim")
 
     sim_ctx = None
@@ -393,7 +236,10 @@ def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
     data = results["data"]
     config_text = json.dumps(_redact(results["config"]), indent=1, ensure_ascii=False)
     label_free = c["performance"] is None
-    return ({} if label_free else _labelled_context(results, asset)) | {
+    return {
+        "sections": _check_sections(results, asset),
+        "worst": [] if label_free else _worst(results, asset),
+        "saliency": bool(c.get("saliency")),
         "label_free": LABEL_FREE if label_free else None,
         "title": f"Trust report: {model['file']}",
         "created_at": results["created_at"],
@@ -408,8 +254,6 @@ def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
                       for r in gate["rules"]],
             "warnings": gate["warnings"], "rules_file": gate.get("rules_file")},
         "flags": results.get("flags") or [],
-        "deployment": _deployment_context(c.get("deployment")),
-        "leakage": _leakage_context(c.get("leakage"), results.get("assets") or {}, asset),
         "model_card": {
             "details": f"{model['file']} (sha256 {model['sha256'][:16]}…), "
                        f"{model['image_size']} px input, preprocessing "
@@ -438,10 +282,6 @@ def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
                if results.get("items_problem") else []),
             "recipe_notes": list((model.get("recipe") or {}).get("notes") or []),
         },
-        "groups": _group_sections(c.get("groups")),
-        "ood": None if not ood else _ood_context(ood),
-        "drift": _drift_context(c.get("drift")),
-        "saliency": _saliency_context(c.get("saliency"), asset),
         "sim": sim_ctx,
         "claims": _claims(results),
         "reproducibility": {
@@ -458,126 +298,3 @@ def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
     }
 
 
-#: The OOD scores, as the report names them.
-_OOD_SCORES = (("msp", "max softmax probability"), ("energy", "energy (logsumexp of the logits)"),
-               ("mahalanobis", "Mahalanobis distance on the penultimate features"),
-               ("knn", "k-th nearest neighbour on the penultimate features"))
-
-
-def _ood_context(ood: dict) -> dict:
-    """The OOD table (every score the audit computed, or why one was not run) and the
-    OOD review rule."""
-    features = ood.get("features") or {}
-    rows = []
-    for key, name in _OOD_SCORES:
-        entry = ood.get(key)
-        if entry and entry.get("auroc") is not None:
-            rows.append({"name": name, "auroc": num(entry["auroc"]),
-                         "fpr": pct(entry["fpr_at_95_tpr"]), "note": ""})
-        elif key in ("mahalanobis", "knn"):
-            rows.append({"name": name, "auroc": "not run", "fpr": "",
-                         "note": features.get("reason") or "not computed by this audit"})
-    review = ood.get("review")
-    return {"n": ood["n_ood"], "rows": rows, "caught": pct(ood["caught_by_reject_threshold"]),
-            "features": features,
-            "review": None if not review else {
-                "score": dict(_OOD_SCORES).get(review["score"], review["score"]),
-                "threshold": num(review["threshold"]), "coverage": pct(review["coverage"]),
-                "id": pct(review["id_sent_to_review"]),
-                "ood": pct(review["ood_sent_to_review"])}}
-
-
-def _drift_context(drift: dict | None) -> dict | None:
-    """The drift tests as table rows, each with whether it rejects "same data"."""
-    if not drift:
-        return None
-    alpha = drift["alpha"]
-    rows = []
-    kind = "audit" if drift.get("reference_kind") == "audit" else "folder"
-    for prop, v in drift["properties"].items():
-        rows.append({"test": f"{prop.replace('_', ' ')}: KS statistic / PSI",
-                     "value": f"{num(v['ks'])} / {num(v['psi'])}", "p": num(v["p_value"]),
-                     "drift": v["p_value"] is not None and v["p_value"] < alpha})
-    emb = drift["embedding"]
-    if emb.get("status") == "complete":
-        rows.append({"test": f"embeddings: MMD² ({emb['permutations']} permutations)",
-                     "value": num(emb["mmd2"]), "p": num(emb["p_value"]),
-                     "drift": emb["p_value"] < alpha})
-        rows.append({"test": "embeddings: domain classifier AUROC (0.5 = same)",
-                     "value": num(drift["domain_auroc"]), "p": "", "drift": None})
-    else:
-        rows.append({"test": "embeddings", "value": "not run", "p": emb.get("reason", ""),
-                     "drift": None})
-    unfamiliar = drift.get("unfamiliar") or {}
-    if unfamiliar.get("share") is not None:
-        rows.append({"test": f"unfamiliar items: share the OOD review rule ({unfamiliar['score']}) "
-                             f"sends to review (expected {pct(unfamiliar['expected'])} on "
-                             f"{unfamiliar['fitted_on']})",
-                     "value": pct(unfamiliar["share"]), "p": num(unfamiliar["p_value"]),
-                     "drift": unfamiliar["p_value"] < alpha})
-    mix = drift["class_mix"]
-    rows.append({"test": "predicted class mix: chi-square", "value": num(mix["chi2"]),
-                 "p": num(mix["p_value"]),
-                 "drift": mix["p_value"] is not None and mix["p_value"] < alpha})
-    return {"reference": drift["reference"], "n_reference": drift["n_reference"],
-            "n_current": drift["n_current"], "alpha": num(alpha), "rows": rows,
-            "kind": f"reference {kind}"}
-
-
-def _saliency_context(sal: dict | None, asset: Callable[[str], str | None]) -> dict | None:
-    """Grad-CAM overlays and the background share per class."""
-    if not sal:
-        return None
-    return {"layer": sal["layer"], "mask": sal["object_mask"], "overall": pct(
-        sal["background_share"]),
-        "rows": [{"cls": c, "n": v["n"], "share": pct(v["background_share"])}
-                 for c, v in sal["per_class"].items()],
-        "items": [{"src": asset(i["file"]), "path": i["item_id"], "true": i["true"],
-                   "pred": i["pred"], "kind": i["kind"], "share": pct(i["background_share"])}
-                  for i in sal["items"]]}
-
-
-def _true_share(per_class: dict) -> dict[str, float]:
-    total = sum(r["support"] for r in per_class.values()) or 1
-    return {c: r["support"] / total for c, r in per_class.items()}
-
-
-#: Fairness metrics shown, with how to read them.
-_FAIRNESS = (
-    ("recall_ratio", "worst class recall / best class recall: 1 is equal treatment"),
-    ("recall_difference", "best minus worst class recall"),
-    ("precision_ratio", "worst / best precision: low means one stream is polluted by others"),
-    ("precision_difference", "best minus worst class precision"),
-    ("f1_ratio", "worst / best F1"),
-    ("f1_difference", "best minus worst F1"),
-    ("eval_imbalance_ratio", "largest / smallest class in the audited items"),
-    ("train_imbalance_ratio", "largest / smallest class in the training data"),
-)
-
-
-def _fairness_rows(results: dict) -> list[dict]:
-    """Each fairness number with its catalogue label, unit, the gate's limit on it and
-    its reading."""
-    from audit.core.metrics import lookup
-
-    fair = results["checks"]["fairness"]
-    limits = {r["metric"]: r for r in (results.get("gate") or {}).get("rules") or []
-              if r.get("kind", "absolute") == "absolute"}
-    rows = []
-    for key, reading in _FAIRNESS:
-        if key not in fair:
-            continue
-        path = f"fairness.{key}"
-        metric = lookup(path)
-        unit = metric.unit if metric else "1"
-        rule = limits.get(path)
-        rows.append({"name": metric.label if metric else key.replace("_", " "),
-                     "value": format_value(fair[key], unit),
-                     "limit": f"{rule['op']} {format_value(rule['limit'], unit)} "
-                              f"({rule['status']})" if rule else "no rule",
-                     "reading": reading})
-    worst = fair.get("worst_class")
-    rows.insert(0, {"name": "worst class (recall)",
-                    "value": f"{worst} ({pct(fair.get('worst_recall'))})" if worst else "n/a",
-                    "limit": "", "reading": "the class that sets the line's contamination"})
-    return rows

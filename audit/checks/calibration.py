@@ -11,7 +11,12 @@ from __future__ import annotations
 import numpy as np
 
 from audit.checks._validation import check_predictions
+from audit.core.metrics import format_metric, label_for
+from audit.core.metrics import metric as _m
+from audit.core.registry import Check, register
+from audit.core.results import fragment
 from audit.core.stats import bin_edges
+from audit.core.text import flag, num, pct, share
 
 
 def softmax(logits: np.ndarray, temperature: float = 1.0) -> np.ndarray:
@@ -331,3 +336,157 @@ def calibration_report(
                           min_calibration_items=min_calibration_items)
     eval_logits = np.asarray(eval_logits, np.float64)
     return EvalCalibration(fit, eval_logits.shape[1]).add(eval_true, eval_logits).result()
+
+
+# -- the verdict, the terminal and the report ---------------------------------------
+def _flags(results: dict) -> list[dict]:
+    """Calibration that may mislead: scaling that worsened ECE, a review threshold on the
+    raw confidence, a small calibration split."""
+    cal = results["checks"]["calibration"]
+    if cal is None:
+        return []
+    out = []
+    ece = "calibration.ece"
+    if cal["ece_after"] > cal["ece"]:
+        out.append(flag("calibration_worse", "calibration",
+                        f"temperature scaling worsened ECE on the evaluation split "
+                        f"({format_metric(ece, cal['ece'])} -> "
+                        f"{format_metric(ece, cal['ece_after'])})"))
+    if cal.get("review_confidence") == "raw":
+        split = cal.get("calibration_split_ece") or {}
+        out.append(flag("review_uses_raw_confidence", "calibration",
+                        f"the review threshold applies to the raw confidence: scaling worsened "
+                        f"ECE on the calibration split ({format_metric(ece, split.get('raw'))} "
+                        f"-> {format_metric(ece, split.get('calibrated'))})", "info"))
+    if cal["n_calibration"] < cal.get("min_calibration_items", 0):
+        out.append(flag("calibration_small", "calibration",
+                        f"calibration split has {cal['n_calibration']} items (< "
+                        f"{cal['min_calibration_items']}): temperature and review threshold "
+                        "are uncertain"))
+    return out
+
+
+def _findings(results: dict, add) -> None:
+    cal = results["checks"]["calibration"]
+    if cal is None:
+        return
+    if cal.get("ece") is not None and cal.get("ece_after") is not None:
+        add(f"Confidence: on the evaluation split, expected calibration error "
+            f"{format_metric('calibration.ece', cal['ece'])} before and "
+            f"{format_metric('calibration.ece_after', cal['ece_after'])} after temperature "
+            f"scaling (T = {format_metric('calibration.temperature', cal['temperature'])}, "
+            "fitted on the calibration split).", "calibration",
+            "good" if cal["ece_after"] <= 0.05 else "warn")
+    if cal.get("coverage_at_threshold") is not None:
+        kind = "calibrated" if cal.get("review_confidence", "calibrated") == "calibrated" \
+            else "raw"
+        threshold = format_metric("calibration.reject_threshold", cal["reject_threshold"])
+        add(f"At the review threshold {threshold} ({kind} confidence), "
+            f"{share(cal['coverage_at_threshold'])} of items are sorted automatically at "
+            f"{share(cal['accuracy_at_threshold'])} accuracy (target "
+            f"{share(cal['reject_target_accuracy'])}); {cal['n_review_at_threshold']} items "
+            "go to manual review.", "calibration",
+            "good" if (cal["accuracy_at_threshold"] or 0) >= cal["reject_target_accuracy"]
+            else "warn")
+
+
+def _summary(results: dict) -> list[tuple[str, str]]:
+    cal = results["checks"]["calibration"]
+    if cal is None:
+        return []
+
+    def v(key: str) -> str:
+        return format_metric(f"calibration.{key}", cal.get(key))
+
+    return [("ECE before / after scaling",
+             f"{v('ece')} / {v('ece_after')} (T = {v('temperature')})"),
+            (label_for("calibration.reject_threshold"),
+             f"{v('reject_threshold')} -> {v('coverage_at_threshold')} sorted automatically "
+             f"at {v('accuracy_at_threshold')}")]
+
+
+def _context(results: dict, asset) -> dict | None:
+    from reports import charts
+
+    cal = results["checks"]["calibration"]
+    if cal is None:
+        return None
+    rows = [{"name": name, "before": format_metric(f"calibration.before.{k}", cal["before"][k]),
+             "after": format_metric(f"calibration.after.{k}", cal["after"][k])}
+            for k, name in (("ece", "expected calibration error (ECE)"),
+                            ("mce", "maximum calibration error (MCE)"),
+                            ("classwise_ece", "class-wise ECE"), ("brier", "Brier score"),
+                            ("nll", "negative log-likelihood (nats per item)"))]
+    calibrated = cal.get("review_confidence", "calibrated") == "calibrated"
+    return {
+        "rows": rows, "temperature": num(cal["temperature"]),
+        "n_calibration": cal["n_calibration"],
+        "threshold": format_metric("calibration.reject_threshold", cal["reject_threshold"]),
+        "confidence_kind": "calibrated confidence" if calibrated
+        else "raw confidence: temperature scaling worsened ECE on the calibration split",
+        "target": pct(cal["reject_target_accuracy"]),
+        "reached": cal["reject_target_reached_on_calibration"],
+        "coverage": pct(cal["coverage_at_threshold"]),
+        "accuracy": pct(cal["accuracy_at_threshold"]),
+        "n_review": cal["n_review_at_threshold"],
+        "charts": {"reliability": charts.reliability(cal["before"]["reliability"],
+                                                     cal["after"]["reliability"]),
+                   "risk_coverage": charts.risk_coverage(cal["risk_coverage"],
+                                                         cal.get("coverage_at_threshold"))}}
+
+
+# -- declaration (audit.core.registry) --------------------------------------------------
+_CALIBRATION_METRICS = (
+    _m("calibration.ece", "ECE before scaling", direction="lower", compare=True),
+    _m("calibration.ece_after", "ECE after temperature scaling", direction="lower",
+       compare=True),
+    *(_m(f"calibration.{when}.{k}", f"{k.replace('_', ' ')} ({when} scaling)", u, "lower")
+      for when in ("before", "after")
+      for k, u in (("ece", "fraction"), ("mce", "fraction"), ("classwise_ece", "fraction"),
+                   ("brier", "1"), ("nll", "1"))),
+    _m("calibration.calibration_split_ece.raw", "ECE on the calibration split, raw",
+       direction="lower"),
+    _m("calibration.calibration_split_ece.calibrated",
+       "ECE on the calibration split, scaled", direction="lower"),
+    _m("calibration.temperature", "temperature", "1", "none", True),
+    _m("calibration.review_temperature", "temperature of the review confidence", "1", "none"),
+    _m("calibration.reject_threshold", "review threshold (confidence)", "fraction", "none",
+       True),
+    _m("calibration.reject_target_accuracy", "target accuracy of accepted items",
+       direction="none"),
+    _m("calibration.coverage_at_threshold", "share sorted automatically", compare=True),
+    _m("calibration.accuracy_at_threshold", "accuracy of automatically sorted items",
+       compare=True),
+    _m("calibration.n_review_at_threshold", "items sent to manual review", "count", "none"),
+    _m("calibration.risk_coverage.aurc", "area under the risk-coverage curve",
+       direction="lower", compare=True),
+    _m("calibration.n_bins", "calibration bins", "count", "none"),
+    _m("calibration.n_calibration", "calibration items", "count", "none"),
+    _m("calibration.min_calibration_items", "minimum calibration items", "count", "none"),
+)
+
+
+class _CalibrationStream:
+    """Reliability counts of the labelled items' logits, raw and temperature-scaled."""
+
+    def __init__(self, plan) -> None:
+        self.counts = EvalCalibration(plan.calibration, len(plan.classes))
+
+    def add(self, b) -> None:
+        self.counts.add(b.y, b.logits)
+
+    def merge(self, other: _CalibrationStream) -> None:
+        self.counts.merge(other.counts)
+
+
+register(Check(
+    section="calibration", title="Calibration", order=30,
+    schema=fragment(__file__, "calibration"), required=True,
+    metrics=_CALIBRATION_METRICS,
+    flags=_flags, flag_rank=21, findings=_findings, summary=_summary,
+    partial="calibration.html.jinja2", context=_context,
+    lead="The review threshold decides which items a person checks: it only protects the "
+         "line if the confidence it reads is honest.",
+    stream=_CalibrationStream,
+    compute=lambda part, ctx: part.counts.result(),
+))

@@ -13,6 +13,11 @@ import numpy as np
 
 from audit.checks._validation import check_predictions
 from audit.checks.calibration import expected_calibration_error
+from audit.core.metrics import format_metric
+from audit.core.metrics import metric as _m
+from audit.core.registry import Check, register
+from audit.core.results import fragment
+from audit.core.text import interval, num, pct, share
 
 
 def deployment_report(y_true, source_prob, deployed_prob, classes: list[str], paths: list[str],
@@ -70,3 +75,75 @@ def deployment_report(y_true, source_prob, deployed_prob, classes: list[str], pa
         "flips": [{"path": paths[k], "true": classes[y[k]], "source": classes[pred_s[k]],
                    "deployed": classes[pred_d[k]]} for k in flipped[:max_listed]],
     }
+
+
+# -- the verdict, the terminal and the report ---------------------------------------
+def _findings(results: dict, add) -> None:
+    dep = results["checks"].get("deployment")
+    if dep:
+        add(f"Deployed artifact agrees with the source model on {share(dep.get('agreement'))} "
+            f"of items ({dep.get('n_flips', 0)} flips).", "deployment",
+            "good" if (dep.get("agreement") or 0) >= 0.99 else "warn")
+
+
+def _summary(results: dict) -> list[tuple[str, str]]:
+    dep = results["checks"].get("deployment")
+    if not dep:
+        return []
+    acc_d = format_metric("deployment.accuracy_deployed", dep["accuracy_deployed"])
+    acc_s = format_metric("deployment.accuracy_source", dep["accuracy_source"])
+    return [("deployed model", f"{(dep.get('deployed_model') or {}).get('file')}: agrees on "
+             f"{format_metric('deployment.agreement', dep['agreement'])}, {dep['n_flips']} of "
+             f"{dep['n_items']} items flip class, accuracy {acc_d} (source {acc_s})")]
+
+
+def _context(results: dict, asset) -> dict | None:
+    """The deployed artifact beside its source: agreement, per-class recall drops, flips."""
+    dep = results["checks"].get("deployment")
+    if not dep:
+        return None
+    model = dep.get("deployed_model") or {}
+    return {
+        "file": model.get("file"), "quantization": model.get("quantization") or "float32",
+        "format": model.get("format"), "agreement": pct(dep["agreement"]),
+        "n_flips": dep["n_flips"], "n_items": dep.get("n_items"),
+        "accuracy": (pct(dep.get("accuracy_source")), pct(dep.get("accuracy_deployed")),
+                     pct(dep["accuracy_drop"]), interval(dep.get("accuracy_drop_ci"))),
+        "ece": (num(dep.get("ece_source")), num(dep.get("ece_deployed"))),
+        "rows": [{"cls": c, "support": r.get("support"), "source": pct(r.get("recall_source")),
+                  "deployed": pct(r.get("recall_deployed")), "drop": pct(r.get("recall_drop")),
+                  "ci": interval(r.get("recall_drop_ci"))}
+                 for c, r in dep["per_class"].items()],
+        "flips": dep["flips"][:30],
+    }
+
+
+
+# -- declaration (audit.core.registry) --------------------------------------------------
+_DEPLOYMENT_METRICS = (
+    _m("deployment.agreement", "deployed model agrees with the source", compare=True),
+    _m("deployment.n_flips", "items whose class flips when deployed", "count", "lower"),
+    _m("deployment.n_items", "items scored by both models", "count", "none"),
+    _m("deployment.accuracy_source", "accuracy of the source model"),
+    _m("deployment.accuracy_deployed", "accuracy of the deployed model", compare=True),
+    _m("deployment.accuracy_drop", "accuracy lost when deployed", direction="lower",
+       compare=True),
+    _m("deployment.ece_source", "ECE of the source model", direction="lower"),
+    _m("deployment.ece_deployed", "ECE of the deployed model", direction="lower"),
+    _m("deployment.ece_delta", "ECE added when deployed", direction="lower"),
+    _m("deployment.per_class.<class>.recall_source", "recall of <class>, source model"),
+    _m("deployment.per_class.<class>.recall_deployed", "recall of <class>, deployed model"),
+    _m("deployment.per_class.<class>.recall_drop", "recall of <class> lost when deployed",
+       direction="lower", compare=True),
+    _m("deployment.per_class.<class>.support", "items of <class>", "count", "none"),
+)
+register(Check(
+    section="deployment", title="Deployed artifact", order=70, labelled=False,
+    schema=fragment(__file__, "deployment"),
+    absent="no --deployed model was given",
+    metrics=_DEPLOYMENT_METRICS,
+    findings=_findings, summary=_summary, hidden_when_absent=True,
+    partial="deployment.html.jinja2", context=_context,
+    lead="The robot runs the exported artifact, not the training file: this is what changes "
+         "between the two.",
+))

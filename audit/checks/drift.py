@@ -19,6 +19,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from audit.core.metrics import format_metric, label_for
+from audit.core.metrics import metric as _m
+from audit.core.registry import Check, register
+from audit.core.text import flag, num, pct, share
+
 
 def _finite(x) -> np.ndarray:
     x = np.asarray(x, np.float64)
@@ -174,3 +179,144 @@ def unfamiliar_share(scores: np.ndarray, threshold: float, expected: float,
         test = "binomial at 1 - coverage (the threshold's own noise not known)"
     return {"n": int(len(s)), "share": k / len(s), "expected": expected,
             "p_value": float(min(max(p, 0.0), 1.0)), "test": test}
+
+
+# -- the verdict, the terminal and the report ---------------------------------------
+def _flags(results: dict) -> list[dict]:
+    """Drift against the reference: the tests that reject "same data" at alpha."""
+    drift = results["checks"].get("drift")
+    if not drift:
+        return []
+    out = []
+    d, alpha = drift["drifted"], drift["alpha"]
+    if d["embedding"]:
+        emb = drift["embedding"]
+        auroc = drift.get("domain_auroc")
+        out.append(flag("embedding_drift", "drift",
+                         f"the audited items' features differ from the reference audit's "
+                         f"(MMD permutation p = {emb['p_value']:.3g} < {alpha:g}"
+                         + (f"; a classifier tells them apart at AUROC {auroc:.2f}"
+                            if auroc is not None else "") + ")"))
+    if d["properties"]:
+        out.append(flag("property_drift", "drift",
+                         f"image properties shifted against the reference audit: "
+                         f"{', '.join(d['properties'])} (KS test, p < {alpha:g})"))
+    if d["class_mix"]:
+        out.append(flag("class_mix_drift", "drift",
+                         f"the predicted class mix changed against the reference audit "
+                         f"(chi-square p = {drift['class_mix']['p_value']:.3g} < {alpha:g})"))
+    if d.get("unfamiliar"):
+        u = drift["unfamiliar"]
+        out.append(flag("unfamiliar_items", "drift",
+                         f"the OOD review rule ({u['score']}) sends {share(u['share'])} of the "
+                         f"audited items to review, against {share(u['expected'])} on "
+                         f"{u['fitted_on']} (binomial p = {u['p_value']:.3g} < {alpha:g})"))
+    return out
+
+
+def _findings(results: dict, add) -> None:
+    drift = results["checks"].get("drift")
+    if not drift:
+        return
+    d = drift["drifted"]
+    what = (["features (embeddings)"] if d["embedding"] else []) + [
+        p.replace("_", " ") for p in d["properties"]] + (
+        ["predicted class mix"] if d["class_mix"] else []) + (
+        [f"unfamiliar items ({share(drift['unfamiliar']['share'])} sent to review)"]
+        if d.get("unfamiliar") else [])
+    ref = "reference audit" if drift.get("reference_kind") == "audit" else "reference folder"
+    add((f"Drift against the {ref} in " + ", ".join(what) + ".") if what else
+        f"No drift against the {ref} at the tests' level (α = {drift['alpha']:g}).",
+        "drift", "warn" if what else "good")
+
+
+def _summary(results: dict) -> list[tuple[str, str]]:
+    drift = results["checks"].get("drift")
+    if not drift:
+        return []
+    paths = ["drift.embedding.p_value", "drift.domain_auroc"]
+    if (drift.get("unfamiliar") or {}).get("share") is not None:
+        paths.append("drift.unfamiliar.share")
+    out = []
+    for path in paths:
+        node = drift
+        for part in path.split(".")[1:]:
+            node = node.get(part) if isinstance(node, dict) else None
+        out.append((label_for(path), format_metric(path, node)))
+    return out
+
+
+def _context(results: dict, asset) -> dict | None:
+    """The drift tests as table rows, each with whether it rejects "same data"."""
+    drift = results["checks"].get("drift")
+    if not drift:
+        return None
+    alpha = drift["alpha"]
+    rows = []
+    kind = "audit" if drift.get("reference_kind") == "audit" else "folder"
+    for prop, v in drift["properties"].items():
+        rows.append({"test": f"{prop.replace('_', ' ')}: KS statistic / PSI",
+                     "value": f"{num(v['ks'])} / {num(v['psi'])}", "p": num(v["p_value"]),
+                     "drift": v["p_value"] is not None and v["p_value"] < alpha})
+    emb = drift["embedding"]
+    if emb.get("status") == "complete":
+        rows.append({"test": f"embeddings: MMD² ({emb['permutations']} permutations)",
+                     "value": num(emb["mmd2"]), "p": num(emb["p_value"]),
+                     "drift": emb["p_value"] < alpha})
+        rows.append({"test": "embeddings: domain classifier AUROC (0.5 = same)",
+                     "value": num(drift["domain_auroc"]), "p": "", "drift": None})
+    else:
+        rows.append({"test": "embeddings", "value": "not run", "p": emb.get("reason", ""),
+                     "drift": None})
+    unfamiliar = drift.get("unfamiliar") or {}
+    if unfamiliar.get("share") is not None:
+        rows.append({"test": f"unfamiliar items: share the OOD review rule ({unfamiliar['score']}) "
+                             f"sends to review (expected {pct(unfamiliar['expected'])} on "
+                             f"{unfamiliar['fitted_on']})",
+                     "value": pct(unfamiliar["share"]), "p": num(unfamiliar["p_value"]),
+                     "drift": unfamiliar["p_value"] < alpha})
+    mix = drift["class_mix"]
+    rows.append({"test": "predicted class mix: chi-square", "value": num(mix["chi2"]),
+                 "p": num(mix["p_value"]),
+                 "drift": mix["p_value"] is not None and mix["p_value"] < alpha})
+    return {"reference": drift["reference"], "n_reference": drift["n_reference"],
+            "n_current": drift["n_current"], "alpha": num(alpha), "rows": rows,
+            "kind": f"reference {kind}"}
+
+
+
+# -- declaration (audit.core.registry) --------------------------------------------------
+_DRIFT_METRICS = (
+    _m("drift.embedding.p_value", "embedding drift p-value (MMD permutation test)", "1",
+       "higher", True),
+    _m("drift.embedding.mmd2", "embedding MMD squared", "1", "lower"),
+    _m("drift.domain_auroc", "domain classifier AUROC (reference vs audited)", "ratio",
+       "lower", True),
+    _m("drift.class_mix.p_value", "predicted class mix p-value (chi-square)", "1", "higher"),
+    _m("drift.unfamiliar.share", "audited items the OOD review rule sends to review",
+       "fraction", "lower"),
+    _m("drift.unfamiliar.expected", "share the OOD review rule sends on its fitting data",
+       "fraction", "none"),
+    _m("drift.unfamiliar.p_value", "p-value of the unfamiliar share (one-sided binomial)", "1",
+       "higher"),
+    _m("drift.unfamiliar.n", "audited items with an OOD review score", "count", "none"),
+    _m("drift.unfamiliar.threshold", "OOD review rule threshold", "1", "none"),
+    _m("drift.class_mix.chi2", "predicted class mix chi-square", "1", "lower"),
+    *(_m(f"drift.properties.{prop}.{k}", f"{prop.replace('_', ' ')} drift {label}", u, d)
+      for prop in ("brightness", "contrast", "sharpness", "object_area")
+      for k, label, u, d in (("ks", "KS statistic", "ratio", "lower"),
+                             ("p_value", "KS p-value", "1", "higher"),
+                             ("psi", "PSI", "1", "lower"))),
+    _m("drift.n_reference", "reference items (drift)", "count", "none"),
+    _m("drift.n_current", "audited items (drift)", "count", "none"),
+    _m("drift.alpha", "drift test level", "1", "none"),
+)
+register(Check(
+    section="drift", title="Drift", order=80, labelled=False,
+    absent="no --reference audit was given",
+    metrics=_DRIFT_METRICS,
+    flags=_flags, flag_rank=40, findings=_findings, summary=_summary,
+    hidden_when_absent=True, partial="drift.html.jinja2", context=_context,
+    lead="A new camera, light or background changes the input before any label shows it: "
+         "these tests compare today's items with the reference ones.",
+))

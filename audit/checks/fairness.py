@@ -8,7 +8,12 @@ class imbalance of the evaluation and training data.
 
 from __future__ import annotations
 
+from audit.core.metrics import format_metric, format_value, label_for, lookup
+from audit.core.metrics import metric as _m
+from audit.core.registry import Check, register
+from audit.core.results import fragment
 from audit.core.stats import imbalance_ratio
+from audit.core.text import gate_limit, pct, share
 
 _METRICS = ("recall", "precision", "f1")
 
@@ -59,3 +64,139 @@ def fairness_report(
     report["train_class_counts"] = dict(train_counts) if train_counts else None
     report["train_imbalance_ratio"] = imbalance_ratio(train_counts) if train_counts else None
     return report
+
+
+# -- the verdict, the terminal and the report ---------------------------------------
+def _most_confused(cm: dict, cls: str) -> tuple[str, int, int] | None:
+    """(class most often predicted for true ``cls`` other than itself, count, row total)."""
+    labels = cm["labels"]
+    if cls not in labels:
+        return None
+    row = cm["counts"][labels.index(cls)]
+    others = [(n, labels[j]) for j, n in enumerate(row) if labels[j] != cls]
+    if not others or max(others)[0] == 0:
+        return None
+    n, other = max(others)
+    return other, int(n), int(sum(row))
+
+
+def _findings(results: dict, add) -> None:
+    """The weakest class, what it is mistaken for, and the gate's floor."""
+    c = results["checks"]
+    fair, per_class = c["fairness"], c["per_class"]
+    if fair is None:
+        return
+    worst = fair.get("worst_class")
+    floor = gate_limit(results, "per_class.")
+    if not worst or per_class.get(worst, {}).get("recall") is None:
+        return
+    rec = per_class[worst]["recall"]
+    ci = per_class[worst].get("recall_ci") or [None, None]
+    conf = _most_confused(c["performance"]["confusion_matrix"], worst)
+    tied = [k for k, v in per_class.items() if k != worst and v.get("recall") == rec]
+    name = worst if not tied else " and ".join([worst, *tied]) + " (tied)"
+    text = (f"Weakest class: {name}, recall {share(rec)}"
+            + (f" (95 % interval {share(ci[0])} – {share(ci[1])})" if ci[0] is not None
+               else "")
+            + (f"; {worst} is most often mistaken for {conf[0]} ({conf[1]} of "
+               f"{conf[2]} items)" if conf else "") + ".")
+    if floor is not None:
+        text += f" The gate's floor is {share(floor)}."
+    add(text, "fairness", "bad" if floor is not None and rec < floor else "warn"
+        if rec < 0.9 else "good")
+
+
+def _summary(results: dict) -> list[tuple[str, str]]:
+    fair = results["checks"]["fairness"]
+    if fair is None:
+        return []
+    return [("worst-class recall", f"{fair['worst_class']} "
+             + format_metric("performance.accuracy", fair["worst_recall"])),
+            (label_for("fairness.recall_ratio"),
+             format_metric("fairness.recall_ratio", fair["recall_ratio"]))]
+
+
+#: Fairness metrics shown, with how to read them.
+_FAIRNESS = (
+    ("recall_ratio", "worst class recall / best class recall: 1 is equal treatment"),
+    ("recall_difference", "best minus worst class recall"),
+    ("precision_ratio", "worst / best precision: low means one stream is polluted by others"),
+    ("precision_difference", "best minus worst class precision"),
+    ("f1_ratio", "worst / best F1"),
+    ("f1_difference", "best minus worst F1"),
+    ("eval_imbalance_ratio", "largest / smallest class in the audited items"),
+    ("train_imbalance_ratio", "largest / smallest class in the training data"),
+)
+
+
+def _rows(results: dict) -> list[dict]:
+    """Each fairness number with its catalogue label, unit, the gate's limit on it and
+    its reading."""
+    fair = results["checks"]["fairness"]
+    limits = {r["metric"]: r for r in (results.get("gate") or {}).get("rules") or []
+              if r.get("kind", "absolute") == "absolute"}
+    rows = []
+    for key, reading in _FAIRNESS:
+        if key not in fair:
+            continue
+        path = f"fairness.{key}"
+        metric = lookup(path)
+        unit = metric.unit if metric else "1"
+        rule = limits.get(path)
+        rows.append({"name": metric.label if metric else key.replace("_", " "),
+                     "value": format_value(fair[key], unit),
+                     "limit": f"{rule['op']} {format_value(rule['limit'], unit)} "
+                              f"({rule['status']})" if rule else "no rule",
+                     "reading": reading})
+    worst = fair.get("worst_class")
+    rows.insert(0, {"name": "worst class (recall)",
+                    "value": f"{worst} ({pct(fair.get('worst_recall'))})" if worst else "n/a",
+                    "limit": "", "reading": "the class that sets the line's contamination"})
+    return rows
+
+
+def _context(results: dict, asset) -> dict | None:
+    from reports import charts
+
+    c = results["checks"]
+    if c["fairness"] is None:
+        return None
+    return {"rows": _rows(results),
+            "chart_recall": charts.per_class_bars(c["per_class"], "recall",
+                                                  floor=gate_limit(results, "per_class.")),
+            "weak_slices": c["slices"]["weak_slices"],
+            "slice_properties": c["slices"]["properties"]}
+
+
+# -- declaration (audit.core.registry) --------------------------------------------------
+_FAIRNESS_METRICS = (
+    *(_m(f"fairness.{k}_difference", f"{k} difference (max - min)", direction="lower",
+         compare=True) for k in ("recall", "precision", "f1")),
+    *(_m(f"fairness.{k}_ratio", f"{k} ratio (min / max)", "ratio", compare=True)
+      for k in ("recall", "precision", "f1")),
+    *(_m(f"fairness.worst_{k}", f"worst-class {k}", compare=k == "recall")
+      for k in ("recall", "precision", "f1")),
+    _m("fairness.false_negative_rate.<class>", "false negative rate of <class>",
+       direction="lower"),
+    _m("fairness.false_positive_rate.<class>", "false positive rate of <class>",
+       direction="lower"),
+    _m("fairness.eval_class_counts.<class>", "evaluation items of <class>", "count", "none"),
+    _m("fairness.train_class_counts.<class>", "training items of <class>", "count", "none"),
+    _m("fairness.eval_imbalance_ratio", "evaluation class imbalance (max / min)", "ratio",
+       "none"),
+    _m("fairness.train_imbalance_ratio", "training class imbalance (max / min)", "ratio",
+       "none"),
+)
+register(Check(
+    section="fairness", title="Fairness", order=12,
+    schema=fragment(__file__, "fairness"), required=True,
+    metrics=_FAIRNESS_METRICS,
+    findings=_findings, summary=_summary, partial="fairness.html.jinja2", context=_context,
+    lead="A line is only as clean as its worst material: the ratios compare the worst class "
+         "with the best, and bars under the gate's floor are hatched.",
+    compute=lambda part, ctx: fairness_report(
+        ctx.done["per_class"], {c: r["support"] for c, r in ctx.done["per_class"].items()},
+        ctx.train_counts),
+    extra={"text": {f"fairness.worst_class{k}": "a class name"
+                    for k in ("", "_recall", "_precision", "_f1")}},
+))

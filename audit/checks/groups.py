@@ -14,7 +14,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from audit.core.metrics import format_metric
+from audit.core.metrics import metric as _m
 from audit.core.paths import GROUP_SUMMARY_KEYS
+from audit.core.registry import Check, register
+from audit.core.results import fragment
+from audit.core.text import flag, interval, num, pct, share
 
 MISSING = "(missing)"
 
@@ -238,3 +243,141 @@ def groups_report(counts: GroupCounts, classes: list[str], *, min_items: int = 3
             entry.update(recall_ratio=None, recall_difference=None, worst_recall_class=None)
         out[col] = entry
     return out
+
+
+# -- the verdict, the terminal and the report ---------------------------------------
+def _flags(results: dict) -> list[dict]:
+    """Groups (sites, cameras) too small to score, and a worst group whose 95 % interval
+    lies wholly below the best group's (chance alone rarely separates them)."""
+    groups = results["checks"].get("groups")
+    out = []
+    for column, entry in (groups or {}).items():
+        if entry["too_small"]:
+            out.append(flag("groups_too_small", "groups",
+                             f"{len(entry['too_small'])} {column} group(s) have fewer than "
+                             f"{entry['min_items']} evaluation items and are not scored: "
+                             f"{', '.join(entry['too_small'][:5])}", "info"))
+        worst = entry.get("worst_group")
+        scored = {g: v for g, v in entry.items() if isinstance(v, dict) and "accuracy" in v
+                  and v["accuracy"] is not None}
+        if worst and len(scored) >= 2:
+            best = max(scored, key=lambda g: (scored[g]["accuracy"], g))
+            lo_best, hi_worst = scored[best]["accuracy_ci"][0], scored[worst]["accuracy_ci"][1]
+            if lo_best is not None and hi_worst is not None and hi_worst < lo_best:
+                out.append(flag("group_gap", "groups",
+                                 f"{column} {worst} is clearly worse: accuracy "
+                                 f"{share(scored[worst]['accuracy'])} (95 % interval up to "
+                                 f"{share(hi_worst)}) against {share(scored[best]['accuracy'])} "
+                                 f"at {best} (interval from {share(lo_best)})"))
+    return out
+
+
+def _summary(results: dict) -> list[tuple[str, str]]:
+    out = []
+    for column, entry in (results["checks"].get("groups") or {}).items():
+        worst = entry.get("worst_group")
+        label = (entry.get("labels") or {}).get(worst, worst)
+        acc = "performance.accuracy"
+        out.append((f"groups by {column}",
+                    f"{entry['n_groups']} groups ({entry.get('n_too_small', 0)} too small); "
+                    f"worst {label} {format_metric(acc, entry.get('worst_accuracy'))}, "
+                    f"accuracy difference {format_metric(acc, entry.get('accuracy_difference'))}"
+                    if worst else f"{entry['n_groups']} groups, fewer than two large enough "
+                                  "to score"))
+    return out
+
+
+def _context(results: dict, asset) -> list[dict] | None:
+    """One block per metadata column of the group-fairness check."""
+    from reports import charts
+
+    groups = results["checks"].get("groups")
+    if not groups:
+        return None
+    out = []
+    for column, entry in (groups or {}).items():
+        per_group = {g: v for g, v in entry.items() if g not in GROUP_SUMMARY_KEYS}
+        labels = entry.get("labels") or {}
+        rows = [{"group": labels.get(g, g), "n": v["n"], "accuracy": pct(v["accuracy"]),
+                 "ci": interval(v["accuracy_ci"]), "macro_recall": pct(v["macro_recall"]),
+                 "too_small": v["too_small"],
+                 "small_cells": sum(c["too_small"] and c["n"] > 0
+                                    for c in v["per_class"].values())}
+                for g, v in per_group.items()]
+        out.append({
+            "column": column, "rows": rows, "min_items": entry["min_items"],
+            "min_cell_items": entry["min_cell_items"],
+            "summary": [("accuracy difference (max - min)", pct(entry["accuracy_difference"])),
+                        ("accuracy ratio (min / max)", num(entry["accuracy_ratio"])),
+                        ("worst group", f"{labels.get(entry['worst_group'], entry['worst_group'])}"
+                                        f" ({pct(entry['worst_accuracy'])})"
+                         if entry["worst_group"] else "n/a"),
+                        ("largest per-class recall spread",
+                         f"{entry['worst_recall_class']}: ratio {num(entry['recall_ratio'])}, "
+                         f"difference {pct(entry['recall_difference'])}"
+                         if entry["worst_recall_class"] else
+                         "n/a (no class has two groups large enough)")],
+            "chart": charts.metric_bars(per_group, "accuracy", f"Accuracy by {column}",
+                                        ylabel="accuracy (%)", xlabel=column),
+        })
+    return out
+
+
+
+# -- declaration (audit.core.registry) --------------------------------------------------
+_GROUPS_METRICS = (
+    _m("groups.<column>.<group>.accuracy", "accuracy of <column> <group>", compare=True),
+    _m("groups.<column>.<group>.macro_recall", "macro recall of <column> <group>"),
+    _m("groups.<column>.<group>.n", "items of <column> <group>", "count", "none"),
+    _m("groups.<column>.<group>.per_class.<class>.recall",
+       "recall of <class> at <column> <group>"),
+    _m("groups.<column>.<group>.per_class.<class>.n", "items of <class> at <column> <group>",
+       "count", "none"),
+    _m("groups.<column>.accuracy_difference", "<column> accuracy difference (max - min)",
+       direction="lower", compare=True),
+    _m("groups.<column>.accuracy_ratio", "<column> accuracy ratio (min / max)", "ratio",
+       compare=True),
+    _m("groups.<column>.worst_accuracy", "worst <column> accuracy", compare=True),
+    _m("groups.<column>.recall_ratio", "<column> worst recall ratio (min / max)", "ratio",
+       compare=True),
+    _m("groups.<column>.recall_difference", "<column> largest recall difference",
+       direction="lower"),
+    _m("groups.<column>.n_groups", "<column> groups", "count", "none"),
+)
+
+
+class _GroupStream:
+    """Per metadata column and group, the labelled items' confusion counts."""
+
+    def __init__(self, plan) -> None:
+        self.counts = GroupCounts(plan.group_columns, len(plan.classes), plan.n_resamples,
+                                  plan.seed, promote_at=plan.min_group_items)
+
+    def add(self, b) -> None:
+        self.counts.add({c: b.meta(c) for c in self.counts.columns}, b.y, b.pred, b.keys)
+
+    def merge(self, other: _GroupStream) -> None:
+        self.counts.merge(other.counts)
+
+
+def _groups(part, ctx) -> dict | None:
+    if part is None:
+        return None
+    fair = ctx.config.fairness
+    return groups_report(part.counts, ctx.classes, min_items=int(fair.min_group_items),
+                         min_cell_items=int(fair.min_cell_items))
+
+
+register(Check(
+    section="groups", title="Groups", order=50,
+    schema=fragment(__file__, "groups"),
+    absent="no [fairness] groups were set (or the data has no metadata columns)",
+    metrics=_GROUPS_METRICS,
+    flags=_flags, flag_rank=30, summary=_summary, hidden_when_absent=True,
+    partial="groups.html.jinja2",
+    context=_context,
+    stream=lambda plan: _GroupStream(plan) if plan.group_columns else None,
+    compute=_groups,
+    extra={"text": {"groups.<column>.worst_group": "a group name",
+                    "groups.<column>.worst_recall_class": "a class name"}},
+))

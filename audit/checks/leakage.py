@@ -24,6 +24,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from audit.core.imagehash import HASH_BITS, hamming, pair_hamming
+from audit.core.metrics import metric as _m
+from audit.core.registry import Check, register
+from audit.core.results import fragment
+from audit.core.text import flag
 
 #: Hamming distance (of 64 bits) at or below which two images count as near-duplicates.
 DEFAULT_NEAR_DISTANCE = 4
@@ -215,3 +219,114 @@ def leakage_report(sha256: list[str], phash: np.ndarray, paths: list[str], split
         "truncated": any(len(x) > max_listed for x in (exact_train, exact_val, path_matches,
                                                         near_train, near_val, within)),
     }
+
+
+# -- the verdict, the terminal and the report ---------------------------------------
+def _flags(results: dict) -> list[dict]:
+    """Leaked, partial or unchecked: what inflates the numbers."""
+    leak = results["checks"].get("leakage")
+    if not leak:
+        return []
+    if leak["status"] == "not_run":
+        return [flag("leakage_not_checked", "leakage",
+                      f"leakage not checked: {leak.get('reason')}; the numbers may include "
+                      "training images")]
+    out = []
+    c = leak["counts"]
+    if leak["status"] == "partial":
+        out.append(flag("leakage_partial", "leakage", leak.get("reason", "partial check")))
+    if c["exact_train"] and leak["mode"] == "exclude":
+        out.append(flag("leakage_excluded", "leakage",
+                         f"{c['exact_train']} audited items are byte-identical to training "
+                         f"images of this model and were excluded from every metric"))
+    elif c["exact_train"]:
+        out.append(flag("leakage_inflated", "leakage",
+                         f"{c['exact_train']} audited items are training images of this model "
+                         f"(leakage = \"{leak['mode']}\"): the numbers are inflated"))
+    if c["path_matches"]:
+        out.append(flag("leakage_path_matches", "leakage",
+                         f"{c['path_matches']} audited items have the relative path of a "
+                         "training image (matched by name only): numbers may be inflated"))
+    if c["exact_val"]:
+        out.append(flag("leakage_validation", "leakage",
+                         f"{c['exact_val']} evaluation items are identical to validation images "
+                         "used for early stopping: their numbers are slightly optimistic"))
+    if c["near_items"]:
+        out.append(flag("near_duplicates", "leakage",
+                         f"{c['near_items']} evaluation or calibration items look like "
+                         f"near-duplicates of training or validation images (pHash distance "
+                         f"<= {leak['max_distance']} bits; flagged, not excluded)"))
+    if c["within_eval_pairs"]:
+        out.append(flag("duplicates_within_eval", "leakage",
+                         f"{c['within_eval_pairs']} pairs of evaluation items are duplicates or "
+                         f"near-duplicates of each other ({c['within_eval_exact']} identical): "
+                         "intervals are narrower than the data warrant", "info"))
+    return out
+
+
+def _findings(results: dict, add) -> None:
+    for f in results.get("flags") or []:
+        if f.get("section") == "leakage" or f.get("code", "").startswith("leakage"):
+            add(f["message"][0].upper() + f["message"][1:] + ".", "leakage",
+                "bad" if f.get("severity") == "fail" else "warn")
+
+
+def _summary(results: dict) -> list[tuple[str, str]]:
+    leak = results["checks"].get("leakage") or {}
+    if leak.get("status") not in ("complete", "partial"):
+        return []
+    n = leak["counts"]
+    return [("leakage", f"{n['excluded']} training images excluded, {n['exact_val']} validation "
+                        f"copies, {n['near_items']} near-duplicates flagged")]
+
+
+def _context(results: dict, asset) -> dict | None:
+    """The leakage section: status, counts, listed matches and near-duplicate thumbnails."""
+    leak = results["checks"].get("leakage")
+    assets = results.get("assets") or {}
+    if not leak:
+        return None
+    pairs = [{**p, "src": asset(p["file"]),
+              "match_src": asset(p["match_file"]) if p.get("match_file") else None}
+             for p in assets.get("near_duplicates") or []]
+    return {"status": leak["status"], "mode": leak["mode"], "reason": leak.get("reason"),
+            "counts": leak.get("counts") or {}, "max_distance": leak.get("max_distance"),
+            "exact": (leak.get("exact_train") or []) + (leak.get("path_matches") or []),
+            "exact_val": leak.get("exact_val") or [],
+            "near": (leak.get("near_train") or []) + (leak.get("near_val") or []),
+            "within": leak.get("within_eval") or [], "pairs": pairs,
+            "truncated": leak.get("truncated", False)}
+
+
+
+# -- declaration (audit.core.registry) --------------------------------------------------
+_LEAKAGE_METRICS = (
+    _m("leakage.max_distance", "near-duplicate threshold", "bits", "none"),
+    *(_m(f"leakage.counts.{k}", label, "count", d, k in ("exact_train", "near_items"))
+      for k, label, d in (
+          ("audited", "items checked for leakage", "none"),
+          ("eval", "evaluation items checked", "none"),
+          ("exact_train", "items identical to a training image", "lower"),
+          ("exact_train_eval", "evaluation items identical to a training image", "lower"),
+          ("exact_val", "evaluation items identical to a validation image", "lower"),
+          ("path_matches", "items with a training image's path", "lower"),
+          ("near_train", "near-duplicate pairs with training images", "lower"),
+          ("near_val", "near-duplicate pairs with validation images", "lower"),
+          ("near_items", "items near-duplicating a training or validation image", "lower"),
+          ("within_eval_pairs", "near-duplicate pairs within the evaluation set", "lower"),
+          ("within_eval_exact", "identical pairs within the evaluation set", "lower"),
+          ("excluded", "items excluded as leaked", "none"))),
+    *(_m(f"leakage.reference_sizes.{k}", f"{k} images in the model's record", "count", "none")
+      for k in ("train", "val")),
+)
+register(Check(
+    section="leakage", title="Leakage", order=60, labelled=False,
+    schema=fragment(__file__, "leakage"),
+    absent="the leakage check did not run",
+    metrics=_LEAKAGE_METRICS,
+    flags=_flags, flag_rank=10, findings=_findings, summary=_summary,
+    partial="leakage.html.jinja2", context=_context,
+    lead="An item the model was trained on inflates every number: such items are found by "
+         "content, not by name.",
+    extra={"text": {"leakage.status": "a status word", "leakage.mode": "a setting"}},
+))

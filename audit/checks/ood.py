@@ -11,6 +11,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from audit.core.metrics import format_metric, label_for
+from audit.core.metrics import metric as _m
+from audit.core.registry import Check, register
+from audit.core.results import fragment
+from audit.core.text import num, pct, share
+
 
 def msp_score(proba: np.ndarray) -> np.ndarray:
     """Maximum softmax probability, shape (n,)."""
@@ -172,3 +178,110 @@ def ood_report(
     counts = OODCounts(reject_threshold).add(item_scores(id_proba, id_logits, None, None),
                                              ood=False)
     return counts.add(item_scores(ood_proba, ood_logits, None, None), ood=True).result()
+
+
+# -- the verdict, the terminal and the report ---------------------------------------
+def _findings(results: dict, add) -> None:
+    ood = results["checks"].get("ood")
+    if not ood:
+        return
+    aurocs = {name: (ood.get(key) or {}).get("auroc") for key, name in (
+        ("msp", "max-softmax"), ("knn", "kNN"), ("mahalanobis", "Mahalanobis"))}
+    best = max((v for v in aurocs.values() if v is not None), default=None)
+    review = ood.get("review") or {}
+    add(f"Unknown materials ({ood['n_ood']} items): AUROC " + ", ".join(
+        f"{name} {v:.3g}" for name, v in aurocs.items() if v is not None)
+        + (f"; the OOD review rule ({review['score']}) sends "
+           f"{share(review.get('ood_sent_to_review'))} of them to review"
+           if review else "")
+        + f"; the confidence threshold alone {share(ood['caught_by_reject_threshold'])}.",
+        "ood", "good" if best is not None and best >= 0.9 else "warn")
+
+
+def _summary(results: dict) -> list[tuple[str, str]]:
+    ood = results["checks"].get("ood")
+    return [(label_for("ood.auroc"), format_metric("ood.auroc", ood.get("auroc")))] if ood \
+        else []
+
+
+#: The OOD scores, as the report names them.
+_OOD_SCORES = (("msp", "max softmax probability"), ("energy", "energy (logsumexp of the logits)"),
+               ("mahalanobis", "Mahalanobis distance on the penultimate features"),
+               ("knn", "k-th nearest neighbour on the penultimate features"))
+
+
+def _context(results: dict, asset) -> dict | None:
+    """The OOD table (every score the audit computed, or why one was not run) and the
+    OOD review rule."""
+    ood = results["checks"].get("ood")
+    if not ood:
+        return None
+    features = ood.get("features") or {}
+    rows = []
+    for key, name in _OOD_SCORES:
+        entry = ood.get(key)
+        if entry and entry.get("auroc") is not None:
+            rows.append({"name": name, "auroc": num(entry["auroc"]),
+                         "fpr": pct(entry["fpr_at_95_tpr"]), "note": ""})
+        elif key in ("mahalanobis", "knn"):
+            rows.append({"name": name, "auroc": "not run", "fpr": "",
+                         "note": features.get("reason") or "not computed by this audit"})
+    review = ood.get("review")
+    return {"n": ood["n_ood"], "rows": rows, "caught": pct(ood["caught_by_reject_threshold"]),
+            "features": features,
+            "review": None if not review else {
+                "score": dict(_OOD_SCORES).get(review["score"], review["score"]),
+                "threshold": num(review["threshold"]), "coverage": pct(review["coverage"]),
+                "id": pct(review["id_sent_to_review"]),
+                "ood": pct(review["ood_sent_to_review"])}}
+
+
+
+# -- declaration (audit.core.registry) --------------------------------------------------
+_OOD_METRICS = (
+    _m("ood.auroc", "OOD AUROC (max-softmax)", "ratio", compare=True),
+    *(_m(f"ood.{s}.auroc", f"OOD AUROC ({s})", "ratio", compare=s in ("mahalanobis", "knn"))
+      for s in ("msp", "energy", "mahalanobis", "knn")),
+    *(_m(f"ood.{s}.fpr_at_95_tpr", f"OOD FPR at 95 % TPR ({s})", direction="lower")
+      for s in ("msp", "energy", "mahalanobis", "knn")),
+    _m("ood.caught_by_reject_threshold", "OOD items sent to review", compare=True),
+    _m("ood.review.ood_sent_to_review", "OOD items sent to review by the OOD rule",
+       compare=True),
+    _m("ood.review.id_sent_to_review", "in-distribution items sent to review by the OOD rule",
+       direction="lower"),
+    _m("ood.review.threshold", "OOD rule threshold (its score's units)", "1", "none"),
+    _m("ood.review.coverage", "OOD rule's target calibration coverage", "fraction", "none"),
+    _m("ood.reject_threshold", "review threshold (OOD)", "fraction", "none"),
+    _m("ood.n_ood", "OOD items", "count", "none"),
+    _m("ood.n_id", "in-distribution items (OOD check)", "count", "none"),
+)
+
+
+class _OODStream:
+    """Score histograms of every audited item (the in-distribution side) and of the OOD
+    folder's items."""
+
+    def __init__(self, plan) -> None:
+        self.counts = OODCounts(plan.calibration["reject_threshold"], plan.features,
+                                plan.ood_rule)
+
+    def add(self, b) -> None:
+        self.counts.add(b.scores, ood=False)
+
+    def add_ood(self, b) -> None:
+        self.counts.add(b.scores, ood=True)
+
+    def merge(self, other: _OODStream) -> None:
+        self.counts.merge(other.counts)
+
+
+register(Check(
+    section="ood", title="Out-of-distribution", order=40, labelled=False,
+    schema=fragment(__file__, "ood"), required=True,
+    absent="no --ood folder was given",
+    metrics=_OOD_METRICS,
+    findings=_findings, summary=_summary, partial="ood.html.jinja2", context=_context,
+    lead="Items of materials the model never saw should go to review, not into a bale.",
+    stream=_OODStream,
+    compute=lambda part, ctx: part.counts.result() if part.counts.msp.ood.n else None,
+))

@@ -10,6 +10,11 @@ from __future__ import annotations
 import numpy as np
 
 from audit.checks._validation import check_predictions
+from audit.core.metrics import format_metric, label_for
+from audit.core.metrics import metric as _m
+from audit.core.registry import Check, register
+from audit.core.results import fragment
+from audit.core.text import flag, interval, pct, share
 
 
 def confusion_matrices(y_true: np.ndarray, y_pred: np.ndarray, n_classes: int,
@@ -201,3 +206,141 @@ def performance_from_confusion(acc, classes: list[str], level: float = 0.95) -> 
         "row_normalised": [[_num(v) for v in row] for row in normalised],
     }
     return report
+
+
+# -- the verdict, the terminal and the report ---------------------------------------
+#: An accuracy interval wider than this (hi - lo) marks the evaluation split as small.
+WIDE_INTERVAL = 0.10
+
+
+def _flags(results: dict) -> list[dict]:
+    """A label-free audit said plainly, and a small evaluation split."""
+    perf = results["checks"]["performance"]
+    if perf is None:
+        ev = results["data"]["eval"]
+        return [flag("label_free", "performance",
+                     f"label-free audit of {ev['n_unlabelled_eval']} items without labels: "
+                     "accuracy, fairness, robustness and calibration were not checked "
+                     "(their gate rules are skipped); only drift and OOD checks ran")]
+    ci = (perf.get("ci") or {}).get("accuracy")
+    if ci and None not in ci and ci[1] - ci[0] > WIDE_INTERVAL:
+        return [flag("small_split", "performance",
+                     f"small evaluation split: accuracy {share(perf['accuracy'])} has a 95 % "
+                     f"interval of {share(ci[0])} to {share(ci[1])} (n = {perf['n_items']})")]
+    return []
+
+
+def _findings(results: dict, add) -> None:
+    if results["checks"]["performance"] is None:
+        add("Label-free audit: no item has a label, so accuracy, fairness, robustness and "
+            "calibration were not measured; only drift and out-of-distribution checks ran.",
+            "performance", "warn")
+
+
+def _summary(results: dict) -> list[tuple[str, str]]:
+    perf = results["checks"]["performance"]
+    if perf is None:
+        return [("label-free audit", f"{results['data']['eval']['n_unlabelled_eval']} items "
+                                     "without labels: drift and OOD checks only")]
+    ci = perf["ci"].get("accuracy") or [None, None]
+    fmt = format_metric
+    return [(label_for("performance.n_items"), fmt("performance.n_items", perf["n_items"])),
+            (label_for("performance.accuracy"),
+             f"{fmt('performance.accuracy', perf['accuracy'])} (95 % CI "
+             f"{fmt('performance.accuracy', ci[0])} - {fmt('performance.accuracy', ci[1])})"),
+            *((label_for(f"performance.{k}"), fmt(f"performance.{k}", perf[k]))
+              for k in ("balanced_accuracy", "macro_f1"))]
+
+
+def _lead(results: dict) -> str:
+    c = results["checks"]
+    perf, fair = c["performance"] or {}, c["fairness"] or {}
+    acc = perf.get("accuracy")
+    worst = fair.get("worst_class")
+    wrec = (c["per_class"].get(worst) or {}).get("recall") if worst else None
+    return ((f"Of every 100 items on the belt, about {round(100 * acc)} go to the right "
+             "stream" if acc is not None else "No accuracy could be computed"
+             + (" without labels" if c["performance"] is None else ""))
+            + (f"; for {worst}, the weakest class, about {round(100 * (1 - wrec))} in 100 end "
+               "up in another stream and contaminate its bale." if wrec is not None else "."))
+
+
+def _context(results: dict, asset) -> dict | None:
+    from reports import charts
+
+    c = results["checks"]
+    perf = c["performance"]
+    if perf is None:
+        return None
+    headline = [{"name": label_for(f"performance.{k}"), "value": pct(perf[k]),
+                 "ci": interval(perf["ci"].get(k))}
+                for k in ("accuracy", "balanced_accuracy", "macro_f1", "top2_accuracy")]
+    if perf.get("train_val_gap") is not None:
+        headline.append({"name": "train - validation gap (training history)",
+                         "value": pct(perf["train_val_gap"]), "ci": ""})
+    per_class = [
+        {"name": name, "support": r["support"], "precision": pct(r["precision"]),
+         "recall": pct(r["recall"]), "recall_ci": interval(r.get("recall_ci")),
+         "f1": pct(r["f1"]), "fnr": pct(r["false_negative_rate"]),
+         "fpr": pct(r["false_positive_rate"])}
+        for name, r in c["per_class"].items()]
+    return {"headline": headline, "per_class": per_class,
+            "charts": {"cm_counts": charts.confusion(perf["confusion_matrix"], normalised=False),
+                       "cm_norm": charts.confusion(perf["confusion_matrix"], normalised=True)}}
+
+
+# -- declaration (audit.core.registry) --------------------------------------------------
+_PERFORMANCE_METRICS = (
+    _m("performance.accuracy", "accuracy", compare=True),
+    _m("performance.balanced_accuracy", "balanced accuracy", compare=True),
+    _m("performance.macro_f1", "macro-F1", compare=True),
+    _m("performance.top2_accuracy", "top-2 accuracy", compare=True),
+    _m("performance.train_val_gap", "train - validation accuracy gap", direction="lower",
+       compare=True),
+    _m("performance.train_accuracy_history", "last-epoch train accuracy (members: mean)",
+       direction="none"),
+    _m("performance.val_accuracy_history", "last-epoch validation accuracy (members: mean)",
+       direction="none"),
+    _m("performance.n_items", "items evaluated", "count", "none"),
+    _m("performance.n_resamples", "bootstrap resamples", "count", "none"),
+    _m("performance.ci_level", "interval level", "fraction", "none"),
+    *(_m(f"{root}.<class>.{k}", f"{k.replace('_', ' ')} of <class>", u, d, root == "per_class"
+         and k in ("recall", "precision", "f1"))
+      for root in ("per_class", "performance.per_class")
+      for k, u, d in (("recall", "fraction", "higher"), ("precision", "fraction", "higher"),
+                      ("f1", "fraction", "higher"), ("false_negative_rate", "fraction", "lower"),
+                      ("false_positive_rate", "fraction", "lower"),
+                      ("support", "count", "none"))),
+)
+
+
+class _PerformanceStream:
+    """Confusion counts of the labelled items with their Poisson-bootstrap resamples."""
+
+    def __init__(self, plan) -> None:
+        from audit.core.accumulators import Confusion
+
+        self.confusion = Confusion(len(plan.classes), plan.n_resamples, plan.seed)
+
+    def add(self, b) -> None:
+        self.confusion.add(b.y, b.pred, b.keys, top_k_hits(b.y, b.proba, min(2, b.proba.shape[1])))
+
+    def merge(self, other: _PerformanceStream) -> None:
+        self.confusion.merge(other.confusion)
+
+
+register(Check(
+    section="performance", title="Performance", order=10,
+    schema=fragment(__file__, "performance"), required=True,
+    metrics=_PERFORMANCE_METRICS,
+    flags=_flags, flag_rank=20, findings=_findings, summary=_summary,
+    partial="performance.html.jinja2", context=_context, lead=_lead,
+    stream=_PerformanceStream,
+    compute=lambda part, ctx: performance_from_confusion(part.confusion, ctx.classes),
+))
+register(Check(
+    section="per_class", title="", order=11,
+    schema=fragment(__file__, "per_class"), required=True,
+    # The per-class breakdown, computed once with the performance check (Fairlearn's way).
+    compute=lambda part, ctx: ctx.done["performance"]["per_class"],
+))

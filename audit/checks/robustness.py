@@ -11,6 +11,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from audit.core.metrics import format_metric, label_for
+from audit.core.metrics import metric as _m
+from audit.core.registry import Check, register
+from audit.core.results import fragment
+from audit.core.text import flag, gate_limit, num, pct, share
+
 
 class CorruptionCounts:
     """Mergeable counts of the robustness check: the clean confusion matrix and, per
@@ -158,3 +164,183 @@ def robustness_from_counts(counts: CorruptionCounts, classes: list[str],
     report["relative_mce"] = float(np.mean(rces)) if rces else None
     report["baseline_used"] = baseline is not None
     return report
+
+
+# -- the verdict, the terminal and the report ---------------------------------------
+#: A corruption severity collapses when one class takes at least this share of
+#: predictions while being at most half as common among the true labels.
+COLLAPSE_SHARE = 0.5
+
+
+def _flags(results: dict) -> list[dict]:
+    """One flag per corruption at its lowest collapsing severity."""
+    rob = results["checks"].get("robustness") or {}
+    eval_counts = (results["checks"].get("fairness") or {}).get("eval_class_counts") or {}
+    total = sum(eval_counts.values()) or 1
+    out = []
+    for name in rob.get("corruption_names", []):
+        entry = rob.get(name) or {}
+        levels = sorted((k for k in entry if k.startswith("severity_")),
+                        key=lambda k: int(k.split("_")[1]))
+        for key in levels:
+            sev = entry[key]
+            top, top_share = sev.get("top_predicted_class"), sev.get("top_predicted_share")
+            if top is None or top_share is None:
+                continue
+            truth = eval_counts.get(top, 0) / total
+            if top_share >= COLLAPSE_SHARE and truth <= top_share / 2:
+                out.append(flag("prediction_collapse", "robustness",
+                                 f"prediction collapse under {name} severity "
+                                 f"{key.split('_')[1]}: {share(top_share)} of items are predicted "
+                                 f"{top} (true share {share(truth)})"))
+                break
+    return out
+
+
+def robustness_floor(results: dict) -> float | None:
+    """The gate's accuracy floor under corruption: its rule on the mean corruption
+    accuracy (a rule on one corruption and severity is not a floor for the others)."""
+    return gate_limit(results, "robustness.mean_corruption_accuracy")
+
+
+def _falls_below(rob: dict, floor: float) -> list[tuple[str, int, float]]:
+    """(corruption, first severity with accuracy under ``floor``, that accuracy)."""
+    out = []
+    for name in rob.get("corruption_names") or []:
+        for s in rob["severities"]:
+            acc = rob[name][f"severity_{s}"]["accuracy"]
+            if acc is not None and acc < floor:
+                out.append((name, s, acc))
+                break
+    return out
+
+
+def _findings(results: dict, add) -> None:
+    """Where accuracy falls below the gate's corruption floor, and prediction collapse."""
+    rob = results["checks"]["robustness"]
+    if rob is None:
+        return
+    if rob.get("corruption_names"):
+        rfloor = robustness_floor(results)
+        if rfloor is not None:
+            drops = _falls_below(rob, rfloor)
+            if drops:
+                add("Accuracy falls below the gate's corruption floor of " + share(rfloor)
+                    + " under " + "; ".join(
+                    f"{n.replace('_', ' ')} from severity {s} ({share(a)})"
+                    for n, s, a in drops) + ".", "robustness", "warn")
+            else:
+                add(f"Accuracy stays at or above the gate's corruption floor of "
+                    f"{share(rfloor)} under every audited corruption and severity.",
+                    "robustness", "good")
+    collapse = [f for f in results.get("flags") or [] if f.get("code") == "prediction_collapse"]
+    if collapse:
+        more = f" (and {len(collapse) - 2} more)" if len(collapse) > 2 else ""
+        add("Prediction collapse: " + "; ".join(f["message"].split(": ", 1)[-1]
+                                                 for f in collapse[:2]) + more + ".",
+            "robustness", "warn")
+
+
+def _summary(results: dict) -> list[tuple[str, str]]:
+    rob = results["checks"]["robustness"]
+    if rob is None:
+        return []
+    return [(label_for("robustness.mean_corruption_accuracy"),
+             format_metric("robustness.mean_corruption_accuracy",
+                           rob.get("mean_corruption_accuracy")))]
+
+
+def _context(results: dict, asset) -> dict | None:
+    from reports import charts
+
+    c = results["checks"]
+    rob = c["robustness"]
+    if rob is None:
+        return None
+    classes = results["model"]["classes"]
+    rows = []
+    for name in rob["corruption_names"]:
+        e = rob[name]
+        rows.append({
+            "name": name.replace("_", " "), "parameter": rob["parameters"][name]["parameter"],
+            "param_values": ", ".join(str(v) for v in rob["parameters"][name]["values"]),
+            "accuracies": [pct(e[f"severity_{s}"]["accuracy"]) for s in rob["severities"]],
+            "flip": pct(sum(e[f"severity_{s}"]["flip_rate"] for s in rob["severities"])
+                        / len(rob["severities"])),
+            "mean": pct(e["mean_accuracy"]), "worst": f"{e['worst_class']} "
+                                                     f"({pct(e['worst_class_mean_accuracy'])})",
+            "ce": num(e.get("ce")), "rce": num(e.get("relative_ce")),
+        })
+    grid = (results.get("assets") or {}).get("corruption_grid") or {}
+    grid_rows = [{"name": name, "images": [asset(f) for f in files]}
+                 for name, files in (grid.get("corruptions") or {}).items()]
+    total = sum(r["support"] for r in c["per_class"].values()) or 1
+    true_share = {k: r["support"] / total for k, r in c["per_class"].items()}
+    some = bool(rob["corruption_names"])
+    return {"rows": rows, "severities": rob["severities"],
+            "clean_accuracy": pct(rob["clean_accuracy"]),
+            "grid": {"clean": asset(grid["clean"]) if grid else None, "rows": grid_rows},
+            "charts": {
+                "severity": charts.severity_curves(rob, robustness_floor(results))
+                if some else None,
+                "shares": charts.prediction_shares(rob, classes, true_share) if some else None,
+                "class_corruption": charts.class_corruption_heatmap(rob, classes)
+                if some else None}}
+
+
+# -- declaration (audit.core.registry) --------------------------------------------------
+_ROBUSTNESS_METRICS = (
+    _m("robustness.clean_accuracy", "clean accuracy"),
+    _m("robustness.mean_corruption_accuracy", "mean corruption accuracy", compare=True),
+    _m("robustness.mce", "mean corruption error (vs baseline)", "ratio", "lower", True),
+    _m("robustness.relative_mce", "relative mean corruption error", "ratio", "lower", True),
+    _m("robustness.<corruption>.mean_accuracy", "<corruption> mean accuracy", compare=True),
+    _m("robustness.<corruption>.worst_class_mean_accuracy",
+       "<corruption> worst-class mean accuracy"),
+    _m("robustness.<corruption>.per_class_mean_accuracy.<class>",
+       "<corruption> mean accuracy of <class>"),
+    _m("robustness.<corruption>.ce", "<corruption> corruption error", "ratio", "lower"),
+    _m("robustness.<corruption>.relative_ce", "<corruption> relative CE", "ratio", "lower"),
+    _m("robustness.<corruption>.severity_<s>.accuracy", "<corruption> sev. <s> accuracy"),
+    _m("robustness.<corruption>.severity_<s>.error", "<corruption> sev. <s> error",
+       direction="lower"),
+    _m("robustness.<corruption>.severity_<s>.flip_rate", "<corruption> sev. <s> flip rate",
+       direction="lower"),
+    _m("robustness.<corruption>.severity_<s>.per_class_accuracy.<class>",
+       "<corruption> sev. <s> accuracy of <class>"),
+    _m("robustness.<corruption>.severity_<s>.predicted_share.<class>",
+       "<corruption> sev. <s> share predicted <class>", direction="none"),
+    _m("robustness.<corruption>.severity_<s>.top_predicted_share",
+       "<corruption> sev. <s> share of the most predicted class", direction="lower"),
+)
+
+
+class _RobustnessStream:
+    """Predictions of the labelled items under every corruption and severity."""
+
+    def __init__(self, plan) -> None:
+        self.counts = CorruptionCounts(len(plan.classes), plan.corruptions, plan.severities)
+
+    def add(self, b) -> None:
+        self.counts.add(b.y, b.pred, b.corrupted)
+
+    def merge(self, other: _RobustnessStream) -> None:
+        self.counts.merge(other.counts)
+
+
+register(Check(
+    section="robustness", title="Robustness", order=20,
+    schema=fragment(__file__, "robustness"), required=True,
+    metrics=_ROBUSTNESS_METRICS,
+    flags=_flags, flag_rank=60, findings=_findings, summary=_summary,
+    partial="robustness.html.jinja2", context=_context,
+    lead="Dust, motion blur, glare and occluding items are daily conditions at a sorting "
+         "cell: these are the accuracies under each, from mild (1) to severe (5), and what "
+         "the model predicts when it is unsure.",
+    stream=_RobustnessStream,
+    compute=lambda part, ctx: robustness_from_counts(part.counts, ctx.classes,
+                                                     ctx.baseline),
+    extra={"text": {"robustness.<corruption>.worst_class": "a class name",
+                    "robustness.<corruption>.severity_<s>.top_predicted_class":
+                        "a class name"}},
+))

@@ -14,6 +14,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from audit.core.metrics import metric as _m
+from audit.core.registry import Check, register
+from audit.core.text import pct, share
+
 
 def target_layer(model):
     """The last layer with a 4-D output (n, h, w, c): Grad-CAM's layer, or None."""
@@ -83,3 +87,50 @@ def overlay(image: np.ndarray, cam: np.ndarray, alpha: float = 0.45) -> np.ndarr
     colours = matplotlib.colormaps["jet"](cam)[..., :3] * 255
     return np.clip((1 - alpha) * np.asarray(image, np.float32) + alpha * colours, 0, 255
                    ).astype(np.uint8)
+
+
+# -- the verdict, the terminal and the report ---------------------------------------
+def _findings(results: dict, add) -> None:
+    sal = results["checks"].get("saliency")
+    if not sal or sal.get("background_share") is None:
+        return
+    worst_cls = max(((k, v["background_share"]) for k, v in sal["per_class"].items()
+                     if v["background_share"] is not None), key=lambda kv: kv[1], default=None)
+    add(f"Grad-CAM: {share(sal['background_share'])} of the model's attention falls on the "
+        f"background over the {sal['n_items']} items shown"
+        + (f" ({worst_cls[0]}: {share(worst_cls[1])})" if worst_cls else "") + ".",
+        "saliency", "warn" if sal["background_share"] > 0.5 else "good")
+
+
+def _context(results: dict, asset) -> dict | None:
+    """Grad-CAM overlays and the background share per class."""
+    sal = results["checks"].get("saliency")
+    if not sal:
+        return None
+    return {"layer": sal["layer"], "mask": sal["object_mask"], "overall": pct(
+        sal["background_share"]),
+        "rows": [{"cls": c, "n": v["n"], "share": pct(v["background_share"])}
+                 for c, v in sal["per_class"].items()],
+        "items": [{"src": asset(i["file"]), "path": i["item_id"], "true": i["true"],
+                   "pred": i["pred"], "kind": i["kind"], "share": pct(i["background_share"])}
+                  for i in sal["items"]]}
+
+
+
+# -- declaration (audit.core.registry) --------------------------------------------------
+_SALIENCY_METRICS = (
+    _m("saliency.background_share", "Grad-CAM mass on the background (items shown)",
+       direction="lower", compare=True),
+    _m("saliency.per_class.<class>.background_share",
+       "Grad-CAM mass on the background, <class>", direction="lower"),
+    _m("saliency.per_class.<class>.n", "items with Grad-CAM, <class>", "count", "none"),
+    _m("saliency.n_items", "items with Grad-CAM", "count", "none"),
+)
+register(Check(
+    section="saliency", title="Grad-CAM", order=90,
+    absent="Grad-CAM did not run (a .tflite model, or no convolutional layer)",
+    metrics=_SALIENCY_METRICS,
+    findings=_findings, hidden_when_absent=True, partial="saliency.html.jinja2", context=_context,
+    lead="A model that sorts by the board an item lies on, not by the item, fails the day "
+         "the board changes: this is where it looks.",
+))

@@ -11,6 +11,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from audit.core.metrics import metric as _m
+from audit.core.registry import Check, register
+from audit.core.results import fragment
+
 PROPERTIES = {
     "brightness": "mean grey level, 0-255",
     "contrast": "standard deviation of the grey level, 0-255",
@@ -184,3 +188,36 @@ def slices_from_counts(counts: SliceCounts, *, n_bins: int = 4, alpha: float = 0
         "weak_slices": [s for s in slices if s["weak"]],
         "n_weak": sum(s["weak"] for s in slices),
     }
+
+
+# -- declaration (audit.core.registry) --------------------------------------------------
+_SLICES_METRICS = (
+    _m("slices.overall_accuracy", "accuracy (slices)"),
+    _m("slices.n_bins", "bins per property", "count", "none"),
+    _m("slices.alpha", "significance level", "fraction", "none"),
+    _m("slices.n_weak", "weak slices", "count", "lower", True),
+)
+
+
+class _SliceStream:
+    """Image properties of the labelled items and whether each was right."""
+
+    def __init__(self, plan) -> None:
+        self.counts = SliceCounts()
+
+    def add(self, b) -> None:
+        self.counts.add(b.properties, b.pred == b.y)
+
+    def merge(self, other: _SliceStream) -> None:
+        self.counts.merge(other.counts)
+
+
+register(Check(
+    section="slices", title="", order=13,
+    schema=fragment(__file__, "slices"), required=True,
+    metrics=_SLICES_METRICS,
+    stream=_SliceStream,
+    compute=lambda part, ctx: slices_from_counts(part.counts,
+                                                 n_bins=int(ctx.config.fairness.slice_bins),
+                                                 alpha=float(ctx.config.fairness.alpha)),
+))

@@ -1,8 +1,9 @@
 """The catalogue of metrics results.json can hold: label, unit, direction.
 
-One table, read by the gate (a rule's metric is checked against it before any
-value is read), by ``audit compare`` (which way is better; timings apart) and
-by the terminal and report tables (values in their unit).
+One table (:func:`catalogue`: the arm simulation's entries below and every check's own,
+declared in its module through :mod:`audit.core.registry`), read by the gate (a rule's
+metric is checked against it before any value is read), by ``audit compare`` (which way
+is better; timings apart) and by the terminal and report tables (values in their unit).
 
 Patterns are dotted paths whose segments may hold placeholders: ``<class>``
 (any class name), ``<corruption>`` (a corruption name), ``<s>`` (a severity,
@@ -18,6 +19,7 @@ apart by compare and never called better or worse.
 from __future__ import annotations
 
 import difflib
+import functools
 import math
 import re
 from dataclasses import dataclass
@@ -35,204 +37,17 @@ class Metric:
     kind: str = "metric"  # metric | timing
 
 
-def _m(pattern, label, unit="fraction", direction="higher", compare=False, kind="metric"):
+def metric(pattern, label, unit="fraction", direction="higher", compare=False,
+           kind="metric") -> Metric:
+    """One catalogue entry (checks declare theirs with this)."""
     return Metric(pattern, label, unit, direction, compare, kind)
 
 
-CATALOGUE: tuple[Metric, ...] = (
-    # performance
-    _m("performance.accuracy", "accuracy", compare=True),
-    _m("performance.balanced_accuracy", "balanced accuracy", compare=True),
-    _m("performance.macro_f1", "macro-F1", compare=True),
-    _m("performance.top2_accuracy", "top-2 accuracy", compare=True),
-    _m("performance.train_val_gap", "train - validation accuracy gap", direction="lower",
-       compare=True),
-    _m("performance.train_accuracy_history", "last-epoch train accuracy (members: mean)",
-       direction="none"),
-    _m("performance.val_accuracy_history", "last-epoch validation accuracy (members: mean)",
-       direction="none"),
-    _m("performance.n_items", "items evaluated", "count", "none"),
-    _m("performance.n_resamples", "bootstrap resamples", "count", "none"),
-    _m("performance.ci_level", "interval level", "fraction", "none"),
-    *(_m(f"{root}.<class>.{k}", f"{k.replace('_', ' ')} of <class>", u, d, root == "per_class"
-         and k in ("recall", "precision", "f1"))
-      for root in ("per_class", "performance.per_class")
-      for k, u, d in (("recall", "fraction", "higher"), ("precision", "fraction", "higher"),
-                      ("f1", "fraction", "higher"), ("false_negative_rate", "fraction", "lower"),
-                      ("false_positive_rate", "fraction", "lower"),
-                      ("support", "count", "none"))),
-    # fairness
-    *(_m(f"fairness.{k}_difference", f"{k} difference (max - min)", direction="lower",
-         compare=True) for k in ("recall", "precision", "f1")),
-    *(_m(f"fairness.{k}_ratio", f"{k} ratio (min / max)", "ratio", compare=True)
-      for k in ("recall", "precision", "f1")),
-    *(_m(f"fairness.worst_{k}", f"worst-class {k}", compare=k == "recall")
-      for k in ("recall", "precision", "f1")),
-    _m("fairness.false_negative_rate.<class>", "false negative rate of <class>",
-       direction="lower"),
-    _m("fairness.false_positive_rate.<class>", "false positive rate of <class>",
-       direction="lower"),
-    _m("fairness.eval_class_counts.<class>", "evaluation items of <class>", "count", "none"),
-    _m("fairness.train_class_counts.<class>", "training items of <class>", "count", "none"),
-    _m("fairness.eval_imbalance_ratio", "evaluation class imbalance (max / min)", "ratio",
-       "none"),
-    _m("fairness.train_imbalance_ratio", "training class imbalance (max / min)", "ratio",
-       "none"),
-    # slices
-    _m("slices.overall_accuracy", "accuracy (slices)"),
-    _m("slices.n_bins", "bins per property", "count", "none"),
-    _m("slices.alpha", "significance level", "fraction", "none"),
-    _m("slices.n_weak", "weak slices", "count", "lower", True),
-    # robustness
-    _m("robustness.clean_accuracy", "clean accuracy"),
-    _m("robustness.mean_corruption_accuracy", "mean corruption accuracy", compare=True),
-    _m("robustness.mce", "mean corruption error (vs baseline)", "ratio", "lower", True),
-    _m("robustness.relative_mce", "relative mean corruption error", "ratio", "lower", True),
-    _m("robustness.<corruption>.mean_accuracy", "<corruption> mean accuracy", compare=True),
-    _m("robustness.<corruption>.worst_class_mean_accuracy",
-       "<corruption> worst-class mean accuracy"),
-    _m("robustness.<corruption>.per_class_mean_accuracy.<class>",
-       "<corruption> mean accuracy of <class>"),
-    _m("robustness.<corruption>.ce", "<corruption> corruption error", "ratio", "lower"),
-    _m("robustness.<corruption>.relative_ce", "<corruption> relative CE", "ratio", "lower"),
-    _m("robustness.<corruption>.severity_<s>.accuracy", "<corruption> sev. <s> accuracy"),
-    _m("robustness.<corruption>.severity_<s>.error", "<corruption> sev. <s> error",
-       direction="lower"),
-    _m("robustness.<corruption>.severity_<s>.flip_rate", "<corruption> sev. <s> flip rate",
-       direction="lower"),
-    _m("robustness.<corruption>.severity_<s>.per_class_accuracy.<class>",
-       "<corruption> sev. <s> accuracy of <class>"),
-    _m("robustness.<corruption>.severity_<s>.predicted_share.<class>",
-       "<corruption> sev. <s> share predicted <class>", direction="none"),
-    _m("robustness.<corruption>.severity_<s>.top_predicted_share",
-       "<corruption> sev. <s> share of the most predicted class", direction="lower"),
-    # calibration
-    _m("calibration.ece", "ECE before scaling", direction="lower", compare=True),
-    _m("calibration.ece_after", "ECE after temperature scaling", direction="lower",
-       compare=True),
-    *(_m(f"calibration.{when}.{k}", f"{k.replace('_', ' ')} ({when} scaling)", u, "lower")
-      for when in ("before", "after")
-      for k, u in (("ece", "fraction"), ("mce", "fraction"), ("classwise_ece", "fraction"),
-                   ("brier", "1"), ("nll", "1"))),
-    _m("calibration.calibration_split_ece.raw", "ECE on the calibration split, raw",
-       direction="lower"),
-    _m("calibration.calibration_split_ece.calibrated",
-       "ECE on the calibration split, scaled", direction="lower"),
-    _m("calibration.temperature", "temperature", "1", "none", True),
-    _m("calibration.review_temperature", "temperature of the review confidence", "1", "none"),
-    _m("calibration.reject_threshold", "review threshold (confidence)", "fraction", "none",
-       True),
-    _m("calibration.reject_target_accuracy", "target accuracy of accepted items",
-       direction="none"),
-    _m("calibration.coverage_at_threshold", "share sorted automatically", compare=True),
-    _m("calibration.accuracy_at_threshold", "accuracy of automatically sorted items",
-       compare=True),
-    _m("calibration.n_review_at_threshold", "items sent to manual review", "count", "none"),
-    _m("calibration.risk_coverage.aurc", "area under the risk-coverage curve",
-       direction="lower", compare=True),
-    _m("calibration.n_bins", "calibration bins", "count", "none"),
-    _m("calibration.n_calibration", "calibration items", "count", "none"),
-    _m("calibration.min_calibration_items", "minimum calibration items", "count", "none"),
-    # out-of-distribution
-    _m("ood.auroc", "OOD AUROC (max-softmax)", "ratio", compare=True),
-    *(_m(f"ood.{s}.auroc", f"OOD AUROC ({s})", "ratio", compare=s in ("mahalanobis", "knn"))
-      for s in ("msp", "energy", "mahalanobis", "knn")),
-    *(_m(f"ood.{s}.fpr_at_95_tpr", f"OOD FPR at 95 % TPR ({s})", direction="lower")
-      for s in ("msp", "energy", "mahalanobis", "knn")),
-    _m("ood.caught_by_reject_threshold", "OOD items sent to review", compare=True),
-    _m("ood.review.ood_sent_to_review", "OOD items sent to review by the OOD rule",
-       compare=True),
-    _m("ood.review.id_sent_to_review", "in-distribution items sent to review by the OOD rule",
-       direction="lower"),
-    _m("ood.review.threshold", "OOD rule threshold (its score's units)", "1", "none"),
-    _m("ood.review.coverage", "OOD rule's target calibration coverage", "fraction", "none"),
-    _m("ood.reject_threshold", "review threshold (OOD)", "fraction", "none"),
-    _m("ood.n_ood", "OOD items", "count", "none"),
-    # saliency (Grad-CAM)
-    _m("saliency.background_share", "Grad-CAM mass on the background (items shown)",
-       direction="lower", compare=True),
-    _m("saliency.per_class.<class>.background_share",
-       "Grad-CAM mass on the background, <class>", direction="lower"),
-    _m("saliency.per_class.<class>.n", "items with Grad-CAM, <class>", "count", "none"),
-    _m("saliency.n_items", "items with Grad-CAM", "count", "none"),
-    # drift against a reference audit
-    _m("drift.embedding.p_value", "embedding drift p-value (MMD permutation test)", "1",
-       "higher", True),
-    _m("drift.embedding.mmd2", "embedding MMD squared", "1", "lower"),
-    _m("drift.domain_auroc", "domain classifier AUROC (reference vs audited)", "ratio",
-       "lower", True),
-    _m("drift.class_mix.p_value", "predicted class mix p-value (chi-square)", "1", "higher"),
-    _m("drift.unfamiliar.share", "audited items the OOD review rule sends to review",
-       "fraction", "lower"),
-    _m("drift.unfamiliar.expected", "share the OOD review rule sends on its fitting data",
-       "fraction", "none"),
-    _m("drift.unfamiliar.p_value", "p-value of the unfamiliar share (one-sided binomial)", "1",
-       "higher"),
-    _m("drift.unfamiliar.n", "audited items with an OOD review score", "count", "none"),
-    _m("drift.unfamiliar.threshold", "OOD review rule threshold", "1", "none"),
-    _m("drift.class_mix.chi2", "predicted class mix chi-square", "1", "lower"),
-    *(_m(f"drift.properties.{prop}.{k}", f"{prop.replace('_', ' ')} drift {label}", u, d)
-      for prop in ("brightness", "contrast", "sharpness", "object_area")
-      for k, label, u, d in (("ks", "KS statistic", "ratio", "lower"),
-                             ("p_value", "KS p-value", "1", "higher"),
-                             ("psi", "PSI", "1", "lower"))),
-    _m("drift.n_reference", "reference items (drift)", "count", "none"),
-    _m("drift.n_current", "audited items (drift)", "count", "none"),
-    _m("drift.alpha", "drift test level", "1", "none"),
-    _m("ood.n_id", "in-distribution items (OOD check)", "count", "none"),
-    # leakage
-    _m("leakage.max_distance", "near-duplicate threshold", "bits", "none"),
-    *(_m(f"leakage.counts.{k}", label, "count", d, k in ("exact_train", "near_items"))
-      for k, label, d in (
-          ("audited", "items checked for leakage", "none"),
-          ("eval", "evaluation items checked", "none"),
-          ("exact_train", "items identical to a training image", "lower"),
-          ("exact_train_eval", "evaluation items identical to a training image", "lower"),
-          ("exact_val", "evaluation items identical to a validation image", "lower"),
-          ("path_matches", "items with a training image's path", "lower"),
-          ("near_train", "near-duplicate pairs with training images", "lower"),
-          ("near_val", "near-duplicate pairs with validation images", "lower"),
-          ("near_items", "items near-duplicating a training or validation image", "lower"),
-          ("within_eval_pairs", "near-duplicate pairs within the evaluation set", "lower"),
-          ("within_eval_exact", "identical pairs within the evaluation set", "lower"),
-          ("excluded", "items excluded as leaked", "none"))),
-    *(_m(f"leakage.reference_sizes.{k}", f"{k} images in the model's record", "count", "none")
-      for k in ("train", "val")),
-    # deployed artifact vs its source (audit run --deployed)
-    _m("deployment.agreement", "deployed model agrees with the source", compare=True),
-    _m("deployment.n_flips", "items whose class flips when deployed", "count", "lower"),
-    _m("deployment.n_items", "items scored by both models", "count", "none"),
-    _m("deployment.accuracy_source", "accuracy of the source model"),
-    _m("deployment.accuracy_deployed", "accuracy of the deployed model", compare=True),
-    _m("deployment.accuracy_drop", "accuracy lost when deployed", direction="lower",
-       compare=True),
-    _m("deployment.ece_source", "ECE of the source model", direction="lower"),
-    _m("deployment.ece_deployed", "ECE of the deployed model", direction="lower"),
-    _m("deployment.ece_delta", "ECE added when deployed", direction="lower"),
-    _m("deployment.per_class.<class>.recall_source", "recall of <class>, source model"),
-    _m("deployment.per_class.<class>.recall_deployed", "recall of <class>, deployed model"),
-    _m("deployment.per_class.<class>.recall_drop", "recall of <class> lost when deployed",
-       direction="lower", compare=True),
-    _m("deployment.per_class.<class>.support", "items of <class>", "count", "none"),
-    # fairness across metadata groups (sites, cameras, ...)
-    _m("groups.<column>.<group>.accuracy", "accuracy of <column> <group>", compare=True),
-    _m("groups.<column>.<group>.macro_recall", "macro recall of <column> <group>"),
-    _m("groups.<column>.<group>.n", "items of <column> <group>", "count", "none"),
-    _m("groups.<column>.<group>.per_class.<class>.recall",
-       "recall of <class> at <column> <group>"),
-    _m("groups.<column>.<group>.per_class.<class>.n", "items of <class> at <column> <group>",
-       "count", "none"),
-    _m("groups.<column>.accuracy_difference", "<column> accuracy difference (max - min)",
-       direction="lower", compare=True),
-    _m("groups.<column>.accuracy_ratio", "<column> accuracy ratio (min / max)", "ratio",
-       compare=True),
-    _m("groups.<column>.worst_accuracy", "worst <column> accuracy", compare=True),
-    _m("groups.<column>.recall_ratio", "<column> worst recall ratio (min / max)", "ratio",
-       compare=True),
-    _m("groups.<column>.recall_difference", "<column> largest recall difference",
-       direction="lower"),
-    _m("groups.<column>.n_groups", "<column> groups", "count", "none"),
-    # arm simulation (its summary)
+_m = metric
+
+
+BASE: tuple[Metric, ...] = (
+    # arm simulation (its summary); each check declares its own (audit.checks)
     _m("sim.items", "items replayed", "count", "none"),
     _m("sim.energy_total_j", "energy, all picks", "J", "lower"),
     _m("sim.energy_per_pick_j", "energy per pick", "J", "lower", True),
@@ -257,37 +72,50 @@ CATALOGUE: tuple[Metric, ...] = (
     _m("sim.sim_time_s", "simulated time", "s", "none"),
     _m("sim.wall_s", "simulation wall time", "s", "none", True, "timing"),
     _m("sim.real_time_factor", "simulation speed (x real time)", "ratio", "none", True,
-       "timing"),
-)
+       "timing"),)
 
-#: Paths that hold text, not numbers (a rule on them is refused with this reason).
-TEXT_METRICS = {
-    "fairness.worst_class": "a class name",
-    "fairness.worst_class_recall": "a class name",
-    "fairness.worst_class_precision": "a class name",
-    "fairness.worst_class_f1": "a class name",
-    "robustness.<corruption>.worst_class": "a class name",
-    "robustness.<corruption>.severity_<s>.top_predicted_class": "a class name",
-    "leakage.status": "a status word",
-    "groups.<column>.worst_group": "a group name",
-    "groups.<column>.worst_recall_class": "a class name",
-    "leakage.mode": "a setting",
-}
+#: Paths of the arm's summary that hold text, not numbers (checks declare theirs).
+BASE_TEXT: dict[str, str] = {}
 
-#: Why a section can be absent (null) in a results.json.
 #: Why the checks that need labels are not run in a label-free audit.
 LABEL_FREE = ("label-free audit: the evaluation items have no labels (a manifest without a "
               "label column), so only drift and out-of-distribution checks run")
+SIM_ABSENT = "the arm simulation did not run (--no-sim, or it was skipped: see warnings)"
 
-SECTION_ABSENT = {
-    "ood": "no --ood folder was given",
-    "sim": "the arm simulation did not run (--no-sim, or it was skipped: see warnings)",
-    "leakage": "the leakage check did not run",
-    "deployment": "no --deployed model was given",
-    "drift": "no --reference audit was given",
-    "saliency": "Grad-CAM did not run (a .tflite model, or no convolutional layer)",
-    "groups": "no [fairness] groups were set (or the data has no metadata columns)",
-}
+
+def catalogue() -> tuple[Metric, ...]:
+    """Every entry: each registered check's, then the arm simulation's."""
+    from audit.core.registry import generation
+
+    return _catalogue(generation())
+
+
+@functools.lru_cache(maxsize=4)
+def _catalogue(generation: int) -> tuple[Metric, ...]:
+    from audit.core.registry import checks
+
+    return tuple(m for c in checks() for m in c.metrics) + BASE
+
+
+def text_metrics() -> dict[str, str]:
+    """Paths that hold text, not numbers (a rule on them is refused with this reason)."""
+    from audit.core.registry import checks
+
+    out = dict(BASE_TEXT)
+    for c in checks():
+        out.update(c.extra.get("text", {}))
+    return out
+
+
+def section_absent(section: str) -> str | None:
+    """Why a section can be absent (null) in a results.json, or None when it always runs."""
+    from audit.core.registry import get
+
+    if section == "sim":
+        return SIM_ABSENT
+    check = get(section)
+    return check.absent if check is not None and check.absent else None
+
 
 _PLACEHOLDER = re.compile(r"<(class|corruption|s|column|group)>")
 
@@ -334,7 +162,7 @@ def _matches(path: str, pattern: str, wildcard: bool = True) -> bool:
 
 def lookup(path: str) -> Metric | None:
     """The catalogue entry a concrete or wildcard path belongs to, or None."""
-    return next((m for m in CATALOGUE if _matches(path, m.pattern)), None)
+    return next((m for m in catalogue() if _matches(path, m.pattern)), None)
 
 
 def label_for(path: str) -> str:
@@ -365,18 +193,18 @@ def check_metric_path(path: str, where: str) -> Metric:
     metric = lookup(path)
     if metric is not None:
         return metric
-    text = next((why for p, why in TEXT_METRICS.items() if _matches(path, p)), None)
+    text = next((why for p, why in text_metrics().items() if _matches(path, p)), None)
     if text:
         raise ConfigError(f"{where}: metric {path!r} is {text}, not a number",
                           "gate a numeric metric (see `audit gate RESULTS --list-metrics`)")
-    inside = [display_name(m.pattern) for m in CATALOGUE
+    inside = [display_name(m.pattern) for m in catalogue()
               if any(_matches(path, ".".join(m.pattern.split(".")[:k]))
                      for k in range(1, m.pattern.count(".") + 1))]
     if inside:
         examples = ", ".join(sorted(set(inside))[:5])
         raise ConfigError(f"{where}: metric {path!r} names a whole section, not a number",
                           f"name one of its metrics, e.g. {examples}")
-    names = sorted({display_name(m.pattern) for m in CATALOGUE})
+    names = sorted({display_name(m.pattern) for m in catalogue()})
     close = difflib.get_close_matches(path, names, n=5, cutoff=0.5)
     hint = ("did you mean " + ", ".join(close)) if close else \
         "see `audit gate RESULTS --list-metrics`"
@@ -462,6 +290,6 @@ def type_problems(space: dict, limit: int = 1) -> list[str]:
         for k in keys:
             walk(node[k], rest, f"{where}.{k}" if where else str(k))
 
-    for metric in CATALOGUE:
+    for metric in catalogue():
         walk(space, metric.pattern.split("."), "")
     return problems

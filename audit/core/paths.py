@@ -10,9 +10,12 @@ GROUP_SUMMARY_KEYS = ("n_groups", "min_items", "min_cell_items", "accuracy_diffe
                       "recall_difference", "worst_recall_class", "too_small", "labels",
                       "n_too_small", "n_unlisted")
 
-#: Sections a metric path may start with; one that is null was not run.
-SECTIONS = ("performance", "per_class", "fairness", "slices", "robustness", "calibration",
-            "ood", "leakage", "deployment", "groups", "drift", "saliency", "sim")
+def sections() -> tuple[str, ...]:
+    """Sections a metric path may start with (every check's, and ``sim``); one that is
+    null was not run."""
+    from audit.core.registry import sections as check_sections
+
+    return (*check_sections(), "sim")
 
 
 def metric_namespace(results: dict) -> dict:
@@ -40,7 +43,7 @@ def metric_names(space: dict) -> list[str]:
         if section == "per_class" and isinstance(node, dict):
             for record in node.values():
                 walk(record, "per_class.*")
-        elif section in SECTIONS:
+        elif section in sections():
             walk(node, section)
     return sorted(names)
 

@@ -24,9 +24,29 @@ READABLE_MAJORS = ("1", "2")
 SCHEMA_PATH = Path(__file__).parent / "schema" / "results.schema.json"
 
 
-@lru_cache(maxsize=1)
 def schema() -> dict:
-    return json.loads(SCHEMA_PATH.read_text(encoding="utf-8"))
+    """results.json's JSON Schema: the base file with every registered check's fragment
+    under ``checks``."""
+    from audit.core.registry import generation
+
+    return _schema(generation())
+
+
+@lru_cache(maxsize=2)
+def _schema(generation: int) -> dict:
+    from audit.core.registry import checks
+
+    doc = json.loads(SCHEMA_PATH.read_text(encoding="utf-8"))
+    section = doc["properties"]["checks"]
+    section["required"] = [c.section for c in checks() if c.required]
+    section["properties"] = {c.section: c.schema for c in checks() if c.schema is not None}
+    return doc
+
+
+def fragment(module_file: str, section: str) -> dict:
+    """A check's schema fragment: ``schema/<section>.json`` beside its module."""
+    return json.loads((Path(module_file).parent / "schema" / f"{section}.json")
+                      .read_text(encoding="utf-8"))
 
 
 #: Longest text kept in results.json: a user's value (a manifest cell, a label, a path) is

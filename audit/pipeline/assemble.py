@@ -164,11 +164,6 @@ def _train_counts(meta: dict, classes: list[str]) -> dict[str, int] | None:
     return counts
 
 
-#: Checks that need labels: null in a label-free audit.
-LABELLED_SECTIONS = ("performance", "per_class", "fairness", "slices", "robustness",
-                     "calibration", "groups")
-
-
 def add_history(perf: dict, meta: dict) -> None:
     """The train/validation gap of the model's own training history, into ``perf``."""
     history = meta.get("history")
@@ -202,11 +197,11 @@ def finish(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict, *,
         from audit.core.results import load_results
 
         baseline = load_results(config.robustness.baseline)["checks"]["robustness"]
-    if prep.label_free:
-        # Null sections: the gate skips their rules with the reason (fails closed).
-        checks = {name: None for name in LABELLED_SECTIONS} | {"ood": acc.ood_result()}
-    else:
-        checks = acc.result(config, baseline, _train_counts(clf.meta, clf.classes))
+    # A label-free audit's labelled sections are null: the gate skips their rules with
+    # the reason (fails closed).
+    checks = acc.result(config, baseline, _train_counts(clf.meta, clf.classes),
+                        label_free=prep.label_free)
+    if not prep.label_free:
         add_history(checks["performance"], clf.meta)
         rob = checks["robustness"]
         rob["parameters"] = corr.describe(config.robustness.corruptions, clf.image_size)

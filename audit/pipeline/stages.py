@@ -9,6 +9,7 @@ Beam) can call the same functions in its workers and merge the same
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -16,7 +17,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from audit.config import Config
+    pass
 
 #: Worst misclassified evaluation items kept (with a thumbnail) for the report.
 N_WORST = 8
@@ -245,55 +246,75 @@ def score_batch(data, positions: np.ndarray, plan: Plan, engine, *, source: str,
     return scored
 
 
+class Batch:
+    """One scored batch as the checks' accumulators read it: its labelled items' classes,
+    predictions, keys, outputs, corruptions, properties and metadata (computed on first
+    use), and every item's prediction and OOD scores."""
+
+    def __init__(self, s: Scored, plan: Plan):
+        self.scored, self.plan = s, plan
+        self.mask = s.labels >= 0
+        self.pred_all = s.proba.argmax(axis=1)
+        m = self.mask
+        self.y, self.pred, self.keys = s.labels[m], self.pred_all[m], s.keys[m]
+        self.proba, self.logits = s.proba[m], s.logits[m]
+
+    @property
+    def any_labelled(self) -> bool:
+        return bool(self.mask.any())
+
+    @functools.cached_property
+    def scores(self) -> dict[str, np.ndarray]:
+        """Every item's OOD scores (:func:`ood_scores`)."""
+        return ood_scores(self.scored, self.plan)
+
+    @functools.cached_property
+    def corrupted(self) -> dict[str, np.ndarray]:
+        return {n: v[:, self.mask] for n, v in self.scored.corrupted.items()}
+
+    @functools.cached_property
+    def properties(self) -> dict[str, np.ndarray]:
+        return {p: v[self.mask] for p, v in self.scored.properties.items()}
+
+    def meta(self, column: str) -> list:
+        return [v for v, keep in zip(self.scored.meta[column], self.mask) if keep]
+
+
 class AuditAccumulator:
     """Every aggregate of the evaluation (and OOD) stream, mergeable.
 
-    ``add`` takes a :class:`Scored` evaluation batch, ``add_ood`` an OOD batch;
-    ``merge`` another accumulator of the same plan; :meth:`result` the checks.
-    Unlabelled items (a manifest row without a label) are counted by predicted
-    class only.
+    One part per registered check that streams (:mod:`audit.core.registry`), plus what
+    the pipeline itself keeps: the worst errors' thumbnails and the counts of unlabelled
+    items by predicted class. ``add`` takes a :class:`Scored` evaluation batch,
+    ``add_ood`` an OOD batch; ``merge`` another accumulator of the same plan;
+    :meth:`result` the checks.
     """
 
     def __init__(self, plan: Plan):
-        from audit.checks.calibration import EvalCalibration
-        from audit.checks.groups import GroupCounts
-        from audit.checks.ood import OODCounts
-        from audit.checks.robustness import CorruptionCounts
-        from audit.checks.slices import SliceCounts
-        from audit.core.accumulators import Confusion, TopK
+        from audit.core.accumulators import TopK
+        from audit.core.registry import checks
 
-        k = len(plan.classes)
         self.plan = plan
-        self.performance = Confusion(k, plan.n_resamples, plan.seed)
-        self.calibration = EvalCalibration(plan.calibration, k)
-        self.robustness = CorruptionCounts(k, plan.corruptions, plan.severities)
-        self.slices = SliceCounts()
-        self.groups = GroupCounts(plan.group_columns, k, plan.n_resamples, plan.seed,
-                                  promote_at=plan.min_group_items)
-        self.ood = OODCounts(plan.calibration["reject_threshold"], plan.features, plan.ood_rule)
+        self.parts = {}
+        for check in checks():
+            part = check.stream(plan) if check.stream is not None else None
+            if part is not None:
+                self.parts[check.section] = part
+        self.labelled = {c.section for c in checks() if c.labelled}
         self.worst = TopK(N_WORST)
-        self.unlabelled = np.zeros(k, np.int64)
+        self.unlabelled = np.zeros(len(plan.classes), np.int64)
 
     def add(self, s: Scored) -> AuditAccumulator:
-        from audit.checks.performance import top_k_hits
-
-        labelled = s.labels >= 0
-        pred = s.proba.argmax(axis=1)
-        self.unlabelled += np.bincount(pred[~labelled], minlength=len(self.plan.classes))
-        # Every audited item, labelled or not, is the OOD check's in-distribution side.
-        self.ood.add(ood_scores(s, self.plan), ood=False)
-        if not labelled.any():
-            return self
-        m = labelled
-        y, keys, proba, logits = s.labels[m], s.keys[m], s.proba[m], s.logits[m]
-        self.performance.add(y, pred[m], keys, top_k_hits(y, proba, min(2, proba.shape[1])))
-        self.calibration.add(y, logits)
-        self.robustness.add(y, pred[m], {n: v[:, m] for n, v in s.corrupted.items()})
-        self.slices.add({p: v[m] for p, v in s.properties.items()}, pred[m] == y)
-        if self.plan.group_columns:
-            self.groups.add({c: [v for v, keep in zip(s.meta[c], m) if keep]
-                             for c in self.plan.group_columns}, y, pred[m], keys)
-        self._add_worst(s, m, pred)
+        batch = Batch(s, self.plan)
+        self.unlabelled += np.bincount(batch.pred_all[~batch.mask],
+                                       minlength=len(self.plan.classes))
+        for section, part in self.parts.items():
+            # Checks that need labels see batches with labelled items; the others (the
+            # OOD check's in-distribution side) every audited item.
+            if section not in self.labelled or batch.any_labelled:
+                part.add(batch)
+        if batch.any_labelled:
+            self._add_worst(s, batch.mask, batch.pred_all)
         return self
 
     def _add_worst(self, s: Scored, m: np.ndarray, pred: np.ndarray) -> None:
@@ -308,7 +329,10 @@ class AuditAccumulator:
                        [jpeg(s.pixels[i]) for i in order])
 
     def add_ood(self, s: Scored) -> AuditAccumulator:
-        self.ood.add(ood_scores(s, self.plan), ood=True)
+        batch = Batch(s, self.plan)
+        for part in self.parts.values():
+            if hasattr(part, "add_ood"):
+                part.add_ood(batch)
         return self
 
     def unlabelled_counts(self) -> dict[str, int]:
@@ -316,41 +340,29 @@ class AuditAccumulator:
         return {c: int(n) for c, n in zip(self.plan.classes, self.unlabelled)}
 
     def merge(self, other: AuditAccumulator) -> AuditAccumulator:
-        for name in ("performance", "calibration", "robustness", "slices", "groups", "ood",
-                     "worst"):
-            getattr(self, name).merge(getattr(other, name))
+        for section, part in self.parts.items():
+            part.merge(other.parts[section])
+        self.worst.merge(other.worst)
         self.unlabelled += other.unlabelled
         return self
 
-    def result(self, config: Config, baseline: dict | None = None,
-               train_counts: dict[str, int] | None = None) -> dict:
-        """The checks of results.json (``performance`` .. ``groups``), from the counts."""
-        from audit.checks.fairness import fairness_report
-        from audit.checks.groups import groups_report
-        from audit.checks.performance import performance_from_confusion
-        from audit.checks.robustness import robustness_from_counts
-        from audit.checks.slices import slices_from_counts
+    def result(self, config, baseline: dict | None = None,
+               train_counts: dict[str, int] | None = None, *,
+               label_free: bool = False) -> dict:
+        """Every section a check computes from the stream (or from sections computed
+        before it), in registry order; in a label-free audit the labelled ones are null."""
+        from audit.core.registry import Context, checks
 
-        classes = self.plan.classes
-        fair = config.fairness
-        perf = performance_from_confusion(self.performance, classes)
-        robustness = robustness_from_counts(self.robustness, classes, baseline)
-        slices = slices_from_counts(self.slices, n_bins=int(fair.slice_bins),
-                                    alpha=float(fair.alpha))
-        calibration = self.calibration.result()
-        eval_counts = {c: int(n) for c, n in zip(classes, self.performance.counts.sum(axis=1))}
-        groups = None
-        if self.plan.group_columns:
-            groups = groups_report(self.groups, classes, min_items=int(fair.min_group_items),
-                                   min_cell_items=int(fair.min_cell_items))
-        return {"performance": perf, "per_class": perf["per_class"],
-                "fairness": fairness_report(perf["per_class"], eval_counts, train_counts),
-                "slices": slices, "robustness": robustness, "calibration": calibration,
-                "ood": self.ood_result(), "groups": groups}
-
-    def ood_result(self) -> dict | None:
-        """The OOD check (None without OOD items): all a label-free audit reads."""
-        return self.ood.result() if self.ood.msp.ood.n else None
+        ctx = Context(config=config, classes=list(self.plan.classes), baseline=baseline,
+                      train_counts=train_counts)
+        for check in checks():
+            if check.compute is None:
+                continue
+            if label_free and check.labelled:
+                ctx.done[check.section] = None
+            else:
+                ctx.done[check.section] = check.compute(self.parts.get(check.section), ctx)
+        return ctx.done
 
 
 def table_fields(plan: Plan, meta_columns: list[str], deployed: bool) -> dict[str, str]:

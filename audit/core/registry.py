@@ -1,0 +1,161 @@
+"""The check registry: every check declared once, in its own module.
+
+A :class:`Check` says, in one place, everything the rest of the tool needs to know about
+one section of ``results["checks"]``: its name and title, whether it needs labels and
+why it may be absent, its catalogue entries (path, label, unit, direction), how it
+accumulates over the stream and merges (or that it runs after the stream), how its result
+is computed, its verdict flags, findings and terminal rows, its report partial and that
+partial's context, and its JSON Schema. The gate's sections, the schema's section list,
+the verdict, the summary, the findings and the report's navigation are all read from
+:func:`checks`.
+
+Each module of :mod:`audit.checks` ends with ``register(Check(...))``. The registry
+loads that package the first time it is asked (:func:`checks`): the ground package
+imports nothing above it statically, and the checks package is its one plug-in,
+loaded by name.
+"""
+
+from __future__ import annotations
+
+import importlib
+import pkgutil
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+#: The package whose modules declare the checks.
+CHECKS_PACKAGE = "audit.checks"
+
+
+@dataclass(frozen=True)
+class Check:
+    """One section of ``results["checks"]``, declared once.
+
+    Attributes
+    ----------
+    section : str
+        Its key in ``results["checks"]`` (and the first segment of its metric paths).
+    title : str
+        The report's heading and navigation label ("" for a section shown inside
+        another one's partial).
+    order : int
+        Position in results.json, the report and the summary (lower first).
+    labelled : bool
+        Needs labelled items: null in a label-free audit.
+    absent : str
+        Why the section is null when it did not run (what a skipped gate rule says).
+    metrics : tuple
+        Catalogue entries, :class:`audit.core.metrics.Metric`, for paths in this section.
+    stream : callable, optional
+        ``stream(plan) -> accumulator``: the mergeable counts of the evaluation stream;
+        the accumulator has ``add(batch)``, ``merge(other)`` and, for checks that read
+        OOD items too, ``add_ood(batch)``.
+    compute : callable, optional
+        ``compute(accumulator or None, ctx) -> dict | None``: the section from its
+        counts (or, without ``stream``, from ``ctx.done``, the sections computed before).
+        Checks without ``compute`` are filled in after the stream by the pipeline.
+    flags, findings, summary : callable, optional
+        ``flags(results) -> [flag]``; ``findings(results, add)``; ``summary(results)
+        -> [(label, text)]``: what the verdict, the key findings and the terminal say.
+    flag_rank : int
+        Where its flags stand in the verdict's list (lower first: what inflates every
+        number, leakage, comes before the rest).
+    partial : str, optional
+        The report template under ``reports/templates/checks/``.
+    context : callable, optional
+        ``context(results, asset) -> dict``: the partial's data, plain strings and
+        data URIs.
+    lead : str or callable
+        One sentence on what the section means for a sorting line (opens the partial);
+        ``lead(results) -> str`` when it quotes the results.
+    hidden_when_absent : bool
+        No report section at all (nor a navigation entry) when the check did not run.
+    schema : dict, optional
+        The section's JSON Schema (:func:`audit.core.results.fragment`), composed into
+        results.json's schema.
+    required : bool
+        Present in every results.json since 1.0 (null when it did not run).
+    """
+
+    section: str
+    title: str
+    order: int
+    labelled: bool = True
+    absent: str = ""
+    metrics: tuple = ()
+    stream: Callable | None = None
+    compute: Callable | None = None
+    flags: Callable | None = None
+    flag_rank: int = 100
+    findings: Callable | None = None
+    summary: Callable | None = None
+    partial: str | None = None
+    context: Callable | None = None
+    lead: str | Callable = ""
+    hidden_when_absent: bool = False
+    schema: dict | None = None
+    required: bool = False
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+_REGISTRY: dict[str, Check] = {}
+_LOADED = False
+_GENERATION = [0]  # bumped on every registration: what readers cache against
+
+
+def register(check: Check) -> Check:
+    """Add ``check`` (a module of :mod:`audit.checks` calls this once, at import)."""
+    if check.section in _REGISTRY and _REGISTRY[check.section] != check:
+        raise ValueError(f"check {check.section!r} is registered twice")
+    _REGISTRY[check.section] = check
+    _GENERATION[0] += 1
+    return check
+
+
+def generation() -> int:
+    """Changes whenever the registry does (after loading it)."""
+    _load()
+    return _GENERATION[0]
+
+
+def _load() -> None:
+    global _LOADED
+    if _LOADED:
+        return
+    _LOADED = True
+    package = importlib.import_module(CHECKS_PACKAGE)
+    for info in pkgutil.iter_modules(package.__path__):
+        if not info.name.startswith("_"):
+            importlib.import_module(f"{CHECKS_PACKAGE}.{info.name}")
+
+
+def checks() -> list[Check]:
+    """Every registered check, in order."""
+    _load()
+    return sorted(_REGISTRY.values(), key=lambda c: (c.order, c.section))
+
+
+def get(section: str) -> Check | None:
+    _load()
+    return _REGISTRY.get(section)
+
+
+def sections() -> tuple[str, ...]:
+    """The section names of ``results["checks"]``, in order."""
+    return tuple(c.section for c in checks())
+
+
+def labelled_sections() -> tuple[str, ...]:
+    """Sections that need labels (null in a label-free audit)."""
+    return tuple(c.section for c in checks() if c.labelled)
+
+
+@dataclass
+class Context:
+    """What a check's ``compute`` reads besides its own counts."""
+
+    config: Any  # audit.config.Config
+    classes: list[str]
+    baseline: dict | None = None  # the --baseline audit's checks
+    train_counts: dict[str, int] | None = None
+    done: dict[str, Any] = field(default_factory=dict)  # sections computed so far

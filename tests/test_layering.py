@@ -1,0 +1,59 @@
+"""The floor plan holds: ``audit.core`` is the ground (it imports nothing above it), and
+``model``, ``sim`` and ``reports`` stand on it alone (they never import the rest of
+``audit``). Read from the source with ``ast``, so a new import that breaks the rule fails
+here before it becomes a cycle."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _imports(path: Path) -> list[tuple[int, str]]:
+    out = []
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            out.append((node.lineno, node.module))
+        elif isinstance(node, ast.Import):
+            out += [(node.lineno, a.name) for a in node.names]
+    return out
+
+
+def _files(*folders: str) -> list[Path]:
+    return sorted(p for f in folders for p in (ROOT / f).rglob("*.py"))
+
+
+def _name(path: Path) -> str:
+    return str(path.relative_to(ROOT))
+
+
+@pytest.mark.parametrize("path", _files("model", "sim", "reports"), ids=_name)
+def test_model_sim_and_reports_import_only_the_ground_of_audit(path):
+    bad = [(n, m) for n, m in _imports(path)
+           if (m == "audit" or m.startswith("audit.")) and not m.startswith("audit.core")]
+    assert not bad, f"{path.relative_to(ROOT)} imports above audit.core: {bad}"
+
+
+@pytest.mark.parametrize("path", _files("audit/core"), ids=_name)
+def test_the_ground_imports_nothing_above_it(path):
+    bad = [(n, m) for n, m in _imports(path)
+           if m.split(".")[0] in ("model", "sim", "reports")
+           or ((m == "audit" or m.startswith("audit.")) and not m.startswith("audit.core"))]
+    assert not bad, f"{path.relative_to(ROOT)} imports above the ground: {bad}"
+
+
+def test_no_cycle_between_the_top_level_packages():
+    layer = {}
+    for path in _files("audit", "model", "sim", "reports"):
+        rel = path.relative_to(ROOT)
+        here = "audit.core" if rel.parts[:2] == ("audit", "core") else rel.parts[0]
+        for _, m in _imports(path):
+            there = "audit.core" if m.startswith("audit.core") else m.split(".")[0]
+            if there in ("audit", "audit.core", "model", "sim", "reports") and there != here:
+                layer.setdefault(here, set()).add(there)
+    cycles = [(a, b) for a in layer for b in layer[a] if a in layer.get(b, set())]
+    assert not cycles, cycles
