@@ -23,7 +23,7 @@ from hypothesis import given  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from audit.cli import main  # noqa: E402
-from audit.core.metrics import CATALOGUE, display_name  # noqa: E402
+from audit.core.metrics import catalogue, display_name  # noqa: E402
 from tests.conftest import make_folder  # noqa: E402
 
 
@@ -79,7 +79,7 @@ json_values = st.recursive(scalars, lambda inner: st.one_of(
     st.lists(inner, max_size=3), st.dictionaries(st.text(max_size=6), inner, max_size=3)),
     max_leaves=8)
 
-METRICS = sorted({display_name(m.pattern) for m in CATALOGUE}) + [
+METRICS = sorted({display_name(m.pattern) for m in catalogue()}) + [
     "performance", "fairness.worst_class", "per_class.glass.recall", "ood.aurocc",
     "robustness.jpeg.severity_2.accuracy", "sim.violations", "leakage.counts.exact_train"]
 

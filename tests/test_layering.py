@@ -57,3 +57,28 @@ def test_no_cycle_between_the_top_level_packages():
                 layer.setdefault(here, set()).add(there)
     cycles = [(a, b) for a in layer for b in layer[a] if a in layer.get(b, set())]
     assert not cycles, cycles
+
+
+def _public_checks():
+    for path in sorted((ROOT / "audit" / "checks").glob("*.py")):
+        if path.name.startswith("_"):
+            continue
+        for node in ast.parse(path.read_text(encoding="utf-8")).body:
+            if isinstance(node, ast.FunctionDef) and not node.name.startswith("_"):
+                yield path.stem, node
+
+
+@pytest.mark.parametrize("module, node", list(_public_checks()),
+                         ids=lambda v: v if isinstance(v, str) else v.name)
+def test_every_public_check_function_documents_its_parameters(module, node):
+    """NumPy style, as scikit-learn does; and every function given labels and
+    probabilities calls the one validator or says which caller did."""
+    doc = ast.get_docstring(node) or ""
+    args = [a.arg for a in node.args.args + node.args.kwonlyargs]
+    if args:
+        assert "Parameters\n----------" in doc, f"{module}.{node.name}"
+        for a in args:
+            assert a in doc, f"{module}.{node.name}: parameter {a!r} not documented"
+    if {"y_true", "y_prob"} <= set(args):
+        assert "check_predictions" in ast.unparse(node) or "alidated" in doc, \
+            f"{module}.{node.name} neither validates nor says who did"

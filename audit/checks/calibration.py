@@ -20,7 +20,15 @@ from audit.core.text import flag, num, pct, share
 
 
 def softmax(logits: np.ndarray, temperature: float = 1.0) -> np.ndarray:
-    """Row-wise softmax of ``logits / temperature`` in float64."""
+    """Row-wise softmax of ``logits / temperature`` in float64.
+
+    Parameters
+    ----------
+    logits : array-like of shape (n_items, n_classes)
+        Raw scores (log-probabilities work too).
+    temperature : float, default=1.0
+        Divides the logits; > 1 softens, < 1 sharpens.
+    """
     z = np.asarray(logits, dtype=np.float64) / temperature
     z = z - z.max(axis=1, keepdims=True)
     e = np.exp(z)
@@ -28,7 +36,19 @@ def softmax(logits: np.ndarray, temperature: float = 1.0) -> np.ndarray:
 
 
 def reliability(y_true, y_prob, n_bins: int = 15):
-    """The :class:`~audit.core.accumulators.Reliability` counts of in-memory predictions."""
+    """The :class:`~audit.core.accumulators.Reliability` counts of in-memory predictions.
+
+    Parameters
+    ----------
+    y_true : array-like of shape (n_items,)
+        True class indices in [0, n_classes).
+    y_prob : array-like of shape (n_items, n_classes)
+        Predicted probabilities, rows summing to 1.
+    n_bins : int, default=15
+        Equal-width confidence bins over [0, 1].
+
+    Validated by :func:`audit.checks._validation.check_predictions`.
+    """
     from audit.core.accumulators import Reliability
 
     y_true, y_prob, _ = check_predictions(y_true, y_prob)
@@ -60,6 +80,11 @@ def metrics_from_reliability(acc) -> dict:
     the binned |frequency - probability| of that class; Brier the mean of
     sum_j (p_j - 1[y = j])^2 in [0, 2]; NLL the mean -log p(true class) in
     nats, p clipped at 1e-12. Lower is better for all.
+
+    Parameters
+    ----------
+    acc : audit.core.accumulators.Reliability
+        Merged reliability counts (validated when they were added).
     """
     from audit.core.accumulators import FIXED
 
@@ -85,38 +110,124 @@ def reliability_bins(y_true, y_prob, n_bins: int = 15) -> list[dict]:
     -------
     list of n_bins dicts: ``lo``, ``hi``, ``count``, ``mean_confidence`` and
     ``accuracy`` (None for empty bins).
+
+    Parameters
+    ----------
+    y_true : array-like of shape (n_items,)
+        True class indices in [0, n_classes).
+    y_prob : array-like of shape (n_items, n_classes)
+        Predicted probabilities, rows summing to 1.
+    n_bins : int, default=15
+        Equal-width confidence bins over [0, 1].
+
+    Validated by :func:`audit.checks._validation.check_predictions`
+    (through :func:`reliability`).
     """
     return _bins_of(reliability(y_true, y_prob, n_bins))
 
 
 def expected_calibration_error(y_true, y_prob, n_bins: int = 15) -> float:
-    """ECE: sum over bins of (bin share) * |accuracy - mean confidence|. 0 is perfect."""
+    """ECE: sum over bins of (bin share) * |accuracy - mean confidence|. 0 is perfect.
+
+    Parameters
+    ----------
+    y_true : array-like of shape (n_items,)
+        True class indices in [0, n_classes).
+    y_prob : array-like of shape (n_items, n_classes)
+        Predicted probabilities, rows summing to 1.
+    n_bins : int, default=15
+        Equal-width confidence bins over [0, 1].
+
+    Validated by :func:`audit.checks._validation.check_predictions`
+    (through :func:`reliability`).
+    """
     return calibration_metrics(y_true, y_prob, n_bins)["ece"]
 
 
 def maximum_calibration_error(y_true, y_prob, n_bins: int = 15) -> float:
-    """MCE: the largest |accuracy - mean confidence| over non-empty bins."""
+    """MCE: the largest |accuracy - mean confidence| over non-empty bins.
+
+    Parameters
+    ----------
+    y_true : array-like of shape (n_items,)
+        True class indices in [0, n_classes).
+    y_prob : array-like of shape (n_items, n_classes)
+        Predicted probabilities, rows summing to 1.
+    n_bins : int, default=15
+        Equal-width confidence bins over [0, 1].
+
+    Validated by :func:`audit.checks._validation.check_predictions`
+    (through :func:`reliability`).
+    """
     return calibration_metrics(y_true, y_prob, n_bins)["mce"]
 
 
 def classwise_calibration_error(y_true, y_prob, n_bins: int = 15) -> float:
-    """Classwise-ECE: mean over classes of the binned |frequency - probability| of that class."""
+    """Classwise-ECE: mean over classes of the binned |frequency - probability| of that class.
+
+    Parameters
+    ----------
+    y_true : array-like of shape (n_items,)
+        True class indices in [0, n_classes).
+    y_prob : array-like of shape (n_items, n_classes)
+        Predicted probabilities, rows summing to 1.
+    n_bins : int, default=15
+        Equal-width confidence bins over [0, 1].
+
+    Validated by :func:`audit.checks._validation.check_predictions`
+    (through :func:`reliability`).
+    """
     return calibration_metrics(y_true, y_prob, n_bins)["classwise_ece"]
 
 
 def brier_score_loss(y_true, y_prob) -> float:
-    """Multiclass Brier score: mean over items of sum_j (p_j - 1[y = j])^2, in [0, 2]."""
+    """Multiclass Brier score: mean over items of sum_j (p_j - 1[y = j])^2, in [0, 2].
+
+    Parameters
+    ----------
+    y_true : array-like of shape (n_items,)
+        True class indices in [0, n_classes).
+    y_prob : array-like of shape (n_items, n_classes)
+        Predicted probabilities, rows summing to 1.
+
+    Validated by :func:`audit.checks._validation.check_predictions`
+    (through :func:`reliability`).
+    """
     return calibration_metrics(y_true, y_prob)["brier"]
 
 
 def negative_log_likelihood(y_true, y_prob) -> float:
-    """Mean -log p(true class), with p clipped at 1e-12; in nats."""
+    """Mean -log p(true class), with p clipped at 1e-12; in nats.
+
+    Parameters
+    ----------
+    y_true : array-like of shape (n_items,)
+        True class indices in [0, n_classes).
+    y_prob : array-like of shape (n_items, n_classes)
+        Predicted probabilities, rows summing to 1.
+
+    Validated by :func:`audit.checks._validation.check_predictions`
+    (through :func:`reliability`).
+    """
     return calibration_metrics(y_true, y_prob)["nll"]
 
 
 def calibration_metrics(y_true, y_prob, n_bins: int = 15) -> dict:
     """ECE, MCE, classwise-ECE, Brier, NLL and the reliability bins (see
-    :func:`metrics_from_reliability`)."""
+    :func:`metrics_from_reliability`).
+
+    Parameters
+    ----------
+    y_true : array-like of shape (n_items,)
+        True class indices in [0, n_classes).
+    y_prob : array-like of shape (n_items, n_classes)
+        Predicted probabilities, rows summing to 1.
+    n_bins : int, default=15
+        Equal-width confidence bins over [0, 1].
+
+    Validated by :func:`audit.checks._validation.check_predictions`
+    (through :func:`reliability`).
+    """
     return metrics_from_reliability(reliability(y_true, y_prob, n_bins))
 
 
@@ -125,6 +236,13 @@ def fit_temperature(logits: np.ndarray, y_true: np.ndarray) -> float:
 
     Searched over log T in [-3, 3] (T in about [0.05, 20]) with a bounded
     scalar minimiser; NLL is convex in 1/T, so this finds the optimum.
+
+    Parameters
+    ----------
+    logits : ndarray of shape (n_items, n_classes)
+        Calibration items' logits.
+    y_true : ndarray of shape (n_items,)
+        Their true class indices.
     """
     from scipy.optimize import minimize_scalar
 
@@ -151,6 +269,15 @@ def risk_coverage(y_true, y_prob) -> dict:
     ``threshold`` (confidence of the last accepted item), ``coverage`` (share
     accepted) and ``risk`` (error rate among the accepted), plus ``aurc``, the
     area under the risk-coverage curve (lower is better).
+
+    Parameters
+    ----------
+    y_true : array-like of shape (n_items,)
+        True class indices in [0, n_classes).
+    y_prob : array-like of shape (n_items, n_classes)
+        Predicted probabilities, rows summing to 1.
+
+    Validated by :func:`audit.checks._validation.check_predictions`.
     """
     y_true, y_prob, y_pred = check_predictions(y_true, y_prob)
     conf = y_prob.max(axis=1)
@@ -177,6 +304,18 @@ def recommend_threshold(y_true, y_prob, target_accuracy: float) -> dict:
     calibration split; apply :func:`apply_threshold` to report it elsewhere.
     If no threshold reaches the target, the one with the best accuracy is
     returned with ``reached=False``.
+
+    Parameters
+    ----------
+    y_true : array-like of shape (n_items,)
+        True class indices in [0, n_classes).
+    y_prob : array-like of shape (n_items, n_classes)
+        Predicted probabilities, rows summing to 1.
+    target_accuracy : float in (0, 1]
+        Accuracy wanted on the accepted items.
+
+    Validated by :func:`audit.checks._validation.check_predictions`
+    (through :func:`risk_coverage`).
     """
     curve = risk_coverage(y_true, y_prob)
     acc = 1 - np.array(curve["risk"])
@@ -190,7 +329,19 @@ def recommend_threshold(y_true, y_prob, target_accuracy: float) -> dict:
 
 
 def apply_threshold(y_true, y_prob, threshold: float) -> dict:
-    """Coverage and accuracy of the items whose confidence is >= ``threshold``."""
+    """Coverage and accuracy of the items whose confidence is >= ``threshold``.
+
+    Parameters
+    ----------
+    y_true : array-like of shape (n_items,)
+        True class indices in [0, n_classes).
+    y_prob : array-like of shape (n_items, n_classes)
+        Predicted probabilities, rows summing to 1.
+    threshold : float in [0, 1]
+        Items with confidence >= threshold are accepted.
+
+    Validated by :func:`audit.checks._validation.check_predictions`.
+    """
     y_true, y_prob, y_pred = check_predictions(y_true, y_prob)
     keep = y_prob.max(axis=1) >= threshold
     return {
@@ -206,6 +357,11 @@ def risk_coverage_from_histogram(hist) -> dict:
     Items are accepted from the most confident bin down; ``threshold`` is the
     lower edge of the last accepted bin (confidence resolution ``1 / n_bins``),
     and ``aurc`` weights each bin's cumulative risk by its items.
+
+    Parameters
+    ----------
+    hist : audit.core.accumulators.ConfidenceHistogram
+        Merged counts of (confidence, correct).
     """
     count, wrong = hist.count[::-1], hist.wrong[::-1]
     n = int(count.sum())
@@ -233,6 +389,19 @@ def fit_calibration(cal_logits: np.ndarray, cal_true: np.ndarray, *, n_bins: int
     the calibration split), ``review_temperature``, ``reject_threshold`` (the
     lowest review confidence whose accepted calibration items reach
     ``target_accuracy``) and ``warnings``.
+
+    Parameters
+    ----------
+    cal_logits : ndarray of shape (n_items, n_classes)
+        Calibration split's logits.
+    cal_true : ndarray of shape (n_items,)
+        Its true class indices.
+    n_bins : int, default=15
+        Equal-width confidence bins over [0, 1].
+    target_accuracy : float, default=0.95
+        Accuracy wanted on items not sent to review.
+    min_calibration_items : int, default=50
+        A smaller split is warned about.
     """
     warnings = []
     if len(cal_true) < min_calibration_items:
@@ -259,7 +428,17 @@ def fit_calibration(cal_logits: np.ndarray, cal_true: np.ndarray, *, n_bins: int
 def calibration_not_fitted(reason: str, *, n_bins: int = 15, target_accuracy: float = 0.95,
                            min_calibration_items: int = 50) -> dict:
     """:func:`fit_calibration`'s record when there is no labelled calibration item: no
-    temperature (1.0), no reject threshold, and ``not_fitted`` giving the reason."""
+    temperature (1.0), no reject threshold, and ``not_fitted`` giving the reason.
+
+    Parameters
+    ----------
+    reason : str
+        Why nothing could be fitted (shown where the numbers would be).
+    n_bins : int, default=15
+        Equal-width confidence bins over [0, 1].
+    target_accuracy : float, default=0.95
+    min_calibration_items : int, default=50
+    """
     return {"n_bins": n_bins, "n_calibration": 0,
             "min_calibration_items": int(min_calibration_items), "temperature": 1.0,
             "calibration_split_ece": None, "review_confidence": "raw",

@@ -31,6 +31,8 @@ def deployment_report(y_true, source_prob, deployed_prob, classes: list[str], pa
         Probabilities of the source model and of the deployed artifact.
     classes, paths : lists of the class names and the items' paths.
     n_resamples, seed : the paired bootstrap (one Poisson weight per item and resample).
+    max_listed : int
+        Flips listed in results.json (all are counted).
 
     Returns
     -------

@@ -31,7 +31,15 @@ def _finite(x) -> np.ndarray:
 
 
 def psi(reference: np.ndarray, current: np.ndarray, bins: int = 10) -> float | None:
-    """Population stability index of ``current`` against ``reference`` quantile bins."""
+    """Population stability index of ``current`` against ``reference`` quantile bins.
+
+    Parameters
+    ----------
+    reference, current : array-like of shape (n,)
+        One property's values on each side; NaN ignored.
+    bins : int, default=10
+        Quantile bins of the reference.
+    """
     ref, cur = _finite(reference), _finite(current)
     if len(ref) < bins or not len(cur):
         return None
@@ -46,7 +54,13 @@ def psi(reference: np.ndarray, current: np.ndarray, bins: int = 10) -> float | N
 
 
 def property_drift(reference: dict[str, np.ndarray], current: dict[str, np.ndarray]) -> dict:
-    """Per property: ``ks``, ``p_value`` and ``psi`` (None where a side has no values)."""
+    """Per property: ``ks``, ``p_value`` and ``psi`` (None where a side has no values).
+
+    Parameters
+    ----------
+    reference, current : dict of str -> ndarray of shape (n,)
+        Image properties (brightness, contrast, sharpness, object area) per side.
+    """
     from scipy.stats import ks_2samp
 
     out = {}
@@ -68,7 +82,17 @@ def _subsample(x: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
 def mmd_test(reference: np.ndarray, current: np.ndarray, *, permutations: int = 500,
              max_items: int = 1000, seed: int = 0) -> dict:
     """Squared MMD (Gaussian kernel, median-distance bandwidth) and its permutation
-    p-value ((1 + exceed) / (1 + permutations)); features (n, d) of each side."""
+    p-value ((1 + exceed) / (1 + permutations)); features (n, d) of each side.
+
+    Parameters
+    ----------
+    reference, current : ndarray of shape (n, d)
+        Penultimate features of each side.
+    permutations : int, default=500
+    max_items : int, default=1000
+        Seeded subsample per side.
+    seed : int, default=0
+    """
     from scipy.spatial.distance import cdist
 
     rng = np.random.default_rng(seed)
@@ -98,7 +122,17 @@ def mmd_test(reference: np.ndarray, current: np.ndarray, *, permutations: int = 
 
 def domain_auroc(reference: np.ndarray, current: np.ndarray, *, max_items: int = 1000,
                  seed: int = 0, folds: int = 5) -> float | None:
-    """Cross-validated AUROC of a logistic regression telling the two sides apart."""
+    """Cross-validated AUROC of a logistic regression telling the two sides apart.
+
+    Parameters
+    ----------
+    reference, current : ndarray of shape (n, d)
+        Penultimate features of each side.
+    max_items : int, default=1000
+    seed : int, default=0
+    folds : int, default=5
+        Stratified cross-validation folds.
+    """
     from sklearn.linear_model import LogisticRegression
     from sklearn.metrics import roc_auc_score
     from sklearn.model_selection import StratifiedKFold, cross_val_predict
@@ -121,7 +155,13 @@ def domain_auroc(reference: np.ndarray, current: np.ndarray, *, max_items: int =
 
 def class_mix(reference: dict[str, int], current: dict[str, int]) -> dict:
     """Chi-square test of two predicted-class count tables (classes with no item on
-    either side left out); ``p_value`` None with fewer than two classes."""
+    either side left out); ``p_value`` None with fewer than two classes.
+
+    Parameters
+    ----------
+    reference, current : dict of str -> int
+        Predicted items per class on each side.
+    """
     from scipy.stats import chi2_contingency
 
     classes = [c for c in reference if reference[c] + current.get(c, 0) > 0]

@@ -118,7 +118,15 @@ def fit(features: np.ndarray, labels: np.ndarray, n_classes: int, k: int) -> dic
 
 
 def mahalanobis_score(params: dict, features: np.ndarray) -> np.ndarray:
-    """Minus the smallest Mahalanobis distance to a class mean, shape (n,)."""
+    """Minus the smallest Mahalanobis distance to a class mean, shape (n,).
+
+    Parameters
+    ----------
+    params : dict
+        From :func:`fit`.
+    features : ndarray of shape (n_items, d)
+        Penultimate features.
+    """
     f = _check(features, "features")
     d2 = np.stack([_quadratic(params["inverse"], f - params["means"][c].astype(np.float64))
                    for c in params["present"]], axis=1)
@@ -128,7 +136,16 @@ def mahalanobis_score(params: dict, features: np.ndarray) -> np.ndarray:
 def knn_score(params: dict, features: np.ndarray, *, leave_one_out: bool = False
               ) -> np.ndarray:
     """Minus the distance (unit-length features) to the k-th nearest bank item, (n,).
-    ``leave_one_out``: ``features`` are the bank itself, in order; each skips itself."""
+    ``leave_one_out``: ``features`` are the bank itself, in order; each skips itself.
+
+    Parameters
+    ----------
+    params : dict
+        From :func:`fit`.
+    features : ndarray of shape (n_items, d)
+    leave_one_out : bool, default=False
+        ``features`` are the bank itself, in order; each skips itself.
+    """
     f = _check(features, "features")
     f = f / np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)
     bank = params["bank"].astype(np.float64)
@@ -145,7 +162,16 @@ def mahalanobis_cross_scores(features: np.ndarray, labels: np.ndarray, n_classes
                              folds: int = 5, seed: int = 0) -> np.ndarray:
     """Mahalanobis scores of the fitting items themselves, each from a fit without its
     fold (n,). In-sample distances are far smaller than a new item's (1280 dimensions,
-    a few hundred items), so a threshold on them would send most new items to review."""
+    a few hundred items), so a threshold on them would send most new items to review.
+
+    Parameters
+    ----------
+    features : ndarray of shape (n_items, d)
+    labels : ndarray of shape (n_items,)
+    n_classes : int
+    folds : int, default=5
+    seed : int, default=0
+    """
     f = _check(features, "calibration features")
     y = np.asarray(labels)
     folds = max(2, min(folds, len(f)))
@@ -159,14 +185,29 @@ def mahalanobis_cross_scores(features: np.ndarray, labels: np.ndarray, n_classes
 
 
 def scores(params: dict, features: np.ndarray) -> dict[str, np.ndarray]:
-    """Both feature scores of a batch, name -> (n,)."""
+    """Both feature scores of a batch, name -> (n,).
+
+    Parameters
+    ----------
+    params : dict
+        From :func:`fit`.
+    features : ndarray of shape (n_items, d)
+    """
     return {"mahalanobis": mahalanobis_score(params, features),
             "knn": knn_score(params, features)}
 
 
 def review_threshold(calibration_scores: np.ndarray, coverage: float) -> float:
     """The score under which an item goes to review, keeping ``coverage`` of the
-    calibration items (numpy's "lower" quantile at 1 - coverage)."""
+    calibration items (numpy's "lower" quantile at 1 - coverage).
+
+    Parameters
+    ----------
+    calibration_scores : ndarray of shape (n,)
+        Out-of-sample scores of the in-distribution items the rule is fitted on.
+    coverage : float in (0, 1]
+        Share of them the rule keeps.
+    """
     if not 0 < coverage <= 1:
         raise ConfigError(f"[ood] coverage must be in (0, 1]. Received `coverage={coverage}`")
     return float(np.quantile(np.asarray(calibration_scores, np.float64), 1 - coverage,

@@ -41,7 +41,13 @@ def _cut(text: str, limit: int) -> str:
 
 
 def group_key(value) -> str:
-    """The key of a metadata value in results.json (dots would split a gate path)."""
+    """The key of a metadata value in results.json (dots would split a gate path).
+
+    Parameters
+    ----------
+    value : object
+        A metadata cell (None, NaN and "" are the missing group).
+    """
     if value is None or (isinstance(value, float) and np.isnan(value)) or str(value) == "":
         return MISSING
     key = _cut(str(value), MAX_KEY_CHARS).replace(".", "_")

@@ -70,6 +70,17 @@ def near_pairs(a: np.ndarray, b: np.ndarray | None, max_distance: int,
     With ``b=None`` the pairs are within ``a`` (i < j). Identical hashes are grouped
     and the rest searched through a band index, never all pairs of items; at most
     ``limit`` pairs are listed (sorted), the count is exact.
+
+    Parameters
+    ----------
+    a : ndarray of shape (n,), uint64
+        Perceptual hashes.
+    b : ndarray of shape (m,), uint64, or None
+        Hashes to compare with (None: pairs within ``a``).
+    max_distance : int
+        Hamming bits, of 64.
+    limit : int, default=MAX_PAIRS
+        Pairs materialised (the count is exact beyond it).
     """
     a = np.asarray(a, np.uint64)
     within = b is None
@@ -140,6 +151,8 @@ def leakage_report(sha256: list[str], phash: np.ndarray, paths: list[str], split
         Near-duplicate threshold in bits (of 64); negative disables the search.
     mode : {"exclude", "flag", "error"}
         What the caller does with exact training matches (recorded here).
+    max_listed : int
+        Matches listed per kind in results.json (all are counted).
 
     Returns
     -------

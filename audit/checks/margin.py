@@ -43,7 +43,16 @@ def top_margin(y_prob: np.ndarray) -> np.ndarray:
 
 
 def wilson_interval(k: int, n: int, level: float = 0.95) -> list[float | None]:
-    """Wilson score interval of the share ``k / n`` ([None, None] when n = 0)."""
+    """Wilson score interval of the share ``k / n`` ([None, None] when n = 0).
+
+    Parameters
+    ----------
+    k : int
+        Items counted.
+    n : int
+        Items in all.
+    level : float, default=0.95
+    """
     if n == 0:
         return [None, None]
     from scipy.stats import norm
@@ -84,6 +93,12 @@ def margin_report(counts: MarginCounts, classes: list[str]) -> dict:
     dict with ``threshold``, ``n``, ``n_low``, ``share`` and its ``ci``, ``per_class``
     (class -> {n, n_low, share, ci}; share None for a class without items) and
     ``worst_class`` (highest share).
+
+    Parameters
+    ----------
+    counts : MarginCounts
+        Merged counts (validated when they were added).
+    classes : list of str
     """
     per_class = {}
     for j, c in enumerate(classes):
@@ -98,7 +113,19 @@ def margin_report(counts: MarginCounts, classes: list[str]) -> dict:
 
 
 def margin_score(y_true, y_prob, classes: list[str]) -> dict:
-    """:func:`margin_report` of in-memory predictions (what the stream computes)."""
+    """:func:`margin_report` of in-memory predictions (what the stream computes).
+
+    Parameters
+    ----------
+    y_true : array-like of shape (n_items,)
+        True class indices in [0, n_classes).
+    y_prob : array-like of shape (n_items, n_classes)
+        Predicted probabilities, rows summing to 1.
+    classes : list of str
+
+    Validated by :func:`audit.checks._validation.check_predictions`
+    (through :meth:`MarginCounts.add`).
+    """
     return margin_report(MarginCounts(len(classes)).add(y_true, y_prob), classes)
 
 

@@ -19,12 +19,24 @@ from audit.core.text import num, pct, share
 
 
 def msp_score(proba: np.ndarray) -> np.ndarray:
-    """Maximum softmax probability, shape (n,)."""
+    """Maximum softmax probability, shape (n,).
+
+    Parameters
+    ----------
+    proba : ndarray of shape (n_items, n_classes)
+        Probabilities (temperature-scaled where the review rule reads them).
+    """
     return np.asarray(proba, dtype=np.float64).max(axis=1)
 
 
 def neg_energy_score(logits: np.ndarray, temperature: float = 1.0) -> np.ndarray:
-    """``T * logsumexp(logits / T)``, shape (n,); higher means more in-distribution."""
+    """``T * logsumexp(logits / T)``, shape (n,); higher means more in-distribution.
+
+    Parameters
+    ----------
+    logits : ndarray of shape (n_items, n_classes)
+    temperature : float, default=1.0
+    """
     from scipy.special import logsumexp
 
     return temperature * logsumexp(np.asarray(logits, dtype=np.float64) / temperature, axis=1)
@@ -49,7 +61,13 @@ class ScorePair:
 
 
 def detection_from_counts(pair: ScorePair) -> dict:
-    """AUROC (ID as positives, ties count half) and FPR at 95 % TPR from score counts."""
+    """AUROC (ID as positives, ties count half) and FPR at 95 % TPR from score counts.
+
+    Parameters
+    ----------
+    pair : ScorePair
+        Quantised score counts of in-distribution and OOD items.
+    """
     id_v, id_c = pair.id.arrays()
     ood_v, ood_c = pair.ood.arrays()
     n_id, n_ood = int(id_c.sum()), int(ood_c.sum())
@@ -68,7 +86,16 @@ def item_scores(proba: np.ndarray, logits: np.ndarray, features: np.ndarray | No
                 params: dict | None) -> dict[str, np.ndarray]:
     """Every OOD score of a batch (higher = more in-distribution), name -> (n,):
     ``msp`` of ``proba`` (after the review temperature), ``energy`` of ``logits``, and
-    with fitted feature ``params`` and features (n, d), ``mahalanobis`` and ``knn``."""
+    with fitted feature ``params`` and features (n, d), ``mahalanobis`` and ``knn``.
+
+    Parameters
+    ----------
+    proba : ndarray of shape (n_items, n_classes)
+    logits : ndarray of shape (n_items, n_classes)
+    features : ndarray of shape (n_items, d) or None
+    params : dict or None
+        Fitted feature scores (:func:`audit.checks.feature_ood.fit`).
+    """
     from audit.checks import feature_ood
 
     out = {"msp": msp_score(proba), "energy": neg_energy_score(logits)}
@@ -156,7 +183,14 @@ class OODCounts:
 
 
 def fpr_at_tpr(id_scores: np.ndarray, ood_scores: np.ndarray, tpr: float = 0.95) -> float:
-    """Share of OOD items scoring at or above the threshold that keeps ``tpr`` of ID items."""
+    """Share of OOD items scoring at or above the threshold that keeps ``tpr`` of ID items.
+
+    Parameters
+    ----------
+    id_scores, ood_scores : array-like of shape (n,)
+        Higher = more in-distribution.
+    tpr : float, default=0.95
+    """
     threshold = np.quantile(np.asarray(id_scores), 1 - tpr, method="lower")
     return float(np.mean(np.asarray(ood_scores) >= threshold))
 

@@ -52,6 +52,11 @@ def rates_from_confusion(cm: np.ndarray) -> dict[str, np.ndarray]:
 
     Works on one matrix (k, k) or a stack (b, k, k); class is the last axis of
     each output. Undefined values (no support, nothing predicted) are NaN.
+
+    Parameters
+    ----------
+    cm : ndarray of shape (k, k) or (b, k, k)
+        Counts, true class rows, predicted class columns (or a stack of them).
     """
     tp = np.diagonal(cm, axis1=-2, axis2=-1).astype(float)
     support = cm.sum(axis=-1).astype(float)
@@ -78,6 +83,11 @@ def summary_from_confusion(cm: np.ndarray) -> dict[str, np.ndarray]:
 
     Balanced accuracy and macro-F1 average over classes present in ``y_true``
     (support > 0), as scikit-learn does for balanced accuracy.
+
+    Parameters
+    ----------
+    cm : ndarray of shape (k, k) or (b, k, k)
+        Counts (or a stack of bootstrap resamples).
     """
     rates = rates_from_confusion(cm)
     present = rates["support"] > 0
@@ -91,12 +101,26 @@ def summary_from_confusion(cm: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def bootstrap_index(n_items: int, n_resamples: int, seed: int) -> np.ndarray:
-    """Resample indices of shape (n_resamples, n_items), drawn with replacement."""
+    """Resample indices of shape (n_resamples, n_items), drawn with replacement.
+
+    Parameters
+    ----------
+    n_items : int
+    n_resamples : int
+    seed : int
+    """
     return np.random.default_rng(seed).integers(0, n_items, size=(n_resamples, n_items))
 
 
 def percentile_interval(samples: np.ndarray, level: float = 0.95) -> list[float | None]:
-    """The [lo, hi] percentile interval over axis 0, ignoring NaN resamples."""
+    """The [lo, hi] percentile interval over axis 0, ignoring NaN resamples.
+
+    Parameters
+    ----------
+    samples : ndarray of shape (n_resamples, ...)
+        Bootstrap values; NaN resamples are ignored.
+    level : float, default=0.95
+    """
     lo, hi = (1 - level) / 2 * 100, (1 + level) / 2 * 100
     with np.errstate(all="ignore"):
         if np.all(np.isnan(samples)):
@@ -110,13 +134,36 @@ def _num(x) -> float | None:
 
 
 def top_k_hits(y_true: np.ndarray, y_prob: np.ndarray, k: int = 2) -> np.ndarray:
-    """Whether each item's true class is among its ``k`` most probable, shape (n,)."""
+    """Whether each item's true class is among its ``k`` most probable, shape (n,).
+
+    Parameters
+    ----------
+    y_true : array-like of shape (n_items,)
+        True class indices in [0, n_classes).
+    y_prob : array-like of shape (n_items, n_classes)
+        Predicted probabilities, rows summing to 1.
+    k : int, default=2
+
+    Inputs are validated by the caller (the stream's batches come from the checked
+    engine; :func:`top_k_accuracy` validates).
+    """
     top = np.argsort(-np.asarray(y_prob), axis=1, kind="stable")[:, :k]
     return np.any(top == np.asarray(y_true)[:, None], axis=1)
 
 
 def top_k_accuracy(y_true: np.ndarray, y_prob: np.ndarray, k: int = 2) -> float:
-    """Share of items whose true class is among the ``k`` most probable."""
+    """Share of items whose true class is among the ``k`` most probable.
+
+    Parameters
+    ----------
+    y_true : array-like of shape (n_items,)
+        True class indices in [0, n_classes).
+    y_prob : array-like of shape (n_items, n_classes)
+        Predicted probabilities, rows summing to 1.
+    k : int, default=2
+
+    Validated by :func:`audit.checks._validation.check_predictions`.
+    """
     y_true, y_prob, _ = check_predictions(y_true, y_prob)
     return float(np.mean(top_k_hits(y_true, y_prob, k)))
 
@@ -163,6 +210,15 @@ def performance_from_confusion(acc, classes: list[str], level: float = 0.95) -> 
     intervals), ``per_class`` (precision, recall, f1, support, false-negative
     and false-positive rate, and recall's interval, per class name) and
     ``confusion_matrix`` (counts and row-normalised).
+
+    Parameters
+    ----------
+    acc : audit.core.accumulators.Confusion
+        Merged counts (validated when they were added).
+    classes : list of str
+        Class names in label order.
+    level : float, default=0.95
+        Interval level.
     """
     from audit.core.errors import AuditError
 

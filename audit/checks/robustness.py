@@ -109,6 +109,14 @@ def robustness_from_counts(counts: CorruptionCounts, classes: list[str],
     ``worst_class`` and its mean accuracy, and ``ce``/``relative_ce`` when a
     baseline has that corruption; ``mean_corruption_accuracy`` and ``mce``,
     ``relative_mce`` over corruptions.
+
+    Parameters
+    ----------
+    counts : CorruptionCounts
+        Merged counts of the stream.
+    classes : list of str
+    baseline : dict, optional
+        A baseline audit's robustness section, for CE and relative CE.
     """
     clean_acc = _accuracy(counts.clean)
     n = int(counts.clean.sum())
@@ -199,7 +207,13 @@ def _flags(results: dict) -> list[dict]:
 
 def robustness_floor(results: dict) -> float | None:
     """The gate's accuracy floor under corruption: its rule on the mean corruption
-    accuracy (a rule on one corruption and severity is not a floor for the others)."""
+    accuracy (a rule on one corruption and severity is not a floor for the others).
+
+    Parameters
+    ----------
+    results : dict
+        A results.json (its gate outcome is read).
+    """
     return gate_limit(results, "robustness.mean_corruption_accuracy")
 
 

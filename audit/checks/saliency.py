@@ -20,7 +20,12 @@ from audit.core.text import pct, share
 
 
 def target_layer(model):
-    """The last layer with a 4-D output (n, h, w, c): Grad-CAM's layer, or None."""
+    """The last layer with a 4-D output (n, h, w, c): Grad-CAM's layer, or None.
+
+    Parameters
+    ----------
+    model : keras.Model
+    """
     for layer in reversed(model.layers):
         shape = getattr(getattr(layer, "output", None), "shape", None)
         if shape is not None and len(shape) == 4:
@@ -33,7 +38,19 @@ def gradcam(model, preprocessing: str, images: np.ndarray, classes: np.ndarray,
     """Grad-CAM maps of ``images`` (n, s, s, 3, raw pixels) for ``classes`` (n,), as
     (n, s, s) float32 in [0, 1] (each map divided by its maximum; 0 where it is all 0).
 
-    Raises ValueError when the model has no 4-D layer."""
+    Raises ValueError when the model has no 4-D layer.
+
+    Parameters
+    ----------
+    model : keras.Model
+    preprocessing : str
+        The model's pixel scaling (mobilenet, unit, raw).
+    images : ndarray of shape (n, s, s, 3), uint8
+        Raw pixels in [0, 255].
+    classes : ndarray of shape (n,)
+        The class whose score each map explains.
+    batch_size : int, default=16
+    """
     import keras
     import tensorflow as tf
 
@@ -68,7 +85,14 @@ def gradcam(model, preprocessing: str, images: np.ndarray, classes: np.ndarray,
 
 def background_share(cams: np.ndarray, images: np.ndarray) -> np.ndarray:
     """Share of each Grad-CAM map's mass outside the object mask, (n,); NaN where a map
-    is empty or the mask covers the whole image or none of it (nothing to compare)."""
+    is empty or the mask covers the whole image or none of it (nothing to compare).
+
+    Parameters
+    ----------
+    cams : ndarray of shape (n, s, s)
+        Maps in [0, 1].
+    images : ndarray of shape (n, s, s, 3), uint8
+    """
     from audit.checks.slices import grey_levels, object_mask
 
     mask = object_mask(grey_levels(images))
@@ -81,7 +105,16 @@ def background_share(cams: np.ndarray, images: np.ndarray) -> np.ndarray:
 
 def overlay(image: np.ndarray, cam: np.ndarray, alpha: float = 0.45) -> np.ndarray:
     """The image with its map blended in (red = where the class score's gradient points),
-    uint8 (s, s, 3)."""
+    uint8 (s, s, 3).
+
+    Parameters
+    ----------
+    image : ndarray of shape (s, s, 3), uint8
+    cam : ndarray of shape (s, s)
+        Map in [0, 1].
+    alpha : float, default=0.45
+        Weight of the map.
+    """
     import matplotlib
 
     colours = matplotlib.colormaps["jet"](cam)[..., :3] * 255

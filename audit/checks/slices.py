@@ -33,14 +33,26 @@ def object_mask(grey: np.ndarray) -> np.ndarray:
 
     Limits: it assumes a plain background that reaches the border (TrashNet's white
     board); an object touching the border, a textured background or an object of the
-    background's colour give a wrong mask."""
+    background's colour give a wrong mask.
+
+    Parameters
+    ----------
+    grey : ndarray of shape (n, h, w)
+        Grey levels in [0, 255].
+    """
     border = np.concatenate([grey[:, 0, :], grey[:, -1, :], grey[:, :, 0], grey[:, :, -1]],
                             axis=1)
     return np.abs(grey - np.median(border, axis=1)[:, None, None]) > OBJECT_CONTRAST
 
 
 def grey_levels(images: np.ndarray) -> np.ndarray:
-    """Luma (ITU-R 601) of RGB images (n, h, w, 3) -> (n, h, w) float32."""
+    """Luma (ITU-R 601) of RGB images (n, h, w, 3) -> (n, h, w) float32.
+
+    Parameters
+    ----------
+    images : ndarray of shape (n, h, w, 3)
+        RGB pixels in [0, 255].
+    """
     return np.asarray(images, np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
 
 
@@ -50,6 +62,8 @@ def image_properties(images: np.ndarray, chunk: int = 128) -> dict[str, np.ndarr
     Parameters
     ----------
     images : ndarray of shape (n, s, s, 3), uint8 or float in [0, 255]
+    chunk : int
+        Images computed at a time (bounded memory).
 
     Returns
     -------
@@ -131,6 +145,12 @@ def slice_report(properties: dict[str, np.ndarray], correct: np.ndarray, *, n_bi
     properties : dict of name -> ndarray of shape (n_items,)
     correct : ndarray of bool, shape (n_items,)
         Whether each evaluation item was classified correctly.
+    n_bins : int, default=4
+        Quantile bins per property.
+    alpha : float, default=0.05
+        Family-wise level of the Holm-corrected binomial tests.
+    min_items : int, default=5
+        Smaller slices are not tested.
     """
     counts = SliceCounts(list(properties)).add(properties, np.asarray(correct, dtype=bool))
     return slices_from_counts(counts, n_bins=n_bins, alpha=alpha, min_items=min_items)
