@@ -68,7 +68,8 @@ def main() -> None:
                 edges[a].add(b)
     print("imports between packages:",
           "; ".join(f"{a} -> {', '.join(sorted(b))}" for a, b in sorted(edges.items())))
-    cycles = sorted({tuple(sorted((a, b))) for a in edges for b in edges[a] if a in edges[b]})
+    cycles = sorted({tuple(sorted((a, b))) for a in list(edges) for b in edges[a]
+                     if a in edges.get(b, set())})
     print("cycles:", ", ".join(f"{a} <-> {b}" for a, b in cycles) or "none")
     pattern = re.compile(r"config\[")
     count = sum(len(pattern.findall(p.read_text())) for p in mods.values())

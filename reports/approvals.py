@@ -34,7 +34,8 @@ from audit.core.signing import (
     sshsig_sign,
     sshsig_verify,
 )
-from reports.archive import Archive, ArchiveError, canonical
+from reports.archive import Archive, ArchiveError
+from reports.archive_log import canonical
 
 LEGACY_APPROVAL = "approved.json"
 SIGNERS_FILE = "allowed_signers"

@@ -40,17 +40,24 @@ verified the old way; the first append converts them, keeping their history.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
-import re
 import shutil
 import signal
 from pathlib import Path
 
-from audit.core.errors import AuditError
 from audit.core.files import atomic_write_json, atomic_write_text
 from audit.core.provenance import sha256_file, utc_now
+from reports import archive_legacy
+from reports.archive_log import (
+    GENESIS,
+    LOG_VERSION,
+    ArchiveError,
+    canonical,
+    link_hash,
+    record_link,
+)
+from reports.archive_log import parse as parse_log
 
 _ENTRY_FILE = "entry.json"
 _MANIFEST = "manifest.json"
@@ -59,17 +66,9 @@ _LEGACY_CHAIN = "chain.json"
 _TMP = ".tmp-"
 #: An entry's attestation (``audit run --sign``), covered by its manifest.
 ATTESTATION = "attestation.intoto.json"
-GENESIS = "0" * 64
-LOG_VERSION = 2
 #: Test hook: SIGKILL the process at this step of an append (see the tests).
 CRASH_ENV = "WASTE_AUDIT_ARCHIVE_CRASH_AT"
 STEPS = ("entry_written", "log_appended", "renamed")
-KINDS = ("entry", "approval", "revocation", "signers")
-_HEX64 = re.compile(r"^[0-9a-f]{64}$")
-
-
-class ArchiveError(AuditError):
-    """An archive that is missing, locked too long, or inconsistent."""
 
 
 def _crash_point(step: str) -> None:
@@ -85,44 +84,12 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def link_hash(seq: int, entry: str, manifest_sha256: str, previous: str) -> str:
-    """The chain link of a line of the format before v2 (four fields covered)."""
-    text = f"{seq}\n{entry}\n{manifest_sha256}\n{previous}"
-    return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
-def canonical(record: dict, *drop: str) -> bytes:
-    """The bytes a link (and a signature) covers: sorted, compact JSON without ``drop``."""
-    return json.dumps({k: v for k, v in record.items() if k not in drop}, sort_keys=True,
-                      separators=(",", ":"), ensure_ascii=False).encode("utf-8")
 
 
-def record_link(record: dict) -> str:
-    """The link of a v2 line: the sha256 of every field but the link itself."""
-    return hashlib.sha256(canonical(record, "link")).hexdigest()
 
 
-def _line_problem(rec) -> str | None:
-    """Why a parsed log line is not a well-formed line (types included), or None."""
-    if not isinstance(rec, dict):
-        return "not a JSON object"
-    for key, kind in (("seq", int), ("previous", str), ("link", str)):
-        if not isinstance(rec.get(key), kind) or isinstance(rec.get(key), bool):
-            return f"field {key!r} is missing or not a{'n integer' if kind is int else ' string'}"
-    for key in ("previous", "link"):
-        if not _HEX64.match(rec[key]):
-            return f"field {key!r} is not a sha256"
-    kind = rec.get("kind", "entry")
-    if "v" in rec and (rec["v"] != LOG_VERSION or kind not in KINDS):
-        return f"unknown version {rec.get('v')!r} or kind {kind!r}"
-    if kind in ("entry", "approval", "revocation") and (
-            not isinstance(rec.get("entry"), str) or not rec["entry"]
-            or "/" in rec["entry"] or rec["entry"].startswith(".")):
-        return "field 'entry' is missing or not an entry name"
-    if kind in ("entry", "approval") and (not isinstance(rec.get("manifest_sha256"), str) \
-                or not _HEX64.match(rec["manifest_sha256"])):
-        return "field 'manifest_sha256' is not a sha256"
-    return None
 
 
 def _file_hashes(folder: Path) -> dict[str, str]:
@@ -156,20 +123,7 @@ class Archive:
             raw = self.log_path.read_bytes()
         except OSError as exc:
             return [], [f"{_LOG} cannot be read ({exc.strerror})"]
-        lines, problems = [], []
-        chunks = raw.split(b"\n")
-        for n, chunk in enumerate(chunks[:-1], start=1):  # the last chunk has no newline
-            try:
-                rec = json.loads(chunk.decode("utf-8"))
-            except (ValueError, UnicodeDecodeError, RecursionError) as exc:
-                problems.append(f"{_LOG} line {n} is not a valid log line ({str(exc)[:80]})")
-                continue
-            why = _line_problem(rec)
-            if why:
-                problems.append(f"{_LOG} line {n} is not a valid log line ({why})")
-                continue
-            lines.append(rec)
-        return lines, problems
+        return parse_log(raw, _LOG)
 
     def log(self) -> tuple[list[dict], list[str]]:
         """The entry lines of the log (archived audits), and problems reading it."""
@@ -385,26 +339,8 @@ class Archive:
             if p.is_file():
                 p.unlink(missing_ok=True)
         if self._legacy():
-            notes.append(self._convert_legacy())
+            notes.append(archive_legacy.convert(self))
         return notes
-
-    def _convert_legacy(self) -> str:
-        problems = self._verify_legacy()
-        if problems:
-            raise ArchiveError(f"archive {self.root} (old format) cannot be converted: "
-                               f"{problems[0]}", "restore it from a backup or start a new "
-                               "archive folder")
-        entries = self.entries()
-        lines: list[dict] = []
-        for folder in entries:
-            manifest_sha = self._seal(folder)
-            lines.append(self.append({"kind": "entry", "entry": folder.name,
-                                      "manifest_sha256": manifest_sha,
-                                      "archived_at": utc_now(),
-                                      "converted_from": _LEGACY_CHAIN}, lines))
-        os.replace(self.root / _LEGACY_CHAIN, self.root / f".{_LEGACY_CHAIN}.converted")
-        return (f"archive {self.root}: converted {len(entries)} entries from chain.json to "
-                f"the append-only log {_LOG} (history kept)")
 
     # -- checking ------------------------------------------------------------------
     def head(self) -> str | None:
@@ -425,7 +361,7 @@ class Archive:
 
         if not self.root.is_dir():
             return [f"archive folder {self.root} does not exist"]
-        problems = self._verify_legacy() if self._legacy() else self._verify_log(head)
+        problems = archive_legacy.verify(self) if self._legacy() else self._verify_log(head)
         return problems + approval_problems(self, allowed_signers, attestation_signers)
 
     def notes(self) -> list[str]:
@@ -514,43 +450,6 @@ class Archive:
             elif actual[rel] != sha:
                 problems.append(f"{rel} was changed (sha256 differs)")
         problems += [f"{rel} was added after archiving" for rel in actual if rel not in files]
-        return problems
-
-    def _verify_legacy(self) -> list[str]:
-        """The chain.json format: entries linked by name and results sha256."""
-        problems = []
-        prev = None
-        for e in self.entries():
-            try:
-                rec = json.loads((e / _ENTRY_FILE).read_text(encoding="utf-8"))
-                recorded, recorded_prev = rec["results_sha256"], rec["previous"]
-            except (OSError, ValueError, KeyError, TypeError):
-                problems.append(f"{e.name}: entry.json is unreadable or truncated")
-                prev = e
-                continue
-            if _sha_or_none(e / "results.json") != recorded:
-                problems.append(f"{e.name}: results.json was edited or removed")
-            expected_prev = prev.name if prev else None
-            if recorded_prev != expected_prev:
-                problems.append(f"{e.name}: previous entry should be {recorded_prev!r} but is "
-                                f"{expected_prev!r} (an entry was inserted or deleted)")
-            elif prev is not None and rec.get("previous_results_sha256") != _sha_or_none(
-                    prev / "results.json"):
-                problems.append(f"{e.name}: previous entry {prev.name} does not match the "
-                                "hash recorded here")
-            prev = e
-        try:
-            c = json.loads((self.root / _LEGACY_CHAIN).read_text(encoding="utf-8"))
-            entries = self.entries()
-            head = entries[-1] if entries else None
-            if c.get("head") != (head.name if head else None) or c.get("count") != len(entries) \
-                    or c.get("head_results_sha256") != (
-                        _sha_or_none(head / "results.json") if head else None):
-                problems.append(f"chain.json names head {c.get('head')!r} of {c.get('count')} "
-                                f"entries, which the folders do not match (entries deleted, "
-                                "added or edited outside the tool)")
-        except (OSError, ValueError, AttributeError):
-            problems.append("chain.json is unreadable")
         return problems
 
     def write_index(self, allowed_signers: str | None = None) -> Path:

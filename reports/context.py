@@ -200,41 +200,84 @@ def _worst(results: dict, asset: Callable[[str], str | None]) -> list[dict]:
             if w["id"] in items]
 
 
+def _sim_context(results: dict) -> dict | None:
+    """The arm section: summary, intervals, violations, contamination, the layout."""
+    sim = results.get("sim")
+    if not sim:
+        return None
+    items = {i["id"]: i for i in results["items"] if i["split"] == "eval"}
+    summ = sim.get("summary", {})
+    per_class_e = sim.get("per_class", {})
+    n_moves = sim.get("n_moves", len(sim.get("moves", [])))
+    return {
+        "summary": [_sim_row(k, v) for k, v in summ.items()],
+        "violations": [_violation_row(v, items) for v in sim.get("violations", [])[:50]],
+        "n_violations": summ.get("violations", len(sim.get("violations", []))),
+        "intervals": _sim_interval_rows(sim),
+        "mode": sim.get("mode", "full"), "distinct_cycles": sim.get("distinct_cycles"),
+        "n_moves": n_moves,
+        "variation": (sim.get("variation") or {}).get("enabled", False),
+        "extremes": sim.get("extremes"),
+        "contamination": [{"bin": b, "value": pct(v)}
+                          for b, v in (sim.get("contamination") or {}).items()],
+        "layout": _layout_rows(sim.get("layout_optimisation"), n_moves or None),
+        "top_view": charts.top_view(sim["bins"], sim.get("paths", []), sim["pick"])
+        if sim.get("bins") else None,
+        "energy_chart": charts.per_class_sim(per_class_e, results["model"]["classes"])
+        if per_class_e else None,
+    }
+
+
+def _model_card(results: dict) -> dict:
+    model, data = results["model"], results["data"]
+    label_free = results["checks"]["performance"] is None
+    return {
+        "details": f"{model['file']} (sha256 {model['sha256'][:16]}…), "
+                   f"{model['image_size']} px input, preprocessing "
+                   f"'{model['preprocessing']}', recipe "
+                   f"'{(model.get('recipe') or {}).get('name', 'unknown')}'",
+        "classes": ", ".join(model["classes"]),
+        "intended_use": "Classifying single waste items photographed at a sorting cell "
+                        "into the classes above, with low-confidence items routed to "
+                        "manual review.",
+        "out_of_scope": "Materials outside these classes (they should be flagged as "
+                        "unsure, see out-of-distribution), cluttered scenes with several "
+                        "items, safety decisions without human review.",
+        "training_data": (model.get("training_data") or {}).get("class_counts"),
+        "training_fingerprint": (model.get("training_data") or {}).get("fingerprint"),
+        "eval_data": (f"{data['eval']['n_unlabelled_eval']} unlabelled items (a label-free "
+                      "audit)" if label_free else
+                      f"{data['eval']['n_eval']} evaluation items ({data['eval']['source']})")
+                     + f" from {data['eval']['root']}; fingerprint "
+                     f"{data['eval']['fingerprint'][:16]}…",
+        "ethical": "Errors shift work and risk onto sorting staff (contaminated bales, "
+                   "hazardous items in the wrong stream). The worst class, not the "
+                   "average, sets the risk.",
+        "caveats": list(results.get("warnings") or []) + list(model.get("assumptions") or [])
+        + ([f"item table unavailable, per-item views left out: {results['items_problem']}"]
+           if results.get("items_problem") else []),
+        "recipe_notes": list((model.get("recipe") or {}).get("notes") or []),
+    }
+
+
+def _verdict(gate: dict | None) -> dict | None:
+    if not gate:
+        return None
+    return {"status": gate["status"], "enforced": gate.get("enforced", True),
+            "line": verdict_line(gate), "counts": gate["counts"],
+            "rules": [{**r, "value_text": format_value(r["value"], r.get("unit", "1")),
+                       "limit_text": f"{r.get('op') or r.get('direction')} "
+                                     f"{format_value(r['limit'], r.get('unit', '1'))}"}
+                      for r in gate["rules"]],
+            "warnings": gate["warnings"], "rules_file": gate.get("rules_file")}
+
+
 def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
     """Everything the template shows, as plain strings, numbers and data URIs."""
     from audit.core.metrics import LABEL_FREE
 
     c = results["checks"]
-    classes = results["model"]["classes"]
     model = results["model"]
-    gate = results.get("gate")
-    items = {i["id"]: i for i in results["items"] if i["split"] == "eval"}
-    sim = results.get("sim")
-
-    sim_ctx = None
-    if sim:
-        summ = sim.get("summary", {})
-        per_class_e = sim.get("per_class", {})
-        sim_ctx = {
-            "summary": [_sim_row(k, v) for k, v in summ.items()],
-            "violations": [_violation_row(v, items) for v in sim.get("violations", [])[:50]],
-            "n_violations": summ.get("violations", len(sim.get("violations", []))),
-            "intervals": _sim_interval_rows(sim),
-            "mode": sim.get("mode", "full"), "distinct_cycles": sim.get("distinct_cycles"),
-            "n_moves": sim.get("n_moves", len(sim.get("moves", []))),
-            "variation": (sim.get("variation") or {}).get("enabled", False),
-            "extremes": sim.get("extremes"),
-            "contamination": [{"bin": b, "value": pct(v)}
-                              for b, v in (sim.get("contamination") or {}).items()],
-            "layout": _layout_rows(sim.get("layout_optimisation"),
-                                   sim.get("n_moves", len(sim.get("moves", []))) or None),
-            "top_view": charts.top_view(sim["bins"], sim.get("paths", []), sim["pick"])
-            if sim.get("bins") else None,
-            "energy_chart": charts.per_class_sim(per_class_e, classes) if per_class_e
-            else None,
-        }
-    data = results["data"]
-    config_text = json.dumps(_redact(results["config"]), indent=1, ensure_ascii=False)
     label_free = c["performance"] is None
     return {
         "sections": _check_sections(results, asset),
@@ -245,56 +288,20 @@ def build_context(results: dict, asset: Callable[[str], str | None]) -> dict:
         "created_at": results["created_at"],
         "tool_version": results["tool"]["version"],
         "schema_version": results["schema_version"],
-        "verdict": None if not gate else {
-            "status": gate["status"], "enforced": gate.get("enforced", True),
-            "line": verdict_line(gate), "counts": gate["counts"],
-            "rules": [{**r, "value_text": format_value(r["value"], r.get("unit", "1")),
-                       "limit_text": f"{r.get('op') or r.get('direction')} "
-                                     f"{format_value(r['limit'], r.get('unit', '1'))}"}
-                      for r in gate["rules"]],
-            "warnings": gate["warnings"], "rules_file": gate.get("rules_file")},
+        "verdict": _verdict(results.get("gate")),
         "flags": results.get("flags") or [],
-        "model_card": {
-            "details": f"{model['file']} (sha256 {model['sha256'][:16]}…), "
-                       f"{model['image_size']} px input, preprocessing "
-                       f"'{model['preprocessing']}', recipe "
-                       f"'{(model.get('recipe') or {}).get('name', 'unknown')}'",
-            "classes": ", ".join(classes),
-            "intended_use": "Classifying single waste items photographed at a sorting cell "
-                            "into the classes above, with low-confidence items routed to "
-                            "manual review.",
-            "out_of_scope": "Materials outside these classes (they should be flagged as "
-                            "unsure, see out-of-distribution), cluttered scenes with several "
-                            "items, safety decisions without human review.",
-            "training_data": (model.get("training_data") or {}).get("class_counts"),
-            "training_fingerprint": (model.get("training_data") or {}).get("fingerprint"),
-            "eval_data": (f"{data['eval']['n_unlabelled_eval']} unlabelled items (a label-free "
-                          "audit)" if label_free else
-                          f"{data['eval']['n_eval']} evaluation items ({data['eval']['source']})")
-                         + f" from {data['eval']['root']}; fingerprint "
-                         f"{data['eval']['fingerprint'][:16]}…",
-            "ethical": "Errors shift work and risk onto sorting staff (contaminated bales, "
-                       "hazardous items in the wrong stream). The worst class, not the "
-                       "average, sets the risk.",
-            "caveats": list(results.get("warnings") or []) + list(model.get("assumptions")
-                                                                  or [])
-            + ([f"item table unavailable, per-item views left out: {results['items_problem']}"]
-               if results.get("items_problem") else []),
-            "recipe_notes": list((model.get("recipe") or {}).get("notes") or []),
-        },
-        "sim": sim_ctx,
+        "model_card": _model_card(results),
+        "sim": _sim_context(results),
         "claims": _claims(results),
         "reproducibility": {
             "model_sha256": model["sha256"],
-            "eval_fingerprint": data["eval"]["fingerprint"],
+            "eval_fingerprint": results["data"]["eval"]["fingerprint"],
             "seed": results["seed"],
             "libraries": results["libraries"],
             "created_at": results["created_at"], "finished_at": results["finished_at"],
-            "config": config_text,
+            "config": json.dumps(_redact(results["config"]), indent=1, ensure_ascii=False),
         },
         "regulatory": findings.regulatory_status(results),
         "findings": findings.key_findings(results),
         "leads": findings.section_leads(results),
     }
-
-

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from audit import status_codes
-from audit.checks.calibration import expected_calibration_error, softmax
+from audit.checks.confidence import expected_calibration_error, softmax
 from audit.cli import main
 from audit.core.results import load_results, validate
 from tests.conftest import load_with_items, make_folder

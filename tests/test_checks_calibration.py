@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from sklearn.metrics import log_loss
 
-from audit.checks import calibration as cal
+from audit.checks import calibration
+from audit.checks import confidence as cal
 
 
 def test_ece_hand_case():
@@ -76,10 +77,10 @@ def test_calibration_report_before_after_and_small_split_warning():
     rng = np.random.default_rng(5)
     logits = rng.normal(0, 6, (400, 3))  # over-confident: true T is 3
     y = np.array([rng.choice(3, p=row) for row in cal.softmax(logits, 3.0)])
-    r = cal.calibration_report(logits[:200], y[:200], logits[200:], y[200:])
+    r = calibration.calibration_report(logits[:200], y[:200], logits[200:], y[200:])
     assert r["temperature"] > 1.5
     assert r["after"]["ece"] < r["before"]["ece"]
     assert r["after"]["nll"] < r["before"]["nll"]
     assert r["warnings"] == []
-    small = cal.calibration_report(logits[:20], y[:20], logits[200:], y[200:])
+    small = calibration.calibration_report(logits[:20], y[:20], logits[200:], y[200:])
     assert "only 20 items" in small["warnings"][0]

@@ -11,7 +11,8 @@ import pytest
 
 from audit import status_codes
 from audit.cli import main
-from reports.archive import Archive, canonical, record_link
+from reports.archive import Archive
+from reports.archive_log import canonical, record_link
 from tests.conftest import make_folder, make_key
 
 FAST = ("--quiet", "--no-sim", "--no-report")

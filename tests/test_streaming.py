@@ -101,7 +101,7 @@ def test_parts_merged_equal_one_stream(folder, tiny_model_file, tmp_path):
 
 
 def test_every_number_recomputes_from_the_item_table(folder, tiny_model_file, tmp_path):
-    from audit.checks.calibration import calibration_metrics, softmax
+    from audit.checks.confidence import calibration_metrics, softmax
     from audit.checks.groups import GroupCounts, groups_report
     from audit.checks.slices import slice_report
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from audit.checks._validation import check_predictions
-from audit.checks.calibration import expected_calibration_error
+from audit.checks.confidence import expected_calibration_error
 from audit.core.metrics import format_metric
 from audit.core.metrics import metric as _m
 from audit.core.registry import Check, register

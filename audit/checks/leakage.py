@@ -133,6 +133,25 @@ class Reference:
     phash: np.ndarray
 
 
+def _near(items: tuple, keep: np.ndarray, ref: Reference, label: str,
+          max_distance: int) -> list[dict]:
+    """Near-duplicate pairs of the kept items (sha256, phash, paths, splits) with one
+    reference split, exact matches left out."""
+    sha256, phash, paths, splits = items
+    if not len(ref.phash):
+        return []
+    ref_sha = ref.sha256 or [None] * len(ref.paths)
+    out = []
+    pairs, _ = near_pairs(phash[keep], ref.phash, max_distance)
+    for i, j, d in pairs:
+        k = int(keep[i])
+        if ref_sha[j] == sha256[k]:
+            continue  # already an exact match
+        out.append({"path": paths[k], "split": splits[k], "matches": ref.paths[j],
+                    "reference": label, "distance": d})
+    return out
+
+
 def leakage_report(sha256: list[str], phash: np.ndarray, paths: list[str], splits: list[str],
                    train: Reference, val: Reference, *, max_distance: int = DEFAULT_NEAR_DISTANCE,
                    mode: str = "exclude", max_listed: int = 50) -> dict:
@@ -183,22 +202,9 @@ def leakage_report(sha256: list[str], phash: np.ndarray, paths: list[str], split
     excluded = set(exclude)
     keep = np.array([k for k in range(n) if k not in excluded], dtype=np.int64)
 
-    def pairs_with(ref: Reference, label: str) -> list[dict]:
-        if not len(ref.phash):
-            return []
-        ref_sha = ref.sha256 or [None] * len(ref.paths)
-        out = []
-        pairs, _ = near_pairs(phash[keep], ref.phash, max_distance)
-        for i, j, d in pairs:
-            k = int(keep[i])
-            if ref_sha[j] == sha256[k]:
-                continue  # already an exact match
-            out.append({"path": paths[k], "split": splits[k], "matches": ref.paths[j],
-                        "reference": label, "distance": d})
-        return out
-
-    near_train = pairs_with(train, "train")
-    near_val = pairs_with(val, "val")
+    items = (sha256, phash, paths, splits)
+    near_train = _near(items, keep, train, "train", max_distance)
+    near_val = _near(items, keep, val, "val", max_distance)
     ev = [int(k) for k in keep if splits[k] == "eval"]
     within = []
     ev_hash = phash[ev] if ev else np.zeros(0, np.uint64)

@@ -255,7 +255,6 @@ def _restate(entry_name: str, config: Config, rules, args: argparse.Namespace) -
 def run(args: argparse.Namespace) -> int:
     from audit.core.progress import say
     from audit.gate import load_rules
-    from audit.summary import summary_table
 
     if args.junit and not args.gate:
         from audit.core.errors import ConfigError
@@ -314,27 +313,32 @@ def run(args: argparse.Namespace) -> int:
             entry = Archive(archive).add(staging.path, results)
             say(f"archived as {entry}", args.quiet)
         staging.publish()
-    path = out / "results.json"
+    return _report(results, config, args, out)
+
+
+def _report(results: dict, config: Config, args: argparse.Namespace, out: Path) -> int:
+    """The terminal summary, the gate table and its JUnit file; the exit code."""
+    from audit import status_codes
+    from audit.core.progress import say
+    from audit.summary import summary_table
+
     outcome = results["gate"]
     if config.report.enabled:
         say(f"report: {(out / 'report.html').resolve()}", args.quiet)
     print(summary_table(results))
     if args.gate:
         from audit.commands.gate import write_junit
+        from audit.core.outdir import adopt
         from audit.gate import format_table
 
         print(format_table(outcome))
         if args.junit:
-            from audit.core.outdir import adopt
-
             write_junit(outcome, args.junit)
             adopt(args.junit)  # a JUnit file inside --out is the audit's, not a user's
-    print(f"results: {path.resolve()}")
+    print(f"results: {(out / 'results.json').resolve()}")
     if args.gate and outcome["status"] == "fail":
-        from audit import status_codes
-
         return status_codes.GATE_FAILED
-    return 0
+    return status_codes.SUCCESS
 
 
 def _audit_into(staging, config: Config, rules, args: argparse.Namespace, archive,

@@ -185,9 +185,43 @@ def add_history(perf: dict, meta: dict) -> None:
 def finish(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict, *,
            started: str, t0: float, n_forward: int) -> dict:
     """The results dict from the merged accumulator and the stream's side facts."""
+    from audit.core.provenance import library_versions, utc_now
+
+    config = prep.config
+    warnings = prep.warnings + bad_file_warnings(side.bad)
+    prep.data.bad.extend(side.bad)  # decoded badly mid-stream: listed with the others
+    prep.unreadable |= {b.path for b in side.bad}
+    checks, assets = _checks(prep, acc, side, out_dir, table, warnings)
+    timings = prep.timings
+    timings["total_s"] = time.perf_counter() - t0
+    timings["forward_items"] = n_forward
+    timings["items_per_s"] = n_forward / timings["total_s"]
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "tool": {"name": "waste-audit", "version": __version__},
+        "created_at": started,
+        "finished_at": utc_now(),
+        "seed": int(config.seed),
+        "config": config.to_dict(),
+        "model": _model_record(prep),
+        "data": _data_record(prep, acc, side),
+        "libraries": library_versions(),
+        "warnings": warnings,
+        "timings": timings,
+        "checks": checks,
+        "items_table": table,
+        "assets": assets,
+        "gate": None,
+        "sim": None,
+    }
+
+
+def _checks(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict,
+            warnings: list[str]) -> tuple[dict, dict]:
+    """Every check's section (the registry's computed ones, then those that read the item
+    table), and the thumbnails they show."""
     from audit.core import corruptions as corr
     from audit.core.itemtable import load_table
-    from audit.core.provenance import library_versions, utc_now
     from reports.assets import write_thumbnails
 
     config, clf = prep.config, prep.clf
@@ -210,16 +244,12 @@ def finish(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict, *,
     if checks["ood"] is not None:
         checks["ood"]["energy_meaningful"] = prep.engine.has_logits
         checks["ood"]["features"] = prep.features
-    warnings = prep.warnings + bad_file_warnings(side.bad)
-    prep.data.bad.extend(side.bad)  # decoded badly mid-stream: listed with the others
-    prep.unreadable |= {b.path for b in side.bad}
     leakage = _leakage_with_near(prep, side)
     checks["leakage"] = leakage
     checks["deployment"] = deployment_check(prep, side) if prep.deployed is not None else None
     # Read once, for drift and Grad-CAM.
     frame = load_table({"items_table": table, "model": {"classes": clf.classes}}, out_dir)
     checks["drift"] = drift_check(prep, frame)
-    unlabelled = int(np.sum(np.array(side.labels) < 0))
     prep.timings["checks_s"] = time.perf_counter() - t2
     worst = [(side.row_of[i], data) for _, i, data in acc.worst.items]
     assets = write_thumbnails(out_dir, worst, side.first, side.first_key,
@@ -228,54 +258,42 @@ def finish(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict, *,
     if leakage.get("status") != "not_run":
         assets["near_duplicates"] = _near_duplicate_thumbnails(out_dir, leakage, prep)
     t3 = time.perf_counter()
-    checks["saliency"] = saliency_check(prep, out_dir, frame, [i for _, i, _ in acc.worst.items],
-                                   warnings)
+    checks["saliency"] = saliency_check(prep, out_dir, frame,
+                                        [i for _, i, _ in acc.worst.items], warnings)
     prep.timings["saliency_s"] = time.perf_counter() - t3
-    timings = prep.timings
-    timings["total_s"] = time.perf_counter() - t0
-    timings["forward_items"] = n_forward
-    timings["items_per_s"] = n_forward / timings["total_s"]
-    engine = prep.engine
-    data = prep.data
+    return checks, assets
+
+
+def _model_record(prep: Prepared) -> dict:
+    clf, engine = prep.clf, prep.engine
     return {
-        "schema_version": SCHEMA_VERSION,
-        "tool": {"name": "waste-audit", "version": __version__},
-        "created_at": started,
-        "finished_at": utc_now(),
-        "seed": int(config.seed),
-        "config": config.to_dict(),
-        "model": {
-            "path": clf.path, "file": Path(clf.path).name, "sha256": clf.sha256,
-            "classes": clf.classes, "image_size": clf.image_size,
-            "preprocessing": clf.preprocessing, "logits_available": engine.has_logits,
-            "engine": engine.record,
-            "features": prep.features,
-            "recipe": clf.meta.get("recipe"), "assumptions": clf.assumptions,
-            "training": {k: clf.meta.get(k) for k in ("history", "metrics", "trained_at",
-                                                      "weights", "seed", "wall_time_s")},
-            "training_data": {k: v for k, v in (clf.meta.get("data") or {}).items()
-                              if k != "split"} or None,
-        },
-        "data": {
-            "eval": {**data.describe(prep.unreadable), "source": prep.source,
-                     "accounting": _accounting(prep, data.describe(prep.unreadable),
-                                               len(side.ids)),
-                     "n_eval": int(len(side.ids) - unlabelled),
-                     "n_unlabelled_eval": unlabelled, "label_free": prep.label_free,
-                     "unlabelled_predicted": acc.unlabelled_counts(),
-                     "n_calibration": int(len(prep.cal_set.paths))},
-            "calibration": prep.cal_folder.describe(prep.unreadable)
-            if prep.cal_folder is not None else None,
-            "ood": prep.ood_data.describe() if prep.ood_data is not None else None,
-        },
-        "libraries": library_versions(),
-        "warnings": warnings,
-        "timings": timings,
-        "checks": checks,
-        "items_table": table,
-        "assets": assets,
-        "gate": None,
-        "sim": None,
+        "path": clf.path, "file": Path(clf.path).name, "sha256": clf.sha256,
+        "classes": clf.classes, "image_size": clf.image_size,
+        "preprocessing": clf.preprocessing, "logits_available": engine.has_logits,
+        "engine": engine.record,
+        "features": prep.features,
+        "recipe": clf.meta.get("recipe"), "assumptions": clf.assumptions,
+        "training": {k: clf.meta.get(k) for k in ("history", "metrics", "trained_at",
+                                                  "weights", "seed", "wall_time_s")},
+        "training_data": {k: v for k, v in (clf.meta.get("data") or {}).items()
+                          if k != "split"} or None,
+    }
+
+
+def _data_record(prep: Prepared, acc, side: StreamSide) -> dict:
+    data = prep.data
+    unlabelled = int(np.sum(np.array(side.labels) < 0))
+    described = data.describe(prep.unreadable)
+    return {
+        "eval": {**described, "source": prep.source,
+                 "accounting": _accounting(prep, described, len(side.ids)),
+                 "n_eval": int(len(side.ids) - unlabelled),
+                 "n_unlabelled_eval": unlabelled, "label_free": prep.label_free,
+                 "unlabelled_predicted": acc.unlabelled_counts(),
+                 "n_calibration": int(len(prep.cal_set.paths))},
+        "calibration": prep.cal_folder.describe(prep.unreadable)
+        if prep.cal_folder is not None else None,
+        "ood": prep.ood_data.describe() if prep.ood_data is not None else None,
     }
 
 

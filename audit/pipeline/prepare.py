@@ -169,17 +169,63 @@ def prepare(config: Config, out_dir: Path, *, quiet: bool = False, advance=None,
     and score the calibration split (kept: it is bounded, and temperature fitting
     needs its logits). ``listed`` (:func:`list_items`) is reused when its classes are
     the loaded model's."""
-    from audit.checks.calibration import calibration_not_fitted, fit_calibration
     from audit.config import validate_config
-    from audit.pipeline.stages import Plan, Scored
+    from audit.pipeline.stages import Scored
     from audit.reference import load_reference
-    from model.items import scan_unlabelled
-    from model.store import load_classifier
 
     config = validate_config(config)  # a Config, or nested dicts (the Python API)
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
-    seed, bs = int(config.seed), int(config.batch_size)
+    clf = _load_model(config, out_dir, quiet)
+    warnings: list[str] = list(clf.assumptions)
+    chosen = _choose(config, clf, listed, warnings)
+    reference = load_reference(config.drift.reference, {"skip_bad": True},
+                               clf.classes) if config.drift.reference else None
+    timings["load_s"] = time.perf_counter() - t0
+
+    t = time.perf_counter()
+    plan = _plan(config, clf, chosen["label_free"])
+    cal_set, data = chosen["cal_set"], chosen["data"]
+    with bar(len(cal_set.paths), "calibration split (and the forward engine's check)",
+             quiet or advance is not None) as own:
+        engine, parts, check_images, engine_s = _calibration_engine(
+            clf, config, cal_set, plan, advance or own, warnings,
+            check_set=data.subset(chosen["eval_idx"][:ENGINE_CHECK_ITEMS]))
+    t_dep = time.perf_counter()
+    deployed = _load_deployed(config, clf, check_images) if config.model.deployed else None
+    timings["engine_s"] = engine_s + time.perf_counter() - t_dep
+    parts = parts or [Scored.empty(len(clf.classes))]
+    cal_bad = [b for p in parts for b in p.bad]
+    warnings += bad_file_warnings(cal_bad)
+    # Decoded badly: listed among the bad files of the set they came from (subsets share
+    # their parent's list), so each item is counted exactly once.
+    cal_set.bad.extend(cal_bad)
+    cal_set = cal_set.subset(np.concatenate([p.positions for p in parts]))
+    cal_logits = np.concatenate([p.logits for p in parts])
+    cal_features = np.concatenate([p.features for p in parts]) \
+        if all(p.features is not None for p in parts) else None
+    t_ref = time.perf_counter()
+    sample = reference_sample(config, clf.classes, plan, engine, reference)
+    timings["reference_s"] = time.perf_counter() - t_ref
+    features = _fit_review(config, plan, cal_set, cal_logits, cal_features, sample, warnings)
+    timings["calibration_s"] = (time.perf_counter() - t - timings["engine_s"]
+                                - timings["reference_s"])
+    return Prepared(config=config, clf=clf, data=data, eval_idx=chosen["eval_idx"],
+                    cal_set=cal_set, cal_folder=chosen["cal_folder"],
+                    ood_data=chosen["ood"], source=chosen["source"],
+                    leakage=chosen["leakage"], plan=plan, engine=engine, deployed=deployed,
+                    cal_logits=cal_logits, cal_proba=np.concatenate([p.proba for p in parts]),
+                    cal_phash=np.concatenate([p.phash for p in parts]), warnings=warnings,
+                    timings=timings, cal_features=cal_features, features=features,
+                    reference=sample, label_free=chosen["label_free"],
+                    unreadable={b.path for b in cal_bad})
+
+
+def _load_model(config: Config, out_dir: Path, quiet: bool):
+    """The model of ``[model] path``, or the one ``[model] recipe`` trains first."""
+    from audit.core.progress import working
+    from model.store import load_classifier
+
     if not (config.data.eval or config.data.manifest):
         raise ConfigError("no evaluation data: pass --data DIR, --manifest FILE or set "
                           "[data].eval")
@@ -188,13 +234,17 @@ def prepare(config: Config, out_dir: Path, *, quiet: bool = False, advance=None,
         if not config.model.recipe:
             raise ConfigError("no model: pass --model FILE or --recipe NAME")
         model_path = train_if_asked(config, out_dir, quiet)
-    from audit.core.progress import working
-
     with working(f"loading the model {Path(model_path).name}", quiet):
-        clf = load_classifier(model_path, unsafe=config.model.unsafe,
-                              classes=source_classes(config),
-                              preprocessing=config.model.preprocessing)
-    warnings: list[str] = list(clf.assumptions)
+        return load_classifier(model_path, unsafe=config.model.unsafe,
+                               classes=source_classes(config),
+                               preprocessing=config.model.preprocessing)
+
+
+def _choose(config: Config, clf, listed: Listed | None, warnings: list[str]) -> dict:
+    """The audited items: the source listed (or ``listed`` reused), the evaluation and
+    calibration items chosen, leaked ones excluded, and the sizes checked."""
+    from model.items import scan_items, scan_unlabelled
+
     files = file_options(config)
     if listed is not None and listed.classes != clf.classes:
         listed = None  # a model trained by --recipe, or a sidecar that changed meanwhile
@@ -202,12 +252,10 @@ def prepare(config: Config, out_dir: Path, *, quiet: bool = False, advance=None,
     warnings += bad_file_warnings(data.bad)
     check_groups(config, data)
     eval_idx, cal_idx, source = choose_items(
-        data, clf.meta, config.data.calibration_fraction, seed)
+        data, clf.meta, config.data.calibration_fraction, int(config.seed))
     cal_dir = config.data.calibration
     cal_folder = None
     if cal_dir and cal_dir != "split":
-        from model.items import scan_items
-
         cal_folder = listed.cal_folder if listed is not None else \
             scan_items(cal_dir, classes=clf.classes, **files)
         if source.startswith("held-out"):
@@ -227,53 +275,41 @@ def prepare(config: Config, out_dir: Path, *, quiet: bool = False, advance=None,
     if label_free:
         require_comparison(config, data.manifest or data.root)
     check_sizes(len(eval_idx) if label_free else n_labelled, len(cal_set.paths),
-                 bool((leakage.get("counts") or {}).get("excluded")), source, label_free)
-    ood_data = (listed.ood if listed is not None else scan_unlabelled(config.data.ood,
-                                                                       **files)) \
-        if config.data.ood else None
-    reference = load_reference(config.drift.reference, {"skip_bad": True},
-                               clf.classes) if config.drift.reference else None
-    timings["load_s"] = time.perf_counter() - t0
+                bool((leakage.get("counts") or {}).get("excluded")), source, label_free)
+    ood = None
+    if config.data.ood:
+        ood = listed.ood if listed is not None else scan_unlabelled(config.data.ood, **files)
+    return {"data": data, "eval_idx": eval_idx, "cal_set": cal_set, "cal_folder": cal_folder,
+            "source": source, "leakage": leakage, "label_free": label_free, "ood": ood}
 
-    t = time.perf_counter()
-    plan = Plan(classes=clf.classes, image_size=clf.image_size,
+
+def _plan(config: Config, clf, label_free: bool):
+    from audit.pipeline.stages import Plan
+
+    files = file_options(config)
+    return Plan(classes=clf.classes, image_size=clf.image_size,
                 # Corrupted passes only score labelled items: a label-free audit skips them.
                 corruptions=[] if label_free else list(config.robustness.corruptions),
-                severities=list(config.robustness.severities), seed=seed,
-                batch_size=bs, n_resamples=int(config.fairness.bootstrap),
+                severities=list(config.robustness.severities), seed=int(config.seed),
+                batch_size=int(config.batch_size),
+                n_resamples=int(config.fairness.bootstrap),
                 calibration={}, group_columns=list(config.fairness.groups),
                 min_group_items=int(config.fairness.min_group_items),
                 skip_bad=files["skip_bad"], max_pixels=files["max_pixels"])
-    with bar(len(cal_set.paths), "calibration split (and the forward engine's check)",
-             quiet or advance is not None) as own:
-        engine, parts, check_images, engine_s = _calibration_engine(
-            clf, config, cal_set, plan, advance or own, warnings,
-            check_set=data.subset(eval_idx[:ENGINE_CHECK_ITEMS]))
-    t_dep = time.perf_counter()
-    deployed = _load_deployed(config, clf, check_images) if config.model.deployed \
-        else None
-    engine_s += time.perf_counter() - t_dep
-    timings["engine_s"] = engine_s
-    k = len(clf.classes)
-    parts = parts or [Scored.empty(k)]
-    cal_bad = [b for p in parts for b in p.bad]
-    warnings += bad_file_warnings(cal_bad)
-    # Decoded badly: listed among the bad files of the set they came from (subsets share
-    # their parent's list), so each item is counted exactly once.
-    cal_set.bad.extend(cal_bad)
-    cal_set = cal_set.subset(np.concatenate([p.positions for p in parts]))
-    cal_logits = np.concatenate([p.logits for p in parts])
-    cal_cfg = config.calibration
-    sizes = {"n_bins": int(cal_cfg.bins), "target_accuracy": float(cal_cfg.target_accuracy),
-             "min_calibration_items": int(cal_cfg.min_items)}
+
+
+def _fit_review(config: Config, plan, cal_set, cal_logits: np.ndarray,
+                cal_features: np.ndarray | None, sample, warnings: list[str]) -> dict:
+    """Temperature and the review threshold (into ``plan.calibration``), the feature OOD
+    scores and the OOD review rule (into ``plan``); the features' record."""
+    from audit.checks.calibration import calibration_not_fitted, fit_calibration
+
+    cal = config.calibration
+    sizes = {"n_bins": int(cal.bins), "target_accuracy": float(cal.target_accuracy),
+             "min_calibration_items": int(cal.min_items)}
     plan.calibration = fit_calibration(cal_logits, cal_set.labels, **sizes) if len(cal_logits) \
         else calibration_not_fitted(LABEL_FREE + "; no [data].calibration folder", **sizes)
     warnings += plan.calibration["warnings"]
-    cal_features = np.concatenate([p.features for p in parts]) \
-        if all(p.features is not None for p in parts) else None
-    t_ref = time.perf_counter()
-    sample = reference_sample(config, clf.classes, plan, engine, reference)
-    timings["reference_s"] = time.perf_counter() - t_ref
     fit_on = (cal_features, cal_set.labels, cal_logits, "calibration split")
     if not len(cal_logits) and sample is not None and sample.labelled is not None:
         lab = sample.labelled
@@ -281,17 +317,9 @@ def prepare(config: Config, out_dir: Path, *, quiet: bool = False, advance=None,
         warnings.append(f"label-free audit: the OOD scores and review threshold are fitted on "
                         f"{sample.labelled_from} ({len(lab['labels'])} items)")
     plan.features, plan.ood_rule, features, ood_warnings = fit_feature_ood(
-        config, *fit_on[:3], plan.calibration, len(clf.classes), fitted_on=fit_on[3])
+        config, *fit_on[:3], plan.calibration, len(plan.classes), fitted_on=fit_on[3])
     warnings += ood_warnings
-    timings["calibration_s"] = time.perf_counter() - t - engine_s - timings["reference_s"]
-    return Prepared(config=config, clf=clf, data=data, eval_idx=eval_idx, cal_set=cal_set,
-                    cal_folder=cal_folder, ood_data=ood_data, source=source, leakage=leakage,
-                    plan=plan, engine=engine, deployed=deployed, cal_logits=cal_logits,
-                    cal_proba=np.concatenate([p.proba for p in parts]),
-                    cal_phash=np.concatenate([p.phash for p in parts]), warnings=warnings,
-                    timings=timings, cal_features=cal_features, features=features,
-                    reference=sample, label_free=label_free,
-                    unreadable={b.path for b in cal_bad})
+    return features
 
 
 #: Why feature-space checks may not run.
@@ -311,7 +339,7 @@ def fit_feature_ood(config: Config, features: np.ndarray | None, labels: np.ndar
     the reason, and a rule asking for one falls back to max-softmax, with a warning;
     without any item there is no rule."""
     from audit.checks import feature_ood
-    from audit.checks.calibration import softmax
+    from audit.checks.confidence import softmax
     from audit.checks.ood import msp_score, neg_energy_score
 
     cfg = config.ood

@@ -82,7 +82,7 @@ class Scored:
 def ood_scores(s: Scored, plan: Plan) -> dict[str, np.ndarray]:
     """The batch's OOD scores (:func:`audit.checks.ood.item_scores`), computed once and
     kept on ``s``: the accumulator and the item table both read them."""
-    from audit.checks.calibration import softmax
+    from audit.checks.confidence import softmax
     from audit.checks.ood import item_scores
 
     if s.scores is None:
@@ -100,7 +100,7 @@ def chunks(positions: np.ndarray, batch_size: int) -> Iterator[np.ndarray]:
 def as_logits(out, has_logits: bool, source: str) -> tuple[np.ndarray, np.ndarray]:
     """(logits, probabilities) of a forward function's raw outputs; ModelError when they
     are not finite (logits) or not probabilities (a softmax model)."""
-    from audit.checks.calibration import softmax
+    from audit.checks.confidence import softmax
     from model.predict import check_probabilities
 
     out = np.asarray(out, np.float32)
@@ -386,7 +386,7 @@ def table_fields(plan: Plan, meta_columns: list[str], deployed: bool) -> dict[st
 def records(s: Scored, plan: Plan, split: str, first_id: int,
             meta_columns: list[str]) -> dict[str, list]:
     """The batch's rows of items.parquet, as columns."""
-    from audit.checks.calibration import softmax
+    from audit.checks.confidence import softmax
     from audit.core.itemtable import encode_features
 
     classes = plan.classes
