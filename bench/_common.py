@@ -28,3 +28,19 @@ def subset(dst: Path, n_total: int, seed: int = 0) -> Path:
         (dst / rel).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy(TRASHNET / rel, dst / rel)
     return dst
+
+
+def archived_audit_folder(audit: Path, n_items: int = 6000, n_assets: int = 8) -> dict:
+    """An audit folder the size of a real one (``n_items`` item rows, ``n_assets``
+    4 kB assets) for the archive benchmarks; returns its results."""
+    import json
+
+    from tests.test_archive import fake_audit
+
+    results = fake_audit(audit)
+    results["items"] = [{"id": k, "path": f"glass/{k}.jpg", "proba": [0.1] * 6}
+                        for k in range(n_items)]
+    (audit / "results.json").write_text(json.dumps(results))
+    for k in range(n_assets):
+        (audit / "assets" / f"t{k}.jpg").write_bytes(os.urandom(4000))
+    return results

@@ -9,8 +9,6 @@ Entries are synthetic audits (a results.json of ~1 MB like a 600-item audit, a r
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
 import tempfile
 import time
@@ -18,22 +16,18 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from _common import archived_audit_folder  # noqa: E402
+
 
 def main() -> None:
     from reports.archive import Archive
-    from tests.test_archive import fake_audit
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--entries", type=int, default=200)
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         audit = Path(tmp) / "audit"
-        results = fake_audit(audit)
-        results["items"] = [{"id": k, "path": f"glass/{k}.jpg", "proba": [0.1] * 6}
-                            for k in range(6000)]
-        (audit / "results.json").write_text(json.dumps(results))
-        for k in range(8):
-            (audit / "assets" / f"t{k}.jpg").write_bytes(os.urandom(4000))
+        results = archived_audit_folder(audit)
         arch = Archive(Path(tmp) / "arch")
         times = []
         for _ in range(args.entries):

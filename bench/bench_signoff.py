@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import tempfile
@@ -24,6 +23,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from _common import archived_audit_folder  # noqa: E402
+
 
 def main() -> None:
     from audit.config import DEFAULT_MODEL
@@ -32,7 +33,6 @@ def main() -> None:
     from reports.archive import Archive
     from reports.attestation import PAYLOAD_TYPE, statement
     from tests.conftest import make_key
-    from tests.test_archive import fake_audit
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--entries", type=int, default=200)
@@ -40,12 +40,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         audit = tmp / "audit"
-        results = fake_audit(audit)
-        results["items"] = [{"id": k, "path": f"glass/{k}.jpg", "proba": [0.1] * 6}
-                            for k in range(6000)]
-        (audit / "results.json").write_text(json.dumps(results))
-        for k in range(8):
-            (audit / "assets" / f"t{k}.jpg").write_bytes(os.urandom(4000))
+        results = archived_audit_folder(audit)
         keyfile, line = make_key(tmp / "keys", "reviewer")
         signers = tmp / "allowed_signers"
         signers.write_text(line + "\n")

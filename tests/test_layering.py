@@ -6,6 +6,8 @@ here before it becomes a cycle."""
 from __future__ import annotations
 
 import ast
+import importlib
+import inspect
 from pathlib import Path
 
 import pytest
@@ -73,7 +75,10 @@ def _public_checks():
 def test_every_public_check_function_documents_its_parameters(module, node):
     """NumPy style, as scikit-learn does; and every function given labels and
     probabilities calls the one validator or says which caller did."""
-    doc = ast.get_docstring(node) or ""
+    # The docstring as help() shows it: shared parameters are put in by
+    # audit.checks._validation.shares_params, so read the imported function.
+    fn = getattr(importlib.import_module(f"audit.checks.{module}"), node.name)
+    doc = inspect.getdoc(fn) or ""
     args = [a.arg for a in node.args.args + node.args.kwonlyargs]
     if args:
         assert "Parameters\n----------" in doc, f"{module}.{node.name}"

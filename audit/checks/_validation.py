@@ -50,3 +50,34 @@ def check_predictions(
         row = int(np.flatnonzero(bad_rows)[0])
         raise AuditError(_NOT_PROBA.format(row, sums[row]))
     return y_true, y_prob, y_prob.argmax(axis=1)
+
+
+# The parameters nearly every metric takes, documented once (NumPy style, as
+# scikit-learn writes them) and put into each docstring by :func:`shares_params`.
+SHARED_PARAMS = {
+    "y_true": "y_true : array-like of shape (n_items,)\n    True class indices in [0, n_classes).",
+    "y_prob": "y_prob : array-like of shape (n_items, n_classes)\n"
+              "    Predicted probabilities, rows summing to 1.",
+    "n_bins": "n_bins : int, default=15\n    Equal-width confidence bins over [0, 1].",
+}
+
+
+def shares_params(*names: str):
+    """Decorator: put the :data:`SHARED_PARAMS` entries ``names`` first in the function's
+    ``Parameters`` section, so ``help()`` and the API docs show them in full."""
+    unknown = set(names) - set(SHARED_PARAMS)
+    if unknown:
+        raise ValueError(f"no shared parameter doc for {sorted(unknown)}")
+
+    def decorate(fn):
+        import inspect
+
+        doc = inspect.cleandoc(fn.__doc__ or "")
+        head = "Parameters\n----------\n"
+        if head not in doc:
+            raise ValueError(f"{fn.__qualname__}: docstring has no Parameters section")
+        block = "".join(SHARED_PARAMS[n] + "\n" for n in names)
+        fn.__doc__ = doc.replace(head, head + block, 1)
+        return fn
+
+    return decorate

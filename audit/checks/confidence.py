@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from audit.checks._validation import check_predictions
+from audit.checks._validation import check_predictions, shares_params
 from audit.core.stats import bin_edges
 
 
@@ -31,17 +31,12 @@ def softmax(logits: np.ndarray, temperature: float = 1.0) -> np.ndarray:
     return e / e.sum(axis=1, keepdims=True)
 
 
+@shares_params("y_true", "y_prob", "n_bins")
 def reliability(y_true, y_prob, n_bins: int = 15):
     """The :class:`~audit.core.accumulators.Reliability` counts of in-memory predictions.
 
     Parameters
     ----------
-    y_true : array-like of shape (n_items,)
-        True class indices in [0, n_classes).
-    y_prob : array-like of shape (n_items, n_classes)
-        Predicted probabilities, rows summing to 1.
-    n_bins : int, default=15
-        Equal-width confidence bins over [0, 1].
 
     Validated by :func:`audit.checks._validation.check_predictions`.
     """
@@ -99,6 +94,7 @@ def metrics_from_reliability(acc) -> dict:
     }
 
 
+@shares_params("y_true", "y_prob", "n_bins")
 def reliability_bins(y_true, y_prob, n_bins: int = 15) -> list[dict]:
     """Equal-width bins of top-label confidence.
 
@@ -109,12 +105,6 @@ def reliability_bins(y_true, y_prob, n_bins: int = 15) -> list[dict]:
 
     Parameters
     ----------
-    y_true : array-like of shape (n_items,)
-        True class indices in [0, n_classes).
-    y_prob : array-like of shape (n_items, n_classes)
-        Predicted probabilities, rows summing to 1.
-    n_bins : int, default=15
-        Equal-width confidence bins over [0, 1].
 
     Validated by :func:`audit.checks._validation.check_predictions`
     (through :func:`reliability`).
@@ -122,17 +112,12 @@ def reliability_bins(y_true, y_prob, n_bins: int = 15) -> list[dict]:
     return _bins_of(reliability(y_true, y_prob, n_bins))
 
 
+@shares_params("y_true", "y_prob", "n_bins")
 def expected_calibration_error(y_true, y_prob, n_bins: int = 15) -> float:
     """ECE: sum over bins of (bin share) * |accuracy - mean confidence|. 0 is perfect.
 
     Parameters
     ----------
-    y_true : array-like of shape (n_items,)
-        True class indices in [0, n_classes).
-    y_prob : array-like of shape (n_items, n_classes)
-        Predicted probabilities, rows summing to 1.
-    n_bins : int, default=15
-        Equal-width confidence bins over [0, 1].
 
     Validated by :func:`audit.checks._validation.check_predictions`
     (through :func:`reliability`).
@@ -140,17 +125,12 @@ def expected_calibration_error(y_true, y_prob, n_bins: int = 15) -> float:
     return calibration_metrics(y_true, y_prob, n_bins)["ece"]
 
 
+@shares_params("y_true", "y_prob", "n_bins")
 def maximum_calibration_error(y_true, y_prob, n_bins: int = 15) -> float:
     """MCE: the largest |accuracy - mean confidence| over non-empty bins.
 
     Parameters
     ----------
-    y_true : array-like of shape (n_items,)
-        True class indices in [0, n_classes).
-    y_prob : array-like of shape (n_items, n_classes)
-        Predicted probabilities, rows summing to 1.
-    n_bins : int, default=15
-        Equal-width confidence bins over [0, 1].
 
     Validated by :func:`audit.checks._validation.check_predictions`
     (through :func:`reliability`).
@@ -158,17 +138,12 @@ def maximum_calibration_error(y_true, y_prob, n_bins: int = 15) -> float:
     return calibration_metrics(y_true, y_prob, n_bins)["mce"]
 
 
+@shares_params("y_true", "y_prob", "n_bins")
 def classwise_calibration_error(y_true, y_prob, n_bins: int = 15) -> float:
     """Classwise-ECE: mean over classes of the binned |frequency - probability| of that class.
 
     Parameters
     ----------
-    y_true : array-like of shape (n_items,)
-        True class indices in [0, n_classes).
-    y_prob : array-like of shape (n_items, n_classes)
-        Predicted probabilities, rows summing to 1.
-    n_bins : int, default=15
-        Equal-width confidence bins over [0, 1].
 
     Validated by :func:`audit.checks._validation.check_predictions`
     (through :func:`reliability`).
@@ -176,15 +151,12 @@ def classwise_calibration_error(y_true, y_prob, n_bins: int = 15) -> float:
     return calibration_metrics(y_true, y_prob, n_bins)["classwise_ece"]
 
 
+@shares_params("y_true", "y_prob")
 def brier_score_loss(y_true, y_prob) -> float:
     """Multiclass Brier score: mean over items of sum_j (p_j - 1[y = j])^2, in [0, 2].
 
     Parameters
     ----------
-    y_true : array-like of shape (n_items,)
-        True class indices in [0, n_classes).
-    y_prob : array-like of shape (n_items, n_classes)
-        Predicted probabilities, rows summing to 1.
 
     Validated by :func:`audit.checks._validation.check_predictions`
     (through :func:`reliability`).
@@ -192,15 +164,12 @@ def brier_score_loss(y_true, y_prob) -> float:
     return calibration_metrics(y_true, y_prob)["brier"]
 
 
+@shares_params("y_true", "y_prob")
 def negative_log_likelihood(y_true, y_prob) -> float:
     """Mean -log p(true class), with p clipped at 1e-12; in nats.
 
     Parameters
     ----------
-    y_true : array-like of shape (n_items,)
-        True class indices in [0, n_classes).
-    y_prob : array-like of shape (n_items, n_classes)
-        Predicted probabilities, rows summing to 1.
 
     Validated by :func:`audit.checks._validation.check_predictions`
     (through :func:`reliability`).
@@ -208,18 +177,13 @@ def negative_log_likelihood(y_true, y_prob) -> float:
     return calibration_metrics(y_true, y_prob)["nll"]
 
 
+@shares_params("y_true", "y_prob", "n_bins")
 def calibration_metrics(y_true, y_prob, n_bins: int = 15) -> dict:
     """ECE, MCE, classwise-ECE, Brier, NLL and the reliability bins (see
     :func:`metrics_from_reliability`).
 
     Parameters
     ----------
-    y_true : array-like of shape (n_items,)
-        True class indices in [0, n_classes).
-    y_prob : array-like of shape (n_items, n_classes)
-        Predicted probabilities, rows summing to 1.
-    n_bins : int, default=15
-        Equal-width confidence bins over [0, 1].
 
     Validated by :func:`audit.checks._validation.check_predictions`
     (through :func:`reliability`).
@@ -256,6 +220,7 @@ def fit_temperature(logits: np.ndarray, y_true: np.ndarray) -> float:
     return float(np.exp(res.x))
 
 
+@shares_params("y_true", "y_prob")
 def risk_coverage(y_true, y_prob) -> dict:
     """Selective accuracy as items below a confidence threshold are rejected.
 
@@ -268,10 +233,6 @@ def risk_coverage(y_true, y_prob) -> dict:
 
     Parameters
     ----------
-    y_true : array-like of shape (n_items,)
-        True class indices in [0, n_classes).
-    y_prob : array-like of shape (n_items, n_classes)
-        Predicted probabilities, rows summing to 1.
 
     Validated by :func:`audit.checks._validation.check_predictions`.
     """
@@ -293,6 +254,7 @@ def risk_coverage(y_true, y_prob) -> dict:
     }
 
 
+@shares_params("y_true", "y_prob")
 def recommend_threshold(y_true, y_prob, target_accuracy: float) -> dict:
     """Lowest confidence threshold whose accepted items reach ``target_accuracy``.
 
@@ -303,10 +265,6 @@ def recommend_threshold(y_true, y_prob, target_accuracy: float) -> dict:
 
     Parameters
     ----------
-    y_true : array-like of shape (n_items,)
-        True class indices in [0, n_classes).
-    y_prob : array-like of shape (n_items, n_classes)
-        Predicted probabilities, rows summing to 1.
     target_accuracy : float in (0, 1]
         Accuracy wanted on the accepted items.
 
@@ -324,15 +282,12 @@ def recommend_threshold(y_true, y_prob, target_accuracy: float) -> dict:
             "reached": reached}
 
 
+@shares_params("y_true", "y_prob")
 def apply_threshold(y_true, y_prob, threshold: float) -> dict:
     """Coverage and accuracy of the items whose confidence is >= ``threshold``.
 
     Parameters
     ----------
-    y_true : array-like of shape (n_items,)
-        True class indices in [0, n_classes).
-    y_prob : array-like of shape (n_items, n_classes)
-        Predicted probabilities, rows summing to 1.
     threshold : float in [0, 1]
         Items with confidence >= threshold are accepted.
 

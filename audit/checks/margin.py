@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from audit.checks._validation import check_predictions
+from audit.checks._validation import check_predictions, shares_params
 from audit.core.metrics import format_metric, label_for
 from audit.core.metrics import metric as _m
 from audit.core.registry import Check, register
@@ -112,15 +112,12 @@ def margin_report(counts: MarginCounts, classes: list[str]) -> dict:
             "worst_class": max(scored, key=lambda c: (scored[c], c)) if scored else None}
 
 
+@shares_params("y_true", "y_prob")
 def margin_score(y_true, y_prob, classes: list[str]) -> dict:
     """:func:`margin_report` of in-memory predictions (what the stream computes).
 
     Parameters
     ----------
-    y_true : array-like of shape (n_items,)
-        True class indices in [0, n_classes).
-    y_prob : array-like of shape (n_items, n_classes)
-        Predicted probabilities, rows summing to 1.
     classes : list of str
 
     Validated by :func:`audit.checks._validation.check_predictions`

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from audit.checks._validation import check_predictions
+from audit.checks._validation import check_predictions, shares_params
 from audit.core.metrics import format_metric, label_for
 from audit.core.metrics import metric as _m
 from audit.core.registry import Check, register
@@ -133,15 +133,12 @@ def _num(x) -> float | None:
     return None if np.isnan(x) else x
 
 
+@shares_params("y_true", "y_prob")
 def top_k_hits(y_true: np.ndarray, y_prob: np.ndarray, k: int = 2) -> np.ndarray:
     """Whether each item's true class is among its ``k`` most probable, shape (n,).
 
     Parameters
     ----------
-    y_true : array-like of shape (n_items,)
-        True class indices in [0, n_classes).
-    y_prob : array-like of shape (n_items, n_classes)
-        Predicted probabilities, rows summing to 1.
     k : int, default=2
 
     Inputs are validated by the caller (the stream's batches come from the checked
@@ -151,15 +148,12 @@ def top_k_hits(y_true: np.ndarray, y_prob: np.ndarray, k: int = 2) -> np.ndarray
     return np.any(top == np.asarray(y_true)[:, None], axis=1)
 
 
+@shares_params("y_true", "y_prob")
 def top_k_accuracy(y_true: np.ndarray, y_prob: np.ndarray, k: int = 2) -> float:
     """Share of items whose true class is among the ``k`` most probable.
 
     Parameters
     ----------
-    y_true : array-like of shape (n_items,)
-        True class indices in [0, n_classes).
-    y_prob : array-like of shape (n_items, n_classes)
-        Predicted probabilities, rows summing to 1.
     k : int, default=2
 
     Validated by :func:`audit.checks._validation.check_predictions`.
