@@ -97,3 +97,27 @@ def test_image_properties():
     assert p["brightness"][0] == 0 and p["brightness"][1] == pytest.approx(255 / 4, rel=1e-3)
     assert p["object_area"][0] == 0 and p["object_area"][1] == pytest.approx(0.25)
     assert p["sharpness"][1] > p["sharpness"][0]
+
+
+@pytest.mark.parametrize("n_id", [1, 2, 19, 20, 21, 99, 100, 299, 300, 301, 1000])
+def test_fpr_at_95_tpr_is_roc_curves_first_point_reaching_95(n_id):
+    """The usual definition (scikit-learn roc_curve, the ood-metrics package): keep
+    ceil(0.95 n) in-distribution items; with ties, on raw and on streamed counts."""
+    from sklearn.metrics import roc_curve
+
+    from audit.checks.ood import ENERGY_SCALE, ScorePair, detection_from_counts
+
+    rng = np.random.default_rng(n_id)
+    for tied in (False, True):
+        s_id, s_ood = rng.normal(1, 1, n_id), rng.normal(0, 1, 57)
+        if tied:  # on the counts' own grid, so rounding cannot move a score across
+            s_id, s_ood = np.round(s_id, 1), np.round(s_ood, 1)
+        fpr, tpr, _ = roc_curve(np.r_[np.ones(n_id), np.zeros(57)], np.r_[s_id, s_ood],
+                                drop_intermediate=False)
+        expected = fpr[np.argmax(tpr >= 0.95)]
+        assert fpr_at_tpr(s_id, s_ood) == expected
+        pair = ScorePair(ENERGY_SCALE)
+        pair.id.add(s_id)
+        pair.ood.add(s_ood)
+        if tied:
+            assert detection_from_counts(pair)["fpr_at_95_tpr"] == expected

@@ -199,7 +199,8 @@ def scores(params: dict, features: np.ndarray) -> dict[str, np.ndarray]:
 
 def review_threshold(calibration_scores: np.ndarray, coverage: float) -> float:
     """The score under which an item goes to review, keeping ``coverage`` of the
-    calibration items (numpy's "lower" quantile at 1 - coverage).
+    calibration items: the score of the ceil(coverage n)-th highest item
+    (:func:`audit.core.stats.threshold_keeping`, the definition FPR at 95 % TPR uses).
 
     Parameters
     ----------
@@ -210,5 +211,7 @@ def review_threshold(calibration_scores: np.ndarray, coverage: float) -> float:
     """
     if not 0 < coverage <= 1:
         raise ConfigError(f"[ood] coverage must be in (0, 1]. Received `coverage={coverage}`")
-    return float(np.quantile(np.asarray(calibration_scores, np.float64), 1 - coverage,
-                             method="lower"))
+    from audit.core.stats import threshold_keeping
+
+    values, counts = np.unique(np.asarray(calibration_scores, np.float64), return_counts=True)
+    return threshold_keeping(values, counts, coverage)

@@ -15,6 +15,7 @@ from audit.core.metrics import format_metric, label_for
 from audit.core.metrics import metric as _m
 from audit.core.registry import Check, register
 from audit.core.results import fragment
+from audit.core.stats import threshold_keeping
 from audit.core.text import num, pct, share
 
 
@@ -75,9 +76,9 @@ def detection_from_counts(pair: ScorePair) -> dict:
     below = cum[np.searchsorted(id_v, ood_v, side="left")]  # ID items scoring < v
     equal = cum[np.searchsorted(id_v, ood_v, side="right")] - below
     auroc = float(((n_id - below - equal) + 0.5 * equal) @ ood_c / (n_id * n_ood))
-    # numpy's quantile(id, 0.05, method="lower"): the value of rank floor((n - 1) * 0.05)
-    rank = int(np.floor((n_id - 1) * 0.05))
-    threshold = id_v[int(np.searchsorted(cum[1:], rank, side="right"))]
+    # The usual definition (scikit-learn roc_curve's first point with TPR >= 0.95): the
+    # threshold keeps the ceil(0.95 n) highest-scoring ID items.
+    threshold = threshold_keeping(id_v, id_c, 0.95)
     fpr = float(ood_c[ood_v >= threshold].sum() / n_ood)
     return {"auroc": auroc, "fpr_at_95_tpr": fpr}
 
@@ -183,7 +184,9 @@ class OODCounts:
 
 
 def fpr_at_tpr(id_scores: np.ndarray, ood_scores: np.ndarray, tpr: float = 0.95) -> float:
-    """Share of OOD items scoring at or above the threshold that keeps ``tpr`` of ID items.
+    """Share of OOD items scoring at or above the threshold that keeps ``tpr`` of ID items
+    (:func:`audit.core.stats.threshold_keeping`: scikit-learn ``roc_curve``'s FPR at its
+    first point with TPR >= ``tpr``).
 
     Parameters
     ----------
@@ -191,8 +194,9 @@ def fpr_at_tpr(id_scores: np.ndarray, ood_scores: np.ndarray, tpr: float = 0.95)
         Higher = more in-distribution.
     tpr : float, default=0.95
     """
-    threshold = np.quantile(np.asarray(id_scores), 1 - tpr, method="lower")
-    return float(np.mean(np.asarray(ood_scores) >= threshold))
+    values, counts = np.unique(np.asarray(id_scores, np.float64), return_counts=True)
+    threshold = threshold_keeping(values, counts, tpr)
+    return float(np.mean(np.asarray(ood_scores, np.float64) >= threshold))
 
 
 def ood_report(

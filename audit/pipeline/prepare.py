@@ -14,6 +14,7 @@ import numpy as np
 from audit.core.errors import ConfigError
 from audit.core.metrics import LABEL_FREE
 from audit.core.progress import bar, say
+from audit.core.stats import keep_count
 from audit.pipeline.items import (
     Listed,
     bad_file_warnings,
@@ -374,8 +375,9 @@ def fit_feature_ood(config: Config, features: np.ndarray | None, labels: np.ndar
     coverage = float(cfg.coverage)
     rule = {"score": score, "threshold": feature_ood.review_threshold(cal, coverage),
             "coverage": coverage, "fitted_on": fitted_on, "n_fit": int(len(cal)),
-            # numpy's "lower" quantile: the threshold is this order statistic of the scores
-            "rank": int(np.floor((1 - coverage) * (len(cal) - 1))) + 1} if len(cal) else None
+            # the threshold is this order statistic (1-based, ascending) of the scores:
+            # the keep_count(n, coverage)-th highest
+            "rank": len(cal) - keep_count(len(cal), coverage) + 1} if len(cal) else None
     record = {"status": "not_run", "reason": reason} if params is None else {
         "status": "fitted", "fitted_on": fitted_on, "n_fit": params["n_fit"],
         "dim": params["dim"], "k": params["k"], "covariance_shrinkage": params["shrinkage"],
