@@ -88,6 +88,8 @@ class Dataset:
     bad: list[BadFile] = field(default_factory=list)
     ignored: list[BadFile] = field(default_factory=list)
     sha256: list[str] = field(default_factory=list)
+    #: :func:`audit.core.imagehash.phash_of` of each item's file (decoded datasets only).
+    phash: list[int] = field(default_factory=list)
     links: list[BadFile] = field(default_factory=list)  # followed links: path, target
     #: Where each item is read from (absolute path or URI); empty: ``root / path``.
     locations: list[str] = field(default_factory=list)
@@ -115,6 +117,7 @@ class Dataset:
             bad=self.bad,
             ignored=self.ignored,
             sha256=[self.sha256[i] for i in index] if self.sha256 else [],
+            phash=[self.phash[i] for i in index] if self.phash else [],
             links=self.links,
             locations=[self.locations[i] for i in index] if self.locations else [],
             meta={c: [v[i] for i in index] for c, v in self.meta.items()},
@@ -227,14 +230,17 @@ def link_problem(root: Path, path: Path, follow_symlinks: bool) -> tuple[str | N
 
 def decode_image(path: str | os.PathLike, image_size: int,
                  max_pixels: int = DEFAULT_MAX_PIXELS, *, data: bytes | None = None,
-                 header_only: bool = False) -> np.ndarray | None:
+                 header_only: bool = False, with_phash: bool = False):
     """Decode one image file to RGB ``uint8`` of shape (image_size, image_size, 3).
 
     EXIF orientation is applied before resizing (bilinear, antialiased).
     An image of more than ``max_pixels`` pixels is refused before it is decoded
     (a decompression bomb). ``data`` gives the file's bytes (read through a URI);
     ``header_only`` checks the file and its header and returns None without
-    decoding the pixels (the cheap check run on every item before streaming).
+    decoding the pixels (the cheap check run on every item before streaming);
+    ``with_phash`` returns ``(pixels, phash)``, the file's
+    :func:`audit.core.imagehash.phash_of` taken from the full-size decode, so it does
+    not depend on the model's input size.
 
     Raises
     ------
@@ -274,9 +280,14 @@ def decode_image(path: str | os.PathLike, image_size: int,
             with Image.open(path if data is None else io.BytesIO(data)) as im:
                 if header_only:
                     return None
-                im = ImageOps.exif_transpose(im)
-                im = im.convert("RGB").resize((image_size, image_size), Image.BILINEAR)
-                return np.asarray(im, dtype=np.uint8)
+                im = ImageOps.exif_transpose(im).convert("RGB")
+                pixels = np.asarray(im.resize((image_size, image_size), Image.BILINEAR),
+                                    dtype=np.uint8)
+                if with_phash:
+                    from audit.core.imagehash import phash_of
+
+                    return pixels, phash_of(im)
+                return pixels
     except UnidentifiedImageError:
         raise DataError(f"{name}: not a readable image", _BAD_FILE_HINT) from None
     except (Image.DecompressionBombWarning, Image.DecompressionBombError) as exc:
@@ -375,7 +386,7 @@ def load_dataset(
     paths = [rel for (rel, _), _ in keep]
     hashes = content_hashes(root, paths)
     images = (
-        np.stack([d for _, d in keep])
+        np.stack([d for _, (d, _) in keep])
         if keep
         else np.zeros((0, image_size, image_size, 3), np.uint8)
     )
@@ -389,6 +400,7 @@ def load_dataset(
         bad=bad,
         ignored=ignored,
         sha256=hashes,
+        phash=[h for _, (_, h) in keep],
         links=links,
     )
 
@@ -396,7 +408,8 @@ def load_dataset(
 def _decode_all(root: Path, rels: list[str], image_size: int, skip_bad: bool, workers: int,
                 follow_symlinks: bool = False, max_pixels: int = DEFAULT_MAX_PIXELS
                 ) -> tuple[list[np.ndarray | None], list[BadFile], list[BadFile]]:
-    """Decode files in parallel; bad ones raise, or become None and a BadFile.
+    """Decode files in parallel to (pixels, phash); bad ones raise, or become None and a
+    BadFile.
 
     Also returns the followed links leaving ``root`` (path, target).
     """
@@ -406,7 +419,7 @@ def _decode_all(root: Path, rels: list[str], image_size: int, skip_bad: bool, wo
             problem, target = link_problem(root, root / rel, follow_symlinks)
             if problem:
                 raise DataError(f"{root / rel}: {problem}", _BAD_FILE_HINT)
-            return decode_image(root / rel, image_size, max_pixels), target
+            return decode_image(root / rel, image_size, max_pixels, with_phash=True), target
         except DataError as exc:
             if not skip_bad:
                 raise
@@ -454,9 +467,9 @@ def load_unlabelled(root: str | os.PathLike, image_size: int, *, skip_bad: bool 
     hashes = content_hashes(root, paths)
     return Dataset(root=str(root), classes=["unknown"], paths=paths,
                    labels=np.zeros(len(paths), np.int64),
-                   images=np.stack([d for d in decoded if d is not None]),
+                   images=np.stack([d[0] for d in decoded if d is not None]),
                    fingerprint=fingerprint_of(paths, hashes), bad=bad, ignored=ignored,
-                   sha256=hashes, links=links)
+                   sha256=hashes, phash=[d[1] for d in decoded if d is not None], links=links)
 
 
 def stratified_split(

@@ -308,8 +308,8 @@ def read_manifest(manifest: str | os.PathLike, *, classes: list[str] | None = No
 
 
 def decode_batch(data: Dataset, index: np.ndarray, image_size: int, *, skip_bad: bool,
-                 max_pixels: int = DEFAULT_MAX_PIXELS, pool: ThreadPoolExecutor | None = None
-                 ) -> tuple[np.ndarray, np.ndarray, list[BadFile]]:
+                 max_pixels: int = DEFAULT_MAX_PIXELS, pool: ThreadPoolExecutor | None = None,
+                 with_phash: bool = False):
     """Decode the items at ``index``.
 
     Returns
@@ -317,12 +317,16 @@ def decode_batch(data: Dataset, index: np.ndarray, image_size: int, *, skip_bad:
     pixels : ndarray of shape (n_ok, s, s, 3), uint8
     ok : ndarray of bool, shape (len(index),): which items decoded
     bad : list of BadFile (only with ``skip_bad``; otherwise DataError)
+    phash : ndarray of shape (n_ok,), uint64, only ``with_phash``: each file's
+        :func:`audit.core.imagehash.phash_of`, from its full-size decode.
     """
     def one(k: int):
         location = data.location(int(k))
         try:
             raw = read_bytes(location)
-            return decode_image(location, image_size, max_pixels, data=raw)
+            out = decode_image(location, image_size, max_pixels, data=raw, with_phash=True) \
+                if with_phash else (decode_image(location, image_size, max_pixels, data=raw), 0)
+            return out
         except DataError as exc:
             if not skip_bad:
                 raise
@@ -330,9 +334,13 @@ def decode_batch(data: Dataset, index: np.ndarray, image_size: int, *, skip_bad:
 
     out = list(pool.map(one, index)) if pool is not None else [one(k) for k in index]
     ok = np.array([not isinstance(d, BadFile) for d in out], bool)
-    pixels = [d for d in out if not isinstance(d, BadFile)]
-    stack = np.stack(pixels) if pixels else np.zeros((0, image_size, image_size, 3), np.uint8)
-    return stack, ok, [d for d in out if isinstance(d, BadFile)]
+    good = [d for d in out if not isinstance(d, BadFile)]
+    stack = np.stack([d[0] for d in good]) if good else \
+        np.zeros((0, image_size, image_size, 3), np.uint8)
+    bad = [d for d in out if isinstance(d, BadFile)]
+    if with_phash:
+        return stack, ok, bad, np.array([d[1] for d in good], np.uint64)
+    return stack, ok, bad
 
 
 def scan_unlabelled(root: str | os.PathLike, *, skip_bad: bool = False,

@@ -84,10 +84,14 @@ def split_hashes(data, split: dict[str, list[str]]) -> dict:
     """
     import numpy as np
 
-    from audit.core.imagehash import hash_to_hex, perceptual_hash
+    from audit.core.imagehash import PHASH_VARIANT, hash_to_hex, perceptual_hash
 
     where = {p: i for i, p in enumerate(data.paths)}
-    phash = hash_to_hex(perceptual_hash(data.images))
+    # The files' own hashes (taken at decode time); pixels only for a Dataset built in
+    # memory without them.
+    phash = hash_to_hex(np.array(data.phash, np.uint64) if data.phash
+                        else perceptual_hash(data.images))
     index = {k: np.array([where[p] for p in paths], np.int64) for k, paths in split.items()}
     return {"sha256": {k: [data.sha256[i] for i in ix] for k, ix in index.items()},
-            "phash": {k: [phash[i] for i in ix] for k, ix in index.items()}}
+            "phash": {k: [phash[i] for i in ix] for k, ix in index.items()},
+            "phash_variant": PHASH_VARIANT}

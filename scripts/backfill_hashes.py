@@ -1,10 +1,12 @@
 """Add content and perceptual hashes to an older model sidecar (run by hand).
 
 Sidecars written before the leakage check recorded only the relative paths of
-each split. When the training folder is still at hand, this recomputes the
-hashes, but only after checking that the folder's files under those paths
-give exactly the data fingerprint the sidecar recorded at training time: the
-hashes are then those of the images the model was trained on, not a guess.
+each split; those written before pHash variant "phash-file/2" hashed the model's input
+rather than the file (the audit then skips their near-duplicate search).
+When the training folder is still at hand, this recomputes the hashes, but only
+after checking that the folder's files under those paths give exactly the data
+fingerprint the sidecar recorded at training time: the hashes are then those of
+the images the model was trained on, not a guess.
 
     python scripts/backfill_hashes.py audit/default/model/tiny.keras --data ../shared/data/trashnet
 """
@@ -37,10 +39,10 @@ def main() -> None:
 
     from model.data import content_hashes
 
-    images = np.stack([decode_image(Path(args.data, p), meta["image_size"]) for p in paths])
+    decoded = [decode_image(Path(args.data, p), 8, with_phash=True) for p in paths]
     data = Dataset(root=args.data, classes=meta["classes"], paths=paths,
-                   labels=np.zeros(len(paths), np.int64), images=images, fingerprint="",
-                   sha256=content_hashes(args.data, paths))
+                   labels=np.zeros(len(paths), np.int64), images=None, fingerprint="",
+                   sha256=content_hashes(args.data, paths), phash=[h for _, h in decoded])
     meta["data"]["split"].update(split_hashes(data, split))
     atomic_write_text(side, json.dumps(meta, indent=2))
     print(f"{side}: hashes of {len(paths)} images added")

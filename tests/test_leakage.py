@@ -247,3 +247,81 @@ def test_many_copies_are_counted_but_listed_within_bounds():
     assert far.all()  # random 64-bit hashes are far apart
     pairs, count = near_pairs(hashes, None, 4, limit=1000)
     assert count == 50 * 40 * 39 // 2 and len(pairs) == 1000
+
+
+def test_the_hash_is_imagehash_phash_of_the_file_itself(tmp_path):
+    """One published variant, on the file's own decode: the same as imagehash.phash
+    (hex for hex) for JPEGs of the embedded set, a palette PNG and an RGBA PNG."""
+    imagehash = pytest.importorskip("imagehash")
+    from audit.config import DEFAULT_DIR
+    from audit.core.imagehash import hash_to_hex
+    from model.data import decode_image
+
+    files = sorted((DEFAULT_DIR / "images").rglob("*.jpg"))[::9]
+    rgb = np.asarray(Image.open(files[0]).convert("RGB"))
+    Image.fromarray(rgb).convert("P", palette=Image.ADAPTIVE).save(tmp_path / "p.png")
+    Image.fromarray(rgb).convert("RGBA").save(tmp_path / "a.png")
+    files += [tmp_path / "p.png", tmp_path / "a.png"]
+    for f in files:
+        for size in (32, 96):
+            _, h = decode_image(f, size, with_phash=True)
+            assert hash_to_hex(np.array([h], np.uint64))[0] == str(imagehash.phash(
+                Image.open(f).convert("RGB"))), f
+
+
+def test_two_models_of_different_input_size_find_the_same_near_duplicates(trained):
+    """The list depends on the files, not on the model: retrain the fixture's recipe at
+    48 px on the same folder and audit the same near-duplicates."""
+    from model.training import train_and_save
+    from tests.conftest import tiny_recipe
+
+    tmp, data, model, meta = trained
+    other = tmp / "m48.keras"
+    if not other.exists():
+        train_and_save(data, tiny_recipe().with_overrides(image_size=48), other, seed=0,
+                       weights="none")
+    ev = tmp / "near-both"
+    shutil.rmtree(ev, ignore_errors=True)
+    for k, rel in enumerate(meta["data"]["split"]["paths"]["train"][:6]):
+        c, name = rel.split("/")
+        (ev / c).mkdir(parents=True, exist_ok=True)
+        Image.open(data / rel).convert("RGB").save(ev / c / f"q{60 + k}_{name}.jpg",
+                                                   quality=60 + k)
+        shutil.copy(ev / c / f"q{60 + k}_{name}.jpg", ev / c / f"again_{name}.jpg")
+    for c in ("glass", "metal", "paper"):
+        (ev / c).mkdir(parents=True, exist_ok=True)
+        for i in range(4):
+            Image.fromarray(_photo(7000 + 7 * i + len(c))).save(ev / c / f"fresh_{i}.png")
+    found = []
+    for m in (model, other):
+        out = tmp / f"out-{m.stem}"
+        assert main(["run", "--model", str(m), "--data", str(ev), "--out", str(out),
+                     *FAST]) == 0
+        leak = load_results(out / "results.json")["checks"]["leakage"]
+        assert leak["near_reference"] == "searched"
+        found.append(({(r["path"], r["matches"], r["distance"]) for r in leak["near_train"]},
+                      {(r["path"], r["matches"]) for r in leak["within_eval"]}))
+    assert found[0] == found[1]
+    assert len(found[0][0]) >= 6 and found[0][1]
+
+
+def test_hashes_of_another_variant_are_not_compared_and_that_is_flagged(trained):
+    tmp, data, model, meta = trained
+    old = tmp / "old"
+    old.mkdir(exist_ok=True)
+    shutil.copy(model, old / "m.keras")
+    side = dict(meta)
+    side["data"] = {**meta["data"], "split": {k: v for k, v in meta["data"]["split"].items()
+                                              if k != "phash_variant"}}
+    (old / "m.keras.json").write_text(json.dumps(side))
+    ev = tmp / "near-old"
+    shutil.rmtree(ev, ignore_errors=True)
+    make_folder(ev, classes=("glass", "metal", "paper"), per_class=6, seed=5)
+    out = tmp / "out-old"
+    assert main(["run", "--model", str(old / "m.keras"), "--data", str(ev), "--out", str(out),
+                 *FAST]) == 0
+    res = load_results(out / "results.json")
+    assert res["checks"]["leakage"]["near_reference"].startswith("not searched: the model's "
+                                                                  "record holds pHashes of")
+    assert res["checks"]["leakage"]["counts"]["near_train"] == 0
+    assert any(f["code"] == "near_duplicates_not_checked" for f in res["flags"])

@@ -23,7 +23,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from audit.core.imagehash import HASH_BITS, hamming, pair_hamming
+from audit.core.imagehash import (
+    HASH_BITS,
+    PHASH_DESCRIPTION,
+    PHASH_VARIANT,
+    hamming,
+    pair_hamming,
+)
 from audit.core.metrics import metric as _m
 from audit.core.registry import Check, register
 from audit.core.results import fragment
@@ -131,6 +137,9 @@ class Reference:
     paths: list[str]
     sha256: list[str]
     phash: np.ndarray
+    #: The variant the sidecar's hashes are (None: none recorded); ``phash`` is empty
+    #: unless it is :data:`audit.core.imagehash.PHASH_VARIANT`.
+    phash_variant: str | None = None
 
 
 def _near(items: tuple, keep: np.ndarray, ref: Reference, label: str,
@@ -150,6 +159,19 @@ def _near(items: tuple, keep: np.ndarray, ref: Reference, label: str,
         out.append({"path": paths[k], "split": splits[k], "matches": ref.paths[j],
                     "reference": label, "distance": d})
     return out
+
+
+def _near_reference(train: Reference, max_distance: int) -> str:
+    """Whether the near-duplicate search against the model's images ran, and why not."""
+    if max_distance < 0:
+        return "not searched (exact matches only at this step)"
+    if len(train.phash):
+        return "searched"
+    if train.phash_variant:
+        return (f"not searched: the model's record holds pHashes of another variant "
+                f"({train.phash_variant}); run scripts/backfill_hashes.py with the training "
+                "folder, or retrain")
+    return "not searched: the model's record holds no perceptual hashes"
 
 
 def leakage_report(sha256: list[str], phash: np.ndarray, paths: list[str], splits: list[str],
@@ -227,7 +249,8 @@ def leakage_report(sha256: list[str], phash: np.ndarray, paths: list[str], split
     }
     return {
         "status": status, "mode": mode, "max_distance": int(max_distance),
-        "hash": "pHash 64-bit (32x32 grey, 8x8 DCT, median)",
+        "hash": PHASH_DESCRIPTION, "hash_variant": PHASH_VARIANT,
+        "near_reference": _near_reference(train, max_distance),
         "reference_sizes": {"train": len(train.paths), "val": len(val.paths)},
         "counts": counts,
         "exclude": exclude,
@@ -270,6 +293,12 @@ def _flags(results: dict) -> list[dict]:
         out.append(flag("leakage_validation", "leakage",
                          f"{c['exact_val']} evaluation items are identical to validation images "
                          "used for early stopping: their numbers are slightly optimistic"))
+    near_ref = leak.get("near_reference") or "searched"
+    if near_ref.startswith("not searched:"):
+        out.append(flag("near_duplicates_not_checked", "leakage",
+                         f"near-duplicates of training images {near_ref.split(': ', 1)[0]} "
+                         f"({near_ref.split(': ', 1)[1]}): re-encoded copies of training "
+                         "images may inflate the numbers"))
     if c["near_items"]:
         out.append(flag("near_duplicates", "leakage",
                          f"{c['near_items']} evaluation or calibration items look like "

@@ -17,14 +17,20 @@ if TYPE_CHECKING:
 def _reference(meta: dict, part: str):
     """The model's record of one split (paths, and hashes when the sidecar has them)."""
     from audit.checks.leakage import Reference
-    from audit.core.imagehash import hex_to_hash
+    from audit.core.imagehash import PHASH_VARIANT, hex_to_hash
 
     split = (meta.get("data") or {}).get("split") or {}
     paths = list((split.get("paths") or {}).get(part) or [])
     sha = list((split.get("sha256") or {}).get(part) or [])
     phash = list((split.get("phash") or {}).get(part) or [])
+    # Hashes of another pHash variant (older sidecars hashed the model's input) are not
+    # comparable with the files' hashes: the near-duplicate search skips them and says so.
+    same = split.get("phash_variant") == PHASH_VARIANT
     return Reference(paths, sha if len(sha) == len(paths) else [],
-                     hex_to_hash(phash) if len(phash) == len(paths) else np.zeros(0, np.uint64))
+                     hex_to_hash(phash) if same and len(phash) == len(paths)
+                     else np.zeros(0, np.uint64),
+                     phash_variant=split.get("phash_variant") or ("model-input" if phash
+                                                                  else None))
 
 
 def check_leakage(config: Config, meta: dict, eval_set, cal_set,

@@ -205,13 +205,12 @@ def decode_stage(data, positions: np.ndarray, plan: Plan, *, properties: bool,
     it without the network, so a decode-ahead thread can run it during the forward
     passes of the batch before."""
     from audit.checks.slices import image_properties
-    from audit.core.imagehash import perceptual_hash
     from model.items import decode_batch
 
-    pixels, ok, bad = decode_batch(data, positions, plan.image_size, skip_bad=plan.skip_bad,
-                                   max_pixels=plan.max_pixels, pool=pool)
-    return Decoded(pixels, ok, bad, perceptual_hash(pixels),
-                   image_properties(pixels) if properties else {})
+    pixels, ok, bad, phash = decode_batch(data, positions, plan.image_size,
+                                          skip_bad=plan.skip_bad, max_pixels=plan.max_pixels,
+                                          pool=pool, with_phash=True)
+    return Decoded(pixels, ok, bad, phash, image_properties(pixels) if properties else {})
 
 
 def score_batch(data, positions: np.ndarray, plan: Plan, engine, *, source: str,
