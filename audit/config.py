@@ -91,6 +91,9 @@ class DataSettings:
     leakage: str = setting("exclude", "items identical to a training image of the model: "
                            "left out, flagged, or refused", choices=("exclude", "flag",
                                                                      "error"))
+    label_conflicts: str = setting("exclude", "identical images under different labels: "
+                                   "left out of every metric, or kept (flagged either way)",
+                                   choices=("exclude", "flag"))
     near_duplicate_distance: int = setting(4, "perceptual-hash bits (of 64) at or below "
                                            "which two images are near-duplicates; -1 off",
                                            bounds=(-1, 32, False, False))
@@ -141,6 +144,18 @@ class DriftSettings:
                              bounds=(10, 100_000, False, False))
     alpha: float = setting(0.05, "significance level of the drift tests",
                            bounds=(0, 1, True, True))
+    # A test flags drift only when it is significant *and* its effect reaches these:
+    # at production size a p-value alone rejects shifts too small to matter.
+    min_ks: float = setting(0.1, "smallest KS statistic of an image property that counts "
+                            "as drift", bounds=(0, 1, True, True))
+    min_domain_auroc: float = setting(0.6, "smallest domain-classifier AUROC that counts as "
+                                      "embedding drift", bounds=(0.5, 1, True, True))
+    min_class_mix_shift: float = setting(0.1, "smallest change of the predicted class mix "
+                                         "(total variation distance) that counts as drift",
+                                         bounds=(0, 1, True, True))
+    min_unfamiliar_excess: float = setting(0.05, "smallest excess of the unfamiliar share "
+                                           "over its expected share that counts as drift",
+                                           bounds=(0, 1, True, True))
 
 
 @dataclass(frozen=True)
@@ -151,8 +166,8 @@ class FairnessSettings:
                            bounds=(0, 1, True, True))
     bootstrap: int = setting(1000, "Poisson-bootstrap resamples of every interval",
                              bounds=(0, 100_000, False, False))
-    groups: list = setting([], "metadata columns to compare groups of, e.g. [\"site\", "
-                           "\"camera\"] (manifests only)")
+    groups: list = setting([], "metadata columns to compare groups of, and intersections "
+                           "of them, e.g. [\"site\", [\"site\", \"camera\"]] (manifests only)")
     min_group_items: int = setting(30, "smaller groups are reported as too small",
                                    bounds=(1, None, False, False))
     min_cell_items: int = setting(10, "smaller class x group cells are too small",
@@ -366,6 +381,10 @@ def _check_type(value, default, where: str, number: bool) -> None:
         ok, kind = isinstance(value, int) and not isinstance(value, bool), "an integer"
     elif isinstance(default, float):
         ok, kind = finite_number(value), "a finite number"
+    elif isinstance(default, list) and where == "fairness.groups":
+        # a column name, or a list of them (an intersection); group_name checks each
+        ok = isinstance(value, list) and all(isinstance(v, (str, list)) for v in value)
+        kind = "a list of column names or lists of column names"
     elif isinstance(default, list):
         item = type(default[0]) if default else str
         ok = isinstance(value, list) and all(
@@ -396,6 +415,33 @@ def _check_values(doc: dict) -> None:
                               f"Received `{name}={node!r}`")
 
 
+
+#: Joins the columns of an intersection group (``["site", "camera"]`` -> "site+camera")
+#: and the values of its groups ("north|cam1").
+GROUP_JOIN, VALUE_JOIN = "+", "|"
+
+
+def group_name(spec) -> str:
+    """The name of one ``[fairness] groups`` entry: a metadata column ("site"), or an
+    intersection of two or more (``["site", "camera"]`` -> "site+camera"), as results.json
+    and gate paths name it; ConfigError for anything else."""
+    parts = [spec] if isinstance(spec, str) else spec
+    ok = isinstance(parts, list) and (len(parts) == 1 if isinstance(spec, str) else
+                                      len(parts) >= 2) and all(
+        isinstance(c, str) and c and not set(c) & {".", GROUP_JOIN, "*"} for c in parts) \
+        and len(set(parts)) == len(parts)
+    if not ok:
+        raise ConfigError(f"fairness.groups entries must be metadata column names (no dots, "
+                          f"'+' or '*') or lists of two or more distinct ones, e.g. "
+                          f"[\"site\", [\"site\", \"camera\"]]. Received `{spec!r}`")
+    return GROUP_JOIN.join(parts)
+
+
+def group_parts(name: str) -> list[str]:
+    """The metadata columns of group name ``name`` (one, or an intersection's)."""
+    return name.split(GROUP_JOIN)
+
+
 def _check_together(doc: dict) -> None:
     """What no single field can say: settings that must agree with each other."""
     from audit.core.corruptions import check_corruptions
@@ -406,9 +452,9 @@ def _check_together(doc: dict) -> None:
         raise ConfigError(f"robustness.severities must be increasing values in 1-5. "
                           f"Received `severities={sev}`")
     groups = doc["fairness"]["groups"]
-    if len(set(groups)) != len(groups) or any(not g or "." in g for g in groups):
-        raise ConfigError(f"fairness.groups must be distinct metadata column names without "
-                          f"dots. Received `groups={groups}`")
+    names = [group_name(g) for g in groups]  # ConfigError for a malformed entry
+    if len(set(names)) != len(names):
+        raise ConfigError(f"fairness.groups must be distinct. Received `groups={groups}`")
     if doc["run"]["runner"] == "beam":
         import importlib.util
 

@@ -8,9 +8,15 @@ A rules file (TOML) holds ``[[rule]]`` tables of two kinds:
   lower-is-better ones), and ``mode = "absolute" | "relative"``.
 
 Each rule has ``severity = "fail" | "warn"`` (default ``fail``) and an optional
-``name``. Metric paths are dotted paths into ``results["checks"]`` (and
-``sim.*`` into the arm simulation's summary); ``*`` matches every key at its
-level, so ``per_class.*.recall`` is one rule per class.
+``name``. An absolute rule on a metric that has a bootstrap interval beside it
+(``<metric>_ci``: the fairness and group differences and ratios) may say ``on =
+"interval"``: it then fails only when the whole 95 % interval is past the limit (for
+``>=`` / ``>`` its upper end, for ``<=`` / ``<`` its lower end), so a gap chance alone
+could make does not fail a build; ``on = "point"`` (the default) judges the point value.
+
+Metric paths are dotted paths into ``results["checks"]`` (and ``sim.*`` into the arm
+simulation's summary); ``*`` matches every key at its level, so ``per_class.*.recall``
+is one rule per class.
 
 The gate fails closed:
 
@@ -70,7 +76,8 @@ def load_rules(path: str | Path | None) -> tuple[list[dict], str]:
 
 
 def _check_rule(rule: dict, where: str) -> dict:
-    allowed = {"name", "metric", "op", "value", "severity", "max_drop", "max_rise", "mode"}
+    allowed = {"name", "metric", "op", "value", "severity", "max_drop", "max_rise", "mode",
+               "on"}
     extra = set(rule) - allowed
     if extra:
         raise ConfigError(f"{where}: unknown keys {sorted(extra)}; allowed: {sorted(allowed)}")
@@ -104,9 +111,29 @@ def _check_rule(rule: dict, where: str) -> dict:
         raise ConfigError(f"{where}: value must be a number, and finite (nan and inf make a "
                           "rule that always or never holds). "
                           f"Received `value={rule.get('value')!r}`")
-    name = rule.get("name") or f"{rule['metric']} {op} {rule['value']}"
+    on = rule.get("on", "point")
+    if on not in ("point", "interval"):
+        raise ConfigError(f"{where}: on must be \"point\" or \"interval\". "
+                          f"Received `on={on!r}`")
+    if on == "interval" and op not in (">=", ">", "<=", "<"):
+        raise ConfigError(f"{where}: on = \"interval\" needs op >=, >, <= or <. "
+                          f"Received `op={op!r}`")
+    if on == "interval" and not has_interval(rule["metric"]):
+        raise ConfigError(f"{where}: metric {rule['metric']!r} has no bootstrap interval; "
+                          "on = \"interval\" works on the fairness and group differences "
+                          "and ratios (e.g. fairness.recall_ratio, groups.site.accuracy_ratio)")
+    name = rule.get("name") or (f"{rule['metric']} {op} {rule['value']}"
+                                + (" (whole 95 % interval)" if on == "interval" else ""))
     return {"kind": "absolute", "name": name, "metric": rule["metric"], "op": op,
-            "limit": rule["value"], "severity": severity}
+            "limit": rule["value"], "severity": severity, "on": on}
+
+
+def has_interval(metric: str) -> bool:
+    """Whether results.json stores a ``<metric>_ci`` interval beside ``metric``: the
+    class disparities of the fairness check and the group disparities of each column."""
+    section, _, rest = metric.partition(".")
+    return section in ("fairness", "groups") and rest.endswith(("_difference", "_ratio")) \
+        and not rest.startswith(("worst", "eval_", "train_"))
 
 
 def _expand(space: dict, rule: dict) -> list[tuple[str, object]]:
@@ -216,7 +243,10 @@ def evaluate(results: dict, rules: list[dict], baseline: dict | None = None, *,
             rec = {"name": name, "metric": path, "kind": rule["kind"],
                    "severity": rule["severity"], "value": value, "limit": rule["limit"],
                    "unit": metric.unit if metric else "1"}
-            if rule["kind"] == "absolute":
+            if rule["kind"] == "absolute" and rule.get("on") == "interval":
+                rec["op"], rec["on"] = rule["op"], "interval"
+                _judge_interval(rec, value, _interval(space, path))
+            elif rule["kind"] == "absolute":
                 rec["op"] = rule["op"]
                 _judge_absolute(rec, value)
             else:
@@ -271,6 +301,38 @@ def _judge_absolute(rec: dict, value) -> None:
     unit = rec["unit"]
     shown = f"{format_value(value, unit)} {rec['op']} {format_value(rec['limit'], unit)}"
     rec.update(status="pass" if ok else _broken(rec), message=shown + ("" if ok else " is false"))
+
+
+def _interval(space: dict, path: str):
+    """The [lo, hi] interval stored beside metric ``path`` (None when there is none)."""
+    try:
+        return dict(resolve(space, path + "_ci"))[path + "_ci"]
+    except KeyError:
+        return None
+
+
+def _judge_interval(rec: dict, value, ci) -> None:
+    """Fail only when the whole interval is past the limit: the end nearest to passing
+    (the upper end for >= and >, the lower end for <= and <) breaks the rule."""
+    lo, hi = (ci or [None, None])[:2] if isinstance(ci, list) else (None, None)
+    rec["interval"] = [lo, hi]
+    if value is None or lo is None or hi is None:
+        rec.update(status="skipped", message="no bootstrap interval for this metric (check "
+                                             "not run, undefined, or [fairness] bootstrap = 0)")
+        return
+    end = hi if rec["op"] in (">=", ">") else lo
+    ok = OPERATORS[rec["op"]](end, rec["limit"])
+    unit = rec["unit"]
+    which = "upper" if rec["op"] in (">=", ">") else "lower"
+    shown = (f"{format_value(value, unit)} (95 % interval {format_value(lo, unit)} to "
+             f"{format_value(hi, unit)}); {which} end {format_value(end, unit)} {rec['op']} "
+             f"{format_value(rec['limit'], unit)}")
+    # Passing with the point past the limit: say so, it is what the rule allows.
+    note = "" if ok is False or OPERATORS[rec["op"]](value, rec["limit"]) else \
+        " (the point value is past the limit, but chance alone could make that gap)"
+    rec.update(status="pass" if ok else _broken(rec),
+               message=shown + ("" if ok else " is false: the whole interval is past the limit")
+               + note)
 
 
 def _judge_change(rec: dict, rule: dict, value, base_space: dict | None, path: str) -> None:

@@ -32,6 +32,11 @@ class ReferenceSample:
     labelled: dict | None = None
     labelled_from: str = ""
     bad: list = field(default_factory=list)
+    #: The items themselves, for the item table's reference rows: a reference audit's
+    #: evaluation rows (a DataFrame), or a folder's scored batches (pixels dropped).
+    rows: object = None
+    #: The reference audit's model classes (its rows' true and pred are in them).
+    classes: list = field(default_factory=list)
 
 
 def _class_layout(root: Path, classes: list[str]) -> bool:
@@ -100,7 +105,8 @@ def item_properties(frame) -> dict[str, np.ndarray]:
             else np.zeros(0) for p in PROPERTIES}
 
 
-def from_audit(path: str, frame, classes: list[str]) -> ReferenceSample:
+def from_audit(path: str, frame, classes: list[str],
+               ref_classes: list[str] | None = None) -> ReferenceSample:
     """The sample of an earlier audit's item table: its evaluation rows for drift, its
     calibration rows (labelled, with features) for fitting."""
     from audit.core.itemtable import decode_features
@@ -110,7 +116,8 @@ def from_audit(path: str, frame, classes: list[str]) -> ReferenceSample:
     sample = ReferenceSample(
         path=path, kind="audit", n=len(ev),
         properties=item_properties(ev), features=feats,
-        counts={c: int(n) for c, n in ev["pred"].value_counts().items()})
+        counts={c: int(n) for c, n in ev["pred"].value_counts().items()},
+        rows=ev, classes=list(ref_classes or classes))
     cal = frame[(frame["split"] == "calibration") & frame["true"].isin(classes)]
     if "features" in cal.columns and len(cal) and cal["features"].notna().all():
         sample.labelled = {
@@ -124,11 +131,15 @@ def from_audit(path: str, frame, classes: list[str]) -> ReferenceSample:
 def from_folder(path: str, data, classes: list[str], scored) -> ReferenceSample:
     """The sample of a folder, from its scored batches (``scored``: an iterable of
     :class:`audit.pipeline.stages.Scored`, clean passes with properties)."""
+    import dataclasses
+
     from audit.checks.slices import PROPERTIES
 
     props, feats, labels, logits, counts, bad, n = {p: [] for p in PROPERTIES}, [], [], [], \
         {}, [], 0
+    kept = []
     for s in scored:
+        kept.append(dataclasses.replace(s, pixels=np.zeros((0,), np.uint8)))
         for p in PROPERTIES:
             props[p].append(s.properties[p])
         feats.append(s.features)
@@ -142,7 +153,8 @@ def from_folder(path: str, data, classes: list[str], scored) -> ReferenceSample:
     sample = ReferenceSample(
         path=path, kind="folder", n=n,
         properties={p: np.concatenate(v) if v else np.zeros(0) for p, v in props.items()},
-        features=np.concatenate(feats) if has else None, counts=counts, bad=bad)
+        features=np.concatenate(feats) if has else None, counts=counts, bad=bad,
+        rows=kept, classes=list(classes))
     if has and n and np.all(np.concatenate(labels) >= 0):
         sample.labelled = {"features": sample.features, "labels": np.concatenate(labels),
                            "logits": np.concatenate(logits)}

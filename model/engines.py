@@ -221,12 +221,18 @@ def interpreter_forward(path: Path, threads: int = 1, micro_batch: int = 1) -> T
         return y.astype(np.float32)
 
     def call(x: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        if state["shape"] != x.shape:
+        first = state["shape"] != x.shape
+        if first:
             interp.resize_tensor_input(inp["index"], x.shape, strict=False)
             interp.allocate_tensors()
             state["shape"] = x.shape
         interp.set_tensor(inp["index"], x)
-        interp.invoke()
+        if first:  # LiteRT may apply its (chatty) XNNPACK delegate lazily, at this invoke
+            from audit.core.tf_quiet import quiet_call
+
+            quiet_call(interp.invoke)
+        else:
+            interp.invoke()
         return (interp.get_tensor(out["index"]).copy(),
                 interp.get_tensor(feat["index"]).copy() if feat is not None else None)
 

@@ -124,3 +124,20 @@ def write_pair_thumbnails(out_dir: str | Path, pairs: list[dict], pixels,
         out.append({"path": pair["path"], "matches": pair["matches"], "file": rel,
                     "match_file": match_rel})
     return out
+
+
+def write_item_thumbnails(out_dir: str | Path, paths: list[str], pixels,
+                          prefix: str) -> list[dict]:
+    """Thumbnails of the first :data:`N_PAIRS` items of ``paths`` (decoded again by
+    ``pixels``, path -> ndarray (s, s, 3)), as ``assets/<prefix>_<k>.jpg``.
+
+    Returns
+    -------
+    list of {"path", "file"}.
+    """
+    out = []
+    for k, path in enumerate(paths[:N_PAIRS]):
+        rel = f"assets/{prefix}_{k}.jpg"
+        atomic_write_bytes(Path(out_dir) / rel, jpeg(pixels(path)))
+        out.append({"path": path, "file": rel})
+    return out

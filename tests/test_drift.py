@@ -209,3 +209,19 @@ def test_a_drift_rule_without_a_reference_is_skipped_not_an_error(reference_audi
                      'value = 0.9\n\n[[rule]]\nmetric = "performance.accuracy"\nop = ">="\n'
                      'value = 0.0\n')
     assert main(["gate", str(ref / "results.json"), "--rules", str(rules)]) == 0
+
+
+def test_a_significant_but_tiny_shift_is_not_drift():
+    """At production size a p-value alone rejects anything: the effect decides too."""
+    rng = np.random.default_rng(0)
+    ref, cur = rng.normal(0, 1, 100_000), rng.normal(0.02, 1, 100_000)
+    stats = drift.property_drift({"brightness": ref}, {"brightness": cur})["brightness"]
+    assert stats["p_value"] < 1e-3 and stats["ks"] < 0.02
+    tiny = drift.decide(stats["p_value"], stats["ks"], 0.1, 0.05, "KS")
+    assert tiny["significant"] and not tiny["drifted"] and "KS" in tiny["rule"]
+    big = drift.decide(1e-9, 0.3, 0.1, 0.05, "KS")
+    assert big["drifted"] and big["rule"] == "p 1e-09 < 0.05 and KS 0.3 >= 0.1"
+    assert not drift.decide(0.2, 0.3, 0.1, 0.05, "KS")["drifted"]  # large but not significant
+    assert drift.decide(None, None, 0.1, 0.05, "KS")["rule"] == "not run"
+    assert drift.psi_band(0.05) == "none" and drift.psi_band(0.2) == "moderate" \
+        and drift.psi_band(0.3) == "significant"

@@ -112,7 +112,7 @@ def test_without_features_the_rule_falls_back_to_max_softmax_and_says_why():
     config = validate_config({**DEFAULTS, "ood": {"score": "mahalanobis", "k": 5,
                                                   "coverage": 0.9}})
     logits = np.random.default_rng(1).normal(size=(20, 3)).astype(np.float32)
-    params, rule, record, warnings = fit_feature_ood(
+    params, rule, record, warnings, _ = fit_feature_ood(
         config, None, np.zeros(20, int), logits, {"review_temperature": 1.0}, 3)
     assert params is None and record == {"status": "not_run", "reason": NO_FEATURES}
     assert rule["score"] == "msp" and "needs penultimate features" in warnings[0]

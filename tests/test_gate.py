@@ -229,3 +229,36 @@ def test_a_metric_too_large_for_a_float_is_named_as_not_a_number():
     assert type_problems({"per_class": res["checks"]["per_class"]}) == [
         "per_class.metal.support must be a number or null, not '1000000000000000000000000000000"
         "000000000'"]
+
+
+def test_an_interval_rule_fails_only_when_the_whole_interval_is_past_the_limit(tmp_path):
+    res = _results(recalls=(0.95, 0.9, 0.7))  # recall ratio 0.737
+    rule = ('[[rule]]\nmetric = "fairness.recall_ratio"\nop = ">="\nvalue = 0.8\n'
+            'on = "interval"\n')
+    for ci, status in (([0.6, 0.85], "pass"), ([0.55, 0.79], "fail"), ([None, None],
+                                                                       "skipped")):
+        res["checks"]["fairness"]["recall_ratio_ci"] = ci
+        rec = evaluate(res, _rules(tmp_path, rule))["rules"][0]
+        assert rec["status"] == status, (ci, rec)
+        if status == "pass":
+            assert "chance alone could make that gap" in rec["message"]
+    point = evaluate(res, _rules(tmp_path, rule.replace('on = "interval"\n', "")))
+    assert point["rules"][0]["status"] == "fail"  # the point value 0.737 < 0.8
+    lower = ('[[rule]]\nmetric = "fairness.recall_difference"\nop = "<="\nvalue = 0.1\n'
+             'on = "interval"\n')
+    res["checks"]["fairness"]["recall_difference"] = 0.25
+    res["checks"]["fairness"]["recall_difference_ci"] = [0.12, 0.4]  # lower end past 0.1
+    assert evaluate(res, _rules(tmp_path, lower))["rules"][0]["status"] == "fail"
+
+
+@pytest.mark.parametrize("rule, message", [
+    ('metric = "performance.accuracy"\nop = ">="\nvalue = 0.9\non = "interval"',
+     "has no bootstrap interval"),
+    ('metric = "fairness.recall_ratio"\nop = "=="\nvalue = 0.9\non = "interval"',
+     "needs op >=, >, <= or <"),
+    ('metric = "fairness.recall_ratio"\nop = ">="\nvalue = 0.9\non = "both"',
+     "Received `on='both'`"),
+])
+def test_bad_interval_rules_are_refused_when_the_rules_load(tmp_path, rule, message):
+    with pytest.raises(ConfigError, match=message):
+        _rules(tmp_path, f"[[rule]]\n{rule}\n")

@@ -65,7 +65,7 @@ def test_degenerate_features_degrade_to_not_run_with_the_reason():
     labels = np.array([0, 0, 1, 1, 2, 2])
     with pytest.raises(ValueError, match="too few distinct"):
         feature_ood.fit(same, labels, 3, 2)
-    params, rule, record, warnings = fit_feature_ood(
+    params, rule, record, warnings, _ = fit_feature_ood(
         Config(), same, labels, np.zeros((6, 3)), {"review_temperature": 1.0}, 3)
     assert params is None and record["status"] == "not_run"
     assert "too few distinct" in record["reason"] and rule["score"] == "msp"

@@ -273,3 +273,24 @@ def test_unlabelled_rows_are_predicted_counted_and_replayed(folder, tiny_model_f
     sim = simulate(with_items, {"layout": "seed", "optimise_layout": False, "mode": "distinct"})
     assert sim["summary"]["items"] == ev["n_eval"] + ev["n_unlabelled_eval"]
     assert sim["per_class"]["(unlabelled)"]["misrouted"] == 0
+
+
+@pytest.mark.parametrize("groups, ok", [
+    (["site", ["site", "camera"]], True),
+    ([["site"]], False),  # an intersection needs two columns
+    ([["site", "site"]], False),
+    (["si.te"], False),
+    (["site", "site"], False),
+    ([["site", 3]], False),
+])
+def test_intersection_groups_are_validated(groups, ok):
+    from audit.config import validate_config
+    from audit.core.errors import ConfigError
+
+    cfg = _config(manifest="items.csv")
+    cfg["fairness"]["groups"] = groups
+    if ok:
+        assert validate_config(cfg).fairness.groups == groups
+    else:
+        with pytest.raises(ConfigError, match="fairness.groups"):
+            validate_config(cfg)

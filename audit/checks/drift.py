@@ -11,6 +11,15 @@ Each compares the audited items with a reference audit's items (its item table):
   its cross-validated AUROC (0.5: indistinguishable);
 - **predicted class mix**: a chi-square test of the two predicted-class counts.
 
+A test flags drift only when it is significant (p < ``alpha``) *and* its effect size
+reaches a threshold (:func:`decide`): the KS statistic for a property (PSI with its
+usual 0.1 / 0.25 bands and the normed Wasserstein distance are reported beside it), the
+domain classifier's AUROC for the embeddings, the total variation distance of the
+predicted class shares, and the unfamiliar share's excess over what it should be. At
+production size a KS test on 100 000 items rejects almost any difference; the effect
+rule keeps such shifts as "significant but small" (an info flag), not drift. As
+Evidently, the share of tests that flag drift is reported for the whole dataset.
+
 Pure functions over arrays; the permutation test and the classifier are seeded and
 bounded (``max_items`` per side, ``permutations``).
 """
@@ -53,8 +62,134 @@ def psi(reference: np.ndarray, current: np.ndarray, bins: int = 10) -> float | N
     return float(np.sum((q - p) * np.log(q / p)))
 
 
+#: The usual PSI bands: below 0.1 no real change, 0.1-0.25 moderate, above significant.
+PSI_BANDS = ((0.1, "none"), (0.25, "moderate"), (float("inf"), "significant"))
+
+
+def psi_band(value: float | None) -> str | None:
+    """The PSI band of ``value`` ("none", "moderate", "significant"; None for None).
+
+    Parameters
+    ----------
+    value : float or None
+    """
+    if value is None:
+        return None
+    return next(name for edge, name in PSI_BANDS if value < edge)
+
+
+def wasserstein_normed(reference: np.ndarray, current: np.ndarray) -> float | None:
+    """Wasserstein-1 distance between the two samples in units of the reference's
+    standard deviation (Evidently's normed Wasserstein; None when it is 0 or a side is
+    empty).
+
+    Parameters
+    ----------
+    reference, current : array-like of shape (n,)
+    """
+    from scipy.stats import wasserstein_distance
+
+    ref, cur = _finite(reference), _finite(current)
+    if len(ref) < 2 or not len(cur) or not np.std(ref) > 0:
+        return None
+    return float(wasserstein_distance(ref, cur) / np.std(ref))
+
+
+def class_mix_shift(mix: dict) -> float | None:
+    """Total variation distance (half the L1 distance) between the two predicted class
+    shares of :func:`class_mix`, in [0, 1] (None when the test did not run).
+
+    Parameters
+    ----------
+    mix : dict
+        :func:`class_mix`'s result.
+    """
+    if mix.get("reference_share") is None:
+        return None
+    ref, cur = mix["reference_share"], mix["current_share"]
+    return float(0.5 * sum(abs(ref[c] - cur.get(c, 0.0)) for c in ref))
+
+
+def decide(p_value: float | None, effect: float | None, threshold: float, alpha: float,
+           effect_name: str) -> dict:
+    """Whether one test flags drift: significant (``p_value < alpha``) *and* an effect
+    at or over ``threshold``; and the rule that decided, in words.
+
+    Parameters
+    ----------
+    p_value : float or None
+        None: the test did not run (never drift).
+    effect : float or None
+        None: no effect size could be measured; then significance alone decides, and the
+        rule says so.
+    threshold : float
+    alpha : float
+    effect_name : str
+        How the rule names the effect ("KS", "domain AUROC", ...).
+    """
+    if p_value is None:
+        return {"significant": None, "effect": effect, "threshold": threshold,
+                "drifted": False, "rule": "not run"}
+    significant = p_value < alpha
+    sig = f"p {p_value:.3g} {'<' if significant else '>='} {alpha:g}"
+    if effect is None:
+        return {"significant": significant, "effect": None, "threshold": threshold,
+                "drifted": significant, "rule": f"{sig} (no effect size measured)"}
+    large = effect >= threshold
+    return {"significant": significant, "effect": effect, "threshold": threshold,
+            "drifted": bool(significant and large),
+            "rule": f"{sig} and {effect_name} {effect:.3g} {'>=' if large else '<'} "
+                    f"{threshold:g}"}
+
+
+def drift_verdicts(out: dict, *, alpha: float, min_ks: float, min_domain_auroc: float,
+                   min_class_mix_shift: float, min_unfamiliar_excess: float) -> dict:
+    """Each test's decision (:func:`decide`, stored as ``decision`` beside its numbers)
+    and the summary ``drifted``: which tests flag drift, with ``share_of_tests`` (the
+    share of tests that ran and flag drift, Evidently's dataset-level share).
+
+    Parameters
+    ----------
+    out : dict
+        The drift section so far: ``properties``, ``embedding``, ``domain_auroc``,
+        ``class_mix`` and ``unfamiliar`` (changed in place: decisions added).
+    alpha, min_ks, min_domain_auroc, min_class_mix_shift, min_unfamiliar_excess : float
+        ``[drift]`` settings.
+    """
+    for v in out["properties"].values():
+        v["decision"] = decide(v["p_value"], v["ks"], min_ks, alpha, "KS")
+    emb = out["embedding"]
+    emb["decision"] = decide(emb.get("p_value"), out.get("domain_auroc"), min_domain_auroc,
+                             alpha, "domain AUROC")
+    mix = out["class_mix"]
+    mix["shift"] = class_mix_shift(mix)
+    mix["decision"] = decide(mix["p_value"], mix["shift"], min_class_mix_shift, alpha,
+                             "class-mix shift")
+    u = out["unfamiliar"]
+    excess = (u["share"] - u["expected"]) if u.get("share") is not None else None
+    u["excess"] = excess
+    u["decision"] = decide(u.get("p_value"), excess, min_unfamiliar_excess, alpha,
+                           "excess share")
+    decisions = [v["decision"] for v in out["properties"].values()] + [
+        emb["decision"], mix["decision"], u["decision"]]
+    ran = [d for d in decisions if d["rule"] != "not run"]
+    return {"unfamiliar": u["decision"]["drifted"], "embedding": emb["decision"]["drifted"],
+            "properties": sorted(p for p, v in out["properties"].items()
+                                 if v["decision"]["drifted"]),
+            "class_mix": mix["decision"]["drifted"],
+            "significant_only": sorted(
+                [p for p, v in out["properties"].items()
+                 if v["decision"]["significant"] and not v["decision"]["drifted"]]
+                + [name for name, d in (("embedding", emb["decision"]),
+                                        ("class_mix", mix["decision"]),
+                                        ("unfamiliar", u["decision"]))
+                   if d["significant"] and not d["drifted"]]),
+            "share_of_tests": sum(d["drifted"] for d in ran) / len(ran) if ran else None}
+
+
 def property_drift(reference: dict[str, np.ndarray], current: dict[str, np.ndarray]) -> dict:
-    """Per property: ``ks``, ``p_value`` and ``psi`` (None where a side has no values).
+    """Per property: ``ks``, ``p_value``, ``psi`` with its ``psi_band``, and
+    ``wasserstein_normed`` (None where a side has no values).
 
     Parameters
     ----------
@@ -67,11 +202,14 @@ def property_drift(reference: dict[str, np.ndarray], current: dict[str, np.ndarr
     for name in reference:
         ref, cur = _finite(reference[name]), _finite(current.get(name, []))
         if len(ref) < 2 or len(cur) < 2:
-            out[name] = {"ks": None, "p_value": None, "psi": None}
+            out[name] = {"ks": None, "p_value": None, "psi": None, "psi_band": None,
+                         "wasserstein_normed": None}
             continue
         test = ks_2samp(ref, cur)
+        value = psi(ref, cur)
         out[name] = {"ks": float(test.statistic), "p_value": float(test.pvalue),
-                     "psi": psi(ref, cur)}
+                     "psi": value, "psi_band": psi_band(value),
+                     "wasserstein_normed": wasserstein_normed(ref, cur)}
     return out
 
 
@@ -222,35 +360,41 @@ def unfamiliar_share(scores: np.ndarray, threshold: float, expected: float,
 
 
 # -- the verdict, the terminal and the report ---------------------------------------
+def _rule(node: dict) -> str:
+    return (node.get("decision") or {}).get("rule") or ""
+
+
 def _flags(results: dict) -> list[dict]:
-    """Drift against the reference: the tests that reject "same data" at alpha."""
+    """Drift against the reference: the tests that are significant at alpha *and* whose
+    effect reaches its threshold, each with the rule that fired."""
     drift = results["checks"].get("drift")
     if not drift:
         return []
     out = []
-    d, alpha = drift["drifted"], drift["alpha"]
+    d = drift["drifted"]
     if d["embedding"]:
-        emb = drift["embedding"]
-        auroc = drift.get("domain_auroc")
         out.append(flag("embedding_drift", "drift",
-                         f"the audited items' features differ from the reference audit's "
-                         f"(MMD permutation p = {emb['p_value']:.3g} < {alpha:g}"
-                         + (f"; a classifier tells them apart at AUROC {auroc:.2f}"
-                            if auroc is not None else "") + ")"))
+                         f"the audited items' features differ from the reference's "
+                         f"(MMD test and domain classifier: {_rule(drift['embedding'])})"))
     if d["properties"]:
         out.append(flag("property_drift", "drift",
-                         f"image properties shifted against the reference audit: "
-                         f"{', '.join(d['properties'])} (KS test, p < {alpha:g})"))
+                         "image properties shifted against the reference: " + "; ".join(
+                             f"{p} ({_rule(drift['properties'][p])})" for p in d["properties"])))
     if d["class_mix"]:
         out.append(flag("class_mix_drift", "drift",
-                         f"the predicted class mix changed against the reference audit "
-                         f"(chi-square p = {drift['class_mix']['p_value']:.3g} < {alpha:g})"))
+                         f"the predicted class mix changed against the reference "
+                         f"(chi-square: {_rule(drift['class_mix'])})"))
     if d.get("unfamiliar"):
         u = drift["unfamiliar"]
         out.append(flag("unfamiliar_items", "drift",
                          f"the OOD review rule ({u['score']}) sends {share(u['share'])} of the "
                          f"audited items to review, against {share(u['expected'])} on "
-                         f"{u['fitted_on']} (binomial p = {u['p_value']:.3g} < {alpha:g})"))
+                         f"{u['fitted_on']} ({_rule(u)})"))
+    if d.get("significant_only"):
+        out.append(flag("drift_below_effect_thresholds", "drift",
+                         "significant but too small to count as drift: "
+                         + ", ".join(x.replace("_", " ") for x in d["significant_only"])
+                         + " (see the [drift] min_* settings)", "info"))
     return out
 
 
@@ -294,31 +438,40 @@ def _context(results: dict, asset) -> dict | None:
     alpha = drift["alpha"]
     rows = []
     kind = "audit" if drift.get("reference_kind") == "audit" else "folder"
+    def decided(node: dict, fallback: bool) -> bool:
+        decision = node.get("decision")  # results before schema 2.3: p-value only
+        return decision["drifted"] if decision else fallback
+
     for prop, v in drift["properties"].items():
-        rows.append({"test": f"{prop.replace('_', ' ')}: KS statistic / PSI",
-                     "value": f"{num(v['ks'])} / {num(v['psi'])}", "p": num(v["p_value"]),
-                     "drift": v["p_value"] is not None and v["p_value"] < alpha})
+        band = f"PSI, {v['psi_band']}" if v.get("psi_band") else "PSI"
+        rows.append({"test": f"{prop.replace('_', ' ')}: KS statistic ({band}; normed "
+                             f"Wasserstein {num(v.get('wasserstein_normed'))})",
+                     "value": f"{num(v['ks'])} (PSI {num(v['psi'])})", "p": num(v["p_value"]),
+                     "rule": _rule(v),
+                     "drift": decided(v, v["p_value"] is not None and v["p_value"] < alpha)})
     emb = drift["embedding"]
     if emb.get("status") == "complete":
-        rows.append({"test": f"embeddings: MMD² ({emb['permutations']} permutations)",
-                     "value": num(emb["mmd2"]), "p": num(emb["p_value"]),
-                     "drift": emb["p_value"] < alpha})
-        rows.append({"test": "embeddings: domain classifier AUROC (0.5 = same)",
-                     "value": num(drift["domain_auroc"]), "p": "", "drift": None})
+        rows.append({"test": f"embeddings: MMD² ({emb['permutations']} permutations), effect: "
+                             "domain classifier AUROC (0.5 = same)",
+                     "value": f"{num(emb['mmd2'])} (AUROC {num(drift['domain_auroc'])})",
+                     "p": num(emb["p_value"]), "rule": _rule(emb),
+                     "drift": decided(emb, emb["p_value"] < alpha)})
     else:
         rows.append({"test": "embeddings", "value": "not run", "p": emb.get("reason", ""),
-                     "drift": None})
+                     "rule": "", "drift": None})
     unfamiliar = drift.get("unfamiliar") or {}
     if unfamiliar.get("share") is not None:
         rows.append({"test": f"unfamiliar items: share the OOD review rule ({unfamiliar['score']}) "
                              f"sends to review (expected {pct(unfamiliar['expected'])} on "
                              f"{unfamiliar['fitted_on']})",
                      "value": pct(unfamiliar["share"]), "p": num(unfamiliar["p_value"]),
-                     "drift": unfamiliar["p_value"] < alpha})
+                     "rule": _rule(unfamiliar),
+                     "drift": decided(unfamiliar, unfamiliar["p_value"] < alpha)})
     mix = drift["class_mix"]
-    rows.append({"test": "predicted class mix: chi-square", "value": num(mix["chi2"]),
-                 "p": num(mix["p_value"]),
-                 "drift": mix["p_value"] is not None and mix["p_value"] < alpha})
+    rows.append({"test": "predicted class mix: chi-square (effect: total variation distance)",
+                 "value": f"{num(mix['chi2'])} (shift {num(mix.get('shift'))})",
+                 "p": num(mix["p_value"]), "rule": _rule(mix),
+                 "drift": decided(mix, mix["p_value"] is not None and mix["p_value"] < alpha)})
     return {"reference": drift["reference"], "n_reference": drift["n_reference"],
             "n_current": drift["n_current"], "alpha": num(alpha), "rows": rows,
             "kind": f"reference {kind}"}
@@ -347,6 +500,21 @@ _DRIFT_METRICS = (
       for k, label, u, d in (("ks", "KS statistic", "ratio", "lower"),
                              ("p_value", "KS p-value", "1", "higher"),
                              ("psi", "PSI", "1", "lower"))),
+    *(_m(f"drift.properties.{prop}.{k}", f"{prop.replace('_', ' ')} drift {label}", u, d)
+      for prop in ("brightness", "contrast", "sharpness", "object_area")
+      for k, label, u, d in (("wasserstein_normed", "normed Wasserstein distance", "1",
+                              "lower"),)),
+    _m("drift.class_mix.shift", "predicted class mix shift (total variation)", "fraction",
+       "lower"),
+    _m("drift.unfamiliar.excess", "unfamiliar share over its expected share", "fraction",
+       "lower"),
+    _m("drift.drifted.share_of_tests", "share of drift tests flagging drift", "fraction",
+       "lower"),
+    *(_m(f"drift.thresholds.{k}", label, u, "none") for k, label, u in (
+        ("min_ks", "KS statistic that counts as drift", "ratio"),
+        ("min_domain_auroc", "domain AUROC that counts as drift", "ratio"),
+        ("min_class_mix_shift", "class mix shift that counts as drift", "fraction"),
+        ("min_unfamiliar_excess", "unfamiliar excess that counts as drift", "fraction"))),
     _m("drift.n_reference", "reference items (drift)", "count", "none"),
     _m("drift.n_current", "audited items (drift)", "count", "none"),
     _m("drift.alpha", "drift test level", "1", "none"),

@@ -22,6 +22,7 @@ def fairness_report(
     per_class: dict[str, dict],
     eval_counts: dict[str, int],
     train_counts: dict[str, int] | None = None,
+    disparity_ci: dict[str, list] | None = None,
 ) -> dict:
     """The fairness check.
 
@@ -33,6 +34,9 @@ def fairness_report(
         Items per class in the evaluation data.
     train_counts : dict of class -> int, optional
         Items per class the model was trained on (from its metadata).
+    disparity_ci : dict of str -> [lo, hi], optional
+        Bootstrap intervals of the differences and ratios
+        (``performance_report(...)["disparity_ci"]``), stored as ``<name>_ci``.
 
     Returns
     -------
@@ -56,6 +60,10 @@ def fairness_report(
         report[f"{metric}_ratio"] = (lo / hi) if hi > 0 else None
         report[f"worst_class_{metric}"] = worst
         report[f"worst_{metric}"] = lo
+    for metric in _METRICS:
+        for kind in ("difference", "ratio"):
+            name = f"{metric}_{kind}"
+            report[f"{name}_ci"] = list((disparity_ci or {}).get(name) or [None, None])
     report["worst_class"] = report["worst_class_recall"]
     report["false_negative_rate"] = {c: r["false_negative_rate"] for c, r in per_class.items()}
     report["false_positive_rate"] = {c: r["false_positive_rate"] for c, r in per_class.items()}
@@ -143,8 +151,12 @@ def _rows(results: dict) -> list[dict]:
         metric = lookup(path)
         unit = metric.unit if metric else "1"
         rule = limits.get(path)
+        ci = fair.get(f"{key}_ci") or [None, None]
+        shown = format_value(fair[key], unit) + (
+            f" (95 % interval {format_value(ci[0], unit)} to {format_value(ci[1], unit)})"
+            if ci[0] is not None else "")
         rows.append({"name": metric.label if metric else key.replace("_", " "),
-                     "value": format_value(fair[key], unit),
+                     "value": shown,
                      "limit": f"{rule['op']} {format_value(rule['limit'], unit)} "
                               f"({rule['status']})" if rule else "no rule",
                      "reading": reading})
@@ -196,7 +208,7 @@ register(Check(
          "with the best, and bars under the gate's floor are hatched.",
     compute=lambda part, ctx: fairness_report(
         ctx.done["per_class"], {c: r["support"] for c, r in ctx.done["per_class"].items()},
-        ctx.train_counts),
+        ctx.train_counts, ctx.done["performance"].get("disparity_ci")),
     extra={"text": {f"fairness.worst_class{k}": "a class name"
                     for k in ("", "_recall", "_precision", "_f1")}},
 ))

@@ -25,7 +25,7 @@ from audit.core.errors import ConfigError
 
 #: Resolution of the mergeable counts: kNN distances lie in [0, 2], Mahalanobis ones
 #: are tens to hundreds of units.
-SCALES = {"mahalanobis": 1e2, "knn": 1e4}
+SCALES = {"mahalanobis": 1e3, "knn": 1e6}
 
 
 def _check(features: np.ndarray, what: str) -> np.ndarray:

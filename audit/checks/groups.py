@@ -169,6 +169,36 @@ def _group_record(confusion: np.ndarray, boot: np.ndarray | None, classes: list[
             if complete else None, "per_class": per_class}
 
 
+def _disparity_intervals(counts: GroupCounts, col: str, acc_by_group: dict,
+                         recall_by_class: dict, worst_class: str | None, classes: list[str],
+                         level: float) -> dict:
+    """Bootstrap intervals of the accuracy difference / ratio across the scored groups
+    and of the worst class's recall difference / ratio: every group's resample b uses
+    the same Poisson weights of the same items, so the resamples are joint."""
+    from audit.checks.performance import rates_from_confusion, spread_intervals
+
+    none = {k: [None, None] for k in ("accuracy_difference_ci", "accuracy_ratio_ci",
+                                      "recall_difference_ci", "recall_ratio_ci")}
+    boots = {g: counts.by[col][g].boot for g in acc_by_group if g in counts.by[col]}
+    if not counts.n_resamples or len(boots) < 2 or len(boots) != len(acc_by_group):
+        return none
+    groups = sorted(boots)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        acc = np.stack([np.trace(boots[g], axis1=1, axis2=2) / boots[g].sum(axis=(1, 2))
+                        for g in groups], axis=1)
+    out = dict(zip(("accuracy_difference_ci", "accuracy_ratio_ci"),
+                   spread_intervals(acc, level)))
+    cells = sorted(recall_by_class.get(worst_class) or {}) if worst_class else []
+    if len(cells) >= 2 and all(g in boots for g in cells):
+        j = classes.index(worst_class)
+        rec = np.stack([rates_from_confusion(boots[g])["recall"][:, j] for g in cells], axis=1)
+        out.update(zip(("recall_difference_ci", "recall_ratio_ci"),
+                       spread_intervals(rec, level)))
+    else:
+        out.update(recall_difference_ci=[None, None], recall_ratio_ci=[None, None])
+    return out
+
+
 def groups_report(counts: GroupCounts, classes: list[str], *, min_items: int = 30,
                   min_cell_items: int = 10, level: float = 0.95) -> dict:
     """The group-fairness check.
@@ -247,6 +277,8 @@ def groups_report(counts: GroupCounts, classes: list[str], *, min_items: int = 3
                          worst_recall_class=worst_c)
         else:
             entry.update(recall_ratio=None, recall_difference=None, worst_recall_class=None)
+        entry.update(_disparity_intervals(counts, col, acc_by_group, recall_by_class,
+                                          entry["worst_recall_class"], classes, level))
         out[col] = entry
     return out
 
@@ -293,6 +325,13 @@ def _summary(results: dict) -> list[tuple[str, str]]:
     return out
 
 
+def _ci_text(ci, fmt) -> str:
+    """" (95 % interval a to b)", or "" when there is none."""
+    if not ci or ci[0] is None:
+        return ""
+    return f" (95 % interval {fmt(ci[0])} to {fmt(ci[1])})"
+
+
 def _context(results: dict, asset) -> list[dict] | None:
     """One block per metadata column of the group-fairness check."""
     from reports import charts
@@ -313,14 +352,20 @@ def _context(results: dict, asset) -> list[dict] | None:
         out.append({
             "column": column, "rows": rows, "min_items": entry["min_items"],
             "min_cell_items": entry["min_cell_items"],
-            "summary": [("accuracy difference (max - min)", pct(entry["accuracy_difference"])),
-                        ("accuracy ratio (min / max)", num(entry["accuracy_ratio"])),
+            "summary": [("accuracy difference (max - min)",
+                         pct(entry["accuracy_difference"]) + _ci_text(
+                             entry.get("accuracy_difference_ci"), pct)),
+                        ("accuracy ratio (min / max)",
+                         num(entry["accuracy_ratio"]) + _ci_text(
+                             entry.get("accuracy_ratio_ci"), num)),
                         ("worst group", f"{labels.get(entry['worst_group'], entry['worst_group'])}"
                                         f" ({pct(entry['worst_accuracy'])})"
                          if entry["worst_group"] else "n/a"),
                         ("largest per-class recall spread",
-                         f"{entry['worst_recall_class']}: ratio {num(entry['recall_ratio'])}, "
-                         f"difference {pct(entry['recall_difference'])}"
+                         f"{entry['worst_recall_class']}: ratio {num(entry['recall_ratio'])}"
+                         f"{_ci_text(entry.get('recall_ratio_ci'), num)}, difference "
+                         f"{pct(entry['recall_difference'])}"
+                         f"{_ci_text(entry.get('recall_difference_ci'), pct)}"
                          if entry["worst_recall_class"] else
                          "n/a (no class has two groups large enough)")],
             "chart": charts.metric_bars(per_group, "accuracy", f"Accuracy by {column}",

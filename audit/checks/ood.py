@@ -43,8 +43,38 @@ def neg_energy_score(logits: np.ndarray, temperature: float = 1.0) -> np.ndarray
     return temperature * logsumexp(np.asarray(logits, dtype=np.float64) / temperature, axis=1)
 
 
-#: Score resolution of the mergeable OOD counts (MSP to 1e-4, energy to 1e-3).
-MSP_SCALE, ENERGY_SCALE = 1e4, 1e3
+#: Score resolution of the mergeable OOD counts (MSP to 1e-6, energy to 1e-4): fine
+#: enough that rounding ties almost no two items, and the item table stores the
+#: scores rounded the same way (:func:`as_counted`), so roc_curve on its columns gives
+#: the audit's AUROC and FPR to the last digit.
+MSP_SCALE, ENERGY_SCALE = 1e6, 1e4
+#: Every OOD score the audit computes, in the item table's column order (``score.<name>``).
+SCORE_NAMES = ("msp", "energy", "mahalanobis", "knn")
+
+
+def score_scale(name: str) -> float:
+    """The counts' scale of score ``name``: scores are counted to 1 / scale.
+
+    Parameters
+    ----------
+    name : {"msp", "energy", "mahalanobis", "knn"}
+    """
+    from audit.checks.feature_ood import SCALES
+
+    return {"msp": MSP_SCALE, "energy": ENERGY_SCALE, **SCALES}[name]
+
+
+def as_counted(name: str, scores: np.ndarray) -> np.ndarray:
+    """Scores rounded as :class:`audit.core.accumulators.ScoreCounts` counts them, shape
+    (n,): what the item table's ``score.<name>`` columns hold.
+
+    Parameters
+    ----------
+    name : {"msp", "energy", "mahalanobis", "knn"}
+    scores : ndarray of shape (n,)
+    """
+    scale = score_scale(name)
+    return np.rint(np.asarray(scores, np.float64) * scale) / scale
 
 
 class ScorePair:

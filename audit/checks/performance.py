@@ -128,6 +128,31 @@ def percentile_interval(samples: np.ndarray, level: float = 0.95) -> list[float 
         return [float(np.nanpercentile(samples, lo)), float(np.nanpercentile(samples, hi))]
 
 
+def spread_intervals(samples: np.ndarray, level: float = 0.95
+                     ) -> tuple[list[float | None], list[float | None]]:
+    """Intervals of a disparity: the percentile intervals over resamples of the
+    difference (max - min) and of the ratio (min / max) across the columns.
+
+    As Fairlearn's ``MetricFrame(..., n_boot=B).difference_ci`` / ``ratio_ci``, the
+    whole disparity is recomputed in each resample (the worst group may change), not
+    put together from the groups' own intervals.
+
+    Parameters
+    ----------
+    samples : ndarray of shape (n_resamples, n_groups)
+        One metric per group (or class) in each bootstrap resample; NaN where it is
+        undefined in that resample (left out of that resample's max and min).
+    level : float, default=0.95
+    """
+    samples = np.asarray(samples, np.float64)
+    with np.errstate(all="ignore"):
+        defined = np.sum(~np.isnan(samples), axis=1) >= 2
+        hi, lo = np.nanmax(samples, axis=1), np.nanmin(samples, axis=1)
+        diff = np.where(defined, hi - lo, np.nan)
+        ratio = np.where(defined & (hi > 0), lo / hi, np.nan)
+    return percentile_interval(diff, level), percentile_interval(ratio, level)
+
+
 def _num(x) -> float | None:
     x = float(x)
     return None if np.isnan(x) else x
@@ -226,13 +251,22 @@ def performance_from_confusion(acc, classes: list[str], level: float = 0.95) -> 
     report["top2_accuracy"] = acc.top2 / int(cm.sum())
     report["n_items"] = int(cm.sum())
     ci: dict[str, list] = {}
+    disparity_ci: dict[str, list] = {}
     recall_ci = [[None, None]] * k
     if acc.n_resamples:
         boot = summary_from_confusion(acc.boot)
         ci = {name: percentile_interval(v, level) for name, v in boot.items()}
-        boot_recall = rates_from_confusion(acc.boot)["recall"]
+        boot_rates = rates_from_confusion(acc.boot)
+        boot_recall = boot_rates["recall"]
         recall_ci = [percentile_interval(boot_recall[:, j], level) for j in range(k)]
+        # The class disparities' intervals, which the fairness check reads: an undefined
+        # rate (NaN) is left out of its resample, as it is of the point values.
+        for metric in ("recall", "precision", "f1"):
+            diff_ci, ratio_ci = spread_intervals(boot_rates[metric], level)
+            disparity_ci[f"{metric}_difference"] = diff_ci
+            disparity_ci[f"{metric}_ratio"] = ratio_ci
     report["ci"] = ci
+    report["disparity_ci"] = disparity_ci
     report["ci_level"] = level
     report["n_resamples"] = acc.n_resamples
     report["bootstrap"] = "poisson"

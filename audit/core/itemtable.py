@@ -6,16 +6,24 @@ it. Rows are written in stream order in row groups of a fixed size, so the
 file's bytes (and its sha256) do not depend on the batch size.
 
 Columns: ``id`` (row number: evaluation items first, then calibration, then
-OOD), ``item_id`` (the item's id: its path in the folder or manifest),
+OOD, then reference), ``item_id`` (the item's id: its path in the folder or manifest),
 ``path``, ``sha256`` (of the file's bytes), ``split`` ("eval", "calibration",
-"ood"), ``true`` (null for unlabelled and OOD items), ``pred``,
+"ood", "reference"), ``true`` (null for unlabelled and OOD items), ``pred``,
 ``confidence``, ``confidence_calibrated``, ``confidence_review``, ``proba``
 and ``logits`` (lists, in class order), ``engine``, ``features`` (penultimate
-features, float16 bytes; evaluation and calibration items), ``ood_score`` (the OOD
-review rule's score; evaluation and OOD items), ``corrupted.<name>.<s>``
-(the class predicted under each corruption and severity; evaluation items),
-``prop.<property>`` (image properties of evaluation items), ``meta.<column>``
-(manifest metadata, as text) and ``pred_deployed`` (with ``--deployed``).
+features, float16 bytes; evaluation, calibration and reference items), ``ood_score``
+(the OOD review rule's score, as compared with its threshold), ``score.<name>`` (every
+OOD score: msp, energy, mahalanobis, knn; rounded to ``ood.score_resolution`` as the
+detection metrics count them; schema 2.3), ``corrupted.<name>.<s>`` (the class predicted
+under each corruption and severity; evaluation items), ``prop.<property>`` (image
+properties of evaluation and reference items), ``meta.<column>`` (manifest metadata, as
+text) and ``pred_deployed`` (with ``--deployed``).
+
+On the items the OOD review rule was fitted on (the calibration split, or a reference
+folder's items in a label-free audit) ``ood_score`` and the feature scores are the
+out-of-sample ones the threshold was fixed with (cross-fitted Mahalanobis, leave-one-out
+kNN). Reference rows are the drift reference's items: an earlier audit's evaluation rows
+(copied), or the sampled items of a reference folder.
 """
 
 from __future__ import annotations
@@ -167,7 +175,8 @@ _COLUMN_TYPES = {"id": "int64", "item_id": "string", "path": "string", "sha256":
                  "confidence_review": "double", "proba": "list<element: double>",
                  "logits": "list<element: float>", "engine": "string", "features": "binary",
                  "ood_score": "double", "pred_deployed": "string"}
-_PREFIX_TYPES = {"corrupted.": "string", "prop.": "double", "meta.": "string"}
+_PREFIX_TYPES = {"corrupted.": "string", "prop.": "double", "meta.": "string",
+                 "score.": "double"}
 SPLITS = ("eval", "calibration", "ood", "reference")
 
 

@@ -8,7 +8,8 @@ from __future__ import annotations
 GROUP_SUMMARY_KEYS = ("n_groups", "min_items", "min_cell_items", "accuracy_difference",
                       "accuracy_ratio", "worst_group", "worst_accuracy", "recall_ratio",
                       "recall_difference", "worst_recall_class", "too_small", "labels",
-                      "n_too_small", "n_unlisted")
+                      "n_too_small", "n_unlisted", "accuracy_difference_ci",
+                      "accuracy_ratio_ci", "recall_difference_ci", "recall_ratio_ci")
 
 def sections() -> tuple[str, ...]:
     """Sections a metric path may start with (every check's, and ``sim``); one that is

@@ -68,13 +68,11 @@ def drift_check(prep: Prepared, frame) -> dict | None:
         out["unfamiliar"] = {"status": "not_run", "share": None, "p_value": None,
                              "reason": "no OOD review rule (no calibration items to fix its "
                                        "threshold on)"}
-    alpha = out["alpha"]
-    out["drifted"] = {
-        "unfamiliar": bool((out["unfamiliar"].get("p_value") or 1) < alpha),
-        "embedding": bool((out["embedding"].get("p_value") or 1) < alpha),
-        "properties": sorted(p for p, v in out["properties"].items()
-                             if v["p_value"] is not None and v["p_value"] < alpha),
-        "class_mix": bool((out["class_mix"]["p_value"] or 1) < alpha)}
+    out["thresholds"] = {"min_ks": float(cfg.min_ks),
+                         "min_domain_auroc": float(cfg.min_domain_auroc),
+                         "min_class_mix_shift": float(cfg.min_class_mix_shift),
+                         "min_unfamiliar_excess": float(cfg.min_unfamiliar_excess)}
+    out["drifted"] = drift.drift_verdicts(out, alpha=out["alpha"], **out["thresholds"])
     return out
 
 
@@ -246,10 +244,15 @@ def _checks(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict,
         checks["ood"]["features"] = prep.features
     leakage = _leakage_with_near(prep, side)
     checks["leakage"] = leakage
+    if checks.get("labels") is not None:
+        checks["labels"]["conflicts"] = prep.label_conflicts
     checks["deployment"] = deployment_check(prep, side) if prep.deployed is not None else None
     # Read once, for drift and Grad-CAM.
     frame = load_table({"items_table": table, "model": {"classes": clf.classes}}, out_dir)
     checks["drift"] = drift_check(prep, frame)
+    if checks.get("labels") is not None:
+        checks["labels"]["likely_issues"] = label_issues_check(checks["labels"], frame,
+                                                               clf.classes)
     prep.timings["checks_s"] = time.perf_counter() - t2
     worst = [(side.row_of[i], data) for _, i, data in acc.worst.items]
     assets = write_thumbnails(out_dir, worst, side.first, side.first_key,
@@ -257,6 +260,12 @@ def _checks(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict,
                               config.robustness.severities, int(config.seed))
     if leakage.get("status") != "not_run":
         assets["near_duplicates"] = _near_duplicate_thumbnails(out_dir, leakage, prep)
+    issues = (checks.get("labels") or {}).get("likely_issues") or {}
+    if issues.get("items"):
+        from reports.assets import write_item_thumbnails
+
+        assets["label_issues"] = write_item_thumbnails(
+            out_dir, [i["path"] for i in issues["items"]], _pixels_of(prep), "label_issue")
     t3 = time.perf_counter()
     checks["saliency"] = saliency_check(prep, out_dir, frame,
                                         [i for _, i, _ in acc.worst.items], warnings)
@@ -305,9 +314,13 @@ def _accounting(prep: Prepared, described: dict, n_streamed: int) -> dict:
     if prep.cal_folder is not None and excluded:  # those of the calibration folder are its own
         excluded = int(counts.get("exact_train_eval") or 0)
     readable = described["n_items"]
+    lc = prep.label_conflicts
+    conflicts = lc.get("excluded_eval", 0) + (  # a calibration folder's are its own
+        lc.get("excluded_calibration", 0) if prep.cal_folder is None else 0)
     return {"listed": readable + described["n_bad_files"], "bad": described["n_bad_files"],
-            "excluded_leakage": excluded, "evaluated": n_streamed, "calibration": n_cal,
-            "not_selected": readable - n_streamed - n_cal - excluded}
+            "excluded_leakage": excluded, "excluded_label_conflicts": conflicts,
+            "evaluated": n_streamed, "calibration": n_cal,
+            "not_selected": readable - n_streamed - n_cal - excluded - conflicts}
 
 
 def _leakage_with_near(prep: Prepared, side: StreamSide) -> dict:
@@ -327,6 +340,23 @@ def _leakage_with_near(prep: Prepared, side: StreamSide) -> dict:
         report["counts"][key] = prep.leakage["counts"][key]
     report["counts"]["exact_train_eval"] = prep.leakage["counts"]["exact_train_eval"]
     return report
+
+
+def label_issues_check(section: dict, frame, classes: list[str]) -> dict:
+    """Confident learning over the labelled evaluation rows of the item table, with the
+    thresholds the stream summed (the same numbers, from mergeable counts)."""
+    from audit.checks.labels import find_label_issues, label_issues_report
+
+    rows = frame[(frame["split"] == "eval") & frame["true"].notna()]
+    if not len(rows):
+        return {"status": "not_run", "reason": "no labelled evaluation items"}
+    index = {c: i for i, c in enumerate(classes)}
+    y = rows["true"].map(index).to_numpy(np.int64)
+    proba = np.stack(rows["proba"].to_numpy()).astype(np.float64)
+    thresholds = np.array([np.nan if section["thresholds"][c] is None
+                           else section["thresholds"][c] for c in classes])
+    found = find_label_issues(y, proba, thresholds, keys=rows["item_id"].to_numpy())
+    return label_issues_report(found, y, proba, rows["item_id"].tolist(), classes)
 
 
 def deployment_check(prep: Prepared, side: StreamSide) -> dict:
@@ -350,11 +380,11 @@ def deployment_check(prep: Prepared, side: StreamSide) -> dict:
     return report
 
 
-def _near_duplicate_thumbnails(out_dir: Path, leakage: dict, prep: Prepared) -> list[dict]:
-    """Pair thumbnails of the listed near-duplicates (their few files decoded again)."""
+def _pixels_of(prep: Prepared):
+    """path -> pixels of an audited item (evaluation or calibration), decoded again: for
+    the few thumbnails the report lists."""
     from model.data import decode_image
     from model.items import read_bytes
-    from reports.assets import write_pair_thumbnails
 
     sets = [prep.data, prep.cal_set]
     where = {p: (d, k) for d in sets for k, p in enumerate(d.paths)}
@@ -364,6 +394,14 @@ def _near_duplicate_thumbnails(out_dir: Path, leakage: dict, prep: Prepared) -> 
         location = d.location(k)
         return decode_image(location, prep.clf.image_size, data=read_bytes(location))
 
+    return pixels
+
+
+def _near_duplicate_thumbnails(out_dir: Path, leakage: dict, prep: Prepared) -> list[dict]:
+    """Pair thumbnails of the listed near-duplicates (their few files decoded again)."""
+    from reports.assets import write_pair_thumbnails
+
+    pixels = _pixels_of(prep)
     meta = prep.clf.meta
     split = (meta.get("data") or {}).get("split") or {}
     reference_sha = {p: h for part in ("train", "val")

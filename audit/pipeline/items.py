@@ -83,6 +83,34 @@ def check_leakage(config: Config, meta: dict, eval_set, cal_set,
     return report, keep_eval, keep_cal
 
 
+def check_label_conflicts(config: Config, eval_set, cal_set
+                          ) -> tuple[dict, np.ndarray, np.ndarray]:
+    """Identical files under different labels among the audited items; the report (with
+    its mode) and the kept indices of ``eval_set`` and ``cal_set``. With ``[data]
+    label_conflicts = "exclude"`` (the default) every copy is left out, since which label
+    is right is not known."""
+    from audit.checks.labels import label_conflicts
+    from audit.core.errors import DataError
+
+    n_eval, n_cal = len(eval_set.paths), len(cal_set.paths)
+    sha = list(eval_set.sha256 or [""] * n_eval) + list(cal_set.sha256 or [""] * n_cal)
+    report = label_conflicts(sha, np.concatenate([eval_set.labels, cal_set.labels]),
+                             eval_set.paths + cal_set.paths, eval_set.classes)
+    mode = config.data.label_conflicts
+    report["mode"] = mode
+    drop = set(report.pop("exclude")) if mode == "exclude" else set()
+    report["excluded"] = len(drop)
+    report["excluded_eval"] = sum(1 for k in drop if k < n_eval)
+    report["excluded_calibration"] = len(drop) - report["excluded_eval"]
+    keep_eval = np.array([k for k in range(n_eval) if k not in drop], np.int64)
+    keep_cal = np.array([k for k in range(n_cal) if k + n_eval not in drop], np.int64)
+    if n_eval and not len(keep_eval):
+        raise DataError(f"all {n_eval} evaluation items are identical images under different "
+                        f"labels (first: {eval_set.paths[0]})",
+                        "fix the labels, or set [data] label_conflicts = \"flag\"")
+    return report, keep_eval, keep_cal
+
+
 def choose_items(data, meta: dict, calibration_fraction: float, seed: int
                  ) -> tuple[np.ndarray, np.ndarray, str]:
     """Evaluation and calibration indices into ``data`` (:func:`_choose_items`), the
@@ -227,9 +255,11 @@ def bad_file_warnings(bad: list, listed: int = 10) -> list[str]:
 
 
 def check_groups(config: Config, data) -> None:
+    from audit.config import group_name, group_parts
     from audit.core.errors import DataError
 
-    missing = [g for g in config.fairness.groups if g not in data.meta]
+    missing = sorted({c for g in config.fairness.groups for c in group_parts(group_name(g))
+                      if c not in data.meta})
     if missing:
         where = data.manifest or data.root
         raise DataError(f"[fairness] groups names {missing}, which {where} has no column for "

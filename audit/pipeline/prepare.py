@@ -7,7 +7,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
@@ -19,6 +19,7 @@ from audit.pipeline.items import (
     Listed,
     bad_file_warnings,
     check_groups,
+    check_label_conflicts,
     check_leakage,
     check_sizes,
     choose_items,
@@ -62,6 +63,7 @@ class Prepared:
     ood_data: object | None
     source: str
     leakage: dict
+    label_conflicts: dict  # audit.checks.labels.label_conflicts, with its mode
     plan: object  # audit.pipeline.stages.Plan
     engine: object
     deployed: object | None  # (classifier, engine) of --deployed
@@ -72,6 +74,9 @@ class Prepared:
     timings: dict[str, float]
     cal_features: np.ndarray | None = None  # (n_cal, d) penultimate features
     features: dict = field(default_factory=dict)  # how the feature-space scores were fitted
+    #: score name -> out-of-sample scores of the items the review rule was fitted on
+    fit_scores: dict = field(default_factory=dict)
+    fitted_on: str = ""  # which items those are ("calibration split", a reference's)
     reference: object | None = None  # audit.reference.ReferenceSample of [drift] reference
     label_free: bool = False  # no evaluation item has a label
     unreadable: set = field(default_factory=set)  # listed, then failed to decode
@@ -208,16 +213,19 @@ def prepare(config: Config, out_dir: Path, *, quiet: bool = False, advance=None,
     t_ref = time.perf_counter()
     sample = reference_sample(config, clf.classes, plan, engine, reference)
     timings["reference_s"] = time.perf_counter() - t_ref
-    features = _fit_review(config, plan, cal_set, cal_logits, cal_features, sample, warnings)
+    fit = _fit_review(config, plan, cal_set, cal_logits, cal_features, sample, warnings)
     timings["calibration_s"] = (time.perf_counter() - t - timings["engine_s"]
                                 - timings["reference_s"])
     return Prepared(config=config, clf=clf, data=data, eval_idx=chosen["eval_idx"],
                     cal_set=cal_set, cal_folder=chosen["cal_folder"],
                     ood_data=chosen["ood"], source=chosen["source"],
-                    leakage=chosen["leakage"], plan=plan, engine=engine, deployed=deployed,
+                    leakage=chosen["leakage"], label_conflicts=chosen["label_conflicts"],
+                    plan=plan, engine=engine, deployed=deployed,
                     cal_logits=cal_logits, cal_proba=np.concatenate([p.proba for p in parts]),
                     cal_phash=np.concatenate([p.phash for p in parts]), warnings=warnings,
-                    timings=timings, cal_features=cal_features, features=features,
+                    timings=timings, cal_features=cal_features, features=fit.record,
+                    fit_scores=fit.fit_scores,
+                    fitted_on=(fit.rule or {}).get("fitted_on", ""),
                     reference=sample, label_free=chosen["label_free"],
                     unreadable={b.path for b in cal_bad})
 
@@ -271,6 +279,10 @@ def _choose(config: Config, clf, listed: Listed | None, warnings: list[str]) -> 
                                                  cal_set)
     eval_idx = eval_idx[keep_eval]
     cal_set = cal_set.subset(keep_cal)
+    conflicts, keep_eval, keep_cal = check_label_conflicts(config, data.subset(eval_idx),
+                                                           cal_set)
+    eval_idx = eval_idx[keep_eval]
+    cal_set = cal_set.subset(keep_cal)
     n_labelled = int(np.sum(data.labels[eval_idx] >= 0))
     label_free = n_labelled == 0 and len(eval_idx) > 0
     if label_free:
@@ -281,10 +293,12 @@ def _choose(config: Config, clf, listed: Listed | None, warnings: list[str]) -> 
     if config.data.ood:
         ood = listed.ood if listed is not None else scan_unlabelled(config.data.ood, **files)
     return {"data": data, "eval_idx": eval_idx, "cal_set": cal_set, "cal_folder": cal_folder,
-            "source": source, "leakage": leakage, "label_free": label_free, "ood": ood}
+            "source": source, "leakage": leakage, "label_free": label_free, "ood": ood,
+            "label_conflicts": conflicts}
 
 
 def _plan(config: Config, clf, label_free: bool):
+    from audit.config import group_name
     from audit.pipeline.stages import Plan
 
     files = file_options(config)
@@ -294,15 +308,16 @@ def _plan(config: Config, clf, label_free: bool):
                 severities=list(config.robustness.severities), seed=int(config.seed),
                 batch_size=int(config.batch_size),
                 n_resamples=int(config.fairness.bootstrap),
-                calibration={}, group_columns=list(config.fairness.groups),
+                calibration={},
+                group_columns=[group_name(g) for g in config.fairness.groups],
                 min_group_items=int(config.fairness.min_group_items),
                 skip_bad=files["skip_bad"], max_pixels=files["max_pixels"])
 
 
 def _fit_review(config: Config, plan, cal_set, cal_logits: np.ndarray,
-                cal_features: np.ndarray | None, sample, warnings: list[str]) -> dict:
+                cal_features: np.ndarray | None, sample, warnings: list[str]) -> FeatureFit:
     """Temperature and the review threshold (into ``plan.calibration``), the feature OOD
-    scores and the OOD review rule (into ``plan``); the features' record."""
+    scores and the OOD review rule (into ``plan``); what was fitted."""
     from audit.checks.calibration import calibration_not_fitted, fit_calibration
 
     cal = config.calibration
@@ -317,15 +332,27 @@ def _fit_review(config: Config, plan, cal_set, cal_logits: np.ndarray,
         fit_on = (lab["features"], lab["labels"], lab["logits"], sample.labelled_from)
         warnings.append(f"label-free audit: the OOD scores and review threshold are fitted on "
                         f"{sample.labelled_from} ({len(lab['labels'])} items)")
-    plan.features, plan.ood_rule, features, ood_warnings = fit_feature_ood(
-        config, *fit_on[:3], plan.calibration, len(plan.classes), fitted_on=fit_on[3])
-    warnings += ood_warnings
-    return features
+    fit = fit_feature_ood(config, *fit_on[:3], plan.calibration, len(plan.classes),
+                          fitted_on=fit_on[3])
+    plan.features, plan.ood_rule = fit.params, fit.rule
+    warnings += fit.warnings
+    return fit
 
 
 #: Why feature-space checks may not run.
 NO_FEATURES = ("the forward engine gives no penultimate features (a model without a Dense "
                "layer, or a .tflite artifact, which is exported with its logits only)")
+
+
+class FeatureFit(NamedTuple):
+    """What :func:`fit_feature_ood` fixes before the stream."""
+
+    params: dict | None  # audit.checks.feature_ood.fit, or None
+    rule: dict | None  # the OOD review rule
+    record: dict  # for results.json (model.features)
+    warnings: list[str]
+    #: score name -> out-of-sample scores of the fitting items, shape (n_fit,)
+    fit_scores: dict[str, np.ndarray]
 
 
 def fit_feature_ood(config: Config, features: np.ndarray | None, labels: np.ndarray,
@@ -347,8 +374,8 @@ def fit_feature_ood(config: Config, features: np.ndarray | None, labels: np.ndar
     if not len(labels):
         reason = (f"{LABEL_FREE}; the scores need labelled in-distribution items: give a "
                   "[data].calibration folder, or --reference the model's training folder")
-        return None, None, {"status": "not_run", "reason": reason}, [
-            f"OOD review rule not run: {reason}"]
+        return FeatureFit(None, None, {"status": "not_run", "reason": reason}, [
+            f"OOD review rule not run: {reason}"], {})
     params, reason, warnings = None, NO_FEATURES, []
     if features is not None:
         try:
@@ -365,13 +392,22 @@ def fit_feature_ood(config: Config, features: np.ndarray | None, labels: np.ndar
                "mahalanobis": lambda: feature_ood.mahalanobis_cross_scores(
                    features, labels, n_classes, seed=int(config.seed)),
                "knn": lambda: feature_ood.knn_score(params, features, leave_one_out=True)}
-    try:
-        cal = scorers[score]()
-    except ValueError as exc:  # a cross-fitting fold with too few distinct items
+    # Every score out of sample on the fitting items: the rule's threshold is one of them,
+    # and the item table stores them all (so the threshold can be re-derived).
+    fit_scores, failed = {}, {}
+    for name, scorer in scorers.items():
+        if name in ("mahalanobis", "knn") and params is None:
+            continue
+        try:
+            fit_scores[name] = scorer()
+        except ValueError as exc:  # a cross-fitting fold with too few distinct items
+            failed[name] = exc
+    if score in failed:
         warnings.append(f"[ood] score = {score!r} could not be scored out of sample on the "
-                        f"calibration split ({exc}); the OOD review rule uses max-softmax (msp)")
+                        f"calibration split ({failed[score]}); the OOD review rule uses "
+                        "max-softmax (msp)")
         score = "msp"
-        cal = scorers[score]()
+    cal = fit_scores[score]
     coverage = float(cfg.coverage)
     rule = {"score": score, "threshold": feature_ood.review_threshold(cal, coverage),
             "coverage": coverage, "fitted_on": fitted_on, "n_fit": int(len(cal)),
@@ -382,7 +418,7 @@ def fit_feature_ood(config: Config, features: np.ndarray | None, labels: np.ndar
         "status": "fitted", "fitted_on": fitted_on, "n_fit": params["n_fit"],
         "dim": params["dim"], "k": params["k"], "covariance_shrinkage": params["shrinkage"],
         "layer": "input of the last Dense layer"}
-    return params, rule, record, warnings
+    return FeatureFit(params, rule, record, warnings, fit_scores)
 
 
 def reference_sample(config: Config, classes: list[str], plan, engine, ref):
@@ -395,7 +431,8 @@ def reference_sample(config: Config, classes: list[str], plan, engine, ref):
         return None
     path = str(config.drift.reference)
     if ref[0] == "audit":
-        return reference.from_audit(path, ref[3], classes)
+        return reference.from_audit(path, ref[3], classes,
+                                    (ref[1].get("model") or {}).get("classes"))
     data = ref[1]
     positions = reference.sample_positions(len(data.paths), int(config.drift.max_items),
                                            int(config.seed))

@@ -10,7 +10,7 @@ from audit.core.progress import bar, say
 from audit.pipeline.assemble import finish
 from audit.pipeline.items import Listed
 from audit.pipeline.prepare import Prepared, prepare
-from audit.pipeline.stream import accumulate, calibration_rows, stream_ood
+from audit.pipeline.stream import accumulate, calibration_rows, reference_rows, stream_ood
 
 if TYPE_CHECKING:
     from audit.config import Config
@@ -51,9 +51,8 @@ def run_audit(config: Config, out_dir: str | Path, *, quiet: bool = False,
     n_ood = len(prep.ood_data.paths) if prep.ood_data else 0
     # The plan's corruptions: none in a label-free audit (its bar must reach 100 %).
     total = n_eval * (1 + len(prep.plan.corruptions) * len(severities)) + n_ood
-    writer = ItemTableWriter(out_dir / TABLE_FILE,
-                             table_fields(prep.plan, sorted(prep.data.meta),
-                                          prep.deployed is not None))
+    fields = table_fields(prep.plan, sorted(prep.data.meta), prep.deployed is not None)
+    writer = ItemTableWriter(out_dir / TABLE_FILE, fields)
     t1 = time.perf_counter()
     runner = config.run.runner
     with bar(total, "forward passes", quiet or runner == "beam") as advance:
@@ -66,6 +65,8 @@ def run_audit(config: Config, out_dir: str | Path, *, quiet: bool = False,
         row += len(prep.cal_set.paths)
         if prep.ood_data is not None:
             row = stream_ood(prep, acc, writer, row, advance)
+        if prep.reference is not None:
+            writer.write(reference_rows(prep, row, fields))
     prep.timings["forward_s"] = time.perf_counter() - t1
     table = writer.close()
     with working("checks after the stream (leakage, drift, thumbnails, Grad-CAM)", quiet):

@@ -91,6 +91,18 @@ def ood_scores(s: Scored, plan: Plan) -> dict[str, np.ndarray]:
     return s.scores
 
 
+def meta_values(meta: dict[str, list], column: str) -> list:
+    """Each item's value of group column ``column`` (see :meth:`Batch.meta`)."""
+    from audit.config import VALUE_JOIN, group_parts
+
+    parts = group_parts(column)
+    if len(parts) == 1:
+        return meta[column]
+    return [None if any(v is None or str(v) == "" for v in row)
+            else VALUE_JOIN.join(str(v) for v in row)
+            for row in zip(*(meta[c] for c in parts))]
+
+
 def chunks(positions: np.ndarray, batch_size: int) -> Iterator[np.ndarray]:
     """Consecutive batches of ``positions``."""
     for start in range(0, len(positions), batch_size):
@@ -276,7 +288,10 @@ class Batch:
         return {p: v[self.mask] for p, v in self.scored.properties.items()}
 
     def meta(self, column: str) -> list:
-        return [v for v, keep in zip(self.scored.meta[column], self.mask) if keep]
+        """The labelled items' values of a metadata column, or of an intersection group
+        ("site+camera": "north|cam1"; a missing part makes the whole value missing)."""
+        return [v for v, keep in zip(meta_values(self.scored.meta, column), self.mask)
+                if keep]
 
 
 class AuditAccumulator:
@@ -366,6 +381,7 @@ class AuditAccumulator:
 
 def table_fields(plan: Plan, meta_columns: list[str], deployed: bool) -> dict[str, str]:
     """Column -> type of items.parquet (see :mod:`audit.core.itemtable`)."""
+    from audit.checks.ood import SCORE_NAMES
     from audit.checks.slices import PROPERTIES
 
     fields = {"id": "int64", "item_id": "string", "path": "string", "sha256": "string",
@@ -374,6 +390,7 @@ def table_fields(plan: Plan, meta_columns: list[str], deployed: bool) -> dict[st
               "confidence_review": "float64", "proba": "list<float64>",
               "logits": "list<float32>", "engine": "string", "features": "binary",
               "ood_score": "float64"}
+    fields |= {f"score.{name}": "float64" for name in SCORE_NAMES}
     fields |= {f"corrupted.{n}.{s}": "string" for n in plan.corruptions for s in plan.severities}
     fields |= {f"prop.{p}": "float64" for p in PROPERTIES}
     fields |= {f"meta.{c}": "string" for c in meta_columns}
@@ -386,11 +403,14 @@ def records(s: Scored, plan: Plan, split: str, first_id: int,
             meta_columns: list[str]) -> dict[str, list]:
     """The batch's rows of items.parquet, as columns."""
     from audit.checks.confidence import softmax
+    from audit.checks.ood import SCORE_NAMES, as_counted
     from audit.core.itemtable import encode_features
 
     classes = plan.classes
     n = len(s.ids)
     fit = plan.calibration
+    scores = ood_scores(s, plan)
+    rule = plan.ood_rule["score"] if plan.ood_rule is not None else None
     cols: dict[str, list] = {
         "id": list(range(first_id, first_id + n)), "item_id": s.ids, "path": s.paths,
         "sha256": s.sha256, "split": [split] * n,
@@ -403,12 +423,13 @@ def records(s: Scored, plan: Plan, split: str, first_id: int,
         # Penultimate features as float16 bytes (little-endian), clean items only.
         "features": encode_features(s.features)
         if s.features is not None and split != "ood" else [None] * n,
-        # The OOD review rule's score (review below the rule's threshold), from the
-        # parameters the stream used; calibration items fitted them, so none there.
-        "ood_score": ood_scores(s, plan)[plan.ood_rule["score"]].tolist()
-        if plan.ood_rule is not None and split != "calibration"
-        and plan.ood_rule["score"] in ood_scores(s, plan) else [None] * n,
+        # The OOD review rule's score as compared with its threshold (full precision);
+        # on the items it was fitted on, their out-of-sample scores (set on ``s``).
+        "ood_score": scores[rule].tolist() if rule in scores else [None] * n,
     }
+    for name in SCORE_NAMES:  # rounded as the detection metrics count them
+        cols[f"score.{name}"] = as_counted(name, scores[name]).tolist() if name in scores \
+            else [None] * n
     for name in plan.corruptions:
         for j, sev in enumerate(plan.severities):
             cols[f"corrupted.{name}.{sev}"] = (

@@ -137,6 +137,9 @@ def calibration_rows(prep: Prepared, first_row: int) -> dict:
                meta={c: list(v) for c, v in cal.meta.items()}, pixels=np.zeros((0,)),
                logits=prep.cal_logits, proba=prep.cal_proba, phash=prep.cal_phash,
                features=prep.cal_features)
+    if prep.fitted_on == "calibration split":
+        # The scores the review rule was fitted on (out of sample), not in-sample ones.
+        s.scores = prep.fit_scores
     return records(s, prep.plan, "calibration", first_row, sorted(prep.data.meta))
 
 
@@ -151,3 +154,47 @@ def stream_ood(prep: Prepared, acc, writer, row: int, advance) -> int:
         row += len(s.ids)
     return row
 
+
+
+def reference_rows(prep: Prepared, first_row: int, fields: dict[str, str]) -> dict:
+    """The drift reference's items as item-table rows (split "reference"): a reference
+    folder's scored items (their scores the out-of-sample ones when the review rule was
+    fitted on them), or a reference audit's evaluation rows, copied in the columns both
+    tables have, so drift can be recomputed from this table alone."""
+    from audit.pipeline.stages import records
+
+    ref = prep.reference
+    meta = sorted(prep.data.meta)
+    if ref.kind == "folder":
+        parts, row, start = [], first_row, 0
+        fitted_here = prep.fitted_on and prep.fitted_on == ref.labelled_from
+        for s in ref.rows:
+            n = len(s.ids)
+            if fitted_here:
+                s.scores = {k: v[start:start + n] for k, v in prep.fit_scores.items()}
+            parts.append(records(s, prep.plan, "reference", row, meta))
+            row, start = row + n, start + n
+        return {c: [x for p in parts for x in p[c]] for c in parts[0]} if parts else {}
+    frame = ref.rows
+    n = len(frame)
+    same_classes = list(ref.classes) == list(prep.clf.classes)
+    cols: dict[str, list] = {}
+    for column in fields:
+        if column == "id":
+            cols[column] = list(range(first_row, first_row + n))
+        elif column == "split":
+            cols[column] = ["reference"] * n
+        elif column in frame.columns and (same_classes or not (
+                column in ("true", "pred", "pred_deployed") or column.startswith(
+                    "corrupted."))):
+            cols[column] = [_plain(v) for v in frame[column].tolist()]
+    return cols if n else {}
+
+
+def _plain(value):
+    """A pandas cell as the writer takes it (lists for array cells, None for NaN)."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, float) and value != value:
+        return None
+    return value

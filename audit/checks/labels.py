@@ -1,0 +1,397 @@
+"""Label quality: identical files under different labels, and labels that confident
+learning says are likely wrong.
+
+A label error changes every number downstream, so two kinds are looked for:
+
+- **label conflicts**: byte-identical files (same sha256) that carry different labels. One
+  of the labels is certainly wrong; which one is not known, so by default every copy is
+  left out of every metric (``[data] label_conflicts = "exclude"``; ``"flag"`` keeps them)
+  and the verdict says so.
+- **likely label issues**, by confident learning (Northcutt, Jiang and Chuang, 2021,
+  "Confident Learning: Estimating Uncertainty in Dataset Labels", JAIR 70): from the
+  out-of-sample predicted probabilities of the labelled evaluation items, the per-class
+  thresholds ``t_j`` (the mean probability of class j over items labelled j), the
+  confident joint ``C[i, j]`` (items labelled i whose probability of j reaches ``t_j``,
+  the largest such j when several do), calibrated to the label counts, and *prune by
+  noise rate*: for each pair i != j, the ``round(n * Q[i, j])`` items labelled i with the
+  largest margin ``p_j - p_i``. Items the model predicts as their given label are never
+  listed, and no class loses its last item. The per-class noise rate is the calibrated
+  joint's off-diagonal share of the row. These are *likely* issues, to review: they are
+  listed, ranked by the probability the model gives the given label (lowest first), and
+  never excluded.
+
+The thresholds are sums and counts (:class:`ThresholdCounts`), so they merge over any
+partition of the stream; the joint and the ranking read the item table's ``proba``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from audit.checks._validation import check_predictions, shares_params
+from audit.core.metrics import format_metric, label_for
+from audit.core.metrics import metric as _m
+from audit.core.registry import Check, register
+from audit.core.results import fragment
+from audit.core.text import flag, share
+
+#: Listed in results.json per kind (all are counted).
+MAX_LISTED = 50
+#: The method, as results.json and the report name it.
+METHOD = ("confident learning (Northcutt et al. 2021): per-class thresholds, calibrated "
+          "confident joint, prune by noise rate")
+
+
+def label_conflicts(sha256: list[str], labels: np.ndarray, paths: list[str],
+                    classes: list[str], max_listed: int = MAX_LISTED) -> dict:
+    """Groups of byte-identical files that carry different labels.
+
+    Parameters
+    ----------
+    sha256, paths : list of str, length n
+        Content hash and id of each item ("" where no hash is known: never grouped).
+    labels : ndarray of shape (n,)
+        Class index of each item; negative for unlabelled items (never in a conflict).
+    classes : list of str
+    max_listed : int
+        Groups listed (all are counted).
+
+    Returns
+    -------
+    dict with ``n_groups``, ``n_items`` (items in a conflicting group), ``groups``
+    (listed: ``sha256`` and ``items`` of ``path`` and ``label``), ``truncated`` and
+    ``exclude`` (indices of every item of a conflicting group, ascending).
+    """
+    labels = np.asarray(labels, np.int64)
+    if not (len(sha256) == len(paths) == len(labels)):
+        raise ValueError("sha256, labels and paths must have the same length")
+    by_hash: dict[str, list[int]] = {}
+    for k, (h, y) in enumerate(zip(sha256, labels.tolist())):
+        if h and y >= 0:
+            by_hash.setdefault(h, []).append(k)
+    groups = sorted((sorted(ix, key=lambda k: paths[k]) for ix in by_hash.values()
+                     if len({int(labels[k]) for k in ix}) > 1), key=lambda ix: paths[ix[0]])
+    exclude = sorted(k for ix in groups for k in ix)
+    return {"n_groups": len(groups), "n_items": len(exclude),
+            "groups": [{"sha256": sha256[ix[0]],
+                        "items": [{"path": paths[k], "label": classes[int(labels[k])]}
+                                  for k in ix]} for ix in groups[:max_listed]],
+            "truncated": len(groups) > max_listed, "exclude": exclude}
+
+
+#: Fixed-point scale of the summed probabilities: each is rounded to 2**-48 and the sums
+#: are exact integers, so any partition of the stream, merged in any order, gives the
+#: same thresholds to the last bit (a float sum depends on its order).
+_FIXED = 2 ** 48
+_CHUNK = 2 ** 14  # rows summed in int64 at once: 2**14 * 2**48 < 2**63
+
+
+class ThresholdCounts:
+    """Mergeable sums for confident learning's per-class thresholds: for each given class
+    i, the number of items labelled i and the sum of their probability vectors (exact,
+    in fixed point)."""
+
+    def __init__(self, n_classes: int):
+        self.counts = np.zeros(n_classes, np.int64)
+        self.sums = np.zeros((n_classes, n_classes), dtype=object)  # Python ints
+        self.sums[...] = 0
+
+    def add(self, y_true: np.ndarray, y_prob: np.ndarray) -> ThresholdCounts:
+        """Labelled items of one batch: classes (n,) and probabilities (n, k)."""
+        y = np.asarray(y_true, np.int64)
+        self.counts += np.bincount(y, minlength=len(self.counts))
+        fixed = np.rint(np.asarray(y_prob, np.float64) * _FIXED).astype(np.int64)
+        for start in range(0, len(y), _CHUNK):  # an int64 sum of a chunk cannot overflow
+            batch = np.zeros(self.sums.shape, np.int64)
+            np.add.at(batch, y[start:start + _CHUNK], fixed[start:start + _CHUNK])
+            self.sums += batch.astype(object)
+        return self
+
+    def merge(self, other: ThresholdCounts) -> ThresholdCounts:
+        self.counts += other.counts
+        self.sums += other.sums
+        return self
+
+    def thresholds(self) -> np.ndarray:
+        """``t_j`` = mean probability of class j over items labelled j, shape (k,);
+        NaN for a class with no labelled item."""
+        return np.array([int(self.sums[j, j]) / _FIXED / int(n) if n else np.nan
+                         for j, n in enumerate(self.counts)], np.float64)
+
+
+@shares_params("y_true", "y_prob")
+def confident_joint(y_true, y_prob, thresholds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The confident joint and each item's confident class.
+
+    Parameters
+    ----------
+    thresholds : ndarray of shape (n_classes,)
+        Per-class thresholds (:meth:`ThresholdCounts.thresholds`); NaN never reached.
+
+    Returns
+    -------
+    joint : ndarray of int64, shape (n_classes, n_classes)
+        ``joint[i, j]``: items labelled i counted as truly j.
+    y_star : ndarray of int64, shape (n_items,)
+        The class j with the largest probability among those reaching ``t_j``; -1 when
+        none does (the item is not counted).
+
+    Validated by :func:`audit.checks._validation.check_predictions`.
+    """
+    y_true, y_prob, _ = check_predictions(y_true, y_prob)
+    t = np.where(np.isnan(thresholds), np.inf, np.asarray(thresholds, np.float64))
+    above = y_prob >= t[None, :]
+    masked = np.where(above, y_prob, -np.inf)
+    y_star = np.where(above.any(axis=1), masked.argmax(axis=1), -1)
+    k = y_prob.shape[1]
+    joint = np.zeros((k, k), np.int64)
+    counted = y_star >= 0
+    np.add.at(joint, (y_true[counted], y_star[counted]), 1)
+    return joint, y_star
+
+
+def calibrate_joint(joint: np.ndarray, label_counts: np.ndarray) -> np.ndarray:
+    """The confident joint with each row rescaled to the number of items with that
+    label, shape (k, k), float (the paper's Eq. 3, before normalising to Q).
+
+    Parameters
+    ----------
+    joint : ndarray of shape (n_classes, n_classes)
+    label_counts : ndarray of shape (n_classes,)
+        Items per given label.
+    """
+    joint = np.asarray(joint, np.float64)
+    rows = joint.sum(axis=1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = np.where(rows > 0, joint / rows, 0.0) * np.asarray(label_counts)[:, None]
+    return out
+
+
+@shares_params("y_true", "y_prob")
+def find_label_issues(y_true, y_prob, thresholds: np.ndarray | None = None,
+                      keys: np.ndarray | None = None) -> dict:
+    """Likely label issues by confident learning, prune by noise rate.
+
+    Parameters
+    ----------
+    thresholds : ndarray of shape (n_classes,), optional
+        Per-class thresholds from the stream's :class:`ThresholdCounts`; computed from
+        ``y_true`` and ``y_prob`` when not given (the same numbers).
+    keys : ndarray of shape (n_items,), optional
+        A stable order among items with equal margins (item keys); row order otherwise.
+
+    Returns
+    -------
+    dict with ``mask`` (bool, (n_items,)), ``ranked`` (indices of the flagged items by
+    the probability of their given label, lowest first), ``suggested`` (the confident
+    class of each item, -1 when none), ``joint`` (int (k, k)), ``calibrated`` (float
+    (k, k)), ``noise_rate`` (float (k,): estimated share of each label's items that are
+    truly another class) and ``thresholds``.
+
+    Validated by :func:`audit.checks._validation.check_predictions`.
+    """
+    y_true, y_prob, y_pred = check_predictions(y_true, y_prob)
+    n, k = y_prob.shape
+    if thresholds is None:
+        thresholds = ThresholdCounts(k).add(y_true, y_prob).thresholds()
+    joint, y_star = confident_joint(y_true, y_prob, thresholds)
+    label_counts = np.bincount(y_true, minlength=k)
+    calibrated = calibrate_joint(joint, label_counts)
+    total = calibrated.sum()
+    q = calibrated / total if total > 0 else calibrated
+    order_key = np.arange(n) if keys is None else np.argsort(np.argsort(
+        np.asarray(keys), kind="stable"), kind="stable")
+    mask = np.zeros(n, bool)
+    for i in range(k):
+        members = np.flatnonzero(y_true == i)
+        for j in range(k):
+            m = int(np.rint(n * q[i, j])) if i != j else 0
+            if m <= 0 or not len(members):
+                continue
+            margin = y_prob[members, j] - y_prob[members, i]
+            pick = members[np.lexsort((order_key[members], -margin))[:m]]
+            mask[pick] = True
+    mask &= y_pred != y_true  # the model agrees with the label: not an issue
+    for i in range(k):  # no class loses its last item
+        members = np.flatnonzero(y_true == i)
+        if len(members) and mask[members].all():
+            keep = members[np.lexsort((order_key[members], -y_prob[members, i]))[0]]
+            mask[keep] = False
+    flagged = np.flatnonzero(mask)
+    self_conf = y_prob[flagged, y_true[flagged]]
+    ranked = flagged[np.lexsort((order_key[flagged], self_conf))]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        noise = np.where(label_counts > 0,
+                         1 - np.diag(calibrated) / np.maximum(label_counts, 1), np.nan)
+    return {"mask": mask, "ranked": ranked, "suggested": y_star, "joint": joint,
+            "calibrated": calibrated, "noise_rate": noise, "thresholds": np.asarray(
+                thresholds, np.float64)}
+
+
+def label_issues_report(found: dict, y_true: np.ndarray, y_prob: np.ndarray,
+                        paths: list[str], classes: list[str],
+                        max_listed: int = MAX_LISTED) -> dict:
+    """The ``likely_issues`` record of :func:`find_label_issues`'s result.
+
+    Parameters
+    ----------
+    found : dict
+        :func:`find_label_issues` of these items.
+    y_true : ndarray of shape (n_items,)
+    y_prob : ndarray of shape (n_items, n_classes)
+    paths : list of str, length n_items
+    classes : list of str
+    max_listed : int
+        Items listed (all are counted).
+
+    Validated by :func:`audit.checks._validation.check_predictions` (through
+    :func:`find_label_issues`, which made ``found`` from the same arrays).
+    """
+    y_true = np.asarray(y_true, np.int64)
+    n = len(y_true)
+    ranked = found["ranked"]
+    per_class = {c: {"n": int(np.sum(y_true == i)), "flagged": int(np.sum(found["mask"]
+                                                                          & (y_true == i))),
+                     "threshold": _num(found["thresholds"][i]),
+                     "noise_rate": _num(found["noise_rate"][i])}
+                 for i, c in enumerate(classes)}
+    items = []
+    for rank, k in enumerate(ranked[:max_listed], 1):
+        s = int(found["suggested"][k])
+        items.append({"rank": rank, "path": paths[k], "given": classes[int(y_true[k])],
+                      "suggested": classes[s] if s >= 0 else classes[int(np.argmax(y_prob[k]))],
+                      "p_given": float(y_prob[k, y_true[k]]),
+                      "p_suggested": float(y_prob[k, s if s >= 0 else int(np.argmax(
+                          y_prob[k]))])})
+    return {"status": "complete", "method": METHOD, "n": n, "n_issues": int(len(ranked)),
+            "share": len(ranked) / n if n else None, "per_class": per_class,
+            "confident_joint": found["joint"].tolist(),
+            "noise_rate": _num(1 - np.trace(found["calibrated"]) / n) if n else None,
+            "items": items, "truncated": len(ranked) > max_listed}
+
+
+def _num(x) -> float | None:
+    x = float(x)
+    return None if np.isnan(x) else x
+
+
+# -- the stream, the verdict, the terminal and the report ---------------------------
+class _LabelStream:
+    def __init__(self, plan) -> None:
+        self.counts = ThresholdCounts(len(plan.classes))
+
+    def add(self, b) -> None:
+        self.counts.add(b.y, b.proba)
+
+    def merge(self, other: _LabelStream) -> None:
+        self.counts.merge(other.counts)
+
+
+def _compute(part: _LabelStream, ctx) -> dict:
+    # The joint and the ranking need every item's probabilities: the pipeline fills in
+    # "likely_issues" from the item table after the stream, with these thresholds.
+    return {"thresholds": {c: _num(t) for c, t in zip(ctx.classes,
+                                                      part.counts.thresholds())},
+            "label_counts": {c: int(n) for c, n in zip(ctx.classes, part.counts.counts)}}
+
+
+def _flags(results: dict) -> list[dict]:
+    lab = results["checks"].get("labels") or {}
+    out = []
+    conflicts = lab.get("conflicts") or {}
+    if conflicts.get("n_groups"):
+        first = conflicts["groups"][0]["items"]
+        example = " = ".join(f"{i['path']} ({i['label']})" for i in first[:2])
+        fate = ("left out of every metric" if conflicts.get("mode") == "exclude"
+                else "kept in the metrics: the numbers count a wrong label")
+        out.append(flag("label_conflicts", "labels",
+                        f"{conflicts['n_groups']} identical images carry different labels "
+                        f"({conflicts['n_items']} items, e.g. {example}): {fate}"))
+    issues = lab.get("likely_issues") or {}
+    if issues.get("n_issues"):
+        out.append(flag("likely_label_issues", "labels",
+                        f"{issues['n_issues']} evaluation items ({share(issues['share'])}) "
+                        "have labels confident learning finds likely wrong: review them "
+                        "(listed; not excluded)", "info"))
+    return out
+
+
+def _findings(results: dict, add) -> None:
+    lab = results["checks"].get("labels") or {}
+    issues = lab.get("likely_issues") or {}
+    if issues.get("status") != "complete":
+        return
+    worst = max(issues["per_class"].items(), key=lambda kv: (kv[1]["noise_rate"] or 0,
+                                                              kv[0]))
+    add(f"Likely label issues: {issues['n_issues']} of {issues['n']} evaluation items "
+        f"({share(issues['share'])}); the estimated label noise is highest in {worst[0]} "
+        f"({share(worst[1]['noise_rate'])}).", "labels",
+        "warn" if issues["n_issues"] else "good")
+
+
+def _summary(results: dict) -> list[tuple[str, str]]:
+    lab = results["checks"].get("labels") or {}
+    rows = []
+    if (lab.get("conflicts") or {}).get("n_groups"):
+        rows.append(("label conflicts", f"{lab['conflicts']['n_groups']} identical images "
+                                        "under different labels"))
+    issues = lab.get("likely_issues") or {}
+    if issues.get("status") == "complete":
+        rows.append((label_for("labels.likely_issues.share"),
+                     format_metric("labels.likely_issues.share", issues["share"])))
+    return rows
+
+
+def _context(results: dict, asset) -> dict | None:
+    lab = results["checks"].get("labels")
+    if not lab:
+        return None
+    thumbs = {t["path"]: asset(t["file"]) for t in
+              (results.get("assets") or {}).get("label_issues") or []}
+    issues = lab.get("likely_issues") or {}
+    return {"conflicts": lab.get("conflicts") or {}, "issues": issues,
+            "listed": [{**i, "src": thumbs.get(i["path"]), "p_given": f"{i['p_given']:.3f}",
+                       "p_suggested": f"{i['p_suggested']:.3f}"}
+                      for i in issues.get("items") or []],
+            "rows": [{"cls": c, **v, "noise": share(v["noise_rate"]),
+                      "threshold": "n/a" if v["threshold"] is None else f"{v['threshold']:.3f}"}
+                     for c, v in (issues.get("per_class") or {}).items()]}
+
+
+register(Check(
+    section="labels", title="Label quality", order=62, labelled=True,
+    schema=fragment(__file__, "labels"),
+    absent="no labelled evaluation items",
+    metrics=(
+        _m("labels.likely_issues.share", "items with a likely label issue", direction="lower",
+           compare=True),
+        _m("labels.likely_issues.n_issues", "items with a likely label issue", "count",
+           "lower"),
+        _m("labels.likely_issues.n", "items checked for label issues", "count", "none"),
+        _m("labels.likely_issues.noise_rate", "estimated label noise", direction="lower"),
+        _m("labels.likely_issues.per_class.<class>.noise_rate",
+           "estimated label noise of <class>", direction="lower"),
+        _m("labels.likely_issues.per_class.<class>.flagged",
+           "items of <class> with a likely label issue", "count", "lower"),
+        _m("labels.likely_issues.per_class.<class>.n", "items labelled <class>", "count",
+           "none"),
+        _m("labels.likely_issues.per_class.<class>.threshold",
+           "confident-learning threshold of <class>", "fraction", "none"),
+        _m("labels.conflicts.n_groups", "identical images under different labels", "count",
+           "lower", True),
+        _m("labels.conflicts.n_items", "items in a label conflict", "count", "lower"),
+        _m("labels.thresholds.<class>", "confident-learning threshold of <class>",
+           "fraction", "none"),
+        _m("labels.label_counts.<class>", "evaluation items labelled <class>", "count",
+           "none"),
+    ),
+    extra={"text": {"labels.likely_issues.method": "a method name",
+                    "labels.likely_issues.status": "a status word",
+                    "labels.conflicts.mode": "a setting"}},
+    stream=_LabelStream, compute=_compute,
+    flags=_flags, flag_rank=12, findings=_findings, summary=_summary,
+    partial="labels.html.jinja2", context=_context,
+    lead="A wrong label moves every number: identical images filed under two classes are "
+         "left out, and the labels the model's out-of-sample probabilities most doubt are "
+         "listed for review.",
+))
