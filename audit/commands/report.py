@@ -37,6 +37,11 @@ def run(args: argparse.Namespace) -> int:
     if problem:  # the report still renders the aggregates, and says why the rest is missing
         print(f"audit: warning: item table unavailable, per-item views left out: {problem}",
               file=sys.stderr)
+    from audit.core.itemtable import recompute_gaps
+
+    for gap in recompute_gaps(results):
+        print(f"audit: note: this schema {results.get('schema_version')} item table lacks {gap}",
+              file=sys.stderr)
     written = write_report(results, folder, out)
     print(f"report: {written.resolve()} ({written.stat().st_size / 1024:.0f} KiB)")
     if args.pdf:

@@ -330,3 +330,34 @@ def results_folder(path: str | Path) -> Path:
     """The folder of a results.json given as the file or its folder."""
     path = Path(path)
     return path if path.is_dir() else path.parent
+
+
+#: What an item table of an older schema does not hold, by the minor version that added
+#: it: such a table is still read, and readers say what it cannot recompute.
+_ADDED_IN = (
+    ((2, 3), lambda cols: not any(c.startswith("score.") for c in cols),
+     "the per-item OOD scores of every row kind (score.* columns): only the review rule's "
+     "ood_score on evaluation and OOD rows, so other detectors' AUROC and the review "
+     "threshold cannot be recomputed"),
+    ((2, 3), lambda cols: True,
+     "the drift reference's items (reference rows): KS, PSI and MMD cannot be recomputed "
+     "from this table alone"),
+)
+
+
+def recompute_gaps(results: dict) -> list[str]:
+    """What the item table of an older results.json cannot recompute (empty for the
+    current schema): one sentence each, for readers to print."""
+    try:
+        major, minor = (int(x) for x in str(results.get("schema_version", "0.0")).split(".")[:2])
+    except ValueError:
+        return []
+    record = results.get("items_table") or {}
+    columns = record.get("columns") or []
+    if major != 2 or not record:
+        return []
+    gaps = [why for (ma, mi), missing, why in _ADDED_IN
+            if (major, minor) < (ma, mi) and missing(columns)]
+    if (major, minor) < (2, 3) and (results.get("checks") or {}).get("drift") is None:
+        gaps = [g for g in gaps if "drift" not in g]
+    return gaps
