@@ -87,6 +87,19 @@ def _install_signal_handlers() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # --debug sets WASTE_AUDIT_DEBUG for this command only: a caller running main() in
+    # its own process (tests, the Python API) keeps its environment.
+    before = os.environ.get("WASTE_AUDIT_DEBUG")
+    try:
+        return _main(argv)
+    finally:
+        if before is None:
+            os.environ.pop("WASTE_AUDIT_DEBUG", None)
+        else:
+            os.environ["WASTE_AUDIT_DEBUG"] = before
+
+
+def _main(argv: list[str] | None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv and not argv[0].startswith("-") and argv[0] not in COMMANDS:
         guess = difflib.get_close_matches(argv[0], list(COMMANDS), n=1)

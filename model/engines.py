@@ -185,7 +185,11 @@ def _outputs(interp) -> tuple[dict, dict | None]:
     if len(details) == 1:
         return details[0], None
     try:
-        runner = interp.get_signature_runner()
+        from audit.core.tf_quiet import quiet_call
+
+        # A signature runner allocates its subgraph: where LiteRT may create its (chatty)
+        # XNNPACK delegate.
+        runner = quiet_call(interp.get_signature_runner)
         by_name = runner.get_output_details()
         ordered = [by_name[k] for k in sorted(by_name)]
         index = {d["index"]: d for d in details}

@@ -181,3 +181,11 @@ def test_archive_show_by_number_and_its_approval(tmp_path, tiny_model_file):
     rc, out, _ = run_cli("archive", "show", str(arch), "1")
     assert rc == 0 and "approval: not approved" in out
     shutil.rmtree(arch)
+
+
+def test_debug_does_not_leak_into_the_callers_environment(tmp_path):
+    import os
+
+    assert main(["--debug", "gate", str(tmp_path / "missing.json")]) == \
+        status_codes.INPUT_ERROR
+    assert "WASTE_AUDIT_DEBUG" not in os.environ
