@@ -131,3 +131,26 @@ try:
     settings.load_profile("ci")
 except ModuleNotFoundError:  # hypothesis is a dev dependency; its tests skip without it
     pass
+
+
+def audit_until_staged(model: Path, data: Path, out: Path, *extra: str):
+    """Start ``audit run`` in a child process and return it (a Popen) once its staging
+    folder beside ``out`` exists (or it has ended): the moment to interrupt it.
+
+    SIGINT is back to its default in the child: a test run started in the background
+    (nohup, &) ignores it, and a child would inherit that."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "audit", "run", "--model", str(model), "--data", str(data),
+         "--out", str(out), "--quiet", "--no-sim", *extra], cwd=ROOT,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    deadline = time.monotonic() + 240
+    while not list(out.parent.glob(f".{out.name}.waste-audit-tmp-*")) and proc.poll() is None \
+            and time.monotonic() < deadline:
+        time.sleep(0.005)
+    return proc

@@ -15,7 +15,7 @@ import pytest
 
 from audit import status_codes
 from audit.cli import main
-from tests.conftest import make_folder
+from tests.conftest import audit_until_staged, make_folder
 
 ROOT = Path(__file__).resolve().parents[1]
 FAST = ["--quiet", "--no-sim", "--no-report"]
@@ -272,17 +272,7 @@ def test_interrupted_run_leaves_the_previous_output_whole(folder, tiny_model_fil
 
     interrupted = False
     for delay in (1.0, 0.5, 0.2, 0.05, 0.0):
-        # SIGINT back to its default in the child: a test run started in the background
-        # (nohup, &) ignores it, and a child would inherit that.
-        proc = subprocess.Popen([sys.executable, "-m", "audit", "run", "--model",
-                                 str(tiny_model_file), "--data", str(folder), "--out",
-                                 str(out), "--quiet", "--no-sim", "--seed", "3"], cwd=ROOT,
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-        deadline = time.monotonic() + 240
-        while not list(tmp_path.glob(".o.waste-audit-tmp-*")) and proc.poll() is None \
-                and time.monotonic() < deadline:
-            time.sleep(0.005)
+        proc = audit_until_staged(tiny_model_file, folder, out, "--seed", "3")
         time.sleep(delay)
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=120)

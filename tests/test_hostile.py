@@ -16,7 +16,7 @@ import pytest
 
 from audit import status_codes
 from audit.cli import main
-from tests.conftest import make_folder, write_image
+from tests.conftest import audit_until_staged, make_folder, write_image
 from tests.test_bad_input import FAST, ROOT, one_line_error, run_cli
 
 
@@ -215,15 +215,7 @@ def test_many_bad_files_are_refused_before_tensorflow(tmp_path, tiny_model_file)
 def test_a_signal_mid_audit_leaves_nothing_behind(folder, tiny_model_file, tmp_path, sig,
                                                   code):
     out = tmp_path / "o"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "audit", "run", "--model", str(tiny_model_file), "--data",
-         str(folder), "--out", str(out), "--quiet", "--no-sim"], cwd=ROOT,
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-    deadline = time.monotonic() + 240
-    while not list(tmp_path.glob(".o.waste-audit-tmp-*")) and proc.poll() is None \
-            and time.monotonic() < deadline:
-        time.sleep(0.005)
+    proc = audit_until_staged(tiny_model_file, folder, out)
     time.sleep(0.3)
     proc.send_signal(sig)
     proc.wait(timeout=120)
