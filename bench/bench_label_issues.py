@@ -26,19 +26,61 @@ KNOWN = {"glass/glass176.jpg", "plastic/plastic152.jpg", "glass/glass389.jpg",
          "plastic/plastic332.jpg"}
 
 
+def synthetic(problems: int) -> None:
+    """Both on random noisy-label problems (2-7 classes, 50-2000 items, up to 30 %
+    flipped labels): how often the lists are identical, and the smallest overlap."""
+    import warnings
+
+    from cleanlab.filter import find_label_issues as cleanlab_find
+
+    from audit.checks.labels import find_label_issues
+
+    warnings.filterwarnings("ignore")
+    same, worst, tried = 0, 1.0, 0
+    for seed in range(problems):
+        rng = np.random.default_rng(seed)
+        n, k = int(rng.integers(50, 2000)), int(rng.integers(2, 8))
+        truth = rng.integers(0, k, n)
+        alpha = np.ones((n, k))
+        alpha[np.arange(n), truth] = rng.uniform(2, 15)
+        p = np.array([rng.dirichlet(a) for a in alpha])
+        y = truth.copy()
+        flip = rng.uniform(size=n) < rng.uniform(0, 0.3)
+        y[flip] = (truth[flip] + rng.integers(1, k, flip.sum())) % k
+        if len(set(y.tolist())) < k:
+            continue
+        ours = set(np.flatnonzero(find_label_issues(y, p)["mask"]).tolist())
+        theirs = set(np.flatnonzero(cleanlab_find(y, p, n_jobs=1)).tolist())
+        tried += 1
+        same += ours == theirs
+        if ours | theirs:
+            worst = min(worst, len(ours & theirs) / len(ours | theirs))
+    print(f"{tried} random problems: identical lists in {same}; smallest overlap "
+          f"(intersection / union) {worst:.3f}")
+
+
 def main() -> None:
     import pandas as pd
 
     from audit.checks.labels import find_label_issues, label_issues_report
 
     ap = argparse.ArgumentParser()
-    ap.add_argument("audit", type=Path, help="an audit folder (results.json, items.parquet)")
+    ap.add_argument("audit", type=Path, nargs="?",
+                    help="an audit folder (results.json, items.parquet)")
     ap.add_argument("--show", type=int, default=15)
+    ap.add_argument("--splits", default="eval",
+                    help="item-table splits to look at (the audit: eval; eval,calibration "
+                         "adds the calibration items, also out of sample)")
+    ap.add_argument("--synthetic", type=int, metavar="N",
+                    help="instead, compare on N random noisy-label problems")
     args = ap.parse_args()
+    if args.synthetic:
+        synthetic(args.synthetic)
+        return
     res = json.loads((args.audit / "results.json").read_text())
     classes = res["model"]["classes"]
     table = pd.read_parquet(args.audit / "items.parquet")
-    rows = table[(table["split"] == "eval") & table["true"].notna()]
+    rows = table[table["split"].isin(args.splits.split(",")) & table["true"].notna()]
     y = rows["true"].map({c: i for i, c in enumerate(classes)}).to_numpy(np.int64)
     p = np.stack(rows["proba"].to_numpy()).astype(np.float64)
     ids = rows["item_id"].to_numpy()
@@ -47,7 +89,7 @@ def main() -> None:
     report = label_issues_report(found, y, p, list(ids), classes)
     took = time.perf_counter() - t
     ours = set(np.flatnonzero(found["mask"]).tolist())
-    print(f"{len(y)} labelled evaluation items; confident learning here: {len(ours)} likely "
+    print(f"{len(y)} labelled items ({args.splits}); confident learning here: {len(ours)} likely "
           f"issues in {took * 1000:.0f} ms")
     try:
         from cleanlab.filter import find_label_issues as cleanlab_find

@@ -94,4 +94,7 @@ def split_hashes(data, split: dict[str, list[str]]) -> dict:
     index = {k: np.array([where[p] for p in paths], np.int64) for k, paths in split.items()}
     return {"sha256": {k: [data.sha256[i] for i in ix] for k, ix in index.items()},
             "phash": {k: [phash[i] for i in ix] for k, ix in index.items()},
-            "phash_variant": PHASH_VARIANT}
+            "phash_variant": PHASH_VARIANT,
+            # each image's class, so an audited copy filed under another class is found
+            "labels": {k: [data.classes[int(data.labels[i])] for i in ix]
+                       for k, ix in index.items()}}

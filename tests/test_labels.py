@@ -122,3 +122,24 @@ def test_identical_image_under_two_labels_is_flagged_listed_and_left_out(tmp_pat
     assert res2["checks"]["labels"]["conflicts"]["excluded"] == 0
     assert any(f["code"] == "label_conflicts" and "wrong label" in f["message"]
                for f in res2["flags"])
+
+
+def test_a_copy_of_a_training_image_under_another_class_is_a_label_conflict(tmp_path,
+                                                                           tiny_model_file):
+    meta = json.loads(tiny_model_file.with_name(tiny_model_file.name + ".json").read_text())
+    train_dir = tiny_model_file.parent / "data"
+    first = meta["data"]["split"]["paths"]["train"][0]  # e.g. glass/glass_3.png
+    other = next(c for c in ("glass", "metal", "paper") if c != first.split("/")[0])
+    data = make_folder(tmp_path / "data", per_class=8, seed=9)
+    shutil.copy(train_dir / first, data / other / "relabelled.png")
+    out = tmp_path / "out"
+    assert main(["run", "--model", str(tiny_model_file), "--data", str(data), "--out",
+                 str(out), *FAST]) == 0
+    res = json.loads((out / "results.json").read_text())
+    leak = res["checks"]["leakage"]
+    assert leak["counts"]["exact_train_relabelled"] == 1
+    record = next(r for r in leak["exact_train"] if r.get("train_label"))
+    assert record == {"path": f"{other}/relabelled.png", "split": record["split"],
+                      "matches": first, "label": other, "train_label": first.split("/")[0]}
+    assert any(f["code"] == "training_label_conflicts" and "excluded as leaked" in f["message"]
+               for f in res["flags"])

@@ -13,12 +13,12 @@ A label error changes every number downstream, so two kinds are looked for:
   thresholds ``t_j`` (the mean probability of class j over items labelled j), the
   confident joint ``C[i, j]`` (items labelled i whose probability of j reaches ``t_j``,
   the largest such j when several do), calibrated to the label counts, and *prune by
-  noise rate*: for each pair i != j, the ``round(n * Q[i, j])`` items labelled i with the
-  largest margin ``p_j - p_i``. Items the model predicts as their given label are never
-  listed, and no class loses its last item. The per-class noise rate is the calibrated
-  joint's off-diagonal share of the row. These are *likely* issues, to review: they are
-  listed, ranked by the probability the model gives the given label (lowest first), and
-  never excluded.
+  noise rate*: for each pair i != j, the ``n * Q[i, j]`` items labelled i with the
+  largest margin ``p_j - p_i`` (rounded so that each row keeps its label count). Items
+  the model predicts as their given label are never listed, and no class loses its last
+  item. The per-class noise rate is the calibrated joint's off-diagonal share of the
+  row. These are *likely* issues, to review: they are listed, ranked by the probability
+  the model gives the given label (lowest first), and never excluded.
 
 The thresholds are sums and counts (:class:`ThresholdCounts`), so they merge over any
 partition of the stream; the joint and the ranking read the item table's ``proba``.
@@ -167,6 +167,27 @@ def calibrate_joint(joint: np.ndarray, label_counts: np.ndarray) -> np.ndarray:
     return out
 
 
+def round_rows(matrix: np.ndarray) -> np.ndarray:
+    """Each row rounded to integers that keep the row's (rounded) total: floors, then one
+    more for the entries with the largest fractional parts (ties: the lower column). The
+    calibrated joint's rows then still sum to the label counts, as cleanlab's rounding
+    keeps them.
+
+    Parameters
+    ----------
+    matrix : ndarray of shape (k, k)
+        Non-negative.
+    """
+    matrix = np.asarray(matrix, np.float64)
+    out = np.floor(matrix).astype(np.int64)
+    for i, row in enumerate(matrix):
+        short = int(np.rint(row.sum())) - int(out[i].sum())
+        if short > 0:
+            order = np.lexsort((np.arange(len(row)), -(row - np.floor(row))))
+            out[i, order[:short]] += 1
+    return out
+
+
 @shares_params("y_true", "y_prob")
 def find_label_issues(y_true, y_prob, thresholds: np.ndarray | None = None,
                       keys: np.ndarray | None = None) -> dict:
@@ -197,15 +218,16 @@ def find_label_issues(y_true, y_prob, thresholds: np.ndarray | None = None,
     joint, y_star = confident_joint(y_true, y_prob, thresholds)
     label_counts = np.bincount(y_true, minlength=k)
     calibrated = calibrate_joint(joint, label_counts)
-    total = calibrated.sum()
-    q = calibrated / total if total > 0 else calibrated
+    # n * Q[i, j] items to prune per off-diagonal cell, rounded so that each row keeps
+    # its label count (the calibrated joint sums to n).
+    prune = round_rows(calibrated)
     order_key = np.arange(n) if keys is None else np.argsort(np.argsort(
         np.asarray(keys), kind="stable"), kind="stable")
     mask = np.zeros(n, bool)
     for i in range(k):
         members = np.flatnonzero(y_true == i)
         for j in range(k):
-            m = int(np.rint(n * q[i, j])) if i != j else 0
+            m = int(prune[i, j]) if i != j else 0
             if m <= 0 or not len(members):
                 continue
             margin = y_prob[members, j] - y_prob[members, i]
@@ -307,6 +329,18 @@ def _flags(results: dict) -> list[dict]:
         out.append(flag("label_conflicts", "labels",
                         f"{conflicts['n_groups']} identical images carry different labels "
                         f"({conflicts['n_items']} items, e.g. {example}): {fate}"))
+    leak = results["checks"].get("leakage") or {}
+    relabelled = (leak.get("counts") or {}).get("exact_train_relabelled") or 0
+    if relabelled:
+        shown = [r for r in leak.get("exact_train") or [] if r.get("train_label")][:1]
+        example = (f" (e.g. {shown[0]['path']} ({shown[0]['label']}) = training image "
+                   f"{shown[0]['matches']} ({shown[0]['train_label']}))") if shown else ""
+        fate = "excluded as leaked" if leak.get("mode") == "exclude" else \
+            "kept: leakage mode is " + str(leak.get("mode"))
+        out.append(flag("training_label_conflicts", "labels",
+                        f"{relabelled} audited items are copies of training images filed "
+                        f"under another class{example}: a label error in the training data "
+                        f"or in these items ({fate})"))
     issues = lab.get("likely_issues") or {}
     if issues.get("n_issues"):
         out.append(flag("likely_label_issues", "labels",
@@ -349,7 +383,11 @@ def _context(results: dict, asset) -> dict | None:
     thumbs = {t["path"]: asset(t["file"]) for t in
               (results.get("assets") or {}).get("label_issues") or []}
     issues = lab.get("likely_issues") or {}
+    leak = results["checks"].get("leakage") or {}
     return {"conflicts": lab.get("conflicts") or {}, "issues": issues,
+            "training": [r for r in leak.get("exact_train") or [] if r.get("train_label")],
+            "n_training": (leak.get("counts") or {}).get("exact_train_relabelled") or 0,
+            "leakage_mode": leak.get("mode"),
             "listed": [{**i, "src": thumbs.get(i["path"]), "p_given": f"{i['p_given']:.3f}",
                        "p_suggested": f"{i['p_suggested']:.3f}"}
                       for i in issues.get("items") or []],

@@ -140,6 +140,8 @@ class Reference:
     #: The variant the sidecar's hashes are (None: none recorded); ``phash`` is empty
     #: unless it is :data:`audit.core.imagehash.PHASH_VARIANT`.
     phash_variant: str | None = None
+    #: Each image's class name, parallel to ``paths`` (empty when not known).
+    labels: tuple = ()
 
 
 def _near(items: tuple, keep: np.ndarray, ref: Reference, label: str,
@@ -176,7 +178,8 @@ def _near_reference(train: Reference, max_distance: int) -> str:
 
 def leakage_report(sha256: list[str], phash: np.ndarray, paths: list[str], splits: list[str],
                    train: Reference, val: Reference, *, max_distance: int = DEFAULT_NEAR_DISTANCE,
-                   mode: str = "exclude", max_listed: int = 50) -> dict:
+                   mode: str = "exclude", max_listed: int = 50,
+                   labels: list[str | None] | None = None) -> dict:
     """Exact and near-duplicate overlap of audited items with the model's training data.
 
     Parameters
@@ -194,6 +197,11 @@ def leakage_report(sha256: list[str], phash: np.ndarray, paths: list[str], split
         What the caller does with exact training matches (recorded here).
     max_listed : int
         Matches listed per kind in results.json (all are counted).
+    labels : list of str or None, length n, optional
+        Each audited item's class (None: unlabelled). With the training images' classes
+        (``train.labels``), a copy of a training image filed under another class is
+        marked (``label``, ``train_label``) and counted (``exact_train_relabelled``):
+        a label error in the training data or in the audited data.
 
     Returns
     -------
@@ -209,12 +217,20 @@ def leakage_report(sha256: list[str], phash: np.ndarray, paths: list[str], split
     status = "complete" if train.sha256 else "partial"
     exact_train, exact_val, path_matches, exclude = [], [], [], []
     train_by_sha = dict(zip(train.sha256, train.paths))
+    train_label = dict(zip(train.paths, train.labels)) if len(train.labels) == len(
+        train.paths) else {}
+    relabelled = 0
     val_by_sha = dict(zip(val.sha256, val.paths))
     train_paths = set(train.paths)
     for k in range(n):
         if sha256[k] in train_by_sha:
-            exact_train.append({"path": paths[k], "split": splits[k],
-                                "matches": train_by_sha[sha256[k]]})
+            record = {"path": paths[k], "split": splits[k], "matches": train_by_sha[sha256[k]]}
+            theirs = train_label.get(record["matches"])
+            mine = labels[k] if labels else None
+            if mine and theirs and mine != theirs:
+                record.update(label=mine, train_label=theirs)
+                relabelled += 1
+            exact_train.append(record)
             exclude.append(k)
         elif splits[k] == "eval" and sha256[k] in val_by_sha:
             exact_val.append({"path": paths[k], "split": splits[k],
@@ -240,6 +256,7 @@ def leakage_report(sha256: list[str], phash: np.ndarray, paths: list[str], split
         "audited": n, "eval": n_eval,
         "exact_train": len(exact_train),
         "exact_train_eval": sum(r["split"] == "eval" for r in exact_train),
+        "exact_train_relabelled": relabelled,
         "exact_val": len(exact_val), "path_matches": len(path_matches),
         "near_train": len(near_train), "near_val": len(near_val),
         "near_items": len({r["path"] for r in near_train + near_val}),
@@ -356,6 +373,8 @@ _LEAKAGE_METRICS = (
           ("eval", "evaluation items checked", "none"),
           ("exact_train", "items identical to a training image", "lower"),
           ("exact_train_eval", "evaluation items identical to a training image", "lower"),
+          ("exact_train_relabelled", "items identical to a training image of another class",
+           "lower"),
           ("exact_val", "evaluation items identical to a validation image", "lower"),
           ("path_matches", "items with a training image's path", "lower"),
           ("near_train", "near-duplicate pairs with training images", "lower"),

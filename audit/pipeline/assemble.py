@@ -338,7 +338,8 @@ def _leakage_with_near(prep: Prepared, side: StreamSide) -> dict:
     for key in ("exact_train", "path_matches"):
         report[key] = prep.leakage[key]
         report["counts"][key] = prep.leakage["counts"][key]
-    report["counts"]["exact_train_eval"] = prep.leakage["counts"]["exact_train_eval"]
+    for key in ("exact_train_eval", "exact_train_relabelled"):
+        report["counts"][key] = prep.leakage["counts"].get(key, 0)
     return report
 
 

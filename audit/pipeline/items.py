@@ -26,11 +26,19 @@ def _reference(meta: dict, part: str):
     # Hashes of another pHash variant (older sidecars hashed the model's input) are not
     # comparable with the files' hashes: the near-duplicate search skips them and says so.
     same = split.get("phash_variant") == PHASH_VARIANT
+    # Each training image's class: recorded since schema 2.3; for an older sidecar of a
+    # class-folder model, the folder its path names.
+    labels = list((split.get("labels") or {}).get(part) or [])
+    classes = set(meta.get("classes") or [])
+    if len(labels) != len(paths):
+        first = [p.split("/", 1)[0] if "/" in p else None for p in paths]
+        labels = first if paths and all(c in classes for c in first) else []
     return Reference(paths, sha if len(sha) == len(paths) else [],
                      hex_to_hash(phash) if same and len(phash) == len(paths)
                      else np.zeros(0, np.uint64),
                      phash_variant=split.get("phash_variant") or ("model-input" if phash
-                                                                  else None))
+                                                                  else None),
+                     labels=tuple(labels))
 
 
 def check_leakage(config: Config, meta: dict, eval_set, cal_set,
@@ -57,11 +65,14 @@ def check_leakage(config: Config, meta: dict, eval_set, cal_set,
                 "reason": "the model's metadata does not list its training images (no "
                           "sidecar, or one written without a split)"}, *everything
     near = int(config.data.near_duplicate_distance) if phash is not None else -1
+    classes = eval_set.classes
+    labels = [classes[int(y)] if y >= 0 else None
+              for y in np.concatenate([eval_set.labels, cal_set.labels])]
     report = leakage_report(eval_set.sha256 + cal_set.sha256,
                             phash if phash is not None else np.zeros(n_eval + n_cal, np.uint64),
                             eval_set.paths + cal_set.paths,
                             ["eval"] * n_eval + ["calibration"] * n_cal, train, val,
-                            max_distance=near, mode=mode)
+                            max_distance=near, mode=mode, labels=labels)
     exclude = report.pop("exclude")
     if report["status"] == "partial":
         report["reason"] = ("the model's metadata has no content hashes (an older sidecar): "
