@@ -35,13 +35,14 @@ def one(checkout: Path, args: list[str]) -> tuple[float, dict]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(usage="%(prog)s BEFORE AFTER [--runs N] -- AUDIT ARGS")
     ap.add_argument("before", type=Path)
     ap.add_argument("after", type=Path)
     ap.add_argument("--runs", type=int, default=2)
-    ap.add_argument("audit_args", nargs=argparse.REMAINDER)
-    a = ap.parse_args()
-    args = [x for x in a.audit_args if x != "--"]
+    argv = sys.argv[1:]
+    cut = argv.index("--") if "--" in argv else len(argv)
+    a = ap.parse_args(argv[:cut])
+    args = argv[cut + 1:]
     walls: dict[str, list[float]] = {"before": [], "after": []}
     for k in range(a.runs):
         for name, checkout in (("before", a.before), ("after", a.after)):
