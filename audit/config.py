@@ -66,14 +66,15 @@ class RunSettings:
 
 @dataclass(frozen=True)
 class ModelSettings:
-    path: str | None = setting(None, "the model file (.keras, .h5, or .tflite with its "
-                               "sidecar)", path=True)
+    path: str | None = setting(None, "the model file (.keras, .h5, or .tflite / .onnx with "
+                               "its sidecar)", path=True)
     recipe: str | None = setting(None, "instead of path: train this recipe on the data first")
     unsafe: bool = setting(False, "allow model files holding Python code (Lambda layers)")
     preprocessing: str | None = setting(None, "override the sidecar's pixel scaling "
                                         "(mobilenet, unit, raw)")
     deployed: str | None = setting(None, "the artifact the robot runs (e.g. an int8 .tflite "
-                                   "from `audit export`), scored beside the model", path=True)
+                                   "or an .onnx from `audit export`), scored beside the model",
+                                   path=True)
 
 
 @dataclass(frozen=True)

@@ -390,7 +390,18 @@ def _converted(clf, has_logits: bool) -> Path:
 
 
 def _artifact_engine(clf, threads: int | None = None) -> Engine:
-    """The engine of a ``.tflite`` artifact: LiteRT only, nothing to compare it with."""
+    """The engine of a ``.tflite`` artifact (LiteRT) or an ``.onnx`` one (ONNX Runtime):
+    the only one it has, nothing to compare it with."""
+    graph = clf.graph
+    if graph is not None:
+        from model.onnx_graph import onnx_forward
+
+        return Engine("onnxruntime", onnx_forward(graph, clf.preprocessing, threads),
+                      graph.spec.output == "logits",
+                      {"name": "onnxruntime", "artifact": "onnx",
+                       "provider": "CPUExecutionProvider", "layout": graph.spec.layout,
+                       "features": graph.features_name, "features_from": graph.features_note,
+                       "threads": threads or os.cpu_count() or 1})
     info = clf.meta.get("tflite") or {}
     return Engine("litert", litert_forward(Path(clf.path), threads),
                   info.get("output") == "logits",

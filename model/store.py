@@ -21,7 +21,7 @@ from audit.core.provenance import sha256_file
 from model.preprocess import check_mode
 
 METADATA_VERSION = 1
-MODEL_SUFFIXES = (".keras", ".h5", ".hdf5", ".tflite")
+MODEL_SUFFIXES = (".keras", ".h5", ".hdf5", ".tflite", ".onnx")
 _UNSAFE_HINT = "inspect the file; if you trust it, pass --unsafe to allow the Python code in it"
 
 
@@ -33,7 +33,7 @@ class Classifier:
     ----------
     model : keras.Model or None
         Takes raw RGB pixels in [0, 255] after ``preprocessing``; None for a
-        TFLite flatbuffer, which :mod:`model.engines` runs directly.
+        TFLite flatbuffer or an ONNX graph, which :mod:`model.engines` runs directly.
     classes : list of str
         Class of each output column.
     image_size : int
@@ -44,6 +44,8 @@ class Classifier:
         The sidecar's content (``{}`` when there is none).
     assumptions : list of str
         What had to be assumed because the sidecar was missing.
+    graph : model.onnx_graph.Graph or None
+        An ONNX model's checked graph, which the ONNX Runtime engine runs.
     """
 
     model: object
@@ -54,6 +56,7 @@ class Classifier:
     sha256: str
     meta: dict
     assumptions: list[str]
+    graph: object = None
 
     def forward(self):
         """The compiled forward pass (raw pixels -> probabilities)."""
@@ -214,6 +217,28 @@ def _load_tflite(path: Path, meta: dict, digest: str) -> Classifier:
                       sha256=digest, meta=meta, assumptions=[])
 
 
+def _load_onnx(path: Path, meta: dict, digest: str, preprocessing: str | None) -> Classifier:
+    """An ONNX graph with its sidecar, checked against it (:func:`model.onnx_graph.check_graph`)
+    and run once on a blank image, so a graph that cannot be audited is a ModelError now.
+    The checked graph is kept in ``Classifier.graph`` for the engine."""
+    side = metadata_path(path)
+    if not meta:
+        raise ModelError(f"{path}: an ONNX model needs its sidecar {side.name} (classes, "
+                         "image size, preprocessing, and an 'onnx' table: layout, mean, std, "
+                         "output)", "write one by hand (README, 'Bring your own model') or "
+                         "export with `audit export MODEL --onnx OUT`")
+    from model.onnx_graph import check_graph
+
+    graph = check_graph(path, meta, side)
+    assumptions = [] if meta.get("model_sha256") else [
+        f"the sidecar {side.name} does not pin the model's sha256 (model_sha256); "
+        "a replaced model file would not be noticed"]
+    return Classifier(model=None, classes=list(meta["classes"]), image_size=meta["image_size"],
+                      preprocessing=check_mode(preprocessing or meta["preprocessing"]),
+                      path=str(path), sha256=digest, meta={**meta, "format": "onnx"},
+                      assumptions=assumptions, graph=graph)
+
+
 def fetch_model(path: str | os.PathLike) -> Path:
     """A local path for ``path``: itself, or for a URI (``gs://``, ``s3://``, ...) a copy
     of the model file and its sidecar fetched through fsspec into the cache folder (a
@@ -262,7 +287,7 @@ def check_model_file(path: str | os.PathLike) -> Path:
     path = fetch_model(path)
     if path.is_dir():
         raise ModelError(f"--model {path} is a folder, not a model file",
-                         "pass the model file itself (.keras, .h5 or .tflite)")
+                         "pass the model file itself (.keras, .h5, .tflite or .onnx)")
     if not path.is_file():
         raise ModelError(f"model file {path} does not exist",
                          "train one with `audit train` or pass the right --model path")
@@ -317,12 +342,20 @@ def peek_classes(path: str | os.PathLike) -> list[str] | None:
     meta = read_metadata(path)
     if not meta:
         return None
-    if meta.get("model_sha256") != sha256_file(path):
+    if _stale(meta, path, sha256_file(path)):
         raise ModelError(
             f"{path}: file does not match its metadata {metadata_path(path).name} "
             "(sha256 differs; the model was replaced after training)",
             "delete the stale .json sidecar or restore the original model file")
     return list(meta["classes"])
+
+
+def _stale(meta: dict, path: Path, digest: str) -> bool:
+    """The sidecar pins another file. A hand-written ONNX sidecar may leave
+    ``model_sha256`` out (recorded as an assumption); every other one must pin it."""
+    if path.suffix == ".onnx" and "model_sha256" not in meta:
+        return False
+    return meta.get("model_sha256") != digest
 
 
 def _check_meta(meta: dict, side: Path) -> None:
@@ -371,7 +404,7 @@ def load_classifier(
     path = check_model_file(path)
     meta = read_metadata(path)
     digest = sha256_file(path)
-    if meta and meta.get("model_sha256") != digest:
+    if meta and _stale(meta, path, digest):
         raise ModelError(
             f"{path}: file does not match its metadata {metadata_path(path).name} "
             "(sha256 differs; the model was replaced after training)",
@@ -379,6 +412,8 @@ def load_classifier(
         )
     if path.suffix == ".tflite":
         return _load_tflite(path, meta, digest)
+    if path.suffix == ".onnx":
+        return _load_onnx(path, meta, digest, preprocessing)
     model = _load_keras(path, unsafe)
     assumptions: list[str] = []
     shape = model.input_shape

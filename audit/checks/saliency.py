@@ -161,7 +161,7 @@ _SALIENCY_METRICS = (
 )
 register(Check(
     section="saliency", title="Grad-CAM", order=90,
-    absent="Grad-CAM did not run (a .tflite model, or no convolutional layer)",
+    absent="Grad-CAM did not run (a .tflite or .onnx model, or no convolutional layer)",
     metrics=_SALIENCY_METRICS,
     findings=_findings, hidden_when_absent=True, partial="saliency.html.jinja2", context=_context,
     lead="A model that sorts by the board an item lies on, not by the item, fails the day "

@@ -1,4 +1,5 @@
-"""``audit export``: write the TFLite/LiteRT flatbuffer a robot runs, float32 or int8."""
+"""``audit export``: write the artifact a robot runs: a TFLite/LiteRT flatbuffer (float32
+or int8) or an ONNX graph (checked against Keras before it is written)."""
 
 from __future__ import annotations
 
@@ -7,35 +8,39 @@ import argparse
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("model", help="the source model (.keras or .h5) with its sidecar")
-    p.add_argument("--tflite", required=True, help="flatbuffer to write (.tflite)")
+    target = p.add_mutually_exclusive_group(required=True)
+    target.add_argument("--tflite", help="flatbuffer to write (.tflite)")
+    target.add_argument("--onnx", help="ONNX graph to write (.onnx; raw pixels in, logits out)")
     p.add_argument("--int8", action="store_true",
                    help="full-integer quantisation (needs --calibration)")
-    p.add_argument("--calibration", help="image folder (class sub-folders) for int8 ranges")
+    p.add_argument("--calibration", help="image folder (class sub-folders): int8 ranges, or "
+                   "the items an ONNX graph is checked against Keras on (default: the "
+                   "model's training folder)")
     p.add_argument("--max-images", type=int, default=200,
-                   help="representative images used for int8 calibration (default 200)")
+                   help="images used for int8 calibration or the ONNX check (default 200)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument("--unsafe", action="store_true",
                    help="allow model files holding Python code (Lambda layers)")
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
     from pathlib import Path
 
     from audit.core.errors import ConfigError
-    from audit.core.files import atomic_write_bytes, atomic_write_text, check_output_file
-    from audit.core.provenance import sha256_file, utc_now
+    from audit.core.files import check_output_file
     from model.data import scan_folder
-    from model.store import check_model_file, metadata_path
+    from model.store import check_model_file
 
-    out = Path(args.tflite)
-    if out.suffix != ".tflite":
-        raise ConfigError(f"--tflite must end in .tflite. Received `--tflite={out}`")
-    if args.int8 and not args.calibration:
-        raise ConfigError("--int8 needs --calibration DIR (images to calibrate the ranges)")
+    flag, suffix = ("--onnx", ".onnx") if args.onnx else ("--tflite", ".tflite")
+    out = Path(args.onnx or args.tflite)
+    if out.suffix != suffix:
+        raise ConfigError(f"{flag} must end in {suffix}. Received `{flag}={out}`")
+    if args.int8 and (args.onnx or not args.calibration):
+        raise ConfigError("--int8 needs --tflite and --calibration DIR (images to calibrate "
+                          "the ranges)")
     if args.max_images < 1:
         raise ConfigError(f"--max-images must be >= 1. Received `--max-images={args.max_images}`")
-    check_output_file(out, "--tflite")
+    check_output_file(out, flag)
     check_model_file(args.model)
     if args.calibration:
         scan_folder(args.calibration)
@@ -44,42 +49,125 @@ def run(args: argparse.Namespace) -> int:
 
     with working("starting TensorFlow", args.quiet):
         import_tensorflow()
-    from model.data import load_dataset
-    from model.engines import export_tflite
     from model.store import load_classifier
 
     with working(f"loading {args.model}", args.quiet):
         clf = load_classifier(args.model, unsafe=args.unsafe)
-    representative = None
-    if args.int8:
-        import numpy as np
+    if clf.model is None:
+        raise ConfigError(f"{clf.path} is an exported artifact already",
+                          "export from the .keras (or .h5) source model")
+    return (_export_onnx if args.onnx else _export_tflite)(args, clf, out)
 
-        from model.data import stratified_split
 
-        data = load_dataset(args.calibration, clf.image_size, classes=clf.classes)
-        # A seeded, class-stratified sample: ranges calibrated on every material.
-        share = min(1.0, args.max_images / len(data.paths))
-        pick = stratified_split(data.labels, (share, 1 - share), 0)[0] if share < 1 else \
-            np.arange(len(data.paths))
-        representative = data.images[pick]
+def _sample(clf, folder, max_images: int):
+    """A seeded, class-stratified sample of ``folder``'s images at the model's size."""
+    import numpy as np
+
+    from model.data import load_dataset, stratified_split
+
+    data = load_dataset(folder, clf.image_size, classes=clf.classes)
+    share = min(1.0, max_images / len(data.paths))
+    pick = stratified_split(data.labels, (share, 1 - share), 0)[0] if share < 1 else \
+        np.arange(len(data.paths))
+    return data.images[pick]
+
+
+def _write_sidecar(clf, out, fmt: str, table: dict) -> dict:
+    import json
+
+    from audit.core.files import atomic_write_text
+    from audit.core.provenance import sha256_file
+    from model.store import metadata_path
+
+    meta = {k: v for k, v in clf.meta.items() if k not in ("model_file", "model_sha256")}
+    meta.update({"format_version": 1, "classes": clf.classes, "image_size": clf.image_size,
+                 "preprocessing": table.pop("preprocessing", clf.preprocessing),
+                 "model_file": out.name, "model_sha256": sha256_file(out), "format": fmt,
+                 fmt: table})
+    atomic_write_text(metadata_path(out), json.dumps(meta, indent=2))
+    return meta
+
+
+def _export_tflite(args: argparse.Namespace, clf, out) -> int:
+    from pathlib import Path
+
+    from audit.core.files import atomic_write_bytes
+    from audit.core.progress import working
+    from audit.core.provenance import utc_now
+    from model.engines import export_tflite
+    from model.store import metadata_path
+
+    # A seeded, class-stratified sample: ranges calibrated on every material.
+    representative = _sample(clf, args.calibration, args.max_images) if args.int8 else None
     what = (f"converting to an int8 TFLite flatbuffer, ranges calibrated on "
             f"{len(representative)} images" if representative is not None
             else "converting to a float32 TFLite flatbuffer")
     with working(what + " (a minute or two on 2 cores)", args.quiet):
         flat, has_logits = export_tflite(clf, representative)
     atomic_write_bytes(out, flat)
-    meta = {k: v for k, v in clf.meta.items() if k not in ("model_file", "model_sha256")}
-    meta.update({
-        "format_version": 1, "classes": clf.classes, "image_size": clf.image_size,
-        "preprocessing": clf.preprocessing, "model_file": out.name,
-        "model_sha256": sha256_file(out), "format": "tflite",
-        "tflite": {"input": "raw RGB pixels in [0, 255] (preprocessing inside)",
-                   "output": "logits" if has_logits else "probabilities",
-                   "quantization": "int8" if args.int8 else "float32",
-                   "calibration_images": None if representative is None else len(representative),
-                   "source_model": Path(clf.path).name, "source_sha256": clf.sha256,
-                   "exported_at": utc_now()}})
-    atomic_write_text(metadata_path(out), json.dumps(meta, indent=2))
+    meta = _write_sidecar(clf, out, "tflite", {
+        "input": "raw RGB pixels in [0, 255] (preprocessing inside)",
+        "output": "logits" if has_logits else "probabilities",
+        "quantization": "int8" if args.int8 else "float32",
+        "calibration_images": None if representative is None else len(representative),
+        "source_model": Path(clf.path).name, "source_sha256": clf.sha256,
+        "exported_at": utc_now()})
     print(f"exported {clf.path} -> {out} ({len(flat) / 1e6:.1f} MB, "
           f"{meta['tflite']['quantization']}) with sidecar {metadata_path(out).name}")
+    return 0
+
+
+def _export_onnx(args: argparse.Namespace, clf, out) -> int:
+    """Convert with tf2onnx, check the graph against Keras on calibration items (the same
+    arg-max on every item, logits within the engine tolerance), and only then write it
+    and its sidecar: a graph that disagrees is a ModelError and nothing is written."""
+    from pathlib import Path
+
+    from audit.core.errors import ConfigError, ModelError
+    from audit.core.files import atomic_write_bytes
+    from audit.core.progress import working
+    from audit.core.provenance import utc_now
+    from model.engines import DEFAULT_TOLERANCE, check_agreement
+    from model.onnx_graph import Graph, OnnxSpec, export_onnx, session_forward
+    from model.predict import compiled_logits, run_batches
+    from model.store import metadata_path
+
+    folder = args.calibration or (clf.meta.get("data") or {}).get("root")
+    if not folder or not Path(folder).is_dir():
+        raise ConfigError(f"no images to check the ONNX graph against Keras on (the model's "
+                          f"training folder {folder!r} is not here)",
+                          "pass --calibration DIR (class sub-folders)")
+    images = _sample(clf, folder, args.max_images)
+    with working("converting to ONNX with tf2onnx (a minute on 2 cores)", args.quiet):
+        data, has_logits = export_onnx(clf)
+    spec = OnnxSpec(layout="NHWC", output="logits" if has_logits else "probabilities",
+                    features=None)
+    graph = Graph(data, "pixels", "", None, 0, len(clf.classes), None, clf.image_size, spec, "")
+    tolerance = DEFAULT_TOLERANCE
+    with working(f"checking the graph against Keras on {len(images)} images", args.quiet):
+        import onnx
+
+        graph.output_name = onnx.load_from_string(data).graph.output[0].name
+        candidate = run_batches(session_forward(graph, 8), images, 32)
+        reference = run_batches(compiled_logits(clf.model, clf.preprocessing)[0], images, 32)
+        agreement = check_agreement(reference, candidate, tolerance)
+    if not agreement["agrees"]:
+        raise ModelError(
+            f"{out}: not written, the ONNX graph disagrees with Keras on {folder} "
+            f"({agreement['argmax_equal']} of {agreement['n']} same class, largest logit "
+            f"difference {agreement['max_abs_diff']:.2g} > {tolerance:g})",
+            "export to .tflite instead, or report the converter's failure")
+    import tf2onnx
+
+    atomic_write_bytes(out, data)
+    _write_sidecar(clf, out, "onnx", {
+        "preprocessing": "raw", "layout": "NHWC", "mean": [0.0, 0.0, 0.0],
+        "std": [1.0, 1.0, 1.0], "output": spec.output, "features": "auto",
+        "input": "raw RGB pixels in [0, 255] (preprocessing inside)",
+        "source_model": Path(clf.path).name, "source_sha256": clf.sha256,
+        "converter": f"tf2onnx {tf2onnx.__version__}", "opset": 17,
+        "agreement": agreement, "exported_at": utc_now()})
+    print(f"exported {clf.path} -> {out} ({len(data) / 1e6:.1f} MB, ONNX, agrees with Keras "
+          f"on {agreement['n']} images, largest logit difference "
+          f"{agreement['max_abs_diff']:.1g}) with sidecar {metadata_path(out).name}")
     return 0

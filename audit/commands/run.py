@@ -15,7 +15,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="audit.toml (default: ./audit.toml if present, else the "
                    "embedded default)")
     p.add_argument("--model", dest="model_path", help="model file: .keras, legacy .h5, or a "
-                   ".tflite flatbuffer with its sidecar (from `audit export`)")
+                   ".tflite flatbuffer or .onnx graph with its sidecar (from `audit export`, or "
+                   "written by hand for ONNX)")
     p.add_argument("--recipe", help="train a model with this recipe on --data first")
     p.add_argument("--deployed", help="the deployed artifact of --model (e.g. an int8 .tflite "
                    "from `audit export`): scored on the same items, agreement and per-class "

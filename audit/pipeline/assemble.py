@@ -95,8 +95,8 @@ def saliency_check(prep: Prepared, out_dir: Path, frame, worst_ids: list[str],
 
     clf = prep.clf
     if clf.model is None:
-        warnings.append("Grad-CAM not run: a .tflite artifact has no gradients (audit its "
-                        ".keras source for it)")
+        warnings.append(f"Grad-CAM not run: a {Path(clf.path).suffix} artifact has no "
+                        "gradients to read (audit its .keras source for it)")
         return None
     layer = saliency.target_layer(clf.model)
     if layer is None:

@@ -214,6 +214,7 @@ def prepare(config: Config, out_dir: Path, *, quiet: bool = False, advance=None,
     sample = reference_sample(config, clf.classes, plan, engine, reference)
     timings["reference_s"] = time.perf_counter() - t_ref
     fit = _fit_review(config, plan, cal_set, cal_logits, cal_features, sample, warnings)
+    _name_feature_layer(fit.record, engine.record)
     timings["calibration_s"] = (time.perf_counter() - t - timings["engine_s"]
                                 - timings["reference_s"])
     return Prepared(config=config, clf=clf, data=data, eval_idx=chosen["eval_idx"],
@@ -314,6 +315,16 @@ def _plan(config: Config, clf, label_free: bool):
                 skip_bad=files["skip_bad"], max_pixels=files["max_pixels"])
 
 
+def _name_feature_layer(record: dict, engine: dict) -> None:
+    """An ONNX graph's features are a tensor found by name or by the last Gemm/MatMul
+    (:mod:`model.onnx_graph`): say which in the features record, or why there is none."""
+    found = engine.get("features_from")
+    if found and record.get("status") == "fitted":
+        record["layer"] = found
+    elif found and engine.get("features") is None and record.get("reason") == NO_FEATURES:
+        record["reason"] = f"the ONNX graph gives no penultimate features: {found}"
+
+
 def _fit_review(config: Config, plan, cal_set, cal_logits: np.ndarray,
                 cal_features: np.ndarray | None, sample, warnings: list[str]) -> FeatureFit:
     """Temperature and the review threshold (into ``plan.calibration``), the feature OOD
@@ -341,7 +352,8 @@ def _fit_review(config: Config, plan, cal_set, cal_logits: np.ndarray,
 
 #: Why feature-space checks may not run.
 NO_FEATURES = ("the forward engine gives no penultimate features (a model without a Dense "
-               "layer, or a .tflite artifact, which is exported with its logits only)")
+               "layer, a .tflite artifact, which is exported with its logits only, or an "
+               ".onnx graph whose features tensor was not found)")
 
 
 class FeatureFit(NamedTuple):
