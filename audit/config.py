@@ -212,6 +212,17 @@ class ReportSettings:
 
 
 @dataclass(frozen=True)
+class MlflowSettings:
+    enabled: bool = setting(False, "log each audit as an MLflow run (`--mlflow [URI]`; "
+                            "`pip install waste-audit[mlflow]`)")
+    tracking_uri: str | None = setting(None, "MLflow tracking URI (sqlite:///mlflow.db, "
+                                       "http://host:5000, ...); default: $MLFLOW_TRACKING_URI, "
+                                       "else MLflow's own default")
+    experiment: str = setting("waste-audit", "the MLflow experiment audits are logged to")
+    run_name: str | None = setting(None, "the run's name (default: audit of <model file>)")
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole configuration (see each section)."""
 
@@ -230,6 +241,7 @@ class Config:
     thresholds: ThresholdSettings = field(default_factory=ThresholdSettings)
     sim: SimSettings = field(default_factory=SimSettings)
     report: ReportSettings = field(default_factory=ReportSettings)
+    mlflow: MlflowSettings = field(default_factory=MlflowSettings)
 
     def to_dict(self) -> dict:
         """Plain nested dicts (what results.json records as ``config``)."""
@@ -314,7 +326,7 @@ def load_config(path: str | Path | None) -> Config:
             continue
         value = doc[keys[0]].get(keys[1])
         if isinstance(value, str) and value != "split" and "://" not in value \
-                and not Path(value).is_absolute():
+                and not value.startswith("models:") and not Path(value).is_absolute():
             doc[keys[0]][keys[1]] = str((path.parent / value).resolve())
     return from_dict(doc)
 
@@ -330,6 +342,7 @@ FLAGS: dict[str, tuple[str, str | None, str]] = {
     "seed": ("seed", None, "set"), "archive": ("report", "archive", "set"),
     "runner": ("run", "runner", "set"), "beam_option": ("run", "beam_options", "append"),
     "no_sim": ("sim", "enabled", "clear"), "no_report": ("report", "enabled", "clear"),
+    "mlflow": ("mlflow", "enabled", "mlflow"),
 }
 
 
@@ -346,6 +359,10 @@ def apply_overrides(config: Config, **flags) -> Config:
             doc[section][key] = [*doc[section][key], *value]
         elif how == "clear":
             doc[section][key] = False
+        elif how == "mlflow":  # --mlflow [URI]: on, and the URI when one is given
+            doc[section][key] = True
+            if value is not True:
+                doc[section]["tracking_uri"] = value
         else:
             doc[section][key] = value
     if flags.get("manifest") and flags.get("data"):
@@ -509,6 +526,8 @@ _DEPENDENT = (
      ("drift", "permutations"), ("drift", "max_items"), ("drift", "alpha")),
     ("[fairness] groups", lambda c: bool(c.fairness.groups),
      ("fairness", "min_group_items"), ("fairness", "min_cell_items")),
+    ("[mlflow] enabled (--mlflow)", lambda c: c.mlflow.enabled,
+     ("mlflow", "experiment"), ("mlflow", "run_name")),
 )
 
 

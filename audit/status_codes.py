@@ -7,6 +7,8 @@ GATE_FAILED = 1
 INPUT_ERROR = 2
 #: The tool itself crashed; a bug to report.
 UNKNOWN_ERROR = 3
+#: The audit finished and is on disk, but logging it to MLflow (``--mlflow``) failed.
+TRACKING_FAILED = 4
 #: Interrupted by the user (Ctrl-C).
 INTERRUPTED = 130
 #: Terminated by SIGTERM (128 + 15; SIGHUP gives 129), after removing what it had staged.

@@ -24,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 
 from audit.core.metrics import format_value, label_for, lookup
-from audit.core.paths import metric_names, metric_namespace, resolve
+from audit.core.paths import metric_values
 
 TOLERANCE = 0.005
 RELATIVE_TOLERANCE = 0.05
@@ -33,15 +33,7 @@ _ECE_BINS = 15
 
 
 def _leaves(results: dict) -> dict[str, float]:
-    space = metric_namespace(results)
-    out = {}
-    for name in metric_names(space):
-        for path, value in resolve(space, name):
-            metric = lookup(path)
-            if metric and metric.compare and isinstance(value, (int, float)) \
-                    and not isinstance(value, bool):
-                out[path] = float(value)
-    return out
+    return {p: v for p, v in metric_values(results).items() if lookup(p).compare}
 
 
 class _Items:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -59,6 +60,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sign", metavar="KEYFILE", help="sign an in-toto attestation of this "
                    "audit (model and results sha256, verdict) with this OpenSSH ed25519 key: "
                    "OUT/attestation.intoto.json, archived with the entry")
+    p.add_argument("--mlflow", nargs="?", const=True, metavar="TRACKING_URI",
+                   help="log this audit as an MLflow run (params, every catalogue metric, "
+                   "verdict tags, results.json, items.parquet and report.html as artifacts) "
+                   "to TRACKING_URI (default: [mlflow] tracking_uri, $MLFLOW_TRACKING_URI); "
+                   "with --model models:/NAME/VERSION the verdict is tagged on that version")
     from audit.commands.gate import add_approval_arguments
 
     add_approval_arguments(p)
@@ -86,7 +92,7 @@ def resolve_config(args: argparse.Namespace):
         baseline=args.baseline, reference=args.reference, seed=args.seed,
         skip_bad=args.skip_bad, unsafe=args.unsafe, archive=args.archive,
         no_sim=args.no_sim, no_report=args.no_report, runner=args.runner,
-        beam_option=args.beam_option)
+        beam_option=args.beam_option, mlflow=args.mlflow)
     if not (config.model.path or config.model.recipe) and (
             config.data.eval or config.data.manifest):
         # A data folder alone is audited with the shipped model (and says so).
@@ -263,6 +269,14 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--junit writes the gate's outcome, and is only used with --gate",
                           "add --gate (exit 1 when a fail rule breaks), or drop --junit")
     config, source = resolve_config(args)
+    registry = None
+    from model.registry import fetch_registered, is_registry_uri
+
+    if is_registry_uri(config.model.path):  # fetched first: preflight checks the local file
+        local, registry = fetch_registered(config.model.path, config.mlflow.tracking_uri)
+        config = config.replace(model__path=str(local))
+        say(f"model: {registry['uri']} is version {registry['version']} of "
+            f"{registry['name']} ({local.name})", args.quiet)
     archive = config.report.archive
     # The rules are read (and every metric checked) before the audit: the verdict is
     # always evaluated, and enforced (exit 1) only with --gate.
@@ -302,19 +316,72 @@ def run(args: argparse.Namespace) -> int:
     from audit.core.outdir import Staging
 
     out = Path(args.out)
-    with Staging(out, "audit") as staging:
-        results = _audit_into(staging.path, config, rules, args, archive, listed, baseline)
-        if key is not None:
-            from reports.attestation import write_attestation
+    tracked = _start_tracking(config, registry)
+    try:
+        with Staging(out, "audit") as staging:
+            results = _audit_into(staging.path, config, rules, args, archive, listed, baseline,
+                                  {"registry": registry, "mlflow": tracked})
+            if key is not None:
+                from reports.attestation import write_attestation
 
-            write_attestation(staging.path / "results.json", key)
-        if archive:  # from the finished staging folder: exactly this audit's files
-            from reports.archive import Archive
+                write_attestation(staging.path / "results.json", key)
+            if archive:  # from the finished staging folder: exactly this audit's files
+                from reports.archive import Archive
 
-            entry = Archive(archive).add(staging.path, results)
-            say(f"archived as {entry}", args.quiet)
-        staging.publish()
-    return _report(results, config, args, out)
+                entry = Archive(archive).add(staging.path, results)
+                say(f"archived as {entry}", args.quiet)
+            staging.publish()
+    except BaseException as exc:  # the audit did not finish: so says its MLflow run
+        if tracked is not None:
+            from reports.tracking import end_failed
+
+            end_failed(tracked, f"the audit did not finish ({type(exc).__name__}: "
+                       f"{str(exc)[:300]})")
+        raise
+    code = _report(results, config, args, out)
+    return _log_tracking(tracked, registry, out, results, code, args.quiet)
+
+
+def _start_tracking(config: Config, registry: dict | None) -> dict | None:
+    """With ``--mlflow``, the run this audit is logged to, created now: a store that
+    cannot be reached, or refuses us, stops the audit before any work (exit 2)."""
+    if not config.mlflow.enabled:
+        return None
+    from reports.tracking import start_run
+
+    settings = config.mlflow
+    if registry is not None and not settings.tracking_uri:  # log beside its registry
+        settings = dataclasses.replace(settings, tracking_uri=registry["tracking_uri"])
+    return start_run(settings, config.model.path or config.model.recipe or "model")
+
+
+def _log_tracking(tracked: dict | None, registry: dict | None, out: Path, results: dict,
+                  code: int, quiet: bool) -> int:
+    """Fill the MLflow run from the published audit and tag the registered version with
+    its verdict. A failure keeps the audit on disk, is named, and exits
+    TRACKING_FAILED (a gate failure's exit 1 wins: a failing model never looks green)."""
+    if tracked is None:
+        return code
+    from audit import status_codes
+    from audit.core.mlflow_client import TrackingError
+    from audit.core.progress import say
+    from reports.tracking import log_audit, tag_model_version
+
+    try:
+        logged = log_audit(tracked, out, results)
+        if registry is not None:
+            tag_model_version(registry, results, tracked["run_id"])
+    except TrackingError as exc:
+        import sys
+
+        print(f"audit: error: {exc}", file=sys.stderr)
+        return code if code != status_codes.SUCCESS else status_codes.TRACKING_FAILED
+    say(f"mlflow: run {tracked['run_id']} in experiment {tracked['experiment']!r} at "
+        f"{tracked['tracking_uri']} ({logged['n_metrics']} metrics, {logged['n_artifacts']} "
+        f"artifacts, {logged['seconds']:.1f} s)"
+        + (f"; verdict tagged on {registry['name']} version {registry['version']}"
+           if registry else ""), quiet)
+    return code
 
 
 def _report(results: dict, config: Config, args: argparse.Namespace, out: Path) -> int:
@@ -343,8 +410,10 @@ def _report(results: dict, config: Config, args: argparse.Namespace, out: Path) 
 
 
 def _audit_into(staging, config: Config, rules, args: argparse.Namespace, archive,
-                listed=None, baseline=(None, None)) -> dict:
-    """The whole audit, written into ``staging``; the results (plain JSON types)."""
+                listed=None, baseline=(None, None), origin: dict | None = None) -> dict:
+    """The whole audit, written into ``staging``; the results (plain JSON types).
+    ``origin``: the registry version the model came from and the MLflow run the audit
+    is logged to (either None), recorded in results.json."""
     from audit.commands.gate import apply_gate
 
     # Plain JSON types from here on: the sim, the gate, the report and the archive all read
@@ -358,6 +427,11 @@ def _audit_into(staging, config: Config, rules, args: argparse.Namespace, archiv
 
     results = to_jsonable(run_audit(config, staging, quiet=args.quiet, listed=listed))
     results["warnings"] += unused_settings(config)
+    origin = origin or {}
+    if origin.get("registry"):
+        results["model"]["registry"] = origin["registry"]
+    if origin.get("mlflow"):
+        results["mlflow"] = origin["mlflow"]
     model_path = results["model"]["path"]
     if model_path.startswith(str(staging)):  # a model trained by --recipe travels with out
         results["model"]["path"] = str(Path(args.out) / Path(model_path).name)

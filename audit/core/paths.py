@@ -70,3 +70,17 @@ def resolve(space: dict, path: str) -> list[tuple[str, object]]:
     return found
 
 
+
+
+def metric_values(results: dict) -> dict[str, float]:
+    """Every catalogue metric an audit holds as a finite number, by its concrete path
+    (``per_class.glass.recall``): what ``audit compare`` and an MLflow run read."""
+    from audit.core.metrics import finite_number, lookup
+
+    space = metric_namespace(results)
+    out: dict[str, float] = {}
+    for name in metric_names(space):
+        for path, value in resolve(space, name):
+            if finite_number(value) and lookup(path) is not None:
+                out[path] = float(value)
+    return out

@@ -1,0 +1,71 @@
+"""One way to reach an MLflow tracking server or store (for the registry that models come
+from and the runs audits are logged to): quiet, quick to fail, with one-line reasons."""
+
+from __future__ import annotations
+
+import logging
+import os
+from urllib.parse import urlsplit
+
+from audit.core.errors import AuditError, ConfigError
+
+_PIP_HINT = "pip install 'waste-audit[mlflow]'"
+
+
+class TrackingError(AuditError):
+    """MLflow unreachable, a name or version that does not exist, or no permission."""
+
+
+def mlflow_reason(exc: BaseException) -> str:
+    """An MLflow (or requests, or database) error as one short line."""
+    text = getattr(exc, "message", None) or str(exc) or type(exc).__name__
+    first = next((line.strip() for line in str(text).splitlines() if line.strip()), "")
+    return first[:200] or type(exc).__name__
+
+
+def _quiet() -> None:
+    # MLflow logs its database migrations and prints artifact progress bars: not the
+    # user's business in a CI log. A dead server must fail in seconds, not minutes of
+    # retries, unless the user asked for more.
+    for name in ("mlflow", "alembic", "urllib3"):
+        logging.getLogger(name).setLevel(logging.ERROR)
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "1")
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR", "1")
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "20")
+
+
+def tracking_uri(configured: str | None) -> str:
+    """The URI to use: the configured one, else $MLFLOW_TRACKING_URI, else MLflow's
+    default; ConfigError for one that embeds a password (it would be written into
+    results.json: MLflow reads MLFLOW_TRACKING_USERNAME / _PASSWORD instead)."""
+    import mlflow
+
+    uri = configured or os.environ.get("MLFLOW_TRACKING_URI") or mlflow.get_tracking_uri()
+    parts = urlsplit(uri)
+    if parts.password:
+        shown = parts._replace(netloc=f"***@{parts.hostname or ''}").geturl()
+        raise ConfigError(f"the MLflow tracking URI {shown} holds a password",
+                          "set MLFLOW_TRACKING_USERNAME and MLFLOW_TRACKING_PASSWORD instead")
+    return uri
+
+
+def connect(configured: str | None, what: str):
+    """(an MlflowClient on the tracking and registry URI, that URI), checked to answer
+    with one cheap call; TrackingError naming ``what`` and the URI when it does not."""
+    try:
+        import mlflow  # noqa: F401
+    except ImportError:
+        raise TrackingError(f"{what} needs MLflow, which is not installed", _PIP_HINT) from None
+    _quiet()
+    from mlflow import MlflowClient
+
+    uri = tracking_uri(configured)
+    try:
+        client = MlflowClient(tracking_uri=uri, registry_uri=uri)
+        client.search_experiments(max_results=1)
+    except Exception as exc:  # requests, SQLAlchemy and MLflow raise many unrelated types
+        raise TrackingError(f"{what}: MLflow at {uri} cannot be reached ({mlflow_reason(exc)})",
+                            "check the tracking URI, that the server runs, and your "
+                            "permissions") from None
+    return client, uri
