@@ -67,9 +67,9 @@ def fetch_registered(uri: str, tracking_uri: str | None) -> tuple[Path, dict]:
         A malformed URI, an unreachable registry, a version that does not exist, or
         artifacts that do not hold exactly one model file.
     """
+    from audit.core.mlflow_client import connect, mlflow_reason
     from model.engines import cache_dir
     from model.store import MODEL_SUFFIXES
-    from audit.core.mlflow_client import connect, mlflow_reason
 
     name, version, alias = parse_uri(uri)
     client, where = connect(tracking_uri, "--model " + uri)
