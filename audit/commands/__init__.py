@@ -25,7 +25,8 @@ COMMANDS: dict[str, CommandInfo] = {
     "shift": CommandInfo("audit.commands.shift", "Write the synthetic background-shift test "
                          "set of a model's held-out items."),
     "export": CommandInfo("audit.commands.export", "Export a model as a TFLite/LiteRT "
-                          "flatbuffer (float32 or int8)."),
+                          "flatbuffer (float32 or int8) or an ONNX graph."),
+    "log": CommandInfo("audit.commands.log", "Log a finished audit to MLflow (again)."),
     "archive": CommandInfo("audit.commands.archive", "List, show, verify, approve or revoke "
                            "archived audits."),
     "attest": CommandInfo("audit.commands.attest", "Sign an audit's attestation, or verify "

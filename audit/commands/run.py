@@ -278,6 +278,8 @@ def run(args: argparse.Namespace) -> int:
         say(f"model: {registry['uri']} is version {registry['version']} of "
             f"{registry['name']} ({local.name})", args.quiet)
     archive = config.report.archive
+    if config.robustness.baseline == "approved":
+        config = _approved_baseline(config, args)
     # The rules are read (and every metric checked) before the audit: the verdict is
     # always evaluated, and enforced (exit 1) only with --gate.
     rules = load_rules(args.rules or config.thresholds.rules_file)
@@ -340,6 +342,26 @@ def run(args: argparse.Namespace) -> int:
         raise
     code = _report(results, config, args, out)
     return _log_tracking(tracked, registry, out, results, code, args.quiet)
+
+
+def _approved_baseline(config: Config, args: argparse.Namespace) -> Config:
+    """``--baseline approved``: the archive's approved entry (its approval verified), for
+    the corruption errors and the change rules alike; none yet: no baseline, said."""
+    from audit.core.errors import ConfigError
+    from audit.core.progress import say
+    from reports.approvals import trusted_baseline
+
+    if not config.report.archive:
+        raise ConfigError("--baseline approved needs --archive DIR",
+                          "pass the archive whose approved audit is the baseline")
+    entry, note = trusted_baseline(config.report.archive, args.allowed_signers,
+                                   args.accept_unsigned)
+    if entry is None:
+        say("warning: --baseline approved: the archive has no approved audit yet; "
+            "change rules are skipped")
+        return config.replace(robustness__baseline=None)
+    say(f"baseline: archived audit {entry.name} ({note})", args.quiet)
+    return config.replace(robustness__baseline=str(entry / "results.json"))
 
 
 def _start_tracking(config: Config, registry: dict | None) -> dict | None:
