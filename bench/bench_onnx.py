@@ -24,7 +24,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from _common import ROOT, TRASHNET, subset
+from _common import TRASHNET, subset
 
 
 def export(model: str, tmp: Path) -> dict[str, Path]:
@@ -107,7 +107,7 @@ def mlflow_cost(rounds: int, tmp: Path) -> None:
             out = tmp / f"d{k}-{len(extra)}"
             t = time.perf_counter()
             subprocess.run([sys.executable, "-m", "audit", "run", "--out", str(out), "--quiet",
-                            *extra], check=True, stdout=subprocess.DEVNULL, cwd=ROOT)
+                            *extra], check=True, stdout=subprocess.DEVNULL, cwd=tmp)
             times[name].append(time.perf_counter() - t)
     a, b = (statistics.median(v) for v in times.values())
     print(f"embedded default audit, median of {rounds}: {a:.1f} s without, {b:.1f} s with "

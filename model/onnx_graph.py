@@ -257,7 +257,12 @@ def check_graph(path: Path, meta: dict, side: Path) -> Graph:
     if _check_external_data(model, path):
         from onnx.external_data_helper import load_external_data_for_model
 
-        load_external_data_for_model(model, str(path.resolve().parent))
+        try:
+            load_external_data_for_model(model, str(path.resolve().parent))
+        except Exception as exc:  # a short file, a bad offset: onnx raises several types
+            first = (str(exc).splitlines() or [type(exc).__name__])[0][:120]
+            raise ModelError(f"{path}: its external data cannot be read ({first})",
+                             "copy the model's data files beside it again") from None
     try:
         onnx.checker.check_model(model)
     except Exception as exc:  # ValidationError, or a C++ error for a broken proto
@@ -377,7 +382,16 @@ def export_onnx(clf, opset: int = 17) -> tuple[bytes, bool]:
     """The ONNX graph of a Keras classifier as a robot would run it: raw RGB pixels
     (n, s, s, 3) in [0, 255] in (preprocessing inside), logits out (or the model's own
     probabilities when there is no softmax to read under), converted by tf2onnx; and
-    whether its outputs are logits."""
+    whether its outputs are logits.
+
+    The ``tf.function`` is frozen first (its variables made constants): tf2onnx left a
+    ``Normalization`` layer's statistics as graph inputs otherwise.
+
+    Raises
+    ------
+    ModelError
+        tf2onnx missing, or the conversion failed (the converter's reason).
+    """
     import logging
 
     import tensorflow as tf
@@ -390,7 +404,12 @@ def export_onnx(clf, opset: int = 17) -> tuple[bytes, bool]:
     except ImportError:
         raise ModelError("`audit export --onnx` needs the tf2onnx package",
                          "pip install 'waste-audit[onnx]'") from None
-    logging.getLogger("tf2onnx").setLevel(logging.ERROR)
+    from tensorflow.python.framework.convert_to_constants import (
+        convert_variables_to_constants_v2,
+    )
+
+    for name in ("tf2onnx", "tensorflow"):
+        logging.getLogger(name).setLevel(logging.ERROR)
     size = clf.image_size
     keras_model = logits_model(clf.model, clf.preprocessing, size)
     spec = (tf.TensorSpec((None, size, size, 3), tf.float32, name="pixels"),)
@@ -399,6 +418,18 @@ def export_onnx(clf, opset: int = 17) -> tuple[bytes, bool]:
     def logits(pixels):
         return keras_model(pixels, training=False)
 
-    proto, _ = _quietly(lambda: tf2onnx.convert.from_function(
-        logits, input_signature=spec, opset=opset))
+    def convert():
+        frozen = convert_variables_to_constants_v2(logits.get_concrete_function())
+        proto, _ = tf2onnx.convert.from_graph_def(
+            frozen.graph.as_graph_def(), input_names=[t.name for t in frozen.inputs],
+            output_names=[t.name for t in frozen.outputs], opset=opset)
+        return proto
+
+    try:
+        proto = _quietly(convert)
+    except Exception as exc:  # the converter raises many unrelated types
+        first = (str(exc).splitlines() or [type(exc).__name__])[0][:160]
+        raise ModelError(f"{clf.path}: tf2onnx could not convert the model ({first})",
+                         "export to .tflite instead, or report the converter's failure"
+                         ) from None
     return proto.SerializeToString(), softmax_head(clf.model)[0] is not None

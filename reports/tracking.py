@@ -26,7 +26,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from audit.core.mlflow_client import TrackingError, connect, mlflow_reason
+from audit.core.mlflow_client import TrackingError, connect, mlflow_reason, refused
 
 #: Files of an output folder logged as artifacts (those present).
 ARTIFACTS = ("results.json", "items.parquet", "report.html", "attestation.intoto.json")
@@ -60,7 +60,8 @@ def start_run(settings, model_file: str) -> dict:
     except TrackingError:
         raise
     except Exception as exc:  # MLflow, requests and SQLAlchemy raise many types
-        raise TrackingError(f"--mlflow: cannot create a run in experiment {name!r} at {uri} "
+        what = "refused to create" if refused(exc) else "cannot create"
+        raise TrackingError(f"--mlflow: MLflow at {uri} {what} a run in experiment {name!r} "
                             f"({mlflow_reason(exc)})",
                             "check your permissions on the tracking store") from None
     return {"tracking_uri": uri, "experiment": name, "experiment_id": str(experiment_id),

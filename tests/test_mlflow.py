@@ -4,6 +4,7 @@ gets the verdict, and a store that fails never costs the audit."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import socket
@@ -21,6 +22,13 @@ mlflow = pytest.importorskip("mlflow")
 
 FAST = ["--quiet", "--no-sim", "--no-report"]
 NAME = "waste-classifier"
+
+
+@pytest.fixture(autouse=True)
+def _in_tmp(tmp_path, monkeypatch):
+    """A SQLite store keeps run artifacts under ./mlruns: in the test's folder, not the
+    checkout."""
+    monkeypatch.chdir(tmp_path)
 
 
 @pytest.fixture(scope="module")
@@ -184,17 +192,22 @@ def test_logging_that_fails_after_the_audit_keeps_it_and_exits_4(tmp_path, data,
     assert_run_equals_results(uri, out)
 
 
-def test_a_real_mlflow_server_on_localhost(tmp_path, data, tiny_model_file):
+@contextlib.contextmanager
+def mlflow_server(tmp_path: Path, *extra: str, env: dict | None = None):
+    """A real ``mlflow server`` on 127.0.0.1 (its URI), stopped afterwards; the test is
+    skipped when the installed MLflow cannot start one."""
+    import os
+    import urllib.request
+
     port = _free_port()
     uri = f"http://127.0.0.1:{port}"
     server = subprocess.Popen(
         [sys.executable, "-m", "mlflow", "server", "--host", "127.0.0.1", "--port", str(port),
          "--backend-store-uri", _store(tmp_path), "--artifacts-destination",
-         str(tmp_path / "artifacts"), "--workers", "1"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=tmp_path)
+         str(tmp_path / "artifacts"), "--workers", "1", *extra],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=tmp_path,
+        env={**os.environ, **(env or {})})
     try:
-        import urllib.request
-
         deadline = time.monotonic() + 90
         while True:
             try:
@@ -206,6 +219,14 @@ def test_a_real_mlflow_server_on_localhost(tmp_path, data, tiny_model_file):
             if server.poll() is not None or time.monotonic() > deadline:
                 pytest.skip(f"mlflow server did not start: {server.stderr.read()[-300:]!r}")
             time.sleep(0.5)
+        yield uri
+    finally:
+        server.terminate()
+        server.wait(30)
+
+
+def test_a_real_mlflow_server_on_localhost(tmp_path, data, tiny_model_file):
+    with mlflow_server(tmp_path) as uri:
         version = register(uri, tiny_model_file)
         out = tmp_path / "out"
         assert main(["run", "--model", f"models:/{NAME}/{version}", "--mlflow", uri,
@@ -215,9 +236,28 @@ def test_a_real_mlflow_server_on_localhost(tmp_path, data, tiny_model_file):
 
         tags = MlflowClient(uri, uri).get_model_version(NAME, version).tags
         assert tags["waste_audit.verdict"] == results["gate"]["status"]
-    finally:
-        server.terminate()
-        server.wait(30)
+
+
+def test_a_server_that_refuses_us_is_exit_2_before_any_work(tmp_path, data, capsys,
+                                                            tiny_model_file, monkeypatch):
+    pytest.importorskip("flask_wtf")  # MLflow's basic-auth app (mlflow[auth])
+    ini = tmp_path / "auth.ini"
+    ini.write_text("[mlflow]\ndefault_permission = READ\n"
+                   f"database_uri = sqlite:///{tmp_path / 'auth.db'}\n"
+                   "admin_username = admin\nadmin_password = a-long-test-only-Passw0rd\n"
+                   "authorization_function = mlflow.server.auth:authenticate_request_basic_auth"
+                   "\n")
+    with mlflow_server(tmp_path, "--app-name", "basic-auth",
+                       env={"MLFLOW_AUTH_CONFIG_PATH": str(ini),
+                            "MLFLOW_FLASK_SERVER_SECRET_KEY": "test-only-secret"}) as uri:
+        monkeypatch.setenv("MLFLOW_TRACKING_USERNAME", "admin")
+        monkeypatch.setenv("MLFLOW_TRACKING_PASSWORD", "not-the-password")
+        out = tmp_path / "out"
+        assert main(["run", "--model", str(tiny_model_file), "--data", str(data), "--out",
+                     str(out), "--mlflow", uri, *FAST]) == 2
+        err = capsys.readouterr().err
+        assert f"MLflow at {uri} refused access" in err and "not-the-password" not in err
+        assert len(err.strip().splitlines()) == 1 and not out.exists()
 
 
 def test_the_documented_scheduled_reaudit_runs(tmp_path, tiny_model_file, data):

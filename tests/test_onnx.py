@@ -165,6 +165,10 @@ HOSTILE = {
     "external data absolute": (lambda p: onnx.save(_external(torch_style_graph(),
                                                              "/etc/passwd"), str(p)),
                                "outside the model's folder"),
+    "external data too short": (lambda p: (p.with_name("w.bin").write_bytes(b"\0" * 8),
+                                           onnx.save(_external(torch_style_graph(), "w.bin"),
+                                                     str(p))),
+                                ("external data", "not a valid ONNX graph", "cannot run")),
     "dynamic image dims": (lambda p: onnx.save(torch_style_graph(
         input_dims=["batch", 3, "h", "w"]), str(p)), "only the batch dimension may be free"),
     "wrong image dims": (lambda p: onnx.save(torch_style_graph(input_dims=[1, 3, 64, 64]),
@@ -189,8 +193,9 @@ def test_a_hostile_onnx_file_is_exit_2_before_any_audit_work(tmp_path, data, cap
     assert main(["run", "--model", str(path), "--data", str(data), "--out", str(out),
                  *FAST]) == 2
     err = capsys.readouterr().err
-    assert expected in err and str(path) in err and "Traceback" not in err
-    assert not out.exists()
+    expected = (expected,) if isinstance(expected, str) else expected
+    assert any(e in err for e in expected) and str(path) in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1 and not out.exists()
 
 
 @pytest.mark.parametrize("sidecar, expected", [

@@ -142,12 +142,13 @@ def _export_onnx(args: argparse.Namespace, clf, out) -> int:
         data, has_logits = export_onnx(clf)
     spec = OnnxSpec(layout="NHWC", output="logits" if has_logits else "probabilities",
                     features=None)
-    graph = Graph(data, "pixels", "", None, 0, len(clf.classes), None, clf.image_size, spec, "")
+    import onnx
+
+    proto = onnx.load_from_string(data)
+    graph = Graph(data, proto.graph.input[0].name, proto.graph.output[0].name, None, 0,
+                  len(clf.classes), None, clf.image_size, spec, "")
     tolerance = DEFAULT_TOLERANCE
     with working(f"checking the graph against Keras on {len(images)} images", args.quiet):
-        import onnx
-
-        graph.output_name = onnx.load_from_string(data).graph.output[0].name
         candidate = run_batches(session_forward(graph, 8), images, 32)
         reference = run_batches(compiled_logits(clf.model, clf.preprocessing)[0], images, 32)
         agreement = check_agreement(reference, candidate, tolerance)

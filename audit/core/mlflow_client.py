@@ -65,7 +65,20 @@ def connect(configured: str | None, what: str):
         client = MlflowClient(tracking_uri=uri, registry_uri=uri)
         client.search_experiments(max_results=1)
     except Exception as exc:  # requests, SQLAlchemy and MLflow raise many unrelated types
-        raise TrackingError(f"{what}: MLflow at {uri} cannot be reached ({mlflow_reason(exc)})",
-                            "check the tracking URI, that the server runs, and your "
-                            "permissions") from None
+        reason = mlflow_reason(exc)
+        if refused(exc):
+            raise TrackingError(f"{what}: MLflow at {uri} refused access ({reason})",
+                                "set MLFLOW_TRACKING_USERNAME / MLFLOW_TRACKING_PASSWORD (or "
+                                "MLFLOW_TRACKING_TOKEN) of an account allowed to use it"
+                                ) from None
+        raise TrackingError(f"{what}: MLflow at {uri} cannot be reached ({reason})",
+                            "check the tracking URI and that the server runs") from None
     return client, uri
+
+
+def refused(exc: BaseException) -> bool:
+    """An authentication or permission refusal (HTTP 401/403, PERMISSION_DENIED)."""
+    code = getattr(exc, "error_code", "") or ""
+    text = str(exc)
+    return code in ("PERMISSION_DENIED", "UNAUTHENTICATED") or any(
+        k in text for k in ("401", "403", "Unauthorized", "Forbidden", "PERMISSION_DENIED"))
