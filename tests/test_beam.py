@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import socket
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -13,8 +18,48 @@ from tests.conftest import make_folder
 pytest.importorskip("apache_beam")
 
 
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextlib.contextmanager
+def dask_cluster(folder: Path, n_workers: int = 2):
+    """A Dask scheduler and ``n_workers`` single-threaded workers on 127.0.0.1, each its
+    own process started as `dask scheduler` / `dask worker` start them on a cluster:
+    (the scheduler's HOST:PORT, the worker processes). Stopped however the test ends."""
+    pytest.importorskip("distributed")
+    from distributed import Client
+
+    port = _free_port()
+    address = f"127.0.0.1:{port}"
+
+    def start(kind: str, log: str, *args: str) -> subprocess.Popen:
+        return subprocess.Popen([sys.executable, "-m", f"distributed.cli.dask_{kind}", *args,
+                                 "--no-dashboard"], stdout=subprocess.DEVNULL,
+                                stderr=(folder / log).open("w"), cwd=folder)
+
+    procs = [start("scheduler", "scheduler.log", "--host", "127.0.0.1", "--port", str(port))]
+    try:
+        workers = [start("worker", f"w{k}.log", f"tcp://{address}", "--nworkers", "1",
+                         "--nthreads", "1", "--name", f"w{k}") for k in range(n_workers)]
+        procs += workers
+        with Client(address, timeout=60) as client:
+            client.wait_for_workers(n_workers, timeout=90)
+        yield address, workers
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory, tiny_model_file):
+def manifest_and_config(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("beam")
     data = make_folder(tmp / "data", per_class=10, seed=8)
     rows = sorted(p.relative_to(data).as_posix() for p in data.glob("*/*"))
@@ -22,21 +67,36 @@ def runs(tmp_path_factory, tiny_model_file):
     manifest.write_text("path,label,site\n" + "".join(
         f"{r},{r.split('/')[0]},{('north', 'south')[k % 2]}\n" for k, r in enumerate(rows)))
     cfg = tmp / "c.toml"
-    cfg.write_text('batch_size = 8\n[robustness]\ncorruptions = ["gaussian_noise", '
+    # Two items per batch: a chunk is 16 items, so the 30 items are two chunks.
+    cfg.write_text('batch_size = 2\n[robustness]\ncorruptions = ["gaussian_noise", '
                    '"occlusion"]\nseverities = [1, 4]\n[fairness]\ngroups = ["site"]\n'
                    'min_group_items = 5\nmin_cell_items = 2\n')
+    return tmp, manifest, cfg
+
+
+def _audit(tmp, manifest, cfg, model, name, *extra):
+    assert main(["run", "--config", str(cfg), "--model", str(model),
+                 "--manifest", str(manifest), "--out", str(tmp / name), "--quiet",
+                 "--no-sim", "--no-report", *extra]) == 0
+    return json.loads((tmp / name / "results.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def runs(manifest_and_config, tiny_model_file):
+    tmp, manifest, cfg = manifest_and_config
     out = {}
     for name, extra in (("local", []), ("beam", ["--runner", "beam"]),
                         ("beam2", ["--runner", "beam", "--beam-option", "direct_num_workers=2",
                                    "--beam-option", "direct_running_mode=multi_processing"])):
-        assert main(["run", "--config", str(cfg), "--model", str(tiny_model_file),
-                     "--manifest", str(manifest), "--out", str(tmp / name), "--quiet",
-                     "--no-sim", "--no-report", *extra]) == 0
-        out[name] = json.loads((tmp / name / "results.json").read_text())
+        out[name] = _audit(tmp, manifest, cfg, tiny_model_file, name, *extra)
+    with dask_cluster(tmp) as (address, _):
+        out["dask"] = _audit(tmp, manifest, cfg, tiny_model_file, "dask", "--runner", "beam",
+                             "--beam-option", "runner=dask", "--beam-option",
+                             f"dask_client_address={address}")
     return out
 
 
-@pytest.mark.parametrize("name", ["beam", "beam2"])
+@pytest.mark.parametrize("name", ["beam", "beam2", "dask"])
 def test_beam_gives_the_local_aggregates_and_item_table(runs, name):
     local, beam = runs["local"], runs[name]
     assert json.dumps(beam["checks"], sort_keys=True) == json.dumps(local["checks"],
@@ -52,3 +112,57 @@ def test_bad_beam_option_is_a_config_error():
 
     with pytest.raises(ConfigError, match="KEY=VALUE"):
         apply_overrides(Config(), runner="beam", beam_option=["not an option"])
+
+
+def test_a_lost_or_repeated_chunk_fails_closed():
+    from audit.core.errors import PipelineError
+    from audit.pipeline.beam import check_chunks
+    from audit.pipeline.stream import StreamSide
+
+    elements = [{"first_rank": 0, "positions": [0, 1]}, {"first_rank": 2, "positions": [2]}]
+
+    def chunk(rank, n, rows=None):
+        return {"first_rank": rank, "n_items": n, "n_rows": n if rows is None else rows,
+                "side": StreamSide(ids=list(range(n if rows is None else rows)))}
+
+    check_chunks([chunk(0, 2), chunk(2, 1)], elements, ["--runner=X"])
+    for chunks, what in (([chunk(0, 2)], r"1 chunk\(s\) lost"),
+                         ([chunk(0, 2), chunk(2, 1), chunk(2, 1)], "counted twice"),
+                         ([chunk(0, 2, rows=1), chunk(2, 1)], "items missing")):
+        with pytest.raises(PipelineError, match=what):
+            check_chunks(chunks, elements, ["--runner=X"])
+
+
+def test_a_worker_killed_mid_audit_never_leaves_wrong_counts(manifest_and_config,
+                                                             tiny_model_file, runs):
+    """Kill one of two Dask workers once the first chunk's shard is written: the audit
+    either completes with the local aggregates (Dask ran the lost work again) or fails
+    with a one-line error; never a results.json with items missing or counted twice."""
+    import time
+
+    tmp, manifest, cfg = manifest_and_config
+    out = tmp / "killed"
+    with dask_cluster(tmp) as (address, workers):
+        audit = subprocess.Popen(
+            [sys.executable, "-m", "audit", "run", "--config", str(cfg), "--model",
+             str(tiny_model_file), "--manifest", str(manifest), "--out", str(out), "--quiet",
+             "--no-sim", "--no-report", "--runner", "beam", "--beam-option", "runner=dask",
+             "--beam-option", f"dask_client_address={address}"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        deadline, killed = time.monotonic() + 240, False
+        while audit.poll() is None and time.monotonic() < deadline:
+            if any(tmp.glob(".killed*/.beam/items-*.parquet")):
+                workers[0].kill()
+                killed = True
+                break
+            time.sleep(0.1)
+        _, err = audit.communicate(timeout=300)
+    print(f"worker killed mid-audit: {killed}; audit exit {audit.returncode}")
+    if audit.returncode == 0:
+        res = json.loads((out / "results.json").read_text())
+        assert json.dumps(res["checks"], sort_keys=True) == json.dumps(
+            runs["local"]["checks"], sort_keys=True)
+        assert res["items_table"] == runs["local"]["items_table"]
+    else:
+        assert audit.returncode == 2 and "Traceback" not in err, err[-2000:]
+        assert not (out / "results.json").exists()

@@ -41,6 +41,10 @@ class ConfigError(AuditError):
     """A bad configuration file, rule file or command-line value."""
 
 
+class PipelineError(AuditError):
+    """A distributed run that lost or repeated work: refused, never written."""
+
+
 class ResultsError(AuditError):
     """A results.json that is missing, invalid or of another schema version."""
 

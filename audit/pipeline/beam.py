@@ -3,21 +3,21 @@
 The launching process prepares exactly as the local runner does (model, item list,
 leakage, engine, calibration: :func:`audit.runner.prepare`), then the pipeline
 
-    Create(batches of item records) -> Reshuffle -> ParDo(ScoreBatch) --+--> item rows
-                                                                        |    -> sharded Parquet
-                                                                        +--> CombineGlobally
-                                                                             (AuditCombineFn)
-                                                                        +--> CombineGlobally
-                                                                             (SideCombineFn)
+    Create(chunks of item records) -> Reshuffle -> ParDo(ScoreChunk)
+        -> CombineGlobally(ChunkCombineFn) -> one file for the launching process
 
-``ScoreBatch`` loads the model once per worker in ``setup()`` (only paths and the
-plan are pickled) and runs :func:`audit.pipeline.stages.score_batch` on each batch into a
-fresh :class:`~audit.pipeline.stages.AuditAccumulator`; ``AuditCombineFn`` merges them with
-the accumulators' own ``merge``, so the aggregates equal the local runner's. The
-merged accumulator and side facts leave the pipeline through files (a Beam
-function's side effects never reach the launching process), the Parquet shards
-are merged into items.parquet in item order, and :func:`audit.runner.finish`
-writes results.json as for a local audit.
+``ScoreChunk`` loads the model once per worker in ``setup()`` (only paths and the
+plan are pickled), streams its chunk through :func:`audit.pipeline.stages.score_batch`
+into a fresh :class:`~audit.pipeline.stages.AuditAccumulator`, writes the chunk's item
+rows as one Parquet shard named by the chunk's first item (a retried chunk rewrites the
+same shard), and yields one record: the accumulator, the side facts, the shard and its
+row count. ``ChunkCombineFn`` merges the accumulators with their own ``merge``, so the
+aggregates equal the local runner's. One output per chunk, not tagged outputs: Beam's
+Dask runner sends every tagged output down every branch. The merged record leaves the
+pipeline through a file (a Beam function's side effects never reach the launching
+process); the launcher checks that every chunk came back exactly once with every item
+(:func:`check_chunks`), merges the shards into items.parquet in item order, and
+:func:`audit.runner.finish` writes results.json as for a local audit.
 
 Beam is optional (``pip install waste-audit[beam]``); nothing here is imported by a
 local audit.
@@ -64,9 +64,17 @@ class WorkerSpec:
     has_logits: bool = True
 
 
+#: Short runner names Beam itself does not know, by their full class path.
+RUNNER_NAMES = {"dask": "apache_beam.runners.dask.dask_runner.DaskRunner"}
+
+
 def beam_options(config: Config) -> list[str]:
-    """``[run] beam_options`` as ``--key=value`` arguments, the in-process runner by default."""
+    """``[run] beam_options`` as ``--key=value`` arguments, the in-process runner by default
+    (``runner=dask`` is Beam's Dask runner, which Beam knows by its full name only)."""
     opts = [o if o.startswith("--") else f"--{o}" for o in config.run.beam_options]
+    opts = [f"--runner={RUNNER_NAMES[o.split('=', 1)[1].lower()]}"
+            if o.startswith("--runner=") and o.split("=", 1)[1].lower() in RUNNER_NAMES
+            else o for o in opts]
     if not any(o.split("=")[0] == "--runner" for o in opts):
         opts = [*DEFAULT_OPTIONS, *opts]
     return opts
@@ -132,13 +140,34 @@ def _on_this_machine(options: list[str]) -> bool:
     return runner in ("FnApiRunner", "DirectRunner", "BundleBasedDirectRunner")
 
 
+def _write_shard(rows: list[dict], fields: dict[str, str], path: str) -> int:
+    """A chunk's item rows as one Parquet shard at ``path`` (any Beam filesystem); the
+    number of rows (0: a chunk of bad files only, and no shard)."""
+    import tempfile
+
+    from apache_beam.io.filesystems import FileSystems
+
+    from audit.core.itemtable import ItemTableWriter
+
+    if not any(len(next(iter(r.values()), [])) for r in rows):
+        return 0
+    with tempfile.TemporaryDirectory() as tmp:
+        writer = ItemTableWriter(Path(tmp) / "shard.parquet", fields)
+        for r in rows:
+            writer.write(r)
+        n = writer.close()["rows"]
+        with FileSystems.create(path) as fh:
+            fh.write((Path(tmp) / "shard.parquet").read_bytes())
+    return n
+
+
 def make_transforms():
-    """The DoFn and CombineFns (built lazily: apache_beam is imported only here)."""
+    """The DoFn and CombineFn (built lazily: apache_beam is imported only here)."""
     import apache_beam as beam
 
-    class ScoreBatch(beam.DoFn):
-        def __init__(self, spec: WorkerSpec):
-            self.spec = spec
+    class ScoreChunk(beam.DoFn):
+        def __init__(self, spec: WorkerSpec, fields: dict[str, str], work: str):
+            self.spec, self.fields, self.work = spec, fields, work
 
         def setup(self):
             from audit.core.tf_quiet import import_tensorflow
@@ -179,14 +208,16 @@ def make_transforms():
                                           sink=rows.append, first_row=element["first_rank"])
             side.positions = [element["positions"][k] for k in side.positions]
             side.row_of = {}
-            yield beam.pvalue.TaggedOutput("acc", acc)
-            yield beam.pvalue.TaggedOutput("side", side)
-            for r in rows:  # row ids are item ranks; renumbered when the shards are merged
-                yield beam.pvalue.TaggedOutput("rows", r)
+            # Row ids are item ranks; renumbered when the shards are merged.
+            shard = f"{self.work}/items-{element['first_rank']:012d}.parquet"
+            n_rows = _write_shard(rows, self.fields, shard)
+            yield {"first_rank": element["first_rank"], "n_items": len(element["positions"]),
+                   "acc": acc, "side": side, "shard": shard if n_rows else None,
+                   "n_rows": n_rows}
 
-    class AuditCombineFn(beam.CombineFn):
-        """Wraps :class:`~audit.pipeline.stages.AuditAccumulator`: each input is one batch's
-        accumulator (the DoFn ``add``-ed the batch), merged with ``merge``."""
+    class ChunkCombineFn(beam.CombineFn):
+        """Every chunk's record merged: one accumulator (the accumulators' own ``merge``),
+        and the chunks' side facts, shards and counts listed."""
 
         def __init__(self, plan):
             self.plan = plan
@@ -194,38 +225,53 @@ def make_transforms():
         def create_accumulator(self):
             from audit.pipeline.stages import AuditAccumulator
 
-            return AuditAccumulator(self.plan)
+            return {"acc": AuditAccumulator(self.plan), "chunks": []}
 
-        def add_input(self, accumulator, part):
-            return accumulator.merge(part)
+        def add_input(self, merged, chunk):
+            merged["acc"].merge(chunk["acc"])
+            merged["chunks"].append({k: v for k, v in chunk.items() if k != "acc"})
+            return merged
 
         def merge_accumulators(self, accumulators):
             accumulators = list(accumulators)
             first = accumulators[0]
             for other in accumulators[1:]:
-                first.merge(other)
+                first["acc"].merge(other["acc"])
+                first["chunks"] += other["chunks"]
             return first
 
-        def extract_output(self, accumulator):
-            return accumulator
+        def extract_output(self, merged):
+            return merged
 
-    class SideCombineFn(beam.CombineFn):
-        """Per-item side facts of all chunks (:class:`~audit.runner.StreamSide` parts)."""
+    return ScoreChunk, ChunkCombineFn
 
-        def create_accumulator(self):
-            return []
 
-        def add_input(self, accumulator, part):
-            accumulator.append(part)
-            return accumulator
+def check_chunks(chunks: list[dict], elements: list[dict], options: list[str]) -> None:
+    """Fail closed unless every chunk the pipeline was given came back exactly once with
+    a row per item: a lost or twice-counted chunk (a worker that died while its result
+    was being merged, a runner that ran an element twice) must never reach results.json."""
+    from audit.core.errors import PipelineError
 
-        def merge_accumulators(self, accumulators):
-            return [p for acc in accumulators for p in acc]
-
-        def extract_output(self, accumulator):
-            return accumulator
-
-    return ScoreBatch, AuditCombineFn, SideCombineFn
+    runner = next((o.split("=", 1)[1] for o in options if o.startswith("--runner=")), "?")
+    want = {e["first_rank"]: len(e["positions"]) for e in elements}
+    seen: dict[int, int] = {}
+    for c in chunks:
+        seen[c["first_rank"]] = seen.get(c["first_rank"], 0) + 1
+    lost = sorted(set(want) - set(seen))
+    twice = sorted(r for r, k in seen.items() if k > 1)
+    # Each item is a row, or a bad file the chunk listed (skipped with --skip-bad).
+    short = sorted(c["first_rank"] for c in chunks
+                   if c["n_items"] != want.get(c["first_rank"])
+                   or c["n_rows"] != len(c["side"].ids)
+                   or len(c["side"].ids) + len(c["side"].bad) != c["n_items"])
+    if lost or twice or short:
+        what = (f"{len(lost)} chunk(s) lost (first items {lost[:3]})" if lost else
+                f"{len(twice)} chunk(s) counted twice (first items {twice[:3]})" if twice else
+                f"{len(short)} chunk(s) with items missing (first items {short[:3]})")
+        raise PipelineError(
+            f"the Beam pipeline ({runner}) returned {sum(seen.values())} of {len(want)} "
+            f"chunks: {what}; nothing was written",
+            "a worker was lost or a runner repeated work; run the audit again")
 
 
 def _write_pickle(value, path: str) -> str:
@@ -256,11 +302,6 @@ def work_location(options: list[str], out_dir: Path) -> str:
     return str(out_dir / ".beam")
 
 
-def _rows_to_records(rows: dict) -> list[dict]:
-    names = list(rows)
-    return [dict(zip(names, values)) for values in zip(*(rows[c] for c in names))]
-
-
 def stream_on_beam(prep, out_dir: Path, options: list[str]):
     """Run the evaluation stream of ``prep`` on Beam; (accumulator, side, shard paths,
     the work location to delete)."""
@@ -268,7 +309,6 @@ def stream_on_beam(prep, out_dir: Path, options: list[str]):
     from apache_beam.io.filesystems import FileSystems
     from apache_beam.options.pipeline_options import PipelineOptions
 
-    from audit.core.itemtable import arrow_schema
     from audit.pipeline.stages import table_fields
 
     work = work_location(options, out_dir)
@@ -289,26 +329,31 @@ def stream_on_beam(prep, out_dir: Path, options: list[str]):
         spec.flatbuffer_path = str(flat)
     elif flat is not None:
         spec.flatbuffer = flat.read_bytes()
-    ScoreBatch, AuditCombineFn, SideCombineFn = make_transforms()
+    ScoreChunk, ChunkCombineFn = make_transforms()
     fields = table_fields(plan, sorted(prep.data.meta), deployed is not None)
-    with beam.Pipeline(options=PipelineOptions(options)) as p:
-        scored = (p | "Batches" >> beam.Create(_elements(prep, plan.batch_size))
-                  | "Reshuffle" >> beam.Reshuffle()
-                  | "Score" >> beam.ParDo(ScoreBatch(spec)).with_outputs("acc", "side",
-                                                                         "rows"))
-        (scored.acc | "Merge" >> beam.CombineGlobally(AuditCombineFn(plan))
-         | "SaveAcc" >> beam.Map(_write_pickle, f"{work}/acc.pkl"))
-        (scored.side | "Gather" >> beam.CombineGlobally(SideCombineFn())
-         | "SaveSide" >> beam.Map(_write_pickle, f"{work}/side.pkl"))
-        (scored.rows | "Rows" >> beam.FlatMap(_rows_to_records)
-         | "Table" >> beam.io.WriteToParquet(f"{work}/items", arrow_schema(fields),
-                                             file_name_suffix=".parquet"))
-    acc, parts = _read_pickle(f"{work}/acc.pkl"), _read_pickle(f"{work}/side.pkl")
-    matched = FileSystems.match([f"{work}/items*.parquet"])[0].metadata_list
-    shards = sorted(m.path for m in matched)
+    elements = _elements(prep, plan.batch_size)
+    p = beam.Pipeline(options=PipelineOptions(options))
+    (p | "Chunks" >> beam.Create(elements)
+     | "Reshuffle" >> beam.Reshuffle()
+     | "Score" >> beam.ParDo(ScoreChunk(spec, fields, work))
+     | "Merge" >> beam.CombineGlobally(ChunkCombineFn(plan))
+     | "Save" >> beam.Map(_write_pickle, f"{work}/merged.pkl"))
+    result = p.run()
+    try:
+        result.wait_until_finish()
+    finally:
+        # The Dask runner's client: closed now, or it keeps reconnecting to a cluster
+        # that may go away before this process ends.
+        client = getattr(result, "client", None)
+        if client is not None:
+            client.close()
+    merged = _read_pickle(f"{work}/merged.pkl")
+    chunks = sorted(merged["chunks"], key=lambda c: c["first_rank"])
+    check_chunks(chunks, elements, options)
     from audit.pipeline.stream import StreamSide
 
-    return acc, StreamSide.concatenate(parts), shards, work
+    return (merged["acc"], StreamSide.concatenate([c["side"] for c in chunks]),
+            [c["shard"] for c in chunks if c["shard"]], work)
 
 
 def clean_up(work: str) -> None:

@@ -60,6 +60,7 @@ def run_audit(config: Config, out_dir: str | Path, *, quiet: bool = False,
             acc, side = beam_stream(prep, out_dir, writer, quiet)
         else:
             acc, side = accumulate(prep, prep.eval_idx, sink=writer.write, advance=advance)
+        check_counts(prep, side, runner)
         row = len(side.ids)
         writer.write(calibration_rows(prep, row))
         row += len(prep.cal_set.paths)
@@ -72,6 +73,21 @@ def run_audit(config: Config, out_dir: str | Path, *, quiet: bool = False,
     with working("checks after the stream (leakage, drift, thumbnails, Grad-CAM)", quiet):
         return finish(prep, acc, side, out_dir, table, started=started, t0=t0,
                       n_forward=total + len(prep.cal_set.paths))
+
+
+def check_counts(prep: Prepared, side, runner: str) -> None:
+    """Every listed evaluation item came out of the stream exactly once, scored or as a
+    bad file (on every runner): a mismatch fails the audit before anything is written."""
+    from audit.core.errors import PipelineError
+
+    listed = len(prep.eval_idx)
+    positions = [int(p) for p in side.positions]
+    scored, bad = len(positions), len(side.bad)
+    if scored + bad != listed or len(set(positions)) != scored or len(side.ids) != scored:
+        raise PipelineError(f"the {runner} stream returned {scored} scored and {bad} bad "
+                            f"items for {listed} listed ({scored - len(set(positions))} "
+                            "twice); nothing was written",
+                            "run the audit again; report it if it repeats")
 
 
 def beam_stream(prep: Prepared, out_dir: Path, writer, quiet: bool):
