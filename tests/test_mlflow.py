@@ -225,8 +225,28 @@ def mlflow_server(tmp_path: Path, *extra: str, env: dict | None = None):
         server.wait(30)
 
 
-def test_a_real_mlflow_server_on_localhost(tmp_path, data, tiny_model_file):
-    with mlflow_server(tmp_path) as uri:
+def test_a_real_mlflow_server_on_localhost(tmp_path, data, tiny_model_file, capsys,
+                                           monkeypatch):
+    """A real `mlflow server` with MLflow's basic-auth app (`mlflow[auth]`; without it, a
+    plain server): with an account, the registered version is audited, logged and tagged;
+    with a wrong password, exit 2 before any work, the password never shown."""
+    import importlib.util
+
+    extra, env = [], {}
+    auth = importlib.util.find_spec("flask_wtf") is not None
+    if auth:
+        ini = tmp_path / "auth.ini"
+        ini.write_text("[mlflow]\ndefault_permission = READ\n"
+                       f"database_uri = sqlite:///{tmp_path / 'auth.db'}\n"
+                       "admin_username = admin\nadmin_password = a-long-test-only-Passw0rd\n"
+                       "authorization_function = "
+                       "mlflow.server.auth:authenticate_request_basic_auth\n")
+        extra = ["--app-name", "basic-auth"]
+        env = {"MLFLOW_AUTH_CONFIG_PATH": str(ini),
+               "MLFLOW_FLASK_SERVER_SECRET_KEY": "test-only-secret"}
+        monkeypatch.setenv("MLFLOW_TRACKING_USERNAME", "admin")
+        monkeypatch.setenv("MLFLOW_TRACKING_PASSWORD", "a-long-test-only-Passw0rd")
+    with mlflow_server(tmp_path, *extra, env=env) as uri:
         version = register(uri, tiny_model_file)
         out = tmp_path / "out"
         assert main(["run", "--model", f"models:/{NAME}/{version}", "--mlflow", uri,
@@ -236,28 +256,16 @@ def test_a_real_mlflow_server_on_localhost(tmp_path, data, tiny_model_file):
 
         tags = MlflowClient(uri, uri).get_model_version(NAME, version).tags
         assert tags["waste_audit.verdict"] == results["gate"]["status"]
-
-
-def test_a_server_that_refuses_us_is_exit_2_before_any_work(tmp_path, data, capsys,
-                                                            tiny_model_file, monkeypatch):
-    pytest.importorskip("flask_wtf")  # MLflow's basic-auth app (mlflow[auth])
-    ini = tmp_path / "auth.ini"
-    ini.write_text("[mlflow]\ndefault_permission = READ\n"
-                   f"database_uri = sqlite:///{tmp_path / 'auth.db'}\n"
-                   "admin_username = admin\nadmin_password = a-long-test-only-Passw0rd\n"
-                   "authorization_function = mlflow.server.auth:authenticate_request_basic_auth"
-                   "\n")
-    with mlflow_server(tmp_path, "--app-name", "basic-auth",
-                       env={"MLFLOW_AUTH_CONFIG_PATH": str(ini),
-                            "MLFLOW_FLASK_SERVER_SECRET_KEY": "test-only-secret"}) as uri:
-        monkeypatch.setenv("MLFLOW_TRACKING_USERNAME", "admin")
+        if not auth:
+            return
+        capsys.readouterr()
         monkeypatch.setenv("MLFLOW_TRACKING_PASSWORD", "not-the-password")
-        out = tmp_path / "out"
+        refused = tmp_path / "refused"
         assert main(["run", "--model", str(tiny_model_file), "--data", str(data), "--out",
-                     str(out), "--mlflow", uri, *FAST]) == 2
+                     str(refused), "--mlflow", uri, *FAST]) == 2
         err = capsys.readouterr().err
         assert f"MLflow at {uri} refused access" in err and "not-the-password" not in err
-        assert len(err.strip().splitlines()) == 1 and not out.exists()
+        assert len(err.strip().splitlines()) == 1 and not refused.exists()
 
 
 def test_the_documented_scheduled_reaudit_runs(tmp_path, tiny_model_file, data):
