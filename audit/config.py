@@ -217,7 +217,8 @@ class MlflowSettings:
                             "`pip install waste-audit[mlflow]`)")
     tracking_uri: str | None = setting(None, "MLflow tracking URI (sqlite:///mlflow.db, "
                                        "http://host:5000, ...); default: $MLFLOW_TRACKING_URI, "
-                                       "else MLflow's own default")
+                                       "else MLflow's own (sqlite:///mlflow.db in the current "
+                                       "folder)")
     experiment: str = setting("waste-audit", "the MLflow experiment audits are logged to")
     run_name: str | None = setting(None, "the run's name (default: audit of <model file>)")
 

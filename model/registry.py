@@ -57,6 +57,27 @@ def _version(client, uri: str, name: str, version: str | None, alias: str | None
                          "check the name, version or alias in the MLflow registry") from None
 
 
+def _settle(staging: Path, model: Path, final: Path) -> Path:
+    """Move a fetched version into its content-addressed cache folder ``final`` (named by
+    the model file's sha256, so it never changes once there) and return the model file in
+    it. Another audit that fetched the same version first wins: its folder is used, once
+    its file is checked, and this copy dropped."""
+    from audit.core.provenance import sha256_file
+
+    target = final / model.relative_to(staging)
+    for _ in range(2):
+        try:
+            staging.rename(final)
+            return target
+        except OSError:  # already there (or being replaced): use it if it is intact
+            if target.is_file() and sha256_file(target)[:16] == final.name.rsplit("-", 1)[1]:
+                shutil.rmtree(staging, ignore_errors=True)
+                return target
+            shutil.rmtree(final, ignore_errors=True)  # damaged: replaced by this fetch
+    raise ModelError(f"cannot store the fetched model in {final}",
+                     "check the cache folder's permissions ($WASTE_AUDIT_CACHE)")
+
+
 def fetch_registered(uri: str, tracking_uri: str | None) -> tuple[Path, dict]:
     """Download the model version ``uri`` names; (the local model file, its record for
     results.json: uri, name, version, source, run_id, tracking_uri).
@@ -68,6 +89,7 @@ def fetch_registered(uri: str, tracking_uri: str | None) -> tuple[Path, dict]:
         artifacts that do not hold exactly one model file.
     """
     from audit.core.mlflow_client import connect, mlflow_reason
+    from audit.core.provenance import sha256_file
     from model.engines import cache_dir
     from model.store import MODEL_SUFFIXES
 
@@ -96,10 +118,9 @@ def fetch_registered(uri: str, tracking_uri: str | None) -> tuple[Path, dict]:
         raise ModelError(f"--model {uri}: version {mv.version}'s artifacts hold "
                          f"{len(files)} model files ({found}), not one",
                          "register a folder with one model file and its sidecar <file>.json")
-    final = root / f"{re.sub(r'[^A-Za-z0-9_.-]', '_', name)}-v{mv.version}"
-    shutil.rmtree(final, ignore_errors=True)
-    staging.rename(final)
-    model_file = final / files[0].relative_to(staging)
+    model_file = _settle(staging, files[0], root / (
+        f"{re.sub(r'[^A-Za-z0-9_.-]', '_', name)}-v{mv.version}-"
+        f"{sha256_file(files[0])[:16]}"))
     return model_file, {"uri": uri, "name": name, "version": str(mv.version),
                         "alias": alias, "source": source, "run_id": mv.run_id or None,
                         "tracking_uri": where}

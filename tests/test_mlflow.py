@@ -288,3 +288,23 @@ def test_the_documented_scheduled_reaudit_runs(tmp_path, tiny_model_file, data):
     tags = MlflowClient(uri, uri).get_model_version(NAME, version).tags
     assert tags["waste_audit.verdict"] == "pass" and tags["waste_audit.gate"] == "enforced"
     assert any(p.is_dir() and (p / "results.json").is_file() for p in archive.iterdir())
+
+
+def test_fetches_of_one_version_share_an_immutable_cache_folder(tmp_path, tiny_model_file):
+    """Two audits of one version (one after the other, or at once) use one folder named by
+    the model's sha256; a damaged cached copy is replaced, never used."""
+    from audit.core.provenance import sha256_file
+    from model.registry import fetch_registered
+
+    uri = _store(tmp_path)
+    version = register(uri, tiny_model_file)
+    first, record = fetch_registered(f"models:/{NAME}/{version}", uri)
+    again, _ = fetch_registered(f"models:/{NAME}/{version}", uri)
+    assert first == again and sha256_file(first) == sha256_file(tiny_model_file)
+    assert record["version"] == version and record["source"].startswith("runs:/")
+    assert first.parent.parent.name == f"{NAME}-v{version}-" \
+        f"{sha256_file(tiny_model_file)[:16]}"
+    assert not [p for p in first.parent.parent.parent.iterdir() if p.name.startswith(".")]
+    first.write_bytes(b"damaged")
+    fixed, _ = fetch_registered(f"models:/{NAME}/{version}", uri)
+    assert sha256_file(fixed) == sha256_file(tiny_model_file)
