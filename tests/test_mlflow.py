@@ -308,3 +308,22 @@ def test_fetches_of_one_version_share_an_immutable_cache_folder(tmp_path, tiny_m
     first.write_bytes(b"damaged")
     fixed, _ = fetch_registered(f"models:/{NAME}/{version}", uri)
     assert sha256_file(fixed) == sha256_file(tiny_model_file)
+
+
+def test_concurrent_audits_can_create_one_sqlite_store(tmp_path):
+    """Three audits opening a new SQLite store at once: MLflow alone leaves it broken for
+    good ("_alembic_tmp_latest_metrics already exists"); under the store's lock file each
+    gets its run."""
+    uri = _store(tmp_path)
+    code = ("from audit.config import MlflowSettings\n"
+            "from reports.tracking import start_run\n"
+            f"print(start_run(MlflowSettings(tracking_uri={uri!r}), 'm')['run_id'])\n")
+    procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True, cwd=Path(__file__).parents[1])
+             for _ in range(3)]
+    outs = [p.communicate(timeout=180) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [e[-500:] for _, e in outs]
+    from mlflow import MlflowClient
+
+    ids = {o.strip() for o, _ in outs}
+    assert len(ids) == 3 and all(MlflowClient(uri, uri).get_run(i) for i in ids)

@@ -58,12 +58,9 @@ def connect(configured: str | None, what: str):
     except ImportError:
         raise TrackingError(f"{what} needs MLflow, which is not installed", _PIP_HINT) from None
     _quiet()
-    from mlflow import MlflowClient
-
     uri = tracking_uri(configured)
     try:
-        client = MlflowClient(tracking_uri=uri, registry_uri=uri)
-        client.search_experiments(max_results=1)
+        client = _answering(uri)
     except Exception as exc:  # requests, SQLAlchemy and MLflow raise many unrelated types
         reason = mlflow_reason(exc)
         if refused(exc):
@@ -74,6 +71,26 @@ def connect(configured: str | None, what: str):
         raise TrackingError(f"{what}: MLflow at {uri} cannot be reached ({reason})",
                             "check the tracking URI and that the server runs") from None
     return client, uri
+
+
+def _answering(uri: str):
+    """A client that answered one cheap call. Opening a SQLite store creates or migrates
+    its tables, and two MLflow processes doing that at once leave it broken for good
+    (measured: "table _alembic_tmp_latest_metrics already exists" ever after), so audits
+    open one under a lock file beside it: concurrent audits may share one store."""
+    import contextlib
+
+    from mlflow import MlflowClient
+
+    guard = contextlib.nullcontext()
+    if uri.startswith("sqlite:///"):
+        from filelock import FileLock
+
+        guard = FileLock(uri[len("sqlite:///"):] + ".lock", timeout=300)
+    with guard:
+        client = MlflowClient(tracking_uri=uri, registry_uri=uri)
+        client.search_experiments(max_results=1)
+    return client
 
 
 def refused(exc: BaseException) -> bool:
