@@ -336,15 +336,14 @@ def prepare_pixels(pixels: np.ndarray, preprocessing: str, spec: OnnxSpec) -> np
     return np.ascontiguousarray(x, np.float32)
 
 
-def session_forward(graph: Graph, micro_batch: int, session=None,
-                    preprocessing: str = "raw"):
+def session_forward(graph: Graph, micro_batch: int, preprocessing: str = "raw"):
     """A forward function over ``graph`` (thread-safe: ONNX Runtime's ``run`` is): any
     batch of raw pixels in, run ``micro_batch`` images per call (the last call
     zero-padded) so that an item's outputs do not depend on the batch it falls in.
     Called, it gives the first output; ``.both`` gives (it, features or None)."""
     from model.predict import TwoOutputs
 
-    session = session or make_session(graph.model_bytes)
+    session = make_session(graph.model_bytes)
     step = graph.batch or micro_batch
     names = [graph.output_name] + ([graph.features_name] if graph.features_name else [])
 
@@ -376,6 +375,18 @@ def onnx_forward(graph: Graph, preprocessing: str, threads: int | None = None,
     step = micro_batch or micro_batch_for(graph.side)
     return Shares(lambda: session_forward(graph, step, preprocessing=preprocessing),
                   threads or os.cpu_count() or 1, graph.batch or step, graph.feature_dim)
+
+
+def exported_graph(model_bytes: bytes, has_logits: bool, n_classes: int, side: int) -> Graph:
+    """What :func:`export_onnx` wrote, as a :class:`Graph` to run (raw NHWC pixels in, no
+    features output) before it is saved and checked like any other ONNX model."""
+    import onnx
+
+    graph = onnx.load_from_string(model_bytes).graph
+    spec = OnnxSpec(layout="NHWC", output="logits" if has_logits else "probabilities",
+                    features=None)
+    return Graph(model_bytes, graph.input[0].name, graph.output[0].name, None, 0, n_classes,
+                 None, side, spec, "")
 
 
 def export_onnx(clf, opset: int = 17) -> tuple[bytes, bool]:

@@ -128,7 +128,7 @@ def _export_onnx(args: argparse.Namespace, clf, out) -> int:
     from audit.core.progress import working
     from audit.core.provenance import utc_now
     from model.engines import DEFAULT_TOLERANCE, check_agreement
-    from model.onnx_graph import Graph, OnnxSpec, export_onnx, session_forward
+    from model.onnx_graph import export_onnx, exported_graph, session_forward
     from model.predict import compiled_logits, run_batches
     from model.store import metadata_path
 
@@ -140,13 +140,7 @@ def _export_onnx(args: argparse.Namespace, clf, out) -> int:
     images = _sample(clf, folder, args.max_images)
     with working("converting to ONNX with tf2onnx (a minute on 2 cores)", args.quiet):
         data, has_logits = export_onnx(clf)
-    spec = OnnxSpec(layout="NHWC", output="logits" if has_logits else "probabilities",
-                    features=None)
-    import onnx
-
-    proto = onnx.load_from_string(data)
-    graph = Graph(data, proto.graph.input[0].name, proto.graph.output[0].name, None, 0,
-                  len(clf.classes), None, clf.image_size, spec, "")
+    graph = exported_graph(data, has_logits, len(clf.classes), clf.image_size)
     tolerance = DEFAULT_TOLERANCE
     with working(f"checking the graph against Keras on {len(images)} images", args.quiet):
         candidate = run_batches(session_forward(graph, 8), images, 32)
@@ -163,7 +157,7 @@ def _export_onnx(args: argparse.Namespace, clf, out) -> int:
     atomic_write_bytes(out, data)
     _write_sidecar(clf, out, "onnx", {
         "preprocessing": "raw", "layout": "NHWC", "mean": [0.0, 0.0, 0.0],
-        "std": [1.0, 1.0, 1.0], "output": spec.output, "features": "auto",
+        "std": [1.0, 1.0, 1.0], "output": graph.spec.output, "features": "auto",
         "input": "raw RGB pixels in [0, 255] (preprocessing inside)",
         "source_model": Path(clf.path).name, "source_sha256": clf.sha256,
         "converter": f"tf2onnx {tf2onnx.__version__}", "opset": 17,

@@ -213,8 +213,8 @@ def prepare(config: Config, out_dir: Path, *, quiet: bool = False, advance=None,
     t_ref = time.perf_counter()
     sample = reference_sample(config, clf.classes, plan, engine, reference)
     timings["reference_s"] = time.perf_counter() - t_ref
-    fit = _fit_review(config, plan, cal_set, cal_logits, cal_features, sample, warnings)
-    _name_feature_layer(fit.record, engine.record)
+    fit = _fit_review(config, plan, cal_set, cal_logits, cal_features, sample, warnings,
+                      engine.record)
     timings["calibration_s"] = (time.perf_counter() - t - timings["engine_s"]
                                 - timings["reference_s"])
     return Prepared(config=config, clf=clf, data=data, eval_idx=chosen["eval_idx"],
@@ -315,20 +315,13 @@ def _plan(config: Config, clf, label_free: bool):
                 skip_bad=files["skip_bad"], max_pixels=files["max_pixels"])
 
 
-def _name_feature_layer(record: dict, engine: dict) -> None:
-    """An ONNX graph's features are a tensor found by name or by the last Gemm/MatMul
-    (:mod:`model.onnx_graph`): say which in the features record, or why there is none."""
-    found = engine.get("features_from")
-    if found and record.get("status") == "fitted":
-        record["layer"] = found
-    elif found and engine.get("features") is None and record.get("reason") == NO_FEATURES:
-        record["reason"] = f"the ONNX graph gives no penultimate features: {found}"
-
-
 def _fit_review(config: Config, plan, cal_set, cal_logits: np.ndarray,
-                cal_features: np.ndarray | None, sample, warnings: list[str]) -> FeatureFit:
+                cal_features: np.ndarray | None, sample, warnings: list[str],
+                engine: dict) -> FeatureFit:
     """Temperature and the review threshold (into ``plan.calibration``), the feature OOD
-    scores and the OOD review rule (into ``plan``); what was fitted."""
+    scores and the OOD review rule (into ``plan``); what was fitted. ``engine``: the
+    engine's record; an ONNX one says which tensor its features are (or why there are
+    none: :mod:`model.onnx_graph`)."""
     from audit.checks.calibration import calibration_not_fitted, fit_calibration
 
     cal = config.calibration
@@ -343,13 +336,18 @@ def _fit_review(config: Config, plan, cal_set, cal_logits: np.ndarray,
         fit_on = (lab["features"], lab["labels"], lab["logits"], sample.labelled_from)
         warnings.append(f"label-free audit: the OOD scores and review threshold are fitted on "
                         f"{sample.labelled_from} ({len(lab['labels'])} items)")
+    found = engine.get("features_from")
     fit = fit_feature_ood(config, *fit_on[:3], plan.calibration, len(plan.classes),
-                          fitted_on=fit_on[3])
+                          fitted_on=fit_on[3], layer=found or FEATURE_LAYER,
+                          no_features=f"the ONNX graph gives no penultimate features: {found}"
+                          if found and engine.get("features") is None else NO_FEATURES)
     plan.features, plan.ood_rule = fit.params, fit.rule
     warnings += fit.warnings
     return fit
 
 
+#: Where a Keras model's (and its LiteRT flatbuffer's) features are read.
+FEATURE_LAYER = "input of the last Dense layer"
 #: Why feature-space checks may not run.
 NO_FEATURES = ("the forward engine gives no penultimate features (a model without a Dense "
                "layer, a .tflite artifact, which is exported with its logits only, or an "
@@ -369,7 +367,8 @@ class FeatureFit(NamedTuple):
 
 def fit_feature_ood(config: Config, features: np.ndarray | None, labels: np.ndarray,
                     cal_logits: np.ndarray, calibration: dict, n_classes: int, *,
-                    fitted_on: str = "calibration split"):
+                    fitted_on: str = "calibration split", layer: str = FEATURE_LAYER,
+                    no_features: str = NO_FEATURES):
     """Fit the feature-space OOD scores on labelled in-distribution items (the
     calibration split, or ``fitted_on`` in a label-free audit) and fix the OOD review
     rule's threshold: (params or None, rule or None, the record for results.json,
@@ -388,7 +387,7 @@ def fit_feature_ood(config: Config, features: np.ndarray | None, labels: np.ndar
                   "[data].calibration folder, or --reference the model's training folder")
         return FeatureFit(None, None, {"status": "not_run", "reason": reason}, [
             f"OOD review rule not run: {reason}"], {})
-    params, reason, warnings = None, NO_FEATURES, []
+    params, reason, warnings = None, no_features, []
     if features is not None:
         try:
             params = feature_ood.fit(features, labels, n_classes, int(cfg.k))
@@ -429,7 +428,7 @@ def fit_feature_ood(config: Config, features: np.ndarray | None, labels: np.ndar
     record = {"status": "not_run", "reason": reason} if params is None else {
         "status": "fitted", "fitted_on": fitted_on, "n_fit": params["n_fit"],
         "dim": params["dim"], "k": params["k"], "covariance_shrinkage": params["shrinkage"],
-        "layer": "input of the last Dense layer"}
+        "layer": layer}
     return FeatureFit(params, rule, record, warnings, fit_scores)
 
 
