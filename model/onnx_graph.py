@@ -277,6 +277,9 @@ def check_graph(path: Path, meta: dict, side: Path) -> Graph:
                          "export the classifier with a single image input")
     batch = _check_input(inputs[0], spec, int(meta["image_size"]), path)
     n_classes = len(meta["classes"])
+    if not model.graph.output:
+        raise ModelError(f"{path}: the graph has no outputs",
+                         "audit a classifier with one logit/probability vector output")
     out = model.graph.output[0]
     dims = _dims(out)
     if len(dims) != 2 or dims[1] != n_classes:

@@ -152,6 +152,11 @@ def _external(model, location: str):
     return model
 
 
+def _no_outputs(model):
+    del model.graph.output[:]
+    return model
+
+
 HOSTILE = {
     "random bytes": (lambda p: p.write_bytes(np.random.default_rng(1).bytes(4096)),
                      "not a loadable ONNX model"),
@@ -175,6 +180,8 @@ HOSTILE = {
                                              str(p)), "not the sidecar's (batch, 3, 32, 32)"),
     "NHWC graph, NCHW sidecar": (lambda p: onnx.save(torch_style_graph(
         input_dims=["batch", 32, 32, 3]), str(p)), "that is NHWC, but the sidecar says NCHW"),
+    "no outputs": (lambda p: onnx.save(_no_outputs(torch_style_graph()), str(p)),
+                   "the graph has no outputs"),
     "five outputs for three classes": (lambda p: onnx.save(torch_style_graph(n_out=5), str(p)),
                                        "not (batch, 3) for the sidecar's 3 classes"),
 }
