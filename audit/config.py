@@ -62,6 +62,9 @@ class RunSettings:
                           "`pip install waste-audit[beam]`)", choices=("local", "beam"))
     beam_options: list = setting([], "Beam pipeline options, e.g. [\"runner=FlinkRunner\"]; "
                                  "the in-process FnApiRunner when no runner is named")
+    cache: str | None = setting(None, "re-audit cache folder: each item's stream outputs and "
+                                "each file's sha256 are kept, so a later audit with the same "
+                                "model and settings scores only new or changed files", path=True)
 
 
 @dataclass(frozen=True)
@@ -344,6 +347,7 @@ FLAGS: dict[str, tuple[str, str | None, str]] = {
     "runner": ("run", "runner", "set"), "beam_option": ("run", "beam_options", "append"),
     "no_sim": ("sim", "enabled", "clear"), "no_report": ("report", "enabled", "clear"),
     "mlflow": ("mlflow", "enabled", "mlflow"),
+    "cache": ("run", "cache", "set"), "no_cache": ("run", "cache", "unset"),
 }
 
 
@@ -360,6 +364,8 @@ def apply_overrides(config: Config, **flags) -> Config:
             doc[section][key] = [*doc[section][key], *value]
         elif how == "clear":
             doc[section][key] = False
+        elif how == "unset":
+            doc[section][key] = None
         elif how == "mlflow":  # --mlflow [URI]: on, and the URI when one is given
             doc[section][key] = True
             if value is not True:

@@ -472,6 +472,16 @@ def load_unlabelled(root: str | os.PathLike, image_size: int, *, skip_bad: bool 
                    sha256=hashes, phash=[d[1] for d in decoded if d is not None], links=links)
 
 
+def part_sizes(fractions: tuple[float, ...], n: int) -> np.ndarray:
+    """How many of ``n`` items each part gets: ``fractions * n`` rounded by largest
+    remainder (the leftover items go to the parts that lost most), shape (n_parts,)."""
+    exact = np.array(fractions, np.float64) * n
+    sizes = np.floor(exact).astype(int)
+    for k in np.argsort(-(exact - sizes), kind="stable")[: n - sizes.sum()]:
+        sizes[k] += 1
+    return sizes
+
+
 def stratified_split(
     labels: np.ndarray, fractions: tuple[float, ...], seed: int,
     keys: np.ndarray | None = None,
@@ -510,11 +520,7 @@ def stratified_split(
         if keys is not None:
             members = members[np.argsort(np.asarray(keys)[members], kind="stable")]
         members = members[rng.permutation(len(members))]
-        exact = np.array(fractions) * len(members)
-        sizes = np.floor(exact).astype(int)
-        # Largest remainder: hand the leftover items to the parts that lost most.
-        for k in np.argsort(-(exact - sizes), kind="stable")[: len(members) - sizes.sum()]:
-            sizes[k] += 1
+        sizes = part_sizes(fractions, len(members))
         start = 0
         for part, size in zip(parts, sizes):
             part.extend(members[start : start + size].tolist())

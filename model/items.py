@@ -116,12 +116,32 @@ def _check(location: str, max_pixels: int) -> str:
 
 
 def _check_all(jobs: list[tuple[str, str]], skip_bad: bool, workers: int, max_pixels: int,
-               extra: dict[str, str] | None = None, rows: bool = False
+               extra: dict[str, str] | None = None, rows: bool = False, hashes=None
                ) -> tuple[list[str | None], list[BadFile]]:
     """sha256 of each (name, location), None and a BadFile for a bad one.
 
-    ``rows``: names are manifest rows, and errors name the row (and its file)."""
+    ``rows``: names are manifest rows, and errors name the row (and its file).
+    ``hashes``: an :class:`audit.core.itemcache.ItemCache`: a local file unchanged since
+    it passed this check (same size, mtime and inode) is not read again."""
     extra = extra or {}
+    local = {loc: os.path.abspath(loc) for _, loc in jobs if loc and not is_uri(loc)
+             and not loc.startswith("file:")} if hashes is not None else {}
+    known = hashes.file_hashes(sorted(set(local.values())), max_pixels) if local else {}
+    fresh: dict[str, tuple] = {}
+
+    def hashed(location: str) -> str:
+        where = local.get(location)
+        if where is None:
+            return _check(location, max_pixels)
+        if where in known:
+            return known[where]
+        try:
+            st = os.stat(where)
+        except OSError:
+            return _check(location, max_pixels)  # names the problem
+        sha = _check(location, max_pixels)
+        fresh[where] = (st, sha)
+        return sha
 
     def one(job):
         name, location = job
@@ -129,7 +149,7 @@ def _check_all(jobs: list[tuple[str, str]], skip_bad: bool, workers: int, max_pi
             if name in extra:
                 raise DataError(f"{name}: {extra[name]}", _BAD_FILE_HINT)
             try:
-                return _check(location, max_pixels)
+                return hashed(location)
             except DataError as exc:
                 if not rows:
                     raise
@@ -146,17 +166,20 @@ def _check_all(jobs: list[tuple[str, str]], skip_bad: bool, workers: int, max_pi
         # after every other file of a large folder was read.
         for start in range(0, len(jobs), _CHECK_CHUNK):
             out += pool.map(one, jobs[start:start + _CHECK_CHUNK])
+    if fresh:
+        hashes.put_hashes(fresh, max_pixels)
     return ([None if isinstance(h, BadFile) else h for h in out],
             [h for h in out if isinstance(h, BadFile)])
 
 
 def scan_items(root: str | os.PathLike, *, classes: list[str] | None = None,
                skip_bad: bool = False, follow_symlinks: bool = False,
-               max_pixels: int = DEFAULT_MAX_PIXELS, workers: int = 4) -> Dataset:
+               max_pixels: int = DEFAULT_MAX_PIXELS, workers: int = 4,
+               hash_cache=None) -> Dataset:
     """List a class folder's items, check and hash every file; no pixels decoded.
 
     Same layout and bad-file rules as :func:`model.data.load_dataset`; the
-    Dataset returned has ``images=None``.
+    Dataset returned has ``images=None``. ``hash_cache``: see :func:`_check_all`.
     """
     root = Path(root)
     found, files, ignored = scan_folder(root)
@@ -176,7 +199,7 @@ def scan_items(root: str | os.PathLike, *, classes: list[str] | None = None,
         elif target:
             links.append(BadFile(rel, target))
     hashes, bad = _check_all([(rel, str(root / rel)) for rel, _ in files], skip_bad, workers,
-                             max_pixels, problems)
+                             max_pixels, problems, hashes=hash_cache)
     keep = [(f, h) for f, h in zip(files, hashes) if h is not None]
     for c in found:
         if not any(fc == c for (_, fc), _ in keep):
@@ -246,8 +269,9 @@ def _labels_in(table) -> list[str]:
 
 def read_manifest(manifest: str | os.PathLike, *, classes: list[str] | None = None,
                   skip_bad: bool = False, max_pixels: int = DEFAULT_MAX_PIXELS,
-                  workers: int = 4) -> Dataset:
-    """List, check and hash a manifest's items (see the module docstring).
+                  workers: int = 4, hash_cache=None) -> Dataset:
+    """List, check and hash a manifest's items (see the module docstring; ``hash_cache``:
+    :func:`_check_all`).
 
     Returns a Dataset with ``images=None``, ``paths`` = item ids, ``locations``,
     ``labels`` (-1 for unlabelled rows), ``meta`` (the other columns, as text or
@@ -286,7 +310,8 @@ def read_manifest(manifest: str | os.PathLike, *, classes: list[str] | None = No
         jobs.append((name, location))
         ids.append(_text(record.get("id")) or written or name)
         labels.append(index.get(label, -1))
-    hashes, bad = _check_all(jobs, skip_bad, workers, max_pixels, problems, rows=True)
+    hashes, bad = _check_all(jobs, skip_bad, workers, max_pixels, problems, rows=True,
+                             hashes=hash_cache)
     keep = [k for k, h in enumerate(hashes) if h is not None]
     if not keep:
         raise DataError(f"manifest {path}: none of its {len(jobs)} rows can be read",
@@ -345,7 +370,7 @@ def decode_batch(data: Dataset, index: np.ndarray, image_size: int, *, skip_bad:
 
 def scan_unlabelled(root: str | os.PathLike, *, skip_bad: bool = False,
                     follow_symlinks: bool = False, max_pixels: int = DEFAULT_MAX_PIXELS,
-                    workers: int = 4) -> Dataset:
+                    workers: int = 4, hash_cache=None) -> Dataset:
     """Every image under ``root`` (any depth), checked and hashed, for the OOD check.
 
     Labels are all -1 and ``classes`` is ``[]``; as :func:`model.data.load_unlabelled`
@@ -361,7 +386,7 @@ def scan_unlabelled(root: str | os.PathLike, *, skip_bad: bool = False,
         if problem:
             problems[rel] = problem
     hashes, bad = _check_all([(rel, str(root / rel)) for rel in rels], skip_bad, workers,
-                             max_pixels, problems)
+                             max_pixels, problems, hashes=hash_cache)
     paths = [r for r, h in zip(rels, hashes) if h is not None]
     if not paths:
         raise DataError(f"folder {root} holds no readable images", "replace the bad files")

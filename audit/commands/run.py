@@ -57,6 +57,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="where the evaluation stream runs (default: [run].runner, local)")
     p.add_argument("--beam-option", action="append", metavar="KEY=VALUE",
                    help="an Apache Beam pipeline option, e.g. direct_num_workers=2 (repeatable)")
+    p.add_argument("--cache", metavar="DIR", help="re-audit cache folder (default: [run].cache): "
+                   "a later audit with the same model and settings scores only new or changed "
+                   "files")
+    p.add_argument("--no-cache", action="store_true", help="neither read nor write the cache")
     p.add_argument("--sign", metavar="KEYFILE", help="sign an in-toto attestation of this "
                    "audit (model and results sha256, verdict) with this OpenSSH ed25519 key: "
                    "OUT/attestation.intoto.json, archived with the entry")
@@ -92,7 +96,8 @@ def resolve_config(args: argparse.Namespace):
         baseline=args.baseline, reference=args.reference, seed=args.seed,
         skip_bad=args.skip_bad, unsafe=args.unsafe, archive=args.archive,
         no_sim=args.no_sim, no_report=args.no_report, runner=args.runner,
-        beam_option=args.beam_option, mlflow=args.mlflow)
+        beam_option=args.beam_option, mlflow=args.mlflow, cache=args.cache,
+        no_cache=args.no_cache)
     if not (config.model.path or config.model.recipe) and (
             config.data.eval or config.data.manifest):
         # A data folder alone is audited with the shipped model (and says so).

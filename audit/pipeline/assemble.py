@@ -194,6 +194,9 @@ def finish(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict, *,
     timings["total_s"] = time.perf_counter() - t0
     timings["forward_items"] = n_forward
     timings["items_per_s"] = n_forward / timings["total_s"]
+    if prep.cache is not None:  # what was reused: the only part of results it changes
+        timings["cache"] = prep.cache.stats.record()
+        warnings += prep.cache.stats.notes
     return {
         "schema_version": SCHEMA_VERSION,
         "tool": {"name": "waste-audit", "version": __version__},

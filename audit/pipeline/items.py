@@ -145,8 +145,6 @@ def _choose_items(data, meta: dict, calibration_fraction: float, seed: int,
     divided by ``calibration_fraction``). Otherwise the labelled items are split, stratified;
     unlabelled items (manifest rows without a label) are all evaluation items.
     """
-    from model.data import stratified_split
-
     split = (meta.get("data") or {}).get("split") or {}
     if meta.get("data", {}).get("fingerprint") == data.fingerprint and split.get("paths"):
         where = {p: i for i, p in enumerate(data.paths)}
@@ -158,18 +156,54 @@ def _choose_items(data, meta: dict, calibration_fraction: float, seed: int,
         # One held-out part (a model trained on its validation split too, or one without
         # a test split): divided, as a folder the model never saw would be.
         part, name = (test, "test") if len(test) else (val, "validation")
-        cal, ev = stratified_split(data.labels[part], (calibration_fraction,
-                                                       1 - calibration_fraction), seed,
-                                   keys[part])
+        cal, ev = stable_split(data.labels[part], calibration_fraction, seed, keys[part])
         return part[ev], part[cal], (f"held-out {name} split of the model's training data, "
                                      "stratified into calibration and evaluation parts")
     labelled = np.flatnonzero(data.labels >= 0)
-    cal, ev = stratified_split(data.labels[labelled],
-                               (calibration_fraction, 1 - calibration_fraction), seed,
-                               keys[labelled])
+    cal, ev = stable_split(data.labels[labelled], calibration_fraction, seed, keys[labelled])
     ev = np.sort(np.concatenate([labelled[ev], np.flatnonzero(data.labels < 0)]))
     what = "manifest" if data.manifest else "whole data folder"
     return ev, labelled[cal], f"{what}, stratified into calibration and evaluation parts"
+
+
+#: Salt of the calibration split's item order (apart from the other seeded draws).
+_SPLIT_SALT = 0xCA11B
+
+
+def stable_split(labels: np.ndarray, fraction: float, seed: int, keys: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Calibration and evaluation indices, stratified by class as
+    :func:`model.data.stratified_split` (largest-remainder sizes per class), but each
+    class taken in the order of its items' seeded content keys rather than a permutation
+    drawn for its size. An item's part so depends only on where its key falls among its
+    class's keys: a log that grows by a few items moves about as few across the parts,
+    so a cached re-audit (``[run] cache``) re-scores only those.
+
+    Parameters
+    ----------
+    labels : ndarray of shape (n,), int
+    fraction : float
+        Calibration share, in [0, 1].
+    seed : int
+    keys : ndarray of shape (n,), uint64
+        :func:`audit.core.accumulators.content_keys` of the items.
+
+    Returns
+    -------
+    (calibration, evaluation) : sorted int64 indices into ``labels``.
+    """
+    from audit.core.accumulators import mix
+    from model.data import part_sizes
+
+    labels = np.asarray(labels)
+    order_key = mix(np.asarray(keys, np.uint64), seed, _SPLIT_SALT)
+    cal: list[int] = []
+    for c in np.unique(labels):
+        members = np.flatnonzero(labels == c)
+        members = members[np.lexsort((members, order_key[members]))]
+        cal += members[: part_sizes((fraction, 1 - fraction), len(members))[0]].tolist()
+    cal_idx = np.array(sorted(cal), np.int64)
+    return cal_idx, np.setdiff1d(np.arange(len(labels), dtype=np.int64), cal_idx)
 
 
 def check_sizes(n_eval: int, n_cal: int, leaked: bool, source: str,
@@ -205,14 +239,25 @@ def file_options(config: Config) -> dict:
             "max_pixels": int(d.max_image_pixels)}
 
 
-def load_source(config: Config, classes: list[str] | None, files: dict):
-    """The evaluation items: a class folder or a manifest, listed and checked, not decoded."""
+def open_cache(config: Config):
+    """The :class:`audit.core.itemcache.ItemCache` of ``[run] cache``, or None."""
+    if not config.run.cache:
+        return None
+    from audit.core.itemcache import ItemCache
+
+    return ItemCache(config.run.cache)
+
+
+def load_source(config: Config, classes: list[str] | None, files: dict, cache=None):
+    """The evaluation items: a class folder or a manifest, listed and checked, not decoded
+    (``cache``: an unchanged file's sha256 is read from it)."""
     from model.items import read_manifest, scan_items
 
     if config.data.manifest:
         return read_manifest(config.data.manifest, classes=classes,
-                             skip_bad=files["skip_bad"], max_pixels=files["max_pixels"])
-    return scan_items(config.data.eval, classes=classes, **files)
+                             skip_bad=files["skip_bad"], max_pixels=files["max_pixels"],
+                             hash_cache=cache)
+    return scan_items(config.data.eval, classes=classes, hash_cache=cache, **files)
 
 
 @dataclass
@@ -223,6 +268,7 @@ class Listed:
     data: object  # model.data.Dataset without pixels
     cal_folder: object | None
     ood: object | None
+    cache: object | None = None  # audit.core.itemcache.ItemCache of [run] cache
 
 
 def list_items(config: Config, *, quiet: bool = False) -> Listed:
@@ -234,15 +280,17 @@ def list_items(config: Config, *, quiet: bool = False) -> Listed:
 
     classes = peek_classes(config.model.path) or source_classes(config)
     files = file_options(config)
+    cache = open_cache(config)
     say("listing and checking the input files", quiet)
-    data = load_source(config, classes, files)
+    data = load_source(config, classes, files, cache)
     if len(data.labels) and not np.any(data.labels >= 0):
         require_comparison(config, data.manifest or data.root)
     cal_dir = config.data.calibration
-    cal_folder = scan_items(cal_dir, classes=classes, **files) \
+    cal_folder = scan_items(cal_dir, classes=classes, hash_cache=cache, **files) \
         if cal_dir and cal_dir != "split" else None
-    ood = scan_unlabelled(config.data.ood, **files) if config.data.ood else None
-    return Listed(classes, data, cal_folder, ood)
+    ood = scan_unlabelled(config.data.ood, hash_cache=cache, **files) \
+        if config.data.ood else None
+    return Listed(classes, data, cal_folder, ood, cache)
 
 
 def source_classes(config: Config) -> list[str]:

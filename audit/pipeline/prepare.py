@@ -25,6 +25,7 @@ from audit.pipeline.items import (
     choose_items,
     file_options,
     load_source,
+    open_cache,
     require_comparison,
     source_classes,
 )
@@ -80,6 +81,7 @@ class Prepared:
     reference: object | None = None  # audit.reference.ReferenceSample of [drift] reference
     label_free: bool = False  # no evaluation item has a label
     unreadable: set = field(default_factory=set)  # listed, then failed to decode
+    cache: object | None = None  # audit.core.itemcache.ItemCache of [run] cache
 
 
 def _engine_for(clf, config: Config, check_images: np.ndarray):
@@ -90,13 +92,16 @@ def _engine_for(clf, config: Config, check_images: np.ndarray):
                          float(config.run.engine_tolerance))
 
 
-def _score_calibration(cal_set, plan, engine, source: str, advance):
+def _score_calibration(cal_set, plan, engine, clf, advance, cache=None):
     """The calibration split's scored batches (pixels dropped), and the pixels and raw
     outputs of its first :data:`ENGINE_CHECK_ITEMS` items: what an engine is checked
     against Keras on."""
+    from audit.pipeline.cached import StreamCache
+
     parts, pixels, outputs, kept = [], [], [], 0
-    for s in stream(cal_set, np.arange(len(cal_set.paths)), plan, engine, source=source,
-                    corrupt=False, advance=advance):
+    cached = StreamCache.for_stream(cache, clf, plan, engine, corrupt=False, properties=False)
+    for s in stream(cal_set, np.arange(len(cal_set.paths)), plan, engine, source=clf.path,
+                    corrupt=False, advance=advance, cache=cached):
         take = min(len(s.ids), ENGINE_CHECK_ITEMS - kept)
         if take > 0:
             pixels.append(s.pixels[:take])
@@ -111,7 +116,7 @@ def _score_calibration(cal_set, plan, engine, source: str, advance):
 
 
 def _calibration_engine(clf, config: Config, cal_set, plan, advance, warnings: list,
-                        check_set=None):
+                        check_set=None, cache=None):
     """Score the calibration split on the engine the audit will use; the engine, its
     scored parts and the check pixels.
 
@@ -123,7 +128,8 @@ def _calibration_engine(clf, config: Config, cal_set, plan, advance, warnings: l
     items), whose scores are then dropped: ([], ...) is returned for the parts."""
     if not len(cal_set.paths) and check_set is not None:
         engine, _, pixels, engine_s = _calibration_engine(clf, config, check_set, plan,
-                                                          lambda n: None, warnings)
+                                                          lambda n: None, warnings,
+                                                          cache=cache)
         return engine, [], pixels, engine_s
     from audit.core.errors import ConfigError, DataError
     from model.engines import confirm_engine, engine_candidates, lite_failed
@@ -135,7 +141,8 @@ def _calibration_engine(clf, config: Config, cal_set, plan, advance, warnings: l
     if lite is not None:
         plan.engine = "litert"
         try:
-            parts, pixels, outputs = _score_calibration(cal_set, plan, lite, clf.path, advance)
+            parts, pixels, outputs = _score_calibration(cal_set, plan, lite, clf, advance,
+                                                        cache)
         except (ConfigError, DataError):
             raise  # the data's fault, not the engine's
         except Exception as exc:  # the interpreter (and NaN outputs) raise many types
@@ -152,7 +159,7 @@ def _calibration_engine(clf, config: Config, cal_set, plan, advance, warnings: l
         say(f"warning: {warnings[-1]}")  # shown even with --quiet: the audit runs slower
     plan.engine = engine.name
     if parts is None:
-        parts, pixels, _ = _score_calibration(cal_set, plan, engine, clf.path, advance)
+        parts, pixels, _ = _score_calibration(cal_set, plan, engine, clf, advance, cache)
     return engine, parts, pixels, engine_s
 
 
@@ -184,7 +191,8 @@ def prepare(config: Config, out_dir: Path, *, quiet: bool = False, advance=None,
     timings: dict[str, float] = {}
     clf = _load_model(config, out_dir, quiet)
     warnings: list[str] = list(clf.assumptions)
-    chosen = _choose(config, clf, listed, warnings)
+    cache = listed.cache if listed is not None else open_cache(config)
+    chosen = _choose(config, clf, listed, warnings, cache)
     reference = load_reference(config.drift.reference, {"skip_bad": True},
                                clf.classes) if config.drift.reference else None
     timings["load_s"] = time.perf_counter() - t0
@@ -196,7 +204,7 @@ def prepare(config: Config, out_dir: Path, *, quiet: bool = False, advance=None,
              quiet or advance is not None) as own:
         engine, parts, check_images, engine_s = _calibration_engine(
             clf, config, cal_set, plan, advance or own, warnings,
-            check_set=data.subset(chosen["eval_idx"][:ENGINE_CHECK_ITEMS]))
+            check_set=data.subset(chosen["eval_idx"][:ENGINE_CHECK_ITEMS]), cache=cache)
     t_dep = time.perf_counter()
     deployed = _load_deployed(config, clf, check_images) if config.model.deployed else None
     timings["engine_s"] = engine_s + time.perf_counter() - t_dep
@@ -211,7 +219,7 @@ def prepare(config: Config, out_dir: Path, *, quiet: bool = False, advance=None,
     cal_features = np.concatenate([p.features for p in parts]) \
         if all(p.features is not None for p in parts) else None
     t_ref = time.perf_counter()
-    sample = reference_sample(config, clf.classes, plan, engine, reference)
+    sample = reference_sample(config, clf, plan, engine, reference, cache)
     timings["reference_s"] = time.perf_counter() - t_ref
     fit = _fit_review(config, plan, cal_set, cal_logits, cal_features, sample, warnings,
                       engine.record)
@@ -228,7 +236,7 @@ def prepare(config: Config, out_dir: Path, *, quiet: bool = False, advance=None,
                     fit_scores=fit.fit_scores,
                     fitted_on=(fit.rule or {}).get("fitted_on", ""),
                     reference=sample, label_free=chosen["label_free"],
-                    unreadable={b.path for b in cal_bad})
+                    unreadable={b.path for b in cal_bad}, cache=cache)
 
 
 def _load_model(config: Config, out_dir: Path, quiet: bool):
@@ -250,7 +258,7 @@ def _load_model(config: Config, out_dir: Path, quiet: bool):
                                preprocessing=config.model.preprocessing)
 
 
-def _choose(config: Config, clf, listed: Listed | None, warnings: list[str]) -> dict:
+def _choose(config: Config, clf, listed: Listed | None, warnings: list[str], cache) -> dict:
     """The audited items: the source listed (or ``listed`` reused), the evaluation and
     calibration items chosen, leaked ones excluded, and the sizes checked."""
     from model.items import scan_items, scan_unlabelled
@@ -258,7 +266,8 @@ def _choose(config: Config, clf, listed: Listed | None, warnings: list[str]) -> 
     files = file_options(config)
     if listed is not None and listed.classes != clf.classes:
         listed = None  # a model trained by --recipe, or a sidecar that changed meanwhile
-    data = listed.data if listed is not None else load_source(config, clf.classes, files)
+    data = listed.data if listed is not None else load_source(config, clf.classes, files,
+                                                              cache)
     warnings += bad_file_warnings(data.bad)
     check_groups(config, data)
     eval_idx, cal_idx, source = choose_items(
@@ -267,7 +276,7 @@ def _choose(config: Config, clf, listed: Listed | None, warnings: list[str]) -> 
     cal_folder = None
     if cal_dir and cal_dir != "split":
         cal_folder = listed.cal_folder if listed is not None else \
-            scan_items(cal_dir, classes=clf.classes, **files)
+            scan_items(cal_dir, classes=clf.classes, hash_cache=cache, **files)
         if source.startswith("held-out"):
             eval_idx = np.sort(np.concatenate([eval_idx, cal_idx]))
             source = "held-out items of the model's training data; calibration folder given"
@@ -292,7 +301,8 @@ def _choose(config: Config, clf, listed: Listed | None, warnings: list[str]) -> 
                 bool((leakage.get("counts") or {}).get("excluded")), source, label_free)
     ood = None
     if config.data.ood:
-        ood = listed.ood if listed is not None else scan_unlabelled(config.data.ood, **files)
+        ood = listed.ood if listed is not None else scan_unlabelled(config.data.ood,
+                                                                    hash_cache=cache, **files)
     return {"data": data, "eval_idx": eval_idx, "cal_set": cal_set, "cal_folder": cal_folder,
             "source": source, "leakage": leakage, "label_free": label_free, "ood": ood,
             "label_conflicts": conflicts}
@@ -432,14 +442,16 @@ def fit_feature_ood(config: Config, features: np.ndarray | None, labels: np.ndar
     return FeatureFit(params, rule, record, warnings, fit_scores)
 
 
-def reference_sample(config: Config, classes: list[str], plan, engine, ref):
+def reference_sample(config: Config, clf, plan, engine, ref, cache=None):
     """The :class:`audit.reference.ReferenceSample` of ``[drift] reference`` (None
     without one): read from its item table, or scored now (clean passes, at most
     ``max_items`` seeded items) when it is a folder."""
     from audit import reference
+    from audit.pipeline.cached import StreamCache
 
     if ref is None:
         return None
+    classes = clf.classes
     path = str(config.drift.reference)
     if ref[0] == "audit":
         return reference.from_audit(path, ref[3], classes,
@@ -447,6 +459,8 @@ def reference_sample(config: Config, classes: list[str], plan, engine, ref):
     data = ref[1]
     positions = reference.sample_positions(len(data.paths), int(config.drift.max_items),
                                            int(config.seed))
+    cached = StreamCache.for_stream(cache, clf, plan, engine, corrupt=False, properties=True)
     return reference.from_folder(path, data, classes, stream(
-        data, positions, plan, engine, source="reference", corrupt=False, properties=True))
+        data, positions, plan, engine, source="reference", corrupt=False, properties=True,
+        cache=cached))
 

@@ -136,6 +136,11 @@ def _corruption_jobs(plan: Plan) -> list[tuple[str, int]]:
     return [(name, sev) for name in plan.corruptions for sev in plan.severities]
 
 
+def n_passes(plan: Plan, corrupt: bool) -> int:
+    """Forward passes per item of a stream (the progress bar's unit)."""
+    return 1 + len(_corruption_jobs(plan)) * corrupt
+
+
 def _score_share(share: slice, forward: Callable, pixels: np.ndarray, keys: np.ndarray,
                  plan: Plan, jobs: list, step: int | None
                  ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
@@ -245,7 +250,7 @@ def score_batch(data, positions: np.ndarray, plan: Plan, engine, *, source: str,
     keys = content_keys(sha256, ids)
     raw, features, corrupted = predict_batch(engine, pixels, keys, plan, corrupt=corrupt)
     logits, proba = as_logits(raw, engine.has_logits, source)
-    advance(len(pixels) * (1 + len(_corruption_jobs(plan)) * corrupt))
+    advance(len(pixels) * n_passes(plan, corrupt))
     scored = Scored(
         positions=positions, ids=ids, keys=keys, paths=ids, sha256=sha256,
         labels=data.labels[positions], meta={c: [v[i] for i in positions]

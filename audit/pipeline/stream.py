@@ -46,31 +46,48 @@ class StreamSide:
 
 
 def stream(data, positions: np.ndarray, plan, engine, *, source: str, corrupt: bool,
-           deployed=None, advance=None, properties: bool | None = None):
+           deployed=None, advance=None, properties: bool | None = None, cache=None):
     """Scored batches of ``data`` at ``positions``, in order (a generator).
 
     The stages of one batch: decode (4 threads) -> clean and corrupted forward
     passes, on the engine's shares of the batch (one per core for LiteRT). The
-    next batch is decoded ahead, during this one's forward passes.
+    next batch is decoded ahead, during this one's forward passes. ``cache``: a
+    :class:`~audit.pipeline.cached.StreamCache`; its items are neither decoded nor
+    passed forward, and the fresh ones are kept in it.
     """
     from concurrent.futures import ThreadPoolExecutor
 
-    from audit.pipeline.stages import chunks, decode_stage, score_batch
+    from audit.pipeline.cached import merge
+    from audit.pipeline.stages import chunks, decode_stage, n_passes, score_batch
 
     advance = advance or (lambda n: None)
+    properties = corrupt if properties is None else properties
     batches = list(chunks(np.asarray(positions, np.int64), plan.batch_size))
     with ThreadPoolExecutor(max_workers=4) as decode_pool, \
             ThreadPoolExecutor(max_workers=1) as ahead:
         def decode(pos):
-            return decode_stage(data, pos, plan, pool=decode_pool,
-                                properties=corrupt if properties is None else properties)
+            hits = cache.lookup(data, pos) if cache is not None else {}
+            todo = np.array([p for p in pos.tolist() if p not in hits], np.int64) \
+                if hits else pos
+            decoded = decode_stage(data, todo, plan, pool=decode_pool,
+                                   properties=properties) if len(todo) else None
+            return hits, todo, decoded
 
         pending = ahead.submit(decode, batches[0]) if batches else None
         for b, pos in enumerate(batches):
-            decoded = pending.result()
+            hits, todo, decoded = pending.result()
             pending = ahead.submit(decode, batches[b + 1]) if b + 1 < len(batches) else None
-            yield score_batch(data, pos, plan, engine, source=source, corrupt=corrupt,
-                              deployed=deployed, advance=advance, decoded=decoded)
+            fresh = score_batch(data, todo, plan, engine, source=source, corrupt=corrupt,
+                                deployed=deployed, advance=advance, decoded=decoded) \
+                if decoded is not None else None
+            if cache is None:
+                yield fresh
+                continue
+            if fresh is not None:
+                cache.keep(data, fresh, plan, corrupt=corrupt, properties=properties)
+            advance(len(hits) * n_passes(plan, corrupt))
+            yield merge(data, pos, plan, hits, fresh, corrupt=corrupt, properties=properties,
+                        deployed=cache.deployed)
 
 
 def accumulate(prep: Prepared, positions: np.ndarray, *, sink=None, advance=None,
@@ -80,12 +97,16 @@ def accumulate(prep: Prepared, positions: np.ndarray, *, sink=None, advance=None
 
     ``sink`` receives each batch's item-table rows.
     """
+    from audit.pipeline.cached import StreamCache
+
     deployed = None
     if prep.deployed is not None:
         deployed = deployed_forward(*prep.deployed)
+    cache = StreamCache.for_stream(prep.cache, prep.clf, prep.plan, prep.engine, corrupt=True,
+                                   properties=True, deployed=prep.deployed)
     return accumulate_stream(prep.data, positions, prep.plan, prep.engine,
                              source=prep.clf.path, deployed=deployed, sink=sink,
-                             advance=advance, first_row=first_row)
+                             advance=advance, first_row=first_row, cache=cache)
 
 
 def deployed_forward(dep, engine):
@@ -99,15 +120,17 @@ def deployed_forward(dep, engine):
 
 
 def accumulate_stream(data, positions: np.ndarray, plan, engine, *, source: str,
-                      deployed=None, sink=None, advance=None, first_row: int = 0):
-    """:func:`accumulate` for any Dataset and engine (a Beam worker calls this too)."""
+                      deployed=None, sink=None, advance=None, first_row: int = 0,
+                      cache=None):
+    """:func:`accumulate` for any Dataset and engine (a Beam worker calls this too, with
+    no ``cache``)."""
     from audit.pipeline.stages import AuditAccumulator, records
 
     acc, side = AuditAccumulator(plan), StreamSide(first_row=first_row)
     meta_columns = sorted(data.meta)
     row = first_row
     for s in stream(data, positions, plan, engine, source=source, corrupt=True,
-                    deployed=deployed, advance=advance):
+                    deployed=deployed, advance=advance, cache=cache):
         acc.add(s)
         side.bad += s.bad
         side.positions += s.positions.tolist()
@@ -144,11 +167,14 @@ def calibration_rows(prep: Prepared, first_row: int) -> dict:
 
 
 def stream_ood(prep: Prepared, acc, writer, row: int, advance) -> int:
+    from audit.pipeline.cached import StreamCache
     from audit.pipeline.stages import records
 
     ood = prep.ood_data
+    cache = StreamCache.for_stream(prep.cache, prep.clf, prep.plan, prep.engine, corrupt=False,
+                                   properties=False)
     for s in stream(ood, np.arange(len(ood.paths)), prep.plan, prep.engine, source="ood",
-                    corrupt=False, advance=advance):
+                    corrupt=False, advance=advance, cache=cache):
         acc.add_ood(s)
         writer.write(records(s, prep.plan, "ood", row, sorted(prep.data.meta)))
         row += len(s.ids)

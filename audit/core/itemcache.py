@@ -1,0 +1,260 @@
+"""The re-audit cache (``[run] cache``): what the stream computed for each item, and
+each file's sha256, kept for the next audit so that it costs only what changed.
+
+Two tables in one SQLite file (``items.sqlite3`` in the cache folder):
+
+- ``items``: key -> one item's stream outputs (raw model outputs, penultimate
+  features, predicted class under every corruption and severity, image properties,
+  perceptual hash, the deployed model's probabilities). The key is the sha256 of the
+  item's file sha256 and the *plan key*: everything that changes an item's outputs
+  (the model's and the deployed artifact's sha256, the forward engine, input size,
+  corruptions, severities, seed, pixel limit, this tool's version). The accumulators
+  and the item table are computed from these outputs exactly as from a fresh forward
+  pass, so a cached audit is the same audit. Labels, metadata and the splits are never
+  cached: they come from the listing, every time.
+- ``hashes``: (path, size, mtime, inode, pixel limit) -> sha256 of a file that passed
+  the header check, so an unchanged file is not read again.
+
+Every entry carries the sha256 of its payload; one that does not match is counted as
+damaged and recomputed, never used. A file SQLite cannot read is moved aside (the
+next audit rebuilds it). SQLite serialises concurrent audits on one cache (WAL);
+keep the folder on a local disk, not a network share.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sqlite3
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from audit.core.files import OutputError
+
+#: Bumped whenever what an entry holds, or how an item's outputs are computed, changes.
+CACHE_FORMAT = 1
+DB_FILE = "items.sqlite3"
+
+_SCHEMA = """
+create table if not exists items (key text primary key, payload blob not null,
+                                  digest text not null);
+create table if not exists hashes (path text primary key, size integer, mtime_ns integer,
+                                   ino integer, max_pixels integer, sha256 text,
+                                   digest text not null);
+"""
+
+
+def plan_key(**parts) -> str:
+    """The sha256 of what changes an item's outputs (canonical JSON of ``parts``)."""
+    text = json.dumps({"format": CACHE_FORMAT, **parts}, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+@dataclass
+class Entry:
+    """One item's stream outputs (what :class:`audit.pipeline.stages.Scored` holds for it
+    apart from pixels, labels and metadata)."""
+
+    raw: np.ndarray  # (k,) float32: the forward's raw output
+    phash: int  # 64-bit perceptual hash of the file
+    features: np.ndarray | None = None  # (d,) float32
+    corrupted: np.ndarray | None = None  # (J,) int64: class under each (corruption, severity)
+    properties: np.ndarray | None = None  # (P,) float64
+    deployed: np.ndarray | None = None  # (k,) float64
+
+    _PARTS = (("raw", np.float32), ("features", np.float32), ("corrupted", np.int16),
+              ("properties", np.float64), ("deployed", np.float64))
+
+    def encode(self) -> bytes:
+        arrays = [None if getattr(self, n) is None else np.ascontiguousarray(
+            getattr(self, n), dtype) for n, dtype in self._PARTS]
+        head = np.array([-1 if a is None else a.size for a in arrays], "<i4")
+        return (head.tobytes() + np.array([self.phash], "<u8").tobytes()
+                + b"".join(a.astype(a.dtype.newbyteorder("<")).tobytes()
+                           for a in arrays if a is not None))
+
+    @classmethod
+    def decode(cls, blob: bytes) -> Entry:
+        n = len(cls._PARTS)
+        head = np.frombuffer(blob, "<i4", n)
+        at = 4 * n
+        phash = int(np.frombuffer(blob, "<u8", 1, at)[0])
+        at += 8
+        values = {}
+        for (name, dtype), size in zip(cls._PARTS, head.tolist()):
+            if size < 0:
+                values[name] = None
+                continue
+            dt = np.dtype(dtype).newbyteorder("<")
+            values[name] = np.frombuffer(blob, dt, size, at).astype(dtype)
+            at += size * dt.itemsize
+        if at != len(blob):
+            raise ValueError("entry length does not match its header")
+        if values["corrupted"] is not None:
+            values["corrupted"] = values["corrupted"].astype(np.int64)
+        return cls(phash=phash, **values)
+
+
+def _digest(*parts) -> str:
+    h = hashlib.sha256()
+    for p in parts:
+        h.update(p if isinstance(p, bytes) else str(p).encode())
+        h.update(b"\0")
+    return h.hexdigest()
+
+
+@dataclass
+class CacheStats:
+    """What one audit read from and wrote to the cache (timings.cache in results.json)."""
+
+    hits: int = 0
+    misses: int = 0
+    damaged: int = 0
+    written: int = 0
+    hash_hits: int = 0
+    hash_misses: int = 0
+    notes: list[str] = field(default_factory=list)
+
+    def record(self) -> dict:
+        return {"hits": self.hits, "misses": self.misses, "damaged": self.damaged,
+                "written": self.written, "hash_hits": self.hash_hits,
+                "hash_misses": self.hash_misses}
+
+
+class ItemCache:
+    """The cache folder's database (see the module docstring). Thread-safe: one
+    connection per call, each short; SQLite's own locking orders concurrent audits."""
+
+    def __init__(self, folder: str | Path):
+        self.folder = Path(folder)
+        self.path = self.folder / DB_FILE
+        self.stats = CacheStats()
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise OutputError(f"[run] cache {self.folder}: cannot be created "
+                              f"({exc.strerror or exc})",
+                              "give [run] cache a writable folder, or pass --no-cache") from None
+        if self.folder.is_file():
+            raise OutputError(f"[run] cache {self.folder} is a file, not a folder",
+                              "give [run] cache a folder (created when missing)")
+        try:
+            with self._connect() as db:
+                db.executescript(_SCHEMA)
+                db.execute("select count(*) from items").fetchone()
+        except sqlite3.DatabaseError as exc:
+            self._set_aside(exc)
+
+    def _connect(self) -> sqlite3.Connection:
+        db = sqlite3.connect(self.path, timeout=60, isolation_level=None)
+        db.execute("pragma journal_mode=wal")
+        db.execute("pragma synchronous=normal")
+        return db
+
+    def _set_aside(self, exc: Exception) -> None:
+        """A file SQLite cannot read: moved aside (kept for a look), a new one started."""
+        aside = self.path.with_name(f"{DB_FILE}.damaged-{time.strftime('%Y%m%dT%H%M%S')}")
+        for suffix in ("", "-wal", "-shm"):
+            src = Path(str(self.path) + suffix)
+            if src.exists():
+                os.replace(src, Path(str(aside) + suffix))
+        self.stats.notes.append(f"cache {self.path} could not be read ({exc}); moved to "
+                                f"{aside.name} and rebuilt")
+        with self._connect() as db:
+            db.executescript(_SCHEMA)
+
+    # -- per-item outputs -------------------------------------------------------------
+
+    @staticmethod
+    def item_key(plan: str, sha256: str) -> str:
+        return _digest(plan, sha256)
+
+    def get(self, keys: list[str], count: bool = True) -> dict[str, Entry]:
+        """The verified entries of ``keys`` (a damaged one is left out and counted).
+        ``count``: a first look (hits and misses counted), not a second one for the
+        misses of the first."""
+        found: dict[str, Entry] = {}
+        if not keys:
+            return found
+        rows = []
+        with self._connect() as db:
+            for start in range(0, len(keys), 500):
+                part = keys[start:start + 500]
+                rows += db.execute(f"select key, payload, digest from items where key in "
+                                   f"({','.join('?' * len(part))})", part).fetchall()
+        for key, payload, digest in rows:
+            try:
+                if _digest(key, payload) != digest:
+                    raise ValueError("digest mismatch")
+                found[key] = Entry.decode(payload)
+            except (ValueError, TypeError):
+                self.stats.damaged += 1
+        if count:
+            self.stats.misses += len(keys) - len(found)
+        else:  # found on a second look: a miss of the first turned hit
+            self.stats.misses -= len(found)
+        self.stats.hits += len(found)
+        return found
+
+    def put(self, entries: dict[str, Entry]) -> None:
+        if not entries:
+            return
+        rows = []
+        for key, entry in entries.items():
+            payload = entry.encode()
+            rows.append((key, payload, _digest(key, payload)))
+        with self._connect() as db:
+            db.executemany("insert or replace into items values (?, ?, ?)", rows)
+        self.stats.written += len(rows)
+
+    # -- file hashes ------------------------------------------------------------------
+
+    def file_hashes(self, locations: list[str], max_pixels: int) -> dict[str, str]:
+        """location -> sha256 for the files unchanged since they were hashed (same size,
+        modification time and inode) under the same pixel limit."""
+        stats = {}
+        for loc in locations:
+            try:
+                stats[loc] = os.stat(loc)
+            except OSError:
+                continue
+        out: dict[str, str] = {}
+        with self._connect() as db:
+            keys = list(stats)
+            for start in range(0, len(keys), 500):
+                part = keys[start:start + 500]
+                for path, size, mtime, ino, mp, sha, digest in db.execute(
+                        f"select * from hashes where path in ({','.join('?' * len(part))})",
+                        part):
+                    st = stats[path]
+                    if (_digest(path, size, mtime, ino, mp, sha) == digest
+                            and (size, mtime, ino, mp) == (st.st_size, st.st_mtime_ns,
+                                                           st.st_ino, max_pixels)):
+                        out[path] = sha
+        self.stats.hash_hits += len(out)
+        self.stats.hash_misses += len(locations) - len(out)
+        return out
+
+    def put_hashes(self, hashed: dict[str, tuple[os.stat_result, str]],
+                   max_pixels: int) -> None:
+        """Remember ``location -> (its stat before it was read, sha256)``; a file that
+        changed while it was read is not remembered."""
+        rows = []
+        for path, (st, sha) in hashed.items():
+            try:
+                now = os.stat(path)
+            except OSError:
+                continue
+            if (now.st_size, now.st_mtime_ns, now.st_ino) != (st.st_size, st.st_mtime_ns,
+                                                              st.st_ino):
+                continue
+            key = (path, st.st_size, st.st_mtime_ns, st.st_ino, max_pixels, sha)
+            rows.append((*key, _digest(*key)))
+        if rows:
+            with self._connect() as db:
+                db.executemany("insert or replace into hashes values (?, ?, ?, ?, ?, ?, ?)",
+                               rows)

@@ -1,0 +1,178 @@
+"""The re-audit cache as the stream uses it: which items of a batch are already known,
+the batch rebuilt from cached outputs and fresh ones in listing order, and the fresh
+ones kept (see :mod:`audit.core.itemcache`).
+
+A cached item costs no decode and no forward pass; what is built from its outputs
+(accumulators, item-table rows) is computed as for a fresh one. Its pixels are decoded
+only when something needs them (a worst-error thumbnail, the corruption grid's first
+item, the engine check's items): :class:`LazyPixels`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+
+import numpy as np
+
+from audit.core.itemcache import Entry, ItemCache, plan_key
+
+
+def _versions() -> dict:
+    from audit.core.provenance import library_versions
+
+    return library_versions()
+
+
+@dataclass
+class StreamCache:
+    """One stream's view of the cache: its plan key (what changes an item's outputs)."""
+
+    store: ItemCache
+    key: str
+    #: Keys whose entries hold more than this stream needs (the evaluation stream's, for a
+    #: clean stream): an item that moved from evaluation to calibration is not re-scored.
+    fallback: tuple[str, ...] = ()
+    deployed: bool = False  # the stream scores the deployed artifact too
+
+    @classmethod
+    def for_stream(cls, store: ItemCache | None, clf, plan, engine, *, corrupt: bool,
+                   properties: bool, deployed: tuple | None = None) -> StreamCache | None:
+        """The cache of a stream of ``clf`` on ``engine`` under ``plan`` (None without a
+        store). ``deployed``: (classifier, engine) of the deployed artifact scored beside."""
+        if store is None:
+            return None
+        side = hashlib.sha256(json.dumps(clf.meta, sort_keys=True, default=str).encode())
+        versions = _versions()
+
+        def key(corrupt: bool, properties: bool, deployed) -> str:
+            return plan_key(
+                model=clf.sha256, sidecar=side.hexdigest(), preprocessing=clf.preprocessing,
+                engine=engine.name, has_logits=engine.has_logits, features=engine.feature_dim,
+                micro_batch=engine.micro_batch, image_size=plan.image_size,
+                corruptions=list(plan.corruptions) if corrupt else [],
+                severities=list(plan.severities) if corrupt else [], seed=plan.seed,
+                properties=properties, max_pixels=plan.max_pixels, classes=list(plan.classes),
+                deployed=None if deployed is None else [deployed[0].sha256, deployed[1].name],
+                versions=versions)
+
+        fuller = key(True, True, None)
+        own = key(corrupt, properties, deployed)
+        return cls(store, own, () if own == fuller or deployed else (fuller,),
+                   deployed is not None)
+
+    def lookup(self, data, positions: np.ndarray) -> dict[int, Entry]:
+        """position -> cached entry, for the items of ``positions`` with a file hash."""
+        sha = data.sha256 or []
+        out: dict[int, Entry] = {}
+        todo = [int(p) for p in positions if int(p) < len(sha) and sha[p]]
+        for n, plan in enumerate((self.key, *self.fallback)):
+            keys = {p: ItemCache.item_key(plan, sha[p]) for p in todo}
+            found = self.store.get(list(keys.values()), count=n == 0)
+            out.update({p: found[k] for p, k in keys.items() if k in found})
+            todo = [p for p in todo if p not in out]
+            if not todo:
+                break
+        return out
+
+    def keep(self, data, s, plan, *, corrupt: bool, properties: bool) -> None:
+        """Store the fresh batch ``s`` (a :class:`~audit.pipeline.stages.Scored`)."""
+        from audit.checks.slices import PROPERTIES
+
+        entries = {}
+        for r, p in enumerate(s.positions.tolist()):
+            sha = data.sha256[p] if data.sha256 else ""
+            if not sha:
+                continue
+            entries[ItemCache.item_key(self.key, sha)] = Entry(
+                raw=s.logits[r], phash=int(s.phash[r]),
+                features=None if s.features is None else s.features[r],
+                corrupted=np.array([s.corrupted[n][j][r] for n in plan.corruptions
+                                    for j in range(len(plan.severities))], np.int64)
+                if corrupt else None,
+                properties=np.array([s.properties[q][r] for q in PROPERTIES])
+                if properties else None,
+                deployed=None if s.deployed is None else s.deployed[r])
+        self.store.put(entries)
+
+
+class LazyPixels:
+    """A batch's pixels where some items were not decoded (cached): ``len``, an item
+    (decoded on first use) or a slice (stacked)."""
+
+    def __init__(self, data, plan, positions: np.ndarray, known: dict[int, np.ndarray]):
+        self.data, self.plan, self.positions, self.known = data, plan, positions, known
+
+    def __len__(self) -> int:
+        return len(self.positions)
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            rows = [self[j] for j in range(*i.indices(len(self)))]
+            size = self.plan.image_size
+            return np.stack(rows) if rows else np.zeros((0, size, size, 3), np.uint8)
+        p = int(self.positions[i])
+        if p not in self.known:
+            from model.items import decode_batch
+
+            pixels = decode_batch(self.data, np.array([p]), self.plan.image_size,
+                                  skip_bad=False, max_pixels=self.plan.max_pixels)[0]
+            self.known[p] = pixels[0]
+        return self.known[p]
+
+
+def merge(data, positions: np.ndarray, plan, hits: dict[int, Entry], fresh, *,
+          corrupt: bool, properties: bool, deployed: bool):
+    """One :class:`~audit.pipeline.stages.Scored` of the batch at ``positions``: cached
+    items from ``hits``, the others from ``fresh`` (their Scored, or None), in listing
+    order; bad files (only ever fresh ones) left out as the stream leaves them out."""
+    from audit.checks.confidence import softmax
+    from audit.checks.slices import PROPERTIES
+    from audit.core.accumulators import content_keys
+    from audit.pipeline.stages import Scored
+
+    row = {} if fresh is None else {p: r for r, p in enumerate(fresh.positions.tolist())}
+    order = np.array([p for p in positions.tolist() if p in hits or p in row], np.int64)
+
+    def column(cached, fresh_rows, dtype):
+        if not len(order):
+            return None
+        return np.stack([np.asarray(cached(hits[p]) if p in hits else fresh_rows[row[p]],
+                                    dtype) for p in order.tolist()])
+
+    logits = column(lambda e: e.raw, None if fresh is None else fresh.logits, np.float32)
+    n_classes = len(plan.classes)
+    if logits is None:
+        logits = np.zeros((0, n_classes), np.float32)
+    ids = [data.paths[i] for i in order]
+    sha256 = [data.sha256[i] for i in order] if data.sha256 else [""] * len(ids)
+    has_features = all(hits[p].features is not None for p in hits) and (
+        fresh is None or fresh.features is not None)
+    features = column(lambda e: e.features, None if fresh is None else fresh.features,
+                      np.float32) if has_features and len(order) else None
+    phash = np.array([hits[p].phash if p in hits else int(fresh.phash[row[p]])
+                      for p in order.tolist()], np.uint64)
+    corrupted = {}
+    if corrupt:
+        n_sev = len(plan.severities)
+        for a, name in enumerate(plan.corruptions):
+            corrupted[name] = np.array(
+                [[hits[p].corrupted[a * n_sev + j] if p in hits
+                  else fresh.corrupted[name][j][row[p]] for p in order.tolist()]
+                 for j in range(n_sev)], np.int64).reshape(n_sev, len(order))
+    props = {}
+    if properties:
+        for q, name in enumerate(PROPERTIES):
+            props[name] = np.array([hits[p].properties[q] if p in hits
+                                    else fresh.properties[name][row[p]]
+                                    for p in order.tolist()], np.float64)
+    deployed = column(lambda e: e.deployed, None if fresh is None else fresh.deployed,
+                      np.float64) if deployed else None
+    known = {} if fresh is None else {p: fresh.pixels[row[p]] for p in row}
+    return Scored(
+        positions=order, ids=ids, keys=content_keys(sha256, ids), paths=ids, sha256=sha256,
+        labels=data.labels[order], meta={c: [v[i] for i in order] for c, v in data.meta.items()},
+        pixels=LazyPixels(data, plan, order, known), logits=logits, proba=softmax(logits),
+        phash=phash, corrupted=corrupted, properties=props, deployed=deployed,
+        bad=[] if fresh is None else fresh.bad, features=features)

@@ -1,0 +1,159 @@
+"""The re-audit cache ([run] cache): a re-audit scores only new or changed files, and its
+results are the same bytes as a full audit's."""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from audit.cli import main
+from audit.core.itemcache import DB_FILE, Entry, ItemCache
+from tests.conftest import COLOURS, ROOT, make_folder, write_image
+
+
+def _audit(model: Path, data: Path, out: Path, *extra: str) -> dict:
+    assert main(["run", "--model", str(model), "--data", str(data), "--out", str(out),
+                 "--quiet", "--no-sim", "--no-report", *extra]) == 0
+    return json.loads((out / "results.json").read_text())
+
+
+def _same(a: dict, b: dict) -> None:
+    """Equal but for what the cache may change: timings, start and end, the cache path."""
+    a, b = json.loads(json.dumps(a)), json.loads(json.dumps(b))
+    for r in (a, b):
+        for key in ("timings", "created_at", "finished_at"):
+            r.pop(key)
+        r["config"]["run"].pop("cache")
+    assert a == b
+
+
+def _splits(out: Path) -> tuple[list, list]:
+    import pandas as pd
+
+    frame = pd.read_parquet(out / "items.parquet", columns=["sha256", "split"])
+    return frame["sha256"].tolist(), frame["split"].tolist()
+
+
+def _table(out: Path) -> bytes:
+    return (out / "items.parquet").read_bytes()
+
+
+def test_re_audit_scores_only_new_and_changed_files_and_is_byte_identical(
+        tiny_model_file, tmp_path):
+    data = make_folder(tmp_path / "data", per_class=8, seed=5)
+    ood = make_folder(tmp_path / "ood", classes=("plastic",), per_class=3, seed=6)
+    cache = tmp_path / "cache"
+    first = _audit(tiny_model_file, data, tmp_path / "a", "--ood", str(ood), "--cache", str(cache))
+    n_files = 24 + 3
+    assert first["timings"]["cache"] == {"hits": 0, "misses": n_files, "damaged": 0,
+                                         "written": n_files, "hash_hits": 0,
+                                         "hash_misses": n_files}
+    # The log grows by two files and one file is replaced by another photo.
+    write_image(data / "glass" / "glass_new.jpg", COLOURS["glass"], seed=901)
+    write_image(data / "paper" / "paper_new.png", COLOURS["paper"], seed=902)
+    write_image(data / "metal" / "metal_1.jpg", COLOURS["metal"], seed=903)
+    second = _audit(tiny_model_file, data, tmp_path / "b", "--ood", str(ood),
+                    "--cache", str(cache))
+    # Re-scored: the three new files, and the items the calibration split gave up to the
+    # evaluation split (their corrupted passes were never made); the split is stable, so
+    # at most one per class that grew.
+    before = dict(zip(*_splits(tmp_path / "a")))
+    moved = sum(before.get(sha) == "calibration" for sha, split in zip(*_splits(tmp_path / "b"))
+                if split == "eval")
+    assert moved <= 2
+    assert second["timings"]["cache"] == {"hits": n_files - 1 - moved, "misses": 3 + moved,
+                                          "damaged": 0, "written": 3 + moved,
+                                          "hash_hits": n_files - 1, "hash_misses": 3}
+    # The same audit without the cache (a config naming one, overridden): the same bytes.
+    cfg = tmp_path / "audit.toml"
+    cfg.write_text(f'[run]\ncache = "{cache.as_posix()}"\n')
+    full = _audit(tiny_model_file, data, tmp_path / "c", "--ood", str(ood), "--config",
+                  str(cfg), "--no-cache")
+    assert "cache" not in full["timings"]
+    _same(second, full)
+    assert _table(tmp_path / "b") == _table(tmp_path / "c")
+    # Another seed changes the corruption noise: nothing of the eval stream is reused.
+    other = _audit(tiny_model_file, data, tmp_path / "d", "--cache", str(cache), "--seed", "7")
+    assert other["timings"]["cache"]["hits"] == 0
+
+
+def test_a_damaged_entry_is_recomputed_and_an_unreadable_cache_rebuilt(tiny_model_file,
+                                                                       tmp_path):
+    data = make_folder(tmp_path / "data", per_class=6, seed=8)
+    cache = tmp_path / "cache"
+    _audit(tiny_model_file, data, tmp_path / "a", "--cache", str(cache))
+    with sqlite3.connect(cache / DB_FILE) as db:
+        key, payload = db.execute("select key, payload from items limit 1").fetchone()
+        flipped = bytes([payload[-1] ^ 1])
+        db.execute("update items set payload = ? where key = ?", (payload[:-1] + flipped, key))
+    again = _audit(tiny_model_file, data, tmp_path / "b", "--cache", str(cache))
+    assert again["timings"]["cache"]["damaged"] == 1
+    assert again["timings"]["cache"]["written"] == 1  # recomputed and replaced
+    plain = _audit(tiny_model_file, data, tmp_path / "c")
+    _same(again, plain)
+    assert _table(tmp_path / "b") == _table(tmp_path / "c")
+
+    (cache / DB_FILE).write_bytes(np.random.default_rng(0).bytes(8192))
+    rebuilt = _audit(tiny_model_file, data, tmp_path / "d", "--cache", str(cache))
+    assert rebuilt["timings"]["cache"]["hits"] == 0
+    assert any("could not be read" in w and "rebuilt" in w for w in rebuilt["warnings"])
+    assert list(cache.glob(f"{DB_FILE}.damaged-*"))
+    assert _table(tmp_path / "d") == _table(tmp_path / "c")
+
+
+def test_a_cache_that_is_a_file_is_refused(tiny_model_file, image_folder, tmp_path, capsys):
+    place = tmp_path / "cache"
+    place.write_text("mine")
+    code = main(["run", "--model", str(tiny_model_file), "--data", str(image_folder), "--out",
+                 str(tmp_path / "out"), "--quiet", "--no-sim", "--no-report", "--cache",
+                 str(place)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and str(place) in err[0] and "folder" in err[0]
+    assert place.read_text() == "mine" and not (tmp_path / "out").exists()
+
+
+def test_entries_round_trip_and_file_hashes_follow_the_file(tmp_path):
+    entry = Entry(raw=np.array([0.5, -1.25, 3.0], np.float32), phash=2**64 - 3,
+                  features=np.arange(4, dtype=np.float32), corrupted=np.array([2, 0, 1]),
+                  properties=np.array([1 / 3, 2.5]), deployed=np.array([0.2, 0.3, 0.5]))
+    back = Entry.decode(entry.encode())
+    for name in ("raw", "features", "corrupted", "properties", "deployed"):
+        assert np.array_equal(getattr(back, name), getattr(entry, name))
+        assert getattr(back, name).dtype == np.asarray(getattr(entry, name)).dtype or \
+            name == "corrupted"
+    assert back.phash == entry.phash
+    assert Entry.decode(Entry(raw=entry.raw, phash=1).encode()).features is None
+    with pytest.raises(ValueError):
+        Entry.decode(entry.encode()[:-4])
+
+    cache = ItemCache(tmp_path / "c")
+    f = tmp_path / "x.bin"
+    f.write_bytes(b"one")
+    cache.put_hashes({str(f): (f.stat(), "h1")}, 100)
+    assert cache.file_hashes([str(f)], 100) == {str(f): "h1"}
+    assert cache.file_hashes([str(f)], 99) == {}  # another pixel limit: checked again
+    f.write_bytes(b"three")  # another size (and time): read again
+    assert cache.file_hashes([str(f)], 100) == {}
+
+
+def test_two_audits_at_once_share_one_cache(tiny_model_file, tmp_path):
+    data = make_folder(tmp_path / "data", per_class=6, seed=9)
+    cache = tmp_path / "cache"
+    runs = [subprocess.Popen([sys.executable, "-m", "audit.cli", "run", "--model",
+                              str(tiny_model_file), "--data", str(data), "--out",
+                              str(tmp_path / name), "--quiet", "--no-sim", "--no-report",
+                              "--cache", str(cache)], cwd=ROOT, stdout=subprocess.DEVNULL,
+                             stderr=subprocess.PIPE, text=True) for name in ("a", "b")]
+    for run in runs:
+        _, err = run.communicate(timeout=300)
+        assert run.returncode == 0, err
+    assert _table(tmp_path / "a") == _table(tmp_path / "b")
+    third = _audit(tiny_model_file, data, tmp_path / "c", "--cache", str(cache))
+    assert third["timings"]["cache"]["misses"] == 0
+    assert _table(tmp_path / "c") == _table(tmp_path / "a")
