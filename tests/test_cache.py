@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from audit.cli import main
+from audit.core.files import OutputError
 from audit.core.itemcache import DB_FILE, Entry, ItemCache
 from tests.conftest import COLOURS, ROOT, make_folder, write_image
 
@@ -157,3 +158,22 @@ def test_two_audits_at_once_share_one_cache(tiny_model_file, tmp_path):
     third = _audit(tiny_model_file, data, tmp_path / "c", "--cache", str(cache))
     assert third["timings"]["cache"]["misses"] == 0
     assert _table(tmp_path / "c") == _table(tmp_path / "a")
+
+
+def test_a_cache_locked_for_too_long_is_left_alone_and_said(tmp_path):
+    cache = ItemCache(tmp_path / "c")
+    cache.timeout_s = 0.2
+    entry = Entry(raw=np.zeros(3, np.float32), phash=0)
+    cache.put({"a": entry})
+    holder = sqlite3.connect(cache.path, isolation_level=None)
+    try:
+        holder.execute("begin exclusive")
+        cache.put({"b": entry})
+        assert cache.broken and "locked" in cache.stats.notes[0]
+        assert cache.get(["a"]) == {}  # turned off for the rest of the audit
+    finally:
+        holder.close()
+    assert set(ItemCache(tmp_path / "c").get(["a", "b"])) == {"a"}  # nothing half-written
+    (tmp_path / "d" / DB_FILE).mkdir(parents=True)
+    with pytest.raises(OutputError, match="is not a file"):
+        ItemCache(tmp_path / "d")

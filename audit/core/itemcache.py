@@ -23,17 +23,19 @@ keep the folder on a local disk, not a network share.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import sqlite3
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from audit.core.files import OutputError
+from audit.core.files import OutputError, check_output_dir
 
 #: Bumped whenever what an entry holds, or how an item's outputs are computed, changes.
 CACHE_FORMAT = 1
@@ -127,33 +129,48 @@ class CacheStats:
 
 class ItemCache:
     """The cache folder's database (see the module docstring). Thread-safe: one
-    connection per call, each short; SQLite's own locking orders concurrent audits."""
+    connection per call, each short; SQLite's own locking orders concurrent audits. A
+    read or write that fails mid-audit turns the cache off for the rest of the audit
+    (with a warning), never the audit."""
+
+    #: How long a read or write waits for another audit's transaction on the same cache.
+    timeout_s: float = 60.0
 
     def __init__(self, folder: str | Path):
         self.folder = Path(folder)
         self.path = self.folder / DB_FILE
         self.stats = CacheStats()
+        self.broken = False  # a read or write failed mid-audit: the cache is left alone
+        check_output_dir(self.folder, "[run] cache")
+        if self.path.exists() and not self.path.is_file():
+            raise OutputError(f"[run] cache {self.path} is not a file",
+                              "give [run] cache a folder of its own, or pass --no-cache")
         try:
-            self.folder.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise OutputError(f"[run] cache {self.folder}: cannot be created "
-                              f"({exc.strerror or exc})",
-                              "give [run] cache a writable folder, or pass --no-cache") from None
-        if self.folder.is_file():
-            raise OutputError(f"[run] cache {self.folder} is a file, not a folder",
-                              "give [run] cache a folder (created when missing)")
-        try:
-            with self._connect() as db:
+            with self._db() as db:
                 db.executescript(_SCHEMA)
                 db.execute("select count(*) from items").fetchone()
-        except sqlite3.DatabaseError as exc:
+        except sqlite3.OperationalError as exc:  # locked, read-only, full: not damage
+            self._failed(exc)
+        except sqlite3.DatabaseError as exc:  # not a database, or a malformed one
             self._set_aside(exc)
 
-    def _connect(self) -> sqlite3.Connection:
-        db = sqlite3.connect(self.path, timeout=60, isolation_level=None)
-        db.execute("pragma journal_mode=wal")
-        db.execute("pragma synchronous=normal")
-        return db
+    @contextlib.contextmanager
+    def _db(self) -> Iterator[sqlite3.Connection]:
+        db = sqlite3.connect(self.path, timeout=self.timeout_s, isolation_level=None)
+        try:
+            db.execute("pragma journal_mode=wal")
+            db.execute("pragma synchronous=normal")
+            yield db
+        finally:
+            db.close()
+
+    def _failed(self, exc: sqlite3.Error) -> None:
+        """A read or write that failed mid-audit (a full disk, a lock held for minutes):
+        the audit goes on without the cache, and says so."""
+        if not self.broken:
+            self.stats.notes.append(f"cache {self.path}: {exc}; the rest of this audit "
+                                    "ran without it")
+        self.broken = True
 
     def _set_aside(self, exc: Exception) -> None:
         """A file SQLite cannot read: moved aside (kept for a look), a new one started."""
@@ -164,7 +181,7 @@ class ItemCache:
                 os.replace(src, Path(str(aside) + suffix))
         self.stats.notes.append(f"cache {self.path} could not be read ({exc}); moved to "
                                 f"{aside.name} and rebuilt")
-        with self._connect() as db:
+        with self._db() as db:
             db.executescript(_SCHEMA)
 
     # -- per-item outputs -------------------------------------------------------------
@@ -181,11 +198,17 @@ class ItemCache:
         if not keys:
             return found
         rows = []
-        with self._connect() as db:
-            for start in range(0, len(keys), 500):
-                part = keys[start:start + 500]
-                rows += db.execute(f"select key, payload, digest from items where key in "
-                                   f"({','.join('?' * len(part))})", part).fetchall()
+        try:
+            if self.broken:
+                raise sqlite3.OperationalError("unusable")
+            with self._db() as db:
+                for start in range(0, len(keys), 500):
+                    part = keys[start:start + 500]
+                    rows += db.execute(f"select key, payload, digest from items where key in "
+                                       f"({','.join('?' * len(part))})", part).fetchall()
+        except sqlite3.Error as exc:
+            self._failed(exc)
+            rows = []
         for key, payload, digest in rows:
             try:
                 if _digest(key, payload) != digest:
@@ -201,15 +224,24 @@ class ItemCache:
         return found
 
     def put(self, entries: dict[str, Entry]) -> None:
-        if not entries:
+        if not entries or self.broken:
             return
         rows = []
         for key, entry in entries.items():
             payload = entry.encode()
             rows.append((key, payload, _digest(key, payload)))
-        with self._connect() as db:
-            db.executemany("insert or replace into items values (?, ?, ?)", rows)
-        self.stats.written += len(rows)
+        self._write("insert or replace into items values (?, ?, ?)", rows)
+        self.stats.written += len(rows) if not self.broken else 0
+
+    def _write(self, statement: str, rows: list[tuple]) -> None:
+        """``rows`` in one transaction (all or none of them, also when killed)."""
+        try:
+            with self._db() as db:
+                db.execute("begin immediate")
+                db.executemany(statement, rows)
+                db.execute("commit")
+        except sqlite3.Error as exc:
+            self._failed(exc)
 
     # -- file hashes ------------------------------------------------------------------
 
@@ -223,18 +255,22 @@ class ItemCache:
             except OSError:
                 continue
         out: dict[str, str] = {}
-        with self._connect() as db:
-            keys = list(stats)
-            for start in range(0, len(keys), 500):
-                part = keys[start:start + 500]
-                for path, size, mtime, ino, mp, sha, digest in db.execute(
-                        f"select * from hashes where path in ({','.join('?' * len(part))})",
-                        part):
-                    st = stats[path]
-                    if (_digest(path, size, mtime, ino, mp, sha) == digest
-                            and (size, mtime, ino, mp) == (st.st_size, st.st_mtime_ns,
-                                                           st.st_ino, max_pixels)):
-                        out[path] = sha
+        rows = []
+        try:
+            with self._db() as db:
+                keys = list(stats)
+                for start in range(0, len(keys), 500):
+                    part = keys[start:start + 500]
+                    rows += db.execute("select * from hashes where path in "
+                                       f"({','.join('?' * len(part))})", part).fetchall()
+        except sqlite3.Error as exc:
+            self._failed(exc)
+        for path, size, mtime, ino, mp, sha, digest in rows:
+            st = stats[path]
+            if (_digest(path, size, mtime, ino, mp, sha) == digest
+                    and (size, mtime, ino, mp) == (st.st_size, st.st_mtime_ns, st.st_ino,
+                                                   max_pixels)):
+                out[path] = sha
         self.stats.hash_hits += len(out)
         self.stats.hash_misses += len(locations) - len(out)
         return out
@@ -254,7 +290,5 @@ class ItemCache:
                 continue
             key = (path, st.st_size, st.st_mtime_ns, st.st_ino, max_pixels, sha)
             rows.append((*key, _digest(*key)))
-        if rows:
-            with self._connect() as db:
-                db.executemany("insert or replace into hashes values (?, ?, ?, ?, ?, ?, ?)",
-                               rows)
+        if rows and not self.broken:
+            self._write("insert or replace into hashes values (?, ?, ?, ?, ?, ?, ?)", rows)
