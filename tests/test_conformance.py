@@ -184,13 +184,16 @@ def test_group_metrics_and_disparity_intervals_agree_with_fairlearn(audit):
             assert entry[group]["accuracy"] == pytest.approx(value, abs=1e-12), group
         assert entry["accuracy_difference"] == pytest.approx(mf.difference(), abs=1e-12)
         assert entry["accuracy_ratio"] == pytest.approx(mf.ratio(), abs=1e-12)
-        # Both are bootstrap percentiles (Poisson weights here, row resampling there);
-        # with 4000 resamples here the audit's are near their limit, and at 5000 both
-        # agree to 0.002 on these groups of 25 items (measured).
+        # Both are bootstrap percentiles (Poisson weights here, row resampling there).
+        # Fairlearn's own endpoints at 1000 resamples move by up to 0.029 between seeds on
+        # the four site+camera groups of about 25 items (upper difference 0.4227, 0.4514,
+        # 0.4468 for seeds 0-2); at 8000 resamples it gives [0.0702, 0.4431] and ratio
+        # [0.4665, 0.9000], the audit (4000) [0.0762, 0.4478] and [0.4588, 0.8929]: within
+        # 0.008 of the converged intervals (measured). The tolerance is Fairlearn's noise.
         for key, method in (("accuracy_difference_ci", "difference_ci"),
                             ("accuracy_ratio_ci", "ratio_ci")):
             theirs = [float(v) for v in getattr(mf, method)()]
-            assert entry[key] == pytest.approx(theirs, abs=0.02), (column, key)
+            assert entry[key] == pytest.approx(theirs, abs=0.03), (column, key)
     assert len([g for g in results["checks"]["groups"]["site+camera"]
                 if "|" in g]) == 4  # the intersection's four groups, each scored
 
