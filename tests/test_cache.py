@@ -108,15 +108,19 @@ def test_a_damaged_entry_is_recomputed_and_an_unreadable_cache_rebuilt(tiny_mode
     assert _table(tmp_path / "d") == _table(tmp_path / "c")
 
 
-def test_a_cache_that_is_a_file_is_refused(tiny_model_file, image_folder, tmp_path, capsys):
-    place = tmp_path / "cache"
+@pytest.mark.parametrize("inside", [False, True])
+def test_a_cache_that_is_a_file_or_inside_out_is_refused(tiny_model_file, image_folder,
+                                                         tmp_path, capsys, inside):
+    out = tmp_path / "out"
+    place = out / "cache" if inside else tmp_path / "cache"
+    place.parent.mkdir(exist_ok=True)
     place.write_text("mine")
     code = main(["run", "--model", str(tiny_model_file), "--data", str(image_folder), "--out",
-                 str(tmp_path / "out"), "--quiet", "--no-sim", "--no-report", "--cache",
-                 str(place)])
+                 str(out), "--quiet", "--no-sim", "--no-report", "--cache", str(place)])
     err = capsys.readouterr().err.strip().splitlines()
-    assert code == 2 and len(err) == 1 and str(place) in err[0] and "folder" in err[0]
-    assert place.read_text() == "mine" and not (tmp_path / "out").exists()
+    assert code == 2 and len(err) == 1 and str(place) in err[0], err
+    assert ("inside --out" if inside else "folder") in err[0]
+    assert place.read_text() == "mine" and not (out / "results.json").exists()
 
 
 def test_entries_round_trip_and_file_hashes_follow_the_file(tmp_path):

@@ -177,7 +177,8 @@ def check_inputs_outside(out: Path, config: Config, args: argparse.Namespace) ->
               "--deployed": config.model.deployed,
               "--baseline": config.robustness.baseline,
               "--reference": config.drift.reference, "--config": args.config,
-              "--rules": args.rules, "--archive": config.report.archive}
+              "--rules": args.rules, "--archive": config.report.archive,
+              "--cache": config.run.cache}
     cal = config.data.calibration
     if cal and cal != "split":
         inputs["[data] calibration"] = cal
