@@ -44,3 +44,27 @@ def archived_audit_folder(audit: Path, n_items: int = 6000, n_assets: int = 8) -
     for k in range(n_assets):
         (audit / "assets" / f"t{k}.jpg").write_bytes(os.urandom(4000))
     return results
+
+
+def tiny_audit(manifest: Path, out: Path, config: Path, *extra: str) -> dict:
+    """``audit run`` of the shipped tiny model on ``manifest`` (no sim, no report) in a
+    child process: its wall time, peak RSS (from ``wait4``) and results. Its stderr goes
+    to a file beside ``out``: a pipe left unread would stall a chatty audit."""
+    import json
+    import subprocess
+    import sys
+    import time
+
+    cmd = [sys.executable, "-m", "audit", "run", "--config", str(config), "--model",
+           str(ROOT / "audit/default/model/tiny.keras"), "--manifest", str(manifest),
+           "--out", str(out), "--no-sim", "--no-report", "--quiet", *extra]
+    log = out.with_name(out.name + ".stderr")
+    t = time.perf_counter()
+    with open(log, "wb") as err:
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
+        _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t
+    if status != 0:
+        raise SystemExit(f"audit failed: {log.read_text(errors='replace')[-800:]}")
+    results = json.loads((out / "results.json").read_text())
+    return {"wall_s": wall, "peak_rss_mb": usage.ru_maxrss / 1024, "results": results}

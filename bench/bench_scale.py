@@ -21,11 +21,10 @@ import os
 import socket
 import subprocess
 import sys
-import time
 from multiprocessing import Pool
 from pathlib import Path
 
-from _common import ROOT, TRASHNET
+from _common import ROOT, TRASHNET, tiny_audit
 
 SITES = ("plant-a", "plant-b", "plant-c", "plant-d")
 _BASE: list = []
@@ -92,17 +91,7 @@ def _config(work: Path) -> Path:
 
 def audit(manifest: Path, out: Path, work: Path, *extra: str) -> dict:
     """One audit in a child process: wall time, peak RSS, results."""
-    cmd = [sys.executable, "-m", "audit", "run", "--config", str(_config(work)), "--model",
-           str(ROOT / "audit/default/model/tiny.keras"), "--manifest", str(manifest),
-           "--out", str(out), "--no-sim", "--no-report", "--quiet", *extra]
-    t = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    _, status, usage = os.wait4(proc.pid, 0)
-    wall = time.perf_counter() - t
-    if status != 0:
-        raise SystemExit(f"audit failed: {proc.stderr.read().decode()[-800:]}")
-    results = json.loads((out / "results.json").read_text())
-    return {"wall_s": wall, "peak_rss_mb": usage.ru_maxrss / 1024, "results": results}
+    return tiny_audit(manifest, out, _config(work), *extra)
 
 
 def _free_port() -> int:

@@ -16,12 +16,10 @@ import argparse
 import csv
 import json
 import os
-import subprocess
-import sys
 import time
 from pathlib import Path
 
-from _common import ROOT, TRASHNET
+from _common import ROOT, TRASHNET, tiny_audit
 
 SITES = ("plant-a", "plant-b", "plant-c", "plant-d")
 
@@ -57,19 +55,9 @@ def audit(manifest: Path, out: Path, work: Path, batch: int) -> dict:
     config.write_text(f'batch_size = {batch}\n[data]\nleakage = "flag"\n[robustness]\n'
                       'corruptions = ["gaussian_noise"]\nseverities = [1]\n[fairness]\n'
                       'groups = ["site"]\n')
-    cmd = [sys.executable, "-m", "audit", "run", "--config", str(config), "--model",
-           str(ROOT / "audit/default/model/tiny.keras"), "--manifest", str(manifest),
-           "--out", str(out), "--no-sim", "--no-report", "--quiet"]
-    t = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    _, status, usage = os.wait4(proc.pid, 0)
-    wall = time.perf_counter() - t
-    if status != 0:
-        raise SystemExit(f"audit failed: {proc.stderr.read().decode()[-500:]}")
-    results = json.loads((out / "results.json").read_text())
-    return {"wall_s": wall, "peak_rss_mb": usage.ru_maxrss / 1024,
-            "results_bytes": (out / "results.json").stat().st_size,
-            "table_bytes": (out / "items.parquet").stat().st_size, "results": results}
+    run = tiny_audit(manifest, out, config)
+    return {**run, "results_bytes": (out / "results.json").stat().st_size,
+            "table_bytes": (out / "items.parquet").stat().st_size}
 
 
 def raw_rates(manifest: Path, batch: int = 64, n_items: int = 4000) -> tuple[str, float, float]:
