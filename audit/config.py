@@ -65,6 +65,9 @@ class RunSettings:
     cache: str | None = setting(None, "re-audit cache folder: each item's stream outputs and "
                                 "each file's sha256 are kept, so a later audit with the same "
                                 "model and settings scores only new or changed files", path=True)
+    table_shard_rows: int = setting(200_000, "an item table of more rows is written as a folder "
+                                    "of Parquet shards of this many rows (items/)",
+                                    bounds=(1, None, False, False))
 
 
 @dataclass(frozen=True)

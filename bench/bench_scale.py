@@ -27,6 +27,8 @@ from pathlib import Path
 from _common import ROOT, TRASHNET, tiny_audit
 
 SITES = ("plant-a", "plant-b", "plant-c", "plant-d")
+#: Item tables past this many rows are written as shards (as a production log's would be).
+SHARD_ROWS = 25_000
 _BASE: list = []
 
 
@@ -85,7 +87,8 @@ def _config(work: Path) -> Path:
     # The tiny model was trained on most of TrashNet: near-copies are flagged, not excluded,
     # as this measures scale, not accuracy.
     config.write_text('[data]\nleakage = "flag"\n[robustness]\ncorruptions = '
-                      '["gaussian_noise"]\nseverities = [1]\n[fairness]\ngroups = ["site"]\n')
+                      '["gaussian_noise"]\nseverities = [1]\n[fairness]\ngroups = ["site"]\n'
+                      f'[run]\ntable_shard_rows = {SHARD_ROWS}\n')
     return config
 
 
@@ -137,7 +140,8 @@ def _rate(run: dict) -> float:
 
 
 def _same(a: Path, b: Path) -> bool:
-    """results.json equal but for timings, times and the cache path; items.parquet equal."""
+    """results.json equal but for timings, times and the cache path (so the item table's
+    bytes too)."""
     def load(p: Path) -> dict:
         r = json.loads((p / "results.json").read_text())
         for key in ("timings", "created_at", "finished_at"):
@@ -145,8 +149,15 @@ def _same(a: Path, b: Path) -> bool:
         r["config"]["run"].pop("cache")
         return r
 
-    return load(a) == load(b) and \
-        (a / "items.parquet").read_bytes() == (b / "items.parquet").read_bytes()
+    # items_table records every file's sha256 (the one file, or each shard).
+    return load(a) == load(b)
+
+
+def _same_checks(a: Path, b: Path) -> bool:
+    """Every check and the item table's record (its sha256) equal: a cluster audit against
+    the local one (their runner settings and timings differ)."""
+    ra, rb = (json.loads((p / "results.json").read_text()) for p in (a, b))
+    return ra["checks"] == rb["checks"] and ra["items_table"] == rb["items_table"]
 
 
 def _show(name: str, run: dict) -> None:
@@ -164,8 +175,8 @@ def main() -> None:
     p.add_argument("--grow", type=float, default=0.01)
     p.add_argument("--verify", action="store_true",
                    help="also audit each grown manifest without the cache and compare bytes")
-    p.add_argument("--cluster-rows", type=int, default=10000,
-                   help="rows audited on Beam in process and on the Dask cluster (0: none)")
+    p.add_argument("--cluster-rows", type=int, nargs="*", default=[10000],
+                   help="manifests audited on Beam in process and on the Dask cluster")
     p.add_argument("--work", default="/tmp/bench_scale")
     args = p.parse_args()
     work = Path(args.work)
@@ -184,6 +195,7 @@ def main() -> None:
         again = audit(more, work / f"out-{n}-grown", work, "--cache", str(cache))
         _show(f"local {grown} (+{args.grow:.0%}), cached", again)
         summary[n] = {"first_s": full["wall_s"], "incremental_s": again["wall_s"],
+                      "items_per_s": _rate(full),
                       "ratio": again["wall_s"] / full["wall_s"],
                       "rss_mb": full["peak_rss_mb"], "rss_incremental_mb": again["peak_rss_mb"]}
         if args.verify:
@@ -191,17 +203,20 @@ def main() -> None:
             _show(f"local {grown}, no cache", plain)
             summary[n]["identical"] = _same(work / f"out-{n}-grown", work / f"out-{n}-plain")
             summary[n]["plain_s"] = plain["wall_s"]
-    if args.cluster_rows:
-        n = args.cluster_rows
+    for n in args.cluster_rows:
         manifest = build(work, n)
-        for name, extra in (("beam in process", ("--runner", "beam")),):
-            run = audit(manifest, work / f"out-{n}-beam", work, *extra)
+        local = work / f"out-{n}"
+        for name, extra in (("beam in process", ("--runner", "beam")), ("dask", None)):
+            out = work / f"out-{n}-{name.split()[0]}"
+            run = on_dask(manifest, out, work) if extra is None else \
+                audit(manifest, out, work, *extra)
             _show(f"{name} {n}", run)
-            summary[name] = {"wall_s": run["wall_s"], "rss_mb": run["peak_rss_mb"]}
-        run = on_dask(manifest, work / f"out-{n}-dask", work)
-        _show(f"dask 2 workers {n}", run)
-        summary["dask"] = {"wall_s": run["wall_s"], "rss_mb": run["peak_rss_mb"],
-                           "worker_rss_mb": run["worker_rss_mb"]}
+            summary[f"{name} {n}"] = {"wall_s": run["wall_s"], "rss_mb": run["peak_rss_mb"],
+                                      "items_per_s": _rate(run),
+                                      **({"worker_rss_mb": run["worker_rss_mb"]}
+                                         if "worker_rss_mb" in run else {})}
+            if (local / "results.json").is_file():  # the local audit of the same manifest
+                summary[f"{name} {n}"]["same_as_local"] = _same_checks(local, out)
     print(json.dumps(summary, indent=1))
 
 

@@ -282,10 +282,15 @@ class Archive:
     def _write_entry(self, tmp: Path, audit_dir: Path, results: dict, seq: int,
                      name: str) -> str:
         """Fill ``tmp`` with the entry and its manifest, all fsynced; the manifest's sha256."""
+        from audit.core.itemtable import table_files
+
         tmp.mkdir()
-        table = (results.get("items_table") or {}).get("file")
-        for item in ("results.json", "report.html", ATTESTATION, *([table] if table else [])):
+        # The table's one file, or the listed shards of a sharded table (nothing else there).
+        table = [str(f.relative_to(audit_dir)) for f, _ in table_files(results, audit_dir)] \
+            if results.get("items_table") else []
+        for item in ("results.json", "report.html", ATTESTATION, *table):
             if (audit_dir / item).is_file():
+                (tmp / item).parent.mkdir(parents=True, exist_ok=True)
                 shutil.copy2(audit_dir / item, tmp / item)
         if (audit_dir / "assets").is_dir():
             shutil.copytree(audit_dir / "assets", tmp / "assets")

@@ -12,7 +12,8 @@ and filled from the published output folder afterwards, reading results.json onl
   gives every key's path, label, unit and direction;
 - tags: ``waste_audit.verdict`` (the gate's pass/warn/fail), ``waste_audit.gate``
   (enforced or not), schema version, flags, the model's sha256;
-- artifacts: results.json, items.parquet, report.html with its assets, the attestation.
+- artifacts: results.json, items.parquet (or the items/ folder of a sharded table),
+  report.html with its assets, the attestation.
 
 With ``--model models:/NAME/VERSION`` the same verdict tags are written to that model
 version, for a promotion step to read.
@@ -26,6 +27,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from audit.core.itemtable import DATASET_DIR
 from audit.core.mlflow_client import TrackingError, connect, mlflow_reason, refused
 
 #: Files of an output folder logged as artifacts (those present).
@@ -176,6 +178,8 @@ def log_audit(handle: dict, out_dir: Path, results: dict) -> dict:
         logged = [name for name in ARTIFACTS if (out_dir / name).is_file()]
         for name in logged:
             client.log_artifact(run_id, str(out_dir / name))
+        if (out_dir / DATASET_DIR).is_dir():  # a sharded item table
+            client.log_artifacts(run_id, str(out_dir / DATASET_DIR), DATASET_DIR)
         if (out_dir / "assets").is_dir():
             client.log_artifacts(run_id, str(out_dir / "assets"), "assets")
         with tempfile.TemporaryDirectory() as tmp:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import shutil
 import socket
 import subprocess
 import sys
@@ -67,10 +68,13 @@ def manifest_and_config(tmp_path_factory):
     manifest.write_text("path,label,site\n" + "".join(
         f"{r},{r.split('/')[0]},{('north', 'south')[k % 2]}\n" for k, r in enumerate(rows)))
     cfg = tmp / "c.toml"
-    # Two items per batch: a chunk is 16 items, so the 30 items are two chunks.
-    cfg.write_text('batch_size = 2\n[robustness]\ncorruptions = ["gaussian_noise", '
-                   '"occlusion"]\nseverities = [1, 4]\n[fairness]\ngroups = ["site"]\n'
-                   'min_group_items = 5\nmin_cell_items = 2\n')
+    # Two items per batch: a chunk is 16 items, so the 30 items are two chunks. Item tables
+    # of more than 8 rows are sharded: every runner writes the same shards.
+    settings = ('batch_size = 2\n[robustness]\ncorruptions = ["gaussian_noise", '
+                '"occlusion"]\nseverities = [1, 4]\n[fairness]\ngroups = ["site"]\n'
+                'min_group_items = 5\nmin_cell_items = 2\n')
+    cfg.write_text(settings + "[run]\ntable_shard_rows = 8\n")
+    (tmp / "one-file.toml").write_text(settings)
     return tmp, manifest, cfg
 
 
@@ -94,6 +98,13 @@ def runs(manifest_and_config, tiny_model_file):
                              "--beam-option", "runner=dask", "--beam-option",
                              f"dask_client_address={address}")
     return out
+
+
+@pytest.fixture(scope="module")
+def one_file(manifest_and_config, tiny_model_file):
+    """The local audit with its item table as one file (no table_shard_rows)."""
+    tmp, manifest, _ = manifest_and_config
+    return _audit(tmp, manifest, tmp / "one-file.toml", tiny_model_file, "one-file")
 
 
 @pytest.mark.parametrize("name", ["beam", "beam2", "dask"])
@@ -166,3 +177,74 @@ def test_a_worker_killed_mid_audit_never_leaves_wrong_counts(manifest_and_config
     else:
         assert audit.returncode == 2 and "Traceback" not in err, err[-2000:]
         assert not (out / "results.json").exists()
+
+
+def test_a_sharded_table_is_the_one_file_table_cut_in_row_order(manifest_and_config, runs,
+                                                               one_file):
+    from audit.core.itemtable import load_table
+
+    tmp = manifest_and_config[0]
+    table, single = runs["local"]["items_table"], one_file["items_table"]
+    assert single["format"] == "parquet" and table["format"] == "parquet-dataset"
+    assert table["rows"] == single["rows"] > 16 and table["columns"] == single["columns"]
+    rows = [s["rows"] for s in table["shards"]]
+    assert rows[:-1] == [8] * (len(rows) - 1) and sum(rows) == table["rows"]
+    assert sorted(p.name for p in (tmp / "local" / "items").iterdir()) == \
+        [f"part-{k:05d}.parquet" for k in range(len(rows))]
+    assert not (tmp / "local" / "items.parquet").exists()
+    a, b = load_table(runs["local"], tmp / "local"), load_table(one_file, tmp / "one-file")
+    assert a.equals(b)
+    assert load_table(runs["local"], tmp / "local", columns=["pred"]).columns.tolist() == \
+        ["id", "item_id", "split", "true", "pred"]
+    assert json.dumps(runs["local"]["checks"], sort_keys=True) == json.dumps(
+        one_file["checks"], sort_keys=True)
+
+
+def test_report_compare_reference_and_archive_read_the_shards(manifest_and_config, runs,
+                                                             tiny_model_file, tmp_path):
+    from audit.core.itemtable import load_table
+    from reports.archive import Archive
+
+    tmp, manifest, cfg = manifest_and_config
+    local = tmp / "local"
+    assert main(["report", str(local / "results.json"), "--out", str(tmp_path / "r.html")]) \
+        == 0
+    html = (tmp_path / "r.html").read_text()
+    assert "item table unavailable" not in html
+    assert main(["compare", str(local / "results.json"), str(tmp / "dask" / "results.json"),
+                 "--html", str(tmp_path / "c.html")]) == 0
+    # A sharded earlier audit as the drift reference.
+    ref = _audit(tmp, manifest, cfg, tiny_model_file, "with-reference", "--reference",
+                 str(local / "results.json"))
+    drift = ref["checks"]["drift"]
+    assert drift["reference_kind"] == "audit" and drift["n_reference"] == 21, drift
+    folder = Archive(tmp_path / "arch").add(local, runs["local"])
+    assert load_table(runs["local"], folder).equals(load_table(runs["local"], local))
+    assert main(["archive", "verify", str(tmp_path / "arch")]) == 0
+
+
+@pytest.mark.parametrize("edit, message", [
+    ("byte", "sha256"), ("delete", "missing"), ("outside", "not a part-NNNNN.parquet"),
+    ("drop", "shard list")])
+def test_an_altered_shard_is_named_never_read(runs, manifest_and_config, tmp_path, edit,
+                                              message):
+    from audit.core.errors import ResultsError
+    from audit.core.itemtable import load_table
+
+    folder = tmp_path / "a"
+    shutil.copytree(manifest_and_config[0] / "local", folder)
+    results = json.loads(json.dumps(runs["local"]))
+    shards = results["items_table"]["shards"]
+    if edit == "byte":
+        path = folder / shards[1]["file"]
+        data = bytearray(path.read_bytes())
+        data[len(data) // 2] ^= 1
+        path.write_bytes(bytes(data))
+    elif edit == "delete":
+        (folder / shards[-1]["file"]).unlink()
+    elif edit == "outside":
+        shards[0]["file"] = "items/../../part-00000.parquet"
+    else:
+        shards.pop()
+    with pytest.raises(ResultsError, match=message):
+        load_table(results, folder)

@@ -29,14 +29,19 @@ kNN). Reference rows are the drift reference's items: an earlier audit's evaluat
 from __future__ import annotations
 
 import hashlib
+import re
 from pathlib import Path
 
 import numpy as np
 
 from audit.core.errors import ResultsError
+from audit.core.provenance import sha256_file
 
 TABLE_FILE = "items.parquet"
+#: The folder of a sharded table (``[run] table_shard_rows``), beside results.json.
+DATASET_DIR = "items"
 ROW_GROUP = 4096
+_SHARD_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*/part-[0-9]{5}\.parquet")
 
 
 _TYPES = {"int64": "int64", "string": "string", "float64": "float64", "bool": "bool_",
@@ -59,24 +64,45 @@ def arrow_schema(fields: dict[str, str]):
 
 
 class ItemTableWriter:
-    """Append rows (dicts of equal-length columns) to a Parquet file, atomically named."""
+    """Append rows (dicts of equal-length columns) to the item table, atomically named.
 
-    def __init__(self, path: str | Path, fields: dict[str, str]):
+    Rows go out in row groups of ``ROW_GROUP`` as they come (memory: one row group). With
+    ``shard_rows``, a table of more rows is a Parquet dataset instead of one file: the
+    folder ``items/`` of shards ``part-00000.parquet``, ``part-00001.parquet``, ... of
+    ``shard_rows`` rows each, in row order. Shard boundaries and row groups depend on the
+    row count only, so the bytes do not depend on the batch size or the runner.
+    """
+
+    def __init__(self, path: str | Path, fields: dict[str, str],
+                 shard_rows: int | None = None):
         self.path = Path(path)
-        self.tmp = self.path.with_name(f".{self.path.name}.part")
+        self.folder = self.path.with_name(DATASET_DIR)
+        self.tmp = self.path.with_name(f".{DATASET_DIR}.part")
+        self.shard_rows = shard_rows or None
         self.writer = None
         self.schema = arrow_schema(fields)
         self.pending: list[dict] = []
         self.n_pending = 0
         self.rows = 0
+        self.shards: list[tuple[Path, int]] = []  # (file, rows) of every shard begun
+        # A killed run's shards in this folder: only files of our own names are removed.
+        for old in self.tmp.glob("part-*.parquet") if self.tmp.is_dir() else ():
+            old.unlink()
+
+    def _room(self) -> int:
+        """Rows the next row group may hold: ROW_GROUP, less at a shard's end."""
+        if self.shard_rows is None:
+            return ROW_GROUP
+        used = self.shards[-1][1] if self.writer is not None else 0
+        return min(ROW_GROUP, self.shard_rows - used)
 
     def write(self, columns: dict[str, list | np.ndarray]) -> None:
         n = len(next(iter(columns.values())))
         if n:
             self.pending.append(columns)
             self.n_pending += n
-        while self.n_pending >= ROW_GROUP:
-            self._flush(ROW_GROUP)
+        while self.n_pending >= self._room():
+            self._flush(self._room())
 
     def _flush(self, n: int) -> None:
         import pyarrow as pa
@@ -98,23 +124,50 @@ class ItemTableWriter:
         cols = {c: [x for part in take for x in _as_list(part[c])] for c in self.schema.names}
         table = pa.table(cols, schema=self.schema)
         if self.writer is None:
-            self.writer = pq.ParquetWriter(self.tmp, self.schema, compression="zstd")
+            self.tmp.mkdir(exist_ok=True)
+            shard = self.tmp / f"part-{len(self.shards):05d}.parquet"
+            self.writer = pq.ParquetWriter(shard, self.schema, compression="zstd")
+            self.shards.append((shard, 0))
         self.writer.write_table(table, row_group_size=ROW_GROUP)
+        self.shards[-1] = (self.shards[-1][0], self.shards[-1][1] + got)
         self.rows += got
+        if self.shard_rows is not None and self.shards[-1][1] >= self.shard_rows:
+            self.writer.close()
+            self.writer = None
 
     def close(self) -> dict:
         """Write what is left, rename into place; the record for results.json."""
         import pyarrow.parquet as pq
 
-        if self.n_pending:
-            self._flush(self.n_pending)
-        if self.writer is None:
+        while self.n_pending:
+            self._flush(min(self._room(), self.n_pending))
+        if not self.shards:
             raise ResultsError(f"{self.path}: no items to write", "audit at least one item")
-        self.writer.close()
-        self.tmp.replace(self.path)
-        digest = hashlib.sha256(self.path.read_bytes()).hexdigest()
-        return {"file": self.path.name, "rows": self.rows, "sha256": digest,
-                "columns": pq.read_schema(self.path).names, "format": "parquet"}
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
+        columns = pq.read_schema(self.shards[0][0]).names
+        if len(self.shards) == 1:
+            self.shards[0][0].replace(self.path)
+            self.tmp.rmdir()
+            return {"file": self.path.name, "rows": self.rows,
+                    "sha256": sha256_file(self.path), "columns": columns,
+                    "format": "parquet"}
+        if self.folder.exists():
+            raise ResultsError(f"{self.folder}: already exists, so the sharded item table "
+                               "cannot be written there", "audit into an empty folder")
+        self.tmp.replace(self.folder)
+        shards = [{"file": f"{DATASET_DIR}/{f.name}", "rows": n,
+                   "sha256": sha256_file(self.folder / f.name)} for f, n in self.shards]
+        return {"file": DATASET_DIR, "rows": self.rows, "sha256": dataset_digest(shards),
+                "columns": columns, "format": "parquet-dataset", "shards": shards}
+
+
+def dataset_digest(shards: list[dict]) -> str:
+    """One sha256 for a sharded table: of its shards' ``file sha256`` lines, in row order
+    (so a shard changed, added, dropped or reordered changes it)."""
+    lines = "".join(f"{s['file']} {s['sha256']}\n" for s in shards)
+    return hashlib.sha256(lines.encode()).hexdigest()
 
 
 def _as_list(values) -> list:
@@ -124,44 +177,84 @@ def _as_list(values) -> list:
 
 
 def table_path(results: dict, base: str | Path, *, must_exist: bool = False) -> Path | None:
-    """Where the results' item table is (None for a 1.0 file, which inlines its items);
-    with ``must_exist``, ResultsError when the file is not there."""
+    """Where the results' item table is: its file, or the folder of a sharded table (None
+    for a 1.0 file, which inlines its items); with ``must_exist``, ResultsError when the
+    file or any shard is not there."""
     record = results.get("items_table")
     if not record:
         return None
     path = Path(base) / record["file"]
-    if must_exist and not path.is_file():
-        raise ResultsError(f"{path}: the item table of this results.json is missing",
-                           "keep items.parquet beside results.json (or re-run the audit)")
+    if must_exist:
+        for shard, _ in table_files(results, base):
+            if not shard.is_file():
+                raise ResultsError(f"{shard}: the item table of this results.json is missing",
+                                   f"keep {record['file']} beside results.json (or re-run "
+                                   "the audit)")
     return path
 
 
-def load_table(results: dict, base: str | Path, *, verify: bool = True):
-    """The item table as a pandas DataFrame; a 1.0 results.json's inline items too.
+def table_files(results: dict, base: str | Path) -> list[tuple[Path, dict]]:
+    """The table's files in row order, each with its record (file, sha256, rows): the one
+    file, or every shard of a sharded table. ResultsError for a shard that is not inside
+    the table's folder (a results.json naming files elsewhere is refused, never read)."""
+    record = results["items_table"]
+    if record.get("format") != "parquet-dataset":
+        return [(Path(base) / record["file"], record)]
+    shards = record.get("shards") or []
+    for shard in shards:
+        name = str(shard.get("file", ""))
+        if not _SHARD_NAME.fullmatch(name) or not name.startswith(f"{record['file']}/"):
+            raise ResultsError(f"{Path(base) / 'results.json'}: item table shard {name!r} is "
+                               f"not a part-NNNNN.parquet file in {record['file']}/",
+                               "the results were altered; re-run the audit")
+    if dataset_digest(shards) != record["sha256"] or \
+            sum(int(s["rows"]) for s in shards) != record["rows"]:
+        raise ResultsError(f"{Path(base) / 'results.json'}: the shard list of the item table "
+                           "does not match its sha256 or row count",
+                           "the results were altered; re-run the audit")
+    return [(Path(base) / s["file"], s) for s in shards]
 
-    Raises ResultsError when the file is missing or its sha256 is not the one
-    results.json records.
+
+def load_table(results: dict, base: str | Path, *, verify: bool = True,
+               columns: list[str] | None = None):
+    """The item table as a pandas DataFrame (every shard of a sharded table, in row
+    order); a 1.0 results.json's inline items too. ``columns``: only these (and the
+    required ones), to keep a large table's frame small.
+
+    Raises ResultsError when a file is missing, its sha256 is not the one results.json
+    records, or its columns, types or values are not an item table's.
     """
-    import pandas as pd
+    import pyarrow as pa
+    import pyarrow.parquet as pq
 
     path = table_path(results, base, must_exist=True)
     if path is None:
         return _frame_of_items(results.get("items") or [], results.get("ood_items") or [],
                                results)
-    if verify:
-        digest = hashlib.sha256(path.read_bytes()).hexdigest()
-        if digest != results["items_table"]["sha256"]:
-            raise ResultsError(f"{path}: sha256 {digest[:12]} is not the "
-                               f"{results['items_table']['sha256'][:12]} results.json records",
-                               "the table was changed or replaced; re-run the audit")
+    wanted = None if columns is None else list(dict.fromkeys([*REQUIRED_COLUMNS, *columns]))
+    parts = []
+    for shard, record in table_files(results, base):
+        if verify:
+            digest = sha256_file(shard)
+            if digest != record["sha256"]:
+                raise ResultsError(f"{shard}: sha256 {digest[:12]} is not the "
+                                   f"{record['sha256'][:12]} results.json records",
+                                   "the table was changed or replaced; re-run the audit")
+        try:
+            names = check_table_schema(shard, results)
+            parts.append(pq.read_table(shard, columns=None if wanted is None else
+                                       [c for c in wanted if c in names]))
+        except ResultsError:
+            raise
+        except Exception as exc:  # pyarrow raises several types for a damaged file
+            raise ResultsError(f"{shard}: not a readable Parquet file ({str(exc)[:100]})",
+                               "re-run the audit to regenerate it") from None
     try:
-        check_table_schema(path, results)
-        frame = pd.read_parquet(path)
-    except ResultsError:
-        raise
-    except Exception as exc:  # pyarrow raises several types for a damaged file
-        raise ResultsError(f"{path}: not a readable Parquet file ({str(exc)[:100]})",
-                           "re-run the audit to regenerate it") from None
+        frame = pa.concat_tables(parts).to_pandas() if len(parts) > 1 else \
+            parts[0].to_pandas()
+    except pa.ArrowInvalid as exc:  # shards whose schemas differ
+        raise ResultsError(f"{path}: its shards do not share one schema ({str(exc)[:100]})",
+                           "the table was altered; re-run the audit") from None
     check_table_values(frame, results, path)
     return frame
 
@@ -192,9 +285,10 @@ def _written_by(results: dict) -> str:
             f"{results.get('created_at', '?')}")
 
 
-def check_table_schema(path: Path, results: dict) -> None:
-    """The table's columns and their types against what results.json records and what
-    readers need, before any row is read (ResultsError naming the column)."""
+def check_table_schema(path: Path, results: dict) -> list[str]:
+    """The table's (or one shard's) columns and their types against what results.json
+    records and what readers need, before any row is read (ResultsError naming the
+    column); the column names."""
     import pyarrow.parquet as pq
 
     schema = pq.read_schema(path)
@@ -210,6 +304,7 @@ def check_table_schema(path: Path, results: dict) -> None:
         if want is not None and typ != want and typ != "null":
             raise ResultsError(f"{path}: column {column!r} holds {typ}, not {want} (the table "
                                f"was {_written_by(results)})", hint)
+    return list(types)
 
 
 def check_table_values(frame, results: dict, path: Path | str) -> None:

@@ -16,8 +16,9 @@ aggregates equal the local runner's. One output per chunk, not tagged outputs: B
 Dask runner sends every tagged output down every branch. The merged record leaves the
 pipeline through a file (a Beam function's side effects never reach the launching
 process); the launcher checks that every chunk came back exactly once with every item
-(:func:`check_chunks`), merges the shards into items.parquet in item order, and
-:func:`audit.runner.finish` writes results.json as for a local audit.
+(:func:`check_chunks`), appends the shards to the item table in item order (one at
+a time, so its memory does not grow with the items), and :func:`audit.runner.finish`
+writes results.json as for a local audit.
 
 Beam is optional (``pip install waste-audit[beam]``); nothing here is imported by a
 local audit.
@@ -364,21 +365,20 @@ def clean_up(work: str) -> None:
 
 
 def merge_shards(shards: list[str], writer) -> int:
-    """Append the Parquet shards to the item table in item order, ids renumbered."""
+    """Append the workers' Parquet shards (in chunk order) to the item table, ids
+    renumbered: one shard in memory at a time, so the launching process stays flat however
+    many items there are; the writer re-cuts them into its own row groups and shards."""
     import pyarrow as pa
     import pyarrow.parquet as pq
     from apache_beam.io.filesystems import FileSystems
 
-    def read(path: str):
+    n = 0
+    for path in shards:
         with FileSystems.open(path) as fh:
-            return pq.read_table(pa.BufferReader(fh.read()))
-
-    tables = [read(s) for s in shards]
-    table = pa.concat_tables(tables) if tables else None
-    if table is None or not table.num_rows:
-        return 0
-    table = table.sort_by("id")
-    columns = table.to_pydict()
-    columns["id"] = list(range(table.num_rows))
-    writer.write(columns)
-    return table.num_rows
+            # Within a chunk rows are in stream order; by rank, as the chunks are.
+            table = pq.read_table(pa.BufferReader(fh.read())).sort_by("id")
+        columns = table.to_pydict()
+        columns["id"] = list(range(n, n + table.num_rows))
+        writer.write(columns)
+        n += table.num_rows
+    return n

@@ -52,7 +52,7 @@ def run_audit(config: Config, out_dir: str | Path, *, quiet: bool = False,
     # The plan's corruptions: none in a label-free audit (its bar must reach 100 %).
     total = n_eval * (1 + len(prep.plan.corruptions) * len(severities)) + n_ood
     fields = table_fields(prep.plan, sorted(prep.data.meta), prep.deployed is not None)
-    writer = ItemTableWriter(out_dir / TABLE_FILE, fields)
+    writer = ItemTableWriter(out_dir / TABLE_FILE, fields, config.run.table_shard_rows)
     t1 = time.perf_counter()
     runner = config.run.runner
     with bar(total, "forward passes", quiet or runner == "beam") as advance:
