@@ -137,6 +137,9 @@ class OODSettings:
     score: str = setting("mahalanobis", "score of the OOD review rule (feature scores need "
                          "a Dense head; else msp, with a warning)", choices=OOD_SCORES)
     k: int = setting(10, "neighbour rank of the kNN score", bounds=(1, 1000, False, False))
+    max_bank: int = setting(5000, "calibration items the kNN score compares with (a seeded "
+                            "sample of a larger split: each item costs one pass over them)",
+                            bounds=(2, 1_000_000, False, False))
     coverage: float = setting(0.95, "share of calibration items the review rule keeps",
                               bounds=(0, 1, True, False))
 

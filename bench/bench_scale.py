@@ -9,7 +9,8 @@ its own process, whose peak RSS is read from ``wait4``; a Dask worker's peak RSS
 the same way (workers run without a nanny, as children of this script).
 
     KERAS_HOME=../shared/keras .venv/bin/python bench/bench_scale.py \\
-        [--rows 10000 100000] [--grow 0.01] [--verify] [--cluster-rows 10000]
+        [--rows 10000 100000] [--grow 0.01] [--verify] [--cluster-rows 10000 100000]
+        [--all-corruptions]
 """
 
 from __future__ import annotations
@@ -82,13 +83,18 @@ def build(work: Path, n: int) -> Path:
     return manifest
 
 
+#: Set by --all-corruptions: the default robustness grid instead of one pass.
+ALL_CORRUPTIONS: list[bool] = [False]
+
+
 def _config(work: Path) -> Path:
     config = work / "bench.toml"
     # The tiny model was trained on most of TrashNet: near-copies are flagged, not excluded,
     # as this measures scale, not accuracy.
-    config.write_text('[data]\nleakage = "flag"\n[robustness]\ncorruptions = '
-                      '["gaussian_noise"]\nseverities = [1]\n[fairness]\ngroups = ["site"]\n'
-                      f'[run]\ntable_shard_rows = {SHARD_ROWS}\n')
+    robustness = "" if ALL_CORRUPTIONS[0] else \
+        '[robustness]\ncorruptions = ["gaussian_noise"]\nseverities = [1]\n'
+    config.write_text('[data]\nleakage = "flag"\n' + robustness + '[fairness]\n'
+                      f'groups = ["site"]\n[run]\ntable_shard_rows = {SHARD_ROWS}\n')
     return config
 
 
@@ -177,37 +183,43 @@ def main() -> None:
                    help="also audit each grown manifest without the cache and compare bytes")
     p.add_argument("--cluster-rows", type=int, nargs="*", default=[10000],
                    help="manifests audited on Beam in process and on the Dask cluster")
+    p.add_argument("--all-corruptions", action="store_true",
+                   help="the default robustness grid (every corruption and severity) instead "
+                        "of one corruption at one severity")
     p.add_argument("--work", default="/tmp/bench_scale")
     args = p.parse_args()
+    ALL_CORRUPTIONS[0] = args.all_corruptions
+    tag = "-all" if args.all_corruptions else ""
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     summary = {}
     for n in args.rows:
         grown = int(round(n * (1 + args.grow)))
         first, more = build(work, n), build(work, grown)
-        cache = work / f"cache-{n}"
+        cache = work / f"cache-{n}{tag}"
         if cache.exists():
             import shutil
 
             shutil.rmtree(cache)
-        full = audit(first, work / f"out-{n}", work, "--cache", str(cache))
+        full = audit(first, work / f"out-{n}{tag}", work, "--cache", str(cache))
         _show(f"local {n}, empty cache", full)
-        again = audit(more, work / f"out-{n}-grown", work, "--cache", str(cache))
+        again = audit(more, work / f"out-{n}{tag}-grown", work, "--cache", str(cache))
         _show(f"local {grown} (+{args.grow:.0%}), cached", again)
         summary[n] = {"first_s": full["wall_s"], "incremental_s": again["wall_s"],
                       "items_per_s": _rate(full),
                       "ratio": again["wall_s"] / full["wall_s"],
                       "rss_mb": full["peak_rss_mb"], "rss_incremental_mb": again["peak_rss_mb"]}
         if args.verify:
-            plain = audit(more, work / f"out-{n}-plain", work, "--no-cache")
+            plain = audit(more, work / f"out-{n}{tag}-plain", work, "--no-cache")
             _show(f"local {grown}, no cache", plain)
-            summary[n]["identical"] = _same(work / f"out-{n}-grown", work / f"out-{n}-plain")
+            summary[n]["identical"] = _same(work / f"out-{n}{tag}-grown",
+                                            work / f"out-{n}{tag}-plain")
             summary[n]["plain_s"] = plain["wall_s"]
     for n in args.cluster_rows:
         manifest = build(work, n)
-        local = work / f"out-{n}"
+        local = work / f"out-{n}{tag}"
         for name, extra in (("beam in process", ("--runner", "beam")), ("dask", None)):
-            out = work / f"out-{n}-{name.split()[0]}"
+            out = work / f"out-{n}{tag}-{name.split()[0]}"
             run = on_dask(manifest, out, work) if extra is None else \
                 audit(manifest, out, work, *extra)
             _show(f"{name} {n}", run)

@@ -163,9 +163,15 @@ def _check_all(jobs: list[tuple[str, str]], skip_bad: bool, workers: int, max_pi
     out = []
     with ThreadPoolExecutor(max_workers=workers) as pool:
         # In chunks: without skip_bad the first bad file stops the listing at once, not
-        # after every other file of a large folder was read.
+        # after every other file of a large folder was read. A file whose hash is known
+        # is answered here: a thread per item would cost more than the answer.
         for start in range(0, len(jobs), _CHECK_CHUNK):
-            out += pool.map(one, jobs[start:start + _CHECK_CHUNK])
+            chunk = jobs[start:start + _CHECK_CHUNK]
+            if known and all(local.get(loc) in known and name not in extra
+                             for name, loc in chunk):
+                out += [known[local[loc]] for _, loc in chunk]
+            else:
+                out += pool.map(one, chunk)
     if fresh:
         hashes.put_hashes(fresh, max_pixels)
     return ([None if isinstance(h, BadFile) else h for h in out],

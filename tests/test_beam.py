@@ -198,6 +198,10 @@ def test_a_sharded_table_is_the_one_file_table_cut_in_row_order(manifest_and_con
         ["id", "item_id", "split", "true", "pred"]
     assert json.dumps(runs["local"]["checks"], sort_keys=True) == json.dumps(
         one_file["checks"], sort_keys=True)
+    # The audit's marker lists the shards: a later audit may replace the folder.
+    from audit.core.outdir import check_replaceable
+
+    check_replaceable(tmp / "local")
 
 
 def test_report_compare_reference_and_archive_read_the_shards(manifest_and_config, runs,

@@ -112,6 +112,29 @@ def test_mahalanobis_and_knn_on_known_clusters():
     assert np.mean(np.arange(100.0) >= t) == pytest.approx(0.9, abs=0.011)
 
 
+def test_a_bounded_knn_bank_is_a_seeded_sample_and_scores_exactly():
+    """With more fitting items than ``max_bank`` the bank is a seeded sample of them; the
+    leave-one-out scores are brute force's: a bank item skips itself, any other does not."""
+    rng = np.random.default_rng(4)
+    labels = np.repeat(np.arange(3), 30)
+    train = rng.normal(0, 1, (90, 6)) + labels[:, None]
+    whole = feature_ood.fit(train, labels, 3, k=4)
+    assert whole["bank_rows"] is None and whole["n_bank"] == 90
+    assert np.array_equal(feature_ood.fit(train, labels, 3, k=4, max_bank=90)["bank"],
+                          whole["bank"])
+    params = feature_ood.fit(train, labels, 3, k=4, max_bank=25, seed=7)
+    rows = params["bank_rows"]
+    assert params["n_bank"] == len(rows) == 25 and np.all(np.diff(rows) > 0)
+    assert np.array_equal(rows, feature_ood.fit(train, labels, 3, k=4, max_bank=25,
+                                                seed=7)["bank_rows"])
+    unit = train / np.linalg.norm(train, axis=1, keepdims=True)
+    got = feature_ood.knn_score(params, train, leave_one_out=True)
+    for i in range(len(train)):
+        others = [r for r in rows if r != i]
+        d = np.sort(np.linalg.norm(unit[others] - unit[i], axis=1))
+        assert got[i] == pytest.approx(-d[3], abs=1e-6), i
+
+
 def test_without_features_the_rule_falls_back_to_max_softmax_and_says_why():
     from audit.pipeline.prepare import NO_FEATURES, fit_feature_ood
 

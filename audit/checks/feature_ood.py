@@ -6,7 +6,10 @@ layer), from the same forward pass as the logits.
   dimensions than a calibration split has items); score = minus the smallest
   Mahalanobis distance to a class mean.
 - **kNN** (Sun et al., 2022): features scaled to unit length; score = minus the
-  distance to the k-th nearest calibration item.
+  distance to the k-th nearest calibration item. The bank is at most ``max_bank``
+  calibration items (a seeded sample of a larger split, as Sun et al. sample the
+  training set): every scored item costs one pass over the bank, so an unbounded bank
+  would make an audit quadratic in its size.
 
 Both are "higher = more in-distribution", like max-softmax and energy, so the same
 mergeable counts (:class:`audit.checks.ood.ScorePair`) give their AUROC and FPR at
@@ -75,7 +78,8 @@ def _quadratic(inv: dict, v: np.ndarray) -> np.ndarray:
     return (np.einsum("md,md->m", v, v) - inner) / inv["ridge"]
 
 
-def fit(features: np.ndarray, labels: np.ndarray, n_classes: int, k: int) -> dict:
+def fit(features: np.ndarray, labels: np.ndarray, n_classes: int, k: int,
+        max_bank: int | None = None, seed: int = 0) -> dict:
     """Fit both scores on labelled in-distribution features.
 
     Parameters
@@ -87,12 +91,17 @@ def fit(features: np.ndarray, labels: np.ndarray, n_classes: int, k: int) -> dic
     n_classes : int
     k : int
         Neighbour rank of the kNN score (clipped to the bank's size minus one).
+    max_bank : int, optional
+        At most this many items in the kNN bank: a sample of ``n`` (seeded by ``seed``)
+        when there are more; every item when None.
+    seed : int, default=0
 
     Returns
     -------
     dict with ``means`` (C, d), ``present`` (classes with items), the shrunk
-    covariance's inverse (``inverse``), ``bank`` (n, d) unit vectors, ``k``, ``n_fit``,
-    ``dim`` and ``shrinkage``.
+    covariance's inverse (``inverse``), ``bank`` (m, d) unit vectors, ``bank_rows``
+    (the m rows of ``features`` in the bank, ascending; None when all are), ``k``,
+    ``n_fit``, ``n_bank``, ``dim`` and ``shrinkage``.
     """
     if k < 1:
         raise ConfigError(f"[ood] k must be at least 1. Received `k={k}`")
@@ -111,10 +120,15 @@ def fit(features: np.ndarray, labels: np.ndarray, n_classes: int, k: int) -> dic
     for c in present:
         means[c] = f[y == c].mean(axis=0)
     inverse = _shrunk_inverse(f[labelled] - means[y[labelled]])
-    bank = f / np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)
+    rows = None
+    if max_bank is not None and len(f) > max_bank:
+        rows = np.sort(np.random.default_rng(seed).permutation(len(f))[:max_bank])
+    bank = f if rows is None else f[rows]
+    bank = bank / np.maximum(np.linalg.norm(bank, axis=1, keepdims=True), 1e-12)
     return {"means": means.astype(np.float32), "present": present, "inverse": inverse,
             "shrinkage": inverse["shrinkage"], "bank": bank.astype(np.float32),
-            "k": int(min(k, max(1, len(f) - 1))), "n_fit": int(len(f)), "dim": int(f.shape[1])}
+            "bank_rows": rows, "k": int(min(k, max(1, len(bank) - 1))),
+            "n_fit": int(len(f)), "n_bank": int(len(bank)), "dim": int(f.shape[1])}
 
 
 def mahalanobis_score(params: dict, features: np.ndarray) -> np.ndarray:
@@ -136,7 +150,8 @@ def mahalanobis_score(params: dict, features: np.ndarray) -> np.ndarray:
 def knn_score(params: dict, features: np.ndarray, *, leave_one_out: bool = False
               ) -> np.ndarray:
     """Minus the distance (unit-length features) to the k-th nearest bank item, (n,).
-    ``leave_one_out``: ``features`` are the bank itself, in order; each skips itself.
+    ``leave_one_out``: ``features`` are the items :func:`fit` was given, in order; those
+    in the bank skip themselves.
 
     Parameters
     ----------
@@ -144,16 +159,24 @@ def knn_score(params: dict, features: np.ndarray, *, leave_one_out: bool = False
         From :func:`fit`.
     features : ndarray of shape (n_items, d)
     leave_one_out : bool, default=False
-        ``features`` are the bank itself, in order; each skips itself.
+        ``features`` are the fitting items, in order; each bank item skips itself.
     """
     f = _check(features, "features")
     f = f / np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)
     bank = params["bank"].astype(np.float64)
-    k = params["k"] + (1 if leave_one_out else 0)
+    # Rank k, or k + 1 for a bank item scored against the bank (its own match first).
+    own = np.zeros(len(f), bool)
+    if leave_one_out:
+        rows = params.get("bank_rows")
+        own[slice(None) if rows is None else rows] = True
+    ranks = np.minimum(np.array([params["k"], params["k"] + 1]), len(bank)) - 1
     out = np.empty(len(f))
     for start in range(0, len(f), 1024):  # bounded memory against a large bank
         sims = f[start:start + 1024] @ bank.T
-        kth = -np.partition(-sims, min(k, sims.shape[1]) - 1, axis=1)[:, min(k, sims.shape[1]) - 1]
+        # The r-th largest is the (m - 1 - r)-th smallest: no negated copy of ``sims``.
+        at = len(bank) - 1 - ranks
+        kth = np.partition(sims, at, axis=1)[:, at]
+        kth = np.where(own[start:start + 1024], kth[:, 1], kth[:, 0])
         out[start:start + 1024] = -np.sqrt(np.maximum(2.0 - 2.0 * kth, 0.0))
     return out
 

@@ -250,8 +250,13 @@ def _checks(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict,
     if checks.get("labels") is not None:
         checks["labels"]["conflicts"] = prep.label_conflicts
     checks["deployment"] = deployment_check(prep, side) if prep.deployed is not None else None
-    # Read once, for drift and Grad-CAM.
-    frame = load_table({"items_table": table, "model": {"classes": clf.classes}}, out_dir)
+    # Read once, for drift, label issues and Grad-CAM: only the columns they read (the
+    # features, the widest, only for drift against a reference).
+    wanted = ["sha256", "proba", "ood_score",
+              *[c for c in table["columns"] if c.startswith("prop.")],
+              *(["features"] if prep.reference is not None else [])]
+    frame = load_table({"items_table": table, "model": {"classes": clf.classes}}, out_dir,
+                       columns=wanted)
     checks["drift"] = drift_check(prep, frame)
     if checks.get("labels") is not None:
         checks["labels"]["likely_issues"] = label_issues_check(checks["labels"], frame,

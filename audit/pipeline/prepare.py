@@ -400,7 +400,8 @@ def fit_feature_ood(config: Config, features: np.ndarray | None, labels: np.ndar
     params, reason, warnings = None, no_features, []
     if features is not None:
         try:
-            params = feature_ood.fit(features, labels, n_classes, int(cfg.k))
+            params = feature_ood.fit(features, labels, n_classes, int(cfg.k),
+                                     max_bank=int(cfg.max_bank), seed=int(config.seed))
         except ValueError as exc:
             reason = str(exc)
     score = cfg.score
@@ -437,7 +438,8 @@ def fit_feature_ood(config: Config, features: np.ndarray | None, labels: np.ndar
             "rank": len(cal) - keep_count(len(cal), coverage) + 1} if len(cal) else None
     record = {"status": "not_run", "reason": reason} if params is None else {
         "status": "fitted", "fitted_on": fitted_on, "n_fit": params["n_fit"],
-        "dim": params["dim"], "k": params["k"], "covariance_shrinkage": params["shrinkage"],
+        "dim": params["dim"], "k": params["k"], "n_bank": params["n_bank"],
+        "covariance_shrinkage": params["shrinkage"],
         "layer": layer}
     return FeatureFit(params, rule, record, warnings, fit_scores)
 
