@@ -177,7 +177,7 @@ def _show(name: str, run: dict) -> None:
 
 def main() -> None:
     p = argparse.ArgumentParser()
-    p.add_argument("--rows", type=int, nargs="+", default=[10000, 100000])
+    p.add_argument("--rows", type=int, nargs="*", default=[10000, 100000])
     p.add_argument("--grow", type=float, default=0.01)
     p.add_argument("--verify", action="store_true",
                    help="also audit each grown manifest without the cache and compare bytes")

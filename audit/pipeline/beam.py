@@ -1,10 +1,12 @@
 """The audit's evaluation stream on Apache Beam: the same stages, the same accumulators.
 
 The launching process prepares exactly as the local runner does (model, item list,
-leakage, engine, calibration: :func:`audit.runner.prepare`), then the pipeline
+leakage, engine, calibration: :func:`audit.pipeline.prepare.prepare`), then the
+pipeline
 
     Create(chunks of item records) -> Reshuffle -> ParDo(ScoreChunk)
-        -> CombineGlobally(ChunkCombineFn) -> one file for the launching process
+        -> CombineGlobally(ChunkCombineFn).with_fanout(sqrt(chunks))
+        -> one file for the launching process
 
 ``ScoreChunk`` loads the model once per worker in ``setup()`` (only paths and the
 plan are pickled), streams its chunk through :func:`audit.pipeline.stages.score_batch`
@@ -17,7 +19,7 @@ Dask runner sends every tagged output down every branch. The merged record leave
 pipeline through a file (a Beam function's side effects never reach the launching
 process); the launcher checks that every chunk came back exactly once with every item
 (:func:`check_chunks`), appends the shards to the item table in item order (one at
-a time, so its memory does not grow with the items), and :func:`audit.runner.finish`
+a time, so its memory does not grow with the items), and :func:`audit.pipeline.assemble.finish`
 writes results.json as for a local audit.
 
 Beam is optional (``pip install waste-audit[beam]``); nothing here is imported by a
@@ -26,6 +28,7 @@ local audit.
 
 from __future__ import annotations
 
+import math
 import os
 import pickle
 from dataclasses import dataclass
@@ -78,6 +81,11 @@ def beam_options(config: Config) -> list[str]:
             else o for o in opts]
     if not any(o.split("=")[0] == "--runner" for o in opts):
         opts = [*DEFAULT_OPTIONS, *opts]
+    # Beam's Dask runner packs 128 elements into one Dask partition by default, and a
+    # partition runs on one worker: an audit of fewer than 128 chunks would use one worker.
+    if f"--runner={RUNNER_NAMES['dask']}" in opts and not any(
+            o.startswith(("--dask_npartitions=", "--dask_partition_size=")) for o in opts):
+        opts.append("--dask_partition_size=1")
     return opts
 
 
@@ -334,10 +342,15 @@ def stream_on_beam(prep, out_dir: Path, options: list[str]):
     fields = table_fields(plan, sorted(prep.data.meta), deployed is not None)
     elements = _elements(prep, plan.batch_size)
     p = beam.Pipeline(options=PipelineOptions(options))
+    # Merged in about sqrt(chunks) groups first: a runner that gathers every value of a
+    # key on one worker (Beam on Dask) then holds sqrt(chunks) accumulators, not all.
+    merge = beam.CombineGlobally(ChunkCombineFn(plan))
+    if len(elements) > 1:
+        merge = merge.with_fanout(math.isqrt(len(elements) - 1) + 1)
     (p | "Chunks" >> beam.Create(elements)
      | "Reshuffle" >> beam.Reshuffle()
      | "Score" >> beam.ParDo(ScoreChunk(spec, fields, work))
-     | "Merge" >> beam.CombineGlobally(ChunkCombineFn(plan))
+     | "Merge" >> merge
      | "Save" >> beam.Map(_write_pickle, f"{work}/merged.pkl"))
     result = p.run()
     try:

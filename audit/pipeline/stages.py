@@ -2,7 +2,7 @@
 
 read items -> decode -> predict (clean, and every corruption while the pixels
 are in memory) -> per-item records -> accumulate -> results. The local runner
-(:mod:`audit.runner`) chains them over the stream; another runner (Apache
+(:mod:`audit.pipeline.run`) chains them over the stream; another runner (Apache
 Beam) can call the same functions in its workers and merge the same
 :class:`AuditAccumulator` with a ``CombineFn``.
 """
