@@ -5,8 +5,8 @@ leakage, engine, calibration: :func:`audit.pipeline.prepare.prepare`), then the
 pipeline
 
     Create(chunks of item records) -> Reshuffle -> ParDo(ScoreChunk)
-        -> CombineGlobally(ChunkCombineFn).with_fanout(sqrt(chunks))
-        -> one file for the launching process
+        -> CombinePerKey(ChunkCombineFn) over sqrt(chunks) groups
+        -> CombineGlobally(ChunkCombineFn) -> one file for the launching process
 
 ``ScoreChunk`` loads the model once per worker in ``setup()`` (only paths and the
 plan are pickled), streams its chunk through :func:`audit.pipeline.stages.score_batch`
@@ -237,8 +237,12 @@ def make_transforms():
             return {"acc": AuditAccumulator(self.plan), "chunks": []}
 
         def add_input(self, merged, chunk):
+            # A chunk's record, or a group's merged record (the second level).
             merged["acc"].merge(chunk["acc"])
-            merged["chunks"].append({k: v for k, v in chunk.items() if k != "acc"})
+            if "chunks" in chunk:
+                merged["chunks"] += chunk["chunks"]
+            else:
+                merged["chunks"].append({k: v for k, v in chunk.items() if k != "acc"})
             return merged
 
         def merge_accumulators(self, accumulators):
@@ -342,15 +346,19 @@ def stream_on_beam(prep, out_dir: Path, options: list[str]):
     fields = table_fields(plan, sorted(prep.data.meta), deployed is not None)
     elements = _elements(prep, plan.batch_size)
     p = beam.Pipeline(options=PipelineOptions(options))
-    # Merged in about sqrt(chunks) groups first: a runner that gathers every value of a
-    # key on one worker (Beam on Dask) then holds sqrt(chunks) accumulators, not all.
-    merge = beam.CombineGlobally(ChunkCombineFn(plan))
-    if len(elements) > 1:
-        merge = merge.with_fanout(math.isqrt(len(elements) - 1) + 1)
+    # Merged in two levels, about sqrt(chunks) groups of about sqrt(chunks): a runner
+    # that gathers every value of a key on one worker (Beam on Dask) then holds that many
+    # accumulators at once, not all of them. (CombineGlobally's own with_fanout fails on
+    # Beam's Dask runner.)
+    groups = math.isqrt(max(0, len(elements) - 1)) + 1
+    step = plan.batch_size * BATCHES_PER_ELEMENT
     (p | "Chunks" >> beam.Create(elements)
      | "Reshuffle" >> beam.Reshuffle()
      | "Score" >> beam.ParDo(ScoreChunk(spec, fields, work))
-     | "Merge" >> merge
+     | "Group" >> beam.Map(lambda r: ((r["first_rank"] // step) % groups, r))
+     | "MergeGroups" >> beam.CombinePerKey(ChunkCombineFn(plan))
+     | "Merged" >> beam.Values()
+     | "Merge" >> beam.CombineGlobally(ChunkCombineFn(plan))
      | "Save" >> beam.Map(_write_pickle, f"{work}/merged.pkl"))
     result = p.run()
     try:
