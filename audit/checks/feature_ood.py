@@ -170,11 +170,11 @@ def knn_score(params: dict, features: np.ndarray, *, leave_one_out: bool = False
         rows = params.get("bank_rows")
         own[slice(None) if rows is None else rows] = True
     ranks = np.minimum(np.array([params["k"], params["k"] + 1]), len(bank)) - 1
+    # The r-th largest is the (m - 1 - r)-th smallest: no negated copy of ``sims``.
+    at = len(bank) - 1 - ranks
     out = np.empty(len(f))
     for start in range(0, len(f), 1024):  # bounded memory against a large bank
         sims = f[start:start + 1024] @ bank.T
-        # The r-th largest is the (m - 1 - r)-th smallest: no negated copy of ``sims``.
-        at = len(bank) - 1 - ranks
         kth = np.partition(sims, at, axis=1)[:, at]
         kth = np.where(own[start:start + 1024], kth[:, 1], kth[:, 0])
         out[start:start + 1024] = -np.sqrt(np.maximum(2.0 - 2.0 * kth, 0.0))

@@ -250,8 +250,7 @@ def load_table(results: dict, base: str | Path, *, verify: bool = True,
             raise ResultsError(f"{shard}: not a readable Parquet file ({str(exc)[:100]})",
                                "re-run the audit to regenerate it") from None
     try:
-        frame = pa.concat_tables(parts).to_pandas() if len(parts) > 1 else \
-            parts[0].to_pandas()
+        frame = pa.concat_tables(parts).to_pandas()
     except pa.ArrowInvalid as exc:  # shards whose schemas differ
         raise ResultsError(f"{path}: its shards do not share one schema ({str(exc)[:100]})",
                            "the table was altered; re-run the audit") from None
