@@ -28,6 +28,12 @@ needs_shared = pytest.mark.skipif(
 
 CLASSES = ("glass", "metal", "paper")
 
+#: The flags of a test audit that needs neither the arm replay nor the report (one list for
+#: every test file; a test that reads the report drops ``--no-report``).
+FAST = ("--quiet", "--no-sim", "--no-report")
+#: A test audit that renders its report.
+WITH_REPORT = ("--quiet", "--no-sim")
+
 
 def audit_with_config(tmp: Path, name: str, toml: str, model, data, *extra: str) -> Path:
     """``audit run`` (no sim, no report) with a config file holding ``toml``, into
@@ -154,3 +160,30 @@ def audit_until_staged(model: Path, data: Path, out: Path, *extra: str):
             and time.monotonic() < deadline:
         time.sleep(0.005)
     return proc
+
+
+def follow_user_paths(out: Path, section: str, needle: str, tmp: Path) -> None:
+    """The paths a user takes after ``audit run`` rendered ``out``: the report holds
+    ``section`` saying ``needle``; ``audit report`` renders it again from results.json
+    alone; ``audit compare`` reads it (against itself: nothing regresses); the archive
+    it was added to (``tmp / "archive"``, by ``audit run --archive``) verifies and shows it.
+    """
+    from bs4 import BeautifulSoup
+
+    from audit.cli import main
+
+    def section_text(html: Path) -> str:
+        node = BeautifulSoup(html.read_text(encoding="utf-8"), "html.parser").find(
+            id=section)
+        assert node is not None, f"no section {section!r} in {html}"
+        return " ".join(node.get_text(" ").split())
+
+    assert needle in section_text(out / "report.html")
+    again = tmp / f"{out.name}-again.html"
+    assert main(["report", str(out / "results.json"), "--out", str(again)]) == 0
+    assert needle in section_text(again)
+    assert main(["compare", str(out / "results.json"), str(out / "results.json"), "--html",
+                 str(tmp / f"{out.name}-compare.html")]) == 0
+    arch = tmp / "archive"
+    assert main(["archive", "verify", str(arch)]) == 0
+    assert main(["archive", "show", str(arch), "latest"]) == 0

@@ -17,9 +17,7 @@ from audit.checks.labels import (
     label_conflicts,
 )
 from audit.cli import main
-from tests.conftest import make_folder
-
-FAST = ["--quiet", "--no-sim", "--no-report"]
+from tests.conftest import FAST, WITH_REPORT, follow_user_paths, make_folder
 
 
 def test_conflicts_group_identical_files_with_different_labels_only():
@@ -91,8 +89,13 @@ def test_identical_image_under_two_labels_is_flagged_listed_and_left_out(tmp_pat
     first = sorted((data / "glass").iterdir())[0]
     shutil.copy(first, data / "metal" / "copy_of_glass.png")
     out = tmp_path / "out"
+    # The whole path a user takes: the report rendered (it once crashed on a conflict),
+    # `audit report`, `audit compare`, the archive.
     assert main(["run", "--model", str(tiny_model_file), "--data", str(data), "--out",
-                 str(out), *FAST]) == 0
+                 str(out), "--archive", str(tmp_path / "archive"), *WITH_REPORT]) == 0
+    follow_user_paths(out, "labels", "1 identical image carries different labels (2 items)",
+                      tmp_path)
+    assert "copy_of_glass.png" in (out / "report.html").read_text(encoding="utf-8")
     res = json.loads((out / "results.json").read_text())
     conflicts = res["checks"]["labels"]["conflicts"]
     assert conflicts["n_groups"] == 1 and conflicts["excluded"] == 2
