@@ -57,6 +57,9 @@ class ApprovalState:
     signers_source: str | None = None
     approvals: dict[int, dict] = field(default_factory=dict)  # valid ones, by log line
     revoked: set[int] = field(default_factory=set)
+    #: approval lines that do not verify, by log line (each also a problem until a valid
+    #: revocation supersedes it)
+    invalid: dict[int, dict] = field(default_factory=dict)
 
     @property
     def valid(self) -> bool:
@@ -103,6 +106,7 @@ def approval_state(archive: Archive, allowed_signers: str | None = None) -> Appr
     lines, _ = archive.records()
     entries: dict[str, dict] = {}
     approvals, revoked = state.approvals, state.revoked
+    bad: dict[int, str] = {}  # problems of approval lines, which a revocation may supersede
     for rec in lines:
         kind, n = rec.get("kind", "entry"), rec["seq"]
         if kind == "entry":
@@ -132,15 +136,25 @@ def approval_state(archive: Archive, allowed_signers: str | None = None) -> Appr
         why = _signed_problem(rec, signers)
         if why is None and kind == "approval":
             why = _entry_problem(archive, rec, entries.get(rec["entry"]))
-        if why is None and kind == "revocation" and rec.get("revokes") not in approvals:
-            why = f"it revokes line {rec.get('revokes')!r}, which is no valid approval"
+        target = rec.get("revokes")
+        if why is None and kind == "revocation" and target not in approvals \
+                and target not in state.invalid:
+            why = f"it revokes line {target!r}, which is no approval"
         if why:
-            state.problems.append(f"{where} of {rec.get('entry')}): {why}")
+            if kind == "approval":
+                state.invalid[n] = rec
+                bad[n] = f"{where} of {rec.get('entry')}): {why}"
+            else:
+                state.problems.append(f"{where} of {rec.get('entry')}): {why}")
             continue
         if kind == "approval":
             approvals[n] = rec
         else:
-            revoked.add(rec["revokes"])
+            # A valid revocation of an approval line that does not verify supersedes it:
+            # a bad record must not block the baseline for good.
+            revoked.add(target)
+            bad.pop(target, None)
+    state.problems[:0] = [bad[n] for n in sorted(bad)]
     if external is not None:
         state.signers, state.signers_source = external, source
     live = [n for n in approvals if n not in revoked]
@@ -225,6 +239,15 @@ def approval_problems(archive: Archive, allowed_signers: str | None = None,
 
 
 def _user_signers(archive: Archive, allowed_signers: str | None) -> list[Signer]:
+    """Who may append a signed line: the archive's own signers when it has a record of
+    them (an ``--allowed-signers`` file cannot widen them), else that file's."""
+    own = approval_state(archive).signers
+    if own is not None:
+        if allowed_signers:
+            outside, _ = _external(allowed_signers)
+            # Both must hold the key: the file may narrow who signs, never widen it.
+            return [s for s in own if signer_of(s.key, outside) is not None]
+        return own
     state = approval_state(archive, allowed_signers)
     if state.signers is None:
         raise ArchiveError(f"archive {archive.root}: {_NO_SIGNERS}")
@@ -266,16 +289,20 @@ def approve(archive: Archive, name: str, key: SigningKey, note: str | None = Non
 
 def revoke(archive: Archive, what: str, key: SigningKey, note: str | None = None,
            allowed_signers: str | None = None) -> dict:
-    """Append a signed revocation of the latest valid approval of entry ``what`` (or of
-    the approval on log line ``what``)."""
+    """Append a signed revocation of the latest valid approval of entry ``what`` (named as
+    ``approve`` names it: full name, unique prefix, sequence number or 'latest'); with
+    none, of its latest approval line that does not verify, which the revocation
+    supersedes."""
     with archive.locked("revocation"):
         signer = _signer_record(key, _user_signers(archive, allowed_signers))
         state = approval_state(archive, allowed_signers)
-        candidates = [r for n, r in sorted(state.approvals.items()) if n not in state.revoked
-                      and (str(n) == what or r["entry"] == what
-                           or r["entry"].startswith(what))]
+        plain = archive.entry(what).name.removeprefix(".tmp-")
+        candidates = [r for n, r in sorted(state.approvals.items())
+                      if n not in state.revoked and r["entry"] == plain] or \
+            [r for n, r in sorted(state.invalid.items())
+             if n not in state.revoked and r.get("entry") == plain]
         if not candidates:
-            raise ArchiveError(f"no valid approval of {what!r} to revoke in {archive.root}",
+            raise ArchiveError(f"entry {plain} has no approval to revoke in {archive.root}",
                                "name the approved entry (see `audit archive list`)")
         target = candidates[-1]
         record = archive.append({"kind": "revocation", "revokes": target["seq"],
@@ -341,8 +368,17 @@ def trusted_baseline(archive_dir: str | Path, allowed_signers: str | None = None
     (None, None) when nothing was ever approved; ArchiveError when an approval exists
     but cannot be trusted (the gate then refuses rather than skip its change rules)."""
     archive = Archive(archive_dir)
-    state = approval_state(archive, allowed_signers)
+    if not archive.root.is_dir():
+        return None, None
     hint = "run `audit archive verify` to see what changed"
+    # The log is evidence only when all of it holds: the same checks as `archive verify`
+    # (links, sequence, every entry's files), not a replay that skips what it cannot read.
+    damage = archive.log_problems()
+    if damage:
+        more = f" (and {len(damage) - 1} more)" if len(damage) > 1 else ""
+        raise ArchiveError(f"archive {archive.root}: the approved baseline cannot be trusted: "
+                           f"the log is damaged: {damage[0]}{more}", hint)
+    state = approval_state(archive, allowed_signers)
     if state.problems:
         raise ArchiveError(f"archive {archive.root}: the approved baseline cannot be trusted: "
                            f"{state.problems[0]}", hint)

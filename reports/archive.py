@@ -18,7 +18,9 @@ file in the entry (entry.json's summary included). Every line of the log holds
 before's link) and ``link = sha256`` of the line's canonical JSON without the
 link: every field is covered. :meth:`verify` recomputes every file hash and every
 link, so it finds an edited, added or missing file in any entry, an entry
-removed, re-ordered or added outside the tool, and a log cut short or edited.
+removed, re-ordered or added outside the tool, a log edited or cut mid-way, and a
+log cut inside its last line. A log whose last whole lines were removed is a
+shorter valid log: only a head written down elsewhere (``verify --head``) tells.
 Nothing ever rewrites an earlier line. Lines of the format before (no ``v``;
 their link covered seq, entry, manifest and previous only) are accepted only
 before the first v2 line, so a line cannot be downgraded to dodge the wider link.
@@ -56,6 +58,7 @@ from reports.archive_log import (
     canonical,
     link_hash,
     record_link,
+    repaired,
 )
 from reports.archive_log import parse as parse_log
 
@@ -113,9 +116,10 @@ class Archive:
     def records(self) -> tuple[list[dict], list[str]]:
         """Every well-formed line of the log, and problems reading it.
 
-        A last line without its newline is an append that was interrupted before
-        its fsync returned: ignored (the archive is as before it). A line that is not
-        JSON, or whose fields have the wrong types, is a problem, and left out.
+        A partial last line (an append interrupted mid-write, or a cut) is a problem until
+        the next append repairs it; a whole last line whose newline is missing counts. A
+        line that is not JSON, or whose fields have the wrong types, is a problem, and left
+        out (:func:`reports.archive_log.parse`).
         """
         if not self.log_path.is_file():
             return [], []
@@ -211,6 +215,7 @@ class Archive:
         def held():
             try:
                 with self._lock():
+                    self._repair_tail()
                     yield
             except Timeout:
                 raise ArchiveError(f"archive {self.root} is locked by another audit ({what})",
@@ -259,6 +264,30 @@ class Archive:
         for note in notes:
             print(note)
         return self.root / name
+
+    def _repair_tail(self) -> None:
+        """Under the lock, before anything appends: a last line whose newline was lost gets
+        it back, a partial last line (an append killed mid-write) is cut off, so that no
+        record is ever appended into a torn line. Said on stderr."""
+        import sys
+
+        try:
+            raw = self.log_path.read_bytes()
+        except FileNotFoundError:
+            return
+        fixed = repaired(raw)
+        if fixed is None:
+            return
+        with open(self.log_path, "r+b") as fh:
+            if len(fixed) > len(raw):
+                fh.seek(len(raw))
+                fh.write(fixed[len(raw):])
+            else:
+                fh.truncate(len(fixed))
+            os.fsync(fh.fileno())
+        what = "restored the newline of its last line" if len(fixed) > len(raw) else \
+            f"cut off a torn last line ({len(raw) - len(fixed)} bytes of an interrupted append)"
+        print(f"audit: note: archive {self.root}: {_LOG} {what}", file=sys.stderr)
 
     @staticmethod
     def _next(lines: list[dict]) -> tuple[int, str]:
@@ -325,13 +354,7 @@ class Archive:
         notes = []
         lines, _ = self.log()
         logged = {rec["entry"] for rec in lines}
-        # A torn last line (killed mid-write) never committed: cut it off.
-        if self.log_path.is_file():
-            raw = self.log_path.read_bytes()
-            if raw and not raw.endswith(b"\n"):
-                with open(self.log_path, "r+b") as fh:
-                    fh.truncate(raw.rfind(b"\n") + 1)
-                    os.fsync(fh.fileno())
+        # (A torn last line was repaired when the lock was taken: see _repair_tail.)
         for p in self.root.iterdir():
             if not p.name.startswith(_TMP):
                 continue
@@ -352,6 +375,13 @@ class Archive:
         lines, _ = self.records()
         return lines[-1]["link"] if lines else None
 
+    def log_problems(self, head: str | None = None) -> list[str]:
+        """What :meth:`verify` finds in the log and the entries it names (approvals and
+        attestations aside): what any use of the log as evidence checks first."""
+        if not self.root.is_dir():
+            return [f"archive folder {self.root} does not exist"]
+        return archive_legacy.verify(self) if self._legacy() else self._verify_log(head)
+
     def verify(self, head: str | None = None, allowed_signers: str | None = None,
                attestation_signers: str | None = None) -> list[str]:
         """Problems found (empty when the archive is intact): the entries and their files,
@@ -366,8 +396,8 @@ class Archive:
 
         if not self.root.is_dir():
             return [f"archive folder {self.root} does not exist"]
-        problems = archive_legacy.verify(self) if self._legacy() else self._verify_log(head)
-        return problems + approval_problems(self, allowed_signers, attestation_signers)
+        return self.log_problems(head) + approval_problems(self, allowed_signers,
+                                                           attestation_signers)
 
     def notes(self) -> list[str]:
         """What verify does not cover, said plainly."""

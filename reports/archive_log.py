@@ -65,21 +65,66 @@ def line_problem(rec) -> str | None:
     return None
 
 
+TORN = "ends in a torn line"
+
+
+def _complete(rec: dict) -> bool:
+    """A parsed line whose link matches its fields: whole, whatever its line ending."""
+    if "v" in rec:
+        return rec["link"] == record_link(rec)
+    return all(isinstance(rec.get(k), str) for k in ("entry", "manifest_sha256")) and \
+        rec["link"] == link_hash(rec["seq"], rec["entry"], rec["manifest_sha256"],
+                                 rec["previous"])
+
+
+def _line(chunk: bytes):
+    """A chunk's record and why it is not a well-formed line (None when it is one)."""
+    try:
+        rec = json.loads(chunk.decode("utf-8"))
+    except (ValueError, UnicodeDecodeError, RecursionError) as exc:
+        return None, str(exc)[:80]
+    return rec, line_problem(rec)
+
+
+def tail(raw: bytes) -> str:
+    """How a log's bytes end: ``"clean"`` (empty, or a newline), ``"unterminated"`` (the
+    last line is whole, only its newline is missing) or ``"torn"`` (a partial line: an
+    append interrupted mid-write, or a log cut inside its last line)."""
+    if not raw or raw.endswith(b"\n"):
+        return "clean"
+    rec, why = _line(raw[raw.rfind(b"\n") + 1:])
+    return "unterminated" if why is None and _complete(rec) else "torn"
+
+
 def parse(raw: bytes, name: str) -> tuple[list[dict], list[str]]:
     """The well-formed lines of a log's bytes, and problems reading it (``name`` is the
-    log's file name). The last chunk, without its newline, is an append interrupted
-    before its fsync returned: ignored."""
+    log's file name).
+
+    A last line whose newline is missing but whose link matches its fields is a whole
+    line, and counted (stripping the final newline must not hide a revocation). A partial
+    last line is a problem (:data:`TORN`): every command that appends repairs it first
+    (:func:`repaired`), and until then nothing trusts the log."""
     lines, problems = [], []
     chunks = raw.split(b"\n")
-    for n, chunk in enumerate(chunks[:-1], start=1):
-        try:
-            rec = json.loads(chunk.decode("utf-8"))
-        except (ValueError, UnicodeDecodeError, RecursionError) as exc:
-            problems.append(f"{name} line {n} is not a valid log line ({str(exc)[:80]})")
-            continue
-        why = line_problem(rec)
+    end = tail(raw)
+    whole = chunks if end == "unterminated" else chunks[:-1]
+    for n, chunk in enumerate(whole, start=1):
+        rec, why = _line(chunk)
         if why:
             problems.append(f"{name} line {n} is not a valid log line ({why})")
             continue
         lines.append(rec)
+    if end == "torn":
+        problems.append(f"{name} {TORN} (line {len(chunks)}: an append interrupted mid-write, "
+                        "or the log cut inside its last line); the next archive command that "
+                        "appends cuts it off")
     return lines, problems
+
+
+def repaired(raw: bytes) -> bytes | None:
+    """The log's bytes with its end repaired (a lost newline restored, a partial last line
+    cut off), or None when it ends clean."""
+    end = tail(raw)
+    if end == "clean":
+        return None
+    return raw + b"\n" if end == "unterminated" else raw[:raw.rfind(b"\n") + 1]

@@ -76,22 +76,39 @@ def write_attestation(results_path: str | Path, key: SigningKey,
     return atomic_write_json(target, dsse_sign(key, PAYLOAD_TYPE, payload))
 
 
+#: An attestation is a few kB: one Statement, one signature per signing key. Larger files
+#: and longer signature lists are refused before any is checked (each check is an ed25519
+#: verification per allowed signer).
+MAX_BYTES = 1 << 20
+MAX_SIGNATURES = 16
+
+
 def read_envelope(path: str | Path) -> dict:
     path = Path(path)
+    fix = "pass the attestation.intoto.json written by `audit run --sign`"
     try:
+        size = path.stat().st_size
+        if size > MAX_BYTES:
+            raise AttestationError(f"attestation {path} is {size} bytes, more than an "
+                                   f"attestation holds ({MAX_BYTES} at most)", fix)
         env = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise AttestationError(f"attestation {path} does not exist",
                                "pass the attestation.intoto.json written by `audit run "
                                "--sign`") from None
+    except RecursionError:
+        raise AttestationError(f"attestation {path} is nested too deeply to be JSON an "
+                               "attestation holds", fix) from None
     except (OSError, UnicodeDecodeError, ValueError) as exc:
         raise AttestationError(f"attestation {path} is not JSON ({str(exc)[:80]})",
-                               "pass the attestation.intoto.json written by `audit run "
-                               "--sign`") from None
+                               fix) from None
     if not isinstance(env, dict) or not {"payload", "payloadType", "signatures"} <= set(env):
-        raise AttestationError(f"attestation {path} is not a DSSE envelope",
-                               "pass the attestation.intoto.json written by `audit run "
-                               "--sign`")
+        raise AttestationError(f"attestation {path} is not a DSSE envelope", fix)
+    sigs = env["signatures"]
+    if not isinstance(sigs, list) or len(sigs) > MAX_SIGNATURES:
+        count = len(sigs) if isinstance(sigs, list) else "no list of"
+        raise AttestationError(f"attestation {path} holds {count} signatures "
+                               f"({MAX_SIGNATURES} at most)", fix)
     return env
 
 
@@ -107,12 +124,13 @@ def check(envelope: dict, signers: list[Signer]) -> tuple[dict | None, Signer | 
         return None, None, f"payload type {envelope.get('payloadType')!r} is not in-toto"
     try:
         st = json.loads(payload.decode("utf-8"))
-    except (UnicodeDecodeError, ValueError):
+    except (UnicodeDecodeError, ValueError, RecursionError):
         return None, None, "its payload is not JSON"
     if not isinstance(st, dict) or st.get("_type") != STATEMENT_TYPE \
             or st.get("predicateType") != PREDICATE_TYPE \
             or not isinstance(st.get("subject"), list) \
-            or not isinstance(st.get("predicate"), dict):
+            or not isinstance(st.get("predicate"), dict) \
+            or not isinstance(st["predicate"].get("gate") or {}, dict):
         return None, None, "it is not a waste-audit Statement"
     return st, signer, ""
 

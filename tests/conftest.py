@@ -81,6 +81,25 @@ def make_folder(root: Path, classes=CLASSES, per_class=8, seed=0) -> Path:
 
 
 @pytest.fixture
+def no_model_load(monkeypatch):
+    """A bad input must be refused before the model is loaded (before TensorFlow works):
+    loading it fails the test. This replaces wall-clock limits, which flake under load;
+    the times themselves are measured by ``bench/bench_fail_fast.py``."""
+    import model.store
+
+    def refuse(path, *args, **kwargs):
+        raise AssertionError(f"the model {path} was loaded before the bad input was refused")
+
+    monkeypatch.setattr(model.store, "load_classifier", refuse)
+
+
+#: Runs ``audit`` in a child process and writes ``TF=1`` to stderr when TensorFlow was
+#: imported by the time it ended: a refusal "before TensorFlow starts" says ``TF=0``.
+AUDIT_TF_PROBE = ("import sys; from audit.cli import main; rc = main(sys.argv[1:]); "
+                  "sys.stderr.write('TF=%d\\n' % ('tensorflow' in sys.modules)); sys.exit(rc)")
+
+
+@pytest.fixture
 def image_folder(tmp_path: Path) -> Path:
     return make_folder(tmp_path / "data")
 

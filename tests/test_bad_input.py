@@ -115,13 +115,12 @@ def test_unreadable_file_is_a_bad_file(folder, tiny_model_file, tmp_path):
     one_line_error(rc, err, "glass_1.jpg", "permission")
 
 
-def test_out_is_a_file_or_read_only_before_any_work(folder, tiny_model_file, tmp_path):
+def test_out_is_a_file_or_read_only_before_any_work(folder, tiny_model_file, tmp_path,
+                                                    no_model_load):
     (tmp_path / "file").write_text("x")
-    t = time.perf_counter()
     rc, _, err = run_cli("run", "--model", str(tiny_model_file), "--data", str(folder),
                          "--out", str(tmp_path / "file"), *FAST)
     one_line_error(rc, err, "is a file")
-    assert time.perf_counter() - t < 1.0
     rc, _, err = run_cli("run", "--model", str(tiny_model_file), "--data", str(folder),
                          "--out", str(tmp_path / "file" / "sub"), *FAST)
     one_line_error(rc, err)
@@ -139,8 +138,7 @@ READ_ONLY = Path("/sys/waste-audit-read-only")
 
 
 @pytest.mark.skipif(not Path("/sys").is_dir(), reason="needs /sys (Linux)")
-def test_read_only_out_archive_and_train_out(folder, tiny_model_file, tmp_path):
-    t = time.perf_counter()
+def test_read_only_out_archive_and_train_out(folder, tiny_model_file, tmp_path, no_model_load):
     rc, _, err = run_cli("run", "--model", str(tiny_model_file), "--data", str(folder),
                          "--out", str(READ_ONLY / "o"), *FAST)
     one_line_error(rc, err, "not writable")
@@ -152,7 +150,6 @@ def test_read_only_out_archive_and_train_out(folder, tiny_model_file, tmp_path):
     rc, _, err = run_cli("gate", str(tmp_path / "none.json"), "--junit",
                          str(READ_ONLY / "g.xml"))
     one_line_error(rc, err, "not writable")
-    assert time.perf_counter() - t < 2.0
     assert not (tmp_path / "o").exists()
 
 
@@ -200,14 +197,13 @@ def test_bad_rules_files(tmp_path, hostile_results, text, needle):
     ("[fairness]\nbootstrap = -5\n", [], "fairness.bootstrap"),
     ("[sim]\nlayout = \"custom\"\n[sim.custom]\npick = [\"a\", 1]\n", [], "[sim.custom]"),
 ])
-def test_bad_config_values_are_refused_in_under_a_second(tmp_path, folder, text, flag, needle):
+def test_bad_config_values_are_refused_in_under_a_second(tmp_path, folder, text, flag, needle,
+                                                         no_model_load):
     cfg = tmp_path / "c.toml"
     cfg.write_text(text)
-    t = time.perf_counter()
     rc, _, err = run_cli("run", "--config", str(cfg), "--data", str(folder), "--out",
                          str(tmp_path / "o"), *flag)
     one_line_error(rc, err, needle)
-    assert time.perf_counter() - t < 1.0
 
 
 def test_deeply_nested_results(tmp_path):
@@ -237,16 +233,14 @@ def test_list_metrics_into_a_closed_pipe(hostile_results):
     assert proc.returncode == 0 and "Error" not in proc.stderr, proc.stderr
 
 
-def test_cli_habits(tmp_path, folder):
+def test_cli_habits(tmp_path, folder, no_model_load):
     rc, _, err = run_cli()
     assert rc == status_codes.INPUT_ERROR and "usage: audit" in err
     rc, _, err = run_cli("run", "--dat", str(folder))
     assert rc == status_codes.INPUT_ERROR and "usage: audit run" in err
     assert "unrecognized arguments: --dat" in err
-    t = time.perf_counter()
     rc, _, err = run_cli("run", "--data", str(tmp_path / "missing"))
     one_line_error(rc, err, "missing")
-    assert time.perf_counter() - t < 1.0
 
 
 def test_data_alone_uses_the_shipped_model_and_says_so(tmp_path):

@@ -16,7 +16,7 @@ import pytest
 
 from audit import status_codes
 from audit.cli import main
-from tests.conftest import audit_until_staged, make_folder, write_image
+from tests.conftest import AUDIT_TF_PROBE, audit_until_staged, make_folder, write_image
 from tests.test_bad_input import FAST, ROOT, one_line_error, run_cli
 
 
@@ -177,10 +177,9 @@ def test_one_huge_cell_and_many_groups_stay_bounded(folder, tiny_model_file, tmp
     cfg.write_text('[fairness]\ngroups = ["site", "camera"]\nmin_group_items = 2\n'
                    '[robustness]\ncorruptions = ["occlusion"]\nseverities = [1]\n')
     out = tmp_path / "o"
-    t = time.perf_counter()
+    # Its time (once a 2-minute limit here) is measured by bench/bench_fail_fast.py.
     assert main(["run", "--config", str(cfg), "--model", str(tiny_model_file), "--manifest",
                  str(manifest), "--out", str(out), "--quiet", "--no-sim"]) == 0
-    assert time.perf_counter() - t < 120
     assert (out / "results.json").stat().st_size < 2_000_000
     groups = json.loads((out / "results.json").read_text())["checks"]["groups"]
     from audit.core.paths import GROUP_SUMMARY_KEYS
@@ -200,15 +199,11 @@ def test_many_bad_files_are_refused_before_tensorflow(tmp_path, tiny_model_file)
     data = make_folder(tmp_path / "data", per_class=2, seed=3)
     for i in range(3000):
         (data / "glass" / f"z{i:05d}.jpg").write_bytes(b"")
-    t = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-c", (
-        "import sys; from audit.cli import main; rc = main(sys.argv[1:]); "
-        "sys.stderr.write('TF=%d\\n' % ('tensorflow' in sys.modules)); sys.exit(rc)"),
+    proc = subprocess.run([sys.executable, "-c", AUDIT_TF_PROBE,
         "run", "--model", str(tiny_model_file), "--data", str(data), "--out",
         str(tmp_path / "o"), *FAST], cwd=ROOT, capture_output=True, text=True)
     assert proc.returncode == status_codes.INPUT_ERROR, proc.stderr
-    assert "TF=0" in proc.stderr and "z0" in proc.stderr
-    assert time.perf_counter() - t < 15
+    assert "TF=0" in proc.stderr and "z0" in proc.stderr  # its time: bench/bench_fail_fast.py
 
 
 @pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])

@@ -143,15 +143,15 @@ def _free_port() -> int:
 
 
 def test_an_unreachable_tracking_server_is_exit_2_before_any_work(tmp_path, data, capsys,
-                                                                   tiny_model_file):
+                                                                   tiny_model_file,
+                                                                   no_model_load):
     uri = f"http://127.0.0.1:{_free_port()}"
     out = tmp_path / "out"
-    t = time.perf_counter()
     assert main(["run", "--model", str(tiny_model_file), "--data", str(data), "--out",
                  str(out), "--mlflow", uri, *FAST]) == 2
     err = capsys.readouterr().err
     assert f"MLflow at {uri} cannot be reached" in err and "Traceback" not in err
-    assert not out.exists() and time.perf_counter() - t < 60
+    assert not out.exists()
 
 
 def test_a_password_in_the_tracking_uri_is_refused(tmp_path, data, capsys, tiny_model_file):

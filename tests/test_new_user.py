@@ -8,14 +8,13 @@ import json
 import shutil
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 
 from audit import status_codes
 from audit.cli import main
-from tests.conftest import make_folder
+from tests.conftest import AUDIT_TF_PROBE, make_folder
 from tests.test_bad_input import FAST, ROOT, one_line_error, run_cli
 
 FAILING = '[[rule]]\nmetric = "performance.accuracy"\nop = ">="\nvalue = 1.01\n' \
@@ -108,13 +107,10 @@ def test_a_bad_model_file_is_refused_in_under_two_seconds(tmp_path, tiny_model_f
                                                           needle):
     data = make_folder(tmp_path / "data", per_class=2, seed=5)
     args = make(tmp_path, tiny_model_file)
-    t = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "audit", "run", *args, "--data", str(data),
-                           "--out", str(tmp_path / "o"), *FAST], cwd=ROOT,
-                          capture_output=True, text=True)
-    elapsed = time.perf_counter() - t
-    one_line_error(proc.returncode, proc.stderr, needle)
-    assert elapsed < 2.0, elapsed
+    # Refused before TensorFlow is imported (the two seconds: bench/bench_fail_fast.py).
+    refused_before_tensorflow(subprocess.run(
+        [sys.executable, "-c", AUDIT_TF_PROBE, "run", *args, "--data", str(data), "--out",
+         str(tmp_path / "o"), *FAST], cwd=ROOT, capture_output=True, text=True), needle)
 
 
 @pytest.mark.parametrize("damage, needle", [
@@ -126,13 +122,18 @@ def test_data_problems_are_refused_before_tensorflow(tmp_path, tiny_model_file, 
                                                      needle):
     data = make_folder(tmp_path / "data", per_class=2, seed=5)
     damage(data)
-    t = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "audit", "run", "--model",
-                           str(tiny_model_file), "--data", str(data), "--out",
-                           str(tmp_path / "o"), *FAST], cwd=ROOT, capture_output=True,
-                          text=True)
-    one_line_error(proc.returncode, proc.stderr, needle)
-    assert time.perf_counter() - t < 3.0
+    refused_before_tensorflow(subprocess.run(
+        [sys.executable, "-c", AUDIT_TF_PROBE, "run", "--model", str(tiny_model_file),
+         "--data", str(data), "--out", str(tmp_path / "o"), *FAST], cwd=ROOT,
+        capture_output=True, text=True), needle)
+
+
+def refused_before_tensorflow(proc: subprocess.CompletedProcess, needle: str) -> None:
+    """A child run under AUDIT_TF_PROBE: one error line naming ``needle``, TensorFlow
+    never imported."""
+    lines = proc.stderr.splitlines()
+    assert lines and lines[-1] == "TF=0", proc.stderr
+    one_line_error(proc.returncode, "\n".join(lines[:-1]), needle)
 
 
 def test_the_review_threshold_says_which_confidence_it_reads(tmp_path, tiny_model_file):

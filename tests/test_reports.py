@@ -135,8 +135,8 @@ def test_approve_then_gate_against_approved(hostile_audit, tmp_path, capsys):
     assert "PASS" in capsys.readouterr().out
 
 
-def test_if_changed_skips_then_runs(hostile_audit, tmp_path, capsys):
-    import time
+def test_if_changed_skips_then_runs(hostile_audit, tmp_path, capsys, monkeypatch):
+    import model.store
 
     _, _, model, data = hostile_audit
     arch = tmp_path / "arch"
@@ -145,9 +145,9 @@ def test_if_changed_skips_then_runs(hostile_audit, tmp_path, capsys):
     assert main(args) == 0
     assert len(list(arch.glob("0*"))) == 1
     capsys.readouterr()
-    t = time.perf_counter()
-    assert main(args) == 0
-    assert time.perf_counter() - t < 1.0
+    with monkeypatch.context() as m:  # a skip loads no model (its time: bench_fail_fast.py)
+        m.setattr(model.store, "load_classifier", lambda *a, **k: pytest.fail("model loaded"))
+        assert main(args) == 0
     assert "skipped" in capsys.readouterr().out
     assert len(list(arch.glob("0*"))) == 1
     from tests.conftest import COLOURS, write_image

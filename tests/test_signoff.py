@@ -259,6 +259,12 @@ def test_passphrase_from_the_environment(signed, arch, tmp_path, monkeypatch):
     monkeypatch.setenv("WASTE_AUDIT_KEY_PASSPHRASE", "s3cret")
     signers = tmp_path / "s"
     signers.write_text(line + "\n")
+    # A list of one's own cannot widen the archive's signers (issue 42.6) ...
+    assert approve(arch, "1", key, "--allowed-signers", str(signers)) == \
+        status_codes.INPUT_ERROR
+    # ... a current signer adds carol; then her passphrase-protected key signs.
+    assert main(["archive", "signers", str(arch), str(signers), "--key",
+                 str(signed["alice"])]) == 0
     assert approve(arch, "1", key, "--allowed-signers", str(signers)) == 0
 
 
@@ -284,3 +290,192 @@ def test_approvals_verify_with_ssh_keygen(signed, arch, tmp_path):
                                "-I", "alice@example.org", "-n", "waste-audit", "-s",
                                str(tmp_path / "msg.sig")], stdin=fh, capture_output=True)
     assert proc.returncode == 0, proc.stderr
+
+
+# -- issue 42: a sign-off nobody can steer --------------------------------------------------
+def _baseline_of(signed, arch: Path, capsys) -> tuple[int, str]:
+    """The gate's exit status, and the baseline entry it used or what it said."""
+    from reports.approvals import trusted_baseline
+
+    capsys.readouterr()
+    rc = gate(signed, arch)
+    out = capsys.readouterr()
+    if rc == status_codes.INPUT_ERROR:
+        return rc, out.out + out.err
+    return rc, trusted_baseline(arch)[0].name
+
+
+def _approve_two_revoke_second(signed, arch: Path) -> list[str]:
+    names = [e.name for e in Archive(arch).entries()]
+    assert approve(arch, "1", signed["alice"]) == 0
+    assert approve(arch, "2", signed["alice"]) == 0
+    assert main(["archive", "revoke", str(arch), "2", "--key", str(signed["alice"])]) == 0
+    return names
+
+
+def _edit_log(arch: Path, edit) -> None:
+    raw = (arch / "chain.jsonl").read_bytes()
+    (arch / "chain.jsonl").write_bytes(edit(raw))
+
+
+def _cut_byte_mid_last_line(raw: bytes) -> bytes:
+    start = raw.rstrip(b"\n").rfind(b"\n") + 1
+    return raw[:start + 20] + raw[start + 21:]
+
+
+def _seq_as_string(raw: bytes) -> bytes:
+    recs = [json.loads(x) for x in raw.splitlines()]
+    recs[-1]["seq"] = str(recs[-1]["seq"])
+    return b"".join(json.dumps(r, sort_keys=True).encode() + b"\n" for r in recs)
+
+
+def _delete_line(n: int):
+    return lambda raw: b"".join(x + b"\n" for k, x in enumerate(raw.splitlines()) if k != n)
+
+
+@pytest.mark.parametrize("damage, where", [
+    (_cut_byte_mid_last_line, "line 6"),
+    (_seq_as_string, "field 'seq' is missing or not an integer"),
+    (_delete_line(2), "line 3"),  # the signers record, mid-log
+])
+def test_a_damaged_log_is_never_replayed_into_a_baseline(signed, arch, capsys, damage, where):
+    names = _approve_two_revoke_second(signed, arch)
+    assert _baseline_of(signed, arch, capsys)[1] == names[0]
+    _edit_log(arch, damage)
+    assert main(["archive", "verify", str(arch)]) == status_codes.GATE_FAILED
+    rc, said = _baseline_of(signed, arch, capsys)
+    assert rc == status_codes.INPUT_ERROR, said  # the revoked entry never comes back
+    assert "the log is damaged" in said and where in said, said
+
+
+def test_an_approval_copied_from_another_archive_is_refused(signed, arch, tmp_path, capsys):
+    other = tmp_path / "other"
+    shutil.copytree(signed["arch"], other)
+    assert approve(other, "2", signed["alice"]) == 0
+    copied = (other / "chain.jsonl").read_bytes().splitlines()[-1]
+    assert approve(arch, "1", signed["alice"]) == 0
+    _edit_log(arch, lambda raw: raw + copied + b"\n")  # validly signed, links elsewhere
+    rc, said = _baseline_of(signed, arch, capsys)
+    assert rc == status_codes.INPUT_ERROR and "the log is damaged" in said
+    capsys.readouterr()
+    assert main(["archive", "verify", str(arch)]) == status_codes.GATE_FAILED
+    assert "does not link to the line before it" in capsys.readouterr().out
+
+
+def test_a_lost_final_newline_does_not_un_revoke(signed, arch, capsys):
+    names = _approve_two_revoke_second(signed, arch)
+    _edit_log(arch, lambda raw: raw.rstrip(b"\n"))
+    assert main(["archive", "verify", str(arch)]) == 0  # the last line is whole
+    assert _baseline_of(signed, arch, capsys)[1] == names[0]
+    # The next append restores the newline instead of writing into the line.
+    assert main(["archive", "revoke", str(arch), "1", "--key", str(signed["alice"])]) == 0
+    assert main(["archive", "verify", str(arch)]) == 0
+    assert lines(arch)[-1]["kind"] == "revocation" and len(lines(arch)) == 7
+
+
+@pytest.mark.parametrize("command", ["revoke", "approve", "signers", "init"])
+def test_every_append_repairs_a_torn_last_line_first(signed, arch, capsys, command):
+    assert approve(arch, "1", signed["alice"]) == 0
+    good = (arch / "chain.jsonl").read_bytes()
+    _edit_log(arch, lambda raw: raw + b'{"v": 2, "seq": 5, "kind": "appro')  # killed mid-write
+    capsys.readouterr()
+    assert main(["archive", "verify", str(arch)]) == status_codes.GATE_FAILED
+    assert "ends in a torn line" in capsys.readouterr().out
+    assert gate(signed, arch) == status_codes.INPUT_ERROR  # nothing trusts it meanwhile
+    key = ["--key", str(signed["alice"])]
+    args = {"revoke": ["revoke", str(arch), "1", *key],
+            "approve": ["approve", str(arch), "2", *key],
+            "signers": ["signers", str(arch), str(signed["signers"]), *key],
+            "init": ["init", str(arch), "--allowed-signers", str(signed["signers"])]}[command]
+    rc = main(["archive", *args])
+    assert "cut off a torn last line" in capsys.readouterr().err
+    assert (arch / "chain.jsonl").read_bytes().startswith(good)
+    if command == "init":  # refused (it has signers), but the tail is repaired all the same
+        assert rc == status_codes.INPUT_ERROR
+        assert (arch / "chain.jsonl").read_bytes() == good
+    else:
+        assert rc == 0 and len(lines(arch)) == 5
+    assert main(["archive", "verify", str(arch)]) == 0
+
+
+def test_an_outside_signers_list_cannot_widen_who_appends(signed, arch, tmp_path, capsys):
+    from audit.core.signing import load_signing_key
+
+    mallory_list = tmp_path / "mallory_signers"
+    mallory_list.write_text("mallory@example.org "
+                            f"{load_signing_key(signed['mallory']).public.openssh}\n")
+    before = (arch / "chain.jsonl").read_bytes()
+    capsys.readouterr()
+    assert approve(arch, "1", signed["mallory"], "--allowed-signers",
+                   str(mallory_list)) == status_codes.INPUT_ERROR
+    assert "not in allowed_signers" in capsys.readouterr().err
+    assert (arch / "chain.jsonl").read_bytes() == before  # nothing to block the baseline
+
+
+def test_a_bad_approval_line_is_superseded_by_a_signed_revocation(signed, arch, capsys):
+    from audit.core.signing import load_signing_key, sshsig_sign
+
+    assert approve(arch, "1", signed["alice"]) == 0
+    a = Archive(arch)
+    key = load_signing_key(signed["mallory"])
+    name = a.entries()[1].name
+    with a.locked("forgery"):  # well-formed and linked, signed by a key not on the list
+        a.append({"kind": "approval", "entry": name,
+                  "manifest_sha256": a.entry_record(name)["manifest_sha256"],
+                  "results_sha256": a.manifest_files(name)["results.json"],
+                  "signer": {"identity": "mallory@example.org",
+                             "fingerprint": key.public.fingerprint, "key": key.public.openssh},
+                  "at": "2026-12-16T00:00:00Z", "note": None},
+                 sign=lambda m: sshsig_sign(key, m))
+    rc, said = _baseline_of(signed, arch, capsys)
+    assert rc == status_codes.INPUT_ERROR and "not in allowed_signers" in said
+    assert main(["archive", "revoke", str(arch), "2", "--key", str(signed["alice"]),
+                 "--note", "not ours"]) == 0
+    assert lines(arch)[-1]["revokes"] == 5
+    assert _baseline_of(signed, arch, capsys)[1] == a.entries()[0].name
+    assert main(["archive", "verify", str(arch)]) == 0
+
+
+def test_revoke_names_an_entry_as_approve_does(signed, arch):
+    from reports.approvals import approval_state
+
+    names = [e.name for e in Archive(arch).entries()]
+    assert approve(arch, "1", signed["alice"]) == 0  # log line 4
+    assert approve(arch, "2", signed["alice"]) == 0  # log line 5
+    # "1" is entry 1 (not log line 1, which is no approval): its approval is revoked.
+    assert main(["archive", "revoke", str(arch), "1", "--key", str(signed["alice"])]) == 0
+    assert lines(arch)[-1]["revokes"] == 4 and lines(arch)[-1]["entry"] == names[0]
+    assert approval_state(Archive(arch)).entry == names[1]
+    assert main(["archive", "revoke", str(arch), "1", "--key",
+                 str(signed["alice"])]) == status_codes.INPUT_ERROR  # nothing left to revoke
+
+
+def test_attestations_are_bounded_and_typed(signed, tmp_path, tiny_model_file, capsys):
+    from audit.core.signing import dsse_sign, load_signing_key
+    from reports.attestation import PAYLOAD_TYPE, PREDICATE_TYPE, STATEMENT_TYPE
+
+    verify = ["attest", "verify", str(tiny_model_file), "--attestation",
+              str(tmp_path / "a.json"), "--allowed-signers", str(signed["signers"])]
+    env = {"payload": "", "payloadType": PAYLOAD_TYPE,
+           "signatures": [{"keyid": "", "sig": "AAAA"}] * 100_000}
+    (tmp_path / "a.json").write_text(json.dumps(env))
+    capsys.readouterr()
+    assert main(verify) == status_codes.INPUT_ERROR
+    assert "more than an attestation holds" in capsys.readouterr().err
+    env["signatures"] = env["signatures"][:17]
+    (tmp_path / "a.json").write_text(json.dumps(env))
+    assert main(verify) == status_codes.INPUT_ERROR
+    assert "17 signatures (16 at most)" in capsys.readouterr().err
+    (tmp_path / "a.json").write_text("[" * 50_000 + "]" * 50_000)
+    assert main(verify) == status_codes.INPUT_ERROR
+    # A validly signed Statement whose gate is a string: not verified, never exit 3.
+    from audit.core.provenance import sha256_file
+
+    st = {"_type": STATEMENT_TYPE, "predicateType": PREDICATE_TYPE,
+          "subject": [{"name": "m", "digest": {"sha256": sha256_file(tiny_model_file)}}],
+          "predicate": {"gate": "pass"}}
+    envelope = dsse_sign(load_signing_key(signed["alice"]), PAYLOAD_TYPE,
+                         json.dumps(st).encode())
+    (tmp_path / "a.json").write_text(json.dumps(envelope))
+    assert main(verify) == status_codes.GATE_FAILED
+    assert "not a waste-audit Statement" in capsys.readouterr().out
