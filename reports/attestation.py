@@ -63,17 +63,35 @@ def statement(results: dict, results_sha256: str) -> dict:
 def write_attestation(results_path: str | Path, key: SigningKey,
                       out: str | Path | None = None) -> Path:
     """Sign the Statement of the audit at ``results_path``; the file written."""
+    from audit.core.files import check_output_file
+    from audit.core.itemtable import audit_files
     from audit.core.results import load_results
 
     results_path = Path(results_path)
     if results_path.is_dir():
         results_path = results_path / "results.json"
+    target = check_output_file(Path(out) if out else results_path.parent / FILE, "--out",
+                               audit_files(results_path))
+    if target.is_file() and not _is_envelope(target):
+        # Never over a file that is not an attestation (a model, a results.json elsewhere).
+        raise AttestationError(f"--out {target} exists and is not an attestation, so it is "
+                               "not replaced", "give --out a new file, or an earlier "
+                               "attestation.intoto.json")
     results = load_results(results_path)
     digest = hashlib.sha256(results_path.read_bytes()).hexdigest()
     payload = json.dumps(statement(results, digest), sort_keys=True,
                          separators=(",", ":")).encode("utf-8")
-    target = Path(out) if out else results_path.parent / FILE
     return atomic_write_json(target, dsse_sign(key, PAYLOAD_TYPE, payload))
+
+
+def _is_envelope(path: Path) -> bool:
+    try:
+        if path.stat().st_size > MAX_BYTES:
+            return False
+        env = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
+        return False
+    return isinstance(env, dict) and env.get("payloadType") == PAYLOAD_TYPE
 
 
 #: An attestation is a few kB: one Statement, one signature per signing key. Larger files

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -131,16 +133,116 @@ def tiny_recipe():
     return get_recipe("tiny").with_overrides(**TEST_RECIPE_CHANGES)
 
 
-@pytest.fixture(scope="session")
-def tiny_model_file(tmp_path_factory) -> Path:
-    """A tiny trained classifier (random backbone, 32 px) saved with its sidecar."""
+#: Test modules by measured time, longest first (docs/benchmarks.md, "The test suite"). With
+#: ``-n 2 --dist loadscope`` pytest-xdist hands out whole modules in collection order, one
+#: more to a worker each time it runs low: the longest starting first keeps the two workers
+#: finishing together (longest-processing-time-first). Unlisted modules follow, in name
+#: order; the order of tests within a module never changes.
+LONGEST_FIRST = ("test_model", "test_mlflow", "test_beam", "test_audit_run", "test_engines",
+                 "test_hostile", "test_bad_input", "test_sim", "test_reports",
+                 "test_conformance", "test_leakage", "test_new_user", "test_integration",
+                 "test_cache", "test_backbones", "test_drift", "test_streaming", "test_fuzz",
+                 "test_examples", "test_archive", "test_onnx")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.stem, len(rank)))  # stable
+
+
+def _shared_root(tmp_path_factory) -> Path:
+    """A folder every pytest-xdist worker of this run sees (the parent of the workers'
+    base temps), or this session's base temp when the run has no workers."""
+    base = tmp_path_factory.getbasetemp()
+    root = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "built-once"
+    root.mkdir(exist_ok=True)
+    return root
+
+
+def built_once(tmp_path_factory, name: str, build) -> Path:
+    """``build(folder)`` run once per test run, by whichever worker asks first; the others
+    wait on a lock and get the same folder. Marked done only when ``build`` returned, so a
+    build that failed is tried again (and fails again, visibly) rather than half-read."""
+    from filelock import FileLock
+
+    root = _shared_root(tmp_path_factory)
+    folder, done = root / name, root / f"{name}.done"
+    with FileLock(str(root / f"{name}.lock")):
+        if not done.exists():
+            shutil.rmtree(folder, ignore_errors=True)
+            folder.mkdir()
+            build(folder)
+            done.write_text("built\n")
+    return folder
+
+
+def _train_tiny(folder: Path) -> None:
     from model.training import train_and_save
 
-    tmp = tmp_path_factory.mktemp("tiny")
-    data = make_folder(tmp / "data", per_class=10)
-    out = tmp / "tiny.keras"
-    train_and_save(data, tiny_recipe(), out, seed=0, weights="none")
-    return out
+    data = make_folder(folder / "data", per_class=10)
+    train_and_save(data, tiny_recipe(), folder / "tiny.keras", seed=0, weights="none")
+
+
+@pytest.fixture(scope="session")
+def tiny_model_file(tmp_path_factory) -> Path:
+    """A tiny trained classifier (random backbone, 32 px) saved with its sidecar, beside
+    the folder it was trained on (``data/``); trained once per test run."""
+    return built_once(tmp_path_factory, "tiny", _train_tiny) / "tiny.keras"
+
+
+@dataclass(frozen=True)
+class AuditSpec:
+    """One test audit: ``audit run`` of ``model`` on a synthetic folder (``make_folder``
+    with ``classes``, ``per_class``, ``seed``), optionally a config file holding ``toml``
+    and extra flags. The key of the shared audits."""
+
+    per_class: int = 6
+    seed: int = 3
+    classes: tuple[str, ...] = CLASSES
+    toml: str = ""
+    flags: tuple[str, ...] = WITH_REPORT
+
+    def key(self) -> str:
+        import hashlib
+
+        return "audit-" + hashlib.sha256(repr(self).encode()).hexdigest()[:16]
+
+
+def _file_hashes(folder: Path) -> dict[str, str]:
+    import hashlib
+
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="session")
+def shared_audit(tmp_path_factory, tiny_model_file):
+    """``shared_audit(AuditSpec(...))`` -> the output folder of that audit of the tiny
+    model, built once per test run and handed to every test that asks (with its data in
+    ``folder.parent / "data"``). Read-only: a test that changes an output copies it first;
+    the session's end checks that no file of a shared audit changed."""
+    from audit.cli import main
+
+    handed: dict[Path, dict[str, str]] = {}
+
+    def get(spec: AuditSpec = AuditSpec()) -> Path:
+        def build(folder: Path) -> None:
+            data = make_folder(folder / "data", classes=spec.classes,
+                               per_class=spec.per_class, seed=spec.seed)
+            extra = []
+            if spec.toml:
+                (folder / "audit.toml").write_text(spec.toml)
+                extra = ["--config", str(folder / "audit.toml")]
+            assert main(["run", *extra, "--model", str(tiny_model_file), "--data", str(data),
+                         "--out", str(folder / "out"), *spec.flags]) == 0
+
+        out = built_once(tmp_path_factory, spec.key(), build) / "out"
+        handed.setdefault(out, _file_hashes(out))
+        return out
+
+    yield get
+    changed = [str(out) for out, hashes in handed.items() if _file_hashes(out) != hashes]
+    assert not changed, f"a test changed a shared audit (copy it first): {changed}"
 
 
 # Property-based tests: a short run by default; `pytest --hypothesis-profile=long` runs more.

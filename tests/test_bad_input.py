@@ -281,14 +281,9 @@ def test_interrupted_run_leaves_the_previous_output_whole(folder, tiny_model_fil
 
 
 @pytest.fixture(scope="module")
-def hostile_results(tmp_path_factory, tiny_model_file):
-    tmp = tmp_path_factory.mktemp("hr")
-    data = make_folder(tmp / "data", per_class=6, seed=2)
-    rc, _, err = run_cli("run", "--model", str(tiny_model_file), "--data", str(data), "--out",
-                         str(tmp / "out"), *FAST)
-    assert rc == 0, err
-    return tmp / "out" / "results.json"
-
+def hostile_results(shared_audit):
+    """The shared small audit's results.json (read-only)."""
+    return shared_audit() / "results.json"
 
 
 def test_two_audits_into_one_out_both_finish_whole(folder, tiny_model_file, tmp_path):

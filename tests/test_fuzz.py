@@ -85,12 +85,9 @@ METRICS = sorted({display_name(m.pattern) for m in catalogue()}) + [
 
 
 @pytest.fixture(scope="module")
-def results_file(tmp_path_factory, tiny_model_file):
-    tmp = tmp_path_factory.mktemp("fuzz")
-    data = make_folder(tmp / "data", per_class=6, seed=4)
-    assert main(["run", "--model", str(tiny_model_file), "--data", str(data), "--out",
-                 str(tmp / "out"), "--quiet", "--no-sim", "--no-report"]) == 0
-    return tmp / "out" / "results.json"
+def results_file(shared_audit):
+    """The shared small audit's results.json (read-only)."""
+    return shared_audit() / "results.json"
 
 
 rule_tables = st.fixed_dictionaries({}, optional={

@@ -195,14 +195,9 @@ def test_cli_exit_codes_and_junit(tmp_path, audited_results):
 
 
 @pytest.fixture(scope="module")
-def audited_results(tmp_path_factory, tiny_model_file):
-    from tests.conftest import make_folder
-
-    tmp = tmp_path_factory.mktemp("gate")
-    data = make_folder(tmp / "eval", per_class=6, seed=3)
-    assert main(["run", "--model", str(tiny_model_file), "--data", str(data), "--out",
-                 str(tmp / "out"), "--quiet", "--no-sim"]) == 0
-    return tmp / "out" / "results.json"
+def audited_results(shared_audit):
+    """The shared small audit's results.json (read-only)."""
+    return shared_audit() / "results.json"
 
 
 def test_run_with_gate_stores_outcome(tmp_path, tiny_model_file, audited_results):

@@ -90,13 +90,9 @@ def test_a_crash_under_debug_exits_3_not_1(monkeypatch, capsys):
 
 
 @pytest.fixture(scope="module")
-def small_audit(tmp_path_factory, tiny_model_file):
-    tmp = tmp_path_factory.mktemp("hostile-audit")
-    data = make_folder(tmp / "data", per_class=6, seed=9)
-    out = tmp / "out"
-    assert main(["run", "--model", str(tiny_model_file), "--data", str(data), "--out",
-                 str(out), "--quiet", "--no-sim"]) == 0
-    return out
+def small_audit(shared_audit):
+    """The shared small audit (read-only: tests copy it before changing it)."""
+    return shared_audit()
 
 
 @pytest.mark.parametrize("change, column", [
@@ -120,7 +116,8 @@ def test_an_altered_item_table_is_named_not_a_traceback(small_audit, tmp_path, c
     assert rc == 0 and "Traceback" not in err
     assert "item table unavailable" in err and column in err
     assert column in (tmp_path / "r.html").read_text(encoding="utf-8").replace("&#39;", "'")
-    rc, _, err = run_cli("sim", "--results", str(out / "results.json"))
+    rc, _, err = run_cli("sim", "--results", str(out / "results.json"), "--out",
+                         str(tmp_path / "sim"))
     one_line_error(rc, err, column)
 
 
@@ -291,3 +288,48 @@ def test_unused_settings_are_warned(folder, tiny_model_file, tmp_path):
                          "--data", str(folder), "--out", str(tmp_path / "o"), *FAST)
     assert rc == 0, err
     assert "sim.custom is set but not used" in err and "run.beam_options is set but" in err
+
+
+def test_no_command_writes_over_what_it_reads_or_into_an_archive_entry(small_audit, tmp_path,
+                                                                       tiny_model_file):
+    """Issue 42: report, gate, compare, attest and sim refuse (exit 2, nothing written) an
+    output that is one of their inputs or inside an archive entry."""
+    import shutil
+
+    from tests.conftest import make_key
+
+    out = tmp_path / "audit"
+    shutil.copytree(small_audit, out)
+    results = out / "results.json"
+    key, _ = make_key(tmp_path / "keys", "alice")
+    arch = tmp_path / "arch"
+    assert main(["run", "--model", str(tiny_model_file), "--data",
+                 str(small_audit.parent / "data"), "--out", str(tmp_path / "o"), "--archive",
+                 str(arch), *FAST]) == 0
+    entry = next(arch.glob("0*"))
+    model_copy = tmp_path / "model.keras"
+    shutil.copy(tiny_model_file, model_copy)
+    before = {p: p.read_bytes() for p in (results, out / "items.parquet", model_copy)}
+    for args, needle in [
+        (["report", str(results), "--out", str(results)], "which this command reads"),
+        (["report", str(results), "--out", str(out / "items.parquet")], "which this command"),
+        (["gate", str(results), "--junit", str(results)], "which this command reads"),
+        (["compare", str(results), str(results), "--html", str(results)], "which this command"),
+        (["attest", str(results), "--key", str(key), "--out", str(results)], "which this"),
+        (["attest", str(results), "--key", str(key), "--out", str(model_copy)],
+         "is not an attestation"),
+        (["report", str(entry / "results.json")], "inside the archive entry"),
+        (["attest", str(entry / "results.json"), "--key", str(key)], "inside the archive entry"),
+        (["sim", "--results", str(out), "--out", str(out)], "the audit it replays"),
+        (["sim", "--results", str(entry), "--out", str(entry)], "the audit it replays"),
+        (["sim", "--results", str(results), "--out", str(arch / "new")], "inside an archive"),
+    ]:
+        rc, _, err = run_cli(*args)
+        one_line_error(rc, err, needle)
+    assert all(p.read_bytes() == b for p, b in before.items())
+    assert main(["archive", "verify", str(arch)]) == 0
+    # A replay of an archive entry lands in a new folder; the entry stays intact.
+    assert main(["sim", "--results", str(entry), "--out", str(tmp_path / "replayed"),
+                 "--quiet"]) == 0
+    assert json.loads((tmp_path / "replayed" / "results.json").read_text())["sim"]
+    assert main(["archive", "verify", str(arch)]) == 0

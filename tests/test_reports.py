@@ -136,7 +136,7 @@ def test_approve_then_gate_against_approved(hostile_audit, tmp_path, capsys):
 
 
 def test_if_changed_skips_then_runs(hostile_audit, tmp_path, capsys, monkeypatch):
-    import model.store
+    import model.store as store
 
     _, _, model, data = hostile_audit
     arch = tmp_path / "arch"
@@ -146,7 +146,7 @@ def test_if_changed_skips_then_runs(hostile_audit, tmp_path, capsys, monkeypatch
     assert len(list(arch.glob("0*"))) == 1
     capsys.readouterr()
     with monkeypatch.context() as m:  # a skip loads no model (its time: bench_fail_fast.py)
-        m.setattr(model.store, "load_classifier", lambda *a, **k: pytest.fail("model loaded"))
+        m.setattr(store, "load_classifier", lambda *a, **k: pytest.fail("model loaded"))
         assert main(args) == 0
     assert "skipped" in capsys.readouterr().out
     assert len(list(arch.glob("0*"))) == 1

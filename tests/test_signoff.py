@@ -428,7 +428,7 @@ def test_a_bad_approval_line_is_superseded_by_a_signed_revocation(signed, arch, 
                   "at": "2026-12-16T00:00:00Z", "note": None},
                  sign=lambda m: sshsig_sign(key, m))
     rc, said = _baseline_of(signed, arch, capsys)
-    assert rc == status_codes.INPUT_ERROR and "not in allowed_signers" in said
+    assert rc == status_codes.INPUT_ERROR and "signed by key" in said
     assert main(["archive", "revoke", str(arch), "2", "--key", str(signed["alice"]),
                  "--note", "not ours"]) == 0
     assert lines(arch)[-1]["revokes"] == 5

@@ -126,10 +126,16 @@ def test_audit_run_includes_the_sim_section(tmp_path, tiny_model_file):
     assert "measured_saving" in sim["layout_optimisation"]
     html = (tmp_path / "o" / "report.html").read_text()
     assert "Cell top view" in html and "reproduced" in html
-    # audit sim replays an existing results.json again, identically
+    # audit sim replays an existing results.json again, identically, into a new folder;
+    # the audit it read is left as it was.
     before = res["sim"]["moves"]
-    assert main(["sim", "--results", str(tmp_path / "o"), "--quiet"]) == 0
-    assert load_results(tmp_path / "o")["sim"]["moves"] == before
+    original = (tmp_path / "o" / "results.json").read_bytes()
+    assert main(["sim", "--results", str(tmp_path / "o"), "--out", str(tmp_path / "again"),
+                 "--quiet"]) == 0
+    assert load_results(tmp_path / "again")["sim"]["moves"] == before
+    assert (tmp_path / "o" / "results.json").read_bytes() == original
+    assert "Cell top view" in (tmp_path / "again" / "report.html").read_text()
+    assert main(["report", str(tmp_path / "again"), "--out", str(tmp_path / "r.html")]) == 0
 
 
 def _stream(n: int, seed: int = 0) -> list[dict]:

@@ -24,8 +24,9 @@ def run(args: argparse.Namespace) -> int:
 
     if args.html:
         from audit.core.files import check_output_file
+        from audit.core.itemtable import audit_files
 
-        check_output_file(args.html, "--html")
+        check_output_file(args.html, "--html", [*audit_files(args.a), *audit_files(args.b)])
     a, b = (attach_items(load_results(p), results_folder(p), missing_ok=True)
             for p in (args.a, args.b))
     rows, method = compare(a, b)

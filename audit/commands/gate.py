@@ -91,9 +91,13 @@ def run(args: argparse.Namespace) -> int:
     # The rules first: a bad rules file is refused before any results are read.
     rules = None if args.list_metrics else load_rules(args.rules)
     if args.junit:
-        from audit.core.files import check_output_file
+        from pathlib import Path
 
-        check_output_file(args.junit, "--junit")
+        from audit.core.files import check_output_file
+        from audit.core.itemtable import audit_files
+
+        reads = [*audit_files(args.results), *([Path(args.rules)] if args.rules else [])]
+        check_output_file(args.junit, "--junit", reads)
     results = load_results(args.results)
     if rules is None:
         from audit.core.metrics import lookup

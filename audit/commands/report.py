@@ -23,12 +23,16 @@ def run(args: argparse.Namespace) -> int:
 
     path = Path(args.results)
     folder = path if path.is_dir() else path.parent
-    out = check_output_file(Path(args.out) if args.out else folder / "report.html", "--out")
+    from audit.core.itemtable import audit_files
+
+    reads = audit_files(path)
+    out = check_output_file(Path(args.out) if args.out else folder / "report.html", "--out",
+                            reads)
     browser = None
     if args.pdf:
         from reports.pdf import find_browser
 
-        pdf = check_output_file(Path(args.pdf), "--pdf")
+        pdf = check_output_file(Path(args.pdf), "--pdf", [*reads, out])
         browser = find_browser()  # refused before any work when there is none
     results = load_results(path)
     from audit.core.itemtable import attach_items

@@ -28,11 +28,42 @@ def _cannot_write(path: Path, exc: OSError) -> OutputError:
                        "must exist or be creatable, and the name must not be a folder)")
 
 
-def check_output_file(path: str | Path, flag: str) -> Path:
-    """Refuse, before any work, an output file that is a folder or cannot be created."""
+def archive_entry_of(path: str | Path) -> Path | None:
+    """The archive entry folder ``path`` is in (or is), or None. An entry is a folder with
+    ``entry.json`` and ``manifest.json`` whose parent holds the archive's ``chain.jsonl``;
+    nothing but the archive itself ever writes there (``archive verify`` would call it
+    tampered)."""
+    path = Path(path).absolute()
+    for folder in [path, *path.parents][:4]:
+        if (folder / "entry.json").is_file() and (folder / "manifest.json").is_file() \
+                and (folder.parent / "chain.jsonl").is_file():
+            return folder
+    return None
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return a.exists() and b.exists() and os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def check_output_file(path: str | Path, flag: str, reads=()) -> Path:
+    """Refuse, before any work, an output file that is a folder or cannot be created, that
+    is one of the files the command ``reads`` (paths; a link to one counts), or that lies in
+    an archive entry."""
     path = Path(path)
     if path.is_dir():
         raise OutputError(f"{flag} {path} is a folder", f"give {flag} a file name")
+    for source in reads:
+        if _same_file(path, Path(source)):
+            raise OutputError(f"{flag} {path} is {source}, which this command reads, so it is "
+                              "not overwritten", f"give {flag} another file")
+    entry = archive_entry_of(path)
+    if entry is not None:
+        raise OutputError(f"{flag} {path} is inside the archive entry {entry}, which only the "
+                          "archive writes (a change there reads as tampering)",
+                          f"give {flag} a file outside the archive")
     check_output_dir(path.parent if str(path.parent) else Path("."), flag)
     return path
 

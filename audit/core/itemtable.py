@@ -426,6 +426,16 @@ def results_folder(path: str | Path) -> Path:
     return path if path.is_dir() else path.parent
 
 
+def audit_files(path: str | Path) -> list[Path]:
+    """The files a reader of the audit at ``path`` (results.json or its folder) reads:
+    results.json and the item table (one file, or every shard), found without parsing,
+    so a command can refuse to write over one of them before any work."""
+    path = Path(path)
+    folder = results_folder(path)
+    results = path if path.is_file() else folder / "results.json"
+    return [results, folder / "items.parquet", *sorted((folder / "items").glob("*.parquet"))]
+
+
 #: What an item table of an older schema does not hold, by the minor version that added
 #: it: such a table is still read, and readers say what it cannot recompute.
 _ADDED_IN = (
