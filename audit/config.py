@@ -302,6 +302,9 @@ def read_toml(path: Path, what: str, flag: str) -> dict:
                           f"pass {flag} with an existing TOML file") from None
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})", "fix the file") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: nested too deeply to be a settings file",
+                          "fix the file") from None
 
 
 def _merge(base: dict, extra: dict, where: str) -> dict:

@@ -118,7 +118,7 @@ def read_metadata(path: Path) -> dict:
         return {}
     try:
         meta = json.loads(side.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
+    except (RecursionError, OSError, ValueError) as exc:
         raise ModelError(f"{side}: unreadable metadata ({exc})", "delete or restore it") from None
     if not isinstance(meta, dict) or meta.get("format_version") != METADATA_VERSION:
         version = meta.get("format_version") if isinstance(meta, dict) else None

@@ -172,7 +172,7 @@ def approval_state(archive: Archive, allowed_signers: str | None = None) -> Appr
             if not isinstance(state.legacy, dict) or not isinstance(state.legacy.get("entry"),
                                                                     str):
                 raise ValueError("no entry")
-        except (OSError, ValueError):
+        except (RecursionError, OSError, ValueError):
             state.legacy = {"entry": None, "damaged": True}
     return state
 

@@ -194,7 +194,7 @@ class Archive:
         try:
             rec = json.loads((entry / _ENTRY_FILE).read_text(encoding="utf-8"))
             return rec["summary"] if isinstance(rec.get("summary"), dict) else None
-        except (OSError, ValueError, KeyError, AttributeError):
+        except (RecursionError, OSError, ValueError, KeyError, AttributeError):
             return None
 
     # -- writing -------------------------------------------------------------------
@@ -457,7 +457,7 @@ class Archive:
             if rec is None or sha256_file(folder / _MANIFEST) != rec["manifest_sha256"]:
                 return None
             files = json.loads((folder / _MANIFEST).read_text(encoding="utf-8"))["files"]
-        except (OSError, ValueError, KeyError, TypeError):
+        except (RecursionError, OSError, ValueError, KeyError, TypeError):
             return None
         return files if isinstance(files, dict) else None
 
@@ -475,7 +475,7 @@ class Archive:
             if not isinstance(files, dict) or not all(
                     isinstance(k, str) and isinstance(v, str) for k, v in files.items()):
                 raise TypeError("files")
-        except (OSError, ValueError, KeyError, TypeError):
+        except (RecursionError, OSError, ValueError, KeyError, TypeError):
             return ["manifest.json is unreadable"]
         problems = []
         actual = _file_hashes(folder)

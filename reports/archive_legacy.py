@@ -29,7 +29,7 @@ def verify(archive) -> list[str]:
         try:
             rec = json.loads((e / _ENTRY_FILE).read_text(encoding="utf-8"))
             recorded, recorded_prev = rec["results_sha256"], rec["previous"]
-        except (OSError, ValueError, KeyError, TypeError):
+        except (RecursionError, OSError, ValueError, KeyError, TypeError):
             problems.append(f"{e.name}: entry.json is unreadable or truncated")
             prev = e
             continue
@@ -54,7 +54,7 @@ def verify(archive) -> list[str]:
             problems.append(f"chain.json names head {c.get('head')!r} of {c.get('count')} "
                             f"entries, which the folders do not match (entries deleted, "
                             "added or edited outside the tool)")
-    except (OSError, ValueError, AttributeError):
+    except (RecursionError, OSError, ValueError, AttributeError):
         problems.append("chain.json is unreadable")
     return problems
 

@@ -167,7 +167,7 @@ def _unverified_statement(envelope: dict) -> dict | None:
 
     try:
         st = json.loads(base64.b64decode(envelope["payload"], validate=True).decode("utf-8"))
-    except (KeyError, TypeError, ValueError, UnicodeDecodeError):
+    except (RecursionError, KeyError, TypeError, ValueError, UnicodeDecodeError):
         return None
     return st if isinstance(st, dict) and isinstance(st.get("subject"), list) else None
 

@@ -333,3 +333,35 @@ def test_no_command_writes_over_what_it_reads_or_into_an_archive_entry(small_aud
                  "--quiet"]) == 0
     assert json.loads((tmp_path / "replayed" / "results.json").read_text())["sim"]
     assert main(["archive", "verify", str(arch)]) == 0
+
+
+def test_deeply_nested_json_and_toml_are_one_line_errors(small_audit, tmp_path,
+                                                         tiny_model_file):
+    """Issue 42: a RecursionError in any reader is exit 2 (a setting) or damage (the
+    archive), never exit 3."""
+    import shutil
+
+    deep_json = "[" * 200_000 + "]" * 200_000
+    cfg = tmp_path / "deep.toml"
+    cfg.write_text("x = " + "[" * 200_000 + "]" * 200_000 + "\n")
+    rc, _, err = run_cli("run", "--config", str(cfg), "--data", str(small_audit.parent / "data"))
+    one_line_error(rc, err, "deep.toml")
+    model = tmp_path / "m.keras"
+    shutil.copy(tiny_model_file, model)
+    (tmp_path / "m.keras.json").write_text(deep_json)
+    rc, _, err = run_cli("run", "--model", str(model), "--data",
+                         str(small_audit.parent / "data"), "--out", str(tmp_path / "o"), *FAST)
+    one_line_error(rc, err, "m.keras.json")
+    arch = tmp_path / "arch"
+    assert main(["run", "--model", str(tiny_model_file), "--data",
+                 str(small_audit.parent / "data"), "--out", str(tmp_path / "o2"), "--archive",
+                 str(arch), *FAST]) == 0
+    entry = next(arch.glob("0*"))
+    (entry / "entry.json").write_text(deep_json)
+    (entry / "attestation.intoto.json").write_text(deep_json)
+    for cmd in (["verify", str(arch)], ["list", str(arch)], ["show", str(arch), "latest"],
+                ["index", str(arch)]):
+        rc, out, err = run_cli("archive", *cmd)
+        assert rc in (0, status_codes.GATE_FAILED, status_codes.INPUT_ERROR), (cmd, err)
+        assert "Traceback" not in err and "internal error" not in err, (cmd, err)
+    assert run_cli("archive", "verify", str(arch))[0] == status_codes.GATE_FAILED

@@ -108,7 +108,7 @@ def _show(archive, state, name: str) -> int:
     plain = e.name.removeprefix(".tmp-")
     try:
         record = json.loads((e / "entry.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+    except (RecursionError, OSError, ValueError):
         print(f"{plain}: entry.json missing or unreadable (run `audit archive verify`)")
         return status_codes.GATE_FAILED
     line = archive.entry_record(plain) or {}

@@ -44,7 +44,7 @@ def owned_files(folder: Path) -> list[str] | None:
     """The files the marker of ``folder`` lists (posix paths), or None without a marker."""
     try:
         record = json.loads((folder / MARKER).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+    except (RecursionError, OSError, ValueError):
         return None
     files = record.get("files") if isinstance(record, dict) else None
     if record.get("tool") != "waste-audit" or not isinstance(files, list) \
@@ -126,7 +126,7 @@ def adopt(path: str | Path) -> None:
 
 def _write_marker(folder: Path, files: list[str], kind: str | None = None) -> None:
     previous = {}
-    with contextlib.suppress(OSError, ValueError):
+    with contextlib.suppress(OSError, ValueError, RecursionError):
         previous = json.loads((folder / MARKER).read_text(encoding="utf-8"))
     atomic_write_json(folder / MARKER, {"tool": "waste-audit",
                                         "kind": kind or previous.get("kind", "audit"),
