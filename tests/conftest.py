@@ -14,6 +14,9 @@ import pytest
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 # Converted LiteRT flatbuffers of test models go to a private cache, not the user's.
 os.environ.setdefault("WASTE_AUDIT_CACHE", tempfile.mkdtemp(prefix="waste-audit-test-cache-"))
+# The re-audit cache's key lives outside every cache folder: a private one per test process.
+os.environ.setdefault("WASTE_AUDIT_CACHE_KEY", os.path.join(
+    tempfile.mkdtemp(prefix="waste-audit-test-key-"), "cache.key"))
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("WASTE_AUDIT_SHARED", ROOT.parent / "shared"))

@@ -54,7 +54,7 @@ def test_re_audit_scores_only_new_and_changed_files_and_is_byte_identical(
     n_files = 24 + 3
     assert first["timings"]["cache"] == {"hits": 0, "misses": n_files, "damaged": 0,
                                          "written": n_files, "hash_hits": 0,
-                                         "hash_misses": n_files}
+                                         "hash_misses": n_files, "verified": 0}
     # The log grows by two files and one file is replaced by another photo.
     write_image(data / "glass" / "glass_new.jpg", COLOURS["glass"], seed=901)
     write_image(data / "paper" / "paper_new.png", COLOURS["paper"], seed=902)
@@ -68,9 +68,13 @@ def test_re_audit_scores_only_new_and_changed_files_and_is_byte_identical(
     moved = sum(before.get(sha) == "calibration" for sha, split in zip(*_splits(tmp_path / "b"))
                 if split == "eval")
     assert moved <= 2
+    # A sample of the hits (each stream's first among them) was scored again and agreed.
+    verified = second["timings"]["cache"]["verified"]
+    assert 3 <= verified <= n_files // 4  # the eval, calibration and OOD streams' first hits
     assert second["timings"]["cache"] == {"hits": n_files - 1 - moved, "misses": 3 + moved,
                                           "damaged": 0, "written": 3 + moved,
-                                          "hash_hits": n_files - 1, "hash_misses": 3}
+                                          "hash_hits": n_files - 1, "hash_misses": 3,
+                                          "verified": verified}
     # The same audit without the cache (a config naming one, overridden): the same bytes.
     cfg = tmp_path / "audit.toml"
     cfg.write_text(f'[run]\ncache = "{cache.as_posix()}"\n')
@@ -181,3 +185,105 @@ def test_a_cache_locked_for_too_long_is_left_alone_and_said(tmp_path):
     (tmp_path / "d" / DB_FILE).mkdir(parents=True)
     with pytest.raises(OutputError, match="is not a file"):
         ItemCache(tmp_path / "d")
+
+
+def _rewrite_entries(cache: Path, change) -> int:
+    """Every entry of the cache's items table rewritten by ``change(Entry) -> Entry`` and
+    authenticated with the real key (an attacker who has it, or a bug): how many."""
+    from audit.core.itemcache import Entry, _mac, cache_key
+
+    key = cache_key(cache)
+    with sqlite3.connect(cache / DB_FILE) as db:
+        rows = db.execute("select key, payload from items").fetchall()
+        for k, payload in rows:
+            new = change(Entry.decode(payload)).encode()
+            db.execute("update items set payload = ?, digest = ? where key = ?",
+                       (new, _mac(key, k, new), k))
+    return len(rows)
+
+
+def test_a_poisoned_cache_never_changes_a_number(tiny_model_file, tmp_path):
+    """Issue 42: an entry rewritten with an unkeyed digest is damaged; one rewritten with
+    the key is caught by the re-scored sample, the cache set aside, the audit run again."""
+    import hashlib
+
+    from audit.core.itemcache import _digest
+
+    data = make_folder(tmp_path / "data", per_class=6, seed=12)
+    cache = tmp_path / "cache"
+    plain = _audit(tiny_model_file, data, tmp_path / "plain")
+    _audit(tiny_model_file, data, tmp_path / "a", "--cache", str(cache))
+
+    def always_glass(e):  # what a forger wants: every item confidently "glass"
+        raw = np.full_like(e.raw, -20.0)
+        raw[0] = 20.0
+        corrupted = None if e.corrupted is None else np.zeros_like(e.corrupted)
+        return type(e)(raw=raw, phash=e.phash, features=e.features, corrupted=corrupted,
+                       properties=e.properties, deployed=e.deployed)
+
+    # The attack of issue 42: payloads changed, the old unkeyed sha256 digest recomputed.
+    with sqlite3.connect(cache / DB_FILE) as db:
+        from audit.core.itemcache import Entry
+
+        for k, payload in db.execute("select key, payload from items").fetchall():
+            new = always_glass(Entry.decode(payload)).encode()
+            db.execute("update items set payload = ?, digest = ? where key = ?",
+                       (new, _digest(k, new), k))
+    forged = _audit(tiny_model_file, data, tmp_path / "b", "--cache", str(cache))
+    assert forged["timings"]["cache"]["hits"] == 0 and forged["timings"]["cache"]["damaged"]
+    _same(forged, plain)
+    assert _table(tmp_path / "b") == _table(tmp_path / "plain")
+    # With the key: authentic entries that lie. The sample disagrees; nothing cached is used.
+    assert _rewrite_entries(cache, always_glass) > 0
+    lied = _audit(tiny_model_file, data, tmp_path / "c", "--cache", str(cache))
+    assert any("re-audit cache distrusted" in w for w in lied["warnings"])
+    assert "cache" not in lied["timings"]
+    lied["warnings"] = [w for w in lied["warnings"] if "re-audit cache distrusted" not in w]
+    _same(lied, plain)
+    assert _table(tmp_path / "c") == _table(tmp_path / "plain")
+    assert list(cache.glob(f"{DB_FILE}.distrusted-*")) and not (cache / DB_FILE).exists()
+    assert hashlib.sha256(_table(tmp_path / "c")).hexdigest() == \
+        lied["items_table"]["sha256"]
+
+
+@pytest.mark.parametrize("change", [
+    lambda e: type(e)(raw=e.raw[:-1], phash=e.phash, features=e.features,
+                      corrupted=e.corrupted, properties=e.properties),  # a logit short
+    lambda e: type(e)(raw=e.raw, phash=e.phash, features=e.features,
+                      corrupted=np.full_like(e.corrupted, 99), properties=e.properties),
+    lambda e: type(e)(raw=e.raw, phash=e.phash, features=e.features,
+                      corrupted=np.full_like(e.corrupted, -3), properties=e.properties),
+    lambda e: type(e)(raw=e.raw, phash=e.phash, features=None if e.features is None else
+                      e.features[:3], corrupted=e.corrupted, properties=e.properties),
+], ids=["logits", "class-99", "class-minus-3", "features"])
+def test_entries_of_the_wrong_shape_are_damaged_not_exit_3(tiny_model_file, tmp_path, change):
+    data = make_folder(tmp_path / "data", per_class=6, seed=13)
+    cache = tmp_path / "cache"
+    _audit(tiny_model_file, data, tmp_path / "a", "--cache", str(cache))
+    n = _rewrite_entries(cache, lambda e: change(e) if e.corrupted is not None else e)
+    again = _audit(tiny_model_file, data, tmp_path / "b", "--cache", str(cache))
+    assert n and again["timings"]["cache"]["damaged"] > 0
+    plain = _audit(tiny_model_file, data, tmp_path / "c")
+    _same(again, plain)
+
+
+def test_the_cache_writes_only_into_a_folder_of_its_own(tiny_model_file, tmp_path, capsys):
+    data = make_folder(tmp_path / "data", per_class=4, seed=14)
+    user_db = tmp_path / "mine.sqlite3"
+    with sqlite3.connect(user_db) as db:
+        db.execute("create table notes (t text)")
+    before = user_db.read_bytes()
+    linked = tmp_path / "linked"
+    linked.mkdir()
+    (linked / ".waste-audit-cache.json").write_text("{}")
+    (linked / DB_FILE).symlink_to(user_db)
+    for place, needle in ((data / "glass", "is not a cache folder of waste-audit"),
+                          (linked, "is a link")):
+        listing = sorted(p.name for p in place.iterdir())
+        code = main(["run", "--model", str(tiny_model_file), "--data", str(data), "--out",
+                     str(tmp_path / "o"), "--quiet", "--no-sim", "--no-report", "--cache",
+                     str(place)])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1 and needle in err[0], err
+        assert sorted(p.name for p in place.iterdir()) == listing
+    assert user_db.read_bytes() == before

@@ -15,16 +15,25 @@ Two tables in one SQLite file (``items.sqlite3`` in the cache folder):
 - ``hashes``: (path, size, mtime, inode, pixel limit) -> sha256 of a file that passed
   the header check, so an unchanged file is not read again.
 
-Every entry carries the sha256 of its payload; one that does not match is counted as
-damaged and recomputed, never used. A file SQLite cannot read is moved aside (the
-next audit rebuilds it). SQLite serialises concurrent audits on one cache (WAL);
-keep the folder on a local disk, not a network share.
+Every entry carries an HMAC-SHA256 of its payload under a key kept *outside* the cache
+folder (:func:`cache_key`: ``$WASTE_AUDIT_CACHE_KEY``, else
+``~/.config/waste-audit/cache.key``, made on first use, mode 0600), so whoever can write
+the cache but not read the key cannot forge an entry; one that does not match, or whose
+arrays do not have the shape this audit expects (:meth:`Entry.fits`), is counted as damaged
+and recomputed, never used. On top, every stream re-scores a sample of its hits (chosen by
+the key, so not predictable from outside) and compares: one disagreement sets the cache
+aside and the audit is run again without it (:class:`CacheDisagreement`). The cache folder
+is the tool's own (a marker file, as ``--out`` has): a folder holding anything else, or a
+database that is a link, is refused. A file SQLite cannot read is moved aside (the next
+audit rebuilds it). SQLite serialises concurrent audits on one cache (WAL); keep the
+folder on a local disk, not a network share.
 """
 
 from __future__ import annotations
 
 import contextlib
 import hashlib
+import hmac
 import json
 import os
 import sqlite3
@@ -35,11 +44,83 @@ from pathlib import Path
 
 import numpy as np
 
+from audit.core.errors import AuditError
 from audit.core.files import OutputError, check_output_dir
 
-#: Bumped whenever what an entry holds, or how an item's outputs are computed, changes.
-CACHE_FORMAT = 1
+#: Bumped whenever what an entry holds, or how an item's outputs are computed, changes
+#: (2: entries authenticated by a key outside the cache).
+CACHE_FORMAT = 2
 DB_FILE = "items.sqlite3"
+#: The file that makes a folder the tool's cache (what it may write into).
+MARKER = ".waste-audit-cache.json"
+KEY_ENV = "WASTE_AUDIT_CACHE_KEY"
+#: One hit in this many is re-scored and compared, and each stream's first hit.
+VERIFY_EVERY = 64
+
+
+class CacheDisagreement(AuditError):
+    """A cached entry differs from the same item scored afresh: the cache is not trusted."""
+
+
+def cache_key(cache_folder: Path) -> bytes:
+    """The secret that authenticates entries: 32 random bytes in ``$WASTE_AUDIT_CACHE_KEY``
+    (a file path) or ``~/.config/waste-audit/cache.key``, created on first use (mode 0600,
+    without a race between two audits). Refused inside the cache folder, where it would
+    protect nothing."""
+    path = Path(os.environ.get(KEY_ENV) or Path.home() / ".config" / "waste-audit" /
+                "cache.key").absolute()
+    folder = Path(cache_folder).absolute()
+    if folder == path.parent or folder in path.parents:
+        raise OutputError(f"the cache key {path} is inside the cache folder {folder}",
+                          f"set {KEY_ENV} to a file outside the cache folder")
+    try:
+        key = path.read_bytes()
+    except FileNotFoundError:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(os.urandom(32))
+                os.fsync(fh.fileno())
+            try:
+                os.link(tmp, path)  # never replaces a key another audit just made
+            except FileExistsError:
+                pass
+            finally:
+                tmp.unlink(missing_ok=True)
+            key = path.read_bytes()
+        except OSError as exc:
+            raise OutputError(f"the cache key {path} cannot be created ({exc.strerror})",
+                              f"set {KEY_ENV} to a writable file, or pass --no-cache") from None
+    except OSError as exc:
+        raise OutputError(f"the cache key {path} cannot be read ({exc.strerror})",
+                          f"set {KEY_ENV} to a readable file, or pass --no-cache") from None
+    if len(key) < 16:
+        raise OutputError(f"the cache key {path} holds {len(key)} bytes (16 at least)",
+                          "delete it (a new one is made; the cache is then rebuilt)")
+    return key
+
+
+def claim_folder(folder: Path) -> None:
+    """Make ``folder`` the tool's cache, or check it is: a new or empty folder gets the
+    marker; one holding anything without it (a class folder, someone's files) is refused,
+    and so is a database file that is a link (it would write into another file)."""
+    from audit.core.files import atomic_write_json
+
+    db = folder / DB_FILE
+    if db.is_symlink():
+        raise OutputError(f"[run] cache {db} is a link", "give [run] cache a folder of its "
+                          "own (the tool creates its database there), or pass --no-cache")
+    if (folder / MARKER).is_file():
+        return
+    others = sorted(p.name for p in folder.iterdir()) if folder.is_dir() else []
+    if others:
+        raise OutputError(f"[run] cache {folder} holds {others[0]!r} and is not a cache "
+                          f"folder of waste-audit (no {MARKER}), so nothing is written there",
+                          "give [run] cache a new or empty folder, or pass --no-cache")
+    atomic_write_json(folder / MARKER, {"tool": "waste-audit", "kind": "re-audit cache",
+                                        "format": CACHE_FORMAT})
 
 _SCHEMA = """
 create table if not exists items (key text primary key, payload blob not null,
@@ -79,6 +160,36 @@ class Entry:
                 + b"".join(a.astype(a.dtype.newbyteorder("<")).tobytes()
                            for a in arrays if a is not None))
 
+    def fits(self, n_classes: int, n_corrupted: int | None, n_features: int | None,
+             n_properties: int | None, deployed: bool) -> bool:
+        """The arrays have the shapes (and the classes the range) this audit expects:
+        ``None`` sizes must be absent."""
+        def size(a, n):
+            return a is None if n is None else (a is not None and a.shape == (n,))
+
+        return (size(self.raw, n_classes) and bool(np.isfinite(self.raw).all())
+                and size(self.features, n_features) and size(self.properties, n_properties)
+                and size(self.deployed, n_classes if deployed else None)
+                and size(self.corrupted, n_corrupted)
+                and (self.corrupted is None or bool(((self.corrupted >= 0)
+                                                      & (self.corrupted < n_classes)).all())))
+
+    def agrees(self, other: Entry) -> bool:
+        """The same outputs (floats to 1e-5: what a fresh forward pass reproduces)."""
+        def same(a, b, exact=False):
+            if a is None or b is None:
+                return a is None and b is None
+            if a.shape != b.shape:
+                return False
+            return bool(np.array_equal(a, b) if exact else np.allclose(a, b, rtol=1e-5,
+                                                                        atol=1e-6))
+
+        return (self.phash == other.phash and same(self.raw, other.raw)
+                and same(self.features, other.features)
+                and same(self.corrupted, other.corrupted, exact=True)
+                and same(self.properties, other.properties)
+                and same(self.deployed, other.deployed))
+
     @classmethod
     def decode(cls, blob: bytes) -> Entry:
         n = len(cls._PARTS)
@@ -101,12 +212,21 @@ class Entry:
         return cls(phash=phash, **values)
 
 
-def _digest(*parts) -> str:
-    h = hashlib.sha256()
+def _hex(h, parts) -> str:
     for p in parts:
         h.update(p if isinstance(p, bytes) else str(p).encode())
         h.update(b"\0")
     return h.hexdigest()
+
+
+def _digest(*parts) -> str:
+    """sha256 of ``parts`` (each NUL-terminated): keys, not authentication."""
+    return _hex(hashlib.sha256(), parts)
+
+
+def _mac(key: bytes, *parts) -> str:
+    """HMAC-SHA256 under ``key`` of ``parts`` (each NUL-terminated)."""
+    return _hex(hmac.new(key, digestmod=hashlib.sha256), parts)
 
 
 @dataclass
@@ -119,12 +239,13 @@ class CacheStats:
     written: int = 0
     hash_hits: int = 0
     hash_misses: int = 0
+    verified: int = 0  # hits re-scored and found equal
     notes: list[str] = field(default_factory=list)
 
     def record(self) -> dict:
         return {"hits": self.hits, "misses": self.misses, "damaged": self.damaged,
                 "written": self.written, "hash_hits": self.hash_hits,
-                "hash_misses": self.hash_misses}
+                "hash_misses": self.hash_misses, "verified": self.verified}
 
 
 class ItemCache:
@@ -145,6 +266,8 @@ class ItemCache:
         if self.path.exists() and not self.path.is_file():
             raise OutputError(f"[run] cache {self.path} is not a file",
                               "give [run] cache a folder of its own, or pass --no-cache")
+        claim_folder(self.folder)
+        self.key = cache_key(self.folder)
         try:
             with self._db() as db:
                 db.executescript(_SCHEMA)
@@ -172,13 +295,30 @@ class ItemCache:
                                     "ran without it")
         self.broken = True
 
-    def _set_aside(self, exc: Exception) -> None:
-        """A file SQLite cannot read: moved aside (kept for a look), a new one started."""
-        aside = self.path.with_name(f"{DB_FILE}.damaged-{time.strftime('%Y%m%dT%H%M%S')}")
+    def set_aside(self, why: str) -> None:
+        """Stop using the cache and move its database aside (kept for a look): the next
+        audit starts a new one."""
+        self.broken = True
+        aside = self._move_aside("distrusted")
+        self.stats.notes.append(f"cache {self.path}: {why}; moved to {aside.name}, and this "
+                                "audit ran without the cache")
+
+    def _move_aside(self, why: str) -> Path:
+        aside = self.path.with_name(f"{DB_FILE}.{why}-{time.strftime('%Y%m%dT%H%M%S')}")
         for suffix in ("", "-wal", "-shm"):
             src = Path(str(self.path) + suffix)
             if src.exists():
                 os.replace(src, Path(str(aside) + suffix))
+        return aside
+
+    def wants_check(self, key: str) -> bool:
+        """Whether the hit ``key`` is one of the sample re-scored this run (chosen by the
+        secret key: an attacker cannot tell which entries are checked)."""
+        return int(_mac(self.key, "verify", key)[:8], 16) % VERIFY_EVERY == 0
+
+    def _set_aside(self, exc: Exception) -> None:
+        """A file SQLite cannot read: moved aside (kept for a look), a new one started."""
+        aside = self._move_aside("damaged")
         self.stats.notes.append(f"cache {self.path} could not be read ({exc}); moved to "
                                 f"{aside.name} and rebuilt")
         with self._db() as db:
@@ -211,7 +351,7 @@ class ItemCache:
             rows = []
         for key, payload, digest in rows:
             try:
-                if _digest(key, payload) != digest:
+                if not hmac.compare_digest(_mac(self.key, key, payload), digest):
                     raise ValueError("digest mismatch")
                 found[key] = Entry.decode(payload)
             except (ValueError, TypeError):
@@ -229,7 +369,7 @@ class ItemCache:
         rows = []
         for key, entry in entries.items():
             payload = entry.encode()
-            rows.append((key, payload, _digest(key, payload)))
+            rows.append((key, payload, _mac(self.key, key, payload)))
         self._write("insert or replace into items values (?, ?, ?)", rows)
         self.stats.written += len(rows) if not self.broken else 0
 
@@ -267,7 +407,7 @@ class ItemCache:
             self._failed(exc)
         for path, size, mtime, ino, mp, sha, digest in rows:
             st = stats[path]
-            if (_digest(path, size, mtime, ino, mp, sha) == digest
+            if (hmac.compare_digest(_mac(self.key, path, size, mtime, ino, mp, sha), digest)
                     and (size, mtime, ino, mp) == (st.st_size, st.st_mtime_ns, st.st_ino,
                                                    max_pixels)):
                 out[path] = sha
@@ -289,6 +429,6 @@ class ItemCache:
                                                               st.st_ino):
                 continue
             key = (path, st.st_size, st.st_mtime_ns, st.st_ino, max_pixels, sha)
-            rows.append((*key, _digest(*key)))
+            rows.append((*key, _mac(self.key, *key)))
         if rows and not self.broken:
             self._write("insert or replace into hashes values (?, ?, ?, ?, ?, ?, ?)", rows)

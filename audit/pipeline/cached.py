@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from audit.core.itemcache import Entry, ItemCache, plan_key
+from audit.core.itemcache import CacheDisagreement, Entry, ItemCache, plan_key
 
 
 def _versions() -> dict:
@@ -35,6 +35,10 @@ class StreamCache:
     #: clean stream): an item that moved from evaluation to calibration is not re-scored.
     fallback: tuple[str, ...] = ()
     deployed: bool = False  # the stream scores the deployed artifact too
+    #: plan key -> the sizes its entries must have: (classes, corrupted, features,
+    #: properties, deployed) as :meth:`Entry.fits` takes them.
+    shapes: dict | None = None
+    checked_any: bool = False  # the stream's first hit is always re-scored
 
     @classmethod
     def for_stream(cls, store: ItemCache | None, clf, plan, engine, *, corrupt: bool,
@@ -57,27 +61,81 @@ class StreamCache:
                 deployed=None if deployed is None else [deployed[0].sha256, deployed[1].name],
                 versions=versions)
 
+        from audit.checks.slices import PROPERTIES
+
         fuller = key(True, True, None)
         own = key(corrupt, properties, deployed)
+        k, j = len(plan.classes), len(plan.corruptions) * len(plan.severities)
+        d = engine.feature_dim or None
+        shapes = {fuller: (k, j, d, len(PROPERTIES), False),
+                  own: (k, j if corrupt else None, d, len(PROPERTIES) if properties else None,
+                        deployed is not None)}
         return cls(store, own, () if own == fuller or deployed else (fuller,),
-                   deployed is not None)
+                   deployed is not None, shapes)
 
-    def lookup(self, data, positions: np.ndarray) -> dict[int, Entry]:
-        """position -> cached entry, for the items of ``positions`` with a file hash."""
+    def lookup(self, data, positions: np.ndarray) -> tuple[dict[int, Entry], dict[int, Entry]]:
+        """(position -> cached entry to use, position -> cached entry to re-score and
+        compare) for the items of ``positions`` with a file hash. An entry of the wrong
+        shape is damaged: counted, and recomputed."""
         sha = data.sha256 or []
         out: dict[int, Entry] = {}
         todo = [int(p) for p in positions if int(p) < len(sha) and sha[p]]
+        check: dict[int, Entry] = {}
         for n, plan in enumerate((self.key, *self.fallback)):
             keys = {p: ItemCache.item_key(plan, sha[p]) for p in todo}
             found = self.store.get(list(keys.values()), count=n == 0)
-            out.update({p: found[k] for p, k in keys.items() if k in found})
-            todo = [p for p in todo if p not in out]
+            shape = self.shapes[plan]
+            for p, k in keys.items():
+                if k not in found:
+                    continue
+                if not found[k].fits(*shape):
+                    self.store.stats.damaged += 1
+                    self.store.stats.hits -= 1
+                    self.store.stats.misses += 1
+                elif self.store.wants_check(k) or not self.checked_any:
+                    check[p] = found[k]
+                    self.checked_any = True
+                else:
+                    out[p] = found[k]
+            todo = [p for p in todo if p not in out and p not in check]
             if not todo:
                 break
-        return out
+        return out, check
 
-    def keep(self, data, s, plan, *, corrupt: bool, properties: bool) -> None:
-        """Store the fresh batch ``s`` (a :class:`~audit.pipeline.stages.Scored`)."""
+    def verify(self, data, fresh, plan, check: dict[int, Entry], *, corrupt: bool,
+               properties: bool) -> None:
+        """The re-scored sample ``check`` against its fresh outputs in ``fresh``: one
+        disagreement is a :class:`CacheDisagreement` (the audit is run again without the
+        cache)."""
+        if not check or fresh is None:
+            return
+        entries = self._entries(data, fresh, plan, corrupt=corrupt, properties=properties)
+        for p, cached in check.items():
+            mine = entries.get(p)
+            if mine is None:
+                continue  # a file that turned bad since: never a hit again
+            mine = mine[1]
+            # A fuller entry (the evaluation stream's, read by a clean stream) holds more
+            # than this stream makes: what both hold is compared.
+            cached = Entry(**{f: getattr(cached, f) if getattr(mine, f) is not None else None
+                              for f in ("raw", "phash", "features", "corrupted", "properties",
+                                        "deployed")})
+            if not cached.agrees(mine):
+                raise CacheDisagreement(
+                    f"the re-audit cache's entry for {data.paths[p]} differs from the item "
+                    "scored afresh (the cache was edited, or written by another model)",
+                    "the cache was set aside; the audit runs again without it")
+            self.store.stats.verified += 1
+
+    def keep(self, data, s, plan, *, corrupt: bool, properties: bool, known=()) -> None:
+        """Store the fresh batch ``s`` (a :class:`~audit.pipeline.stages.Scored`), but for
+        the positions ``known`` (re-scored hits, already stored and just verified)."""
+        entries = self._entries(data, s, plan, corrupt=corrupt, properties=properties)
+        self.store.put(dict(e for p, e in entries.items() if p not in known))
+
+    def _entries(self, data, s, plan, *, corrupt: bool,
+                 properties: bool) -> dict[int, tuple[str, Entry]]:
+        """position -> (its key, its entry) for the items of the fresh batch ``s``."""
         from audit.checks.slices import PROPERTIES
 
         entries = {}
@@ -85,7 +143,7 @@ class StreamCache:
             sha = data.sha256[p] if data.sha256 else ""
             if not sha:
                 continue
-            entries[ItemCache.item_key(self.key, sha)] = Entry(
+            entries[p] = ItemCache.item_key(self.key, sha), Entry(
                 raw=s.logits[r], phash=int(s.phash[r]),
                 features=None if s.features is None else s.features[r],
                 corrupted=np.array([s.corrupted[n][j][r] for n in plan.corruptions
@@ -94,7 +152,7 @@ class StreamCache:
                 properties=np.array([s.properties[q][r] for q in PROPERTIES])
                 if properties else None,
                 deployed=None if s.deployed is None else s.deployed[r])
-        self.store.put(entries)
+        return entries
 
 
 class LazyPixels:

@@ -132,6 +132,7 @@ def _calibration_engine(clf, config: Config, cal_set, plan, advance, warnings: l
                                                           cache=cache)
         return engine, [], pixels, engine_s
     from audit.core.errors import ConfigError, DataError
+    from audit.core.itemcache import CacheDisagreement
     from model.engines import confirm_engine, engine_candidates, lite_failed
 
     t = time.perf_counter()
@@ -143,8 +144,8 @@ def _calibration_engine(clf, config: Config, cal_set, plan, advance, warnings: l
         try:
             parts, pixels, outputs = _score_calibration(cal_set, plan, lite, clf, advance,
                                                         cache)
-        except (ConfigError, DataError):
-            raise  # the data's fault, not the engine's
+        except (ConfigError, DataError, CacheDisagreement):
+            raise  # the data's (or the cache's) fault, not the engine's
         except Exception as exc:  # the interpreter (and NaN outputs) raise many types
             engine = lite_failed(engine, exc, lite)
         else:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -32,10 +33,37 @@ def run_audit(config: Config, out_dir: str | Path, *, quiet: bool = False,
         No progress bars or messages.
     """
     from audit.config import validate_config
-    from audit.core.itemtable import TABLE_FILE, ItemTableWriter
-    from audit.core.progress import working
 
     config = validate_config(config)  # a Config, or nested dicts (the Python API)
+    from audit.core.itemcache import CacheDisagreement
+
+    try:
+        return _run_audit(config, Path(out_dir), quiet=quiet, listed=listed)
+    except CacheDisagreement as exc:
+        # Whatever was built from the cache is dropped: the cache is set aside and the
+        # whole audit runs again from the files, so no cached number survives.
+        from audit.core.itemcache import ItemCache
+
+        store = ItemCache(config.run.cache)
+        store.set_aside(exc.message)
+        say(f"warning: {exc.message}; {exc.hint}", quiet)
+        for stale in ("items.parquet", "items", "assets"):
+            target = Path(out_dir) / stale
+            if target.is_dir():
+                shutil.rmtree(target)
+            elif target.exists():
+                target.unlink()
+        # Listed again without it too: the file hashes it answered are not trusted either.
+        results = _run_audit(config.replace(run__cache=None), Path(out_dir), quiet=quiet,
+                             listed=None)
+        results["warnings"].append(f"re-audit cache distrusted: {exc.message}; "
+                                   f"{store.stats.notes[-1]}")
+        return results
+
+
+def _run_audit(config: Config, out_dir: Path, *, quiet: bool, listed: Listed | None) -> dict:
+    from audit.core.itemtable import TABLE_FILE, ItemTableWriter
+    from audit.core.progress import working
     from audit.core.provenance import utc_now
     from audit.core.tf_quiet import import_tensorflow
     from audit.pipeline.stages import table_fields

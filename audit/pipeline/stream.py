@@ -66,16 +66,16 @@ def stream(data, positions: np.ndarray, plan, engine, *, source: str, corrupt: b
     with ThreadPoolExecutor(max_workers=4) as decode_pool, \
             ThreadPoolExecutor(max_workers=1) as ahead:
         def decode(pos):
-            hits = cache.lookup(data, pos) if cache is not None else {}
+            hits, check = cache.lookup(data, pos) if cache is not None else ({}, {})
             todo = np.array([p for p in pos.tolist() if p not in hits], np.int64) \
                 if hits else pos
             decoded = decode_stage(data, todo, plan, pool=decode_pool,
                                    properties=properties) if len(todo) else None
-            return hits, todo, decoded
+            return hits, check, todo, decoded
 
         pending = ahead.submit(decode, batches[0]) if batches else None
         for b, pos in enumerate(batches):
-            hits, todo, decoded = pending.result()
+            hits, check, todo, decoded = pending.result()
             pending = ahead.submit(decode, batches[b + 1]) if b + 1 < len(batches) else None
             fresh = score_batch(data, todo, plan, engine, source=source, corrupt=corrupt,
                                 deployed=deployed, advance=advance, decoded=decoded) \
@@ -83,8 +83,11 @@ def stream(data, positions: np.ndarray, plan, engine, *, source: str, corrupt: b
             if cache is None:
                 yield fresh
                 continue
+            # A sample of the hits was scored afresh: it must agree with what was cached.
+            cache.verify(data, fresh, plan, check, corrupt=corrupt, properties=properties)
             if fresh is not None:
-                cache.keep(data, fresh, plan, corrupt=corrupt, properties=properties)
+                cache.keep(data, fresh, plan, corrupt=corrupt, properties=properties,
+                           known=check)
             advance(len(hits) * n_passes(plan, corrupt))
             yield merge(data, pos, plan, hits, fresh, corrupt=corrupt, properties=properties,
                         deployed=cache.deployed)
