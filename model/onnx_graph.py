@@ -292,19 +292,22 @@ def check_graph(path: Path, meta: dict, side: Path) -> Graph:
         model.graph.output.append(onnx.helper.make_tensor_value_info(features, _FLOAT, None))
     graph = Graph(model.SerializeToString(), inputs[0].name, out.name, features, 0,
                   n_classes, batch, int(meta["image_size"]), spec, note)
-    # One forward pass of a blank image now: a graph ONNX Runtime cannot run, or whose
-    # features are not one vector per image, is refused before any audit work.
+    # One forward pass of two different images now: a graph ONNX Runtime cannot run, whose
+    # output is not (2, n_classes) whatever it declares, or whose features are not one
+    # vector per image, is refused (or its features left out) before any audit work.
     try:
         size = graph.side
-        _, feats = session_forward(graph, 1).both(np.zeros((1, size, size, 3), np.float32))
-    except ModelError:
-        raise
+        probe = np.stack([np.zeros((size, size, 3), np.float32),
+                          np.random.default_rng(0).uniform(0, 255, (size, size, 3))])
+        _, feats = session_forward(graph, 2).both(probe.astype(np.float32))
+    except ModelError as exc:
+        raise ModelError(f"{path}: {exc.message}", exc.hint) from None
     except Exception as exc:  # onnxruntime raises its own many exception types
         first = (str(exc).splitlines() or [type(exc).__name__])[0][:160]
         raise ModelError(f"{path}: ONNX Runtime cannot run this graph ({first})",
                          "check it opens in onnxruntime on the CPU provider") from None
     if feats is not None:
-        if feats.ndim != 2 or feats.shape[0] != 1:
+        if feats.ndim != 2 or feats.shape[0] != 2:
             graph.features_name, graph.features_note = None, (
                 f"{note} is not one vector per image (shape {tuple(feats.shape)})")
         else:
@@ -361,6 +364,14 @@ def session_forward(graph: Graph, micro_batch: int, preprocessing: str = "raw"):
             x = np.concatenate([x, np.zeros((step - n % step, *x.shape[1:]), np.float32)])
         parts = [session.run(names, {graph.input_name: x[i : i + step]})
                  for i in range(0, len(x), step)]
+        for part in parts:  # what the graph produced, not what it declared
+            got = tuple(np.shape(part[0]))
+            if got != (step, graph.n_outputs):
+                raise ModelError(f"the graph's output {graph.output_name!r} has shape {got} "
+                                 f"for a batch of {step}, not ({step}, {graph.n_outputs}) "
+                                 f"as its sidecar's {graph.n_outputs} classes need",
+                                 "export the classifier with one row of class scores per "
+                                 "image")
         out = np.concatenate([p[0] for p in parts])[:n].astype(np.float32)
         feats = np.concatenate([p[1] for p in parts])[:n].astype(np.float32) \
             if graph.features_name else None

@@ -233,3 +233,52 @@ def test_no_features_tensor_means_feature_checks_not_run_with_the_reason(tmp_pat
                  *FAST]) == 0
     feats = json.loads((out / "results.json").read_text())["model"]["features"]
     assert feats["status"] == "not_run" and "onnx.features = null" in feats["reason"]
+
+
+def _declared_classes(model, n: int):
+    model.graph.output[0].type.tensor_type.shape.dim[1].dim_value = n
+    return model
+
+
+def _collapsed(model):
+    """The logits averaged over the batch: one row whatever the batch (declared per image)."""
+    g = model.graph
+    g.node[-1].output[0] = "per_image"
+    g.node.append(helper.make_node("ReduceMean", ["per_image"], ["logits"], axes=[0],
+                                   keepdims=1))
+    return model
+
+
+def _constant_features(model):
+    for init in model.graph.initializer:
+        if init.name == "fc1_w":
+            init.CopyFrom(numpy_helper.from_array(np.zeros((16, 8), np.float32), "fc1_w"))
+    return model
+
+
+@pytest.mark.parametrize("make, needle", [
+    (lambda: _declared_classes(torch_style_graph(n_out=2), 3), "has shape (2, 2)"),
+    (lambda: _collapsed(torch_style_graph()), "has shape (1, 3)"),
+])
+def test_a_graph_whose_real_output_differs_from_its_declaration_is_exit_2(tmp_path, data,
+                                                                          capsys, make,
+                                                                          needle):
+    """Issue 42: the sidecar and the declared dims said (batch, 3); what the graph really
+    gives is checked on two images before the audit (was exit 3)."""
+    path = write_model(tmp_path / "liar.onnx", make())
+    capsys.readouterr()
+    assert main(["run", "--model", str(path), "--data", str(data), "--out",
+                 str(tmp_path / "out"), *FAST]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "liar.onnx" in err[0] and needle in err[0], err
+    assert not (tmp_path / "out").exists()
+
+
+def test_constant_features_are_audited_not_a_crash(tmp_path, data):
+    """Issue 42: features that are the same for every image (exit 3 in the hostile round)."""
+    path = write_model(tmp_path / "flat.onnx", _constant_features(torch_style_graph()))
+    assert main(["run", "--model", str(path), "--data", str(data), "--out",
+                 str(tmp_path / "out"), *FAST]) == 0
+    res = load_with_items(tmp_path / "out")
+    assert res["model"]["features"]["status"] in ("complete", "not_run")
+    assert np.ptp(np.array([i["proba"] for i in res["items"]]), axis=0).max() < 1e-6
