@@ -286,12 +286,13 @@ def audit_until_staged(model: Path, data: Path, out: Path, *extra: str):
     return proc
 
 
-def follow_user_paths(out: Path, section: str, needle: str, tmp: Path) -> None:
+def follow_user_paths(out: Path, section: str, needle: str, tmp: Path,
+                      archive: Path | None = None) -> None:
     """The paths a user takes after ``audit run`` rendered ``out``: the report holds
     ``section`` saying ``needle``; ``audit report`` renders it again from results.json
-    alone; ``audit compare`` reads it (against itself: nothing regresses); the archive
-    it was added to (``tmp / "archive"``, by ``audit run --archive``) verifies and shows it.
-    """
+    alone (into ``tmp``); ``audit compare`` reads it (against itself: nothing regresses);
+    the archive it was added to by ``audit run --archive`` (``archive``, default
+    ``tmp / "archive"``) verifies and shows it."""
     from bs4 import BeautifulSoup
 
     from audit.cli import main
@@ -308,6 +309,6 @@ def follow_user_paths(out: Path, section: str, needle: str, tmp: Path) -> None:
     assert needle in section_text(again)
     assert main(["compare", str(out / "results.json"), str(out / "results.json"), "--html",
                  str(tmp / f"{out.name}-compare.html")]) == 0
-    arch = tmp / "archive"
+    arch = archive or tmp / "archive"
     assert main(["archive", "verify", str(arch)]) == 0
     assert main(["archive", "show", str(arch), "latest"]) == 0

@@ -1,0 +1,73 @@
+"""Every check that has something to say, followed the whole way a user goes (issue 41):
+``audit run`` gated, with the report rendered, then ``audit report``, ``audit compare`` and
+the archive. One audit holds something for each check (a leak, a label conflict, drift, an
+OOD set, groups, a failing gate); it is built once and read by every test here."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pandas as pd
+import pytest
+from PIL import Image, ImageEnhance
+
+from audit import status_codes
+from audit.cli import main
+from tests.conftest import WITH_REPORT, follow_user_paths, make_folder
+
+
+@pytest.fixture(scope="module")
+def telling(tmp_path_factory, tiny_model_file, shared_audit):
+    """(output folder, its archive) of the audit with something for every check."""
+    tmp = tmp_path_factory.mktemp("user-paths")
+    data = make_folder(tmp / "data", per_class=8, seed=31)
+    for img in sorted(data.rglob("*.*")):  # brighter than the reference: drift
+        ImageEnhance.Brightness(Image.open(img).convert("RGB")).enhance(1.6).save(img)
+    meta = json.loads(tiny_model_file.with_name("tiny.keras.json").read_text())
+    first = meta["data"]["split"]["paths"]["train"][0]
+    shutil.copy(tiny_model_file.parent / "data" / first,
+                data / first.split("/")[0] / "leaked.png")  # a copy of a training image
+    shutil.copy(sorted((data / "glass").iterdir())[0], data / "metal" / "copy_of_glass.png")
+    rows = sorted(p.relative_to(data).as_posix() for p in data.rglob("*.*"))
+    manifest = tmp / "items.csv"
+    pd.DataFrame({"path": [str(data / r) for r in rows], "label": [r.split("/")[0] for r in rows],
+                  "site": [("north", "south")[k % 2] for k in range(len(rows))]}
+                 ).to_csv(manifest, index=False)
+    ood = make_folder(tmp / "ood", classes=("plastic", "trash"), per_class=4, seed=32)
+    cfg = tmp / "audit.toml"
+    cfg.write_text('[fairness]\ngroups = ["site"]\nmin_group_items = 4\nmin_cell_items = 2\n')
+    rules = tmp / "rules.toml"
+    rules.write_text('[[rule]]\nmetric = "performance.accuracy"\nop = ">="\nvalue = 0.99\n')
+    out, archive = tmp / "out", tmp / "archive"
+    rc = main(["run", "--config", str(cfg), "--model", str(tiny_model_file), "--manifest",
+               str(manifest), "--ood", str(ood), "--reference", str(shared_audit()), "--out",
+               str(out), "--archive", str(archive), "--gate", "--rules", str(rules), "--junit",
+               str(out / "gate.xml"), *WITH_REPORT])
+    assert rc == status_codes.GATE_FAILED  # the gate fails, and the audit is whole
+    return out, archive
+
+
+def test_the_audit_has_something_to_say_for_every_check(telling):
+    out, _ = telling
+    res = json.loads((out / "results.json").read_text())
+    checks = res["checks"]
+    assert checks["labels"]["conflicts"]["n_groups"] == 1
+    assert checks["leakage"]["counts"]["exact_train"] >= 1
+    assert checks["ood"]["n_ood"] == 8
+    assert {"north", "south"} <= set(checks["groups"]["site"])
+    assert checks["drift"]["drifted"]["properties"]
+    assert res["gate"]["status"] == "fail" and (out / "gate.xml").is_file()
+
+
+@pytest.mark.parametrize("section, needle", [
+    ("labels", "copy_of_glass.png"),
+    ("leakage", "leaked.png"),
+    ("drift", "brightness"),
+    ("ood", "max softmax probability"),
+    ("groups", "north"),
+    ("verdict", "gate: FAIL (0 passed, 1 failed"),
+])
+def test_each_check_the_whole_way(telling, tmp_path, section, needle):
+    out, archive = telling
+    follow_user_paths(out, section, needle, tmp_path, archive)
