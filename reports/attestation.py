@@ -61,8 +61,11 @@ def statement(results: dict, results_sha256: str) -> dict:
 
 
 def write_attestation(results_path: str | Path, key: SigningKey,
-                      out: str | Path | None = None) -> Path:
-    """Sign the Statement of the audit at ``results_path``; the file written."""
+                      out: str | Path | None = None, model: str | Path | None = None) -> Path:
+    """Sign the Statement of the audit at ``results_path``; the file written.
+
+    The model file it names is hashed again (``model``, default the path results.json
+    records): an edited results.json, or another model, is refused, never signed."""
     from audit.core.files import check_output_file
     from audit.core.itemtable import audit_files
     from audit.core.results import load_results
@@ -78,10 +81,24 @@ def write_attestation(results_path: str | Path, key: SigningKey,
                                "not replaced", "give --out a new file, or an earlier "
                                "attestation.intoto.json")
     results = load_results(results_path)
+    _check_model(results, Path(model) if model else Path(str(results["model"].get("path"))))
     digest = hashlib.sha256(results_path.read_bytes()).hexdigest()
     payload = json.dumps(statement(results, digest), sort_keys=True,
                          separators=(",", ":")).encode("utf-8")
     return atomic_write_json(target, dsse_sign(key, PAYLOAD_TYPE, payload))
+
+
+def _check_model(results: dict, model: Path) -> None:
+    from audit.core.provenance import sha256_file
+
+    fix = "pass --model FILE: the model file this audit audited"
+    if not model.is_file():
+        raise AttestationError(f"the audited model {model} is not there to hash", fix)
+    actual = sha256_file(model)
+    if actual != results["model"]["sha256"]:
+        raise AttestationError(f"{model} has sha256 {actual[:16]}…, but results.json says the "
+                               f"audited model's is {str(results['model']['sha256'])[:16]}… "
+                               "(results.json edited, or another model): not signed", fix)
 
 
 def _is_envelope(path: Path) -> bool:

@@ -365,3 +365,17 @@ def test_deeply_nested_json_and_toml_are_one_line_errors(small_audit, tmp_path,
         assert rc in (0, status_codes.GATE_FAILED, status_codes.INPUT_ERROR), (cmd, err)
         assert "Traceback" not in err and "internal error" not in err, (cmd, err)
     assert run_cli("archive", "verify", str(arch))[0] == status_codes.GATE_FAILED
+
+
+def test_compare_says_when_an_item_table_fails_its_check(small_audit, tmp_path):
+    import shutil
+
+    out = tmp_path / "b"
+    shutil.copytree(small_audit, out)
+    table = out / "items.parquet"
+    data = bytearray(table.read_bytes())
+    data[len(data) // 2] ^= 1
+    table.write_bytes(bytes(data))
+    rc, _, err = run_cli("compare", str(small_audit), str(out))
+    assert rc in (0, status_codes.GATE_FAILED) and "Traceback" not in err
+    assert f"{out}: item table unavailable" in err and "sha256" in err

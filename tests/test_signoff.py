@@ -479,3 +479,35 @@ def test_attestations_are_bounded_and_typed(signed, tmp_path, tiny_model_file, c
     (tmp_path / "a.json").write_text(json.dumps(envelope))
     assert main(verify) == status_codes.GATE_FAILED
     assert "not a waste-audit Statement" in capsys.readouterr().out
+
+
+def test_attest_hashes_the_model_again_and_verify_takes_only_a_model(signed, tmp_path,
+                                                                     tiny_model_file, capsys):
+    """Issue 42: an attestation is bound to the model file audited, hashed again; a
+    results.json given as MODEL is not 'this exact file was audited'."""
+    out = tmp_path / "o"
+    assert main(["run", "--model", str(tiny_model_file), "--data", str(signed["data"]),
+                 "--out", str(out), *FAST]) == 0
+    results = out / "results.json"
+    other = tmp_path / "other.keras"
+    other.write_bytes(tiny_model_file.read_bytes() + b"\0")
+    capsys.readouterr()
+    assert main(["attest", str(results), "--key", str(signed["alice"]), "--model",
+                 str(other)]) == status_codes.INPUT_ERROR
+    assert "another model" in capsys.readouterr().err
+    doc = json.loads(results.read_text())
+    doc["model"]["path"] = str(tmp_path / "gone.keras")
+    results.write_text(json.dumps(doc))
+    assert main(["attest", str(results), "--key", str(signed["alice"])]) == \
+        status_codes.INPUT_ERROR
+    assert "is not there to hash" in capsys.readouterr().err
+    assert main(["attest", str(results), "--key", str(signed["alice"]), "--model",
+                 str(tiny_model_file)]) == 0
+    att = out / "attestation.intoto.json"
+    verify = ["attest", "verify", str(results), "--attestation", str(att),
+              "--allowed-signers", str(signed["signers"])]
+    capsys.readouterr()
+    assert main(verify) == status_codes.GATE_FAILED  # results.json is no model
+    assert "does not cover this file" in capsys.readouterr().out
+    verify[2] = str(tiny_model_file)
+    assert main(verify) == 0

@@ -13,6 +13,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--key", help="sign with this OpenSSH ed25519 private key")
     p.add_argument("--out", help="where the attestation goes (default: "
                    "attestation.intoto.json beside results.json)")
+    p.add_argument("--model", help="sign: the audited model file, hashed again and "
+                   "compared with results.json (default: the path results.json records)")
     p.add_argument("--attestation", help="verify: the attestation file")
     p.add_argument("--allowed-signers", help="verify: who may sign (ssh-keygen's "
                    "allowed_signers format)")
@@ -35,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
     from reports.attestation import write_attestation
 
     key = load_signing_key(args.key)
-    path = write_attestation(args.target[0], key, args.out)
+    path = write_attestation(args.target[0], key, args.out, model=args.model)
     print(f"wrote {path} (signed with {key.public.fingerprint})")
     return status_codes.SUCCESS
 
@@ -59,7 +61,9 @@ def _verify(model: str, args: argparse.Namespace) -> int:
     if st is None:
         print(f"NOT VERIFIED: attestation {args.attestation}: {why}")
         return status_codes.GATE_FAILED
-    if digest not in subject_digests(st).values():
+    # The model subject only: a results.json given as MODEL matches its own subject.
+    models = {n: d for n, d in subject_digests(st).items() if n != "results.json"}
+    if digest not in models.values():
         print(f"NOT VERIFIED: attestation {args.attestation} does not cover this file "
               f"({path}, sha256 {digest[:16]}…)")
         return status_codes.GATE_FAILED

@@ -27,8 +27,14 @@ def run(args: argparse.Namespace) -> int:
         from audit.core.itemtable import audit_files
 
         check_output_file(args.html, "--html", [*audit_files(args.a), *audit_files(args.b)])
+    import sys
+
     a, b = (attach_items(load_results(p), results_folder(p), missing_ok=True)
             for p in (args.a, args.b))
+    for name, res in ((args.a, a), (args.b, b)):
+        if res.get("items_problem"):  # said, as `audit report` says it: not a silent gap
+            print(f"audit: warning: {name}: item table unavailable, per-item comparisons "
+                  f"left out: {res['items_problem']}", file=sys.stderr)
     rows, method = compare(a, b)
     print(format_table(rows, args.a, args.b, method))
     if args.html:
