@@ -132,7 +132,7 @@ def _main(argv: list[str] | None) -> int:
         return code
     except AuditError as exc:
         log.debug("traceback", exc_info=True)
-        print(f"audit: error: {_one_line(str(exc))}", file=sys.stderr)
+        print(f"audit: error: {_error_line(exc)}", file=sys.stderr)
         return status_codes.INPUT_ERROR
     except BrokenPipeError:
         return _quiet_broken_pipe()
@@ -166,6 +166,27 @@ def _unrecognised(extra: list[str], parser: argparse.ArgumentParser) -> str:
                 hints.append(f"{arg.split('=', 1)[0]}: did you mean {close[0]}?")
     return f"unrecognized arguments: {' '.join(extra)}" + ("; " + "; ".join(hints)
                                                            if hints else "")
+
+
+def _error_line(exc: AuditError, limit: int = 400) -> str:
+    """``message (fix)`` on one line. Too long, the longest words (paths, values) lose
+    their middle first, then the message its end; the fix is never cut (the advice is what
+    the user acts on, and the file named at the end of a message stays named)."""
+    hint = _shorten(exc.hint or "", limit // 2)
+    message = _shorten(exc.message, max(80, limit - len(hint) - 3))
+    return f"{message} ({hint})" if hint else message
+
+
+def _shorten(text: str, limit: int) -> str:
+    words = text.split()
+    while len(" ".join(words)) > limit:
+        k = max(range(len(words)), key=lambda i: len(words[i]), default=None)
+        if k is None or len(words[k]) <= 40:
+            break
+        w = words[k]
+        keep = max(20, len(w) - (len(" ".join(words)) - limit) - 1)
+        words[k] = w[: keep // 2] + "…" + w[len(w) - keep // 2:]
+    return _one_line(" ".join(words), limit)
 
 
 def _one_line(text: str, limit: int = 280) -> str:

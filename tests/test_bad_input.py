@@ -308,3 +308,15 @@ def test_two_audits_into_one_out_both_finish_whole(folder, tiny_model_file, tmp_
     same = by_seed[res["seed"]]
     assert (same / "report.html").read_bytes() == (out / "report.html").read_bytes()
     assert (same / "results.json").read_bytes() == (out / "results.json").read_bytes()
+
+
+def test_a_long_message_is_cut_but_never_its_advice(tiny_model_file, tmp_path, no_model_load):
+    """Issue 43: a long path made the one-line error end mid-advice with "…"."""
+    out = tmp_path / ("very-long-folder-name-" * 6) / ("and-deeper-" * 8)
+    out.mkdir(parents=True)
+    (out / "thesis.txt").write_text("mine")
+    data = make_folder(tmp_path / "data", per_class=2, seed=4)
+    rc, _, err = run_cli("run", "--model", str(tiny_model_file), "--data", str(data),
+                         "--out", str(out), *FAST)
+    one_line_error(rc, err, "thesis.txt")
+    assert err.rstrip().endswith("or give --out a new folder)"), err
