@@ -319,4 +319,4 @@ def test_a_long_message_is_cut_but_never_its_advice(tiny_model_file, tmp_path, n
     rc, _, err = run_cli("run", "--model", str(tiny_model_file), "--data", str(data),
                          "--out", str(out), *FAST)
     one_line_error(rc, err, "thesis.txt")
-    assert err.rstrip().endswith("or give --out a new folder)"), err
+    assert err.rstrip().endswith("must be removed by hand)"), err  # the advice, whole
