@@ -12,9 +12,8 @@ from audit import status_codes
 from audit.checks.confidence import expected_calibration_error, softmax
 from audit.cli import main
 from audit.core.results import load_results, validate
+from tests.conftest import WITH_REPORT as FAST
 from tests.conftest import load_with_items, make_folder
-
-FAST = ["--quiet", "--no-sim"]
 
 
 @pytest.fixture(scope="module")

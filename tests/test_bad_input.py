@@ -15,10 +15,9 @@ import pytest
 
 from audit import status_codes
 from audit.cli import main
-from tests.conftest import audit_until_staged, make_folder
+from tests.conftest import FAST, audit_until_staged, make_folder
 
 ROOT = Path(__file__).resolve().parents[1]
-FAST = ["--quiet", "--no-sim", "--no-report"]
 needs_root_free = pytest.mark.skipif(os.geteuid() == 0, reason="root ignores file permissions")
 
 

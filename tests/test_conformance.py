@@ -17,8 +17,8 @@ import pytest
 from PIL import Image
 
 from audit.cli import main
+from tests.conftest import FAST
 
-FAST = ["--quiet", "--no-sim", "--no-report"]
 SITES, CAMERAS = ("north", "south"), ("cam1", "cam2")
 
 

@@ -11,8 +11,7 @@ import pytest
 from audit import status_codes
 from audit.checks import drift
 from audit.cli import main
-
-FAST = ["--quiet", "--no-sim", "--no-report"]
+from tests.conftest import FAST
 
 
 def test_mmd_keeps_halves_of_one_set_and_rejects_a_shift():

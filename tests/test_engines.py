@@ -10,9 +10,7 @@ from audit.cli import main
 from model.engines import cache_dir, check_agreement, choose_engine
 from model.predict import compiled_logits, run_batches
 from model.store import load_classifier
-from tests.conftest import audit_with_config, load_with_items, make_folder
-
-FAST = ["--quiet", "--no-sim", "--no-report"]
+from tests.conftest import FAST, audit_with_config, load_with_items, make_folder
 
 
 def _images(seed=3):

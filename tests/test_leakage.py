@@ -16,9 +16,7 @@ from audit.cli import main
 from audit.core.imagehash import hamming, perceptual_hash
 from audit.core.results import load_results
 from model.data import load_dataset
-from tests.conftest import load_with_items, make_folder
-
-FAST = ["--quiet", "--no-sim", "--no-report"]
+from tests.conftest import FAST, load_with_items, make_folder
 
 
 def _photo(seed: int, side: int = 64) -> np.ndarray:

@@ -16,11 +16,10 @@ from pathlib import Path
 import pytest
 
 from audit.cli import main
-from tests.conftest import make_folder
+from tests.conftest import FAST, make_folder
 
 mlflow = pytest.importorskip("mlflow")
 
-FAST = ["--quiet", "--no-sim", "--no-report"]
 NAME = "waste-classifier"
 
 

@@ -10,13 +10,12 @@ import numpy as np
 import pytest
 
 from audit.cli import main
-from tests.conftest import load_with_items, make_folder
+from tests.conftest import FAST, load_with_items, make_folder
 
 onnx = pytest.importorskip("onnx")
 pytest.importorskip("onnxruntime")
 from onnx import TensorProto, helper, numpy_helper  # noqa: E402
 
-FAST = ["--quiet", "--no-sim", "--no-report"]
 IMAGENET = {"mean": [0.485, 0.456, 0.406], "std": [0.229, 0.224, 0.225]}
 CLASSES3 = ["glass", "metal", "paper"]
 

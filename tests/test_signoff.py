@@ -13,9 +13,7 @@ from audit import status_codes
 from audit.cli import main
 from reports.archive import Archive
 from reports.archive_log import canonical, record_link
-from tests.conftest import make_folder, make_key
-
-FAST = ("--quiet", "--no-sim", "--no-report")
+from tests.conftest import FAST, make_folder, make_key
 
 
 @pytest.fixture(scope="module")
