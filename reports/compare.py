@@ -17,6 +17,11 @@ A change is a regression (or an improvement) only when it is beyond its noise:
 - other metrics (maxima, counts of violations, AUROC) have no interval; a
   change counts when it exceeds :data:`TOLERANCE` and 5 % of A, and is marked
   "no interval".
+
+Whether two audits can be compared at all is asked first (:func:`differences`): another
+corruption grid makes every robustness number another measurement (those rows are marked
+"not comparable" and never a regression); other data, another seed, another model input
+size or a section only one audit has are said above the table.
 """
 
 from __future__ import annotations
@@ -169,6 +174,37 @@ def delta_intervals(a: dict, b: dict, seed: int = 0, n_resamples: int = N_RESAMP
     return out, f"{method}, {n_resamples} resamples"
 
 
+def differences(a: dict, b: dict) -> list[dict]:
+    """What differs between two audits that bears on comparing them. Each: ``what``,
+    ``a``, ``b`` (as text) and ``prefixes``, the metric paths it makes incomparable (empty:
+    comparable, and said)."""
+    def grid(r: dict) -> str:
+        rob = (r.get("config") or {}).get("robustness") or {}
+        return (f"{', '.join(rob.get('corruptions') or []) or 'none'} at severities "
+                f"{', '.join(str(v) for v in rob.get('severities') or []) or 'none'}")
+
+    def fingerprint(r: dict) -> str:
+        return str(((r.get("data") or {}).get("eval") or {}).get("fingerprint"))[:16]
+
+    def sections(r: dict) -> str:
+        have = [name for name, there in (("arm replay", r.get("sim")),
+                                         ("drift", (r.get("checks") or {}).get("drift")),
+                                         ("OOD", ((r.get("checks") or {}).get("ood") or {})
+                                          .get("n_ood")),
+                                         ("groups", (r.get("checks") or {}).get("groups")))
+                if there]
+        return ", ".join(have) or "none"
+
+    facts = [("corruption grid", grid, ("robustness.",)),
+             ("evaluation data (fingerprint)", fingerprint, ()),
+             ("seed", lambda r: str(r.get("seed")), ()),
+             ("model input size", lambda r: str((r.get("model") or {}).get("image_size")), ()),
+             ("classes", lambda r: ", ".join((r.get("model") or {}).get("classes") or []), ()),
+             ("optional sections", sections, ("sim.",))]
+    return [{"what": what, "a": read(a), "b": read(b), "prefixes": prefixes}
+            for what, read, prefixes in facts if read(a) != read(b)]
+
+
 def compare(a: dict, b: dict) -> tuple[list[dict], str]:
     """Rows for the headline metrics of both audits, and how noise was estimated.
 
@@ -178,15 +214,18 @@ def compare(a: dict, b: dict) -> tuple[list[dict], str]:
     """
     la, lb = _leaves(a), _leaves(b)
     spread, method = delta_intervals(a, b)
+    apart = tuple(p for d in differences(a, b) for p in d["prefixes"])
     rows = []
     for name in sorted(set(la) | set(lb)):
         metric = lookup(name)
         va, vb = la.get(name), lb.get(name)
+        comparable = not name.startswith(apart) if apart else True
         delta = None if va is None or vb is None else vb - va
         interval = None
         if delta is not None and name in spread:
             interval = [delta + spread[name][0], delta + spread[name][1]]
-        if delta is None or metric.direction == "none" or metric.kind == "timing":
+        if delta is None or metric.direction == "none" or metric.kind == "timing" \
+                or not comparable:
             significant = False
         elif interval is not None:
             significant = interval[0] > 0 or interval[1] < 0
@@ -196,6 +235,7 @@ def compare(a: dict, b: dict) -> tuple[list[dict], str]:
         rows.append({"metric": name, "label": label_for(name), "unit": metric.unit,
                      "direction": metric.direction, "kind": metric.kind, "a": va, "b": vb,
                      "delta": delta, "interval": interval, "significant": significant,
+                     "comparable": comparable,
                      "regression": significant and worse,
                      "improvement": significant and not worse})
     return rows, method
@@ -219,6 +259,8 @@ def _delta_text(r: dict) -> str:
 def verdict_word(r: dict) -> str:
     if r["kind"] == "timing":
         return ""
+    if not r.get("comparable", True):
+        return "not comparable"
     if r["direction"] == "none":
         return "(no direction)" if r["delta"] else ""
     note = "" if r["interval"] or not r["significant"] else " (no interval)"
@@ -229,11 +271,19 @@ def verdict_word(r: dict) -> str:
     return "within noise" if r["interval"] and r["delta"] else ""
 
 
-def format_table(rows: list[dict], a_name: str, b_name: str, method: str) -> str:
+def difference_lines(diffs: list[dict]) -> list[str]:
+    """The differences of :func:`differences`, one line each."""
+    return [f"differs: {d['what']}: A {d['a']}; B {d['b']}"
+            + ("; those rows are not comparable" if d["prefixes"] else "") for d in diffs]
+
+
+def format_table(rows: list[dict], a_name: str, b_name: str, method: str,
+                 diffs: list[dict] = ()) -> str:
     metrics = [r for r in rows if r["kind"] != "timing"]
     timings = [r for r in rows if r["kind"] == "timing"]
     width = max([len(r["metric"]) for r in rows] + [6])
-    lines = [f"A = {a_name}", f"B = {b_name}", f"noise: {method}",
+    lines = [f"A = {a_name}", f"B = {b_name}", *difference_lines(list(diffs)),
+             f"noise: {method}",
              f"{'metric':<{width}}  {'A':>10}  {'B':>10}  {'B - A [95 % interval]':<26}"]
     for r in metrics:
         lines.append(f"{r['metric']:<{width}}  {format_value(r['a'], r['unit']):>10}  "
@@ -249,7 +299,8 @@ def format_table(rows: list[dict], a_name: str, b_name: str, method: str) -> str
     return "\n".join(lines)
 
 
-def render_html(rows: list[dict], a_name: str, b_name: str, method: str) -> str:
+def render_html(rows: list[dict], a_name: str, b_name: str, method: str,
+                diffs: list[dict] = ()) -> str:
     from reports.render import _environment
 
     shown = [{**r, "a_text": format_value(r["a"], r["unit"]),
@@ -258,4 +309,5 @@ def render_html(rows: list[dict], a_name: str, b_name: str, method: str) -> str:
     return _environment().get_template("compare.html.jinja2").render(
         rows=[r for r in shown if r["kind"] != "timing"],
         timings=[r for r in shown if r["kind"] == "timing"], a_name=a_name, b_name=b_name,
-        method=method, n_regressions=sum(r["regression"] for r in rows))
+        method=method, n_regressions=sum(r["regression"] for r in rows),
+        differences=difference_lines(list(diffs)))

@@ -71,3 +71,28 @@ def test_the_audit_has_something_to_say_for_every_check(telling):
 def test_each_check_the_whole_way(telling, tmp_path, section, needle):
     out, archive = telling
     follow_user_paths(out, section, needle, tmp_path, archive)
+
+
+def test_compare_says_what_differs_and_compares_only_what_is_comparable(shared_audit, capsys,
+                                                                        tmp_path):
+    """Issue 43: another corruption grid, other data and another seed were compared as if
+    alike ("1 significant regression(s), 16 improvement(s)"). The grid's rows are now not
+    comparable (never a regression); the rest is said above the table."""
+    from tests.conftest import FAST, AuditSpec
+
+    a = shared_audit()
+    b = shared_audit(AuditSpec(per_class=5, seed=8, flags=(*FAST, "--seed", "4"),
+                               toml='[robustness]\ncorruptions = ["occlusion"]\n'
+                                    'severities = [1]\n'))
+    capsys.readouterr()
+    rc = main(["compare", str(a), str(b), "--html", str(tmp_path / "c.html")])
+    out = capsys.readouterr().out
+    assert "differs: corruption grid: A gaussian_noise, gaussian_blur" in out
+    assert "B occlusion at severities 1; those rows are not comparable" in out
+    assert "differs: evaluation data (fingerprint)" in out and "differs: seed: A 0; B 4" in out
+    rows = [line for line in out.splitlines() if line.startswith("robustness.")]
+    assert rows and all(line.rstrip().endswith("not comparable") for line in rows)
+    assert not any("REGRESSION" in line for line in rows)
+    html = (tmp_path / "c.html").read_text()
+    assert "differs: corruption grid" in html and "not comparable" in html
+    assert rc in (status_codes.SUCCESS, status_codes.GATE_FAILED)

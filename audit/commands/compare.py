@@ -20,7 +20,7 @@ def run(args: argparse.Namespace) -> int:
     from audit.core.files import atomic_write_text
     from audit.core.itemtable import attach_items, results_folder
     from audit.core.results import load_results
-    from reports.compare import compare, format_table, render_html
+    from reports.compare import compare, differences, format_table, render_html
 
     if args.html:
         from audit.core.files import check_output_file
@@ -36,9 +36,10 @@ def run(args: argparse.Namespace) -> int:
             print(f"audit: warning: {name}: item table unavailable, per-item comparisons "
                   f"left out: {res['items_problem']}", file=sys.stderr)
     rows, method = compare(a, b)
-    print(format_table(rows, args.a, args.b, method))
+    diffs = differences(a, b)
+    print(format_table(rows, args.a, args.b, method, diffs))
     if args.html:
-        atomic_write_text(args.html, render_html(rows, args.a, args.b, method))
+        atomic_write_text(args.html, render_html(rows, args.a, args.b, method, diffs))
     # Like the gate: 1 when B is significantly worse than A on a metric with a direction.
     return status_codes.GATE_FAILED if any(r["regression"] for r in rows) else \
         status_codes.SUCCESS
