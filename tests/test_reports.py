@@ -148,7 +148,16 @@ def test_if_changed_skips_then_runs(hostile_audit, tmp_path, capsys, monkeypatch
     with monkeypatch.context() as m:  # a skip loads no model (its time: bench_fail_fast.py)
         m.setattr(store, "load_classifier", lambda *a, **k: pytest.fail("model loaded"))
         assert main(args) == 0
-    assert "skipped" in capsys.readouterr().out
+        assert "skipped" in capsys.readouterr().out
+        # By content, not by spelling: a respelled --data, an added --cache and a copied
+        # archive are the same audit.
+        copied = tmp_path / "copied"
+        shutil.copytree(arch, copied)
+        m.chdir(data.parent)
+        assert main(["run", "--model", str(model), "--data", f"./{data.name}/", "--out",
+                     str(tmp_path / "o2"), "--quiet", "--no-sim", "--archive", str(copied),
+                     "--if-changed", "--cache", str(tmp_path / "cache")]) == 0
+        assert "skipped" in capsys.readouterr().out
     assert len(list(arch.glob("0*"))) == 1
     from tests.conftest import COLOURS, write_image
 

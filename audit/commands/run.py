@@ -192,39 +192,47 @@ def check_inputs_outside(out: Path, config: Config, args: argparse.Namespace) ->
                               "whole", "give --out a folder of its own, outside the inputs")
 
 
-def unchanged_since(config: Config) -> str | None:
-    """The latest archive entry if its model file, data and config match this audit's and
-    its files are intact, else None.
+def unchanged_since(config: Config, identity: dict) -> str | None:
+    """The latest archive entry if it audited this ``identity`` (the same settings and
+    the same bytes of every input: :func:`audit.core.identity.audit_identity`) and its
+    results.json is the one its manifest lists, else None.
 
     Cheap on purpose (hashes files, imports no TensorFlow), so a frequent
     re-audit schedule costs little when nothing changed.
     """
-    from pathlib import Path
-
-    from audit.core.provenance import sha256_file
-    from model.data import file_fingerprint, scan_folder
+    from audit.core.results import load_results
     from reports.archive import Archive
-    from reports.attestation import config_sha256
 
     archive = Archive(config.report.archive)
     latest = archive.latest()
-    model_path = config.model.path
-    if latest is None or not model_path or not config.data.eval:  # manifests: always run
+    if latest is None:
         return None
-    summary = Archive.summary(latest) or {}
     files = archive.manifest_files(latest.name.removeprefix(".tmp-"))
     if files is None or files.get("results.json") != _sha_or_none(latest / "results.json"):
         return None  # a damaged entry is not a reason to skip: audit again
-    if summary.get("config_sha256") not in (None, config_sha256(config.to_dict())):
-        return None
-    if not Path(model_path).is_file() or sha256_file(model_path) != summary.get("model_sha256"):
-        return None
-    _, files, _ = scan_folder(config.data.eval)
     try:
-        fingerprint = file_fingerprint(config.data.eval, [rel for rel, _ in files])
-    except OSError:  # an unreadable file or a dangling link: audit, and report it there
+        recorded = load_results(latest / "results.json").get("identity") or {}
+    except Exception:  # noqa: BLE001 - any unreadable entry: audit again, never skip
         return None
-    return latest.name if fingerprint == summary.get("data_fingerprint") else None
+    return latest.name if recorded.get("sha256") == identity["sha256"] else None
+
+
+def identity_of(config: Config, listed) -> dict:
+    """This audit's identity, from the fingerprints the listing computed."""
+    from audit.core.identity import audit_identity
+
+    known = {}
+    if listed is not None:
+        known = {"data.eval": listed.data.fingerprint,
+                 "data.calibration": getattr(listed.cal_folder, "fingerprint", None),
+                 "data.ood": getattr(listed.ood, "fingerprint", None)}
+        if config.data.manifest:  # its labels and metadata are in the table, not the files
+            from audit.core.identity import content_sha256
+
+            known["data.eval"] = f"{listed.data.fingerprint}+{content_sha256(config.data.manifest)}"
+        if config.data.calibration in (None, "split"):
+            known.pop("data.calibration")
+    return audit_identity(config, known)
 
 
 def _sha_or_none(path: Path) -> str | None:
@@ -247,8 +255,9 @@ def _restate(entry_name: str, config: Config, rules, args: argparse.Namespace) -
     entry = Archive(config.report.archive).entry(entry_name)
     results = load_results(entry / "results.json")
     archived = (results.get("gate") or {}).get("status") or "not gated"
-    print(f"unchanged since archived audit {entry.name} (same model sha256, data fingerprint "
-          f"and config); skipped, not audited again; its archived verdict: {archived}")
+    print(f"unchanged since archived audit {entry.name} (the same settings and the same bytes "
+          "of the model, the data and every other input, wherever they live); skipped, not "
+          f"audited again; its archived verdict: {archived}")
     if not args.gate:
         return status_codes.SUCCESS
     from audit.commands.gate import apply_gate, load_baseline, write_junit
@@ -295,12 +304,20 @@ def run(args: argparse.Namespace) -> int:
 
     for warning in unused_settings(config):
         say(f"warning: {warning}")
-    if args.if_changed:
+    if args.if_changed and not archive:
         from audit.core.errors import ConfigError
 
-        if not archive:
-            raise ConfigError("--if-changed needs --archive DIR (or [report].archive)")
-        same = unchanged_since(config)
+        raise ConfigError("--if-changed needs --archive DIR (or [report].archive)")
+    listed = None
+    if config.model.path:
+        from audit.pipeline.items import list_items
+
+        # Every file listed, header-checked and hashed against the model's classes (from
+        # its sidecar) before TensorFlow is imported; the audit reuses the listing.
+        listed = list_items(config, quiet=args.quiet)
+    identity = identity_of(config, listed)
+    if args.if_changed:
+        same = unchanged_since(config, identity)
         if same:
             return _restate(same, config, rules, args)
     from audit.commands.gate import load_baseline
@@ -314,13 +331,6 @@ def run(args: argparse.Namespace) -> int:
         from audit.core.signing import load_signing_key
 
         key = load_signing_key(args.sign)
-    listed = None
-    if config.model.path:
-        from audit.pipeline.items import list_items
-
-        # Every file listed, header-checked and hashed against the model's classes (from
-        # its sidecar) before TensorFlow is imported; the audit reuses the listing.
-        listed = list_items(config, quiet=args.quiet)
     from audit.core.outdir import Staging
 
     out = Path(args.out)
@@ -328,7 +338,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         with Staging(out, "audit") as staging:
             results = _audit_into(staging.path, config, rules, args, archive, listed, baseline,
-                                  {"registry": registry, "mlflow": tracked})
+                                  {"registry": registry, "mlflow": tracked,
+                                  "identity": identity})
             if key is not None:
                 from reports.attestation import write_attestation
 
@@ -460,6 +471,8 @@ def _audit_into(staging, config: Config, rules, args: argparse.Namespace, archiv
         results["model"]["registry"] = origin["registry"]
     if origin.get("mlflow"):
         results["mlflow"] = origin["mlflow"]
+    if origin.get("identity"):
+        results["identity"] = origin["identity"]
     model_path = results["model"]["path"]
     if model_path.startswith(str(staging)):  # a model trained by --recipe travels with out
         results["model"]["path"] = str(Path(args.out) / Path(model_path).name)

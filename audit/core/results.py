@@ -18,7 +18,7 @@ import numpy as np
 from audit.core.errors import ResultsError
 from audit.core.files import atomic_write_json
 
-SCHEMA_VERSION = "2.6"
+SCHEMA_VERSION = "2.7"
 #: Major versions every reader accepts (1.x inlines its items; 2.x has items.parquet).
 READABLE_MAJORS = ("1", "2")
 SCHEMA_PATH = Path(__file__).parent / "schema" / "results.schema.json"
