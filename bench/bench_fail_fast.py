@@ -41,6 +41,9 @@ def cases(tmp: Path) -> list[tuple[str, float, list[str], int]]:
     unknown = make_folder(tmp / "unknown", per_class=2, seed=6)
     (unknown / "banana").mkdir()
     (unknown / "banana" / "b.jpg").write_bytes(b"")
+    cut = make_folder(tmp / "cut", per_class=4, seed=7)
+    jpg = next((cut / "glass").glob("*.jpg"))
+    jpg.write_bytes(jpg.read_bytes()[:400])
     many = make_folder(tmp / "many", per_class=2, seed=3)
     for i in range(3000):
         (many / "glass" / f"z{i:05d}.jpg").write_bytes(b"")
@@ -63,6 +66,9 @@ def cases(tmp: Path) -> list[tuple[str, float, list[str], int]]:
                                    str(data), "--out", str(tmp / "o")], 2),
         ("a class the model does not know", 3.0, [*run, "--data", str(unknown), "--out",
                                                   str(tmp / "o")], 2),
+        ("a truncated JPEG", 2.0, [*run, "--data", str(cut), "--out", str(tmp / "o")], 2),
+        ("export --onnx, no check folder", 2.0, ["export", str(MODEL), "--onnx",
+                                                 str(tmp / "m.onnx")], 2),
         ("--if-changed, nothing changed", 1.0, again, 0),
         ("3000 empty image files", 15.0, [*run, "--data", str(many), "--out",
                                           str(tmp / "o")], 2),
@@ -71,7 +77,8 @@ def cases(tmp: Path) -> list[tuple[str, float, list[str], int]]:
 
 def time_case(args: list[str]) -> tuple[float, int]:
     t = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "audit", *args, *FAST], cwd=ROOT,
+    flags = FAST if args[0] == "run" else ["--quiet"]
+    proc = subprocess.run([sys.executable, "-m", "audit", *args, *flags], cwd=ROOT,
                           capture_output=True, text=True)
     return time.perf_counter() - t, proc.returncode
 

@@ -279,6 +279,8 @@ def decode_image(path: str | os.PathLike, image_size: int,
             Image.MAX_IMAGE_PIXELS = max_pixels
             with Image.open(path if data is None else io.BytesIO(data)) as im:
                 if header_only:
+                    if not _ends_whole(im.format, path if data is None else data):
+                        im.load()  # raises for a truncated file; a whole one is let be
                     return None
                 im = ImageOps.exif_transpose(im).convert("RGB")
                 pixels = np.asarray(im.resize((image_size, image_size), Image.BILINEAR),
@@ -297,6 +299,37 @@ def decode_image(path: str | os.PathLike, image_size: int,
         raise DataError(f"{name}: not readable (permission denied)", _BAD_FILE_HINT) from None
     except (OSError, SyntaxError, ValueError, MemoryError) as exc:
         raise DataError(f"{name}: corrupt or truncated image ({exc})", _BAD_FILE_HINT) from None
+
+
+def _ends_whole(fmt: str | None, source: bytes | Path) -> bool:
+    """Whether a JPEG, PNG or WebP file's bytes end as a whole file ends, from its last
+    bytes only: a truncated file (a cut download, a full disk) is then found by the cheap
+    check before any model loads, not in the middle of the audit.
+
+    False only means "not sure" (e.g. data appended after the image, as some cameras do):
+    the caller then decodes the file to be certain.
+    """
+    if isinstance(source, bytes):
+        tail, size, head = source[-_TAIL:], len(source), source[:12]
+    else:
+        with open(source, "rb") as fh:
+            head = fh.read(12)
+            size = fh.seek(0, os.SEEK_END)
+            fh.seek(max(0, size - _TAIL))
+            tail = fh.read()
+    if fmt == "JPEG":
+        # The end-of-image marker after the last start-of-scan: in entropy-coded data
+        # every 0xFF byte is stuffed, so neither marker appears there by chance.
+        sos, eoi = tail.rfind(b"\xff\xda"), tail.rfind(b"\xff\xd9")
+        return eoi >= 0 and eoi > sos
+    if fmt == "PNG":
+        return b"IEND" in tail[-64:]
+    if fmt == "WEBP":  # RIFF size field: the bytes after the 8-byte RIFF header
+        return head[:4] == b"RIFF" and int.from_bytes(head[4:8], "little") + 8 <= size
+    return True
+
+
+_TAIL = 4096
 
 
 def content_hashes(root: str | os.PathLike, rel_paths: list[str]) -> list[str]:

@@ -117,6 +117,8 @@ def test_a_bad_model_file_is_refused_in_under_two_seconds(tmp_path, tiny_model_f
     (lambda d: (d / "banana").mkdir() or (d / "banana" / "b.jpg").write_bytes(b""),
      "classes the model does not know"),
     (lambda d: (d / "glass" / "notes.txt").write_text("not an image"), "notes.txt"),
+    (lambda d: _cut(next((d / "glass").glob("*.jpg"))), "truncated"),
+    (lambda d: _cut(next((d / "paper").glob("*.png"))), "truncated"),
 ])
 def test_data_problems_are_refused_before_tensorflow(tmp_path, tiny_model_file, damage,
                                                      needle):
@@ -126,6 +128,21 @@ def test_data_problems_are_refused_before_tensorflow(tmp_path, tiny_model_file, 
         [sys.executable, "-c", AUDIT_TF_PROBE, "run", "--model", str(tiny_model_file),
          "--data", str(data), "--out", str(tmp_path / "o"), *FAST], cwd=ROOT,
         capture_output=True, text=True), needle)
+
+
+def _cut(path: Path) -> None:
+    """Cut a file at half its bytes, as an interrupted copy leaves it."""
+    data = path.read_bytes()
+    path.write_bytes(data[:len(data) // 2])
+
+
+def test_export_onnx_without_its_check_folder_is_refused_before_tensorflow(tmp_path):
+    from audit.config import DEFAULT_MODEL
+
+    refused_before_tensorflow(subprocess.run(
+        [sys.executable, "-c", AUDIT_TF_PROBE, "export", str(DEFAULT_MODEL), "--onnx",
+         str(tmp_path / "m.onnx")], cwd=ROOT, capture_output=True, text=True),
+        "--calibration")
 
 
 def refused_before_tensorflow(proc: subprocess.CompletedProcess, needle: str) -> None:

@@ -42,6 +42,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--max-images must be >= 1. Received `--max-images={args.max_images}`")
     check_output_file(out, flag)
     check_model_file(args.model)
+    if args.onnx:  # before TensorFlow: the folder the graph is checked on must be here
+        args.calibration = _onnx_check_folder(args)
     if args.calibration:
         scan_folder(args.calibration)
     from audit.core.progress import working
@@ -57,6 +59,25 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"{clf.path} is an exported artifact already",
                           "export from the .keras (or .h5) source model")
     return (_export_onnx if args.onnx else _export_tflite)(args, clf, out)
+
+
+def _onnx_check_folder(args: argparse.Namespace) -> str:
+    """``--calibration``, else the training folder the model's sidecar names, when it is
+    here; refused without TensorFlow otherwise."""
+    from pathlib import Path
+
+    from audit.core.errors import ConfigError
+    from model.store import read_metadata
+
+    if args.calibration:
+        return args.calibration
+    folder = ((read_metadata(Path(args.model)) or {}).get("data") or {}).get("root")
+    if not folder or not Path(folder).is_dir():
+        raise ConfigError(f"{args.model}: the ONNX graph is checked against Keras on images, "
+                          f"and the model's training folder ({folder or 'not recorded'}) is "
+                          "not here",
+                          "pass --calibration DIR (class sub-folders of the model's classes)")
+    return folder
 
 
 def _sample(clf, folder, max_images: int):
@@ -123,7 +144,7 @@ def _export_onnx(args: argparse.Namespace, clf, out) -> int:
     and its sidecar: a graph that disagrees is a ModelError and nothing is written."""
     from pathlib import Path
 
-    from audit.core.errors import ConfigError, ModelError
+    from audit.core.errors import ModelError
     from audit.core.files import atomic_write_bytes
     from audit.core.progress import working
     from audit.core.provenance import utc_now
@@ -132,12 +153,7 @@ def _export_onnx(args: argparse.Namespace, clf, out) -> int:
     from model.predict import compiled_logits, run_batches
     from model.store import metadata_path
 
-    folder = args.calibration or (clf.meta.get("data") or {}).get("root")
-    if not folder or not Path(folder).is_dir():
-        raise ConfigError(f"no images to check the ONNX graph against Keras on (the model's "
-                          f"training folder {folder!r} is not here)",
-                          "pass --calibration DIR (class sub-folders)")
-    images = _sample(clf, folder, args.max_images)
+    images = _sample(clf, args.calibration, args.max_images)
     with working("converting to ONNX with tf2onnx (a minute on 2 cores)", args.quiet):
         data, has_logits = export_onnx(clf)
     graph = exported_graph(data, has_logits, len(clf.classes), clf.image_size)
@@ -148,7 +164,7 @@ def _export_onnx(args: argparse.Namespace, clf, out) -> int:
         agreement = check_agreement(reference, candidate, tolerance)
     if not agreement["agrees"]:
         raise ModelError(
-            f"{out}: not written, the ONNX graph disagrees with Keras on {folder} "
+            f"{out}: not written, the ONNX graph disagrees with Keras on {args.calibration} "
             f"({agreement['argmax_equal']} of {agreement['n']} same class, largest logit "
             f"difference {agreement['max_abs_diff']:.2g} > {tolerance:g})",
             "export to .tflite instead, or report the converter's failure")
