@@ -10,7 +10,7 @@ def _identity(tmp_path, **changes):
     (tmp_path / "rules.toml").write_text("# no rules\n")
     config = Config().replace(model__path=str(tmp_path / "rules.toml"),
                               thresholds__rules_file=str(tmp_path / "rules.toml"), **changes)
-    return audit_identity(config, {"data.eval": "f" * 64})
+    return audit_identity(config.to_dict(), {"data.eval": "f" * 64})
 
 
 def test_place_only_settings_do_not_change_identity(tmp_path):
@@ -20,7 +20,7 @@ def test_place_only_settings_do_not_change_identity(tmp_path):
         assert _identity(tmp_path, **change)["sha256"] == base["sha256"], change
     respelled = Config().replace(model__path=f"{tmp_path}/./rules.toml",
                                  thresholds__rules_file=f"{tmp_path}//rules.toml")
-    assert audit_identity(respelled, {"data.eval": "f" * 64}) == base
+    assert audit_identity(respelled.to_dict(), {"data.eval": "f" * 64}) == base
 
 
 def test_settings_and_bytes_change_identity(tmp_path):
@@ -29,7 +29,7 @@ def test_settings_and_bytes_change_identity(tmp_path):
     assert _identity(tmp_path, robustness__severities=[1, 2])["sha256"] != base
     (tmp_path / "rules.toml").write_text("# one byte more\n")  # rewritten by _identity
     other = Config().replace(model__path=str(tmp_path / "rules.toml"))
-    assert audit_identity(other, {"data.eval": "e" * 64})["sha256"] != base
+    assert audit_identity(other.to_dict(), {"data.eval": "e" * 64})["sha256"] != base
 
 
 def test_content_sha256_of_a_folder(tmp_path):

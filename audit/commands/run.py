@@ -232,7 +232,7 @@ def identity_of(config: Config, listed) -> dict:
             known["data.eval"] = f"{listed.data.fingerprint}+{content_sha256(config.data.manifest)}"
         if config.data.calibration in (None, "split"):
             known.pop("data.calibration")
-    return audit_identity(config, known)
+    return audit_identity(config.to_dict(), known)
 
 
 def _sha_or_none(path: Path) -> str | None:

@@ -12,10 +12,6 @@ import hashlib
 import json
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING
-
-if TYPE_CHECKING:
-    from audit.config import Config
 
 #: Settings that say where files live or how the work is spread, never what is measured:
 #: results are identical whatever they are (docs/design.md, "Determinism").
@@ -33,13 +29,13 @@ CONTENT_INPUTS = (
 )
 
 
-def audit_identity(config: Config, listed_fingerprints: dict[str, str | None]) -> dict:
+def audit_identity(config: dict, listed_fingerprints: dict[str, str | None]) -> dict:
     """The audit's identity: a sha256 over its settings and its inputs' contents.
 
     Parameters
     ----------
-    config : Config
-        The effective configuration.
+    config : dict
+        The effective configuration (``Config.to_dict()``).
     listed_fingerprints : dict
         ``"data.eval"``, ``"data.calibration"``, ``"data.ood"`` -> the content fingerprint
         the file listing already computed (None when absent); other inputs are hashed here.
@@ -50,7 +46,7 @@ def audit_identity(config: Config, listed_fingerprints: dict[str, str | None]) -
         ``{"sha256": hex, "inputs": {"section.key": content sha256 or None}}`` (plain JSON,
         recorded in results.json as ``identity``).
     """
-    doc = config.to_dict()
+    doc = json.loads(json.dumps(config))  # a copy: the caller's dict is left as it was
     for section, keys in PLACE_ONLY.items():
         if keys is None:
             doc.pop(section, None)
