@@ -101,6 +101,13 @@ class DataSettings:
     label_conflicts: str = setting("exclude", "identical images under different labels: "
                                    "left out of every metric, or kept (flagged either way)",
                                    choices=("exclude", "flag"))
+    near_leakage: str = setting("exclude", "items within near_leakage_distance pHash bits of a "
+                                "training image (re-encoded or resized copies): left out, "
+                                "flagged, or refused", choices=("exclude", "flag", "error"))
+    near_leakage_distance: int = setting(2, "pHash bits (of 64) within which an item is a near "
+                                         "copy of a training image (2: every JPEG re-encode, "
+                                         "1 % of distinct TrashNet photos); -1 off",
+                                         bounds=(-1, 32, False, False))
     near_duplicate_distance: int = setting(4, "perceptual-hash bits (of 64) at or below "
                                            "which two images are near-duplicates; -1 off",
                                            bounds=(-1, 32, False, False))

@@ -374,6 +374,41 @@ def decode_batch(data: Dataset, index: np.ndarray, image_size: int, *, skip_bad:
     return stack, ok, bad
 
 
+def perceptual_hashes(data: Dataset, *, max_pixels: int = DEFAULT_MAX_PIXELS,
+                      workers: int = 4, cache=None) -> np.ndarray:
+    """Each item's :func:`audit.core.imagehash.phash_of` from its full-size decode (the
+    value the stream computes), before any model is loaded.
+
+    Returns
+    -------
+    ndarray of shape (n,), uint64
+        0 for a file that does not decode now (the stream then names it as bad).
+        ``cache`` (an :class:`audit.core.itemcache.ItemCache`) keeps each content's
+        hash, so a re-audit decodes only new files.
+    """
+    from audit.core.imagehash import PHASH_VARIANT
+
+    known = cache.phashes(sorted(set(data.sha256)), PHASH_VARIANT) if cache is not None else {}
+
+    def one(k: int) -> int:
+        if data.sha256[k] in known:
+            return known[data.sha256[k]]
+        location = data.location(k)
+        try:
+            return int(decode_image(location, 1, max_pixels, data=read_bytes(location),
+                                    with_phash=True)[1])
+        except DataError:
+            return 0
+
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        out = np.array(list(pool.map(one, range(len(data.paths)))), np.uint64)
+    if cache is not None:
+        fresh = {data.sha256[k]: int(h) for k, h in enumerate(out)
+                 if h and data.sha256[k] not in known}
+        cache.put_phashes(fresh, PHASH_VARIANT)
+    return out
+
+
 def scan_unlabelled(root: str | os.PathLike, *, skip_bad: bool = False,
                     follow_symlinks: bool = False, max_pixels: int = DEFAULT_MAX_PIXELS,
                     workers: int = 4, hash_cache=None) -> Dataset:

@@ -253,9 +253,12 @@ def _model_card(results: dict) -> dict:
         "ethical": "Errors shift work and risk onto sorting staff (contaminated bales, "
                    "hazardous items in the wrong stream). The worst class, not the "
                    "average, sets the risk.",
-        "caveats": list(results.get("warnings") or []) + list(model.get("assumptions") or [])
-        + ([f"item table unavailable, per-item views left out: {results['items_problem']}"]
-           if results.get("items_problem") else []),
+        # The flags first: what inflates or qualifies the numbers belongs on the card too.
+        "caveats": list(dict.fromkeys(
+            [f["message"] for f in results.get("flags") or []]
+            + list(results.get("warnings") or []) + list(model.get("assumptions") or [])
+            + ([f"item table unavailable, per-item views left out: {results['items_problem']}"]
+               if results.get("items_problem") else []))),
         "recipe_notes": list((model.get("recipe") or {}).get("notes") or []),
     }
 

@@ -131,13 +131,13 @@ def test_renamed_copy_of_the_training_folder_is_excluded_by_content(trained, cap
                    meta["data"]["split"]["paths"]["train"]} for p in paths)
     assert res["checks"]["performance"]["n_items"] + res["checks"]["calibration"][
         "n_calibration"] == len(paths)
-    assert f"{n_train} training images excluded" in printed
+    assert f"{n_train} training images and 0 near copies excluded" in printed
     assert any(f["code"] == "leakage_excluded" for f in res["flags"])
     assert any(f["code"] == "leakage_validation" for f in res["flags"]) == (
         leak["counts"]["exact_val"] > 0)
 
 
-def test_reencoded_and_resized_copies_are_flagged_as_near_duplicates(trained):
+def test_reencoded_and_resized_copies_are_left_out_as_near_copies(trained, capsys):
     tmp, data, model, meta = trained
     ev = tmp / "near"
     shutil.rmtree(ev, ignore_errors=True)
@@ -150,19 +150,36 @@ def test_reencoded_and_resized_copies_are_flagged_as_near_duplicates(trained):
             im.save(ev / c / f"q70_{name}.jpg", quality=70)
         else:
             im.resize((48, 48)).save(ev / c / f"small_{name}")
-    for c in ("glass", "metal", "paper"):
+    for k, c in enumerate(("glass", "metal", "paper")):
         (ev / c).mkdir(parents=True, exist_ok=True)
         for i in range(4):
-            Image.fromarray(_photo(5000 + 7 * i + len(c))).save(ev / c / f"fresh_{i}.png")
-    out = tmp / "out-near"
-    assert main(["run", "--model", str(model), "--data", str(ev), "--out", str(out),
-                 *FAST]) == 0
-    leak = load_results(out / "results.json")["checks"]["leakage"]
-    assert leak["counts"]["exact_train"] == 0
-    flagged = {r["path"] for r in leak["near_train"]}
-    assert {p for p in flagged if not p.split("/")[1].startswith("fresh_")} == {
-        p for p in flagged}
-    assert len(flagged) == 6
+            Image.fromarray(_photo(5000 + 7 * i + 100 * k)).save(ev / c / f"fresh_{i}.png")
+    runs = {}
+    for mode in ("exclude", "flag"):  # the default, then the old behaviour
+        (tmp / f"{mode}.toml").write_text(f'[data]\nnear_leakage = "{mode}"\n')
+        out = tmp / f"out-near-{mode}"
+        assert main(["run", "--config", str(tmp / f"{mode}.toml"), "--model", str(model),
+                     "--data", str(ev), "--out", str(out), *FAST]) == 0
+        runs[mode] = load_with_items(out), capsys.readouterr().out
+    for mode, (res, _) in runs.items():
+        leak = res["checks"]["leakage"]
+        assert leak["counts"]["exact_train"] == 0 and leak["near_mode"] == mode
+        flagged = {r["path"] for r in leak["near_train"]}
+        assert len(flagged) == 6 and not any(p.split("/")[1].startswith("fresh_")
+                                             for p in flagged)
+        close = {r["path"] for r in leak["near_train"] if r["distance"] <= 2}
+        assert {r["path"] for r in leak["near_copies"]} == close and len(close) >= 4
+    res, printed = runs["exclude"]
+    leak = res["checks"]["leakage"]
+    assert leak["counts"]["near_excluded"] == leak["counts"]["near_copies"] == len(close)
+    audited = {i["path"] for i in res["items"]}
+    assert audited == {f"{c}/fresh_{i}.png" for c in ("glass", "metal", "paper")
+                       for i in range(4)} | (flagged - close)
+    assert f"0 training images and {len(close)} near copies excluded" in printed
+    assert any(f["code"] == "leakage_near_excluded" for f in res["flags"])
+    res, _ = runs["flag"]
+    assert len({i["path"] for i in res["items"]}) == 18
+    assert any(f["code"] == "leakage_near_copies" for f in res["flags"])
 
 
 def test_everything_leaked_is_exit_2(trained, capsys):

@@ -28,6 +28,9 @@ def telling(tmp_path_factory, tiny_model_file, shared_audit):
     first = meta["data"]["split"]["paths"]["train"][0]
     shutil.copy(tiny_model_file.parent / "data" / first,
                 data / first.split("/")[0] / "leaked.png")  # a copy of a training image
+    second = meta["data"]["split"]["paths"]["train"][1]  # re-encoded: a near copy
+    Image.open(tiny_model_file.parent / "data" / second).convert("RGB").save(
+        data / second.split("/")[0] / "near_copy.jpg", quality=80)
     shutil.copy(sorted((data / "glass").iterdir())[0], data / "metal" / "copy_of_glass.png")
     rows = sorted(p.relative_to(data).as_posix() for p in data.rglob("*.*"))
     manifest = tmp / "items.csv"
@@ -54,6 +57,9 @@ def test_the_audit_has_something_to_say_for_every_check(telling):
     checks = res["checks"]
     assert checks["labels"]["conflicts"]["n_groups"] == 1
     assert checks["leakage"]["counts"]["exact_train"] >= 1
+    assert checks["leakage"]["counts"]["near_excluded"] >= 1
+    assert "near_copy.jpg" not in {p.rsplit("/", 1)[-1] for p in pd.read_parquet(
+        out / "items.parquet")["path"]}
     assert checks["ood"]["n_ood"] == 8
     assert {"north", "south"} <= set(checks["groups"]["site"])
     assert checks["drift"]["drifted"]["properties"]
@@ -96,3 +102,17 @@ def test_compare_says_what_differs_and_compares_only_what_is_comparable(shared_a
     html = (tmp_path / "c.html").read_text()
     assert "differs: corruption grid" in html and "not comparable" in html
     assert rc in (status_codes.SUCCESS, status_codes.GATE_FAILED)
+
+
+def test_the_model_card_carries_the_flags(telling):
+    from bs4 import BeautifulSoup
+
+    out, _ = telling
+    res = json.loads((out / "results.json").read_text())
+    soup = BeautifulSoup((out / "report.html").read_text(), "html.parser")
+    row = next(th.parent for th in soup.find_all("th") if th.text == "Caveats and warnings")
+    caveats = [li.get_text(" ", strip=True) for li in row.find_all("li")]
+    assert {"leakage_excluded", "leakage_near_excluded"} <= {f["code"] for f in res["flags"]}
+    for f in res["flags"]:
+        assert " ".join(f["message"].split()) in caveats
+

@@ -11,8 +11,13 @@ looked for:
 - **near-duplicate**: the same picture re-encoded, resized or shot twice. A
   64-bit perceptual hash (pHash: sign of the low-frequency 8 x 8 DCT block of
   a 32 x 32 grey thumbnail against its median) is compared by Hamming
-  distance; pairs at or below a threshold are listed and flagged, not
-  excluded, because a perceptual match is a likelihood, not a proof.
+  distance; pairs at or below a threshold are listed and flagged. Items within
+  ``near_leakage_distance`` bits (2 by default) of a *training* image are treated
+  like exact copies (``[data] near_leakage``: excluded by default): at 2 bits every
+  JPEG re-encode (quality 50-90) and PNG copy of a TrashNet photo, and 99.5 % of its
+  half- and quarter-size copies, match, while only 1 % of distinct TrashNet photos
+  have a neighbour that close (docs/checks.md, "Leakage"). Wider matches stay flags:
+  there a perceptual match is a likelihood, not a proof.
 
 Everything here is a pure function over hashes; the runner hashes the files.
 """
@@ -120,6 +125,36 @@ def near_pairs(a: np.ndarray, b: np.ndarray | None, max_distance: int,
     return sorted(pairs), count
 
 
+def near_any(a: np.ndarray, b: np.ndarray, max_distance: int) -> np.ndarray:
+    """Whether each hash of ``a`` is within ``max_distance`` bits of any hash of ``b``.
+
+    Parameters
+    ----------
+    a : ndarray of shape (n,), uint64
+    b : ndarray of shape (m,), uint64
+    max_distance : int
+        Hamming bits, of 64; negative: none is.
+
+    Returns
+    -------
+    ndarray of shape (n,), bool
+        Searched through the band index of :func:`near_pairs` over the unique hashes,
+        so the answer is complete however many pairs there are.
+    """
+    a, b = np.asarray(a, np.uint64), np.asarray(b, np.uint64)
+    out = np.zeros(len(a), bool)
+    if max_distance < 0 or not len(a) or not len(b):
+        return out
+    ua, inv_a = np.unique(a, return_inverse=True)
+    ub = np.unique(b)
+    close = np.zeros(len(ua), bool)
+    cand = _candidates(ua, ub, max_distance)
+    if cand:
+        ci, cj = np.array(cand).T
+        close[ci[pair_hamming(ua[ci], ub[cj]) <= max_distance]] = True
+    return close[inv_a]
+
+
 def _members(inverse: np.ndarray, n: int) -> list[np.ndarray]:
     order = np.argsort(inverse, kind="stable")
     bounds = np.searchsorted(inverse[order], np.arange(n + 1))
@@ -179,7 +214,8 @@ def _near_reference(train: Reference, max_distance: int) -> str:
 def leakage_report(sha256: list[str], phash: np.ndarray, paths: list[str], splits: list[str],
                    train: Reference, val: Reference, *, max_distance: int = DEFAULT_NEAR_DISTANCE,
                    mode: str = "exclude", max_listed: int = 50,
-                   labels: list[str | None] | None = None) -> dict:
+                   labels: list[str | None] | None = None, near_exclude_distance: int = -1,
+                   near_mode: str = "flag") -> dict:
     """Exact and near-duplicate overlap of audited items with the model's training data.
 
     Parameters
@@ -202,14 +238,20 @@ def leakage_report(sha256: list[str], phash: np.ndarray, paths: list[str], split
         (``train.labels``), a copy of a training image filed under another class is
         marked (``label``, ``train_label``) and counted (``exact_train_relabelled``):
         a label error in the training data or in the audited data.
+    near_exclude_distance : int, default=-1
+        Items not identical to a training image but within this many bits of one are
+        near copies (``near_copies``); negative: none are looked for.
+    near_mode : {"exclude", "flag", "error"}
+        What the caller does with near copies (recorded here).
 
     Returns
     -------
     dict with ``status`` ("complete"; "partial" when the sidecar had no
     content hashes and paths were matched instead), ``exclude`` (indices of
     items identical to a training image, to drop when mode is "exclude"),
-    ``exact_train`` / ``exact_val`` / ``path_matches`` (listed records),
-    ``near_train`` / ``near_val`` / ``within_eval`` pairs and counts.
+    ``exclude_near`` (indices of the near copies, to drop when near_mode is
+    "exclude"), ``exact_train`` / ``exact_val`` / ``path_matches`` / ``near_copies``
+    (listed records), ``near_train`` / ``near_val`` / ``within_eval`` pairs and counts.
     """
     n = len(sha256)
     if not (len(paths) == len(splits) == len(phash) == n):
@@ -243,6 +285,14 @@ def leakage_report(sha256: list[str], phash: np.ndarray, paths: list[str], split
     items = (sha256, phash, paths, splits)
     near_train = _near(items, keep, train, "train", max_distance)
     near_val = _near(items, keep, val, "val", max_distance)
+    # Near copies of training images: the same photo re-encoded or resized.
+    close = keep[near_any(phash[keep], train.phash, near_exclude_distance)] \
+        if len(train.phash) else keep[:0]
+    exclude_near = [int(k) for k in close]
+    near_copies = [{"path": paths[k], "split": splits[k]} for k in exclude_near]
+    if near_mode == "exclude":
+        dropped = set(exclude_near)
+        keep = np.array([k for k in keep if k not in dropped], dtype=np.int64)
     ev = [int(k) for k in keep if splits[k] == "eval"]
     within = []
     ev_hash = phash[ev] if ev else np.zeros(0, np.uint64)
@@ -262,21 +312,28 @@ def leakage_report(sha256: list[str], phash: np.ndarray, paths: list[str], split
         "near_items": len({r["path"] for r in near_train + near_val}),
         "within_eval_pairs": n_within,
         "within_eval_exact": sum(r["exact"] for r in within),
-        "excluded": len(exclude) if mode == "exclude" else 0,
+        "near_copies": len(exclude_near),
+        "near_copies_eval": sum(splits[k] == "eval" for k in exclude_near),
+        "near_excluded": len(exclude_near) if near_mode == "exclude" else 0,
+        "excluded": (len(exclude) if mode == "exclude" else 0)
+        + (len(exclude_near) if near_mode == "exclude" else 0),
     }
     return {
         "status": status, "mode": mode, "max_distance": int(max_distance),
+        "near_mode": near_mode, "near_exclude_distance": int(near_exclude_distance),
         "hash": PHASH_DESCRIPTION, "hash_variant": PHASH_VARIANT,
         "near_reference": _near_reference(train, max_distance),
         "reference_sizes": {"train": len(train.paths), "val": len(val.paths)},
         "counts": counts,
-        "exclude": exclude,
+        "exclude": exclude, "exclude_near": exclude_near,
+        "near_copies": near_copies[:max_listed],
         "exact_train": exact_train[:max_listed], "exact_val": exact_val[:max_listed],
         "path_matches": path_matches[:max_listed],
         "near_train": near_train[:max_listed], "near_val": near_val[:max_listed],
         "within_eval": within[:max_listed],
         "truncated": any(len(x) > max_listed for x in (exact_train, exact_val, path_matches,
-                                                        near_train, near_val, within)),
+                                                        near_train, near_val, within,
+                                                        near_copies)),
     }
 
 
@@ -316,11 +373,25 @@ def _flags(results: dict) -> list[dict]:
                          f"near-duplicates of training images {near_ref.split(': ', 1)[0]} "
                          f"({near_ref.split(': ', 1)[1]}): re-encoded copies of training "
                          "images may inflate the numbers"))
-    if c["near_items"]:
+    copies = c.get("near_copies", 0)
+    if copies:
+        bits = leak["near_exclude_distance"]
+        if leak.get("near_mode") == "exclude":
+            out.append(flag("leakage_near_excluded", "leakage",
+                             f"{copies} audited items are near copies of training images "
+                             f"(pHash within {bits} bits: re-encoded or resized) and were "
+                             "excluded from every metric"))
+        else:
+            out.append(flag("leakage_near_copies", "leakage",
+                             f"{copies} audited items are near copies of training images "
+                             f"(pHash within {bits} bits; near_leakage = "
+                             f"\"{leak.get('near_mode')}\"): the numbers are inflated"))
+    wider = c["near_items"] - copies
+    if wider > 0:
         out.append(flag("near_duplicates", "leakage",
-                         f"{c['near_items']} evaluation or calibration items look like "
-                         f"near-duplicates of training or validation images (pHash distance "
-                         f"<= {leak['max_distance']} bits; flagged, not excluded)"))
+                         f"{wider} {'more ' if copies else ''}evaluation or calibration items "
+                         f"look like near-duplicates of training or validation images (pHash "
+                         f"distance <= {leak['max_distance']} bits; flagged, not excluded)"))
     if c["within_eval_pairs"]:
         out.append(flag("duplicates_within_eval", "leakage",
                          f"{c['within_eval_pairs']} pairs of evaluation items are duplicates or "
@@ -341,8 +412,10 @@ def _summary(results: dict) -> list[tuple[str, str]]:
     if leak.get("status") not in ("complete", "partial"):
         return []
     n = leak["counts"]
-    return [("leakage", f"{n['excluded']} training images excluded, {n['exact_val']} validation "
-                        f"copies, {n['near_items']} near-duplicates flagged")]
+    near = n.get("near_excluded", 0)
+    return [("leakage", f"{n['excluded'] - near} training images and {near} near copies "
+                        f"excluded, {n['exact_val']} validation copies, "
+                        f"{n['near_items'] - n.get('near_copies', 0)} near-duplicates flagged")]
 
 
 def _context(results: dict, asset) -> dict | None:
@@ -382,7 +455,11 @@ _LEAKAGE_METRICS = (
           ("near_items", "items near-duplicating a training or validation image", "lower"),
           ("within_eval_pairs", "near-duplicate pairs within the evaluation set", "lower"),
           ("within_eval_exact", "identical pairs within the evaluation set", "lower"),
-          ("excluded", "items excluded as leaked", "none"))),
+          ("near_copies", "items within near_leakage_distance of a training image", "lower"),
+          ("near_copies_eval", "evaluation items within near_leakage_distance of a training "
+           "image", "lower"),
+          ("near_excluded", "near copies excluded", "none"),
+          ("excluded", "items excluded as leaked (exact and near copies)", "none"))),
     *(_m(f"leakage.reference_sizes.{k}", f"{k} images in the model's record", "count", "none")
       for k in ("train", "val")),
 )

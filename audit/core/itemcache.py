@@ -128,6 +128,8 @@ create table if not exists items (key text primary key, payload blob not null,
 create table if not exists hashes (path text primary key, size integer, mtime_ns integer,
                                    ino integer, max_pixels integer, sha256 text,
                                    digest text not null);
+create table if not exists phashes (sha256 text, variant text, phash text,
+                                    digest text not null, primary key (sha256, variant));
 """
 
 
@@ -382,6 +384,37 @@ class ItemCache:
                 db.execute("commit")
         except sqlite3.Error as exc:
             self._failed(exc)
+
+    # -- perceptual hashes: of a file's bytes, the same for every model and setting ---
+
+    def phashes(self, sha256s: list[str], variant: str) -> dict[str, int]:
+        """sha256 -> the pHash (``variant``) kept for that content, verified."""
+        rows = []
+        try:
+            if self.broken:
+                raise sqlite3.OperationalError("unusable")
+            with self._db() as db:
+                for start in range(0, len(sha256s), 500):
+                    part = sha256s[start:start + 500]
+                    rows += db.execute("select * from phashes where variant = ? and sha256 in "
+                                       f"({','.join('?' * len(part))})", [variant, *part]
+                                       ).fetchall()
+        except sqlite3.Error as exc:
+            self._failed(exc)
+            return {}
+        out = {}
+        for sha, var, value, digest in rows:
+            if hmac.compare_digest(_mac(self.key, sha, var, value), digest):
+                out[sha] = int(value, 16)
+            else:
+                self.stats.damaged += 1
+        return out
+
+    def put_phashes(self, hashed: dict[str, int], variant: str) -> None:
+        rows = [(sha, variant, f"{h:016x}", _mac(self.key, sha, variant, f"{h:016x}"))
+                for sha, h in hashed.items()]
+        if rows and not self.broken:
+            self._write("insert or replace into phashes values (?, ?, ?, ?)", rows)
 
     # -- file hashes ------------------------------------------------------------------
 

@@ -12,7 +12,7 @@ import numpy as np
 from audit import __version__
 from audit.core.metrics import finite_number
 from audit.core.results import SCHEMA_VERSION
-from audit.pipeline.items import bad_file_warnings, check_leakage
+from audit.pipeline.items import bad_file_warnings
 
 if TYPE_CHECKING:  # annotations only: the stages import each other at run time lazily
     from audit.pipeline.prepare import Prepared
@@ -245,7 +245,7 @@ def _checks(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict,
     if checks["ood"] is not None:
         checks["ood"]["energy_meaningful"] = prep.engine.has_logits
         checks["ood"]["features"] = prep.features
-    leakage = _leakage_with_near(prep, side)
+    leakage = prep.leakage  # one check, before the stream (near copies left out there)
     checks["leakage"] = leakage
     if checks.get("labels") is not None:
         checks["labels"]["conflicts"] = prep.label_conflicts
@@ -320,7 +320,9 @@ def _accounting(prep: Prepared, described: dict, n_streamed: int) -> dict:
     counts = prep.leakage.get("counts") or {}
     excluded = int(counts.get("excluded") or 0)
     if prep.cal_folder is not None and excluded:  # those of the calibration folder are its own
-        excluded = int(counts.get("exact_train_eval") or 0)
+        leak = prep.leakage
+        excluded = int(counts.get("exact_train_eval") or 0) * (leak.get("mode") == "exclude") \
+            + int(counts.get("near_copies_eval") or 0) * (leak.get("near_mode") == "exclude")
     readable = described["n_items"]
     lc = prep.label_conflicts
     conflicts = lc.get("excluded_eval", 0) + (  # a calibration folder's are its own
@@ -329,26 +331,6 @@ def _accounting(prep: Prepared, described: dict, n_streamed: int) -> dict:
             "excluded_leakage": excluded, "excluded_label_conflicts": conflicts,
             "evaluated": n_streamed, "calibration": n_cal,
             "not_selected": readable - n_streamed - n_cal - excluded - conflicts}
-
-
-def _leakage_with_near(prep: Prepared, side: StreamSide) -> dict:
-    """The leakage check again, now with every streamed item's perceptual hash."""
-    if prep.leakage.get("status") == "not_run":
-        return prep.leakage
-    eval_set = prep.data.subset(prep.eval_idx)
-    where = {int(p): h for p, h in zip(side.positions, side.phash)}
-    phash = np.array([where.get(int(p), 0) for p in prep.eval_idx]
-                     + prep.cal_phash.tolist(), np.uint64)
-    report, _, _ = check_leakage(prep.config, prep.clf.meta, eval_set, prep.cal_set, phash)
-    # Items excluded before the stream were counted then; keep that record.
-    report["counts"]["excluded"] = prep.leakage["counts"]["excluded"]
-    report["counts"]["audited"] = prep.leakage["counts"]["audited"]
-    for key in ("exact_train", "path_matches"):
-        report[key] = prep.leakage[key]
-        report["counts"][key] = prep.leakage["counts"][key]
-    for key in ("exact_train_eval", "exact_train_relabelled"):
-        report["counts"][key] = prep.leakage["counts"].get(key, 0)
-    return report
 
 
 def label_issues_check(section: dict, frame, classes: list[str]) -> dict:

@@ -46,17 +46,17 @@ def check_leakage(config: Config, meta: dict, eval_set, cal_set,
     """Run the leakage check on the audited items; the report and the kept indices.
 
     ``eval_set`` and ``cal_set`` are Datasets (already the chosen items; their
-    pixels are not needed). Without ``phash`` (before the stream) only exact
-    matches are looked for, which is what decides exclusion; with the
-    perceptual hashes gathered during the stream (0 for excluded items) the
-    near-duplicate search runs too. With ``[data].leakage = "exclude"`` (the
-    default) items identical to a training image are dropped from both;
-    ``"error"`` refuses to audit them.
+    pixels are not needed); ``phash``: the perceptual hash of each of their items, in
+    that order (:func:`model.items.perceptual_hashes`), for the near-duplicate searches
+    (without it only exact matches are looked for). With ``[data].leakage =
+    "exclude"`` (the default) items identical to a training image are dropped from
+    both, and with ``[data] near_leakage = "exclude"`` (the default) items within
+    ``near_leakage_distance`` bits of one; ``"error"`` refuses to audit them.
     """
     from audit.checks.leakage import leakage_report
     from audit.core.errors import DataError
 
-    mode = config.data.leakage
+    mode, near_mode = config.data.leakage, config.data.near_leakage
     train, val = _reference(meta, "train"), _reference(meta, "val")
     n_eval, n_cal = len(eval_set.paths), len(cal_set.paths)
     everything = np.arange(n_eval), np.arange(n_cal)
@@ -64,16 +64,19 @@ def check_leakage(config: Config, meta: dict, eval_set, cal_set,
         return {"status": "not_run", "mode": mode,
                 "reason": "the model's metadata does not list its training images (no "
                           "sidecar, or one written without a split)"}, *everything
-    near = int(config.data.near_duplicate_distance) if phash is not None else -1
+    searched = phash is not None
     classes = eval_set.classes
     labels = [classes[int(y)] if y >= 0 else None
               for y in np.concatenate([eval_set.labels, cal_set.labels])]
     report = leakage_report(eval_set.sha256 + cal_set.sha256,
-                            phash if phash is not None else np.zeros(n_eval + n_cal, np.uint64),
+                            phash if searched else np.zeros(n_eval + n_cal, np.uint64),
                             eval_set.paths + cal_set.paths,
                             ["eval"] * n_eval + ["calibration"] * n_cal, train, val,
-                            max_distance=near, mode=mode, labels=labels)
-    exclude = report.pop("exclude")
+                            max_distance=int(config.data.near_duplicate_distance)
+                            if searched else -1, mode=mode, labels=labels,
+                            near_exclude_distance=int(config.data.near_leakage_distance)
+                            if searched else -1, near_mode=near_mode)
+    exclude, exclude_near = report.pop("exclude"), report.pop("exclude_near")
     if report["status"] == "partial":
         report["reason"] = ("the model's metadata has no content hashes (an older sidecar): "
                             "items were matched by relative path only and not excluded")
@@ -82,15 +85,22 @@ def check_leakage(config: Config, meta: dict, eval_set, cal_set,
         raise DataError(f"{len(exclude)} audited items are training images of this model, "
                         f"e.g. {first['path']} = training image {first['matches']}",
                         'audit held-out data, or set [data] leakage = "exclude"')
-    if mode != "exclude":
+    if exclude_near and near_mode == "error":
+        raise DataError(f"{len(exclude_near)} audited items are near copies of training "
+                        f"images of this model (pHash within "
+                        f"{config.data.near_leakage_distance} bits), e.g. "
+                        f"{report['near_copies'][0]['path']}",
+                        'audit held-out data, or set [data] near_leakage = "exclude"')
+    drop = set(exclude if mode == "exclude" else ()) | set(
+        exclude_near if near_mode == "exclude" else ())
+    if not drop:
         return report, *everything
-    drop = set(exclude)
     keep_eval = np.array([k for k in range(n_eval) if k not in drop], np.int64)
     keep_cal = np.array([k for k in range(n_cal) if k + n_eval not in drop], np.int64)
     if not len(keep_eval):
         raise DataError(f"all {n_eval} evaluation items are training images of this model "
-                        f"(same content as files of its training split; first: "
-                        f"{eval_set.paths[0]})", "audit images the model was not trained on")
+                        f"or near copies of them (first: {eval_set.paths[0]})",
+                        "audit images the model was not trained on")
     return report, keep_eval, keep_cal
 
 

@@ -286,8 +286,10 @@ def _choose(config: Config, clf, listed: Listed | None, warnings: list[str], cac
             source = "whole data folder; calibration from a separate folder"
         cal_idx = np.array([], np.int64)
     cal_set = data.subset(cal_idx) if cal_folder is None else cal_folder
-    leakage, keep_eval, keep_cal = check_leakage(config, clf.meta, data.subset(eval_idx),
-                                                 cal_set)
+    eval_set = data.subset(eval_idx)
+    leakage, keep_eval, keep_cal = check_leakage(
+        config, clf.meta, eval_set, cal_set, _leakage_hashes(config, clf.meta, eval_set,
+                                                             cal_set, cache))
     eval_idx = eval_idx[keep_eval]
     cal_set = cal_set.subset(keep_cal)
     conflicts, keep_eval, keep_cal = check_label_conflicts(config, data.subset(eval_idx),
@@ -307,6 +309,21 @@ def _choose(config: Config, clf, listed: Listed | None, warnings: list[str], cac
     return {"data": data, "eval_idx": eval_idx, "cal_set": cal_set, "cal_folder": cal_folder,
             "source": source, "leakage": leakage, "label_free": label_free, "ood": ood,
             "label_conflicts": conflicts}
+
+
+def _leakage_hashes(config: Config, meta: dict, eval_set, cal_set, cache) -> np.ndarray | None:
+    """The audited items' perceptual hashes (evaluation, then calibration), when the
+    leakage check compares any: computed before the stream, so near copies of training
+    images are left out of every metric like exact ones, in one leakage check."""
+    from audit.pipeline.items import _reference
+    from model.items import perceptual_hashes
+
+    data = config.data
+    if not _reference(meta, "train").paths or (data.near_duplicate_distance < 0
+                                                and data.near_leakage_distance < 0):
+        return None
+    return np.concatenate([perceptual_hashes(s, max_pixels=data.max_image_pixels, cache=cache)
+                           for s in (eval_set, cal_set)]).astype(np.uint64)
 
 
 def _plan(config: Config, clf, label_free: bool):
