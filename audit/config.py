@@ -8,8 +8,9 @@ all read these declarations. Code reads ``cfg.robustness.severities``, never a d
 Where it comes from, in order (later wins): the defaults, a TOML file (``--config``, or
 ``./audit.toml``, or the embedded default), and the ``audit run`` flags
 (:data:`FLAGS`: each flag mapped to its setting in one place). Relative paths in a file
-are relative to that file's folder. Bad values are refused before any work, repeating
-the value: ``seed must be an integer. Received `seed='abc'```.
+are relative to that file's folder; ``{default}/...`` names a file of the embedded
+default. Bad values are refused before any work, repeating the value: ``seed must be an
+integer. Received `seed='abc'```.
 """
 
 from __future__ import annotations
@@ -31,6 +32,9 @@ except ModuleNotFoundError:  # Python 3.10
 DEFAULT_DIR = Path(__file__).parent / "default"
 DEFAULT_CONFIG = DEFAULT_DIR / "audit.toml"
 DEFAULT_MODEL = DEFAULT_DIR / "model" / "tiny.keras"
+#: A path setting starting with this names a file shipped in :data:`DEFAULT_DIR`, so a
+#: copy of the default audit.toml runs from any folder.
+SHIPPED = "{default}"
 #: Scores the OOD review rule can use (:mod:`audit.checks.feature_ood`).
 OOD_SCORES = ("msp", "energy", "mahalanobis", "knn")
 CORRUPTIONS_DEFAULT = ("gaussian_noise", "gaussian_blur", "occlusion", "brightness",
@@ -345,7 +349,9 @@ def load_config(path: str | Path | None) -> Config:
         if not spec.metadata.get("path") or len(keys) != 2:
             continue
         value = doc[keys[0]].get(keys[1])
-        if isinstance(value, str) and value != "split" and "://" not in value \
+        if isinstance(value, str) and value.startswith(SHIPPED):  # the package's own files
+            doc[keys[0]][keys[1]] = str(DEFAULT_DIR / value[len(SHIPPED):].lstrip("/"))
+        elif isinstance(value, str) and value != "split" and "://" not in value \
                 and not value.startswith("models:") and not Path(value).is_absolute():
             doc[keys[0]][keys[1]] = str((path.parent / value).resolve())
     return from_dict(doc)

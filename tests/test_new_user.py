@@ -207,3 +207,19 @@ def test_debug_does_not_leak_into_the_callers_environment(tmp_path):
     assert main(["--debug", "gate", str(tmp_path / "missing.json")]) == \
         status_codes.INPUT_ERROR
     assert "WASTE_AUDIT_DEBUG" not in os.environ
+
+
+def test_a_copied_default_config_runs_from_any_folder(tmp_path, monkeypatch):
+    """`cp audit/default/audit.toml ./audit.toml && audit run`: the copy names the shipped
+    model and images wherever it lies, and says the same audit as the default."""
+    from audit.config import DEFAULT_CONFIG, load_config
+    from audit.core.identity import content_sha256
+
+    copy = tmp_path / "audit.toml"
+    shutil.copy(DEFAULT_CONFIG, copy)
+    monkeypatch.chdir(tmp_path)
+    mine, shipped = load_config("audit.toml"), load_config(DEFAULT_CONFIG)
+    assert mine == shipped
+    assert Path(mine.model.path).is_file() and Path(mine.data.eval).is_dir()
+    assert content_sha256(mine.model.path) == content_sha256(DEFAULT_CONFIG.parent / "model"
+                                                             / "tiny.keras")
