@@ -275,19 +275,31 @@ def test_a_bad_allowed_signers_file_is_exit_2(signed, arch, tmp_path, capsys):
 
 
 @pytest.mark.skipif(shutil.which("ssh-keygen") is None, reason="ssh-keygen not installed")
-def test_approvals_verify_with_ssh_keygen(signed, arch, tmp_path):
-    """An approval's signature is plain SSHSIG: OpenSSH itself accepts it."""
-    from audit.core.signing import armor
-
+def test_approvals_verify_with_ssh_keygen(signed, arch, tmp_path, capsys):
+    """An approval's signature is plain SSHSIG: OpenSSH itself accepts what `audit archive
+    export-signature` writes out, and refuses it once the message is changed."""
     assert approve(arch, "1", signed["alice"]) == 0
     rec = lines(arch)[-1]
-    (tmp_path / "msg").write_bytes(canonical(rec, "link", "signature"))
-    (tmp_path / "msg.sig").write_text(armor(rec["signature"]))
-    with open(tmp_path / "msg", "rb") as fh:
-        proc = subprocess.run(["ssh-keygen", "-Y", "verify", "-f", str(signed["signers"]),
-                               "-I", "alice@example.org", "-n", "waste-audit", "-s",
-                               str(tmp_path / "msg.sig")], stdin=fh, capture_output=True)
+    capsys.readouterr()
+    assert main(["archive", "export-signature", str(arch), str(rec["seq"]), "--out",
+                 str(tmp_path / "sig")]) == 0
+    printed = capsys.readouterr().out
+    msg = tmp_path / "sig" / f"archive-line-{rec['seq']}.msg"
+    assert f"-I alice@example.org -n waste-audit -s {msg}.sig" in printed
+    assert msg.read_bytes() == canonical(rec, "link", "signature")
+    verify = ["ssh-keygen", "-Y", "verify", "-f", str(signed["signers"]), "-I",
+              "alice@example.org", "-n", "waste-audit", "-s", f"{msg}.sig"]
+    with open(msg, "rb") as fh:
+        proc = subprocess.run(verify, stdin=fh, capture_output=True)
     assert proc.returncode == 0, proc.stderr
+    proc = subprocess.run(verify, input=msg.read_bytes().replace(b"alice", b"mallory"),
+                          capture_output=True)
+    assert proc.returncode != 0
+    # Not a signed line, or into the archive itself: one line, exit 2.
+    assert main(["archive", "export-signature", str(arch), "1", "--out",
+                 str(tmp_path)]) == status_codes.INPUT_ERROR
+    assert main(["archive", "export-signature", str(arch), str(rec["seq"]), "--out",
+                 str(arch)]) == status_codes.INPUT_ERROR
 
 
 # -- issue 42: a sign-off nobody can steer --------------------------------------------------

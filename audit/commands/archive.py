@@ -13,6 +13,8 @@ _ACTIONS = (
     ("init", "set the first allowed signers (who may approve) of an archive"),
     ("signers", "replace the allowed signers (signed by a current signer)"),
     ("index", "regenerate index.html (derived from the entries; never trusted)"),
+    ("export-signature", "write a signed log line's message and SSHSIG signature as files, "
+     "for `ssh-keygen -Y verify`"),
 )
 _SIGNERS_HELP = ("an allowed_signers file kept outside the archive (ssh-keygen format); "
                  "wins over the archive's own list")
@@ -31,6 +33,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                            "approval)")
         if name == "signers":
             a.add_argument("file", help="the new allowed_signers file")
+        if name == "export-signature":
+            a.add_argument("line", type=int, help="the log line number (as `archive show` and "
+                           "`approve` print it)")
+            a.add_argument("--out", default=".", help="folder to write LINE.msg and "
+                           "LINE.msg.sig into (default: the current folder; never inside the "
+                           "archive)")
         if name in ("approve", "revoke", "signers"):
             a.add_argument("--key", required=True, help="your OpenSSH ed25519 private key "
                            "(passphrase from WASTE_AUDIT_KEY_PASSPHRASE or asked on a "
@@ -120,6 +128,40 @@ def _show(archive, state, name: str) -> int:
     return status_codes.SUCCESS
 
 
+def _export_signature(archive, line: int, out: str) -> int:
+    """The exact bytes a log line's signature covers and the signature, armored, so
+    OpenSSH checks the sign-off without this tool."""
+    from pathlib import Path
+
+    from audit import status_codes
+    from audit.core.files import OutputError, atomic_write_bytes, check_output_dir
+    from audit.core.signing import armor
+    from reports.archive import ArchiveError
+    from reports.archive_log import canonical
+
+    records, _ = archive.records()
+    rec = next((r for r in records if r.get("seq") == line), None)
+    if rec is None or not isinstance(rec.get("signature"), str):
+        signed = [r["seq"] for r in records if isinstance(r.get("signature"), str)]
+        raise ArchiveError(f"{archive.log_path}: line {line} is not a signed line",
+                           f"signed lines: {', '.join(map(str, signed)) or 'none yet'}")
+    folder = Path(out)
+    if folder.resolve() == archive.root.resolve() or archive.root.resolve() in \
+            folder.resolve().parents:
+        raise OutputError(f"--out {folder} is inside the archive {archive.root}",
+                          "give --out a folder outside it")
+    check_output_dir(folder, "--out")
+    msg = folder / f"archive-line-{line}.msg"
+    atomic_write_bytes(msg, canonical(rec, "link", "signature"))
+    atomic_write_bytes(msg.with_suffix(".msg.sig"), armor(rec["signature"]).encode("ascii"))
+    signer = (rec.get("signer") or {}).get("identity", "IDENTITY")
+    print(f"wrote {msg} and {msg}.sig ({rec.get('kind', 'signed')} line {line}, signed by "
+          f"{signer}); check it with OpenSSH:")
+    print(f"ssh-keygen -Y verify -f ALLOWED_SIGNERS -I {signer} -n waste-audit -s {msg}.sig "
+          f"< {msg}")
+    return status_codes.SUCCESS
+
+
 def run(args: argparse.Namespace) -> int:
     from audit import status_codes
     from reports import approvals
@@ -157,6 +199,8 @@ def run(args: argparse.Namespace) -> int:
     if args.action == "index":
         print(f"wrote {archive.write_index(signers_file)}")
         return status_codes.SUCCESS
+    if args.action == "export-signature":
+        return _export_signature(archive, args.line, args.out)
     state = approvals.approval_state(archive, signers_file)
     if args.action == "list":
         _list(archive, state)
