@@ -32,8 +32,32 @@ def test_crontab_line_has_five_time_fields():
     line = next(ln for ln in (EXAMPLES / "crontab.txt").read_text().splitlines()
                 if ln and not ln.startswith("#"))
     fields = line.split()
-    assert len(fields) > 6 and "--if-changed" in line
+    assert len(fields) > 6 and "--if-changed" in line and "%" not in line  # cron's newline
     assert all(f.replace("*", "").replace("/", "").isdigit() or f == "*" for f in fields[:5])
+
+
+@pytest.mark.parametrize("status", [0, 1, 2])
+def test_the_crontab_job_prints_only_when_the_audit_fails(tmp_path, status):
+    """cron mails whatever a job prints: the shipped line is silent on exit 0 and prints
+    the exit status and the log otherwise. Its shell runs as cron runs it, with the audit
+    replaced by a stand-in that prints like one and exits ``status``."""
+    import subprocess
+
+    line = next(ln for ln in (EXAMPLES / "crontab.txt").read_text().splitlines()
+                if ln and not ln.startswith("#"))
+    command = line.split(None, 5)[5]
+    fake = tmp_path / ".venv" / "bin" / "audit"
+    fake.parent.mkdir(parents=True)
+    fake.write_text(f"#!/bin/sh\necho 'summary table'\nexit {status}\n")
+    fake.chmod(0o755)
+    command = command.replace("/srv/sorting-cell", str(tmp_path)).replace(
+        "/var/tmp/", f"{tmp_path}/")
+    proc = subprocess.run(["/bin/sh", "-c", command], capture_output=True, text=True)
+    printed = proc.stdout + proc.stderr
+    if status == 0:
+        assert printed == ""
+    else:
+        assert f"exited {status}" in printed and "summary table" in printed
 
 
 def _steps(name: str) -> list[str]:
@@ -120,3 +144,11 @@ def test_scheduled_reaudit_runs_twice_with_the_baseline_carried_over(tmp_path,
     assert (repo / "audit-out" / "attestation.intoto.json").is_file()
     entries = sorted(p.name for p in (repo / "audit-archive" / "archive").glob("0*"))
     assert len(entries) == 2
+    # Nothing changed: the third run skips, and what it uploads is the archived audit it
+    # re-judged (its gate's JUnit file is this run's).
+    job()
+    archive = repo / "audit-archive" / "archive"
+    assert sorted(p.name for p in archive.glob("0*")) == entries
+    assert (repo / "audit-out" / "results.json").read_bytes() == (
+        archive / entries[-1] / "results.json").read_bytes()
+    assert (repo / "audit-out" / "gate.xml").is_file()

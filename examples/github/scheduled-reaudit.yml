@@ -22,12 +22,12 @@ jobs:
     runs-on: ubuntu-latest
     steps:
       - uses: actions/checkout@v4
-      - name: Check out waste-audit (pinned)
+      - name: Check out waste-audit, pinned to the release you vetted
         uses: actions/checkout@v4
         with:
           repository: your-org/waste-audit
-          ref: main
-          path: .waste-audit
+          ref: v0.1.0        # a release tag or a commit sha, never a branch: the gate's
+          path: .waste-audit # numbers change only when you move this line
       - uses: actions/setup-python@v5
         with:
           python-version: "3.11"
@@ -52,7 +52,18 @@ jobs:
       - name: Save the archive to the audit-archive branch
         if: always()
         run: bash archive-branch.sh save audit-archive
-      - uses: actions/upload-artifact@v4
+      - name: A skipped re-audit (--if-changed) re-judged the latest archived audit; upload that one
+        if: always()
+        run: >
+          test -f audit-out/results.json || { mkdir -p audit-out &&
+          cp -rn "$(ls -d audit-archive/archive/0*/ | tail -n 1)". audit-out/; }
+      - name: Publish the gate's JUnit file (one test case per rule, on the checks page)
+        if: always()
+        uses: mikepenz/action-junit-report@v4
+        with:
+          report_paths: audit-out/gate.xml
+      - name: Upload the audit (report.html, results.json, items.parquet)
+        uses: actions/upload-artifact@v4
         if: always()
         with:
           name: trust-audit
