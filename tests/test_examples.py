@@ -152,3 +152,16 @@ def test_scheduled_reaudit_runs_twice_with_the_baseline_carried_over(tmp_path,
     assert (repo / "audit-out" / "results.json").read_bytes() == (
         archive / entries[-1] / "results.json").read_bytes()
     assert (repo / "audit-out" / "gate.xml").is_file()
+
+
+def test_the_custom_cell_example_is_a_valid_layout_in_reach():
+    import math
+
+    from audit.config import load_config
+    from sim.layouts import layout_from_config
+
+    config = load_config(EXAMPLES / "sim-custom.toml")
+    classes = ["cardboard", "glass", "metal", "paper", "plastic", "trash"]
+    layout = layout_from_config(config.to_dict()["sim"], classes)
+    assert layout.name == "custom"
+    assert all(math.hypot(*xy) < 0.855 for xy in layout.bins_m().values())
