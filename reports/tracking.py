@@ -39,7 +39,24 @@ _MAX_TAG = 5000  # the tracking stores' shortest limit on a tag value
 _BATCH = 1000  # metrics per log_batch call (MLflow's limit)
 
 
-def start_run(settings, model_file: str) -> dict:
+def artifact_location(uri: str) -> str | None:
+    """Where a new experiment of a SQLite store keeps its artifacts: beside the database
+    file, not in ./mlruns of whatever folder the first audit ran in (MLflow's default)."""
+    if not uri.startswith("sqlite:///"):
+        return None  # a server or another database: its own artifact root
+    return (Path(uri[len("sqlite:///"):]).resolve().parent / "mlartifacts").as_uri()
+
+
+def run_name(model_file: str, data: str | None) -> str:
+    """The default name of an audit's run: what was audited on what, and when (UTC), so
+    runs of one model are told apart in the MLflow UI."""
+    import time
+
+    on = f" on {Path(data).name}" if data else ""
+    return f"{Path(model_file).name}{on} {time.strftime('%Y-%m-%d %H:%M', time.gmtime())}"
+
+
+def start_run(settings, model_file: str, data: str | None = None) -> dict:
     """Create the run of the audit about to start: its record for results.json
     (tracking_uri, experiment, experiment_id, run_id).
 
@@ -55,9 +72,10 @@ def start_run(settings, model_file: str) -> dict:
         if found is not None and found.lifecycle_stage != "active":
             raise TrackingError(f"--mlflow: MLflow experiment {name!r} at {uri} is deleted",
                                 "restore it, or set [mlflow] experiment to another name")
-        experiment_id = found.experiment_id if found else client.create_experiment(name)
+        experiment_id = found.experiment_id if found else client.create_experiment(
+            name, artifact_location=artifact_location(uri))
         run = client.create_run(experiment_id, run_name=settings.run_name
-                                or f"audit of {Path(model_file).name}",
+                                or run_name(model_file, data),
                                 tags={TAG_PREFIX + "status": "running"})
     except TrackingError:
         raise

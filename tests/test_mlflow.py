@@ -112,6 +112,25 @@ def test_a_registered_version_is_audited_logged_and_tagged(tmp_path, tiny_model_
     assert again["model"]["registry"]["version"] == "1"
     assert client.get_model_version(NAME, "1").tags["waste_audit.run_id"] == \
         again["mlflow"]["run_id"]
+    # Its artifacts lie beside the SQLite database, wherever the audit ran from; without
+    # [mlflow] run_name a run is named by what was audited on what, and when.
+    run = client.get_run(again["mlflow"]["run_id"])
+    assert run.info.artifact_uri.startswith((tmp_path / "mlartifacts").as_uri())
+    from reports.tracking import run_name
+
+    assert run_name(str(tiny_model_file), str(data)).startswith(
+        f"{tiny_model_file.name} on {data.name} 20")
+
+
+def test_a_file_store_is_refused_with_the_database_spelling(tmp_path, data, capsys,
+                                                            tiny_model_file, no_model_load):
+    """MLflow 3 writes no file stores: said as such, with what to use, before any work."""
+    uri = (tmp_path / "mlruns").as_uri()
+    assert main(["run", "--model", str(tiny_model_file), "--data", str(data), "--out",
+                 str(tmp_path / "out"), "--mlflow", uri, *FAST]) == 2
+    err = capsys.readouterr().err
+    assert "no longer writes to a file store" in err and "sqlite:///" in err
+    assert "MLFLOW_ALLOW_FILE_STORE=true" in err and err.count("\n") == 1
 
 
 @pytest.mark.parametrize("uri, expected", [

@@ -39,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
             handle = None
     if handle is None:
         handle = start_run(MlflowSettings(tracking_uri=uri, experiment=args.experiment),
-                           results["model"]["file"])
+                           results["model"]["file"], results["data"]["eval"].get("root"))
         if recorded:
             print(f"note: results.json names run {recorded['run_id']}, which is not in "
                   f"{handle['tracking_uri']}; logged as new run {handle['run_id']}")

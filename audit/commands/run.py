@@ -391,7 +391,8 @@ def _start_tracking(config: Config, registry: dict | None) -> dict | None:
     settings = config.mlflow
     if registry is not None and not settings.tracking_uri:  # log beside its registry
         settings = dataclasses.replace(settings, tracking_uri=registry["tracking_uri"])
-    return start_run(settings, config.model.path or config.model.recipe or "model")
+    return start_run(settings, config.model.path or config.model.recipe or "model",
+                     config.data.eval or config.data.manifest)
 
 
 def _log_tracking(tracked: dict | None, registry: dict | None, out: Path, results: dict,

@@ -63,6 +63,16 @@ def connect(configured: str | None, what: str):
         client = _answering(uri)
     except Exception as exc:  # requests, SQLAlchemy and MLflow raise many unrelated types
         reason = mlflow_reason(exc)
+        if "MLFLOW_ALLOW_FILE_STORE" in str(exc):  # MLflow 3: file stores are read-only
+            import mlflow
+
+            where = uri.removeprefix("file://") or "./mlruns"
+            raise TrackingError(f"{what}: MLflow {mlflow.__version__} no longer writes to a "
+                                f"file store such as {uri}",
+                                f"log to a database store, e.g. sqlite:///{where.rstrip('/')}"
+                                ".db (`mlflow migrate-filestore` moves old runs there), or "
+                                "set MLFLOW_ALLOW_FILE_STORE=true to keep using the file "
+                                "store") from None
         if refused(exc):
             raise TrackingError(f"{what}: MLflow at {uri} refused access ({reason})",
                                 "set MLFLOW_TRACKING_USERNAME / MLFLOW_TRACKING_PASSWORD (or "
