@@ -240,7 +240,8 @@ class MlflowSettings:
                                        "else MLflow's own (sqlite:///mlflow.db in the current "
                                        "folder)")
     experiment: str = setting("waste-audit", "the MLflow experiment audits are logged to")
-    run_name: str | None = setting(None, "the run's name (default: <model file> on <data folder> <UTC time>)")
+    run_name: str | None = setting(None, "the run's name (default: <model file> on <data "
+                                   "folder> <UTC time>)")
 
 
 @dataclass(frozen=True)
