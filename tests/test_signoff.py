@@ -237,7 +237,8 @@ def _written(path: Path, text: str) -> Path:
 
 @pytest.mark.parametrize("make, expect", [
     (lambda d: d / "missing", "does not exist"),
-    (lambda d: _written(d / "pub", "ssh-ed25519 AAAA x"), "not an OpenSSH or PEM private key"),
+    (lambda d: _written(d / "pub", "ssh-ed25519 AAAA x"), "is a public key; signing needs"),
+    (lambda d: _written(d / "garbage", "not a key at all"), "not an OpenSSH or PEM private"),
     (lambda d: make_key(d, "locked", passphrase="s3cret")[0], "protected by a passphrase"),
 ])
 def test_bad_keys_are_one_line_exit_2(signed, arch, tmp_path, capsys, make, expect,

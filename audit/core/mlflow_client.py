@@ -23,6 +23,21 @@ def mlflow_reason(exc: BaseException) -> str:
     return first[:200] or type(exc).__name__
 
 
+def _short(full: str, reason: str) -> str:
+    """The cause of a failed connection without the request that failed, which names the
+    URI again and cuts the cause off ("Max retries exceeded with url: ...")."""
+    import re
+
+    for pattern in (r"Connection refused", r"Name or service not known",
+                    r"timed out", r"No route to host", r"Temporary failure in name resolution",
+                    r"certificate verify failed"):
+        if re.search(pattern, full, re.IGNORECASE):
+            return pattern.lower()
+    if "Max retries exceeded" in full:
+        return "no answer"
+    return reason
+
+
 def _quiet() -> None:
     # MLflow logs its database migrations and prints artifact progress bars: not the
     # user's business in a CI log. A dead server must fail in seconds, not minutes of
@@ -78,7 +93,7 @@ def connect(configured: str | None, what: str):
                                 "set MLFLOW_TRACKING_USERNAME / MLFLOW_TRACKING_PASSWORD (or "
                                 "MLFLOW_TRACKING_TOKEN) of an account allowed to use it"
                                 ) from None
-        raise TrackingError(f"{what}: MLflow at {uri} cannot be reached ({reason})",
+        raise TrackingError(f"{what}: MLflow at {uri} cannot be reached ({_short(str(exc), reason)})",
                             "check the tracking URI and that the server runs") from None
     return client, uri
 

@@ -134,6 +134,11 @@ def load_signing_key(path: str | os.PathLike) -> SigningKey:
     except OSError as exc:
         raise SigningError(f"key file {path} cannot be read ({exc.strerror})",
                            "check the path and its permissions") from None
+    if data.lstrip().startswith((b"ssh-", b"ecdsa-", b"sk-")):  # one line: a public key
+        private = path.with_suffix("") if path.suffix == ".pub" else None
+        raise SigningError(f"key file {path} is a public key; signing needs the private one",
+                           f"pass {private}" if private else "pass the private key file, "
+                           "e.g. ~/.ssh/id_ed25519 (not the .pub)")
     load = serialization.load_ssh_private_key if b"OPENSSH PRIVATE KEY" in data \
         else serialization.load_pem_private_key
     password = None
@@ -156,9 +161,9 @@ def load_signing_key(path: str | os.PathLike) -> SigningKey:
             if password is not None:
                 raise SigningError(f"key file {path}: wrong passphrase (or a damaged key)",
                                    f"check {PASSPHRASE_ENV}") from None
-            raise SigningError(f"key file {path} is not an OpenSSH or PEM private key "
-                               f"({str(exc)[:60]})", "pass the private key file (not the "
-                               ".pub), e.g. ~/.ssh/id_ed25519") from None
+            raise SigningError(f"key file {path} is not an OpenSSH or PEM private key",
+                               "pass the private key file (not the .pub), e.g. "
+                               "~/.ssh/id_ed25519") from None
         except UnsupportedAlgorithm as exc:
             raise SigningError(f"key file {path} cannot be read ({exc})",
                                "pip install bcrypt (passphrase-protected OpenSSH keys need "
