@@ -93,7 +93,8 @@ def connect(configured: str | None, what: str):
                                 "set MLFLOW_TRACKING_USERNAME / MLFLOW_TRACKING_PASSWORD (or "
                                 "MLFLOW_TRACKING_TOKEN) of an account allowed to use it"
                                 ) from None
-        raise TrackingError(f"{what}: MLflow at {uri} cannot be reached ({_short(str(exc), reason)})",
+        why = _short(str(exc), reason)
+        raise TrackingError(f"{what}: MLflow at {uri} cannot be reached ({why})",
                             "check the tracking URI and that the server runs") from None
     return client, uri
 

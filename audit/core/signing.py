@@ -157,7 +157,7 @@ def load_signing_key(path: str | os.PathLike) -> SigningKey:
             raise SigningError(f"key file {path} is protected by a passphrase, and none was "
                                "given", f"set {PASSPHRASE_ENV}, or run on a terminal to be "
                                "asked for it") from None
-        except ValueError as exc:
+        except ValueError:
             if password is not None:
                 raise SigningError(f"key file {path}: wrong passphrase (or a damaged key)",
                                    f"check {PASSPHRASE_ENV}") from None
