@@ -162,3 +162,24 @@ def test_the_mahalanobis_rule_keeps_its_coverage_on_new_items():
     sent = np.mean(fresh < feature_ood.review_threshold(cross, 0.95))
     assert sent <= 0.1
     assert sent < np.mean(fresh < feature_ood.review_threshold(in_sample, 0.95))
+
+
+@pytest.mark.parametrize("aurocs, rule, code", [
+    ({"msp": 0.59, "energy": 0.73, "mahalanobis": 0.369, "knn": 0.74}, "mahalanobis",
+     "ood_rule_worse_than_chance"),
+    ({"msp": 0.59, "energy": 0.73, "mahalanobis": 0.62, "knn": 0.64}, "mahalanobis",
+     "ood_rule_outscored"),
+    ({"msp": 0.59, "energy": 0.73, "mahalanobis": 0.70, "knn": 0.64}, "mahalanobis", None),
+    ({"msp": 0.9, "energy": 0.8}, "msp", None),
+])
+def test_a_review_rule_worse_than_a_simpler_score_is_flagged(aurocs, rule, code):
+    from audit.checks.ood import _flags
+
+    ood = {k: {"auroc": v, "fpr_at_95_tpr": 0.5} for k, v in aurocs.items()}
+    ood["review"] = {"score": rule}
+    flags = _flags({"checks": {"ood": ood}})
+    assert [f["code"] for f in flags] == ([code] if code else [])
+    if code:
+        assert f"{aurocs[rule]:.3f}" in flags[0]["message"]
+        best = max((k for k in aurocs if k != rule), key=aurocs.get)
+        assert f'score = "{best}"' in flags[0]["message"]  # the better one, as its setting

@@ -254,7 +254,8 @@ def _findings(results: dict, add) -> None:
     if not ood:
         return
     aurocs = {name: (ood.get(key) or {}).get("auroc") for key, name in (
-        ("msp", "max-softmax"), ("knn", "kNN"), ("mahalanobis", "Mahalanobis"))}
+        ("msp", "max-softmax"), ("energy", "energy"), ("knn", "kNN"),
+        ("mahalanobis", "Mahalanobis"))}
     best = max((v for v in aurocs.values() if v is not None), default=None)
     review = ood.get("review") or {}
     add(f"Unknown materials ({ood['n_ood']} items): AUROC " + ", ".join(
@@ -264,6 +265,41 @@ def _findings(results: dict, add) -> None:
            if review else "")
         + f"; the confidence threshold alone {share(ood['caught_by_reject_threshold'])}.",
         "ood", "good" if best is not None and best >= 0.9 else "warn")
+
+
+#: How much better another score must separate the OOD set before the rule's score is
+#: flagged (AUROC points): below it, the difference is within what one OOD set shows.
+RULE_MARGIN = 0.05
+
+
+def _flags(results: dict) -> list[dict]:
+    """The OOD review rule's score against the others on this OOD set: a rule worse than
+    chance, or clearly worse than a simpler score, is said where the verdict is."""
+    from audit.core.text import flag
+
+    ood = results["checks"].get("ood")
+    review = (ood or {}).get("review")
+    if not review:
+        return []
+    aurocs = {key: (ood.get(key) or {}).get("auroc") for key, _ in _OOD_SCORES}
+    mine = aurocs.get(review["score"])
+    if mine is None:
+        return []
+    others = {k: v for k, v in aurocs.items() if v is not None and k != review["score"]}
+    best = max(others, key=others.get, default=None)
+    name = dict(_OOD_SCORES)
+    if mine < 0.5:
+        return [flag("ood_rule_worse_than_chance", "ood",
+                     f"the OOD review rule's score ({review['score']}) separates this OOD set "
+                     f"worse than chance (AUROC {mine:.3f})"
+                     + (f"; {best} scores {others[best]:.3f}: set [ood] score = \"{best}\""
+                        if best else ""))]
+    if best is not None and others[best] - mine >= RULE_MARGIN:
+        return [flag("ood_rule_outscored", "ood",
+                     f"the OOD review rule's score ({review['score']}, AUROC {mine:.3f}) "
+                     f"separates this OOD set less well than {name[best].split(' (')[0]} "
+                     f"(AUROC {others[best]:.3f}): consider [ood] score = \"{best}\"")]
+    return []
 
 
 def _summary(results: dict) -> list[tuple[str, str]]:
@@ -286,11 +322,13 @@ def _context(results: dict, asset) -> dict | None:
         return None
     features = ood.get("features") or {}
     rows = []
+    rule = (ood.get("review") or {}).get("score")
     for key, name in _OOD_SCORES:
         entry = ood.get(key)
         if entry and entry.get("auroc") is not None:
             rows.append({"name": name, "auroc": num(entry["auroc"]),
-                         "fpr": pct(entry["fpr_at_95_tpr"]), "note": ""})
+                         "fpr": pct(entry["fpr_at_95_tpr"]),
+                         "note": "the OOD review rule's score" if key == rule else ""})
         elif key in ("mahalanobis", "knn"):
             rows.append({"name": name, "auroc": "not run", "fpr": "",
                          "note": features.get("reason") or "not computed by this audit"})
@@ -348,7 +386,8 @@ register(Check(
     schema=fragment(__file__, "ood"), required=True,
     absent="no --ood folder was given",
     metrics=_OOD_METRICS,
-    findings=_findings, summary=_summary, partial="ood.html.jinja2", context=_context,
+    flags=_flags, flag_rank=45, findings=_findings, summary=_summary,
+    partial="ood.html.jinja2", context=_context,
     lead="Items of materials the model never saw should go to review, not into a bale.",
     stream=_OODStream,
     compute=lambda part, ctx: part.counts.result() if part.counts.msp.ood.n else None,
