@@ -146,3 +146,19 @@ def test_a_copy_of_a_training_image_under_another_class_is_a_label_conflict(tmp_
                       "matches": first, "label": other, "train_label": first.split("/")[0]}
     assert any(f["code"] == "training_label_conflicts" and "excluded as leaked" in f["message"]
                for f in res["flags"])
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_the_list_is_cleanlabs(seed):
+    """The same items as cleanlab's find_label_issues (defaults) on noisy-label problems
+    of 2-7 classes, ties and rounding included (1000 problems: bench_label_issues.py)."""
+    cleanlab = pytest.importorskip("cleanlab.filter")
+    import warnings
+
+    rng = np.random.default_rng(seed + 100)
+    n, k = int(rng.integers(50, 600)), int(rng.integers(2, 8))
+    given, proba, _ = _noisy(n=n, k=k, flip=float(rng.uniform(0.02, 0.3)), seed=seed)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        theirs = cleanlab.find_label_issues(given, proba, n_jobs=1)
+    np.testing.assert_array_equal(find_label_issues(given, proba)["mask"], theirs)

@@ -340,3 +340,16 @@ def test_hashes_of_another_variant_are_not_compared_and_that_is_flagged(trained)
                                                                   "record holds pHashes of")
     assert res["checks"]["leakage"]["counts"]["near_train"] == 0
     assert any(f["code"] == "near_duplicates_not_checked" for f in res["flags"])
+
+
+def test_evaluation_and_calibration_near_duplicates_are_counted_and_listed():
+    h = np.array([1, 3, 1 << 40, 7], np.uint64)
+    train = Reference(["t/x"], ["sx"], np.array([1 << 60], np.uint64))
+    rep = leakage_report(["a", "b", "c", "d"], h, ["e1", "e2", "c1", "c2"],
+                         ["eval", "eval", "calibration", "calibration"], train,
+                         Reference([], [], np.zeros(0, np.uint64)))
+    assert rep["counts"]["within_eval_pairs"] == 1  # e1-e2: 1 bit
+    assert rep["counts"]["eval_calibration_pairs"] == 4  # every pair within 3 bits
+    assert {(r["path"], r["matches"], r["distance"]) for r in rep["eval_calibration"]} == {
+        ("e1", "c1", 2), ("e1", "c2", 2), ("e2", "c1", 3), ("e2", "c2", 1)}
+    assert rep["counts"]["near_copies"] == 0  # none near the training image

@@ -12,13 +12,15 @@ A label error changes every number downstream, so two kinds are looked for:
   out-of-sample predicted probabilities of the labelled evaluation items, the per-class
   thresholds ``t_j`` (the mean probability of class j over items labelled j), the
   confident joint ``C[i, j]`` (items labelled i whose probability of j reaches ``t_j``,
-  the largest such j when several do), calibrated to the label counts, and *prune by
-  noise rate*: for each pair i != j, the ``n * Q[i, j]`` items labelled i with the
-  largest margin ``p_j - p_i`` (rounded so that each row keeps its label count). Items
-  the model predicts as their given label are never listed, and no class loses its last
-  item. The per-class noise rate is the calibrated joint's off-diagonal share of the
-  row. These are *likely* issues, to review: they are listed, ranked by the probability
-  the model gives the given label (lowest first), and never excluded.
+  the largest overall when several do; each diagonal at least 1), calibrated to the
+  label counts, and *prune by noise rate*: for each pair i != j, the ``n * Q[i, j]``
+  items labelled i with the largest margin ``p_j - p_i`` (rounded so that each row keeps
+  its label count). Items the model predicts as their given label are never listed. It
+  is cleanlab's rule, tolerances and rounding included (``cleanlab.filter.
+  find_label_issues`` with its defaults; tests/test_labels.py compares the lists). The
+  per-class noise rate is the calibrated joint's off-diagonal share of the row. These are
+  *likely* issues, to review: they are listed, ranked by the probability the model gives
+  the given label (lowest first), and never excluded.
 
 The thresholds are sums and counts (:class:`ThresholdCounts`), so they merge over any
 partition of the stream; the joint and the ranking read the item table's ``proba``.
@@ -119,9 +121,19 @@ class ThresholdCounts:
                          for j, n in enumerate(self.counts)], np.float64)
 
 
+#: cleanlab's float tolerance (``FLOATING_POINT_COMPARISON``): a probability within it of
+#: a threshold reaches it, and the given label wins a tie for the prediction.
+_TOLERANCE = 1e-6
+#: Thresholds below this are raised to it (cleanlab's ``CONFIDENT_THRESHOLDS_LOWER_BOUND``).
+_THRESHOLD_FLOOR = 2 * _TOLERANCE
+#: The threshold of a class no item is labelled with: never reached.
+_NEVER = 2.0
+
+
 @shares_params("y_true", "y_prob")
 def confident_joint(y_true, y_prob, thresholds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The confident joint and each item's confident class.
+    """The confident joint and each item's confident class, by cleanlab's rule
+    (``cleanlab.count.compute_confident_joint``, which the tests compare with).
 
     Parameters
     ----------
@@ -131,28 +143,32 @@ def confident_joint(y_true, y_prob, thresholds: np.ndarray) -> tuple[np.ndarray,
     Returns
     -------
     joint : ndarray of int64, shape (n_classes, n_classes)
-        ``joint[i, j]``: items labelled i counted as truly j.
+        ``joint[i, j]``: items labelled i counted as truly j; each diagonal entry at
+        least 1 (every class keeps one correctly labelled item).
     y_star : ndarray of int64, shape (n_items,)
-        The class j with the largest probability among those reaching ``t_j``; -1 when
-        none does (the item is not counted).
+        The confident class: the one reaching ``t_j - 1e-6`` when one does, the class of
+        largest probability when several do; -1 when none does (not counted).
 
     Validated by :func:`audit.checks._validation.check_predictions`.
     """
     y_true, y_prob, _ = check_predictions(y_true, y_prob)
-    t = np.where(np.isnan(thresholds), np.inf, np.asarray(thresholds, np.float64))
-    above = y_prob >= t[None, :]
-    masked = np.where(above, y_prob, -np.inf)
-    y_star = np.where(above.any(axis=1), masked.argmax(axis=1), -1)
+    t = np.where(np.isnan(thresholds), _NEVER, np.asarray(thresholds, np.float64))
+    above = y_prob >= np.maximum(t, _THRESHOLD_FLOOR)[None, :] - _TOLERANCE
+    n_above = above.sum(axis=1)
+    y_star = np.where(n_above > 1, y_prob.argmax(axis=1), above.argmax(axis=1))
+    y_star = np.where(n_above > 0, y_star, -1)
     k = y_prob.shape[1]
     joint = np.zeros((k, k), np.int64)
     counted = y_star >= 0
     np.add.at(joint, (y_true[counted], y_star[counted]), 1)
+    np.fill_diagonal(joint, np.maximum(joint.diagonal(), 1))
     return joint, y_star
 
 
 def calibrate_joint(joint: np.ndarray, label_counts: np.ndarray) -> np.ndarray:
     """The confident joint with each row rescaled to the number of items with that
-    label, shape (k, k), float (the paper's Eq. 3, before normalising to Q).
+    label, then the whole to the number of items, shape (k, k), float (the paper's Eq. 3,
+    before normalising to Q).
 
     Parameters
     ----------
@@ -160,18 +176,19 @@ def calibrate_joint(joint: np.ndarray, label_counts: np.ndarray) -> np.ndarray:
     label_counts : ndarray of shape (n_classes,)
         Items per given label.
     """
-    joint = np.asarray(joint, np.float64)
-    rows = joint.sum(axis=1, keepdims=True)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        out = np.where(rows > 0, joint / rows, 0.0) * np.asarray(label_counts)[:, None]
-    return out
+    # In cleanlab's order of operations and memory layout (its joint is a transposed
+    # confusion matrix, Fortran-ordered): np.sum adds in memory order, and the last bit
+    # of the total decides ties in the rounding that follows.
+    joint = np.asfortranarray(joint)
+    counts = np.asarray(label_counts)
+    out = (joint.T / np.clip(joint.sum(axis=1), 1e-16, None) * counts).T
+    return out / np.clip(np.sum(out), 1e-16, None) * counts.sum()
 
 
 def round_rows(matrix: np.ndarray) -> np.ndarray:
-    """Each row rounded to integers that keep the row's (rounded) total: floors, then one
-    more for the entries with the largest fractional parts (ties: the lower column). The
-    calibrated joint's rows then still sum to the label counts, as cleanlab's rounding
-    keeps them.
+    """Each row rounded to integers that keep the row's (rounded) total, as cleanlab's
+    ``round_preserving_sum`` does: round half to even, then move the entries whose
+    rounding was furthest from their value one step towards the total.
 
     Parameters
     ----------
@@ -179,19 +196,47 @@ def round_rows(matrix: np.ndarray) -> np.ndarray:
         Non-negative.
     """
     matrix = np.asarray(matrix, np.float64)
-    out = np.floor(matrix).astype(np.int64)
-    for i, row in enumerate(matrix):
-        short = int(np.rint(row.sum())) - int(out[i].sum())
-        if short > 0:
-            order = np.lexsort((np.arange(len(row)), -(row - np.floor(row))))
-            out[i, order[:short]] += 1
+    out = np.empty(matrix.shape, np.int64)
+    for r, row in enumerate(matrix):
+        ints = row.round()
+        total = np.round(row.sum())
+        while abs(ints.sum().round() - total) > _TOLERANCE:
+            diff = np.round(total - ints.sum().round())
+            step = -1 if diff < 0 else 1
+            changes = min(int(abs(diff)), len(row))
+            # argsort's own order among equal fractional parts: the reference's.
+            ints[np.argsort(row - ints)[::-step][:changes]] += step
+        out[r] = ints.astype(np.int64)
     return out
+
+
+def keep_one_per_class(prune: np.ndarray) -> np.ndarray:
+    """Prune counts that leave each class at least one item it is truly of, as cleanlab's
+    ``_keep_at_least_n_per_class`` (n = 1) makes them: a class whose own count rounded to 0
+    gets 1, taken evenly from the other non-zero counts of items truly of it, which are
+    then cut to integers.
+
+    Parameters
+    ----------
+    prune : ndarray of int, shape (k, k)
+        ``prune[i, j]``: items labelled i to flag as truly j (the rounded calibrated joint).
+    """
+    cols = np.asarray(prune, np.float64).T  # cleanlab's prune_count_matrix: [true, given]
+    diag = cols.diagonal().copy()
+    raised = np.maximum(diag, 1)
+    spread = np.maximum(np.count_nonzero(cols, axis=0) - 1.0, 1.0)
+    out = cols - (raised - diag) / spread
+    out[out < 0] = 0
+    np.fill_diagonal(out, raised)
+    return out.astype(np.int64).T
 
 
 @shares_params("y_true", "y_prob")
 def find_label_issues(y_true, y_prob, thresholds: np.ndarray | None = None,
                       keys: np.ndarray | None = None) -> dict:
-    """Likely label issues by confident learning, prune by noise rate.
+    """Likely label issues by confident learning, prune by noise rate: the list
+    ``cleanlab.filter.find_label_issues`` (defaults) returns for the same probabilities,
+    items in the same order.
 
     Parameters
     ----------
@@ -199,7 +244,8 @@ def find_label_issues(y_true, y_prob, thresholds: np.ndarray | None = None,
         Per-class thresholds from the stream's :class:`ThresholdCounts`; computed from
         ``y_true`` and ``y_prob`` when not given (the same numbers).
     keys : ndarray of shape (n_items,), optional
-        A stable order among items with equal margins (item keys); row order otherwise.
+        A stable order among flagged items of equal probability of their label (item
+        keys) in ``ranked``; row order otherwise.
 
     Returns
     -------
@@ -211,7 +257,7 @@ def find_label_issues(y_true, y_prob, thresholds: np.ndarray | None = None,
 
     Validated by :func:`audit.checks._validation.check_predictions`.
     """
-    y_true, y_prob, y_pred = check_predictions(y_true, y_prob)
+    y_true, y_prob, _ = check_predictions(y_true, y_prob)
     n, k = y_prob.shape
     if thresholds is None:
         thresholds = ThresholdCounts(k).add(y_true, y_prob).thresholds()
@@ -219,26 +265,24 @@ def find_label_issues(y_true, y_prob, thresholds: np.ndarray | None = None,
     label_counts = np.bincount(y_true, minlength=k)
     calibrated = calibrate_joint(joint, label_counts)
     # n * Q[i, j] items to prune per off-diagonal cell, rounded so that each row keeps
-    # its label count (the calibrated joint sums to n).
-    prune = round_rows(calibrated)
-    order_key = np.arange(n) if keys is None else np.argsort(np.argsort(
-        np.asarray(keys), kind="stable"), kind="stable")
+    # its label count.
+    prune = keep_one_per_class(round_rows(calibrated))
     mask = np.zeros(n, bool)
     for i in range(k):
         members = np.flatnonzero(y_true == i)
+        if len(members) <= 1:  # a class of one item is left as it is
+            continue
         for j in range(k):
             m = int(prune[i, j]) if i != j else 0
-            if m <= 0 or not len(members):
-                continue
-            margin = y_prob[members, j] - y_prob[members, i]
-            pick = members[np.lexsort((order_key[members], -margin))[:m]]
-            mask[pick] = True
-    mask &= y_pred != y_true  # the model agrees with the label: not an issue
-    for i in range(k):  # no class loses its last item
-        members = np.flatnonzero(y_true == i)
-        if len(members) and mask[members].all():
-            keep = members[np.lexsort((order_key[members], -y_prob[members, i]))[0]]
-            mask[keep] = False
+            if m > 0:  # the m items labelled i that look most like j
+                margin = y_prob[members, j] - y_prob[members, i]
+                mask[members[np.argsort(-margin)[:m]]] = True
+    # The model agrees with the label (a tie counts for the label): not an issue.
+    leaning = y_prob.copy()
+    leaning[np.arange(n), y_true] += _TOLERANCE
+    mask &= leaning.argmax(axis=1) != y_true
+    order_key = np.arange(n) if keys is None else np.argsort(np.argsort(
+        np.asarray(keys), kind="stable"), kind="stable")
     flagged = np.flatnonzero(mask)
     self_conf = y_prob[flagged, y_true[flagged]]
     ranked = flagged[np.lexsort((order_key[flagged], self_conf))]

@@ -301,6 +301,13 @@ def leakage_report(sha256: list[str], phash: np.ndarray, paths: list[str], split
         a, b = ev[i], ev[j]
         within.append({"path": paths[a], "matches": paths[b], "distance": d,
                        "exact": sha256[a] == sha256[b]})
+    # Evaluation against calibration items: a calibration fitted on near copies of the
+    # items it is then scored on looks better calibrated than it is.
+    cal = [int(k) for k in keep if splits[k] == "calibration"]
+    cross_pairs, n_cross = near_pairs(ev_hash, phash[cal] if cal else np.zeros(0, np.uint64),
+                                      max_distance)
+    cross = [{"path": paths[ev[i]], "matches": paths[cal[j]], "distance": d,
+              "exact": sha256[ev[i]] == sha256[cal[j]]} for i, j, d in cross_pairs]
     n_eval = sum(s == "eval" for s in splits)
     counts = {
         "audited": n, "eval": n_eval,
@@ -312,6 +319,7 @@ def leakage_report(sha256: list[str], phash: np.ndarray, paths: list[str], split
         "near_items": len({r["path"] for r in near_train + near_val}),
         "within_eval_pairs": n_within,
         "within_eval_exact": sum(r["exact"] for r in within),
+        "eval_calibration_pairs": n_cross,
         "near_copies": len(exclude_near),
         "near_copies_eval": sum(splits[k] == "eval" for k in exclude_near),
         "near_excluded": len(exclude_near) if near_mode == "exclude" else 0,
@@ -330,10 +338,10 @@ def leakage_report(sha256: list[str], phash: np.ndarray, paths: list[str], split
         "exact_train": exact_train[:max_listed], "exact_val": exact_val[:max_listed],
         "path_matches": path_matches[:max_listed],
         "near_train": near_train[:max_listed], "near_val": near_val[:max_listed],
-        "within_eval": within[:max_listed],
+        "within_eval": within[:max_listed], "eval_calibration": cross[:max_listed],
         "truncated": any(len(x) > max_listed for x in (exact_train, exact_val, path_matches,
                                                         near_train, near_val, within,
-                                                        near_copies)),
+                                                        near_copies, cross)),
     }
 
 
@@ -397,6 +405,12 @@ def _flags(results: dict) -> list[dict]:
                          f"{c['within_eval_pairs']} pairs of evaluation items are duplicates or "
                          f"near-duplicates of each other ({c['within_eval_exact']} identical): "
                          "intervals are narrower than the data warrant", "info"))
+    if c.get("eval_calibration_pairs"):
+        out.append(flag("duplicates_eval_calibration", "leakage",
+                         f"{c['eval_calibration_pairs']} pairs of an evaluation and a "
+                         f"calibration item are duplicates or near-duplicates (pHash distance "
+                         f"<= {leak['max_distance']} bits): the calibration was fitted on "
+                         "near copies of items it is scored on", "info"))
     return out
 
 
@@ -455,6 +469,8 @@ _LEAKAGE_METRICS = (
           ("near_items", "items near-duplicating a training or validation image", "lower"),
           ("within_eval_pairs", "near-duplicate pairs within the evaluation set", "lower"),
           ("within_eval_exact", "identical pairs within the evaluation set", "lower"),
+          ("eval_calibration_pairs", "near-duplicate pairs of an evaluation and a "
+           "calibration item", "lower"),
           ("near_copies", "items within near_leakage_distance of a training image", "lower"),
           ("near_copies_eval", "evaluation items within near_leakage_distance of a training "
            "image", "lower"),

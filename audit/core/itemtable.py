@@ -11,7 +11,8 @@ OOD, then reference), ``item_id`` (the item's id: its path in the folder or mani
 "ood", "reference"), ``true`` (null for unlabelled and OOD items), ``pred``,
 ``confidence``, ``confidence_calibrated``, ``confidence_review``, ``proba``
 and ``logits`` (lists, in class order), ``engine``, ``features`` (penultimate
-features, float16 bytes; evaluation, calibration and reference items), ``ood_score``
+features, float16 bytes; every row kind, OOD rows since schema 2.7), ``phash`` (the
+file's perceptual hash, 16 hex digits; schema 2.7), ``ood_score``
 (the OOD review rule's score, as compared with its threshold), ``score.<name>`` (every
 OOD score: msp, energy, mahalanobis, knn; rounded to ``ood.score_resolution`` as the
 detection metrics count them; schema 2.3), ``corrupted.<name>.<s>`` (the class predicted
@@ -266,7 +267,7 @@ _COLUMN_TYPES = {"id": "int64", "item_id": "string", "path": "string", "sha256":
                  "confidence": "double", "confidence_calibrated": "double",
                  "confidence_review": "double", "proba": "list<element: double>",
                  "logits": "list<element: float>", "engine": "string", "features": "binary",
-                 "ood_score": "double", "pred_deployed": "string"}
+                 "ood_score": "double", "phash": "string", "pred_deployed": "string"}
 _PREFIX_TYPES = {"corrupted.": "string", "prop.": "double", "meta.": "string",
                  "score.": "double"}
 SPLITS = ("eval", "calibration", "ood", "reference")

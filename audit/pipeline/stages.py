@@ -394,7 +394,7 @@ def table_fields(plan: Plan, meta_columns: list[str], deployed: bool) -> dict[st
               "confidence": "float64", "confidence_calibrated": "float64",
               "confidence_review": "float64", "proba": "list<float64>",
               "logits": "list<float32>", "engine": "string", "features": "binary",
-              "ood_score": "float64"}
+              "ood_score": "float64", "phash": "string"}
     fields |= {f"score.{name}": "float64" for name in SCORE_NAMES}
     fields |= {f"corrupted.{n}.{s}": "string" for n in plan.corruptions for s in plan.severities}
     fields |= {f"prop.{p}": "float64" for p in PROPERTIES}
@@ -425,12 +425,15 @@ def records(s: Scored, plan: Plan, split: str, first_id: int,
         "confidence_calibrated": softmax(s.logits, fit["temperature"]).max(axis=1).tolist(),
         "confidence_review": softmax(s.logits, fit["review_temperature"]).max(axis=1).tolist(),
         "proba": s.proba.tolist(), "logits": s.logits.tolist(), "engine": [plan.engine] * n,
-        # Penultimate features as float16 bytes (little-endian), clean items only.
-        "features": encode_features(s.features)
-        if s.features is not None and split != "ood" else [None] * n,
+        # Penultimate features as float16 bytes (little-endian), clean items only; OOD
+        # rows too, so their feature scores can be recomputed from the table.
+        "features": encode_features(s.features) if s.features is not None else [None] * n,
         # The OOD review rule's score as compared with its threshold (full precision);
         # on the items it was fitted on, their out-of-sample scores (set on ``s``).
         "ood_score": scores[rule].tolist() if rule in scores else [None] * n,
+        # The file's perceptual hash (audit.core.imagehash.phash_of), as 16 hex digits:
+        # the near-duplicate searches can be redone from the table.
+        "phash": [f"{int(h):016x}" for h in s.phash] if len(s.phash) == n else [None] * n,
     }
     for name in SCORE_NAMES:  # rounded as the detection metrics count them
         cols[f"score.{name}"] = as_counted(name, scores[name]).tolist() if name in scores \
