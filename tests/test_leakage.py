@@ -353,3 +353,28 @@ def test_evaluation_and_calibration_near_duplicates_are_counted_and_listed():
     assert {(r["path"], r["matches"], r["distance"]) for r in rep["eval_calibration"]} == {
         ("e1", "c1", 2), ("e1", "c2", 2), ("e2", "c1", 3), ("e2", "c2", 1)}
     assert rep["counts"]["near_copies"] == 0  # none near the training image
+
+
+def test_the_training_folder_as_a_folder_and_as_a_manifest_is_one_audit(tiny_model_file,
+                                                                        tmp_path):
+    """The model's own training data is audited on its held-out split whether it is given
+    as the folder or as a manifest of the same files: the same items, the same numbers."""
+    import pandas as pd
+
+    data = tiny_model_file.parent / "data"
+    rows = sorted(p.relative_to(data).as_posix() for p in data.rglob("*.*"))
+    manifest = tmp_path / "items.csv"
+    pd.DataFrame({"path": [str(data / r) for r in rows],
+                  "label": [r.split("/")[0] for r in rows]}).to_csv(manifest, index=False)
+    runs = {}
+    for how, flag, where in (("folder", "--data", data), ("manifest", "--manifest", manifest)):
+        out = tmp_path / how
+        assert main(["run", "--model", str(tiny_model_file), flag, str(where), "--out",
+                     str(out), *FAST]) == 0
+        runs[how] = load_with_items(out)
+    folder, listed = runs["folder"], runs["manifest"]
+    assert folder["data"]["eval"]["source"].startswith("held-out test split")
+    assert listed["data"]["eval"]["source"] == folder["data"]["eval"]["source"]
+    for section in ("performance", "calibration"):
+        assert listed["checks"][section] == folder["checks"][section], section
+    assert [i["sha256"] for i in listed["items"]] == [i["sha256"] for i in folder["items"]]

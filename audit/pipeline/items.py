@@ -149,18 +149,16 @@ def _choose_items(data, meta: dict, calibration_fraction: float, seed: int,
                   keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, str]:
     """Evaluation and calibration indices into ``data``, and where they came from.
 
-    When the data folder is the one the model was trained on (same fingerprint),
-    only its held-out items are used: the test split for evaluation and the
-    validation split for calibration (or, when only one of them is there, that one
-    divided by ``calibration_fraction``). Otherwise the labelled items are split, stratified;
+    When the data holds exactly the model's training data (the same folder, or the same
+    files by content: :func:`_training_parts`), only its held-out items are used: the test
+    split for evaluation and the validation split for calibration (or, when only one of
+    them is there, that one divided by ``calibration_fraction``). Otherwise the labelled
+    items are split, stratified;
     unlabelled items (manifest rows without a label) are all evaluation items.
     """
-    split = (meta.get("data") or {}).get("split") or {}
-    if meta.get("data", {}).get("fingerprint") == data.fingerprint and split.get("paths"):
-        where = {p: i for i, p in enumerate(data.paths)}
-        paths = split["paths"]
-        test = np.array([where[p] for p in paths.get("test", []) if p in where], np.int64)
-        val = np.array([where[p] for p in paths.get("val", []) if p in where], np.int64)
+    parts = _training_parts(data, meta)
+    if parts is not None:
+        test, val = parts
         if len(test) and len(val):
             return test, val, "held-out test split of the model's training data (val = calibration)"
         # One held-out part (a model trained on its validation split too, or one without
@@ -174,6 +172,35 @@ def _choose_items(data, meta: dict, calibration_fraction: float, seed: int,
     ev = np.sort(np.concatenate([labelled[ev], np.flatnonzero(data.labels < 0)]))
     what = "manifest" if data.manifest else "whole data folder"
     return ev, labelled[cal], f"{what}, stratified into calibration and evaluation parts"
+
+
+def _training_parts(data, meta: dict) -> tuple[np.ndarray, np.ndarray] | None:
+    """(test, validation) indices into ``data`` when it holds exactly the model's training
+    data, else None: the same folder (its fingerprint), or the same files by content
+    however they are listed (a manifest of them, a renamed copy), so a folder and a
+    manifest of one folder are audited on the same held-out items."""
+    record = meta.get("data") or {}
+    split = record.get("split") or {}
+    paths, sha = split.get("paths") or {}, split.get("sha256") or {}
+    if not paths:
+        return None
+    if record.get("fingerprint") == data.fingerprint:  # the folder itself: by path
+        where = {p: i for i, p in enumerate(data.paths)}
+        return tuple(np.array([where[p] for p in paths.get(part, []) if p in where], np.int64)
+                     for part in ("test", "val"))
+    mine = list(getattr(data, "sha256", None) or [])
+    recorded = [h for part in ("train", "val", "test") for h in sha.get(part) or []]
+    if not mine or len(mine) != len(recorded) or sorted(mine) != sorted(recorded):
+        return None
+    free: dict[str, list[int]] = {}
+    for i, h in enumerate(mine):
+        free.setdefault(h, []).append(i)
+    for lst in free.values():
+        lst.reverse()  # taken from the front: the first listed copy first
+    out = {}
+    for part in ("train", "val", "test"):  # in this order, as the copies were counted
+        out[part] = np.array([free[h].pop() for h in sha.get(part) or []], np.int64)
+    return out["test"], out["val"]  # in the record's order, as for the folder itself
 
 
 #: Salt of the calibration split's item order (apart from the other seeded draws).
