@@ -25,6 +25,14 @@ def summary_table(results: dict) -> str:
     fallback = (results["model"].get("engine") or {}).get("fallback")
     if fallback:
         rows.append(("forward engine", f"keras (LiteRT not used: {fallback})"))
+    cache = (results.get("timings") or {}).get("cache")
+    if cache:
+        looked = cache.get("hits", 0) + cache.get("misses", 0)
+        rows.append(("re-audit cache", f"{cache.get('hits', 0)} of {looked} stream results "
+                     f"reused, {cache.get('written', 0)} kept, {cache.get('verified', 0)} "
+                     "re-scored to check them"
+                     + (f", {cache['damaged']} damaged (ignored)" if cache.get("damaged")
+                        else "")))
     sim = (results.get("sim") or {}).get("summary")
     if sim:
         rows += [(label_for(f"sim.{k}"), format_metric(f"sim.{k}", sim.get(k)))

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from audit.core.metrics import format_value, label_for, lookup
+from audit.core.metrics import catalogue, format_value, label_for, lookup
 from audit.core.paths import metric_values
 
 TOLERANCE = 0.005
@@ -195,12 +195,28 @@ def differences(a: dict, b: dict) -> list[dict]:
                 if there]
         return ", ".join(have) or "none"
 
+    def cell(r: dict) -> str:
+        """The arm's layout and limits: energy and cycle times of two cells do not
+        compare."""
+        import hashlib
+        import json
+
+        sim = r.get("sim") or {}
+        if not sim:
+            return "none"
+        shape = json.dumps([sim.get("layout"), sim.get("limits"), sim.get("robot")],
+                           sort_keys=True, default=str)
+        return (f"{(sim.get('layout') or {}).get('name', '?')} layout "
+                f"({hashlib.sha256(shape.encode()).hexdigest()[:8]})")
+
     facts = [("corruption grid", grid, ("robustness.",)),
              ("evaluation data (fingerprint)", fingerprint, ()),
              ("seed", lambda r: str(r.get("seed")), ()),
              ("model input size", lambda r: str((r.get("model") or {}).get("image_size")), ()),
              ("classes", lambda r: ", ".join((r.get("model") or {}).get("classes") or []), ()),
              ("optional sections", sections, ("sim.",))]
+    if a.get("sim") and b.get("sim"):
+        facts.append(("sorting cell (layout, limits, robot)", cell, ("sim.",)))
     return [{"what": what, "a": read(a), "b": read(b), "prefixes": prefixes}
             for what, read, prefixes in facts if read(a) != read(b)]
 
@@ -238,6 +254,12 @@ def compare(a: dict, b: dict) -> tuple[list[dict], str]:
                      "comparable": comparable,
                      "regression": significant and worse,
                      "improvement": significant and not worse})
+    # What changed first (regressions, then improvements), then in the catalogue's order
+    # (performance, fairness, calibration, ... as the report), not alphabetically.
+    order = {m.pattern: k for k, m in enumerate(catalogue())}
+    rows.sort(key=lambda r: (not r["regression"], not r["improvement"],
+                             order.get(getattr(lookup(r["metric"]), "pattern", None),
+                                       len(order)), r["metric"]))
     return rows, method
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import base64
 import mimetypes
+import re
 from pathlib import Path
 
 from audit.core.files import atomic_write_text
@@ -14,6 +15,10 @@ _BIDI = dict.fromkeys([0x061C, 0x200E, 0x200F, *range(0x202A, 0x202F),
                        *range(0x2066, 0x206A)])
 
 
+#: The space between a digit and a short unit that follows it.
+_UNIT_GAP = re.compile(r"(?<=\d) (?=(?:%|pp|J|s|m|ms|min|/min|bits|MiB|px)(?![\w/]))")
+
+
 def strip_bidi(value):
     """Every text the templates print, without bidirectional control characters (a
     trusted ``|safe`` fragment stays trusted)."""
@@ -22,7 +27,11 @@ def strip_bidi(value):
     from markupsafe import Markup
 
     clean = value.translate(_BIDI)
-    return Markup(clean) if isinstance(value, Markup) else clean
+    if isinstance(value, Markup):
+        return Markup(clean)
+    # A number and its unit stay on one line ("81.0 %", "+1.2 pp", "49.5 J"): a
+    # no-break space, as a number printed in a narrow table cell needs.
+    return _UNIT_GAP.sub("\u00a0", clean)
 
 
 def _environment():

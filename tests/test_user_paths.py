@@ -102,6 +102,27 @@ def test_compare_says_what_differs_and_compares_only_what_is_comparable(shared_a
     html = (tmp_path / "c.html").read_text()
     assert "differs: corruption grid" in html and "not comparable" in html
     assert rc in (status_codes.SUCCESS, status_codes.GATE_FAILED)
+    # Changes first, then the catalogue's order (the report's), never alphabetical.
+    names = [line.split()[0] for line in out.splitlines() if line[:1].islower()
+             and "." in line.split()[0] and not line.startswith("differs")]
+    flagged = [n for n in names if n.split(".")[0] not in ("robustness",)]
+    quiet = names[sum(1 for line in out.splitlines() if line.rstrip().endswith(
+        ("REGRESSION", "better", "(no interval)"))):]
+    assert quiet.index("performance.accuracy") < quiet.index(next(
+        n for n in quiet if n.startswith("calibration."))) and flagged
+
+
+def test_two_sorting_cells_do_not_compare():
+    from reports.compare import differences
+
+    def audit(layout: str) -> dict:
+        return {"sim": {"layout": {"name": layout, "bins": {"glass": [1, 2]}},
+                        "limits": {"speed_factor": 0.5}, "robot": "Franka Panda"}}
+
+    assert differences(audit("seed"), audit("seed")) == []
+    (diff,) = differences(audit("seed"), audit("custom"))
+    assert diff["what"].startswith("sorting cell") and diff["prefixes"] == ("sim.",)
+    assert diff["a"].startswith("seed layout") and diff["b"].startswith("custom layout")
 
 
 def test_the_model_card_carries_the_flags(telling):

@@ -38,7 +38,7 @@ from audit.core.imagehash import (
 from audit.core.metrics import metric as _m
 from audit.core.registry import Check, register
 from audit.core.results import fragment
-from audit.core.text import flag
+from audit.core.text import counted, flag
 
 #: Hamming distance (of 64 bits) at or below which two images count as near-duplicates.
 DEFAULT_NEAR_DISTANCE = 4
@@ -397,18 +397,20 @@ def _flags(results: dict) -> list[dict]:
     wider = c["near_items"] - copies
     if wider > 0:
         out.append(flag("near_duplicates", "leakage",
-                         f"{wider} {'more ' if copies else ''}evaluation or calibration items "
-                         f"look like near-duplicates of training or validation images (pHash "
+                         f"{counted(wider, ('more ' if copies else '') + 'item')} of the "
+                         f"evaluation or calibration set {'looks' if wider == 1 else 'look'} "
+                         "like near-duplicates of training or validation images (pHash "
                          f"distance <= {leak['max_distance']} bits; flagged, not excluded)"))
     if c["within_eval_pairs"]:
         out.append(flag("duplicates_within_eval", "leakage",
-                         f"{c['within_eval_pairs']} pairs of evaluation items are duplicates or "
-                         f"near-duplicates of each other ({c['within_eval_exact']} identical): "
+                         f"{counted(c['within_eval_pairs'], 'pair')} of evaluation items "
+                         f"(duplicates or near-duplicates of each other, "
+                         f"{c['within_eval_exact']} identical): "
                          "intervals are narrower than the data warrant", "info"))
     if c.get("eval_calibration_pairs"):
         out.append(flag("duplicates_eval_calibration", "leakage",
-                         f"{c['eval_calibration_pairs']} pairs of an evaluation and a "
-                         f"calibration item are duplicates or near-duplicates (pHash distance "
+                         f"{counted(c['eval_calibration_pairs'], 'pair')} of an evaluation "
+                         "and a calibration item (duplicates or near-duplicates, pHash distance "
                          f"<= {leak['max_distance']} bits): the calibration was fitted on "
                          "near copies of items it is scored on", "info"))
     return out

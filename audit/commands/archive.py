@@ -92,8 +92,8 @@ def _list(archive, state) -> None:
             verdict = s["verdict"] or "not gated"
             if s["verdict"] and not s.get("verdict_enforced", True):
                 verdict = f"not gated (would {s['verdict']})"
-            acc = "n/a" if s["accuracy"] is None else f"{100 * s['accuracy']:.1f}%"
-            worst = "n/a" if s["worst_recall"] is None else f"{100 * s['worst_recall']:.1f}%"
+            acc, worst = _shown("accuracy", s["accuracy"]), _shown("worst_recall",
+                                                                   s["worst_recall"])
             print(f"{name}  {s['model']}  acc {acc}  worst {s['worst_class']} {worst}  "
                   f"verdict {verdict}{mark}")
         except (KeyError, TypeError):
@@ -124,8 +124,23 @@ def _show(archive, state, name: str) -> int:
     print(_approval_line(state, plain))
     print(f"attestation: {'present' if (e / 'attestation.intoto.json').is_file() else 'none'}")
     for key, value in (record.get("summary") or {}).items():
-        print(f"  {key}: {value}")
+        print(f"  {key}: {_shown(key, value)}")
     return status_codes.SUCCESS
+
+
+#: An entry summary's numbers -> the catalogue metric whose unit and format they take.
+_SUMMARY_METRICS = {"accuracy": "performance.accuracy", "worst_recall": "fairness.worst_recall",
+                    "ece": "calibration.ece", "ece_after": "calibration.ece_after",
+                    "energy_per_pick_j": "sim.energy_per_pick_j"}
+
+
+def _shown(key: str, value) -> str:
+    """A summary value as the report prints it (numbers in their unit and format)."""
+    from audit.core.metrics import finite_number, format_metric
+
+    if key in _SUMMARY_METRICS and (value is None or finite_number(value)):
+        return format_metric(_SUMMARY_METRICS[key], value)
+    return str(value)
 
 
 def _export_signature(archive, line: int, out: str) -> int:

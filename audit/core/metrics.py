@@ -71,7 +71,7 @@ BASE: tuple[Metric, ...] = (
     _m("sim.landed_in_bin_rate", "items that landed in their bin", compare=True),
     _m("sim.sim_time_s", "simulated time", "s", "none"),
     _m("sim.wall_s", "simulation wall time", "s", "none", True, "timing"),
-    _m("sim.real_time_factor", "simulation speed (x real time)", "ratio", "none", True,
+    _m("sim.real_time_factor", "simulation speed (x real time)", "1", "none", True,
        "timing"),)
 
 #: Paths of the arm's summary that hold text, not numbers (checks declare theirs).

@@ -28,6 +28,11 @@ def share(x) -> str:
     return format_value(x, "fraction")
 
 
+def counted(n: int, word: str, plural: str | None = None) -> str:
+    """``n`` and the word, plural unless n is 1: "1 pair", "3 pairs"."""
+    return f"{n} {word if n == 1 else plural or word + 's'}"
+
+
 def flag(code: str, section: str, message: str, severity: str = "warn") -> dict:
     """A sanity flag shown where the verdict is (``results["flags"]``)."""
     return {"code": code, "severity": severity, "section": section, "message": message}
