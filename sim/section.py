@@ -7,6 +7,7 @@ import time
 import numpy as np
 
 from audit.core.errors import ConfigError
+from audit.core.progress import say
 from sim.arm import Limits
 from sim.layouts import REVIEW, layout_from_config
 from sim.replay import (
@@ -82,6 +83,8 @@ def simulate(results: dict, sim_cfg: dict, seed: int = 0, *, progress: bool = Fa
                           vary=vary, seed=seed, table=table, progress=progress)
     section = aggregate(moves, robot, limits, layout)
     section["intervals"] = _intervals(section, moves, seed)
+    say("replaying the extremes: the heaviest item at the farthest pick point, per pair "
+        "of bins", not progress)
     section["extremes"] = _extremes(moves, layout, limits, seed, table, robot)
     section["summary"]["violations_at_extremes"] = section["extremes"]["n_violations"]
     section.update({
@@ -104,6 +107,7 @@ def simulate(results: dict, sim_cfg: dict, seed: int = 0, *, progress: bool = Fa
     section["n_violations_listed"] = min(len(section["violations"]), VIOLATIONS_KEPT)
     section["violations"] = section["violations"][:VIOLATIONS_KEPT]
     if sim_cfg.get("optimise_layout", True):
+        say("optimising the bin layout and replaying it", not progress)
         section["layout_optimisation"] = _optimise(items, threshold, layout, limits, classes,
                                                    section, order, mode, vary, seed, table,
                                                    progress)

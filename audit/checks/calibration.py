@@ -54,7 +54,7 @@ def fit_calibration(cal_logits: np.ndarray, cal_true: np.ndarray, *, n_bins: int
     if len(cal_true) < min_calibration_items:
         warnings.append(
             f"calibration split has only {len(cal_true)} items (< {min_calibration_items}); "
-            "the temperature and reject threshold are uncertain")
+            "the temperature and review threshold are uncertain")
     t = fit_temperature(cal_logits, cal_true)
     # The review threshold applies to whichever confidence is better calibrated on the
     # calibration split: scaling fitted by NLL can still worsen the binned error there.
@@ -75,7 +75,7 @@ def fit_calibration(cal_logits: np.ndarray, cal_true: np.ndarray, *, n_bins: int
 def calibration_not_fitted(reason: str, *, n_bins: int = 15, target_accuracy: float = 0.95,
                            min_calibration_items: int = 50) -> dict:
     """:func:`fit_calibration`'s record when there is no labelled calibration item: no
-    temperature (1.0), no reject threshold, and ``not_fitted`` giving the reason.
+    temperature (1.0), no review threshold, and ``not_fitted`` giving the reason.
 
     Parameters
     ----------
@@ -122,7 +122,7 @@ class EvalCalibration:
     def result(self) -> dict:
         """The calibration check: ``before`` and ``after`` temperature scaling on the
         evaluation items, the risk-coverage curve of the review confidence, and what
-        the reject threshold gives there; plus everything :func:`fit_calibration` set."""
+        the review threshold gives there; plus everything :func:`fit_calibration` set."""
         before = metrics_from_reliability(self.raw)
         after = metrics_from_reliability(self.calibrated)
         h = self.review
