@@ -132,7 +132,8 @@ def test_the_model_card_carries_the_flags(telling):
     res = json.loads((out / "results.json").read_text())
     soup = BeautifulSoup((out / "report.html").read_text(), "html.parser")
     row = next(th.parent for th in soup.find_all("th") if th.text == "Caveats and warnings")
-    caveats = [li.get_text(" ", strip=True) for li in row.find_all("li")]
+    # (a number and its unit are joined by a no-break space on the page)
+    caveats = [li.get_text(" ", strip=True).replace("\xa0", " ") for li in row.find_all("li")]
     assert {"leakage_excluded", "leakage_near_excluded"} <= {f["code"] for f in res["flags"]}
     for f in res["flags"]:
         assert " ".join(f["message"].split()) in caveats

@@ -346,6 +346,12 @@ def leakage_report(sha256: list[str], phash: np.ndarray, paths: list[str], split
 
 
 # -- the verdict, the terminal and the report ---------------------------------------
+def _are(n: int, noun: str) -> str:
+    """"1 audited item is", "3 audited items are"."""
+    return f"{counted(n, noun)} {'is' if n == 1 else 'are'}"
+
+
+
 def _flags(results: dict) -> list[dict]:
     """Leaked, partial or unchecked: what inflates the numbers."""
     leak = results["checks"].get("leakage")
@@ -361,20 +367,22 @@ def _flags(results: dict) -> list[dict]:
         out.append(flag("leakage_partial", "leakage", leak.get("reason", "partial check")))
     if c["exact_train"] and leak["mode"] == "exclude":
         out.append(flag("leakage_excluded", "leakage",
-                         f"{c['exact_train']} audited items are byte-identical to training "
+                         f"{_are(c['exact_train'], 'audited item')} byte-identical to training "
                          f"images of this model and were excluded from every metric"))
     elif c["exact_train"]:
         out.append(flag("leakage_inflated", "leakage",
-                         f"{c['exact_train']} audited items are training images of this model "
+                         f"{_are(c['exact_train'], 'audited item')} training images of this model "
                          f"(leakage = \"{leak['mode']}\"): the numbers are inflated"))
     if c["path_matches"]:
         out.append(flag("leakage_path_matches", "leakage",
-                         f"{c['path_matches']} audited items have the relative path of a "
+                         f"{counted(c['path_matches'], 'audited item')} "
+                         f"{'has' if c['path_matches'] == 1 else 'have'} the relative path of a "
                          "training image (matched by name only): numbers may be inflated"))
     if c["exact_val"]:
         out.append(flag("leakage_validation", "leakage",
-                         f"{c['exact_val']} evaluation items are identical to validation images "
-                         "used for early stopping: their numbers are slightly optimistic"))
+                         f"{_are(c['exact_val'], 'evaluation item')} identical to validation "
+                         "images used for early stopping: their numbers are slightly "
+                         "optimistic"))
     near_ref = leak.get("near_reference") or "searched"
     if near_ref.startswith("not searched:"):
         out.append(flag("near_duplicates_not_checked", "leakage",
@@ -386,12 +394,12 @@ def _flags(results: dict) -> list[dict]:
         bits = leak["near_exclude_distance"]
         if leak.get("near_mode") == "exclude":
             out.append(flag("leakage_near_excluded", "leakage",
-                             f"{copies} audited items are near copies of training images "
+                             f"{_are(copies, 'audited item')} near copies of training images "
                              f"(pHash within {bits} bits: re-encoded or resized) and were "
                              "excluded from every metric"))
         else:
             out.append(flag("leakage_near_copies", "leakage",
-                             f"{copies} audited items are near copies of training images "
+                             f"{_are(copies, 'audited item')} near copies of training images "
                              f"(pHash within {bits} bits; near_leakage = "
                              f"\"{leak.get('near_mode')}\"): the numbers are inflated"))
     wider = c["near_items"] - copies
