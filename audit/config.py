@@ -596,6 +596,19 @@ def settings_table() -> str:
     return "\n".join(rows)
 
 
+def sim_settings(recorded: dict | None = None, where: str = "[sim]", **changes) -> dict:
+    """The ``[sim]`` settings the arm replay reads, complete and validated: ``recorded``
+    (e.g. a results.json's ``config.sim``) with ``changes`` over it, every missing key
+    its default. A bad value is a ConfigError naming ``where``."""
+    if recorded is not None and not isinstance(recorded, dict):
+        raise ConfigError(f"{where} must be a table, not {type(recorded).__name__}")
+    doc = {**(recorded or {}), **changes}
+    try:
+        return as_dict(from_dict({"sim": doc}).sim)
+    except ConfigError as exc:
+        raise ConfigError(f"{where}: {exc.message}", exc.hint) from None
+
+
 def as_dict(config: Any) -> dict:
     """A section (or the whole config) as plain dicts, for code that takes a mapping
     (the arm replay reads ``[sim]`` from results.json too)."""

@@ -50,11 +50,11 @@ def from_audit(path: str, n: int, seed: int) -> dict:
 
 
 def run(res: dict, mode: str, optimise: bool) -> tuple[dict, float]:
+    from audit.config import sim_settings
     from sim.section import simulate
 
     t = time.perf_counter()
-    sec = simulate(res, {"layout": "seed", "optimise_layout": optimise, "mode": mode,
-                         "variation": True, "workers": 2}, 0)
+    sec = simulate(res, sim_settings(optimise_layout=optimise, mode=mode, workers=2), 0)
     return sec, time.perf_counter() - t
 
 

@@ -116,9 +116,9 @@ def _xy(value) -> tuple[float, float]:
 
 def layout_from_config(sim_cfg: dict, classes: list[str]) -> Layout:
     """The named layout, or ``[sim.custom]`` when ``layout = "custom"``; validated."""
-    name = sim_cfg.get("layout", "seed")
+    name = sim_cfg["layout"]
     if name == "custom":
-        c = sim_cfg.get("custom") or {}
+        c = sim_cfg["custom"] or {}
         try:
             layout = Layout("custom", _number(c.get("unit_m", 1.0), True), _xy(c["pick"]),
                             {str(k): _xy(v) for k, v in c["bins"].items()},

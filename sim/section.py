@@ -6,7 +6,6 @@ import time
 
 import numpy as np
 
-from audit.core.errors import ConfigError
 from audit.core.progress import say
 from sim.arm import Limits
 from sim.layouts import REVIEW, layout_from_config
@@ -41,13 +40,13 @@ _MOVE_FIELDS = ("item_id", "true", "pred", "bin", "misrouted", "energy_j",
 
 
 def limits_from_config(cfg: dict) -> Limits:
-    speed = float(cfg.get("speed_factor", 0.5))
-    if not 0 < speed <= 1:
-        raise ConfigError(f"[sim].speed_factor must be in (0, 1]. Received `{speed=}`")
-    tcp = cfg.get("tcp_speed_limit")
-    return Limits(speed_factor=speed, tcp_speed_limit=float(tcp) if tcp else None,
-                  reach_tolerance=float(cfg.get("reach_tolerance", 0.02)),
-                  max_steps_per_move=int(cfg.get("max_steps_per_move", 1200)))
+    """The arm's limits from the ``[sim]`` settings (complete and validated: see
+    :func:`simulate`)."""
+    tcp = cfg["tcp_speed_limit"]
+    return Limits(speed_factor=float(cfg["speed_factor"]),
+                  tcp_speed_limit=float(tcp) if tcp else None,
+                  reach_tolerance=float(cfg["reach_tolerance"]),
+                  max_steps_per_move=int(cfg["max_steps_per_move"]))
 
 
 def simulate(results: dict, sim_cfg: dict, seed: int = 0, *, progress: bool = False) -> dict:
@@ -59,9 +58,11 @@ def simulate(results: dict, sim_cfg: dict, seed: int = 0, *, progress: bool = Fa
         A results.json (only ``items``, ``model.classes`` and the calibration
         check's ``reject_threshold`` are read).
     sim_cfg : dict
-        The ``[sim]`` config: layout, shuffle, speed_factor, tcp_speed_limit,
-        reach_tolerance, max_steps_per_move, optimise_layout, custom, mode
-        ("auto" | "full" | "distinct"), variation, workers.
+        The ``[sim]`` settings, every key present and validated by the one validator
+        (``audit.config.sim_settings``, or ``as_dict(config.sim)``): layout, shuffle,
+        speed_factor, tcp_speed_limit, reach_tolerance, max_steps_per_move,
+        optimise_layout, custom, mode ("auto" | "full" | "distinct"), variation, workers.
+        The arm reads no default of its own.
     """
     t0 = time.perf_counter()
     classes = results["model"]["classes"]
@@ -71,13 +72,13 @@ def simulate(results: dict, sim_cfg: dict, seed: int = 0, *, progress: bool = Fa
     threshold = (results["checks"]["calibration"] or {}).get("reject_threshold")
     items = [i for i in results["items"] if i["split"] == "eval"]
     order = None
-    if sim_cfg.get("shuffle"):
+    if sim_cfg["shuffle"]:
         order = np.random.default_rng(seed).permutation(len(items))
-    mode = sim_cfg.get("mode", "auto")
+    mode = sim_cfg["mode"]
     if mode == "auto":
         mode = "distinct" if len(items) > DISTINCT_ABOVE else "full"
-    vary = bool(sim_cfg.get("variation", True))
-    table = CycleTable(layout, limits, seed, int(sim_cfg.get("workers", 2))) \
+    vary = bool(sim_cfg["variation"])
+    table = CycleTable(layout, limits, seed, int(sim_cfg["workers"])) \
         if mode == "distinct" else None
     moves, robot = replay(items, layout, limits, threshold, order=order, mode=mode,
                           vary=vary, seed=seed, table=table, progress=progress)
@@ -106,7 +107,7 @@ def simulate(results: dict, sim_cfg: dict, seed: int = 0, *, progress: bool = Fa
     })
     section["n_violations_listed"] = min(len(section["violations"]), VIOLATIONS_KEPT)
     section["violations"] = section["violations"][:VIOLATIONS_KEPT]
-    if sim_cfg.get("optimise_layout", True):
+    if sim_cfg["optimise_layout"]:
         say("optimising the bin layout and replaying it", not progress)
         section["layout_optimisation"] = _optimise(items, threshold, layout, limits, classes,
                                                    section, order, mode, vary, seed, table,

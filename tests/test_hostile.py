@@ -121,6 +121,24 @@ def test_an_altered_item_table_is_named_not_a_traceback(small_audit, tmp_path, c
     one_line_error(rc, err, column)
 
 
+@pytest.mark.parametrize("key, value", [("speed_factor", "fast"), ("mode", "bogus"),
+                                        ("workers", 0), ("layout", 3)])
+def test_a_bad_sim_setting_in_a_results_file_is_exit_2(small_audit, tmp_path, key, value):
+    """`audit sim` reads [sim] from the results.json it replays: validated as a settings
+    file is (issue 44), one line naming the file and the setting, never exit 3."""
+    import shutil
+
+    out = tmp_path / "copy"
+    shutil.copytree(small_audit, out)
+    res = json.loads((out / "results.json").read_text())
+    res["config"]["sim"][key] = value
+    (out / "results.json").write_text(json.dumps(res))
+    rc, _, err = run_cli("sim", "--results", str(out / "results.json"), "--out",
+                         str(tmp_path / "sim"))
+    one_line_error(rc, err, key)
+    assert "results.json [sim]" in err
+
+
 def test_every_item_is_accounted_for_once_in_every_split(tiny_model_file, tmp_path):
     data = make_folder(tmp_path / "data", per_class=8, seed=11)
     good = (data / "glass" / "glass_1.jpg").read_bytes()

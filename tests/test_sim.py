@@ -178,12 +178,13 @@ def test_cycles_measured_in_workers_equal_cycles_measured_here():
 
 
 def test_item_variation_gives_intervals_and_extremes():
+    from audit.config import sim_settings
     from sim.section import simulate
 
     res = {"model": {"classes": ["cardboard", "glass", "metal", "paper", "plastic", "trash"]},
            "items": [{**i, "split": "eval"} for i in _stream(30, seed=2)],
            "checks": {"calibration": {"reject_threshold": 0.6}}}
-    sec = simulate(res, {"layout": "seed", "optimise_layout": False, "mode": "distinct"}, 0)
+    sec = simulate(res, sim_settings(optimise_layout=False, mode="distinct"), 0)
     s, ci = sec["summary"], sec["intervals"]["overall"]
     lo, hi = ci["energy_per_pick_j_ci"]
     assert lo < s["energy_per_pick_j"] < hi
@@ -192,7 +193,7 @@ def test_item_variation_gives_intervals_and_extremes():
     masses = {m["mass_kg"] for m in sec["moves"]}
     assert len(masses) > 10  # seeded per item, not one constant per class
     assert sec["extremes"]["cycles"] >= 1 and sec["extremes"]["heaviest_kg"] > 0.35
-    again = simulate(res, {"layout": "seed", "optimise_layout": False, "mode": "distinct"}, 0)
+    again = simulate(res, sim_settings(optimise_layout=False, mode="distinct"), 0)
     assert again["summary"]["energy_per_pick_j"] == s["energy_per_pick_j"]
 
 
@@ -202,6 +203,7 @@ def test_layout_optimisation_on_a_real_audits_records(tmp_path, tiny_model_file,
     """A real audit's stream, where some classes are never routed (the tiny model predicts
     few classes): every cycle the optimiser costs is measured, in both modes."""
     from audit.cli import main
+    from audit.config import sim_settings
     from sim.section import simulate
     from tests.conftest import load_with_items, make_folder
 
@@ -209,8 +211,8 @@ def test_layout_optimisation_on_a_real_audits_records(tmp_path, tiny_model_file,
     assert main(["run", "--model", str(tiny_model_file), "--data", str(data), "--out",
                  str(tmp_path / "o"), "--quiet", "--no-sim", "--no-report"]) == 0
     res = load_with_items(tmp_path / "o")
-    sec = simulate(res, {"layout": "seed", "optimise_layout": True, "mode": mode,
-                         "variation": vary, "workers": 1}, 0)
+    sec = simulate(res, sim_settings(optimise_layout=True, mode=mode, variation=vary,
+                                    workers=1), 0)
     opt = sec["layout_optimisation"]
     assert set(opt["assignment"]) == set(res["model"]["classes"])
     assert all(np.isfinite(v) for row in opt["slot_cycle_energy_j"].values()

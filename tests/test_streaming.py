@@ -254,6 +254,7 @@ def test_devices_folders_and_unreadable_tables_are_bad_input(folder, tmp_path):
 
 
 def test_unlabelled_rows_are_predicted_counted_and_replayed(folder, tiny_model_file, tmp_path):
+    from audit.config import sim_settings
     from audit.core.itemtable import attach_items
     from sim.section import simulate
 
@@ -270,7 +271,7 @@ def test_unlabelled_rows_are_predicted_counted_and_replayed(folder, tiny_model_f
     assert res["checks"]["performance"]["n_items"] == ev["n_eval"]
     with_items = attach_items(res, tmp_path)
     assert any(i["true"] is None for i in with_items["items"])
-    sim = simulate(with_items, {"layout": "seed", "optimise_layout": False, "mode": "distinct"})
+    sim = simulate(with_items, sim_settings(optimise_layout=False, mode="distinct"))
     assert sim["summary"]["items"] == ev["n_eval"] + ev["n_unlabelled_eval"]
     assert sim["per_class"]["(unlabelled)"]["misrouted"] == 0
 

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from audit.config import OOD_SCORES as SCORES  # noqa: F401  (re-exported)
 from audit.core.errors import ConfigError
 
 #: Resolution of the mergeable counts: kNN distances lie in [0, 2], Mahalanobis ones

@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from audit.checks._validation import check_predictions, shares_params
+from audit.checks._validation import check_predictions
 from audit.core.metrics import format_metric, label_for
 from audit.core.metrics import metric as _m
 from audit.core.registry import Check, register
@@ -110,20 +110,6 @@ def margin_report(counts: MarginCounts, classes: list[str]) -> dict:
     return {"threshold": THRESHOLD, "n": n, "n_low": low, "share": low / n if n else None,
             "ci": wilson_interval(low, n), "per_class": per_class,
             "worst_class": max(scored, key=lambda c: (scored[c], c)) if scored else None}
-
-
-@shares_params("y_true", "y_prob")
-def margin_score(y_true, y_prob, classes: list[str]) -> dict:
-    """:func:`margin_report` of in-memory predictions (what the stream computes).
-
-    Parameters
-    ----------
-    classes : list of str
-
-    Validated by :func:`audit.checks._validation.check_predictions`
-    (through :meth:`MarginCounts.add`).
-    """
-    return margin_report(MarginCounts(len(classes)).add(y_true, y_prob), classes)
 
 
 # -- the stream, the verdict, the terminal and the report ---------------------------

@@ -22,7 +22,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from audit.config import as_dict, load_config
+    from audit.config import as_dict, load_config, sim_settings
     from audit.core.itemtable import attach_items
     from audit.core.outdir import Staging
     from audit.core.progress import say
@@ -34,12 +34,12 @@ def run(args: argparse.Namespace) -> int:
     path = path / "results.json" if path.is_dir() else path
     out = _check_out(Path(args.out), path.parent)
     results = load_results(path)
-    sim_cfg = as_dict(load_config(args.config).sim) if args.config else \
-        dict(results["config"]["sim"])
-    if args.layout:
-        sim_cfg["layout"] = args.layout
-    if args.shuffle:
-        sim_cfg["shuffle"] = True
+    # One validator for both sources: a results.json edited by hand is checked like a file.
+    recorded = as_dict(load_config(args.config).sim) if args.config else \
+        (results.get("config") or {}).get("sim")
+    changes = {k: v for k, v in (("layout", args.layout), ("shuffle", args.shuffle or None))
+               if v is not None}
+    sim_cfg = sim_settings(recorded, f"{args.config or path} [sim]", **changes)
     with_items = attach_items(results, path.parent)
     n_eval = sum(i.get("split") == "eval" for i in with_items["items"])
     say(f"replaying the {n_eval} evaluation items on the simulated arm", args.quiet)

@@ -48,6 +48,3 @@ class PipelineError(AuditError):
 class ResultsError(AuditError):
     """A results.json that is missing, invalid or of another schema version."""
 
-
-class AuditWarning(UserWarning):
-    """A recoverable problem that is also recorded in results.json."""

@@ -145,11 +145,6 @@ def sections() -> tuple[str, ...]:
     return tuple(c.section for c in checks())
 
 
-def labelled_sections() -> tuple[str, ...]:
-    """Sections that need labels (null in a label-free audit)."""
-    return tuple(c.section for c in checks() if c.labelled)
-
-
 @dataclass
 class Context:
     """What a check's ``compute`` reads besides its own counts."""

@@ -12,12 +12,8 @@ from __future__ import annotations
 import functools
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
-
-if TYPE_CHECKING:
-    pass
 
 #: Worst misclassified evaluation items kept (with a thumbnail) for the report.
 N_WORST = 8
