@@ -265,6 +265,18 @@ class Config:
     report: ReportSettings = field(default_factory=ReportSettings)
     mlflow: MlflowSettings = field(default_factory=MlflowSettings)
 
+    def __post_init__(self) -> None:
+        # Every construction passes the one validator: from a file, from flags, by
+        # replace(), or by hand (``Config(seed="abc")`` is refused, not built).
+        for name, cls in _sections().items():
+            if cls is not None and not isinstance(getattr(self, name), cls):
+                raise ConfigError(f"config section {name} must be a {cls.__name__}, not "
+                                  f"{type(getattr(self, name)).__name__}",
+                                  "build a Config from nested dicts with from_dict()")
+        doc = self.to_dict()
+        _check_values(doc)
+        _check_together(doc)
+
     def to_dict(self) -> dict:
         """Plain nested dicts (what results.json records as ``config``)."""
         return dataclasses.asdict(self)
@@ -302,7 +314,10 @@ def _field_specs():
             yield (f.name,), f, f.default
 
 
-DEFAULTS: dict = Config().to_dict()
+#: Every setting's default, as nested dicts (built from the fields: a Config() would
+#: validate itself with functions defined below).
+DEFAULTS: dict = {f.name: (dataclasses.asdict(f.default_factory()) if f.default is
+                           dataclasses.MISSING else f.default) for f in dataclasses.fields(Config)}
 
 
 def read_toml(path: Path, what: str, flag: str) -> dict:
@@ -533,10 +548,9 @@ def _check_together(doc: dict) -> None:
 
 
 def from_dict(doc: dict) -> Config:
-    """A validated :class:`Config` from nested dicts (defaults filled in)."""
-    doc = _merge(DEFAULTS, doc, "config")
-    _check_values(doc)
-    _check_together(doc)
+    """A validated :class:`Config` from nested dicts (defaults filled in; validated once,
+    as every Config is, when it is built)."""
+    doc = _merge(DEFAULTS, doc, "config")  # unknown keys and non-table sections refused
     built = {}
     for name, cls in _sections().items():
         built[name] = cls(**doc[name]) if cls is not None else doc[name]
@@ -544,8 +558,10 @@ def from_dict(doc: dict) -> Config:
 
 
 def validate_config(config: Config | dict) -> Config:
-    """Check every value's type and range before any work (nothing fails deep inside)."""
-    return from_dict(config.to_dict() if isinstance(config, Config) else config)
+    """A Config (already validated when it was built), or one built from nested dicts
+    and validated (the Python API): every value's type and range checked before any
+    work, so nothing fails deep inside."""
+    return config if isinstance(config, Config) else from_dict(config)
 
 
 #: Settings that only act when another one is on: (what turns them on, test, keys).

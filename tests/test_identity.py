@@ -39,3 +39,19 @@ def test_content_sha256_of_a_folder(tmp_path):
     (tmp_path / "a" / "x.txt").write_text("2")
     assert content_sha256(tmp_path / "a") != first
     assert content_sha256(tmp_path / "missing") is None
+
+
+def test_a_config_is_validated_however_it_is_built():
+    """Issue 44: one validator that every construction passes (by hand too)."""
+    import pytest
+
+    from audit.config import Config, from_dict, sim_settings
+    from audit.core.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="seed must be an integer"):
+        Config(seed="abc")
+    with pytest.raises(ConfigError, match="speed_factor"):
+        from_dict({"sim": {"speed_factor": "fast"}})
+    with pytest.raises(ConfigError, match="results.json \\[sim\\]: sim.mode"):
+        sim_settings({"mode": "bogus"}, "results.json [sim]")
+    assert sim_settings({"mode": "full"})["speed_factor"] == Config().sim.speed_factor
