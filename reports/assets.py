@@ -78,7 +78,8 @@ N_PAIRS = 12
 
 
 def write_pair_thumbnails(out_dir: str | Path, pairs: list[dict], pixels,
-                          roots: list[str], reference_sha: dict[str, str]) -> list[dict]:
+                          roots: list[str], reference_sha: dict[str, str],
+                          decode) -> list[dict]:
     """Thumbnails of near-duplicate pairs: the audited item and the image it resembles.
 
     Parameters
@@ -92,15 +93,15 @@ def write_pair_thumbnails(out_dir: str | Path, pairs: list[dict], pixels,
         root, the audited folder); a file there is shown only when its content has
         the sha256 the model recorded (``reference_sha``), so a same-named other
         image is never shown as the match.
+    decode : callable, (path, side) -> ndarray (side, side, 3) or None
+        Decodes a matched training image (None when it does not decode): the caller's
+        decoder, so the report never imports the data layer.
 
     Returns
     -------
     list of {"path", "matches", "file", "match_file" (None when not found)}.
     """
     import hashlib
-
-    from audit.core.errors import DataError
-    from model.data import decode_image
 
     out = []
     for k, pair in enumerate(pairs[:N_PAIRS]):
@@ -114,9 +115,8 @@ def write_pair_thumbnails(out_dir: str | Path, pairs: list[dict], pixels,
             want = reference_sha.get(pair["matches"])
             if want and hashlib.sha256(candidate.read_bytes()).hexdigest() != want:
                 continue
-            try:
-                match = decode_image(candidate, THUMB_SIDE)
-            except DataError:
+            match = decode(candidate, THUMB_SIDE)
+            if match is None:
                 continue
             match_rel = f"assets/near_{k}_match.jpg"
             atomic_write_bytes(Path(out_dir) / match_rel, jpeg(match))

@@ -174,6 +174,22 @@ def _span(ci) -> str:
     return f"{ci[0]:.4g} – {ci[1]:.4g}" if ci else "n/a (fewer than 2 items)"
 
 
+def drawn(value):
+    """``value`` with every :class:`audit.core.charts.ChartRequest` in it drawn by
+    :mod:`reports.charts` (dicts and lists walked; anything else as it is)."""
+    from audit.core.charts import ChartRequest
+
+    if isinstance(value, ChartRequest):
+        from reports import charts
+
+        return getattr(charts, value.name)(*value.args, **value.kwargs)
+    if isinstance(value, dict):
+        return {k: drawn(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(drawn(v) for v in value)
+    return value
+
+
 def _check_sections(results: dict, asset: Callable[[str], str | None]) -> list[dict]:
     """Each registered check with a report partial: its anchor, title, template and data
     (:mod:`audit.core.registry`); the navigation and the body are built from this list."""
@@ -183,7 +199,7 @@ def _check_sections(results: dict, asset: Callable[[str], str | None]) -> list[d
     for check in checks():
         if not check.partial:
             continue
-        data = check.context(results, asset) if check.context else None
+        data = drawn(check.context(results, asset)) if check.context else None
         out.append({"id": check.section, "title": check.title,
                     "template": f"checks/{check.partial}", "data": data,
                     "shown": data is not None or not check.hidden_when_absent})

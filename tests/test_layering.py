@@ -48,6 +48,34 @@ def test_the_ground_imports_nothing_above_it(path):
     assert not bad, f"{path.relative_to(ROOT)} imports above the ground: {bad}"
 
 
+@pytest.mark.parametrize("path", _files("audit/checks"), ids=_name)
+def test_no_check_imports_presentation(path):
+    """Issue 44: a check says which chart it wants (audit.core.charts.chart) and the report
+    draws it; lazy imports inside functions count (ast sees every import statement)."""
+    bad = [(n, m) for n, m in _imports(path) if m.split(".")[0] == "reports"]
+    assert not bad, f"{path.relative_to(ROOT)} imports presentation code: {bad}"
+
+
+@pytest.mark.parametrize("path", _files("reports"), ids=_name)
+def test_reports_read_results_not_the_data_layer(path):
+    """docs/design.md: reports read results.json and the item table, never model/ (a
+    decoder they need is handed to them)."""
+    bad = [(n, m) for n, m in _imports(path) if m.split(".")[0] == "model"]
+    assert not bad, f"{path.relative_to(ROOT)} imports the data layer: {bad}"
+
+
+def test_importing_the_findings_loads_no_check():
+    """Issue 44: presentation is reached from reports/; importing it loads no check."""
+    import subprocess
+    import sys
+
+    code = ("import sys, reports.findings, reports.context, reports.charts; "
+            "print(sorted(m for m in sys.modules if m.startswith(('audit.checks', 'model'))))")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                          text=True, check=True)
+    assert proc.stdout.strip() == "[]", proc.stdout
+
+
 def test_no_cycle_between_the_top_level_packages():
     layer = {}
     for path in _files("audit", "model", "sim", "reports"):

@@ -18,6 +18,7 @@ from audit.checks.confidence import (
     risk_coverage_from_histogram,
     softmax,
 )
+from audit.core.charts import chart
 from audit.core.metrics import format_metric, label_for
 from audit.core.metrics import metric as _m
 from audit.core.registry import Check, register
@@ -232,8 +233,6 @@ def _summary(results: dict) -> list[tuple[str, str]]:
 
 
 def _context(results: dict, asset) -> dict | None:
-    from reports import charts
-
     cal = results["checks"]["calibration"]
     if cal is None:
         return None
@@ -255,9 +254,9 @@ def _context(results: dict, asset) -> dict | None:
         "coverage": pct(cal["coverage_at_threshold"]),
         "accuracy": pct(cal["accuracy_at_threshold"]),
         "n_review": cal["n_review_at_threshold"],
-        "charts": {"reliability": charts.reliability(cal["before"]["reliability"],
+        "charts": {"reliability": chart("reliability", cal["before"]["reliability"],
                                                      cal["after"]["reliability"]),
-                   "risk_coverage": charts.risk_coverage(cal["risk_coverage"],
+                   "risk_coverage": chart("risk_coverage", cal["risk_coverage"],
                                                          cal.get("coverage_at_threshold"))}}
 
 

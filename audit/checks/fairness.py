@@ -8,6 +8,7 @@ class imbalance of the evaluation and training data.
 
 from __future__ import annotations
 
+from audit.core.charts import chart
 from audit.core.metrics import format_metric, format_value, label_for, lookup
 from audit.core.metrics import metric as _m
 from audit.core.registry import Check, register
@@ -168,13 +169,11 @@ def _rows(results: dict) -> list[dict]:
 
 
 def _context(results: dict, asset) -> dict | None:
-    from reports import charts
-
     c = results["checks"]
     if c["fairness"] is None:
         return None
     return {"rows": _rows(results),
-            "chart_recall": charts.per_class_bars(c["per_class"], "recall",
+            "chart_recall": chart("per_class_bars", c["per_class"], "recall",
                                                   floor=gate_limit(results, "per_class.")),
             "weak_slices": c["slices"]["weak_slices"],
             "slice_properties": c["slices"]["properties"]}

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from audit.core.charts import chart
 from audit.core.metrics import format_metric
 from audit.core.metrics import metric as _m
 from audit.core.paths import GROUP_SUMMARY_KEYS
@@ -334,8 +335,6 @@ def _ci_text(ci, fmt) -> str:
 
 def _context(results: dict, asset) -> list[dict] | None:
     """One block per metadata column of the group-fairness check."""
-    from reports import charts
-
     groups = results["checks"].get("groups")
     if not groups:
         return None
@@ -368,7 +367,7 @@ def _context(results: dict, asset) -> list[dict] | None:
                          f"{_ci_text(entry.get('recall_difference_ci'), pct)}"
                          if entry["worst_recall_class"] else
                          "n/a (no class has two groups large enough)")],
-            "chart": charts.metric_bars(per_group, "accuracy", f"Accuracy by {column}",
+            "chart": chart("metric_bars", per_group, "accuracy", f"Accuracy by {column}",
                                         ylabel="accuracy (%)", xlabel=column),
         })
     return out

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from audit.checks._validation import check_predictions, shares_params
+from audit.core.charts import chart
 from audit.core.metrics import format_metric, label_for
 from audit.core.metrics import metric as _m
 from audit.core.registry import Check, register
@@ -350,8 +351,6 @@ def _lead(results: dict) -> str:
 
 
 def _context(results: dict, asset) -> dict | None:
-    from reports import charts
-
     c = results["checks"]
     perf = c["performance"]
     if perf is None:
@@ -369,8 +368,8 @@ def _context(results: dict, asset) -> dict | None:
          "fpr": pct(r["false_positive_rate"])}
         for name, r in c["per_class"].items()]
     return {"headline": headline, "per_class": per_class,
-            "charts": {"cm_counts": charts.confusion(perf["confusion_matrix"], normalised=False),
-                       "cm_norm": charts.confusion(perf["confusion_matrix"], normalised=True)}}
+            "charts": {"cm_counts": chart("confusion", perf["confusion_matrix"], normalised=False),
+                       "cm_norm": chart("confusion", perf["confusion_matrix"], normalised=True)}}
 
 
 # -- declaration (audit.core.registry) --------------------------------------------------

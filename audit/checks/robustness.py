@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from audit.core.charts import chart
 from audit.core.metrics import format_metric, label_for
 from audit.core.metrics import metric as _m
 from audit.core.registry import Check, register
@@ -265,8 +266,6 @@ def _summary(results: dict) -> list[tuple[str, str]]:
 
 
 def _context(results: dict, asset) -> dict | None:
-    from reports import charts
-
     c = results["checks"]
     rob = c["robustness"]
     if rob is None:
@@ -295,10 +294,10 @@ def _context(results: dict, asset) -> dict | None:
             "clean_accuracy": pct(rob["clean_accuracy"]),
             "grid": {"clean": asset(grid["clean"]) if grid else None, "rows": grid_rows},
             "charts": {
-                "severity": charts.severity_curves(rob, robustness_floor(results))
+                "severity": chart("severity_curves", rob, robustness_floor(results))
                 if some else None,
-                "shares": charts.prediction_shares(rob, classes, true_share) if some else None,
-                "class_corruption": charts.class_corruption_heatmap(rob, classes)
+                "shares": chart("prediction_shares", rob, classes, true_share) if some else None,
+                "class_corruption": chart("class_corruption_heatmap", rob, classes)
                 if some else None}}
 
 

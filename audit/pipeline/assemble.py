@@ -399,6 +399,15 @@ def _near_duplicate_thumbnails(out_dir: Path, leakage: dict, prep: Prepared) -> 
                      for p, h in zip((split.get("paths") or {}).get(part, []),
                                      (split.get("sha256") or {}).get(part, []))}
     roots = [r for r in ((meta.get("data") or {}).get("root"), prep.data.root) if r]
+    def decode(path, side: int):
+        from audit.core.errors import DataError
+        from model.data import decode_image
+
+        try:
+            return decode_image(path, side)
+        except DataError:
+            return None
+
     return write_pair_thumbnails(out_dir, leakage["near_train"] + leakage["near_val"], pixels,
-                                 roots, reference_sha)
+                                 roots, reference_sha, decode)
 
