@@ -115,3 +115,22 @@ def test_every_public_check_function_documents_its_parameters(module, node):
     if {"y_true", "y_prob"} <= set(args):
         assert "check_predictions" in ast.unparse(node) or "alidated" in doc, \
             f"{module}.{node.name} neither validates nor says who did"
+
+
+def test_compute_order_follows_needs_not_display_order(monkeypatch):
+    """Issue 44: ``order`` is where a section is shown; ``needs`` is what it reads."""
+    from audit.core import registry
+
+    fake = (registry.Check("a", "A", order=1, needs=("c",)), registry.Check("b", "B", order=2),
+            registry.Check("c", "C", order=3))
+    monkeypatch.setattr(registry, "checks", lambda: fake)
+    assert [c.section for c in registry.compute_order()] == ["b", "c", "a"]
+    looped = (registry.Check("a", "A", order=1, needs=("b",)),
+              registry.Check("b", "B", order=2, needs=("a",)))
+    monkeypatch.setattr(registry, "checks", lambda: looped)
+    with pytest.raises(RuntimeError, match="need each other"):
+        registry.compute_order()
+    # The real checks: fairness after what it reads, though shown after them anyway.
+    monkeypatch.undo()
+    real = [c.section for c in registry.compute_order()]
+    assert real.index("fairness") > real.index("per_class") > real.index("performance")

@@ -199,7 +199,7 @@ _FAIRNESS_METRICS = (
        "none"),
 )
 register(Check(
-    section="fairness", title="Fairness", order=12,
+    section="fairness", title="Fairness", order=12, needs=("performance", "per_class"),
     schema=fragment(__file__, "fairness"), required=True,
     metrics=_FAIRNESS_METRICS,
     findings=_findings, summary=_summary, partial="fairness.html.jinja2", context=_context,

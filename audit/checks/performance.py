@@ -422,7 +422,7 @@ register(Check(
     compute=lambda part, ctx: performance_from_confusion(part.confusion, ctx.classes),
 ))
 register(Check(
-    section="per_class", title="", order=11,
+    section="per_class", title="", order=11, needs=("performance",),
     schema=fragment(__file__, "per_class"), required=True,
     # The per-class breakdown, computed once with the performance check (Fairlearn's way).
     compute=lambda part, ctx: ctx.done["performance"]["per_class"],

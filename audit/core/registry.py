@@ -39,7 +39,11 @@ class Check:
         The report's heading and navigation label ("" for a section shown inside
         another one's partial).
     order : int
-        Position in results.json, the report and the summary (lower first).
+        Position in results.json, the report and the summary (lower first): display
+        order only; what a check computes from is ``needs``.
+    needs : tuple of str
+        Sections whose results ``compute`` reads from ``ctx.done``: computed first,
+        whatever their ``order``.
     labelled : bool
         Needs labelled items: null in a label-free audit.
     absent : str
@@ -80,6 +84,7 @@ class Check:
     section: str
     title: str
     order: int
+    needs: tuple[str, ...] = ()
     labelled: bool = True
     absent: str = ""
     metrics: tuple = ()
@@ -138,6 +143,28 @@ def checks() -> list[Check]:
 def get(section: str) -> Check | None:
     _load()
     return _REGISTRY.get(section)
+
+
+def compute_order() -> tuple[Check, ...]:
+    """The checks in an order where each comes after the sections it ``needs`` (display
+    order among the rest); a need that is not registered, or a cycle, is an error of the
+    checks' declarations."""
+    done: list[Check] = []
+    placed: set[str] = set()
+    pending = list(checks())
+    known = {c.section for c in pending}
+    for c in pending:
+        missing = [n for n in c.needs if n not in known]
+        if missing:
+            raise RuntimeError(f"check {c.section} needs unregistered sections {missing}")
+    while pending:
+        ready = [c for c in pending if set(c.needs) <= placed]
+        if not ready:
+            raise RuntimeError(f"checks need each other: {[c.section for c in pending]}")
+        done.append(ready[0])
+        placed.add(ready[0].section)
+        pending.remove(ready[0])
+    return tuple(done)
 
 
 def sections() -> tuple[str, ...]:

@@ -364,20 +364,21 @@ class AuditAccumulator:
     def result(self, config, baseline: dict | None = None,
                train_counts: dict[str, int] | None = None, *,
                label_free: bool = False) -> dict:
-        """Every section a check computes from the stream (or from sections computed
-        before it), in registry order; in a label-free audit the labelled ones are null."""
-        from audit.core.registry import Context, checks
+        """Every section a check computes from the stream (or from the sections it
+        ``needs``, computed first), in display order; in a label-free audit the labelled
+        ones are null."""
+        from audit.core.registry import Context, checks, compute_order
 
         ctx = Context(config=config, classes=list(self.plan.classes), baseline=baseline,
                       train_counts=train_counts)
-        for check in checks():
+        for check in compute_order():
             if check.compute is None:
                 continue
             if label_free and check.labelled:
                 ctx.done[check.section] = None
             else:
                 ctx.done[check.section] = check.compute(self.parts.get(check.section), ctx)
-        return ctx.done
+        return {c.section: ctx.done[c.section] for c in checks() if c.section in ctx.done}
 
 
 def table_fields(plan: Plan, meta_columns: list[str], deployed: bool) -> dict[str, str]:
