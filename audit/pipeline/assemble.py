@@ -181,16 +181,22 @@ def add_history(perf: dict, meta: dict) -> None:
 
 
 def finish(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict, *,
-           started: str, t0: float, n_forward: int) -> dict:
-    """The results dict from the merged accumulator and the stream's side facts."""
+           started: str, t0: float, n_forward: int,
+           stream_timings: dict[str, float] | None = None) -> dict:
+    """The results dict from the merged accumulator and the stream's side facts
+    (``stream_timings``: the runner's own). ``prep`` is read, never changed: the files
+    that failed to decode mid-stream join the listed bad files in a new record."""
+    import dataclasses
+
     from audit.core.provenance import library_versions, utc_now
 
     config = prep.config
     warnings = prep.warnings + bad_file_warnings(side.bad)
-    prep.data.bad.extend(side.bad)  # decoded badly mid-stream: listed with the others
-    prep.unreadable |= {b.path for b in side.bad}
-    checks, assets = _checks(prep, acc, side, out_dir, table, warnings)
-    timings = prep.timings
+    prep = dataclasses.replace(
+        prep, data=dataclasses.replace(prep.data, bad=[*prep.data.bad, *side.bad]),
+        unreadable=prep.unreadable | {b.path for b in side.bad})
+    timings = {**prep.timings, **(stream_timings or {})}
+    checks, assets = _checks(prep, acc, side, out_dir, table, warnings, timings)
     timings["total_s"] = time.perf_counter() - t0
     timings["forward_items"] = n_forward
     timings["items_per_s"] = n_forward / timings["total_s"]
@@ -218,7 +224,7 @@ def finish(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict, *,
 
 
 def _checks(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict,
-            warnings: list[str]) -> tuple[dict, dict]:
+            warnings: list[str], timings: dict[str, float]) -> tuple[dict, dict]:
     """Every check's section (the registry's computed ones, then those that read the item
     table), and the thumbnails they show."""
     from audit.core import corruptions as corr
@@ -261,7 +267,7 @@ def _checks(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict,
     if checks.get("labels") is not None:
         checks["labels"]["likely_issues"] = label_issues_check(checks["labels"], frame,
                                                                clf.classes)
-    prep.timings["checks_s"] = time.perf_counter() - t2
+    timings["checks_s"] = time.perf_counter() - t2
     worst = [(side.row_of[i], data) for _, i, data in acc.worst.items]
     assets = write_thumbnails(out_dir, worst, side.first, side.first_key,
                               config.robustness.corruptions,
@@ -277,7 +283,7 @@ def _checks(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict,
     t3 = time.perf_counter()
     checks["saliency"] = saliency_check(prep, out_dir, frame,
                                         [i for _, i, _ in acc.worst.items], warnings)
-    prep.timings["saliency_s"] = time.perf_counter() - t3
+    timings["saliency_s"] = time.perf_counter() - t3
     return checks, assets
 
 

@@ -83,9 +83,10 @@ def _run_audit(config: Config, out_dir: Path, *, quiet: bool, listed: Listed | N
     writer = ItemTableWriter(out_dir / TABLE_FILE, fields, config.run.table_shard_rows)
     t1 = time.perf_counter()
     runner = config.run.runner
+    stream_timings: dict[str, float] = {}  # the runner's own, handed on (prep is read-only)
     with bar(total, "forward passes", quiet or runner == "beam") as advance:
         if runner == "beam":
-            acc, side = beam_stream(prep, out_dir, writer, quiet)
+            acc, side = beam_stream(prep, out_dir, writer, quiet, stream_timings)
         else:
             acc, side = accumulate(prep, prep.eval_idx, sink=writer.write, advance=advance)
         check_counts(prep, side, runner)
@@ -96,11 +97,12 @@ def _run_audit(config: Config, out_dir: Path, *, quiet: bool, listed: Listed | N
             row = stream_ood(prep, acc, writer, row, advance)
         if prep.reference is not None:
             writer.write(reference_rows(prep, row, fields))
-    prep.timings["forward_s"] = time.perf_counter() - t1
+    stream_timings["forward_s"] = time.perf_counter() - t1
     table = writer.close()
     with working("checks after the stream (leakage, drift, thumbnails, Grad-CAM)", quiet):
         return finish(prep, acc, side, out_dir, table, started=started, t0=t0,
-                      n_forward=total + len(prep.cal_set.paths))
+                      n_forward=total + len(prep.cal_set.paths),
+                      stream_timings=stream_timings)
 
 
 def check_counts(prep: Prepared, side, runner: str) -> None:
@@ -118,8 +120,10 @@ def check_counts(prep: Prepared, side, runner: str) -> None:
                             "run the audit again; report it if it repeats")
 
 
-def beam_stream(prep: Prepared, out_dir: Path, writer, quiet: bool):
-    """The evaluation stream on Apache Beam (``[run] runner = "beam"``)."""
+def beam_stream(prep: Prepared, out_dir: Path, writer, quiet: bool,
+                timings: dict[str, float]):
+    """The evaluation stream on Apache Beam (``[run] runner = "beam"``); its time in
+    ``timings["beam_s"]``."""
     from audit.pipeline.beam import beam_options, clean_up, merge_shards, stream_on_beam
 
     options = beam_options(prep.config)
@@ -128,6 +132,6 @@ def beam_stream(prep: Prepared, out_dir: Path, writer, quiet: bool):
     acc, side, shards, work = stream_on_beam(prep, out_dir, options)
     merge_shards(shards, writer)
     clean_up(work)
-    prep.timings["beam_s"] = time.perf_counter() - t
+    timings["beam_s"] = time.perf_counter() - t
     return acc, side
 
