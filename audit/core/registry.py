@@ -58,6 +58,15 @@ class Check:
         ``compute(accumulator or None, ctx) -> dict | None``: the section from its
         counts (or, without ``stream``, from ``ctx.done``, the sections computed before).
         Checks without ``compute`` are filled in after the stream by the pipeline.
+    table : callable, optional
+        ``table(frame, ctx) -> dict | None``: a *whole-table* check, computed after the
+        stream from the item table (a pandas frame of every row, the columns named in
+        ``table_columns`` with ``id``, ``split``, ``true`` and ``pred``) and ``ctx.done``
+        (the sections computed before it). The third kind beside ``stream`` (mergeable
+        counts) and a ``compute`` of ``ctx.done`` alone (derived): each is added in its
+        own module only.
+    table_columns : tuple of str
+        The item-table columns ``table`` reads besides the four always read.
     flags, findings, summary : callable, optional
         ``flags(results) -> [flag]``; ``findings(results, add)``; ``summary(results)
         -> [(label, text)]``: what the verdict, the key findings and the terminal say.
@@ -90,6 +99,8 @@ class Check:
     metrics: tuple = ()
     stream: Callable | None = None
     compute: Callable | None = None
+    table: Callable | None = None
+    table_columns: tuple[str, ...] = ()
     flags: Callable | None = None
     flag_rank: int = 100
     findings: Callable | None = None

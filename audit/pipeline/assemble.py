@@ -267,6 +267,7 @@ def _checks(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict,
     if checks.get("labels") is not None:
         checks["labels"]["likely_issues"] = label_issues_check(checks["labels"], frame,
                                                                clf.classes)
+    checks.update(table_checks(prep, checks, table, out_dir))
     timings["checks_s"] = time.perf_counter() - t2
     worst = [(side.row_of[i], data) for _, i, data in acc.worst.items]
     assets = write_thumbnails(out_dir, worst, side.first, side.first_key,
@@ -285,6 +286,29 @@ def _checks(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict,
                                         [i for _, i, _ in acc.worst.items], warnings)
     timings["saliency_s"] = time.perf_counter() - t3
     return checks, assets
+
+
+def table_checks(prep: Prepared, done: dict, table: dict, out_dir: Path) -> dict:
+    """The sections of the registered whole-table checks (``Check.table``), in display
+    order, from one read of the item table (the union of the columns they name); null in
+    a label-free audit for those that need labels."""
+    from audit.core.itemtable import load_table
+    from audit.core.registry import Context, checks
+
+    wanted = [c for c in checks() if c.table is not None]
+    if not wanted:
+        return {}
+    columns = sorted({"id", "split", "true", "pred", *(k for c in wanted
+                                                      for k in c.table_columns)})
+    frame = load_table({"items_table": table, "model": {"classes": prep.clf.classes}},
+                       out_dir, columns=columns)
+    ctx = Context(config=prep.config, classes=list(prep.clf.classes), done=dict(done))
+    out = {}
+    for check in wanted:
+        out[check.section] = None if prep.label_free and check.labelled else \
+            check.table(frame, ctx)
+        ctx.done[check.section] = out[check.section]
+    return out
 
 
 def _model_record(prep: Prepared) -> dict:
