@@ -31,6 +31,7 @@ import numpy as np
 from audit.core.metrics import format_metric, label_for
 from audit.core.metrics import metric as _m
 from audit.core.registry import Check, register
+from audit.core.results import fragment
 from audit.core.text import flag, num, pct, share
 
 
@@ -521,6 +522,7 @@ _DRIFT_METRICS = (
 )
 register(Check(
     section="drift", title="Drift", order=80, labelled=False,
+    schema=fragment(__file__, "drift"),
     absent="no --reference audit was given",
     metrics=_DRIFT_METRICS,
     flags=_flags, flag_rank=40, findings=_findings, summary=_summary,

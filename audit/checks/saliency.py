@@ -16,6 +16,7 @@ import numpy as np
 
 from audit.core.metrics import metric as _m
 from audit.core.registry import Check, register
+from audit.core.results import fragment
 from audit.core.text import pct, share
 
 
@@ -161,6 +162,7 @@ _SALIENCY_METRICS = (
 )
 register(Check(
     section="saliency", title="Grad-CAM", order=90,
+    schema=fragment(__file__, "saliency"),
     absent="Grad-CAM did not run (a .tflite or .onnx model, or no convolutional layer)",
     metrics=_SALIENCY_METRICS,
     findings=_findings, hidden_when_absent=True, partial="saliency.html.jinja2", context=_context,
