@@ -48,6 +48,34 @@ def test_the_ground_imports_nothing_above_it(path):
     assert not bad, f"{path.relative_to(ROOT)} imports above the ground: {bad}"
 
 
+@pytest.mark.parametrize("path", _files("audit/checks"), ids=_name)
+def test_no_check_imports_presentation(path):
+    """Issue 44: a check says which chart it wants (audit.core.charts.chart) and the report
+    draws it; lazy imports inside functions count (ast sees every import statement)."""
+    bad = [(n, m) for n, m in _imports(path) if m.split(".")[0] == "reports"]
+    assert not bad, f"{path.relative_to(ROOT)} imports presentation code: {bad}"
+
+
+@pytest.mark.parametrize("path", _files("reports"), ids=_name)
+def test_reports_read_results_not_the_data_layer(path):
+    """docs/design.md: reports read results.json and the item table, never model/ (a
+    decoder they need is handed to them)."""
+    bad = [(n, m) for n, m in _imports(path) if m.split(".")[0] == "model"]
+    assert not bad, f"{path.relative_to(ROOT)} imports the data layer: {bad}"
+
+
+def test_importing_the_findings_loads_no_check():
+    """Issue 44: presentation is reached from reports/; importing it loads no check."""
+    import subprocess
+    import sys
+
+    code = ("import sys, reports.findings, reports.context, reports.charts; "
+            "print(sorted(m for m in sys.modules if m.startswith(('audit.checks', 'model'))))")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                          text=True, check=True)
+    assert proc.stdout.strip() == "[]", proc.stdout
+
+
 def test_no_cycle_between_the_top_level_packages():
     layer = {}
     for path in _files("audit", "model", "sim", "reports"):
@@ -87,3 +115,22 @@ def test_every_public_check_function_documents_its_parameters(module, node):
     if {"y_true", "y_prob"} <= set(args):
         assert "check_predictions" in ast.unparse(node) or "alidated" in doc, \
             f"{module}.{node.name} neither validates nor says who did"
+
+
+def test_compute_order_follows_needs_not_display_order(monkeypatch):
+    """Issue 44: ``order`` is where a section is shown; ``needs`` is what it reads."""
+    from audit.core import registry
+
+    fake = (registry.Check("a", "A", order=1, needs=("c",)), registry.Check("b", "B", order=2),
+            registry.Check("c", "C", order=3))
+    monkeypatch.setattr(registry, "checks", lambda: fake)
+    assert [c.section for c in registry.compute_order()] == ["b", "c", "a"]
+    looped = (registry.Check("a", "A", order=1, needs=("b",)),
+              registry.Check("b", "B", order=2, needs=("a",)))
+    monkeypatch.setattr(registry, "checks", lambda: looped)
+    with pytest.raises(RuntimeError, match="need each other"):
+        registry.compute_order()
+    # The real checks: fairness after what it reads, though shown after them anyway.
+    monkeypatch.undo()
+    real = [c.section for c in registry.compute_order()]
+    assert real.index("fairness") > real.index("per_class") > real.index("performance")

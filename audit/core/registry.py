@@ -39,7 +39,11 @@ class Check:
         The report's heading and navigation label ("" for a section shown inside
         another one's partial).
     order : int
-        Position in results.json, the report and the summary (lower first).
+        Position in results.json, the report and the summary (lower first): display
+        order only; what a check computes from is ``needs``.
+    needs : tuple of str
+        Sections whose results ``compute`` reads from ``ctx.done``: computed first,
+        whatever their ``order``.
     labelled : bool
         Needs labelled items: null in a label-free audit.
     absent : str
@@ -54,6 +58,15 @@ class Check:
         ``compute(accumulator or None, ctx) -> dict | None``: the section from its
         counts (or, without ``stream``, from ``ctx.done``, the sections computed before).
         Checks without ``compute`` are filled in after the stream by the pipeline.
+    table : callable, optional
+        ``table(frame, ctx) -> dict | None``: a *whole-table* check, computed after the
+        stream from the item table (a pandas frame of every row, the columns named in
+        ``table_columns`` with ``id``, ``split``, ``true`` and ``pred``) and ``ctx.done``
+        (the sections computed before it). The third kind beside ``stream`` (mergeable
+        counts) and a ``compute`` of ``ctx.done`` alone (derived): each is added in its
+        own module only.
+    table_columns : tuple of str
+        The item-table columns ``table`` reads besides the four always read.
     flags, findings, summary : callable, optional
         ``flags(results) -> [flag]``; ``findings(results, add)``; ``summary(results)
         -> [(label, text)]``: what the verdict, the key findings and the terminal say.
@@ -80,11 +93,14 @@ class Check:
     section: str
     title: str
     order: int
+    needs: tuple[str, ...] = ()
     labelled: bool = True
     absent: str = ""
     metrics: tuple = ()
     stream: Callable | None = None
     compute: Callable | None = None
+    table: Callable | None = None
+    table_columns: tuple[str, ...] = ()
     flags: Callable | None = None
     flag_rank: int = 100
     findings: Callable | None = None
@@ -140,14 +156,31 @@ def get(section: str) -> Check | None:
     return _REGISTRY.get(section)
 
 
+def compute_order() -> tuple[Check, ...]:
+    """The checks in an order where each comes after the sections it ``needs`` (display
+    order among the rest); a need that is not registered, or a cycle, is an error of the
+    checks' declarations."""
+    done: list[Check] = []
+    placed: set[str] = set()
+    pending = list(checks())
+    known = {c.section for c in pending}
+    for c in pending:
+        missing = [n for n in c.needs if n not in known]
+        if missing:
+            raise RuntimeError(f"check {c.section} needs unregistered sections {missing}")
+    while pending:
+        ready = [c for c in pending if set(c.needs) <= placed]
+        if not ready:
+            raise RuntimeError(f"checks need each other: {[c.section for c in pending]}")
+        done.append(ready[0])
+        placed.add(ready[0].section)
+        pending.remove(ready[0])
+    return tuple(done)
+
+
 def sections() -> tuple[str, ...]:
     """The section names of ``results["checks"]``, in order."""
     return tuple(c.section for c in checks())
-
-
-def labelled_sections() -> tuple[str, ...]:
-    """Sections that need labels (null in a label-free audit)."""
-    return tuple(c.section for c in checks() if c.labelled)
 
 
 @dataclass

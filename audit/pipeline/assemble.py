@@ -181,16 +181,22 @@ def add_history(perf: dict, meta: dict) -> None:
 
 
 def finish(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict, *,
-           started: str, t0: float, n_forward: int) -> dict:
-    """The results dict from the merged accumulator and the stream's side facts."""
+           started: str, t0: float, n_forward: int,
+           stream_timings: dict[str, float] | None = None) -> dict:
+    """The results dict from the merged accumulator and the stream's side facts
+    (``stream_timings``: the runner's own). ``prep`` is read, never changed: the files
+    that failed to decode mid-stream join the listed bad files in a new record."""
+    import dataclasses
+
     from audit.core.provenance import library_versions, utc_now
 
     config = prep.config
     warnings = prep.warnings + bad_file_warnings(side.bad)
-    prep.data.bad.extend(side.bad)  # decoded badly mid-stream: listed with the others
-    prep.unreadable |= {b.path for b in side.bad}
-    checks, assets = _checks(prep, acc, side, out_dir, table, warnings)
-    timings = prep.timings
+    prep = dataclasses.replace(
+        prep, data=dataclasses.replace(prep.data, bad=[*prep.data.bad, *side.bad]),
+        unreadable=prep.unreadable | {b.path for b in side.bad})
+    timings = {**prep.timings, **(stream_timings or {})}
+    checks, assets = _checks(prep, acc, side, out_dir, table, warnings, timings)
     timings["total_s"] = time.perf_counter() - t0
     timings["forward_items"] = n_forward
     timings["items_per_s"] = n_forward / timings["total_s"]
@@ -218,7 +224,7 @@ def finish(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict, *,
 
 
 def _checks(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict,
-            warnings: list[str]) -> tuple[dict, dict]:
+            warnings: list[str], timings: dict[str, float]) -> tuple[dict, dict]:
     """Every check's section (the registry's computed ones, then those that read the item
     table), and the thumbnails they show."""
     from audit.core import corruptions as corr
@@ -261,7 +267,8 @@ def _checks(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict,
     if checks.get("labels") is not None:
         checks["labels"]["likely_issues"] = label_issues_check(checks["labels"], frame,
                                                                clf.classes)
-    prep.timings["checks_s"] = time.perf_counter() - t2
+    checks.update(table_checks(prep, checks, table, out_dir))
+    timings["checks_s"] = time.perf_counter() - t2
     worst = [(side.row_of[i], data) for _, i, data in acc.worst.items]
     assets = write_thumbnails(out_dir, worst, side.first, side.first_key,
                               config.robustness.corruptions,
@@ -277,8 +284,31 @@ def _checks(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict,
     t3 = time.perf_counter()
     checks["saliency"] = saliency_check(prep, out_dir, frame,
                                         [i for _, i, _ in acc.worst.items], warnings)
-    prep.timings["saliency_s"] = time.perf_counter() - t3
+    timings["saliency_s"] = time.perf_counter() - t3
     return checks, assets
+
+
+def table_checks(prep: Prepared, done: dict, table: dict, out_dir: Path) -> dict:
+    """The sections of the registered whole-table checks (``Check.table``), in display
+    order, from one read of the item table (the union of the columns they name); null in
+    a label-free audit for those that need labels."""
+    from audit.core.itemtable import load_table
+    from audit.core.registry import Context, checks
+
+    wanted = [c for c in checks() if c.table is not None]
+    if not wanted:
+        return {}
+    columns = sorted({"id", "split", "true", "pred", *(k for c in wanted
+                                                      for k in c.table_columns)})
+    frame = load_table({"items_table": table, "model": {"classes": prep.clf.classes}},
+                       out_dir, columns=columns)
+    ctx = Context(config=prep.config, classes=list(prep.clf.classes), done=dict(done))
+    out = {}
+    for check in wanted:
+        out[check.section] = None if prep.label_free and check.labelled else \
+            check.table(frame, ctx)
+        ctx.done[check.section] = out[check.section]
+    return out
 
 
 def _model_record(prep: Prepared) -> dict:
@@ -399,6 +429,15 @@ def _near_duplicate_thumbnails(out_dir: Path, leakage: dict, prep: Prepared) -> 
                      for p, h in zip((split.get("paths") or {}).get(part, []),
                                      (split.get("sha256") or {}).get(part, []))}
     roots = [r for r in ((meta.get("data") or {}).get("root"), prep.data.root) if r]
+    def decode(path, side: int):
+        from audit.core.errors import DataError
+        from model.data import decode_image
+
+        try:
+            return decode_image(path, side)
+        except DataError:
+            return None
+
     return write_pair_thumbnails(out_dir, leakage["near_train"] + leakage["near_val"], pixels,
-                                 roots, reference_sha)
+                                 roots, reference_sha, decode)
 
