@@ -339,15 +339,8 @@ class ItemCache:
         found: dict[str, Entry] = {}
         if not keys:
             return found
-        rows = []
         try:
-            if self.broken:
-                raise sqlite3.OperationalError("unusable")
-            with self._db() as db:
-                for start in range(0, len(keys), 500):
-                    part = keys[start:start + 500]
-                    rows += db.execute(f"select key, payload, digest from items where key in "
-                                       f"({','.join('?' * len(part))})", part).fetchall()
+            rows = self._select_in("select key, payload, digest from items where key in", keys)
         except sqlite3.Error as exc:
             self._failed(exc)
             rows = []
@@ -364,6 +357,20 @@ class ItemCache:
             self.stats.misses -= len(found)
         self.stats.hits += len(found)
         return found
+
+    def _select_in(self, query: str, values: list[str], *first) -> list[tuple]:
+        """Rows of ``query (?, ?, ...)`` over ``values``, 500 at a time (SQLite's limit on
+        parameters); ``first``: parameters before the list. sqlite3.Error when the cache
+        is unusable."""
+        if self.broken:
+            raise sqlite3.OperationalError("unusable")
+        rows: list[tuple] = []
+        with self._db() as db:
+            for start in range(0, len(values), 500):
+                part = values[start:start + 500]
+                rows += db.execute(f"{query} ({','.join('?' * len(part))})",
+                                   [*first, *part]).fetchall()
+        return rows
 
     def put(self, entries: dict[str, Entry]) -> None:
         if not entries or self.broken:
@@ -389,16 +396,9 @@ class ItemCache:
 
     def phashes(self, sha256s: list[str], variant: str) -> dict[str, int]:
         """sha256 -> the pHash (``variant``) kept for that content, verified."""
-        rows = []
         try:
-            if self.broken:
-                raise sqlite3.OperationalError("unusable")
-            with self._db() as db:
-                for start in range(0, len(sha256s), 500):
-                    part = sha256s[start:start + 500]
-                    rows += db.execute("select * from phashes where variant = ? and sha256 in "
-                                       f"({','.join('?' * len(part))})", [variant, *part]
-                                       ).fetchall()
+            rows = self._select_in("select * from phashes where variant = ? and sha256 in",
+                                   sha256s, variant)
         except sqlite3.Error as exc:
             self._failed(exc)
             return {}
@@ -430,12 +430,7 @@ class ItemCache:
         out: dict[str, str] = {}
         rows = []
         try:
-            with self._db() as db:
-                keys = list(stats)
-                for start in range(0, len(keys), 500):
-                    part = keys[start:start + 500]
-                    rows += db.execute("select * from hashes where path in "
-                                       f"({','.join('?' * len(part))})", part).fetchall()
+            rows = self._select_in("select * from hashes where path in", list(stats))
         except sqlite3.Error as exc:
             self._failed(exc)
         for path, size, mtime, ino, mp, sha, digest in rows:
