@@ -9,7 +9,8 @@ A rules file (TOML) holds ``[[rule]]`` tables of two kinds:
 
 Each rule has ``severity = "fail" | "warn"`` (default ``fail``) and an optional
 ``name``. An absolute rule on a metric that has a bootstrap interval beside it
-(``<metric>_ci``: the fairness and group differences and ratios) may say ``on =
+(``<metric>_ci``: declared by the owning check's catalogue entry, ``interval=True``; the
+fairness and group differences and ratios) may say ``on =
 "interval"``: it then fails only when the whole 95 % interval is past the limit (for
 ``>=`` / ``>`` its upper end, for ``<=`` / ``<`` its lower end), so a gap chance alone
 could make does not fail a build; ``on = "point"`` (the default) judges the point value.
@@ -40,6 +41,7 @@ from audit.core.errors import ConfigError
 from audit.core.gate_text import summary_line
 from audit.core.metrics import (
     LABEL_FREE,
+    catalogue,
     check_metric_path,
     finite_number,
     format_change,
@@ -129,11 +131,16 @@ def _check_rule(rule: dict, where: str) -> dict:
 
 
 def has_interval(metric: str) -> bool:
-    """Whether results.json stores a ``<metric>_ci`` interval beside ``metric``: the
-    class disparities of the fairness check and the group disparities of each column."""
-    section, _, rest = metric.partition(".")
-    return section in ("fairness", "groups") and rest.endswith(("_difference", "_ratio")) \
-        and not rest.startswith(("worst", "eval_", "train_"))
+    """Whether results.json stores a ``<metric>_ci`` interval beside ``metric``: as the
+    check that owns it declares in its catalogue entry (``interval=True``)."""
+    if "*" not in metric:
+        entry = lookup(metric)
+        return bool(entry and entry.interval)
+    # A wildcard: every catalogue entry it reaches must have one.
+    from fnmatch import fnmatchcase
+
+    entries = [m for m in catalogue() if fnmatchcase(m.pattern, metric)]
+    return bool(entries) and all(m.interval for m in entries)
 
 
 def _expand(space: dict, rule: dict) -> list[tuple[str, object]]:

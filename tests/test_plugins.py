@@ -30,7 +30,8 @@ def _confidence_gap(frame, ctx):
     wrong = rows[rows["true"] != rows["pred"]]["confidence"]
     if not len(right) or not len(wrong):
         return None
-    return {"value": float(right.mean() - wrong.mean()), "n": int(len(rows))}
+    gap = float(right.mean() - wrong.mean())
+    return {"value": gap, "value_ci": [gap - 1.0, gap + 1.0], "n": int(len(rows))}
 
 
 register(Check(section="error_rate", title="", order=15, needs=("performance",),
@@ -39,7 +40,7 @@ register(Check(section="error_rate", title="", order=15, needs=("performance",),
 register(Check(section="confidence_gap", title="", order=95, table=_confidence_gap,
                table_columns=("confidence",),
                metrics=(metric("confidence_gap.value", "confidence gap, right - wrong",
-                               "ratio"),)))
+                               "ratio", interval=True),)))
 '''
 
 
@@ -66,7 +67,8 @@ def test_a_derived_and_a_whole_table_check_plug_in(plugin, tmp_path, tiny_model_
     out = tmp_path / "out"
     rules = tmp_path / "rules.toml"
     rules.write_text('[[rule]]\nmetric = "error_rate.value"\nop = "<="\nvalue = 1.0\n'
-                     '[[rule]]\nmetric = "confidence_gap.value"\nop = ">="\nvalue = -1.0\n')
+                     '[[rule]]\nmetric = "confidence_gap.value"\nop = ">="\nvalue = -5.0\n'
+                     'on = "interval"\n')
     assert main(["run", "--model", str(tiny_model_file), "--data", str(data), "--out",
                  str(out), "--gate", "--rules", str(rules), *FAST]) == 0
     res = json.loads((out / "results.json").read_text())
@@ -79,8 +81,10 @@ def test_a_derived_and_a_whole_table_check_plug_in(plugin, tmp_path, tiny_model_
     if checks["confidence_gap"] is not None:
         assert checks["confidence_gap"]["value"] == pytest.approx(
             ev[right]["confidence"].mean() - ev[~right]["confidence"].mean(), abs=1e-12)
-    assert {r["metric"] for r in res["gate"]["rules"] if r["status"] == "pass"} >= {
-        "error_rate.value"}
+    passed = {r["metric"] for r in res["gate"]["rules"] if r["status"] == "pass"}
+    assert "error_rate.value" in passed
+    if checks["confidence_gap"] is not None:  # gated on its interval, declared in its entry
+        assert "confidence_gap.value" in passed
     # Display order is the declared order, whatever was computed first.
     names = list(checks)
     assert names.index("error_rate") < names.index("confidence_gap")

@@ -182,9 +182,9 @@ def _context(results: dict, asset) -> dict | None:
 # -- declaration (audit.core.registry) --------------------------------------------------
 _FAIRNESS_METRICS = (
     *(_m(f"fairness.{k}_difference", f"{k} difference (max - min)", direction="lower",
-         compare=True) for k in ("recall", "precision", "f1")),
-    *(_m(f"fairness.{k}_ratio", f"{k} ratio (min / max)", "ratio", compare=True)
-      for k in ("recall", "precision", "f1")),
+         compare=True, interval=True) for k in ("recall", "precision", "f1")),
+    *(_m(f"fairness.{k}_ratio", f"{k} ratio (min / max)", "ratio", compare=True,
+         interval=True) for k in ("recall", "precision", "f1")),
     *(_m(f"fairness.worst_{k}", f"worst-class {k}", compare=k == "recall")
       for k in ("recall", "precision", "f1")),
     _m("fairness.false_negative_rate.<class>", "false negative rate of <class>",

@@ -384,14 +384,14 @@ _GROUPS_METRICS = (
     _m("groups.<column>.<group>.per_class.<class>.n", "items of <class> at <column> <group>",
        "count", "none"),
     _m("groups.<column>.accuracy_difference", "<column> accuracy difference (max - min)",
-       direction="lower", compare=True),
+       direction="lower", compare=True, interval=True),
     _m("groups.<column>.accuracy_ratio", "<column> accuracy ratio (min / max)", "ratio",
-       compare=True),
+       compare=True, interval=True),
     _m("groups.<column>.worst_accuracy", "worst <column> accuracy", compare=True),
     _m("groups.<column>.recall_ratio", "<column> worst recall ratio (min / max)", "ratio",
-       compare=True),
+       compare=True, interval=True),
     _m("groups.<column>.recall_difference", "<column> largest recall difference",
-       direction="lower"),
+       direction="lower", interval=True),
     _m("groups.<column>.n_groups", "<column> groups", "count", "none"),
 )
 

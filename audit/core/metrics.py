@@ -35,12 +35,15 @@ class Metric:
     direction: str = "higher"  # higher | lower | none
     compare: bool = False  # a headline row of `audit compare`
     kind: str = "metric"  # metric | timing
+    #: results.json stores its 95 % interval beside it (``<path>_ci``): a gate rule may
+    #: read the whole interval (``on = "interval"``).
+    interval: bool = False
 
 
 def metric(pattern, label, unit="fraction", direction="higher", compare=False,
-           kind="metric") -> Metric:
+           kind="metric", interval=False) -> Metric:
     """One catalogue entry (checks declare theirs with this)."""
-    return Metric(pattern, label, unit, direction, compare, kind)
+    return Metric(pattern, label, unit, direction, compare, kind, interval)
 
 
 _m = metric
