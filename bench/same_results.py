@@ -27,8 +27,10 @@ from pathlib import Path
 
 from _common import ROOT, TRASHNET
 
+# ``identity`` hashes the inputs' bytes: the third audit's reference is the first audit's
+# folder, whose results.json carries its own timestamps, so it differs on every run.
 VOLATILE = {"created_at", "finished_at", "timings", "wall_s", "real_time_factor",
-            "archived_at", "cycles_per_s"}
+            "archived_at", "cycles_per_s", "identity"}
 
 
 def canonical(doc, places: dict[str, str]):
