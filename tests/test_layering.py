@@ -134,3 +134,86 @@ def test_compute_order_follows_needs_not_display_order(monkeypatch):
     monkeypatch.undo()
     real = [c.section for c in registry.compute_order()]
     assert real.index("fairness") > real.index("per_class") > real.index("performance")
+
+
+def _module_graph() -> dict[str, set[str]]:
+    """module -> the project modules it imports, lazy imports inside functions included,
+    annotation-only ones (under ``if TYPE_CHECKING``) left out, and the registry's dynamic
+    import of every ``audit.checks`` module added."""
+    mods = {".".join(f.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__"): f
+            for f in _files("audit", "model", "sim", "reports")}
+    graph: dict[str, set[str]] = {m: set() for m in mods}
+    for name, path in mods.items():
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        typing_only = {id(n) for node in ast.walk(tree) if isinstance(node, ast.If)
+                       and getattr(node.test, "id", None) == "TYPE_CHECKING"
+                       for n in ast.walk(node)}
+        for node in ast.walk(tree):
+            if id(node) in typing_only:
+                continue
+            targets = []
+            if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                targets = [node.module, *(f"{node.module}.{a.name}" for a in node.names)]
+            elif isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            graph[name] |= {t for t in targets if t in mods and t != name}
+    graph["audit.core.registry"] |= {m for m in mods if m.startswith("audit.checks.")}
+    return graph
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[frozenset[str]]:
+    """The strongly connected components of more than one module (Tarjan)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on: set[str] = set()
+    out: list[frozenset[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = set()
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.add(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(frozenset(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+#: File cycles that remain (issue 44 left them open), each with why; any other fails.
+KNOWN_CYCLES = {
+    # The plug-in: the registry imports every check by name, and the checks (and the
+    # catalogue, paths and results modules they use) read the registry.
+    "registry": {"audit.core.registry", "audit.core.metrics", "audit.core.paths"},
+    # verify and the index read the approvals; the approvals read the archive.
+    "archive": {"reports.archive", "reports.approvals"},
+    # the ONNX engine uses the engines' thread shares; the engines build an ONNX engine.
+    "engines": {"model.engines", "model.onnx_graph"},
+}
+
+
+def test_file_cycles_are_only_the_known_ones():
+    """Issue 44: cycles between files, lazy and dynamic imports counted. The known ones are
+    listed with their reason; a new one fails here."""
+    allowed = list(KNOWN_CYCLES.values())
+    new = [sorted(c) for c in _cycles(_module_graph())
+           if not any(known <= c and (c - known) <= {m for m in c if m.startswith(
+               ("audit.checks.", "audit.core."))} for known in allowed)]
+    assert not new, new
+
