@@ -21,10 +21,29 @@ import importlib
 import pkgutil
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 #: The package whose modules declare the checks.
 CHECKS_PACKAGE = "audit.checks"
+
+
+class Accumulator(Protocol):
+    """A streaming check's mergeable counts (``Check.stream(plan)`` returns one)."""
+
+    def add(self, batch: Any) -> None: ...
+
+    def merge(self, other: Any) -> None: ...
+
+
+# The shapes of a check's callbacks ("Context" is defined below; these are annotations).
+StreamFactory = Callable[[Any], Accumulator]  # plan -> accumulator
+Compute = Callable[[Any, "Context"], "dict | None"]  # (accumulator or None, ctx) -> section
+TableCompute = Callable[[Any, "Context"], "dict | None"]  # (item-table frame, ctx) -> section
+Flags = Callable[[dict], list]  # results -> [audit.core.text.flag(...)]
+Findings = Callable[[dict, Callable[..., None]], None]  # (results, add(text, section, level))
+Summary = Callable[[dict], list]  # results -> [(label, text)] for the terminal
+ReportContext = Callable[[dict, Callable[[str], "str | None"]], "dict | None"]
+Lead = Callable[[dict], str]  # results -> one sentence
 
 
 @dataclass(frozen=True)
@@ -97,17 +116,17 @@ class Check:
     labelled: bool = True
     absent: str = ""
     metrics: tuple = ()
-    stream: Callable | None = None
-    compute: Callable | None = None
-    table: Callable | None = None
+    stream: StreamFactory | None = None
+    compute: Compute | None = None
+    table: TableCompute | None = None
     table_columns: tuple[str, ...] = ()
-    flags: Callable | None = None
+    flags: Flags | None = None
     flag_rank: int = 100
-    findings: Callable | None = None
-    summary: Callable | None = None
+    findings: Findings | None = None
+    summary: Summary | None = None
     partial: str | None = None
-    context: Callable | None = None
-    lead: str | Callable = ""
+    context: ReportContext | None = None
+    lead: str | Lead = ""
     hidden_when_absent: bool = False
     schema: dict | None = None
     required: bool = False
