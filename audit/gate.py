@@ -152,7 +152,9 @@ def _expand(space: dict, rule: dict) -> list[tuple[str, object]]:
             return [(rule["metric"], None)]
         if section == "leakage" and space["leakage"].get("status") == "not_run":
             return [(rule["metric"], None)]
-        if section == "robustness" and _unaudited(space["robustness"], rule["metric"]):
+        from audit.checks.robustness import unaudited
+
+        if section == "robustness" and unaudited(space["robustness"], rule["metric"]):
             return [(rule["metric"], None)]
         import difflib
 
@@ -163,63 +165,20 @@ def _expand(space: dict, rule: dict) -> list[tuple[str, object]]:
                           "see `audit gate RESULTS --list-metrics`") from None
 
 
-def _unaudited(rob: dict, path: str) -> str | None:
-    """Why a robustness path names a corruption or severity this audit did not run."""
-    parts = path.split(".")
-    if len(parts) > 1 and parts[1] != "*" and parts[1] not in rob:
-        from audit.core.corruptions import CORRUPTIONS
-
-        if parts[1] in CORRUPTIONS:
-            return f"{parts[1]} was not among the audited corruptions ([robustness] corruptions)"
-    if len(parts) > 2 and parts[2].startswith("severity_") and parts[1] in rob \
-            and parts[2] not in rob[parts[1]]:
-        return f"severity {parts[2][9:]} was not audited ([robustness] severities)"
-    return None
-
-
-def _group_reason(groups: dict, path: str) -> str:
-    parts = path.split(".")
-    col = groups.get(parts[1]) if len(parts) > 1 else None
-    if col is None:
-        return f"{parts[1]} is not among the audited group columns ([fairness] groups)"
-    if len(parts) > 3 and parts[2] in col.get("too_small", []):
-        return (f"{parts[1]} {parts[2]} has fewer than {col['min_items']} evaluation items "
-                "(too small to score)")
-    if len(parts) > 4 and parts[3] == "per_class":
-        return (f"{parts[4]} at {parts[1]} {parts[2]} has fewer than {col['min_cell_items']} "
-                "items (too small to score)")
-    if parts[-1] in ("accuracy_difference", "accuracy_ratio", "recall_ratio",
-                     "recall_difference"):
-        return f"fewer than two {parts[1]} groups large enough to compare"
-    return "undefined in this audit"
-
-
 def missing_reason(results: dict, path: str) -> str:
-    """Why the metric at ``path`` has no value in ``results`` (for a skipped rule)."""
+    """Why the metric at ``path`` has no value in ``results`` (for a skipped rule): the
+    section did not run, or what the section's check says (``Check.missing``)."""
     section = path.split(".")[0]
     space = metric_namespace(results)
     if space.get(section) is None:
         if (results.get("data") or {}).get("eval", {}).get("label_free"):
             return section_absent(section) or LABEL_FREE
         return section_absent(section) or f"the {section} check did not run"
-    if section == "leakage" and space["leakage"].get("status") == "not_run":
-        return "leakage check not run: " + str(space["leakage"].get("reason"))
-    leaf = path.split(".")[-1]
-    unaudited = _unaudited(space["robustness"], path) if section == "robustness" else None
-    if unaudited:
-        return unaudited
-    if section == "robustness" and leaf in ("ce", "relative_ce", "mce", "relative_mce"):
-        return "no --baseline audit (corruption error is relative to one)"
-    if path == "performance.train_val_gap":
-        return ("the model's metadata has no validation history (trained without a "
-                "validation split, or no history recorded)")
-    if path.startswith("fairness.train_"):
-        return "the model's metadata has no training split"
-    if section == "groups":
-        return _group_reason(space["groups"], path)
-    if section == "per_class":
-        return f"undefined: no evaluation items of (or predictions for) {path.split('.')[1]}"
-    return "undefined in this audit"
+    from audit.core.registry import get
+
+    check = get(section)
+    reason = check.missing(space, path) if check is not None and check.missing else None
+    return reason or "undefined in this audit"
 
 
 def evaluate(results: dict, rules: list[dict], baseline: dict | None = None, *,

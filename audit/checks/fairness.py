@@ -198,8 +198,15 @@ _FAIRNESS_METRICS = (
     _m("fairness.train_imbalance_ratio", "training class imbalance (max / min)", "ratio",
        "none"),
 )
+def _missing(space: dict, path: str) -> str | None:
+    """Why a fairness metric has no value (for a skipped gate rule)."""
+    if path.startswith("fairness.train_"):
+        return "the model's metadata has no training split"
+    return None
+
 register(Check(
     section="fairness", title="Fairness", order=12, needs=("performance", "per_class"),
+    missing=_missing,
     schema=fragment(__file__, "fairness"), required=True,
     metrics=_FAIRNESS_METRICS,
     findings=_findings, summary=_summary, partial="fairness.html.jinja2", context=_context,

@@ -418,8 +418,27 @@ def _groups(part, ctx) -> dict | None:
                          min_cell_items=int(fair.min_cell_items))
 
 
+def _missing(space: dict, path: str) -> str:
+    """Why a group metric has no value (for a skipped gate rule)."""
+    groups = space["groups"]
+    parts = path.split(".")
+    col = groups.get(parts[1]) if len(parts) > 1 else None
+    if col is None:
+        return f"{parts[1]} is not among the audited group columns ([fairness] groups)"
+    if len(parts) > 3 and parts[2] in col.get("too_small", []):
+        return (f"{parts[1]} {parts[2]} has fewer than {col['min_items']} evaluation items "
+                "(too small to score)")
+    if len(parts) > 4 and parts[3] == "per_class":
+        return (f"{parts[4]} at {parts[1]} {parts[2]} has fewer than {col['min_cell_items']} "
+                "items (too small to score)")
+    if parts[-1] in ("accuracy_difference", "accuracy_ratio", "recall_ratio",
+                     "recall_difference"):
+        return f"fewer than two {parts[1]} groups large enough to compare"
+    return "undefined in this audit"
+
 register(Check(
     section="groups", title="Groups", order=50,
+    missing=_missing,
     schema=fragment(__file__, "groups"),
     absent="no [fairness] groups were set (or the data has no metadata columns)",
     metrics=_GROUPS_METRICS,

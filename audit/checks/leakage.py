@@ -489,8 +489,16 @@ _LEAKAGE_METRICS = (
     *(_m(f"leakage.reference_sizes.{k}", f"{k} images in the model's record", "count", "none")
       for k in ("train", "val")),
 )
+def _missing(space: dict, path: str) -> str | None:
+    """Why a leakage metric has no value (for a skipped gate rule)."""
+    leak = space["leakage"]
+    if leak.get("status") == "not_run":
+        return "leakage check not run: " + str(leak.get("reason"))
+    return None
+
 register(Check(
     section="leakage", title="Leakage", order=60, labelled=False,
+    missing=_missing,
     schema=fragment(__file__, "leakage"),
     absent="the leakage check did not run",
     metrics=_LEAKAGE_METRICS,

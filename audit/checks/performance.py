@@ -412,8 +412,20 @@ class _PerformanceStream:
         self.confusion.merge(other.confusion)
 
 
+def _missing(space: dict, path: str) -> str | None:
+    """Why a performance metric has no value (for a skipped gate rule)."""
+    if path == "performance.train_val_gap":
+        return ("the model's metadata has no validation history (trained without a "
+                "validation split, or no history recorded)")
+    return None
+
+
+def _per_class_missing(space: dict, path: str) -> str:
+    return f"undefined: no evaluation items of (or predictions for) {path.split('.')[1]}"
+
 register(Check(
     section="performance", title="Performance", order=10,
+    missing=_missing,
     schema=fragment(__file__, "performance"), required=True,
     metrics=_PERFORMANCE_METRICS,
     flags=_flags, flag_rank=20, findings=_findings, summary=_summary,
@@ -423,6 +435,7 @@ register(Check(
 ))
 register(Check(
     section="per_class", title="", order=11, needs=("performance",),
+    missing=_per_class_missing,
     schema=fragment(__file__, "per_class"), required=True,
     # The per-class breakdown, computed once with the performance check (Fairlearn's way).
     compute=lambda part, ctx: ctx.done["performance"]["per_class"],

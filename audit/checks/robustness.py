@@ -341,8 +341,32 @@ class _RobustnessStream:
         self.counts.merge(other.counts)
 
 
+def unaudited(rob: dict, path: str) -> str | None:
+    """Why a robustness path names a corruption or severity this audit did not run."""
+    parts = path.split(".")
+    if len(parts) > 1 and parts[1] != "*" and parts[1] not in rob:
+        from audit.core.corruptions import CORRUPTIONS
+
+        if parts[1] in CORRUPTIONS:
+            return f"{parts[1]} was not among the audited corruptions ([robustness] corruptions)"
+    if len(parts) > 2 and parts[2].startswith("severity_") and parts[1] in rob \
+            and parts[2] not in rob[parts[1]]:
+        return f"severity {parts[2][9:]} was not audited ([robustness] severities)"
+    return None
+
+
+def _missing(space: dict, path: str) -> str | None:
+    """Why a robustness metric has no value (for a skipped gate rule)."""
+    why = unaudited(space["robustness"], path)
+    if why:
+        return why
+    if path.split(".")[-1] in ("ce", "relative_ce", "mce", "relative_mce"):
+        return "no --baseline audit (corruption error is relative to one)"
+    return None
+
 register(Check(
     section="robustness", title="Robustness", order=20,
+    missing=_missing,
     schema=fragment(__file__, "robustness"), required=True,
     metrics=_ROBUSTNESS_METRICS,
     flags=_flags, flag_rank=60, findings=_findings, summary=_summary,

@@ -44,6 +44,7 @@ Findings = Callable[[dict, Callable[..., None]], None]  # (results, add(text, se
 Summary = Callable[[dict], list]  # results -> [(label, text)] for the terminal
 ReportContext = Callable[[dict, Callable[[str], "str | None"]], "dict | None"]
 Lead = Callable[[dict], str]  # results -> one sentence
+Missing = Callable[[dict, str], "str | None"]  # (metric namespace, path) -> why no value
 
 
 @dataclass(frozen=True)
@@ -89,6 +90,10 @@ class Check:
     flags, findings, summary : callable, optional
         ``flags(results) -> [flag]``; ``findings(results, add)``; ``summary(results)
         -> [(label, text)]``: what the verdict, the key findings and the terminal say.
+    missing : callable, optional
+        ``missing(space, path) -> str | None``: why the metric at ``path`` of this
+        section has no value in this audit (``space``: the gate's metric namespace), for a
+        skipped rule's message; None falls back to "undefined in this audit".
     flag_rank : int
         Where its flags stand in the verdict's list (lower first: what inflates every
         number, leakage, comes before the rest).
@@ -121,6 +126,7 @@ class Check:
     table: TableCompute | None = None
     table_columns: tuple[str, ...] = ()
     flags: Flags | None = None
+    missing: Missing | None = None
     flag_rank: int = 100
     findings: Findings | None = None
     summary: Summary | None = None
