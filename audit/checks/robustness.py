@@ -342,7 +342,20 @@ class _RobustnessStream:
 
 
 def unaudited(rob: dict, path: str) -> str | None:
-    """Why a robustness path names a corruption or severity this audit did not run."""
+    """Why a robustness path names a corruption or severity this audit did not run.
+
+    Parameters
+    ----------
+    rob : dict
+        The robustness section of a results.json.
+    path : str
+        A metric path under ``robustness`` (segments may be ``*``).
+
+    Returns
+    -------
+    str or None
+        The reason, or None when the path names what was audited.
+    """
     parts = path.split(".")
     if len(parts) > 1 and parts[1] != "*" and parts[1] not in rob:
         from audit.core.corruptions import CORRUPTIONS
