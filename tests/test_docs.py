@@ -27,7 +27,7 @@ def test_readme_is_a_guide_of_at_most_about_300_lines():
 
 
 def test_every_setting_is_documented_once():
-    from audit.config import settings_table
+    from audit.config_notes import settings_table
 
     rows = settings_table().splitlines()[2:]
     assert all(r.count("|") >= 4 and r.split("|")[3].strip() for r in rows)

@@ -300,7 +300,7 @@ def run(args: argparse.Namespace) -> int:
     rules = load_rules(args.rules or config.thresholds.rules_file)
     preflight(config, args)
     say(f"config: {source}", args.quiet)
-    from audit.config import unused_settings
+    from audit.config_notes import unused_settings
 
     for warning in unused_settings(config):
         say(f"warning: {warning}")
@@ -458,7 +458,8 @@ def _audit_into(staging, config: Config, rules, args: argparse.Namespace, archiv
 
     # Plain JSON types from here on: the sim, the gate, the report and the archive all read
     # exactly what results.json will hold.
-    from audit.config import as_dict, unused_settings
+    from audit.config import as_dict
+    from audit.config_notes import unused_settings
     from audit.core.itemtable import attach_items
     from audit.core.progress import say
     from audit.core.results import to_jsonable, write_results
