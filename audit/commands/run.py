@@ -200,6 +200,7 @@ def unchanged_since(config: Config, identity: dict) -> str | None:
     Cheap on purpose (hashes files, imports no TensorFlow), so a frequent
     re-audit schedule costs little when nothing changed.
     """
+    from audit.core.errors import ResultsError
     from audit.core.results import load_results
     from reports.archive import Archive
 
@@ -212,7 +213,7 @@ def unchanged_since(config: Config, identity: dict) -> str | None:
         return None  # a damaged entry is not a reason to skip: audit again
     try:
         recorded = load_results(latest / "results.json").get("identity") or {}
-    except Exception:  # noqa: BLE001 - any unreadable entry: audit again, never skip
+    except ResultsError:  # an unreadable entry: audit again, never skip
         return None
     return latest.name if recorded.get("sha256") == identity["sha256"] else None
 
@@ -226,10 +227,7 @@ def identity_of(config: Config, listed) -> dict:
         known = {"data.eval": listed.data.fingerprint,
                  "data.calibration": getattr(listed.cal_folder, "fingerprint", None),
                  "data.ood": getattr(listed.ood, "fingerprint", None)}
-        if config.data.manifest:  # its labels and metadata are in the table, not the files
-            from audit.core.identity import content_sha256
-
-            known["data.eval"] = f"{listed.data.fingerprint}+{content_sha256(config.data.manifest)}"
+        # A manifest's labels and metadata: its own bytes, the data.manifest input.
         if config.data.calibration in (None, "split"):
             known.pop("data.calibration")
     return audit_identity(config.to_dict(), known)

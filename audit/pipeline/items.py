@@ -192,15 +192,12 @@ def _training_parts(data, meta: dict) -> tuple[np.ndarray, np.ndarray] | None:
     recorded = [h for part in ("train", "val", "test") for h in sha.get(part) or []]
     if not mine or len(mine) != len(recorded) or sorted(mine) != sorted(recorded):
         return None
-    free: dict[str, list[int]] = {}
-    for i, h in enumerate(mine):
+    free: dict[str, list[int]] = {}  # content -> its rows; a byte-identical copy is
+    for i, h in enumerate(mine):       # given to the record's parts in listing order
         free.setdefault(h, []).append(i)
-    for lst in free.values():
-        lst.reverse()  # taken from the front: the first listed copy first
-    out = {}
-    for part in ("train", "val", "test"):  # in this order, as the copies were counted
-        out[part] = np.array([free[h].pop() for h in sha.get(part) or []], np.int64)
-    return out["test"], out["val"]  # in the record's order, as for the folder itself
+    parts = {part: np.array([free[h].pop(0) for h in sha.get(part) or []], np.int64)
+             for part in ("train", "val", "test")}
+    return parts["test"], parts["val"]  # in the record's order, as for the folder itself
 
 
 #: Salt of the calibration split's item order (apart from the other seeded draws).
