@@ -178,12 +178,19 @@ def micro_batch_for(side: int) -> int:
 
 
 def _outputs(interp) -> tuple[dict, dict | None]:
-    """(logits output, features output or None) of an interpreter: in the signature's
-    order (output_0 the logits, output_1 the features, as :func:`logits_model` builds
-    them), by tensor details."""
+    """(logits output, features output or None) of an interpreter. Two outputs of
+    different widths: the narrower is the logits (:func:`logits_model` builds the class
+    scores beside the wider penultimate features), decided from the shapes alone, so every
+    interpreter of one file (one per core) agrees; of one width: the signature's order
+    (output_0 the logits), by tensor details."""
     details = interp.get_output_details()
     if len(details) == 1:
         return details[0], None
+    a, b = details[:2]
+    if a["shape"][-1] != b["shape"][-1]:
+        # Not the signature first: getting a signature runner can fail in one thread and
+        # not another, and the two rules disagreed on an int8 file (ci9 of issue 44).
+        return (a, b) if a["shape"][-1] < b["shape"][-1] else (b, a)
     try:
         from audit.core.tf_quiet import quiet_call
 
