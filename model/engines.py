@@ -131,26 +131,34 @@ def flatbuffer(model, preprocessing: str, image_size: int,
     return _quietly(converter.convert)
 
 
-def convert(model, preprocessing: str, image_size: int, key: str) -> Path:
-    """The cached float32 TFLite flatbuffer of :func:`logits_model` (converted on first use).
+def convert(model, preprocessing: str, image_size: int, key: str) -> tuple[Path, bytes]:
+    """The cached float32 TFLite flatbuffer of :func:`logits_model` (converted on first
+    use): its path and its bytes, read once.
 
     ``key`` names the model (its sha256 and how it is read); a cached file whose
-    own sha256 no longer matches its record is converted again.
+    own sha256 no longer matches its record is converted again. The bytes returned are
+    the ones every interpreter of the audit is made from: the file may change after
+    this (another audit, an attacker), the audit's engine does not.
     """
     from audit.core.files import atomic_write_bytes
 
     path = cache_dir() / f"{key}-v{CONVERTER_VERSION}.tflite"
     digest = path.with_suffix(".sha256")
-    if path.is_file() and digest.is_file() and \
-            hashlib.sha256(path.read_bytes()).hexdigest() == digest.read_text().strip():
-        return path
+    try:
+        flat, recorded = path.read_bytes(), digest.read_text().strip()
+    except (OSError, UnicodeDecodeError):
+        flat, recorded = b"", None
+    if recorded and hashlib.sha256(flat).hexdigest() == recorded:
+        return path, flat
     flat = flatbuffer(model, preprocessing, image_size, features=True)
     atomic_write_bytes(path, flat)
     atomic_write_bytes(digest, hashlib.sha256(flat).hexdigest().encode())
-    return path
+    return path, flat
 
 
-def interpreter(path: Path, threads: int):
+def interpreter(flat: bytes, threads: int):
+    """A LiteRT interpreter over flatbuffer bytes (never a path: what it runs is what
+    was read, and checked, once)."""
     try:
         from ai_edge_litert.interpreter import Interpreter
     except ModuleNotFoundError:  # TensorFlow's own (deprecated) interpreter
@@ -159,7 +167,7 @@ def interpreter(path: Path, threads: int):
         Interpreter = tf.lite.Interpreter  # noqa: N806
     from audit.core.tf_quiet import quiet_call
 
-    interp = quiet_call(Interpreter, model_path=str(path), num_threads=threads)
+    interp = quiet_call(Interpreter, model_content=flat, num_threads=threads)
     allocate = interp.allocate_tensors
     interp.allocate_tensors = lambda: quiet_call(allocate)  # where the delegate is created
     return interp
@@ -206,8 +214,8 @@ def _outputs(interp) -> tuple[dict, dict | None]:
         return (a, b) if a["shape"][-1] <= b["shape"][-1] else (b, a)
 
 
-def interpreter_forward(path: Path, threads: int = 1, micro_batch: int = 1) -> TwoOutputs:
-    """One interpreter over a TFLite flatbuffer as a forward function (not thread-safe):
+def interpreter_forward(flat: bytes, threads: int = 1, micro_batch: int = 1) -> TwoOutputs:
+    """One interpreter over TFLite flatbuffer bytes as a forward function (not thread-safe):
     any batch size in, run in calls of ``micro_batch`` images (the last one
     zero-padded, so the interpreter stays allocated for one shape). Called, it gives
     the logits; ``.both`` gives (logits, penultimate features or None) from the same
@@ -220,7 +228,7 @@ def interpreter_forward(path: Path, threads: int = 1, micro_batch: int = 1) -> T
     """
     from model.predict import TwoOutputs
 
-    interp = interpreter(path, threads)
+    interp = interpreter(flat, threads)
     inp = interp.get_input_details()[0]
     out, feat = _outputs(interp)
     state = {"shape": None}
@@ -327,20 +335,35 @@ def keras_forward(forward) -> Shares:
                   getattr(forward, "feature_dim", 0))
 
 
-def litert_forward(path: Path, threads: int | None = None,
-                   micro_batch: int | None = None) -> Shares:
-    """A forward function over a TFLite flatbuffer on ``threads`` cores (default all):
-    :class:`Shares` of single-threaded interpreters, called ``micro_batch`` images
-    at a time (default: :func:`micro_batch_for` the input's side). An item's
-    outputs do not depend on the share or the batch it falls in."""
-    probe = interpreter(path, 1)
+def litert_forward(flat: Path | bytes, threads: int | None = None,
+                   micro_batch: int | None = None, sha256: str | None = None) -> Shares:
+    """A forward function over a TFLite flatbuffer (a file, read once, or its bytes) on
+    ``threads`` cores (default all): :class:`Shares` of single-threaded interpreters,
+    all made from the same bytes, called ``micro_batch`` images at a time (default:
+    :func:`micro_batch_for` the input's side). An item's outputs do not depend on the
+    share or the batch it falls in. ``sha256``: the digest the bytes must have (a file
+    checked earlier, e.g. by a launching process); ModelError when they do not. The
+    result's ``flatbuffer`` holds the bytes, ``sha256`` their digest."""
+    from audit.core.errors import ModelError
+
+    where = str(flat) if isinstance(flat, Path) else "the flatbuffer"
+    if isinstance(flat, Path):
+        flat = flat.read_bytes()
+    digest = hashlib.sha256(flat).hexdigest()
+    if sha256 is not None and digest != sha256:
+        raise ModelError(f"{where} changed after it was checked (sha256 {digest[:12]}, "
+                         f"expected {sha256[:12]})",
+                         "something else writes to it; run the audit again")
+    probe = interpreter(flat, 1)
     if micro_batch is None:
         shape = probe.get_input_details()[0]["shape"]
         micro_batch = micro_batch_for(int(shape[1]) if len(shape) == 4 else 224)
     feat = _outputs(probe)[1]
-    return Shares(lambda: interpreter_forward(path, 1, micro_batch),
-                  threads or os.cpu_count() or 1, micro_batch,
-                  0 if feat is None else int(feat["shape"][-1]))
+    shares = Shares(lambda: interpreter_forward(flat, 1, micro_batch),
+                    threads or os.cpu_count() or 1, micro_batch,
+                    0 if feat is None else int(feat["shape"][-1]))
+    shares.flatbuffer, shares.sha256 = flat, digest
+    return shares
 
 
 def export_tflite(clf, representative: np.ndarray | None = None) -> tuple[bytes, bool]:
@@ -391,7 +414,7 @@ def check_agreement(reference: np.ndarray, candidate: np.ndarray, tolerance: flo
             "agrees": bool(len(reference) and same == len(reference) and diff <= tolerance)}
 
 
-def _converted(clf, has_logits: bool) -> Path:
+def _converted(clf, has_logits: bool) -> tuple[Path, bytes]:
     key = f"{clf.sha256}-{clf.preprocessing}-{clf.image_size}-{int(has_logits)}"
     return convert(clf.model, clf.preprocessing, clf.image_size, key)
 
@@ -410,7 +433,8 @@ def _artifact_engine(clf, threads: int | None = None) -> Engine:
                        "features": graph.features_name, "features_from": graph.features_note,
                        "threads": threads or os.cpu_count() or 1})
     info = clf.meta.get("tflite") or {}
-    return Engine("litert", litert_forward(Path(clf.path), threads),
+    # The bytes whose sha256 the load checked (and the audit records), not the file now.
+    return Engine("litert", litert_forward(Path(clf.path), threads, sha256=clf.sha256),
                   info.get("output") == "logits",
                   {"name": "litert", "artifact": "tflite",
                    "quantization": info.get("quantization"),
@@ -427,7 +451,7 @@ def build_engine(clf, name: str, threads: int | None = None) -> Engine:
     forward, has_logits = compiled_logits_features(clf.model, clf.preprocessing)
     if name == "keras":
         return Engine("keras", keras_forward(forward), has_logits)
-    return Engine("litert", litert_forward(_converted(clf, has_logits), threads), has_logits)
+    return Engine("litert", litert_forward(_converted(clf, has_logits)[1], threads), has_logits)
 
 
 def engine_candidates(clf, requested: str) -> tuple[Engine, Engine | None]:
@@ -448,8 +472,8 @@ def engine_candidates(clf, requested: str) -> tuple[Engine, Engine | None]:
     if requested == "keras":
         return keras_engine, None
     try:
-        path = _converted(clf, has_logits)
-        lite = litert_forward(path)
+        path, flat = _converted(clf, has_logits)
+        lite = litert_forward(flat)
     except Exception as exc:  # the converter and interpreter raise many unrelated types
         keras_engine.record["fallback"] = (f"conversion to LiteRT failed "
                                            f"({type(exc).__name__}: {str(exc)[:120]})")

@@ -197,7 +197,7 @@ def _load_tflite(path: Path, meta: dict, digest: str) -> Classifier:
     from model.engines import interpreter
 
     try:
-        interp = interpreter(path, 1)
+        interp = interpreter(path.read_bytes(), 1)
         interp.allocate_tensors()
         shape = tuple(int(v) for v in interp.get_input_details()[0]["shape"])
         n_out = int(interp.get_output_details()[0]["shape"][-1])

@@ -186,6 +186,14 @@ def _train_tiny(folder: Path) -> None:
     train_and_save(data, tiny_recipe(), folder / "tiny.keras", seed=0, weights="none")
 
 
+@pytest.fixture
+def private_cache(tmp_path, monkeypatch) -> Path:
+    """A LiteRT cache of this test's own: for a test that damages cache files, which
+    the session's shared cache would hand to tests running beside it."""
+    monkeypatch.setenv("WASTE_AUDIT_CACHE", str(tmp_path / "cache"))
+    return tmp_path / "cache"
+
+
 @pytest.fixture(scope="session")
 def tiny_model_file(tmp_path_factory) -> Path:
     """A tiny trained classifier (random backbone, 32 px) saved with its sidecar, beside

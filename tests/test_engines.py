@@ -5,8 +5,10 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from audit.cli import main
+from audit.core.errors import ModelError
 from model.engines import cache_dir, check_agreement, choose_engine
 from model.predict import compiled_logits, run_batches
 from model.store import load_classifier
@@ -48,7 +50,7 @@ def test_disagreement_falls_back_to_keras_with_the_reason(tiny_model_file):
     assert engine.record["agreement"]["n"] == 12
 
 
-def test_a_corrupted_cached_flatbuffer_is_converted_again(tiny_model_file):
+def test_a_corrupted_cached_flatbuffer_is_converted_again(tiny_model_file, private_cache):
     clf = load_classifier(tiny_model_file)
     choose_engine(clf, "auto", _images(), 8)
     for f in cache_dir().glob(f"{clf.sha256}*.tflite"):
@@ -116,6 +118,24 @@ def test_shares_cut_a_batch_without_changing_any_item(tiny_model_file):
         np.testing.assert_allclose(np.concatenate([forward(images[:7]), forward(images[7:])]),
                                    whole, atol=1e-5)
     assert litert_forward(path, 2)(images[:0]).shape == (0, whole.shape[1])
+
+
+def test_a_cache_file_changed_after_the_check_changes_no_output(tiny_model_file, private_cache):
+    """Each worker thread makes its interpreter when it first gets a share: from the bytes
+    read (and checked) once, never from the cache file as it is by then."""
+    from model.engines import litert_forward
+
+    clf = load_classifier(str(tiny_model_file))
+    engine = choose_engine(clf, "litert", _images(), 8)
+    path = cache_dir() / engine.record["flatbuffer"]
+    images = np.concatenate([_images(4), _images(5)])[:23]
+    forward = litert_forward(path, 3, 4)
+    first = forward(images[:4])  # one share: one thread has its interpreter
+    path.write_bytes(b"not a flatbuffer")  # what another process (or an attacker) may do
+    np.testing.assert_array_equal(forward(images)[:4], first)
+    # A worker told what the checked file's sha256 was refuses the file as it is now.
+    with pytest.raises(ModelError, match="changed after it was checked"):
+        litert_forward(path, 1, sha256=engine.forward.sha256)
 
 
 def test_export_then_audit_the_tflite_and_the_int8_artifact(tmp_path, tiny_model_file):

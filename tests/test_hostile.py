@@ -269,7 +269,8 @@ def test_bidi_controls_in_names_are_stripped_from_the_report(tmp_path, tiny_mode
     assert not any(c in html for c in "\u202a\u202b\u202c\u202d\u202e\u2066\u2067\u2068\u2069")
 
 
-def test_a_poisoned_litert_cache_file_is_removed_and_the_fallback_said(tiny_model_file):
+def test_a_poisoned_litert_cache_file_is_removed_and_the_fallback_said(tiny_model_file,
+                                                                      private_cache):
     from audit.config import DEFAULT_MODEL
     from model.engines import cache_dir, choose_engine, flatbuffer
     from model.store import load_classifier

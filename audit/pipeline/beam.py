@@ -65,6 +65,8 @@ class WorkerSpec:
     #: on this machine's runners; its bytes for a cluster's workers.
     flatbuffer_path: str | None = None
     flatbuffer: bytes | None = None
+    #: What the file at ``flatbuffer_path`` must still hold (a cache file can change).
+    flatbuffer_sha256: str | None = None
     has_logits: bool = True
 
 
@@ -121,27 +123,27 @@ def _set_threads(threads: int | None) -> None:
         pass
 
 
-def _flatbuffer_engine(data: bytes, has_logits: bool, threads: int | None):
-    """A LiteRT engine over flatbuffer bytes, kept in the worker's cache by their sha256."""
-    import hashlib
-
-    from audit.core.files import atomic_write_bytes
-    from model.engines import Engine, cache_dir, litert_forward
-
-    path = cache_dir() / f"worker-{hashlib.sha256(data).hexdigest()[:24]}.tflite"
-    if not path.is_file():
-        atomic_write_bytes(path, data)
-    return Engine("litert", litert_forward(path, threads), has_logits)
-
-
-def _flatbuffer_of(engine) -> Path | None:
-    """The checked flatbuffer of a litert engine over a Keras model (None otherwise)."""
+def _flatbuffer_of(engine) -> tuple[Path, bytes, str] | None:
+    """(cached path or None, bytes, sha256) of the checked flatbuffer of a litert engine
+    over a Keras model; None for any other engine. The bytes are the ones the engine
+    was checked with, not what the cache file holds now."""
     from model.engines import cache_dir
 
     name = engine.record.get("flatbuffer")
-    if engine.name != "litert" or not name or not (cache_dir() / name).is_file():
+    flat = getattr(engine.forward, "flatbuffer", None)
+    if engine.name != "litert" or not name or flat is None:
         return None
-    return cache_dir() / name
+    return cache_dir() / name, flat, engine.forward.sha256
+
+
+def _read(path: str) -> Path:
+    """The checked flatbuffer's cache path for a worker; ModelError once it is gone."""
+    from audit.core.errors import ModelError
+
+    if not Path(path).is_file():
+        raise ModelError(f"{path}: the checked LiteRT flatbuffer was removed during the audit",
+                         "something else cleans the cache; run the audit again")
+    return Path(path)
 
 
 def _on_this_machine(options: list[str]) -> bool:
@@ -187,13 +189,13 @@ def make_transforms():
             _set_threads(self.spec.threads)
             s = self.spec
             self.source = s.model_path
-            if s.flatbuffer_path and Path(s.flatbuffer_path).is_file():
+            if s.flatbuffer_path or s.flatbuffer is not None:
                 from model.engines import Engine, litert_forward
 
-                self.engine = Engine("litert", litert_forward(Path(s.flatbuffer_path),
-                                                              s.threads), s.has_logits)
-            elif s.flatbuffer is not None:
-                self.engine = _flatbuffer_engine(s.flatbuffer, s.has_logits, s.threads)
+                flat = s.flatbuffer if s.flatbuffer is not None else _read(s.flatbuffer_path)
+                self.engine = Engine("litert", litert_forward(flat, s.threads,
+                                                              sha256=s.flatbuffer_sha256),
+                                     s.has_logits)
             else:
                 clf = load_classifier(s.model_path, unsafe=s.unsafe, classes=s.classes,
                                       preprocessing=s.preprocessing)
@@ -338,10 +340,12 @@ def stream_on_beam(prep, out_dir: Path, options: list[str]):
                       deployed_engine=deployed[1].name if deployed else None,
                       plan=plan, threads=threads, has_logits=prep.engine.has_logits)
     flat = _flatbuffer_of(prep.engine)
-    if flat is not None and _on_this_machine(options):
-        spec.flatbuffer_path = str(flat)
-    elif flat is not None:
-        spec.flatbuffer = flat.read_bytes()
+    if flat is not None:
+        path, data, spec.flatbuffer_sha256 = flat
+        if _on_this_machine(options) and path.is_file():
+            spec.flatbuffer_path = str(path)
+        else:
+            spec.flatbuffer = data
     ScoreChunk, ChunkCombineFn = make_transforms()
     fields = table_fields(plan, sorted(prep.data.meta), deployed is not None)
     elements = _elements(prep, plan.batch_size)
