@@ -19,15 +19,15 @@ from __future__ import annotations
 
 import hashlib
 import os
-import threading
-import weakref
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+
+from model.logits_graph import logits_model, quietly
+from model.shares import Shares, micro_batch_for
 
 if TYPE_CHECKING:
     from model.predict import TwoOutputs
@@ -70,43 +70,6 @@ def cache_dir() -> Path:
     return Path(os.environ.get("WASTE_AUDIT_CACHE", Path(base) / "waste-audit")) / "litert"
 
 
-def logits_model(model, preprocessing: str, image_size: int, features: bool = False):
-    """A Keras model of raw pixels -> the logits the Keras engine computes (and, with
-    ``features``, a second output: the penultimate features, the input of the last
-    ``Dense`` layer, when there is one).
-
-    Preprocessing becomes a ``Rescaling`` layer and a final ``Dense(softmax)``
-    becomes the same ``Dense`` without its activation (weights copied), so the
-    flatbuffer holds the whole computation. (Converting the engine's
-    ``tf.function`` directly gave NaN outputs here: its captured variables were
-    not frozen.)
-    """
-    import keras
-
-    from model.predict import feature_layer, softmax_head
-    from model.preprocess import SCALING
-
-    kind, last = softmax_head(model)
-    dense = feature_layer(model) if features else None
-    pixels = keras.Input((image_size, image_size, 3), name="pixels")
-    divisor, offset = SCALING[preprocessing]
-    x = keras.layers.Rescaling(1 / divisor, offset=offset)(pixels)
-    feats = None
-    if kind == "dense":
-        z = keras.Model(model.input, last.input)(x)
-        layer = keras.layers.Dense(last.units, use_bias=last.use_bias)
-        out = layer(z)
-        layer.set_weights(last.get_weights())
-        feats = z if features else None
-    else:
-        head = keras.Model(model.input, last.input) if kind == "softmax" else model
-        if dense is not None:
-            out, feats = keras.Model(model.input, [head.output, dense.input])(x)
-        else:
-            out = head(x)
-    return keras.Model(pixels, [out, feats] if feats is not None else out)
-
-
 def flatbuffer(model, preprocessing: str, image_size: int,
                representative: np.ndarray | None = None, features: bool = False) -> bytes:
     """:func:`logits_model` converted to TFLite: float32, or full integer with
@@ -128,7 +91,7 @@ def flatbuffer(model, preprocessing: str, image_size: int,
         converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8]
         converter.inference_input_type = tf.uint8
         converter.inference_output_type = tf.float32
-    return _quietly(converter.convert)
+    return quietly(converter.convert)
 
 
 def convert(model, preprocessing: str, image_size: int, key: str) -> tuple[Path, bytes]:
@@ -171,18 +134,6 @@ def interpreter(flat: bytes, threads: int):
     allocate = interp.allocate_tensors
     interp.allocate_tensors = lambda: quiet_call(allocate)  # where the delegate is created
     return interp
-
-
-def micro_batch_for(side: int) -> int:
-    """Images per interpreter call for ``side`` x ``side`` inputs.
-
-    Measured here (2 cores, the corruptions made in the same threads): MobileNetV2
-    at 224 px runs fastest one image per call (~15 % over 32: its activations stay
-    in the core's cache); at 128 px four per call; the 96 px tiny model sixteen
-    (below that size the per-call overhead dominates)."""
-    if side >= 192:
-        return 1
-    return 4 if side >= 112 else 16
 
 
 def _outputs(interp) -> tuple[dict, dict | None]:
@@ -278,54 +229,6 @@ def interpreter_forward(flat: bytes, threads: int = 1, micro_batch: int = 1) -> 
     return TwoOutputs(both, 0 if feat is None else int(feat["shape"][-1]))
 
 
-class Shares:
-    """Work over contiguous shares of a batch, one share per worker thread, each
-    thread with its own forward function; called on a whole batch it is a
-    forward function itself.
-
-    Measured here, one single-threaded LiteRT interpreter per core, each given a
-    share of the batch, beats one interpreter with an XNNPACK pool of the same
-    size as soon as other work shares the cores: a pool waits for its slowest
-    thread at every layer, a share only once per batch. :meth:`map` lets that
-    other work (corrupting the share's images) run in the same thread, right
-    before its forward pass, on images still in the core's cache.
-    """
-
-    def __init__(self, make_forward: Callable[[], Callable], workers: int,
-                 micro_batch: int | None, feature_dim: int = 0):
-        self.workers = max(1, int(workers))
-        self.feature_dim = feature_dim  # of the forward's ``both`` (0: no features)
-        self.micro_batch = micro_batch  # images per forward call; None: a whole share
-        self._make = make_forward
-        self._local = threading.local()
-        self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="forward")
-        # The interpreters live in the pool's threads: end them with this object.
-        weakref.finalize(self, self._pool.shutdown, wait=False)
-
-    def _forward(self) -> Callable:
-        if not hasattr(self._local, "forward"):
-            self._local.forward = self._make()
-        return self._local.forward
-
-    def shares(self, n: int) -> list[slice]:
-        """Contiguous slices of ``range(n)``, one per worker, each a whole number of
-        micro-batches (but the last)."""
-        per = -(-n // self.workers)
-        if self.micro_batch:
-            per = max(self.micro_batch, -(-per // self.micro_batch) * self.micro_batch)
-        return [slice(i, min(i + per, n)) for i in range(0, n, max(per, 1))]
-
-    def map(self, fn: Callable[[slice, Callable], object], n: int) -> list:
-        """``fn(share, forward)`` for each share of ``n`` items, in share order."""
-        shares = self.shares(n)
-        return list(self._pool.map(lambda sl: fn(sl, self._forward()), shares))
-
-    def __call__(self, pixels) -> np.ndarray:
-        x = np.asarray(pixels)
-        parts = self.map(lambda sl, forward: forward(x[sl]), len(x))
-        return np.concatenate(parts) if parts else self._forward()(x)
-
-
 def keras_forward(forward) -> Shares:
     """The compiled Keras forward function (:func:`model.predict.compiled_logits_features`)
     as :class:`Shares` of two halves (or one, on one core). TensorFlow already
@@ -373,17 +276,6 @@ def export_tflite(clf, representative: np.ndarray | None = None) -> tuple[bytes,
 
     flat = flatbuffer(clf.model, clf.preprocessing, clf.image_size, representative)
     return flat, softmax_head(clf.model)[0] is not None
-
-
-def _quietly(fn):
-    """Run ``fn`` without the converter's listing of every captured tensor on stdout."""
-    import contextlib
-    import io
-    import warnings
-
-    with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        return fn()
 
 
 def check_agreement(reference: np.ndarray, candidate: np.ndarray, tolerance: float) -> dict:

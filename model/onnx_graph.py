@@ -317,7 +317,7 @@ def check_graph(path: Path, meta: dict, side: Path) -> Graph:
 
 def make_session(model_bytes: bytes, threads: int = 1):
     """An ONNX Runtime session on the CPU execution provider with ``threads`` intra-op
-    threads (one per worker: :class:`model.engines.Shares` runs a share per core)."""
+    threads (one per worker: :class:`model.shares.Shares` runs a share per core)."""
     ort = _need("onnxruntime")
     options = ort.SessionOptions()
     options.intra_op_num_threads = max(1, int(threads))
@@ -382,9 +382,9 @@ def session_forward(graph: Graph, micro_batch: int, preprocessing: str = "raw"):
 
 def onnx_forward(graph: Graph, preprocessing: str, threads: int | None = None,
                  micro_batch: int | None = None):
-    """:class:`model.engines.Shares` of one single-threaded session per worker thread
+    """:class:`model.shares.Shares` of one single-threaded session per worker thread
     (default: one per core), ``micro_batch`` images per call (default: as LiteRT)."""
-    from model.engines import Shares, micro_batch_for
+    from model.shares import Shares, micro_batch_for
 
     step = micro_batch or micro_batch_for(graph.side)
     return Shares(lambda: session_forward(graph, step, preprocessing=preprocessing),
@@ -421,7 +421,7 @@ def export_onnx(clf, opset: int = 17) -> tuple[bytes, bool]:
 
     import tensorflow as tf
 
-    from model.engines import _quietly, logits_model
+    from model.logits_graph import logits_model, quietly
     from model.predict import softmax_head
 
     try:
@@ -451,7 +451,7 @@ def export_onnx(clf, opset: int = 17) -> tuple[bytes, bool]:
         return proto
 
     try:
-        proto = _quietly(convert)
+        proto = quietly(convert)
     except Exception as exc:  # the converter raises many unrelated types
         first = (str(exc).splitlines() or [type(exc).__name__])[0][:160]
         raise ModelError(f"{clf.path}: tf2onnx could not convert the model ({first})",

@@ -22,6 +22,7 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from audit.core.provenance import sha256_file, utc_now
 from audit.core.signing import (
@@ -34,8 +35,10 @@ from audit.core.signing import (
     sshsig_sign,
     sshsig_verify,
 )
-from reports.archive import Archive, ArchiveError
-from reports.archive_log import canonical
+from reports.archive_log import ArchiveError, canonical
+
+if TYPE_CHECKING:  # the archive reads the approvals (verify, its index): not the reverse
+    from reports.archive import Archive
 
 LEGACY_APPROVAL = "approved.json"
 SIGNERS_FILE = "allowed_signers"
@@ -362,12 +365,11 @@ def _retire_legacy(archive: Archive) -> None:
         os.replace(legacy, archive.root / f".{LEGACY_APPROVAL}.superseded")
 
 
-def trusted_baseline(archive_dir: str | Path, allowed_signers: str | None = None,
+def trusted_baseline(archive: Archive, allowed_signers: str | None = None,
                      accept_unsigned: bool = False) -> tuple[Path | None, str | None]:
     """The approved baseline's entry folder and a note on how it was approved, or
     (None, None) when nothing was ever approved; ArchiveError when an approval exists
     but cannot be trusted (the gate then refuses rather than skip its change rules)."""
-    archive = Archive(archive_dir)
     if not archive.root.is_dir():
         return None, None
     hint = "run `audit archive verify` to see what changed"

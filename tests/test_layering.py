@@ -196,24 +196,13 @@ def _cycles(graph: dict[str, set[str]]) -> list[frozenset[str]]:
     return out
 
 
-#: File cycles that remain (issue 44 left them open), each with why; any other fails.
-KNOWN_CYCLES = {
-    # The plug-in: the registry imports every check by name, and the checks (and the
-    # catalogue, paths and results modules they use) read the registry.
-    "registry": {"audit.core.registry", "audit.core.metrics", "audit.core.paths"},
-    # verify and the index read the approvals; the approvals read the archive.
-    "archive": {"reports.archive", "reports.approvals"},
-    # the ONNX engine uses the engines' thread shares; the engines build an ONNX engine.
-    "engines": {"model.engines", "model.onnx_graph"},
-}
+def test_no_cycle_between_files():
+    """Issue 44: no cycle between files, lazy imports and the registry's dynamic loading of
+    every check module counted (the checks import the plug-in API, audit.core.check, and
+    audit.core.units, never the loader nor the catalogue that calls it)."""
+    assert [sorted(c) for c in _cycles(_module_graph())] == []
 
 
-def test_file_cycles_are_only_the_known_ones():
-    """Issue 44: cycles between files, lazy and dynamic imports counted. The known ones are
-    listed with their reason; a new one fails here."""
-    allowed = list(KNOWN_CYCLES.values())
-    new = [sorted(c) for c in _cycles(_module_graph())
-           if not any(known <= c and (c - known) <= {m for m in c if m.startswith(
-               ("audit.checks.", "audit.core."))} for known in allowed)]
-    assert not new, new
-
+def test_the_cycle_finder_finds_a_cycle():
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
+    assert _cycles(graph) == [frozenset("abc")]

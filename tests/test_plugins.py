@@ -15,8 +15,8 @@ from tests.conftest import FAST, make_folder
 
 PLUGIN = '''
 """Two checks, one derived from another section, one read from the whole item table."""
-from audit.core.metrics import metric
-from audit.core.registry import Check, register
+from audit.core.check import Check, register
+from audit.core.units import metric
 
 
 def _error_rate(part, ctx):

@@ -313,7 +313,7 @@ def _baseline_of(signed, arch: Path, capsys) -> tuple[int, str]:
     out = capsys.readouterr()
     if rc == status_codes.INPUT_ERROR:
         return rc, out.out + out.err
-    return rc, trusted_baseline(arch)[0].name
+    return rc, trusted_baseline(Archive(arch))[0].name
 
 
 def _approve_two_revoke_second(signed, arch: Path) -> list[str]:

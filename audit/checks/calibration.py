@@ -19,11 +19,10 @@ from audit.checks.confidence import (
     softmax,
 )
 from audit.core.charts import chart
-from audit.core.metrics import format_metric, label_for
-from audit.core.metrics import metric as _m
-from audit.core.registry import Check, register
-from audit.core.results import fragment
+from audit.core.check import Check, fragment, register
 from audit.core.text import flag, num, pct, share
+from audit.core.units import Formats
+from audit.core.units import metric as _m
 
 
 def fit_calibration(cal_logits: np.ndarray, cal_true: np.ndarray, *, n_bins: int = 15,
@@ -177,14 +176,14 @@ def _flags(results: dict) -> list[dict]:
     if cal["ece_after"] > cal["ece"]:
         out.append(flag("calibration_worse", "calibration",
                         f"temperature scaling worsened ECE on the evaluation split "
-                        f"({format_metric(ece, cal['ece'])} -> "
-                        f"{format_metric(ece, cal['ece_after'])})"))
+                        f"({_FORMATS.value(ece, cal['ece'])} -> "
+                        f"{_FORMATS.value(ece, cal['ece_after'])})"))
     if cal.get("review_confidence") == "raw":
         split = cal.get("calibration_split_ece") or {}
         out.append(flag("review_uses_raw_confidence", "calibration",
                         f"the review threshold applies to the raw confidence: scaling worsened "
-                        f"ECE on the calibration split ({format_metric(ece, split.get('raw'))} "
-                        f"-> {format_metric(ece, split.get('calibrated'))})", "info"))
+                        f"ECE on the calibration split ({_FORMATS.value(ece, split.get('raw'))} "
+                        f"-> {_FORMATS.value(ece, split.get('calibrated'))})", "info"))
     if cal["n_calibration"] < cal.get("min_calibration_items", 0):
         out.append(flag("calibration_small", "calibration",
                         f"calibration split has {cal['n_calibration']} items (< "
@@ -199,15 +198,15 @@ def _findings(results: dict, add) -> None:
         return
     if cal.get("ece") is not None and cal.get("ece_after") is not None:
         add(f"Confidence: on the evaluation split, expected calibration error "
-            f"{format_metric('calibration.ece', cal['ece'])} before and "
-            f"{format_metric('calibration.ece_after', cal['ece_after'])} after temperature "
-            f"scaling (T = {format_metric('calibration.temperature', cal['temperature'])}, "
+            f"{_FORMATS.value('calibration.ece', cal['ece'])} before and "
+            f"{_FORMATS.value('calibration.ece_after', cal['ece_after'])} after temperature "
+            f"scaling (T = {_FORMATS.value('calibration.temperature', cal['temperature'])}, "
             "fitted on the calibration split).", "calibration",
             "good" if cal["ece_after"] <= 0.05 else "warn")
     if cal.get("coverage_at_threshold") is not None:
         kind = "calibrated" if cal.get("review_confidence", "calibrated") == "calibrated" \
             else "raw"
-        threshold = format_metric("calibration.reject_threshold", cal["reject_threshold"])
+        threshold = _FORMATS.value("calibration.reject_threshold", cal["reject_threshold"])
         add(f"At the review threshold {threshold} ({kind} confidence), "
             f"{share(cal['coverage_at_threshold'])} of items are sorted automatically at "
             f"{share(cal['accuracy_at_threshold'])} accuracy (target "
@@ -223,11 +222,11 @@ def _summary(results: dict) -> list[tuple[str, str]]:
         return []
 
     def v(key: str) -> str:
-        return format_metric(f"calibration.{key}", cal.get(key))
+        return _FORMATS.value(f"calibration.{key}", cal.get(key))
 
     return [("ECE before / after scaling",
              f"{v('ece')} / {v('ece_after')} (T = {v('temperature')})"),
-            (label_for("calibration.reject_threshold"),
+            (_FORMATS.label("calibration.reject_threshold"),
              f"{v('reject_threshold')} -> {v('coverage_at_threshold')} sorted automatically "
              f"at {v('accuracy_at_threshold')}")]
 
@@ -236,8 +235,8 @@ def _context(results: dict, asset) -> dict | None:
     cal = results["checks"]["calibration"]
     if cal is None:
         return None
-    rows = [{"name": name, "before": format_metric(f"calibration.before.{k}", cal["before"][k]),
-             "after": format_metric(f"calibration.after.{k}", cal["after"][k])}
+    rows = [{"name": name, "before": _FORMATS.value(f"calibration.before.{k}", cal["before"][k]),
+             "after": _FORMATS.value(f"calibration.after.{k}", cal["after"][k])}
             for k, name in (("ece", "expected calibration error (ECE)"),
                             ("mce", "maximum calibration error (MCE)"),
                             ("classwise_ece", "class-wise ECE"), ("brier", "Brier score"),
@@ -246,7 +245,7 @@ def _context(results: dict, asset) -> dict | None:
     return {
         "rows": rows, "temperature": num(cal["temperature"]),
         "n_calibration": cal["n_calibration"],
-        "threshold": format_metric("calibration.reject_threshold", cal["reject_threshold"]),
+        "threshold": _FORMATS.value("calibration.reject_threshold", cal["reject_threshold"]),
         "confidence_kind": "calibrated confidence" if calibrated
         else "raw confidence: temperature scaling worsened ECE on the calibration split",
         "target": pct(cal["reject_target_accuracy"]),
@@ -303,6 +302,8 @@ class _CalibrationStream:
     def merge(self, other: _CalibrationStream) -> None:
         self.counts.merge(other.counts)
 
+
+_FORMATS = Formats(_CALIBRATION_METRICS)  # labels and units of this check's own numbers
 
 register(Check(
     section="calibration", title="Calibration", order=30,

@@ -13,11 +13,10 @@ import numpy as np
 
 from audit.checks._validation import check_predictions
 from audit.checks.confidence import expected_calibration_error
-from audit.core.metrics import format_metric
-from audit.core.metrics import metric as _m
-from audit.core.registry import Check, register
-from audit.core.results import fragment
+from audit.core.check import Check, fragment, register
 from audit.core.text import interval, num, pct, share
+from audit.core.units import Formats
+from audit.core.units import metric as _m
 
 
 def deployment_report(y_true, source_prob, deployed_prob, classes: list[str], paths: list[str],
@@ -92,10 +91,10 @@ def _summary(results: dict) -> list[tuple[str, str]]:
     dep = results["checks"].get("deployment")
     if not dep:
         return []
-    acc_d = format_metric("deployment.accuracy_deployed", dep["accuracy_deployed"])
-    acc_s = format_metric("deployment.accuracy_source", dep["accuracy_source"])
+    acc_d = _FORMATS.value("deployment.accuracy_deployed", dep["accuracy_deployed"])
+    acc_s = _FORMATS.value("deployment.accuracy_source", dep["accuracy_source"])
     return [("deployed model", f"{(dep.get('deployed_model') or {}).get('file')}: agrees on "
-             f"{format_metric('deployment.agreement', dep['agreement'])}, {dep['n_flips']} of "
+             f"{_FORMATS.value('deployment.agreement', dep['agreement'])}, {dep['n_flips']} of "
              f"{dep['n_items']} items flip class, accuracy {acc_d} (source {acc_s})")]
 
 
@@ -139,6 +138,8 @@ _DEPLOYMENT_METRICS = (
        direction="lower", compare=True),
     _m("deployment.per_class.<class>.support", "items of <class>", "count", "none"),
 )
+_FORMATS = Formats(_DEPLOYMENT_METRICS)  # labels and units of this check's own numbers
+
 register(Check(
     section="deployment", title="Deployed artifact", order=70, labelled=False,
     schema=fragment(__file__, "deployment"),

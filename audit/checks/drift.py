@@ -28,11 +28,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from audit.core.metrics import format_metric, label_for
-from audit.core.metrics import metric as _m
-from audit.core.registry import Check, register
-from audit.core.results import fragment
+from audit.core.check import Check, fragment, register
 from audit.core.text import flag, num, pct, share
+from audit.core.units import Formats
+from audit.core.units import metric as _m
 
 
 def _finite(x) -> np.ndarray:
@@ -427,7 +426,7 @@ def _summary(results: dict) -> list[tuple[str, str]]:
         node = drift
         for part in path.split(".")[1:]:
             node = node.get(part) if isinstance(node, dict) else None
-        out.append((label_for(path), format_metric(path, node)))
+        out.append((_FORMATS.label(path), _FORMATS.value(path, node)))
     return out
 
 
@@ -520,6 +519,8 @@ _DRIFT_METRICS = (
     _m("drift.n_current", "audited items (drift)", "count", "none"),
     _m("drift.alpha", "drift test level", "1", "none"),
 )
+_FORMATS = Formats(_DRIFT_METRICS)  # labels and units of this check's own numbers
+
 register(Check(
     section="drift", title="Drift", order=80, labelled=False,
     schema=fragment(__file__, "drift"),

@@ -9,12 +9,11 @@ class imbalance of the evaluation and training data.
 from __future__ import annotations
 
 from audit.core.charts import chart
-from audit.core.metrics import format_metric, format_value, label_for, lookup
-from audit.core.metrics import metric as _m
-from audit.core.registry import Check, register
-from audit.core.results import fragment
+from audit.core.check import Check, fragment, register
 from audit.core.stats import imbalance_ratio
 from audit.core.text import gate_limit, pct, share
+from audit.core.units import Formats, format_value
+from audit.core.units import metric as _m
 
 _METRICS = ("recall", "precision", "f1")
 
@@ -120,9 +119,9 @@ def _summary(results: dict) -> list[tuple[str, str]]:
     if fair is None:
         return []
     return [("worst-class recall", f"{fair['worst_class']} "
-             + format_metric("performance.accuracy", fair["worst_recall"])),
-            (label_for("fairness.recall_ratio"),
-             format_metric("fairness.recall_ratio", fair["recall_ratio"]))]
+             + format_value(fair["worst_recall"], "fraction")),
+            (_FORMATS.label("fairness.recall_ratio"),
+             _FORMATS.value("fairness.recall_ratio", fair["recall_ratio"]))]
 
 
 #: Fairness metrics shown, with how to read them.
@@ -149,7 +148,7 @@ def _rows(results: dict) -> list[dict]:
         if key not in fair:
             continue
         path = f"fairness.{key}"
-        metric = lookup(path)
+        metric = _FORMATS.lookup(path)
         unit = metric.unit if metric else "1"
         rule = limits.get(path)
         ci = fair.get(f"{key}_ci") or [None, None]
@@ -203,6 +202,8 @@ def _missing(space: dict, path: str) -> str | None:
     if path.startswith("fairness.train_"):
         return "the model's metadata has no training split"
     return None
+
+_FORMATS = Formats(_FAIRNESS_METRICS)  # labels and units of this check's own numbers
 
 register(Check(
     section="fairness", title="Fairness", order=12, needs=("performance", "per_class"),

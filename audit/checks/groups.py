@@ -15,12 +15,10 @@ from __future__ import annotations
 import numpy as np
 
 from audit.core.charts import chart
-from audit.core.metrics import format_metric
-from audit.core.metrics import metric as _m
-from audit.core.paths import GROUP_SUMMARY_KEYS
-from audit.core.registry import Check, register
-from audit.core.results import fragment
+from audit.core.check import Check, fragment, register
 from audit.core.text import flag, interval, num, pct, share
+from audit.core.units import GROUP_SUMMARY_KEYS, Formats
+from audit.core.units import metric as _m
 
 MISSING = "(missing)"
 
@@ -36,7 +34,7 @@ MAX_SMALL_LISTED = 20
 
 
 def _cut(text: str, limit: int) -> str:
-    from audit.core.results import cut_text
+    from audit.core.text import cut_text
 
     return cut_text(text, limit)
 
@@ -316,11 +314,11 @@ def _summary(results: dict) -> list[tuple[str, str]]:
     for column, entry in (results["checks"].get("groups") or {}).items():
         worst = entry.get("worst_group")
         label = (entry.get("labels") or {}).get(worst, worst)
-        acc = "performance.accuracy"
+        acc, diff = (_FORMATS.value(f"groups.{column}.{k}", entry.get(k))
+                     for k in ("worst_accuracy", "accuracy_difference"))
         out.append((f"groups by {column}",
                     f"{entry['n_groups']} groups ({entry.get('n_too_small', 0)} too small); "
-                    f"worst {label} {format_metric(acc, entry.get('worst_accuracy'))}, "
-                    f"accuracy difference {format_metric(acc, entry.get('accuracy_difference'))}"
+                    f"worst {label} {acc}, accuracy difference {diff}"
                     if worst else f"{entry['n_groups']} groups, fewer than two large enough "
                                   "to score"))
     return out
@@ -435,6 +433,8 @@ def _missing(space: dict, path: str) -> str:
                      "recall_difference"):
         return f"fewer than two {parts[1]} groups large enough to compare"
     return "undefined in this audit"
+
+_FORMATS = Formats(_GROUPS_METRICS)  # labels and units of this check's own numbers
 
 register(Check(
     section="groups", title="Groups", order=50,

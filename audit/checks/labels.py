@@ -31,11 +31,10 @@ from __future__ import annotations
 import numpy as np
 
 from audit.checks._validation import check_predictions, shares_params
-from audit.core.metrics import format_metric, label_for
-from audit.core.metrics import metric as _m
-from audit.core.registry import Check, register
-from audit.core.results import fragment
+from audit.core.check import Check, fragment, register
 from audit.core.text import flag, share
+from audit.core.units import Formats
+from audit.core.units import metric as _m
 
 #: Listed in results.json per kind (all are counted).
 MAX_LISTED = 50
@@ -415,8 +414,8 @@ def _summary(results: dict) -> list[tuple[str, str]]:
                                         "under different labels"))
     issues = lab.get("likely_issues") or {}
     if issues.get("status") == "complete":
-        rows.append((label_for("labels.likely_issues.share"),
-                     format_metric("labels.likely_issues.share", issues["share"])))
+        rows.append((_FORMATS.label("labels.likely_issues.share"),
+                     _FORMATS.value("labels.likely_issues.share", issues["share"])))
     return rows
 
 
@@ -440,33 +439,38 @@ def _context(results: dict, asset) -> dict | None:
                      for c, v in (issues.get("per_class") or {}).items()]}
 
 
+_LABELS_METRICS = (
+    _m("labels.likely_issues.share", "items with a likely label issue", direction="lower",
+       compare=True),
+    _m("labels.likely_issues.n_issues", "items with a likely label issue", "count",
+       "lower"),
+    _m("labels.likely_issues.n", "items checked for label issues", "count", "none"),
+    _m("labels.likely_issues.noise_rate", "estimated label noise", direction="lower"),
+    _m("labels.likely_issues.per_class.<class>.noise_rate",
+       "estimated label noise of <class>", direction="lower"),
+    _m("labels.likely_issues.per_class.<class>.flagged",
+       "items of <class> with a likely label issue", "count", "lower"),
+    _m("labels.likely_issues.per_class.<class>.n", "items labelled <class>", "count",
+       "none"),
+    _m("labels.likely_issues.per_class.<class>.threshold",
+       "confident-learning threshold of <class>", "fraction", "none"),
+    _m("labels.conflicts.n_groups", "identical images under different labels", "count",
+       "lower", True),
+    _m("labels.conflicts.n_items", "items in a label conflict", "count", "lower"),
+    _m("labels.thresholds.<class>", "confident-learning threshold of <class>",
+       "fraction", "none"),
+    _m("labels.label_counts.<class>", "evaluation items labelled <class>", "count",
+       "none"),
+)
+
+
+_FORMATS = Formats(_LABELS_METRICS)  # labels and units of this check's own numbers
+
 register(Check(
     section="labels", title="Label quality", order=62, labelled=True,
     schema=fragment(__file__, "labels"),
     absent="no labelled evaluation items",
-    metrics=(
-        _m("labels.likely_issues.share", "items with a likely label issue", direction="lower",
-           compare=True),
-        _m("labels.likely_issues.n_issues", "items with a likely label issue", "count",
-           "lower"),
-        _m("labels.likely_issues.n", "items checked for label issues", "count", "none"),
-        _m("labels.likely_issues.noise_rate", "estimated label noise", direction="lower"),
-        _m("labels.likely_issues.per_class.<class>.noise_rate",
-           "estimated label noise of <class>", direction="lower"),
-        _m("labels.likely_issues.per_class.<class>.flagged",
-           "items of <class> with a likely label issue", "count", "lower"),
-        _m("labels.likely_issues.per_class.<class>.n", "items labelled <class>", "count",
-           "none"),
-        _m("labels.likely_issues.per_class.<class>.threshold",
-           "confident-learning threshold of <class>", "fraction", "none"),
-        _m("labels.conflicts.n_groups", "identical images under different labels", "count",
-           "lower", True),
-        _m("labels.conflicts.n_items", "items in a label conflict", "count", "lower"),
-        _m("labels.thresholds.<class>", "confident-learning threshold of <class>",
-           "fraction", "none"),
-        _m("labels.label_counts.<class>", "evaluation items labelled <class>", "count",
-           "none"),
-    ),
+    metrics=_LABELS_METRICS,
     extra={"text": {"labels.likely_issues.method": "a method name",
                     "labels.likely_issues.status": "a status word",
                     "labels.conflicts.mode": "a setting"}},

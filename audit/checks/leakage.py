@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from audit.core.check import Check, fragment, register
 from audit.core.imagehash import (
     HASH_BITS,
     PHASH_DESCRIPTION,
@@ -35,10 +36,8 @@ from audit.core.imagehash import (
     hamming,
     pair_hamming,
 )
-from audit.core.metrics import metric as _m
-from audit.core.registry import Check, register
-from audit.core.results import fragment
 from audit.core.text import counted, flag
+from audit.core.units import metric as _m
 
 #: Hamming distance (of 64 bits) at or below which two images count as near-duplicates.
 DEFAULT_NEAR_DISTANCE = 4

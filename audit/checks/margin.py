@@ -18,11 +18,10 @@ import math
 import numpy as np
 
 from audit.checks._validation import check_predictions
-from audit.core.metrics import format_metric, label_for
-from audit.core.metrics import metric as _m
-from audit.core.registry import Check, register
-from audit.core.results import fragment
+from audit.core.check import Check, fragment, register
 from audit.core.text import interval, pct, share
+from audit.core.units import Formats
+from audit.core.units import metric as _m
 
 #: Top-1 minus top-2 probability under which an item counts as decided by a hair.
 THRESHOLD = 0.1
@@ -147,7 +146,7 @@ def _findings(results: dict, add) -> None:
 
 def _summary(results: dict) -> list[tuple[str, str]]:
     m = results["checks"].get("margin")
-    return [(label_for("margin.share"), format_metric("margin.share", m["share"]))] if m \
+    return [(_FORMATS.label("margin.share"), _FORMATS.value("margin.share", m["share"]))] if m \
         else []
 
 
@@ -161,21 +160,26 @@ def _context(results: dict, asset) -> dict | None:
                       "ci": interval(v["ci"])} for c, v in m["per_class"].items()]}
 
 
+_MARGIN_METRICS = (
+    _m("margin.share", "items decided by a hair (top-1 margin < 0.1)", direction="lower",
+       compare=True),
+    _m("margin.per_class.<class>.share", "items of <class> decided by a hair",
+       direction="lower"),
+    _m("margin.n_low", "items decided by a hair", "count", "lower"),
+    _m("margin.n", "items (margin check)", "count", "none"),
+    _m("margin.threshold", "margin threshold", "fraction", "none"),
+    _m("margin.per_class.<class>.n", "items of <class> (margin check)", "count", "none"),
+    _m("margin.per_class.<class>.n_low", "items of <class> decided by a hair", "count",
+       "lower"),
+)
+
+
+_FORMATS = Formats(_MARGIN_METRICS)  # labels and units of this check's own numbers
+
 register(Check(
     section="margin", title="Margins", order=35,
     schema=fragment(__file__, "margin"),
-    metrics=(
-        _m("margin.share", "items decided by a hair (top-1 margin < 0.1)", direction="lower",
-           compare=True),
-        _m("margin.per_class.<class>.share", "items of <class> decided by a hair",
-           direction="lower"),
-        _m("margin.n_low", "items decided by a hair", "count", "lower"),
-        _m("margin.n", "items (margin check)", "count", "none"),
-        _m("margin.threshold", "margin threshold", "fraction", "none"),
-        _m("margin.per_class.<class>.n", "items of <class> (margin check)", "count", "none"),
-        _m("margin.per_class.<class>.n_low", "items of <class> decided by a hair", "count",
-           "lower"),
-    ),
+    metrics=_MARGIN_METRICS,
     extra={"text": {"margin.worst_class": "a class name"}},
     stream=_MarginStream,
     compute=lambda part, ctx: margin_report(part.counts, ctx.classes),

@@ -11,12 +11,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from audit.core.metrics import format_metric, label_for
-from audit.core.metrics import metric as _m
-from audit.core.registry import Check, register
-from audit.core.results import fragment
+from audit.core.check import Check, fragment, register
 from audit.core.stats import threshold_keeping
 from audit.core.text import num, pct, share
+from audit.core.units import Formats
+from audit.core.units import metric as _m
 
 
 def msp_score(proba: np.ndarray) -> np.ndarray:
@@ -304,7 +303,7 @@ def _flags(results: dict) -> list[dict]:
 
 def _summary(results: dict) -> list[tuple[str, str]]:
     ood = results["checks"].get("ood")
-    return [(label_for("ood.auroc"), format_metric("ood.auroc", ood.get("auroc")))] if ood \
+    return [(_FORMATS.label("ood.auroc"), _FORMATS.value("ood.auroc", ood.get("auroc")))] if ood \
         else []
 
 
@@ -380,6 +379,8 @@ class _OODStream:
     def merge(self, other: _OODStream) -> None:
         self.counts.merge(other.counts)
 
+
+_FORMATS = Formats(_OOD_METRICS)  # labels and units of this check's own numbers
 
 register(Check(
     section="ood", title="Out-of-distribution", order=40, labelled=False,

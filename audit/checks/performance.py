@@ -11,11 +11,10 @@ import numpy as np
 
 from audit.checks._validation import check_predictions, shares_params
 from audit.core.charts import chart
-from audit.core.metrics import format_metric, label_for
-from audit.core.metrics import metric as _m
-from audit.core.registry import Check, register
-from audit.core.results import fragment
+from audit.core.check import Check, fragment, register
 from audit.core.text import flag, interval, pct, share
+from audit.core.units import Formats
+from audit.core.units import metric as _m
 
 
 def confusion_matrices(y_true: np.ndarray, y_pred: np.ndarray, n_classes: int,
@@ -328,12 +327,12 @@ def _summary(results: dict) -> list[tuple[str, str]]:
         return [("label-free audit", f"{results['data']['eval']['n_unlabelled_eval']} items "
                                      "without labels: drift and OOD checks only")]
     ci = perf["ci"].get("accuracy") or [None, None]
-    fmt = format_metric
-    return [(label_for("performance.n_items"), fmt("performance.n_items", perf["n_items"])),
-            (label_for("performance.accuracy"),
+    fmt = _FORMATS.value
+    return [(_FORMATS.label("performance.n_items"), fmt("performance.n_items", perf["n_items"])),
+            (_FORMATS.label("performance.accuracy"),
              f"{fmt('performance.accuracy', perf['accuracy'])} (95 % CI "
              f"{fmt('performance.accuracy', ci[0])} - {fmt('performance.accuracy', ci[1])})"),
-            *((label_for(f"performance.{k}"), fmt(f"performance.{k}", perf[k]))
+            *((_FORMATS.label(f"performance.{k}"), fmt(f"performance.{k}", perf[k]))
               for k in ("balanced_accuracy", "macro_f1"))]
 
 
@@ -355,7 +354,7 @@ def _context(results: dict, asset) -> dict | None:
     perf = c["performance"]
     if perf is None:
         return None
-    headline = [{"name": label_for(f"performance.{k}"), "value": pct(perf[k]),
+    headline = [{"name": _FORMATS.label(f"performance.{k}"), "value": pct(perf[k]),
                  "ci": interval(perf["ci"].get(k))}
                 for k in ("accuracy", "balanced_accuracy", "macro_f1", "top2_accuracy")]
     if perf.get("train_val_gap") is not None:
@@ -422,6 +421,8 @@ def _missing(space: dict, path: str) -> str | None:
 
 def _per_class_missing(space: dict, path: str) -> str:
     return f"undefined: no evaluation items of (or predictions for) {path.split('.')[1]}"
+
+_FORMATS = Formats(_PERFORMANCE_METRICS)  # labels and units of this check's own numbers
 
 register(Check(
     section="performance", title="Performance", order=10,

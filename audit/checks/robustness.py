@@ -12,11 +12,10 @@ from __future__ import annotations
 import numpy as np
 
 from audit.core.charts import chart
-from audit.core.metrics import format_metric, label_for
-from audit.core.metrics import metric as _m
-from audit.core.registry import Check, register
-from audit.core.results import fragment
+from audit.core.check import Check, fragment, register
 from audit.core.text import flag, gate_limit, num, pct, share
+from audit.core.units import Formats
+from audit.core.units import metric as _m
 
 
 class CorruptionCounts:
@@ -260,8 +259,8 @@ def _summary(results: dict) -> list[tuple[str, str]]:
     rob = results["checks"]["robustness"]
     if rob is None:
         return []
-    return [(label_for("robustness.mean_corruption_accuracy"),
-             format_metric("robustness.mean_corruption_accuracy",
+    return [(_FORMATS.label("robustness.mean_corruption_accuracy"),
+             _FORMATS.value("robustness.mean_corruption_accuracy",
                            rob.get("mean_corruption_accuracy")))]
 
 
@@ -376,6 +375,8 @@ def _missing(space: dict, path: str) -> str | None:
     if path.split(".")[-1] in ("ce", "relative_ce", "mce", "relative_mce"):
         return "no --baseline audit (corruption error is relative to one)"
     return None
+
+_FORMATS = Formats(_ROBUSTNESS_METRICS)  # labels and units of this check's own numbers
 
 register(Check(
     section="robustness", title="Robustness", order=20,

@@ -14,10 +14,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from audit.core.metrics import metric as _m
-from audit.core.registry import Check, register
-from audit.core.results import fragment
+from audit.core.check import Check, fragment, register
 from audit.core.text import pct, share
+from audit.core.units import metric as _m
 
 
 def target_layer(model):

@@ -11,9 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from audit.core.metrics import metric as _m
-from audit.core.registry import Check, register
-from audit.core.results import fragment
+from audit.core.check import Check, fragment, register
+from audit.core.units import metric as _m
 
 PROPERTIES = {
     "brightness": "mean grey level, 0-255",

@@ -43,8 +43,9 @@ def load_baseline(spec: str | None, archive: str | None, allowed_signers: str | 
         if not archive:
             raise ConfigError("--baseline approved needs --archive DIR")
         from reports.approvals import trusted_baseline
+        from reports.archive import Archive
 
-        entry, note = trusted_baseline(archive, allowed_signers, accept_unsigned)
+        entry, note = trusted_baseline(Archive(archive), allowed_signers, accept_unsigned)
         if entry is None:
             return None, None
         return load_results(entry / "results.json"), f"baseline {entry.name}: {note}"

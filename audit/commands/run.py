@@ -365,11 +365,12 @@ def _approved_baseline(config: Config, args: argparse.Namespace) -> Config:
     from audit.core.errors import ConfigError
     from audit.core.progress import say
     from reports.approvals import trusted_baseline
+    from reports.archive import Archive
 
     if not config.report.archive:
         raise ConfigError("--baseline approved needs --archive DIR",
                           "pass the archive whose approved audit is the baseline")
-    entry, note = trusted_baseline(config.report.archive, args.allowed_signers,
+    entry, note = trusted_baseline(Archive(config.report.archive), args.allowed_signers,
                                    args.accept_unsigned)
     if entry is None:
         say("warning: --baseline approved: the archive has no approved audit yet; "

@@ -20,30 +20,24 @@ from __future__ import annotations
 
 import difflib
 import functools
-import math
-import re
-from dataclasses import dataclass
 
 from audit.core.errors import ConfigError
+from audit.core.units import (
+    _PLACEHOLDER,
+    Formats,
+    Metric,
+    _matches,
+    _segment_regex,
+    display_name,
+    finite_number,
+    format_change,
+    format_value,
+    metric,
+)
 
-
-@dataclass(frozen=True)
-class Metric:
-    pattern: str
-    label: str
-    unit: str  # fraction (shown as %), count, J, s, m, m/s, ratio, 1, bits, /min
-    direction: str = "higher"  # higher | lower | none
-    compare: bool = False  # a headline row of `audit compare`
-    kind: str = "metric"  # metric | timing
-    #: results.json stores its 95 % interval beside it (``<path>_ci``): a gate rule may
-    #: read the whole interval (``on = "interval"``).
-    interval: bool = False
-
-
-def metric(pattern, label, unit="fraction", direction="higher", compare=False,
-           kind="metric", interval=False) -> Metric:
-    """One catalogue entry (checks declare theirs with this)."""
-    return Metric(pattern, label, unit, direction, compare, kind, interval)
+__all__ = ["Formats", "Metric", "catalogue", "check_metric_path", "display_name",
+           "finite_number", "format_change", "format_metric", "format_value", "label_for",
+           "lookup", "metric", "section_absent", "text_metrics", "type_problems"]
 
 
 _m = metric
@@ -120,73 +114,6 @@ def section_absent(section: str) -> str | None:
     return check.absent if check is not None and check.absent else None
 
 
-_PLACEHOLDER = re.compile(r"<(class|corruption|s|column|group)>")
-
-
-def _corruptions() -> str:
-    from audit.core.corruptions import CORRUPTIONS
-
-    return "|".join(re.escape(c) for c in CORRUPTIONS)
-
-
-def _group_regex() -> str:
-    """A group value: any segment but the column entry's own summary keys."""
-    from audit.core.paths import GROUP_SUMMARY_KEYS
-
-    return "(?!(?:" + "|".join(GROUP_SUMMARY_KEYS) + r")\Z)[^.]+"
-
-
-def _segment_regex(segment: str) -> re.Pattern:
-    parts = []
-    pos = 0
-    for m in _PLACEHOLDER.finditer(segment):
-        parts.append(re.escape(segment[pos:m.start()]))
-        value = {"class": r"[^.]+?", "corruption": f"(?:{_corruptions()})",
-                 "s": "[1-5]", "column": r"[^.]+", "group": _group_regex()}[m.group(1)]
-        parts.append(f"(?P<{m.group(1)}>{value})")
-        pos = m.end()
-    parts.append(re.escape(segment[pos:]))
-    return re.compile("".join(parts) + r"\Z")
-
-
-def _matches(path: str, pattern: str, wildcard: bool = True) -> bool:
-    """Whether ``path`` (segments may be ``*``) fits ``pattern`` segment by segment."""
-    a, b = path.split("."), pattern.split(".")
-    if len(a) != len(b):
-        return False
-    for seg, pat in zip(a, b):
-        if seg == "*" and wildcard:
-            if not _PLACEHOLDER.search(pat):
-                return False
-        elif not _segment_regex(pat).match(seg):
-            return False
-    return True
-
-
-def lookup(path: str) -> Metric | None:
-    """The catalogue entry a concrete or wildcard path belongs to, or None."""
-    return next((m for m in catalogue() if _matches(path, m.pattern)), None)
-
-
-def label_for(path: str) -> str:
-    """The catalogue label of a concrete path with its placeholders filled in
-    (``sim.seed_plastic_proxy`` -> "seed proxy of the paper's plastic bin"); the path
-    itself when the catalogue has no entry."""
-    metric = lookup(path)
-    if metric is None:
-        return path
-    label = metric.label
-    for seg, pat in zip(path.split("."), metric.pattern.split(".")):
-        m = _segment_regex(pat).match(seg)
-        for name, value in (m.groupdict() if m else {}).items():
-            label = label.replace(f"<{name}>", value.replace("_", " "))
-    return label
-
-
-def display_name(pattern: str) -> str:
-    return _PLACEHOLDER.sub("*", pattern)
-
-
 def check_metric_path(path: str, where: str) -> Metric:
     """The catalogue entry of a rule's metric, or ConfigError saying why there is none.
 
@@ -214,55 +141,19 @@ def check_metric_path(path: str, where: str) -> Metric:
     raise ConfigError(f"{where}: unknown metric {path!r}", hint)
 
 
-def format_value(value, unit: str) -> str:
-    """A value in its unit, at most 4 significant digits (percent for fractions)."""
-    if value is None:
-        return "n/a"
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        return str(value)
-    if unit == "fraction":
-        return f"{100 * value:.1f} %"
-    if unit in ("count", "bits") and float(value).is_integer():
-        return f"{int(value)}"
-    if unit == "ratio" and abs(value) < 1000:
-        return f"{value:.3f}"  # one width for every ratio: "0.500" beside "0.615"
-    suffix = "" if unit in ("1", "ratio", "count", "bits") else f" {unit}"
-    return f"{_sig4(value)}{suffix}"
+def lookup(path: str) -> Metric | None:
+    """The catalogue entry a concrete or wildcard path belongs to, or None."""
+    return Formats(catalogue()).lookup(path)
 
 
-def format_change(value, unit: str) -> str:
-    """A difference of two values of ``unit``: fractions in percentage points ("pp")."""
-    if value is None:
-        return "n/a"
-    if unit == "fraction":
-        return f"{100 * value:.1f} pp"
-    return format_value(value, unit)
-
-
-def _sig4(value: float) -> str:
-    """4 significant digits without an exponent in the range a reader meets
-    (41028.7 -> "41030", 0.0123 -> "0.0123"); an exponent only beyond it."""
-    if value == 0 or not math.isfinite(value) or not 1e-4 <= abs(value) < 1e9:
-        return f"{value:.4g}"
-    digits = 3 - math.floor(math.log10(abs(value)))
-    rounded = round(value, digits)
-    return f"{rounded:.{max(digits, 0)}f}".rstrip("0").rstrip(".") if digits > 0 \
-        else f"{rounded:.0f}"
+def label_for(path: str) -> str:
+    """:meth:`Formats.label` over the whole catalogue."""
+    return Formats(catalogue()).label(path)
 
 
 def format_metric(path: str, value) -> str:
-    metric = lookup(path)
-    return format_value(value, metric.unit if metric else "1")
-
-
-def finite_number(value) -> bool:
-    """Whether ``value`` is an int or float (not a bool) that a float can hold, finitely."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        return False
-    try:
-        return math.isfinite(value)
-    except OverflowError:  # an int beyond a float's range (JSON allows 10**400)
-        return False
+    """:meth:`Formats.value` over the whole catalogue."""
+    return Formats(catalogue()).value(path, value)
 
 
 def type_problems(space: dict, limit: int = 1) -> list[str]:
@@ -293,6 +184,6 @@ def type_problems(space: dict, limit: int = 1) -> list[str]:
         for k in keys:
             walk(node[k], rest, f"{where}.{k}" if where else str(k))
 
-    for metric in catalogue():
-        walk(space, metric.pattern.split("."), "")
+    for entry in catalogue():
+        walk(space, entry.pattern.split("."), "")
     return problems

@@ -4,12 +4,8 @@ the schema's type check read results.json through these)."""
 
 from __future__ import annotations
 
-#: Keys of a group column's entry in ``checks.groups``; a group may not be called one.
-GROUP_SUMMARY_KEYS = ("n_groups", "min_items", "min_cell_items", "accuracy_difference",
-                      "accuracy_ratio", "worst_group", "worst_accuracy", "recall_ratio",
-                      "recall_difference", "worst_recall_class", "too_small", "labels",
-                      "n_too_small", "n_unlisted", "accuracy_difference_ci",
-                      "accuracy_ratio_ci", "recall_difference_ci", "recall_ratio_ci")
+from audit.core.units import GROUP_SUMMARY_KEYS  # noqa: F401 (readers of paths)
+
 
 def sections() -> tuple[str, ...]:
     """Sections a metric path may start with (every check's, and ``sim``); one that is

@@ -17,6 +17,7 @@ import numpy as np
 
 from audit.core.errors import ResultsError
 from audit.core.files import atomic_write_json
+from audit.core.text import MAX_TEXT, cut_text  # noqa: F401 (MAX_TEXT: readers of results)
 
 SCHEMA_VERSION = "2.7"
 #: Major versions every reader accepts (1.x inlines its items; 2.x has items.parquet).
@@ -41,29 +42,6 @@ def _schema(generation: int) -> dict:
     section["required"] = [c.section for c in checks() if c.required]
     section["properties"] = {c.section: c.schema for c in checks() if c.schema is not None}
     return doc
-
-
-def fragment(module_file: str, section: str) -> dict:
-    """A check's schema fragment: ``schema/<section>.json`` beside its module."""
-    return json.loads((Path(module_file).parent / "schema" / f"{section}.json")
-                      .read_text(encoding="utf-8"))
-
-
-#: Longest text kept in results.json: a user's value (a manifest cell, a label, a path) is
-#: cut beyond it, with a marker and a hash, so one input cannot grow every reader's work.
-MAX_TEXT = 4096
-
-
-def cut_text(text: str, limit: int = MAX_TEXT) -> str:
-    """``text`` itself, or its start, its length and a short hash (distinct values stay
-    distinct) when it is longer than ``limit``."""
-    if len(text) <= limit:
-        return text
-    import hashlib
-
-    digest = hashlib.sha256(text.encode("utf-8", "surrogatepass")).hexdigest()[:8]
-    marker = f"…[{len(text)} chars, sha256 {digest}]"
-    return text[:max(limit - len(marker), 8)] + marker
 
 
 def to_jsonable(obj):

@@ -3,7 +3,7 @@ percent, plain numbers at 4 significant digits, intervals, and the shape of a fl
 
 from __future__ import annotations
 
-from audit.core.metrics import format_value
+from audit.core.units import format_value
 
 
 def pct(x) -> str:
@@ -46,3 +46,20 @@ def gate_limit(results: dict, prefix: str, op: str = ">=") -> float | None:
                 and rule.get("kind", "absolute") == "absolute":
             return rule.get("limit")
     return None
+
+
+#: Longest text kept in results.json: a user's value (a manifest cell, a label, a path) is
+#: cut beyond it, with a marker and a hash, so one input cannot grow every reader's work.
+MAX_TEXT = 4096
+
+
+def cut_text(text: str, limit: int = MAX_TEXT) -> str:
+    """``text`` itself, or its start, its length and a short hash (distinct values stay
+    distinct) when it is longer than ``limit``."""
+    if len(text) <= limit:
+        return text
+    import hashlib
+
+    digest = hashlib.sha256(text.encode("utf-8", "surrogatepass")).hexdigest()[:8]
+    marker = f"…[{len(text)} chars, sha256 {digest}]"
+    return text[:max(limit - len(marker), 8)] + marker
