@@ -136,7 +136,7 @@ def test_a_bounded_knn_bank_is_a_seeded_sample_and_scores_exactly():
 
 
 def test_without_features_the_rule_falls_back_to_max_softmax_and_says_why():
-    from audit.pipeline.prepare import NO_FEATURES, fit_feature_ood
+    from audit.pipeline.calibrate import NO_FEATURES, fit_feature_ood
 
     config = validate_config({**DEFAULTS, "ood": {"score": "mahalanobis", "k": 5,
                                                   "coverage": 0.9}})

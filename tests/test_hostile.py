@@ -59,7 +59,7 @@ def test_an_earlier_audit_is_replaced_but_a_file_added_to_it_is_not(folder, tiny
 def test_degenerate_features_degrade_to_not_run_with_the_reason():
     from audit.checks import feature_ood
     from audit.config import Config
-    from audit.pipeline.prepare import fit_feature_ood
+    from audit.pipeline.calibrate import fit_feature_ood
 
     same = np.ones((6, 8))
     labels = np.array([0, 0, 1, 1, 2, 2])

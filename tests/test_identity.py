@@ -55,3 +55,19 @@ def test_a_config_is_validated_however_it_is_built():
     with pytest.raises(ConfigError, match="results.json \\[sim\\]: sim.mode"):
         sim_settings({"mode": "bogus"}, "results.json [sim]")
     assert sim_settings({"mode": "full"})["speed_factor"] == Config().sim.speed_factor
+
+
+def test_a_configs_lists_cannot_be_changed_after_it_is_built():
+    """Issue 44: a frozen section's lists are tuples; its plain data (validated, hashed,
+    written to results.json) still holds lists."""
+    import pytest
+
+    from audit.config import Config, from_dict
+
+    config = from_dict({"fairness": {"groups": ["site", ["site", "camera"]]}})
+    with pytest.raises(AttributeError):
+        config.robustness.severities.append(9)
+    assert config.fairness.groups == ("site", ("site", "camera"))
+    assert config.to_dict()["fairness"]["groups"] == ["site", ["site", "camera"]]
+    assert config.replace(seed=3).fairness.groups == config.fairness.groups
+    assert Config().to_dict()["robustness"]["severities"] == [1, 2, 3, 4, 5]

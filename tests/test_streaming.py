@@ -13,6 +13,7 @@ from audit.config import DEFAULTS
 from audit.core.errors import DataError
 from audit.core.itemtable import load_table
 from audit.core.results import to_jsonable
+from audit.pipeline.calibrate import calibrate
 from audit.pipeline.prepare import prepare
 from audit.pipeline.run import run_audit
 from audit.pipeline.stream import accumulate
@@ -88,7 +89,7 @@ def test_batch_size_does_not_change_results_or_table(folder, tiny_model_file, tm
 
 def test_parts_merged_equal_one_stream(folder, tiny_model_file, tmp_path):
     cfg = _grouped_config(folder, tiny_model_file)
-    prep = prepare(cfg, tmp_path, quiet=True)
+    prep = calibrate(prepare(cfg, tmp_path, quiet=True), quiet=True)
     whole, _ = accumulate(prep, prep.eval_idx)
     # Parts in another order and of uneven sizes, as workers of a distributed runner get them.
     idx = prep.eval_idx

@@ -15,11 +15,11 @@ from audit.core.results import SCHEMA_VERSION
 from audit.pipeline.items import bad_file_warnings
 
 if TYPE_CHECKING:  # annotations only: the stages import each other at run time lazily
-    from audit.pipeline.prepare import Prepared
+    from audit.pipeline.calibrate import Calibrated
     from audit.pipeline.stream import StreamSide
 
 
-def drift_check(prep: Prepared, frame) -> dict | None:
+def drift_check(prep: Calibrated, frame) -> dict | None:
     """The drift check against ``[drift] reference`` (an earlier audit's evaluation items, or
     a folder of images scored now): see :mod:`audit.checks.drift`. ``frame`` is this
     audit's item table."""
@@ -80,7 +80,7 @@ def drift_check(prep: Prepared, frame) -> dict | None:
 SALIENCY_CORRECT_PER_CLASS = 4
 
 
-def saliency_check(prep: Prepared, out_dir: Path, frame, worst_ids: list[str],
+def saliency_check(prep: Calibrated, out_dir: Path, frame, worst_ids: list[str],
               warnings: list[str]) -> dict | None:
     """Grad-CAM of the worst errors (for their predicted class) and of a few correct items
     per class (``frame``: the item table), with each map's background share; overlays
@@ -180,7 +180,7 @@ def add_history(perf: dict, meta: dict) -> None:
         perf["train_val_gap"] = None
 
 
-def finish(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict, *,
+def finish(prep: Calibrated, acc, side: StreamSide, out_dir: Path, table: dict, *,
            started: str, t0: float, n_forward: int,
            stream_timings: dict[str, float] | None = None) -> dict:
     """The results dict from the merged accumulator and the stream's side facts
@@ -191,7 +191,7 @@ def finish(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict, *,
     from audit.core.provenance import library_versions, utc_now
 
     config = prep.config
-    warnings = prep.warnings + bad_file_warnings(side.bad)
+    warnings = [*prep.warnings, *bad_file_warnings(side.bad)]
     prep = dataclasses.replace(
         prep, data=dataclasses.replace(prep.data, bad=[*prep.data.bad, *side.bad]),
         unreadable=prep.unreadable | {b.path for b in side.bad})
@@ -223,7 +223,7 @@ def finish(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict, *,
     }
 
 
-def _checks(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict,
+def _checks(prep: Calibrated, acc, side: StreamSide, out_dir: Path, table: dict,
             warnings: list[str], timings: dict[str, float]) -> tuple[dict, dict]:
     """Every check's section (the registry's computed ones, then those that read the item
     table), and the thumbnails they show."""
@@ -288,7 +288,7 @@ def _checks(prep: Prepared, acc, side: StreamSide, out_dir: Path, table: dict,
     return checks, assets
 
 
-def table_checks(prep: Prepared, done: dict, table: dict, out_dir: Path) -> dict:
+def table_checks(prep: Calibrated, done: dict, table: dict, out_dir: Path) -> dict:
     """The sections of the registered whole-table checks (``Check.table``), in display
     order, from one read of the item table (the union of the columns they name); null in
     a label-free audit for those that need labels."""
@@ -311,7 +311,7 @@ def table_checks(prep: Prepared, done: dict, table: dict, out_dir: Path) -> dict
     return out
 
 
-def _model_record(prep: Prepared) -> dict:
+def _model_record(prep: Calibrated) -> dict:
     clf, engine = prep.clf, prep.engine
     return {
         "path": clf.path, "file": Path(clf.path).name, "sha256": clf.sha256,
@@ -327,7 +327,7 @@ def _model_record(prep: Prepared) -> dict:
     }
 
 
-def _data_record(prep: Prepared, acc, side: StreamSide) -> dict:
+def _data_record(prep: Calibrated, acc, side: StreamSide) -> dict:
     data = prep.data
     unlabelled = int(np.sum(np.array(side.labels) < 0))
     described = data.describe(prep.unreadable)
@@ -344,7 +344,7 @@ def _data_record(prep: Prepared, acc, side: StreamSide) -> dict:
     }
 
 
-def _accounting(prep: Prepared, described: dict, n_streamed: int) -> dict:
+def _accounting(prep: Calibrated, described: dict, n_streamed: int) -> dict:
     """Where every listed item of the evaluation source went; the parts sum to ``listed``."""
     n_cal = len(prep.cal_set.paths) if prep.cal_folder is None else 0
     counts = prep.leakage.get("counts") or {}
@@ -380,7 +380,7 @@ def label_issues_check(section: dict, frame, classes: list[str]) -> dict:
     return label_issues_report(found, y, proba, rows["item_id"].tolist(), classes)
 
 
-def deployment_check(prep: Prepared, side: StreamSide) -> dict:
+def deployment_check(prep: Calibrated, side: StreamSide) -> dict:
     from audit.checks.deployment import deployment_report
 
     dep, engine = prep.deployed
@@ -401,7 +401,7 @@ def deployment_check(prep: Prepared, side: StreamSide) -> dict:
     return report
 
 
-def _pixels_of(prep: Prepared):
+def _pixels_of(prep: Calibrated):
     """path -> pixels of an audited item (evaluation or calibration), decoded again: for
     the few thumbnails the report lists."""
     from model.data import decode_image
@@ -418,7 +418,7 @@ def _pixels_of(prep: Prepared):
     return pixels
 
 
-def _near_duplicate_thumbnails(out_dir: Path, leakage: dict, prep: Prepared) -> list[dict]:
+def _near_duplicate_thumbnails(out_dir: Path, leakage: dict, prep: Calibrated) -> list[dict]:
     """Pair thumbnails of the listed near-duplicates (their few files decoded again)."""
     from reports.assets import write_pair_thumbnails
 

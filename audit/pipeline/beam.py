@@ -1,8 +1,8 @@
 """The audit's evaluation stream on Apache Beam: the same stages, the same accumulators.
 
-The launching process prepares exactly as the local runner does (model, item list,
-leakage, engine, calibration: :func:`audit.pipeline.prepare.prepare`), then the
-pipeline
+The launching process prepares and calibrates exactly as the local runner does (model,
+item list, leakage: :func:`audit.pipeline.prepare.prepare`; engine, calibration:
+:func:`audit.pipeline.calibrate.calibrate`), then the pipeline
 
     Create(chunks of item records) -> Reshuffle -> ParDo(ScoreChunk)
         -> CombinePerKey(ChunkCombineFn) over sqrt(chunks) groups

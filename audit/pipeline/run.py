@@ -1,4 +1,4 @@
-"""``run_audit``: prepare -> stream (local or Beam) -> item table -> assemble."""
+"""``run_audit``: prepare -> calibrate -> stream (local or Beam) -> item table -> assemble."""
 
 from __future__ import annotations
 
@@ -9,8 +9,9 @@ from typing import TYPE_CHECKING
 
 from audit.core.progress import bar, say
 from audit.pipeline.assemble import finish
+from audit.pipeline.calibrate import Calibrated, calibrate
 from audit.pipeline.items import Listed
-from audit.pipeline.prepare import Prepared, prepare
+from audit.pipeline.prepare import prepare
 from audit.pipeline.stream import accumulate, calibration_rows, reference_rows, stream_ood
 
 if TYPE_CHECKING:
@@ -74,7 +75,7 @@ def _run_audit(config: Config, out_dir: Path, *, quiet: bool, listed: Listed | N
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     severities = config.robustness.severities
-    prep = prepare(config, out_dir, quiet=quiet, listed=listed)
+    prep = calibrate(prepare(config, out_dir, quiet=quiet, listed=listed), quiet=quiet)
     n_eval = len(prep.eval_idx)
     n_ood = len(prep.ood_data.paths) if prep.ood_data else 0
     # The plan's corruptions: none in a label-free audit (its bar must reach 100 %).
@@ -105,7 +106,7 @@ def _run_audit(config: Config, out_dir: Path, *, quiet: bool, listed: Listed | N
                       stream_timings=stream_timings)
 
 
-def check_counts(prep: Prepared, side, runner: str) -> None:
+def check_counts(prep: Calibrated, side, runner: str) -> None:
     """Every listed evaluation item came out of the stream exactly once, scored or as a
     bad file (on every runner): a mismatch fails the audit before anything is written."""
     from audit.core.errors import PipelineError
@@ -120,7 +121,7 @@ def check_counts(prep: Prepared, side, runner: str) -> None:
                             "run the audit again; report it if it repeats")
 
 
-def beam_stream(prep: Prepared, out_dir: Path, writer, quiet: bool,
+def beam_stream(prep: Calibrated, out_dir: Path, writer, quiet: bool,
                 timings: dict[str, float]):
     """The evaluation stream on Apache Beam (``[run] runner = "beam"``); its time in
     ``timings["beam_s"]``."""

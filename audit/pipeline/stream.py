@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:  # an annotation only: prepare imports this module
-    from audit.pipeline.prepare import Prepared
+    from audit.pipeline.calibrate import Calibrated
 
 
 
@@ -93,7 +93,7 @@ def stream(data, positions: np.ndarray, plan, engine, *, source: str, corrupt: b
                         deployed=cache.deployed)
 
 
-def accumulate(prep: Prepared, positions: np.ndarray, *, sink=None, advance=None,
+def accumulate(prep: Calibrated, positions: np.ndarray, *, sink=None, advance=None,
                first_row: int = 0):
     """Stream the evaluation items at ``positions`` (into ``prep.data``) through the
     stages; the :class:`~audit.pipeline.stages.AuditAccumulator` and the :class:`StreamSide`.
@@ -153,7 +153,7 @@ def accumulate_stream(data, positions: np.ndarray, plan, engine, *, source: str,
     return acc, side
 
 
-def calibration_rows(prep: Prepared, first_row: int) -> dict:
+def calibration_rows(prep: Calibrated, first_row: int) -> dict:
     from audit.pipeline.stages import Scored, records
 
     cal = prep.cal_set
@@ -169,7 +169,7 @@ def calibration_rows(prep: Prepared, first_row: int) -> dict:
     return records(s, prep.plan, "calibration", first_row, sorted(prep.data.meta))
 
 
-def stream_ood(prep: Prepared, acc, writer, row: int, advance) -> int:
+def stream_ood(prep: Calibrated, acc, writer, row: int, advance) -> int:
     from audit.pipeline.cached import StreamCache
     from audit.pipeline.stages import records
 
@@ -185,7 +185,7 @@ def stream_ood(prep: Prepared, acc, writer, row: int, advance) -> int:
 
 
 
-def reference_rows(prep: Prepared, first_row: int, fields: dict[str, str]) -> dict:
+def reference_rows(prep: Calibrated, first_row: int, fields: dict[str, str]) -> dict:
     """The drift reference's items as item-table rows (split "reference"): a reference
     folder's scored items (their scores the out-of-sample ones when the review rule was
     fitted on them), or a reference audit's evaluation rows, copied in the columns both
