@@ -292,7 +292,7 @@ def test_intersection_groups_are_validated(groups, ok):
     cfg = _config(manifest="items.csv")
     cfg["fairness"]["groups"] = groups
     if ok:
-        assert validate_config(cfg).fairness.groups == groups
+        assert validate_config(cfg).to_dict()["fairness"]["groups"] == groups
     else:
         with pytest.raises(ConfigError, match="fairness.groups"):
             validate_config(cfg)
