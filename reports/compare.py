@@ -321,13 +321,19 @@ def format_table(rows: list[dict], a_name: str, b_name: str, method: str,
     return "\n".join(lines)
 
 
+def shown_rows(rows: list[dict]) -> list[dict]:
+    """:func:`compare`'s rows with their values, change and verdict as text (the HTML
+    comparison and the workbench's compare page show these)."""
+    return [{**r, "a_text": format_value(r["a"], r["unit"]),
+             "b_text": format_value(r["b"], r["unit"]), "delta_text": _delta_text(r),
+             "word": verdict_word(r)} for r in rows]
+
+
 def render_html(rows: list[dict], a_name: str, b_name: str, method: str,
                 diffs: list[dict] = ()) -> str:
     from reports.render import _environment
 
-    shown = [{**r, "a_text": format_value(r["a"], r["unit"]),
-              "b_text": format_value(r["b"], r["unit"]), "delta_text": _delta_text(r),
-              "word": verdict_word(r)} for r in rows]
+    shown = shown_rows(rows)
     return _environment().get_template("compare.html.jinja2").render(
         rows=[r for r in shown if r["kind"] != "timing"],
         timings=[r for r in shown if r["kind"] == "timing"], a_name=a_name, b_name=b_name,

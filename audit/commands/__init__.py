@@ -29,6 +29,8 @@ COMMANDS: dict[str, CommandInfo] = {
     "log": CommandInfo("audit.commands.log", "Log a finished audit to MLflow (again)."),
     "archive": CommandInfo("audit.commands.archive", "List, show, verify, approve or revoke "
                            "archived audits."),
+    "serve": CommandInfo("audit.commands.serve", "Browse an archive (or one audit) in the "
+                         "reviewer's workbench: every number opens onto its items."),
     "attest": CommandInfo("audit.commands.attest", "Sign an audit's attestation, or verify "
                           "that a model file was audited (and passed)."),
 }
