@@ -9,6 +9,7 @@ always a bound parameter), so a hostile query string can ask for nothing else.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import re
 import threading
@@ -254,15 +255,34 @@ class Workbench:
                                "pass an archive folder or the --out folder of `audit run`")
             self.archive = archive
             self._folders = {f.name.removeprefix(".tmp-"): f for f in folders}
+            self._stamp = None
         self._entries: dict[str, Entry] = {}
         self._lock = threading.Lock()
         self._con = None
 
     # -- entries ------------------------------------------------------------------
     def names(self) -> list[str]:
+        """The entries, in log order: read again when the log has grown (an audit archived
+        while the workbench runs appears on the next page)."""
+        self._refresh()
         return list(self._folders)
 
+    def _refresh(self) -> None:
+        if self.archive is None:
+            return
+        try:
+            st = self.archive.log_path.stat()
+            stamp = (st.st_size, st.st_mtime_ns)
+        except OSError:
+            stamp = None
+        if stamp != getattr(self, "_stamp", None):
+            with self._lock:
+                self._folders = {f.name.removeprefix(".tmp-"): f
+                                 for f in self.archive.entries()}
+                self._stamp = stamp
+
     def entry(self, name: str) -> Entry:
+        self._refresh()
         if not _ENTRY_NAME.fullmatch(name or "") or name not in self._folders:
             raise NotFound(f"no audit {name[:80]!r} here")
         with self._lock:
@@ -323,13 +343,13 @@ class Workbench:
         q = parse_query(params, entry.columns, entry.sets)
         view = _quoted("items_" + name)
         shown = ", ".join(_quoted(c) for c in entry.columns if c not in BINARY_COLUMNS)
-        cur = self._cursor()
-        total = cur.execute(f"SELECT count(*) FROM {view} WHERE {q.where}",
-                            list(q.params)).fetchone()[0]
-        res = cur.execute(f"SELECT {shown} FROM {view} WHERE {q.where} ORDER BY {q.order} "
-                          f"LIMIT {q.limit} OFFSET {q.offset}", list(q.params))
-        names = [d[0] for d in res.description]
-        rows = [dict(zip(names, r)) for r in res.fetchall()]
+        with contextlib.closing(self._cursor()) as cur:
+            total = cur.execute(f"SELECT count(*) FROM {view} WHERE {q.where}",
+                                list(q.params)).fetchone()[0]
+            res = cur.execute(f"SELECT {shown} FROM {view} WHERE {q.where} ORDER BY "
+                              f"{q.order} LIMIT {q.limit} OFFSET {q.offset}", list(q.params))
+            names = [d[0] for d in res.description]
+            rows = [dict(zip(names, r)) for r in res.fetchall()]
         return {"total": int(total), "limit": q.limit, "offset": q.offset, "rows": rows}
 
     def item(self, name: str, item_id: int) -> dict:
@@ -349,23 +369,29 @@ class Workbench:
         # The same file at the same place in both: a retrained model audited on the same
         # data (a file moved or relabelled is a different item).
         on = 'x."sha256" = y."sha256" AND x."item_id" = y."item_id" AND x."true" = y."true"'
-        cur = self._cursor()
-        sql = (f"SELECT x.\"sha256\", x.\"true\", x.\"pred\", y.\"pred\", x.\"id\", y.\"id\", "
-               f"x.\"path\" FROM {va} x JOIN {vb} y ON {on} "
-               f"WHERE x.\"split\" = 'eval' AND y.\"split\" = 'eval' AND x.\"true\" IS NOT NULL "
-               f"AND x.\"pred\" IS DISTINCT FROM y.\"pred\" ORDER BY x.\"true\", x.\"id\"")
-        kinds = {"right_to_wrong": [], "wrong_to_right": [], "changed_class": []}
+        both = (f"FROM {va} x JOIN {vb} y ON {on} WHERE x.\"split\" = 'eval' "
+                f"AND y.\"split\" = 'eval' AND x.\"true\" IS NOT NULL")
+        kind = ("CASE WHEN x.\"pred\" = x.\"true\" THEN 'right_to_wrong' WHEN y.\"pred\" = "
+                "x.\"true\" THEN 'wrong_to_right' ELSE 'changed_class' END")
+        changed = f"{both} AND x.\"pred\" IS DISTINCT FROM y.\"pred\""
+        kinds: dict[str, list] = {"right_to_wrong": [], "wrong_to_right": [],
+                                  "changed_class": []}
         by_class: dict[str, dict[str, int]] = {}
-        n_matched = cur.execute(
-            f"SELECT count(*) FROM {va} x JOIN {vb} y ON {on} WHERE x.\"split\" = 'eval' "
-            f"AND y.\"split\" = 'eval' AND x.\"true\" IS NOT NULL").fetchone()[0]
-        for sha, true, pa, pb, ia, ib, path in cur.execute(sql).fetchall():
-            kind = "right_to_wrong" if pa == true else "wrong_to_right" if pb == true \
-                else "changed_class"
-            by_class.setdefault(true, dict.fromkeys(kinds, 0))[kind] += 1
-            if len(kinds[kind]) < limit:
-                kinds[kind].append({"sha256": sha, "true": true, "pred_a": pa, "pred_b": pb,
-                                    "id_a": ia, "id_b": ib, "path": path})
+        # Counted and picked in DuckDB: a retraining that flips half of 10 million items
+        # still sends only ``limit`` rows of each kind here.
+        with contextlib.closing(self._cursor()) as cur:
+            n_matched = cur.execute(f"SELECT count(*) {both}").fetchone()[0]
+            for true, k, n in cur.execute(f"SELECT x.\"true\", {kind} AS k, count(*) "
+                                          f"{changed} GROUP BY 1, 2 ORDER BY 1, 2").fetchall():
+                by_class.setdefault(true, dict.fromkeys(kinds, 0))[k] = int(n)
+            picked = cur.execute(
+                f"SELECT {kind} AS k, x.\"sha256\", x.\"true\", x.\"pred\", y.\"pred\", "
+                f"x.\"id\", y.\"id\", x.\"path\" {changed} QUALIFY row_number() OVER "
+                f"(PARTITION BY k ORDER BY x.\"true\", x.\"id\") <= {int(limit)} "
+                f"ORDER BY x.\"true\", x.\"id\"").fetchall()
+        for k, sha, true, pa, pb, ia, ib, path in picked:
+            kinds[k].append({"sha256": sha, "true": true, "pred_a": pa, "pred_b": pb,
+                             "id_a": ia, "id_b": ib, "path": path})
         counts = {k: sum(c[k] for c in by_class.values()) for k in kinds}
         return {"matched": int(n_matched), "counts": counts, "by_class": by_class,
                 "items": kinds}
