@@ -9,6 +9,7 @@ from pathlib import Path
 from urllib.parse import quote, urlencode
 
 from audit.core.text import pct
+from audit.core.units import GROUP_SUMMARY_KEYS
 from reports.workbench import Entry, NotFound, Workbench
 
 #: How long an archive's verify result is reused by the timeline (it hashes every file).
@@ -115,12 +116,20 @@ def audit_view(bench: Workbench, name: str) -> dict:
                  for k, v in (c.get("per_class") or {}).items() if isinstance(v, dict)]
     groups = []
     for column, g in (c.get("groups") or {}).items():
-        for value, rec in (g.get("groups") or {}).items() if isinstance(g, dict) else ():
-            if isinstance(rec, dict) and "+" not in column:
-                groups.append({"column": column, "group": value, "n": rec.get("n"),
-                               "accuracy": pct(rec.get("accuracy")),
-                               "link": items_link(name, split="eval",
-                                                  **{f"meta__{column}": value})})
+        if not isinstance(g, dict) or "+" in column:  # an intersection: its parts' pages
+            continue
+        for value, rec in g.items():
+            if value in GROUP_SUMMARY_KEYS or not isinstance(rec, dict):
+                continue
+            where = {f"meta__{column}": value}
+            groups.append({"column": column, "group": value, "n": rec.get("n"),
+                           "accuracy": pct(rec.get("accuracy")),
+                           "link": items_link(name, split="eval", **where),
+                           "classes": [{"cls": k, "recall": pct(v.get("recall")),
+                                        "n": v.get("n"),
+                                        "link": items_link(name, split="eval", true=k, **where)}
+                                       for k, v in (rec.get("per_class") or {}).items()
+                                       if isinstance(v, dict)]})
     rob = c.get("robustness") or {}
     corruptions = []
     for cname in rob.get("corruption_names") or []:

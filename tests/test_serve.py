@@ -382,3 +382,41 @@ def test_a_reviewer_clicks_through_in_chromium(served, tmp_path, monkeypatch):
         page.screenshot(path=str(shots / "compare.png"), full_page=True)
         browser.close()
     assert not errors, errors  # no CSP violation, no failed load
+
+
+def test_group_class_and_corruption_numbers_link_to_as_many_items(client, served):
+    """Each number's link holds exactly the items the number was computed on."""
+    import html
+    import re
+
+    name = client.names[0]
+    checks = load_results(served["arch"] / name / "results.json")["checks"]
+    page = client.get(f"/audits/{name}").text
+
+    def count(link: str) -> int:
+        return client.get("/api/audits/" + html.unescape(link).removeprefix("/audits/")
+                          + "&limit=1").json()["total"]
+
+    for site in SITES:
+        link = next(h for h in re.findall(r'href="([^"]+)"', page)
+                    if f"meta.site={site}" in html.unescape(h) and "true=" not in h)
+        assert count(link) == checks["groups"]["site"][site]["n"]
+        for cls, rec in checks["groups"]["site"][site]["per_class"].items():
+            assert count(f"/audits/{name}/items?split=eval&meta.site={site}&true={cls}") == \
+                rec["n"]
+    for cls, rec in checks["per_class"].items():
+        assert count(f"/audits/{name}/items?split=eval&true={cls}") == rec["support"]
+    n_eval = checks["performance"]["n_items"]
+    rob = checks["robustness"]
+    for cname in rob["corruption_names"]:
+        for sev, rec in rob[cname].items():
+            if sev.startswith("severity_"):
+                link = items_link_for(name, f"{cname}.{sev.removeprefix('severity_')}")
+                assert f'href="{html.escape(link)}"' in page or f'href="{link}"' in page
+                assert count(link) == round(rec["flip_rate"] * n_eval)
+
+
+def items_link_for(name: str, flipped: str) -> str:
+    from reports.workbench_views import items_link
+
+    return items_link(name, split="eval", flipped=flipped)
