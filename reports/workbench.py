@@ -68,18 +68,25 @@ def item_sets(results: dict) -> dict[str, frozenset[str]]:
     near-duplicates (the filters ``label_issue``, ``label_conflict``, ``near_duplicate``)."""
     checks = results.get("checks") or {}
     labels = checks.get("labels") or {}
-    issues = [i.get("path") for i in (labels.get("likely_issues") or {}).get("items") or []]
-    conflicts = [p for g in (labels.get("conflicts") or {}).get("groups") or []
-                 for p in (g.get("paths") or g.get("items") or []) if isinstance(p, str)]
-    leakage = checks.get("leakage") or {}
-    near = []
-    for key in ("within_eval", "eval_calibration", "near_train", "near_val", "near_copies"):
-        for pair in leakage.get(key) or []:
-            if isinstance(pair, dict):
-                near += [v for k, v in pair.items() if k in ("a", "b", "path", "item")
-                         and isinstance(v, str)]
-    return {"label_issue": frozenset(p for p in issues if isinstance(p, str)),
-            "label_conflict": frozenset(conflicts), "near_duplicate": frozenset(near)}
+    issues = [i.get("path") for i in (labels.get("likely_issues") or {}).get("items") or []
+              if isinstance(i, dict)]
+    conflicts = [i.get("path") for g in (labels.get("conflicts") or {}).get("groups") or []
+                 if isinstance(g, dict) for i in g.get("items") or [] if isinstance(i, dict)]
+    near = [p for pair in near_pairs(results) for p in (pair["path"], pair["other"])]
+    return {name: frozenset(p for p in paths if isinstance(p, str)) for name, paths in
+            (("label_issue", issues), ("label_conflict", conflicts), ("near_duplicate", near))}
+
+
+def near_pairs(results: dict) -> list[dict]:
+    """Every near-duplicate pair results.json lists among the audited items (within the
+    evaluation items, and evaluation against calibration): ``path``, ``other``,
+    ``distance`` (pHash bits) and ``exact``."""
+    leakage = (results.get("checks") or {}).get("leakage") or {}
+    return [{"path": p["path"], "other": p["matches"], "distance": p.get("distance"),
+             "exact": bool(p.get("exact"))}
+            for key in ("within_eval", "eval_calibration") for p in leakage.get(key) or []
+            if isinstance(p, dict) and isinstance(p.get("path"), str)
+            and isinstance(p.get("matches"), str)]
 
 
 @dataclass(frozen=True)

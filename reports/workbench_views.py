@@ -10,7 +10,7 @@ from urllib.parse import quote, urlencode
 
 from audit.core.text import pct
 from audit.core.units import GROUP_SUMMARY_KEYS
-from reports.workbench import Entry, NotFound, Workbench
+from reports.workbench import Entry, NotFound, Workbench, near_pairs
 
 #: How long an archive's verify result is reused by the timeline (it hashes every file).
 VERIFY_TTL_S = 30.0
@@ -219,13 +219,27 @@ def item_view(bench: Workbench, name: str, item_id: int) -> dict:
     assets = [{"what": "Grad-CAM", "link": f"/audits/{quote(name)}/files/{quote(f)}"}
               for f in cams if isinstance(f, str) and f in listed]
     near = [k for k, paths in entry.sets.items() if row.get("path") in paths]
+    path = row.get("path")
+    partners = [{"path": other, "distance": p["distance"], "exact": p["exact"],
+                 "link": items_link(name, path=other)}
+                for p in near_pairs(entry.results)
+                for mine, other in ((p["path"], p["other"]), (p["other"], p["path"]))
+                if mine == path]
+    conflicts = [{"path": i.get("path"), "label": i.get("label"),
+                  "link": items_link(name, path=i.get("path"))}
+                 for g in ((entry.results["checks"].get("labels") or {}).get("conflicts")
+                           or {}).get("groups") or []
+                 if any(isinstance(i, dict) and i.get("path") == path
+                        for i in g.get("items") or [])
+                 for i in g.get("items") or [] if isinstance(i, dict) and i.get("path") != path]
     return {"name": name, "row": row, "id": item_id,
             "probabilities": [{"cls": c, "p": f"{p:.4f}"} for c, p in zip(classes, proba)],
             "scores": {k: v for k, v in row.items() if k.startswith(("score.", "prop."))
                        or k in ("confidence", "confidence_calibrated", "confidence_review",
                                 "ood_score")},
             "meta": {k: v for k, v in row.items() if k.startswith("meta.")},
-            "corrupted": corrupted, "in_lists": near,
+            "corrupted": corrupted, "in_lists": near, "partners": partners,
+            "conflicts": conflicts,
             "thumb": f"/audits/{quote(name)}/thumb/{item_id}", "assets": assets}
 
 

@@ -49,6 +49,8 @@ def _perturbed(model_file: Path, out: Path) -> Path:
 def served(tmp_path_factory, tiny_model_file):
     tmp = tmp_path_factory.mktemp("serve")
     data = make_folder(tmp / "data", per_class=8, seed=5)
+    for cls, k in (("glass", 1), ("metal", 2), ("paper", 4)):  # near-duplicate pairs
+        shutil.copy(data / cls / f"{cls}_{k}.jpg", data / cls / f"{cls}_copy.jpg")
     rows = sorted(p.relative_to(data).as_posix() for p in data.glob("*/*"))
     manifest = data / "items.csv"
     pd.DataFrame({"path": rows, "label": [r.split("/")[0] for r in rows],
@@ -420,3 +422,20 @@ def items_link_for(name: str, flipped: str) -> str:
     from reports.workbench_views import items_link
 
     return items_link(name, split="eval", flipped=flipped)
+
+
+def test_near_duplicates_are_a_filter_and_each_names_its_partner(client, served):
+    from reports.workbench import near_pairs
+
+    name = client.names[0]
+    frame = _table(served, name)
+    pairs = near_pairs(load_results(served["arch"] / name / "results.json"))
+    assert pairs, "the fixture's copies make pairs an audit lists"
+    listed = {p for pair in pairs for p in (pair["path"], pair["other"])}
+    ids = _ids(client, name, "near_duplicate=true")
+    assert set(frame[frame.id.isin(ids)]["path"]) == listed
+    assert set(_ids(client, name, "near_duplicate=false")) == set(frame.id) - set(ids)
+    pair = pairs[0]
+    row = frame[frame.path == pair["path"]].iloc[0]
+    page = client.get(f"/audits/{name}/items/{int(row.id)}").text
+    assert f"{pair['other']}</a> (identical file)" in page
