@@ -89,11 +89,12 @@ ALL_CORRUPTIONS: list[bool] = [False]
 
 def _config(work: Path) -> Path:
     config = work / "bench.toml"
-    # The tiny model was trained on most of TrashNet: near-copies are flagged, not excluded,
-    # as this measures scale, not accuracy.
+    # The tiny model was trained on most of TrashNet: exact and near copies are flagged, not
+    # excluded (every row is a stamped copy of a TrashNet photo), as this measures scale.
     robustness = "" if ALL_CORRUPTIONS[0] else \
         '[robustness]\ncorruptions = ["gaussian_noise"]\nseverities = [1]\n'
-    config.write_text('[data]\nleakage = "flag"\n' + robustness + '[fairness]\n'
+    config.write_text('[data]\nleakage = "flag"\nnear_leakage = "flag"\n' + robustness +
+                      '[fairness]\n'
                       f'groups = ["site"]\n[run]\ntable_shard_rows = {SHARD_ROWS}\n')
     return config
 

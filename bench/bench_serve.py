@@ -125,6 +125,15 @@ def main() -> None:
     print("first contentful paint: " + ", ".join(f"{k} {v:.0f} ms" for k, v in paint.items()))
 
 
+_FCP = """() => new Promise(resolve => {
+  new PerformanceObserver(list => {
+    const e = list.getEntriesByName('first-contentful-paint')[0];
+    if (e) resolve(e.startTime);
+  }).observe({type: 'paint', buffered: true});
+  setTimeout(() => resolve(-1), 5000);
+})"""
+
+
 def _first_paint(base: str) -> dict[str, float]:
     try:
         from playwright.sync_api import sync_playwright
@@ -140,8 +149,10 @@ def _first_paint(base: str) -> dict[str, float]:
         for name, path in (("timeline", "/"), ("audit", "/audits/audit"),
                            ("items", "/audits/audit/items?split=eval&correct=false")):
             page.goto(base + path)
-            out[name] = page.evaluate(
-                "performance.getEntriesByName('first-contentful-paint')[0].startTime")
+            # Headless Chromium reports paint entries asynchronously: observe, buffered.
+            out[name] = page.evaluate(_FCP)
+            out[f"{name} (load event)"] = page.evaluate(
+                "performance.getEntriesByType('navigation')[0].loadEventEnd")
         browser.close()
     return out
 
