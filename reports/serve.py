@@ -178,7 +178,7 @@ class _Pages:
 
         from reports.workbench_views import timeline
 
-        view = timeline(self.bench)
+        view = timeline(self.bench, chart=False)
         return JSONResponse({"audits": view["entries"], "verify": view["verify"],
                              "approval": view["approval"]})
 

@@ -39,7 +39,7 @@ def _verify(bench: Workbench) -> list[str]:
     return problems
 
 
-def timeline(bench: Workbench) -> dict:
+def timeline(bench: Workbench, chart: bool = True) -> dict:
     """Every entry (verdict, model, data, key numbers and their change from the entry
     before), its sign-offs as the signed log says, and ``archive verify``'s result."""
     from reports.archive import summarise
@@ -61,7 +61,7 @@ def timeline(bench: Workbench) -> dict:
         approval = {"entry": state.entry if state.valid else None, "by": state.approved_by,
                     "problems": list(state.problems), "signers": state.signers_source}
         verify = {"ran": True, "problems": _verify(bench)}
-    rows, before = [], None
+    rows, before, summaries = [], None, []
     for name in bench.names():
         try:
             entry = bench.entry(name)
@@ -84,8 +84,22 @@ def timeline(bench: Workbench) -> dict:
                                       "--key ~/.ssh/id_ed25519 --note \"...\"")
         rows.append(row)
         before = s
+        summaries.append(s)
     return {"entries": rows, "approval": approval, "verify": verify,
-            "kind": "archive" if bench.archive is not None else "audit folder"}
+            "kind": "archive" if bench.archive is not None else "audit folder",
+            "trend": _trend_chart(summaries) if chart else None}
+
+
+def _trend_chart(summaries: list[dict]):
+    """The archive index's trend chart (the same function) of these entries; None for one."""
+    if len(summaries) < 2:
+        return None
+    from reports import charts
+
+    return charts.trend([s["created_at"] for s in summaries], {
+        "accuracy": [s["accuracy"] for s in summaries],
+        "worst-class recall": [s["worst_recall"] for s in summaries],
+        "ECE": [s["ece"] for s in summaries]})
 
 
 def _trend(before: dict | None, now: dict) -> dict:

@@ -120,6 +120,7 @@ def test_the_timeline_shows_each_entry_its_signoff_and_verify(client, served):
     assert "default-src 'self'" in r.headers["content-security-policy"]
     page = r.text
     assert "archive verify: intact" in page
+    assert 'id="trend" alt="' in page and "data:image/svg+xml;base64," in page
     assert all(name in page for name in client.names) and len(client.names) == 3
     api = client.get("/api/audits").json()
     first, rest = api["audits"][0], api["audits"][1:]
