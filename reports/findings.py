@@ -53,20 +53,32 @@ def section_leads(results: dict) -> dict[str, str]:
     return leads
 
 
-#: (requirement, metric prefixes of its evidence, report sections).
+#: The requirements the report speaks to: (key, title, metric prefixes and report sections
+#: of their evidence beyond the checks'). Each check names the requirements it gives
+#: evidence for (``Check.requirements``: its rules, its flags, or both).
 REQUIREMENTS = [
-    ("EU AI Act Art. 13 (transparency, instructions for use)",
-     ("performance.", "per_class."), ("model-card", "performance", "leakage")),
-    ("EU AI Act Art. 15 (accuracy, robustness, cybersecurity)",
-     ("performance.", "robustness.", "calibration.", "ood."),
-     ("performance", "robustness", "calibration", "ood")),
-    ("ISO/IEC TR 24027 (bias in AI systems)", ("fairness.", "per_class.", "groups."),
-     ("fairness", "groups")),
-    ("ISO/IEC TR 24029-1 (robustness of neural networks)", ("robustness.", "ood."),
-     ("robustness", "ood")),
-    ("ISO 10218 / ISO/TS 15066 (robot safety limits, as simulated)", ("sim.",),
+    ("eu-ai-act-13", "EU AI Act Art. 13 (transparency, instructions for use)", (),
+     ("model-card",)),
+    ("eu-ai-act-15", "EU AI Act Art. 15 (accuracy, robustness, cybersecurity)", (), ()),
+    ("iso-24027", "ISO/IEC TR 24027 (bias in AI systems)", (), ()),
+    ("iso-24029-1", "ISO/IEC TR 24029-1 (robustness of neural networks)", (), ()),
+    ("iso-10218", "ISO 10218 / ISO/TS 15066 (robot safety limits, as simulated)", ("sim.",),
      ("simulation",)),
 ]
+
+
+def requirement_table() -> list[tuple[str, tuple[str, ...], tuple[str, ...]]]:
+    """(title, metric prefixes, report sections) of each requirement: :data:`REQUIREMENTS`
+    with every check's declared share, in the registry's order."""
+    from audit.core.registry import checks
+
+    table = []
+    for key, title, prefixes, sections in REQUIREMENTS:
+        share = [(c.section, c.requirements[key]) for c in checks() if key in c.requirements]
+        table.append((title,
+                      (*prefixes, *(f"{s}." for s, kind in share if kind in ("rules", "both"))),
+                      (*sections, *(s for s, kind in share if kind in ("flags", "both")))))
+    return table
 
 
 def regulatory_status(results: dict) -> list[dict]:
@@ -81,7 +93,7 @@ def regulatory_status(results: dict) -> list[dict]:
     # Link only to sections this report has (the groups section exists when groups ran).
     absent = set() if results["checks"].get("groups") else {"groups"}
     out = []
-    for requirement, prefixes, all_sections in REQUIREMENTS:
+    for requirement, prefixes, all_sections in requirement_table():
         sections = tuple(s for s in all_sections if s not in absent)
         related = [r for r in rules if str(r.get("metric", "")).startswith(prefixes)]
         evaluated = [r for r in related if r.get("status") not in ("skipped", None)]

@@ -88,3 +88,37 @@ def test_a_derived_and_a_whole_table_check_plug_in(plugin, tmp_path, tiny_model_
     # Display order is the declared order, whatever was computed first.
     names = list(checks)
     assert names.index("error_rate") < names.index("confidence_gap")
+
+
+def test_the_requirements_table_is_read_from_the_checks():
+    """Issue 44: each check names the requirements it is evidence for; the table the report
+    reads is what the hand-written one said (order included), and a plug-in joins it."""
+    from audit.core.check import Check
+    from audit.core.registry import _REGISTRY, checks
+    from reports.findings import requirement_table
+
+    checks()
+    assert requirement_table() == [
+        ("EU AI Act Art. 13 (transparency, instructions for use)",
+         ("performance.", "per_class."), ("model-card", "performance", "leakage")),
+        ("EU AI Act Art. 15 (accuracy, robustness, cybersecurity)",
+         ("performance.", "robustness.", "calibration.", "ood."),
+         ("performance", "robustness", "calibration", "ood")),
+        ("ISO/IEC TR 24027 (bias in AI systems)", ("per_class.", "fairness.", "groups."),
+         ("fairness", "groups")),
+        ("ISO/IEC TR 24029-1 (robustness of neural networks)", ("robustness.", "ood."),
+         ("robustness", "ood")),
+        ("ISO 10218 / ISO/TS 15066 (robot safety limits, as simulated)", ("sim.",),
+         ("simulation",)),
+    ]
+    from audit.core import check as api
+
+    _REGISTRY["my_bias"] = Check(section="my_bias", title="", order=99,
+                                 requirements={"iso-24027": "both"})
+    api._GENERATION[0] += 1
+    try:
+        assert requirement_table()[2][1][-1] == "my_bias."
+        assert requirement_table()[2][2][-1] == "my_bias"
+    finally:
+        del _REGISTRY["my_bias"]
+        api._GENERATION[0] += 1

@@ -307,6 +307,7 @@ _FORMATS = Formats(_CALIBRATION_METRICS)  # labels and units of this check's own
 
 register(Check(
     section="calibration", title="Calibration", order=30,
+    requirements={"eu-ai-act-15": "both"},
     schema=fragment(__file__, "calibration"), required=True,
     metrics=_CALIBRATION_METRICS,
     flags=_flags, flag_rank=21, findings=_findings, summary=_summary,

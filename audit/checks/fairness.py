@@ -207,6 +207,7 @@ _FORMATS = Formats(_FAIRNESS_METRICS)  # labels and units of this check's own nu
 
 register(Check(
     section="fairness", title="Fairness", order=12, needs=("performance", "per_class"),
+    requirements={"iso-24027": "both"},
     missing=_missing,
     schema=fragment(__file__, "fairness"), required=True,
     metrics=_FAIRNESS_METRICS,

@@ -438,6 +438,7 @@ _FORMATS = Formats(_GROUPS_METRICS)  # labels and units of this check's own numb
 
 register(Check(
     section="groups", title="Groups", order=50,
+    requirements={"iso-24027": "both"},
     missing=_missing,
     schema=fragment(__file__, "groups"),
     absent="no [fairness] groups were set (or the data has no metadata columns)",

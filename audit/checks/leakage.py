@@ -497,6 +497,7 @@ def _missing(space: dict, path: str) -> str | None:
 
 register(Check(
     section="leakage", title="Leakage", order=60, labelled=False,
+    requirements={"eu-ai-act-13": "flags"},
     missing=_missing,
     schema=fragment(__file__, "leakage"),
     absent="the leakage check did not run",

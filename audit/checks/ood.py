@@ -384,6 +384,7 @@ _FORMATS = Formats(_OOD_METRICS)  # labels and units of this check's own numbers
 
 register(Check(
     section="ood", title="Out-of-distribution", order=40, labelled=False,
+    requirements={"eu-ai-act-15": "both", "iso-24029-1": "both"},
     schema=fragment(__file__, "ood"), required=True,
     absent="no --ood folder was given",
     metrics=_OOD_METRICS,

@@ -426,6 +426,7 @@ _FORMATS = Formats(_PERFORMANCE_METRICS)  # labels and units of this check's own
 
 register(Check(
     section="performance", title="Performance", order=10,
+    requirements={"eu-ai-act-13": "both", "eu-ai-act-15": "both"},
     missing=_missing,
     schema=fragment(__file__, "performance"), required=True,
     metrics=_PERFORMANCE_METRICS,
@@ -436,6 +437,7 @@ register(Check(
 ))
 register(Check(
     section="per_class", title="", order=11, needs=("performance",),
+    requirements={"eu-ai-act-13": "rules", "iso-24027": "rules"},
     missing=_per_class_missing,
     schema=fragment(__file__, "per_class"), required=True,
     # The per-class breakdown, computed once with the performance check (Fairlearn's way).

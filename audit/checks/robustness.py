@@ -380,6 +380,7 @@ _FORMATS = Formats(_ROBUSTNESS_METRICS)  # labels and units of this check's own 
 
 register(Check(
     section="robustness", title="Robustness", order=20,
+    requirements={"eu-ai-act-15": "both", "iso-24029-1": "both"},
     missing=_missing,
     schema=fragment(__file__, "robustness"), required=True,
     metrics=_ROBUSTNESS_METRICS,

@@ -100,6 +100,10 @@ class Check:
         results.json's schema.
     required : bool
         Present in every results.json since 1.0 (null when it did not run).
+    requirements : dict
+        The regulatory requirements (``reports.findings.REQUIREMENTS`` keys) this section
+        gives evidence for: ``"rules"`` (gate rules on its metrics), ``"flags"`` (its
+        verdict flags; the report links its section) or ``"both"``.
     """
 
     section: str
@@ -124,6 +128,7 @@ class Check:
     hidden_when_absent: bool = False
     schema: dict | None = None
     required: bool = False
+    requirements: dict[str, str] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
 
 
