@@ -440,3 +440,23 @@ def test_near_duplicates_are_a_filter_and_each_names_its_partner(client, served)
     row = frame[frame.path == pair["path"]].iloc[0]
     page = client.get(f"/audits/{name}/items/{int(row.id)}").text
     assert f"{pair['other']}</a> (identical file)" in page
+
+
+def test_many_requests_at_once_get_the_answers_one_at_a_time_gets(served, client):
+    """The server's threads share one DuckDB database (a cursor each)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import httpx
+
+    from reports.serve import create_app
+
+    queries = [f"/api/audits/{name}/items?{q}&limit=7&offset={k % 3}"
+               for k, (name, q) in enumerate((n, q) for n in client.names for q in (
+                   "split=eval", "correct=false", "meta.site=north", "sort=-confidence",
+                   "flipped=any"))]
+    alone = {q: client.get(q).json() for q in queries}
+    with _server(create_app(served["arch"])) as url, httpx.Client(base_url=url) as http, \
+            ThreadPoolExecutor(8) as pool:
+        got = list(pool.map(lambda q: (q, http.get(q)), queries * 4))
+    for q, r in got:
+        assert r.status_code == 200 and r.json() == alone[q], q
