@@ -97,18 +97,11 @@ def load_reference(path: str, files: dict | None = None, classes: list[str] | No
     return ("audit", results, folder, load_table(results, folder))
 
 
-def item_properties(frame) -> dict[str, np.ndarray]:
-    """Image property -> (n,) values of an item table's rows (empty when not stored)."""
-    from audit.checks.slices import PROPERTIES
-
-    return {p: frame[f"prop.{p}"].to_numpy(float) if f"prop.{p}" in frame.columns
-            else np.zeros(0) for p in PROPERTIES}
-
-
 def from_audit(path: str, frame, classes: list[str],
                ref_classes: list[str] | None = None) -> ReferenceSample:
     """The sample of an earlier audit's item table: its evaluation rows for drift, its
     calibration rows (labelled, with features) for fitting."""
+    from audit.checks.slices import item_properties
     from audit.core.itemtable import decode_features
 
     ev = frame[frame["split"] == "eval"]

@@ -201,3 +201,15 @@ def test_a_corrupt_tflite_is_exit_2(tmp_path, tiny_model_file, capsys):
     assert main(["run", "--model", str(bare), "--data", str(data), "--out", str(tmp_path / "o"),
                  *FAST]) == 2
     assert "not a loadable TFLite flatbuffer" in capsys.readouterr().err  # before its sidecar
+
+
+def test_an_engine_batch_of_another_width_is_a_model_error_naming_the_file():
+    """A batch whose outputs are not (n, classes) is exit 2 naming the model (ci9 of issue
+    44 ended in exit 3 when two interpreters read one file's outputs differently)."""
+    from audit.core.errors import ModelError
+    from audit.pipeline.stages import as_logits
+
+    good = np.zeros((4, 3), np.float32)
+    assert as_logits(good, True, "m.tflite", 3)[0].shape == (4, 3)
+    with pytest.raises(ModelError, match=r"m.tflite: a batch of its outputs has shape \(4, 6\)"):
+        as_logits(np.zeros((4, 6), np.float32), True, "m.tflite", 3)

@@ -519,6 +519,84 @@ _DRIFT_METRICS = (
     _m("drift.n_current", "audited items (drift)", "count", "none"),
     _m("drift.alpha", "drift test level", "1", "none"),
 )
+def drift_table(frame, ctx) -> dict | None:
+    """The drift section (a whole-table check): this audit's evaluation items against
+    ``[drift] reference``.
+
+    Parameters
+    ----------
+    frame : pandas.DataFrame
+        The item table's rows (``split``, ``pred``, ``ood_score``, ``prop.*`` and
+        ``features`` when there is a reference).
+    ctx : audit.core.check.Context
+        ``ctx.inputs["reference"]``: the reference sample (an earlier audit's evaluation
+        items, or a folder of images scored before the stream), or None;
+        ``ctx.inputs["ood_rule"]``: the OOD review rule, or None.
+
+    Returns
+    -------
+    dict, or None without a reference.
+    """
+    from audit.checks.slices import item_properties
+    from audit.core.itemtable import decode_features
+
+    cfg = ctx.config.drift
+    ref = ctx.inputs.get("reference")
+    if ref is None:
+        return None
+    cur = frame[frame["split"] == "eval"]
+    seed = int(ctx.config.seed)
+    out = {"reference": ref.path, "reference_kind": ref.kind,
+           "n_reference": int(ref.n), "n_current": int(len(cur)), "alpha": float(cfg.alpha)}
+    out["properties"] = property_drift(ref.properties, item_properties(cur))
+    fa = ref.features
+    fb = decode_features(cur["features"]) if "features" in cur.columns else None
+    if fa is None or fb is None or fa.shape[1] != fb.shape[1] or min(len(fa), len(fb)) < 5:
+        why = ("the reference or this audit stored no penultimate features (see "
+               "model.features)" if fa is None or fb is None else
+               "their features differ in length (another model)" if fa.shape[1] != fb.shape[1]
+               else "fewer than 5 items on a side")
+        # The metrics stay, as null: a gate rule on them is skipped with the reason.
+        out["embedding"] = {"status": "not_run", "reason": why, "mmd2": None, "p_value": None}
+        out["domain_auroc"] = None
+    else:
+        out["embedding"] = {"status": "complete", **mmd_test(
+            fa, fb, permutations=int(cfg.permutations), max_items=int(cfg.max_items),
+            seed=seed)}
+        out["domain_auroc"] = domain_auroc(fa, fb, max_items=int(cfg.max_items),
+                                                 seed=seed)
+    classes = ctx.classes
+    cur_counts = {c: int(n) for c, n in cur["pred"].value_counts().items()}
+    out["class_mix"] = class_mix({c: ref.counts.get(c, 0) for c in classes},
+                                       {c: cur_counts.get(c, 0) for c in classes})
+    rule = ctx.inputs.get("ood_rule")
+    if rule is not None and "ood_score" in cur.columns and cur["ood_score"].notna().any():
+        out["unfamiliar"] = {"status": "complete", "score": rule["score"],
+                             "threshold": rule["threshold"],
+                             "fitted_on": rule["fitted_on"],
+                             **unfamiliar_share(cur["ood_score"].to_numpy(float),
+                                                      rule["threshold"], 1 - rule["coverage"],
+                                                      rule.get("n_fit"), rule.get("rank"))}
+    else:
+        out["unfamiliar"] = {"status": "not_run", "share": None, "p_value": None,
+                             "reason": "no OOD review rule (no calibration items to fix its "
+                                       "threshold on)"}
+    out["thresholds"] = {"min_ks": float(cfg.min_ks),
+                         "min_domain_auroc": float(cfg.min_domain_auroc),
+                         "min_class_mix_shift": float(cfg.min_class_mix_shift),
+                         "min_unfamiliar_excess": float(cfg.min_unfamiliar_excess)}
+    out["drifted"] = drift_verdicts(out, alpha=out["alpha"], **out["thresholds"])
+    return out
+
+
+def _drift_columns(ctx) -> tuple[str, ...]:
+    """What drift reads of the item table: the features (the widest column) only when
+    there is a reference to compare them with."""
+    if ctx.inputs.get("reference") is None:
+        return ()
+    return ("pred", "ood_score", "prop.*", "features")
+
+
 _FORMATS = Formats(_DRIFT_METRICS)  # labels and units of this check's own numbers
 
 register(Check(
@@ -528,6 +606,7 @@ register(Check(
     metrics=_DRIFT_METRICS,
     flags=_flags, flag_rank=40, findings=_findings, summary=_summary,
     hidden_when_absent=True, partial="drift.html.jinja2", context=_context,
+    table=drift_table, table_columns=_drift_columns,
     lead="A new camera, light or background changes the input before any label shows it: "
          "these tests compare today's items with the reference ones.",
 ))

@@ -240,3 +240,19 @@ register(Check(
                                                  n_bins=int(ctx.config.fairness.slice_bins),
                                                  alpha=float(ctx.config.fairness.alpha)),
 ))
+
+
+def item_properties(frame) -> dict[str, np.ndarray]:
+    """The image properties of an item table's rows.
+
+    Parameters
+    ----------
+    frame : pandas.DataFrame
+        Item-table rows with their ``prop.*`` columns.
+
+    Returns
+    -------
+    dict: property -> ndarray of shape (n_rows,) (empty when the table does not store it).
+    """
+    return {p: frame[f"prop.{p}"].to_numpy(float) if f"prop.{p}" in frame.columns
+            else np.zeros(0) for p in PROPERTIES}

@@ -73,8 +73,10 @@ class Check:
         (the sections computed before it). The third kind beside ``stream`` (mergeable
         counts) and a ``compute`` of ``ctx.done`` alone (derived): each is added in its
         own module only.
-    table_columns : tuple of str
-        The item-table columns ``table`` reads besides the four always read.
+    table_columns : tuple of str, or callable
+        The item-table columns ``table`` reads besides the four always read (``prop.*``:
+        every column of that prefix); ``table_columns(ctx)`` when they depend on the audit
+        (drift reads the features only against a reference).
     flags, findings, summary : callable, optional
         ``flags(results) -> [flag]``; ``findings(results, add)``; ``summary(results)
         -> [(label, text)]``: what the verdict, the key findings and the terminal say.
@@ -116,7 +118,7 @@ class Check:
     stream: StreamFactory | None = None
     compute: Compute | None = None
     table: TableCompute | None = None
-    table_columns: tuple[str, ...] = ()
+    table_columns: tuple[str, ...] | Callable[[Context], tuple[str, ...]] = ()
     flags: Flags | None = None
     missing: Missing | None = None
     flag_rank: int = 100
@@ -155,6 +157,10 @@ class Context:
     baseline: dict | None = None  # the --baseline audit's checks
     train_counts: dict[str, int] | None = None
     done: dict[str, Any] = field(default_factory=dict)  # sections computed so far
+    #: What the pipeline fixed before the stream that a whole-table check reads:
+    #: ``reference`` (audit.reference.ReferenceSample of [drift] reference, or None) and
+    #: ``ood_rule`` (the OOD review rule, or None).
+    inputs: dict[str, Any] = field(default_factory=dict)
 
 
 def fragment(module_file: str, section: str) -> dict:

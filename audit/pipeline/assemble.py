@@ -19,63 +19,6 @@ if TYPE_CHECKING:  # annotations only: the stages import each other at run time 
     from audit.pipeline.stream import StreamSide
 
 
-def drift_check(prep: Calibrated, frame) -> dict | None:
-    """The drift check against ``[drift] reference`` (an earlier audit's evaluation items, or
-    a folder of images scored now): see :mod:`audit.checks.drift`. ``frame`` is this
-    audit's item table."""
-    from audit.checks import drift
-    from audit.core.itemtable import decode_features
-    from audit.reference import item_properties
-
-    cfg = prep.config.drift
-    ref = prep.reference
-    if ref is None:
-        return None
-    cur = frame[frame["split"] == "eval"]
-    seed = int(prep.config.seed)
-    out = {"reference": ref.path, "reference_kind": ref.kind,
-           "n_reference": int(ref.n), "n_current": int(len(cur)), "alpha": float(cfg.alpha)}
-    out["properties"] = drift.property_drift(ref.properties, item_properties(cur))
-    fa = ref.features
-    fb = decode_features(cur["features"]) if "features" in cur.columns else None
-    if fa is None or fb is None or fa.shape[1] != fb.shape[1] or min(len(fa), len(fb)) < 5:
-        why = ("the reference or this audit stored no penultimate features (see "
-               "model.features)" if fa is None or fb is None else
-               "their features differ in length (another model)" if fa.shape[1] != fb.shape[1]
-               else "fewer than 5 items on a side")
-        # The metrics stay, as null: a gate rule on them is skipped with the reason.
-        out["embedding"] = {"status": "not_run", "reason": why, "mmd2": None, "p_value": None}
-        out["domain_auroc"] = None
-    else:
-        out["embedding"] = {"status": "complete", **drift.mmd_test(
-            fa, fb, permutations=int(cfg.permutations), max_items=int(cfg.max_items),
-            seed=seed)}
-        out["domain_auroc"] = drift.domain_auroc(fa, fb, max_items=int(cfg.max_items),
-                                                 seed=seed)
-    classes = prep.clf.classes
-    cur_counts = {c: int(n) for c, n in cur["pred"].value_counts().items()}
-    out["class_mix"] = drift.class_mix({c: ref.counts.get(c, 0) for c in classes},
-                                       {c: cur_counts.get(c, 0) for c in classes})
-    rule = prep.plan.ood_rule
-    if rule is not None and "ood_score" in cur.columns and cur["ood_score"].notna().any():
-        out["unfamiliar"] = {"status": "complete", "score": rule["score"],
-                             "threshold": rule["threshold"],
-                             "fitted_on": rule["fitted_on"],
-                             **drift.unfamiliar_share(cur["ood_score"].to_numpy(float),
-                                                      rule["threshold"], 1 - rule["coverage"],
-                                                      rule.get("n_fit"), rule.get("rank"))}
-    else:
-        out["unfamiliar"] = {"status": "not_run", "share": None, "p_value": None,
-                             "reason": "no OOD review rule (no calibration items to fix its "
-                                       "threshold on)"}
-    out["thresholds"] = {"min_ks": float(cfg.min_ks),
-                         "min_domain_auroc": float(cfg.min_domain_auroc),
-                         "min_class_mix_shift": float(cfg.min_class_mix_shift),
-                         "min_unfamiliar_excess": float(cfg.min_unfamiliar_excess)}
-    out["drifted"] = drift.drift_verdicts(out, alpha=out["alpha"], **out["thresholds"])
-    return out
-
-
 #: Correctly classified items per class shown with Grad-CAM beside the worst errors.
 SALIENCY_CORRECT_PER_CLASS = 4
 
@@ -256,14 +199,9 @@ def _checks(prep: Calibrated, acc, side: StreamSide, out_dir: Path, table: dict,
     if checks.get("labels") is not None:
         checks["labels"]["conflicts"] = prep.label_conflicts
     checks["deployment"] = deployment_check(prep, side) if prep.deployed is not None else None
-    # Read once, for drift, label issues and Grad-CAM: only the columns they read (the
-    # features, the widest, only for drift against a reference).
-    wanted = ["sha256", "proba", "ood_score",
-              *[c for c in table["columns"] if c.startswith("prop.")],
-              *(["features"] if prep.reference is not None else [])]
+    # Read once, for label issues and Grad-CAM: only the columns they read.
     frame = load_table({"items_table": table, "model": {"classes": clf.classes}}, out_dir,
-                       columns=wanted)
-    checks["drift"] = drift_check(prep, frame)
+                       columns=["sha256", "proba"])
     if checks.get("labels") is not None:
         checks["labels"]["likely_issues"] = label_issues_check(checks["labels"], frame,
                                                                clf.classes)
@@ -298,11 +236,17 @@ def table_checks(prep: Calibrated, done: dict, table: dict, out_dir: Path) -> di
     wanted = [c for c in checks() if c.table is not None]
     if not wanted:
         return {}
-    columns = sorted({"id", "split", "true", "pred", *(k for c in wanted
-                                                      for k in c.table_columns)})
+    ctx = Context(config=prep.config, classes=list(prep.clf.classes), done=dict(done),
+                  inputs={"reference": prep.reference, "ood_rule": prep.plan.ood_rule})
+    names = [n for c in wanted for n in (c.table_columns(ctx) if callable(c.table_columns)
+                                         else c.table_columns)]
+    # "prop.*": every column of that prefix this table has.
+    columns = sorted({"id", "split", "true", "pred",
+                      *(n for n in names if not n.endswith("*")),
+                      *(k for n in names if n.endswith("*") for k in table["columns"]
+                        if k.startswith(n[:-1]))})
     frame = load_table({"items_table": table, "model": {"classes": prep.clf.classes}},
                        out_dir, columns=columns)
-    ctx = Context(config=prep.config, classes=list(prep.clf.classes), done=dict(done))
     out = {}
     for check in wanted:
         out[check.section] = None if prep.label_free and check.labelled else \

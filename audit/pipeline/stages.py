@@ -105,13 +105,22 @@ def chunks(positions: np.ndarray, batch_size: int) -> Iterator[np.ndarray]:
         yield positions[start : start + batch_size]
 
 
-def as_logits(out, has_logits: bool, source: str) -> tuple[np.ndarray, np.ndarray]:
+def as_logits(out, has_logits: bool, source: str, n_classes: int | None = None
+              ) -> tuple[np.ndarray, np.ndarray]:
     """(logits, probabilities) of a forward function's raw outputs; ModelError when they
-    are not finite (logits) or not probabilities (a softmax model)."""
+    are not (n, ``n_classes``), not finite (logits) or not probabilities (a softmax
+    model)."""
     from audit.checks.confidence import softmax
+    from audit.core.errors import ModelError
     from model.predict import check_probabilities
 
     out = np.asarray(out, np.float32)
+    if n_classes is not None and (out.ndim != 2 or out.shape[1] != n_classes):
+        # Every batch, not only the first: an engine whose outputs change width between
+        # batches (two interpreters reading a file differently) is refused by name.
+        raise ModelError(f"{source}: a batch of its outputs has shape {out.shape}, not "
+                         f"(n, {n_classes}) for its {n_classes} classes",
+                         "the model file's outputs are not its classes' scores; re-export it")
     if has_logits:
         if not np.all(np.isfinite(out)):
             check_probabilities(out, source)  # raises, naming the first bad item
@@ -122,10 +131,10 @@ def as_logits(out, has_logits: bool, source: str) -> tuple[np.ndarray, np.ndarra
     return logits, softmax(logits)
 
 
-def predict_logits(forward: Callable, has_logits: bool, images, source: str
-                   ) -> tuple[np.ndarray, np.ndarray]:
+def predict_logits(forward: Callable, has_logits: bool, images, source: str,
+                   n_classes: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(logits, probabilities) of one batch (:func:`as_logits` of ``forward(images)``)."""
-    return as_logits(forward(images), has_logits, source)
+    return as_logits(forward(images), has_logits, source, n_classes)
 
 
 def _corruption_jobs(plan: Plan) -> list[tuple[str, int]]:
@@ -245,7 +254,7 @@ def score_batch(data, positions: np.ndarray, plan: Plan, engine, *, source: str,
     sha256 = [data.sha256[i] for i in positions] if data.sha256 else [""] * len(ids)
     keys = content_keys(sha256, ids)
     raw, features, corrupted = predict_batch(engine, pixels, keys, plan, corrupt=corrupt)
-    logits, proba = as_logits(raw, engine.has_logits, source)
+    logits, proba = as_logits(raw, engine.has_logits, source, len(plan.classes))
     advance(len(pixels) * n_passes(plan, corrupt))
     scored = Scored(
         positions=positions, ids=ids, keys=keys, paths=ids, sha256=sha256,

@@ -117,7 +117,8 @@ def deployed_forward(dep, engine):
     from audit.pipeline.stages import predict_logits
 
     def forward(pixels):
-        return predict_logits(engine.forward, engine.has_logits, pixels, dep.path)[1]
+        return predict_logits(engine.forward, engine.has_logits, pixels, dep.path,
+                              len(dep.classes))[1]
 
     return forward
 
