@@ -240,6 +240,19 @@ def _flipped(value: str, columns: dict[str, str]) -> str:
     return f'{_quoted(column)} IS DISTINCT FROM "pred"'
 
 
+def _check_listed(folder: Path, rel: str, manifest: dict[str, str] | None) -> None:
+    """NotFound unless ``folder / rel`` is in the entry's manifest with that sha256."""
+    from audit.core.provenance import sha256_file
+
+    path = folder / rel
+    if manifest is None or rel not in manifest:
+        raise NotFound(f"{path}: not a file of the archived entry's manifest",
+                       "run `audit archive verify`")
+    if not path.is_file() or sha256_file(path) != manifest[rel]:
+        raise NotFound(f"{path}: changed since it was archived (sha256 differs)",
+                       "run `audit archive verify`")
+
+
 class Workbench:
     """The audits under ``root``: an archive (its entries, in log order) or one audit
     folder (one entry, named ``audit``). Entries are read when first asked for; their
@@ -308,16 +321,28 @@ class Workbench:
         from audit.core.results import load_results
 
         folder = self._folders[name]
+        manifest = self.archive.manifest_files(name) if self.archive is not None else None
+        if self.archive is not None:
+            # An archived entry is read only as archived: its results.json and table files
+            # are the manifest's, byte for byte (a results.json edited to name a file
+            # elsewhere is refused before it is read).
+            _check_listed(folder, "results.json", manifest)
         results = load_results(folder / "results.json")
         files = []
         if results.get("items_table"):
             for path, record in table_files(results, folder):
-                if sha256_file(path) != record["sha256"]:
+                rel = path.relative_to(folder).as_posix() if path.is_relative_to(folder) \
+                    else None
+                if rel is None or ".." in Path(rel).parts:
+                    raise NotFound(f"{folder / 'results.json'}: its item table {path} is not "
+                                   "inside the audit folder", "re-run the audit")
+                if manifest is not None:
+                    _check_listed(folder, rel, manifest)
+                elif sha256_file(path) != record["sha256"]:
                     raise NotFound(f"{path}: its sha256 is not the one results.json records",
-                                   "the item table was changed; run `audit archive verify`")
+                                   "the item table was changed; re-run the audit")
                 check_table_schema(path, results)
                 files.append(path)
-        manifest = self.archive.manifest_files(name) if self.archive is not None else None
         entry = Entry(name=name, folder=folder, results=results, table=files, columns={},
                       manifest=manifest, sets=item_sets(results))
         if files:

@@ -460,3 +460,23 @@ def test_many_requests_at_once_get_the_answers_one_at_a_time_gets(served, client
         got = list(pool.map(lambda q: (q, http.get(q)), queries * 4))
     for q, r in got:
         assert r.status_code == 200 and r.json() == alone[q], q
+
+
+def test_a_results_file_naming_a_table_elsewhere_is_refused(served, tmp_path):
+    import json
+
+    from starlette.testclient import TestClient
+
+    from reports.serve import create_app
+
+    entry = sorted(p for p in served["arch"].iterdir() if p.name[0].isdigit())[0]
+    folder = tmp_path / "one"
+    shutil.copytree(entry, folder)
+    shutil.copy(folder / "items.parquet", tmp_path / "elsewhere.parquet")
+    doc = json.loads((folder / "results.json").read_text())
+    doc["items_table"]["file"] = "../elsewhere.parquet"
+    (folder / "results.json").write_text(json.dumps(doc))
+    with TestClient(create_app(folder), base_url="http://127.0.0.1") as c:
+        r = c.get("/api/audits/audit/items")
+        # The results schema refuses the name already (and the workbench would too).
+        assert r.status_code == 404 and "items_table/file" in r.text
