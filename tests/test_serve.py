@@ -480,3 +480,32 @@ def test_a_results_file_naming_a_table_elsewhere_is_refused(served, tmp_path):
         r = c.get("/api/audits/audit/items")
         # The results schema refuses the name already (and the workbench would too).
         assert r.status_code == 404 and "items_table/file" in r.text
+
+
+def test_audit_serve_serves_from_the_command_line(served):
+    import subprocess
+    import sys
+
+    import httpx
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen([sys.executable, "-m", "audit", "serve", str(served["arch"]),
+                             "--port", str(port)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        for _ in range(300):
+            try:
+                r = httpx.get(f"http://127.0.0.1:{port}/api/audits", timeout=5)
+                break
+            except httpx.TransportError:
+                assert proc.poll() is None, proc.stderr.read()
+                time.sleep(0.1)
+        assert r.status_code == 200 and len(r.json()["audits"]) == 3
+        assert httpx.get(f"http://127.0.0.1:{port}/", headers={"Host": "evil.example"},
+                         timeout=5).status_code == 400
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    assert f"workbench on http://127.0.0.1:{port}/" in proc.stderr.read()
