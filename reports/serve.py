@@ -66,8 +66,7 @@ def create_app(root: str | Path, *, token: str | None = None,
     ]
     allowed = [h for h in hosts if h] or ["*"]
     app = Starlette(routes=routes, middleware=[
-        Middleware(TrustedHostMiddleware, allowed_hosts=[*allowed, "testserver"]
-                   if "*" not in allowed else ["*"]),
+        Middleware(TrustedHostMiddleware, allowed_hosts=allowed),
         Middleware(_Guard, token=token)],
         exception_handlers={QueryError: _refused(400), NotFound: _refused(404),
                             404: _refused(404), 405: _refused(405)})
@@ -109,22 +108,23 @@ class _Guard:
                 response = PlainTextResponse("401: this workbench needs its token "
                                              "(Authorization: Bearer TOKEN, or ?token=TOKEN)\n",
                                              status_code=401)
-                return await _secured(response, send)(scope, receive, send)
+                return await _secured(response)(scope, receive, send)
         if set_cookie:  # the token leaves the address bar: kept in a cookie
             rest = [(k, v) for k, v in request.query_params.multi_items() if k != "token"]
             target = request.url.path + (f"?{urlencode(rest)}" if rest else "")
             response = RedirectResponse(target, status_code=303)
             response.set_cookie(_COOKIE, self.token, httponly=True, samesite="strict")
-            return await _secured(response, send)(scope, receive, send)
+            return await _secured(response)(scope, receive, send)
         return await self.app(scope, receive, _with_headers(send, request.url.path,
                                                             time.perf_counter()))
 
 
 def _security_headers(path: str) -> list[tuple[bytes, bytes]]:
     csp = REPORT_CSP if "/files/" in path else CSP
-    return [(b"content-security-policy", csp.encode()),
-            (b"x-content-type-options", b"nosniff"), (b"referrer-policy", b"no-referrer"),
-            (b"cache-control", b"no-store")]
+    out = [(b"content-security-policy", csp.encode()),
+           (b"x-content-type-options", b"nosniff"), (b"referrer-policy", b"no-referrer")]
+    # Pages show the archive as it is now; a thumbnail (named by content) may be kept.
+    return out if "/thumb/" in path else [*out, (b"cache-control", b"no-store")]
 
 
 def _with_headers(send, path: str, started: float):
@@ -139,7 +139,7 @@ def _with_headers(send, path: str, started: float):
     return wrapped
 
 
-def _secured(response, send):
+def _secured(response):
     for key, value in _security_headers(""):
         response.headers[key.decode()] = value.decode()
     return response
