@@ -26,7 +26,7 @@ from audit import status_codes  # noqa: E402
 from audit.cli import main  # noqa: E402
 from audit.core.itemtable import load_table  # noqa: E402
 from audit.core.results import load_results  # noqa: E402
-from tests.conftest import _file_hashes, make_folder, make_key  # noqa: E402
+from tests.conftest import FAST, _file_hashes, make_folder, make_key  # noqa: E402
 
 SITES = ("north", "south")
 
@@ -66,7 +66,7 @@ def served(tmp_path_factory, tiny_model_file):
                                       (other, toml))):
         assert main(["run", "--config", str(cfg), "--model", str(model), "--manifest",
                      str(manifest), "--out", str(tmp / f"o{k}"), "--archive", str(arch),
-                     "--quiet", "--no-sim"]) == 0
+                     *FAST]) == 0  # no report: the workbench reads the results
     alice, line = make_key(tmp / "keys", "alice")
     signers = tmp / "allowed_signers"
     signers.write_text(f"{line}\n")
