@@ -65,8 +65,8 @@ def timeline(bench: Workbench, chart: bool = True) -> dict:
     for name in bench.names():
         try:
             entry = bench.entry(name)
-        except Exception as exc:  # a damaged entry is listed as such, never a crash
-            rows.append({"name": name, "damaged": str(getattr(exc, "message", exc))[:200]})
+        except NotFound as exc:  # a damaged or altered entry is listed as such
+            rows.append({"name": name, "damaged": exc.message[:300]})
             continue
         s = summarise(entry.results)
         row = {"name": name, "damaged": None, "created_at": s["created_at"],
