@@ -184,18 +184,29 @@ PAGE_COLUMNS = ("id", "item_id", "split", "true", "pred", "confidence",
 
 
 def items_view(bench: Workbench, name: str, params: list[tuple[str, str]], page: dict) -> dict:
+    """The items page: the rows as the report prints numbers (4 significant digits), the
+    filters in force, a form whose fields hold them, and the pages before and after."""
     entry = bench.entry(name)
-    kept = [(k, v) for k, v in params if k not in ("offset",)]
+    params = [(k, v) for k, v in params if v != ""]  # a blank field filters nothing
+    kept = [(k, v) for k, v in params if k != "offset"]
     meta = [c for c in entry.columns if c.startswith("meta.")]
+    fields = [*meta, "true", "min.confidence"]  # the form's own fields
 
     def at(offset: int) -> str:
         return f"/audits/{quote(name)}/items?" + urlencode([*kept, ("offset", str(offset))])
 
+    def shown(value):
+        return f"{value:.4g}" if isinstance(value, float) else value
+
+    columns = [c for c in PAGE_COLUMNS if c in entry.columns]
     nxt = page["offset"] + page["limit"]
-    return {"name": name, "page": page, "columns": [c for c in PAGE_COLUMNS
-                                                    if c in entry.columns],
+    return {"name": name, "columns": columns,
+            "page": {**page, "rows": [{c: shown(r.get(c)) for c in columns}
+                                      for r in page["rows"]]},
             "filters": [{"key": k, "value": v} for k, v in params
                         if k not in ("limit", "offset", "sort")],
+            "hidden": [{"key": k, "value": v} for k, v in kept if k not in fields],
+            "values": {f: next((v for k, v in params if k == f), "") for f in fields},
             "meta": meta, "classes": (entry.results.get("model") or {}).get("classes") or [],
             "next": at(nxt) if nxt < page["total"] else None,
             "previous": at(max(0, page["offset"] - page["limit"])) if page["offset"] else None,
