@@ -312,6 +312,14 @@ def test_a_non_loopback_host_needs_a_token(served, capsys):
     rc = main(["serve", str(served["tmp"] / "data")])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == status_codes.INPUT_ERROR and "neither an archive" in err[0]
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        rc = main(["serve", str(served["arch"]), "--port", str(port)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == status_codes.INPUT_ERROR and f"cannot listen on 127.0.0.1:{port}" in err[-1]
+    assert len([line for line in err if line.startswith("audit: error")]) == 1
 
 
 # -- a real browser ------------------------------------------------------------------------
@@ -488,13 +496,12 @@ def test_audit_serve_serves_from_the_command_line(served):
 
     import httpx
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
     proc = subprocess.Popen([sys.executable, "-m", "audit", "serve", str(served["arch"]),
-                             "--port", str(port)], stdout=subprocess.PIPE,
+                             "--port", "0"], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
+        said = proc.stderr.readline()  # the port the system gave it
+        port = int(said.split("http://127.0.0.1:")[1].split("/")[0])
         for _ in range(300):
             try:
                 r = httpx.get(f"http://127.0.0.1:{port}/api/audits", timeout=5)
@@ -508,4 +515,4 @@ def test_audit_serve_serves_from_the_command_line(served):
     finally:
         proc.terminate()
         proc.wait(10)
-    assert f"workbench on http://127.0.0.1:{port}/" in proc.stderr.read()
+    assert said.startswith(f"workbench on http://127.0.0.1:{port}/")

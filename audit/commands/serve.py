@@ -52,6 +52,28 @@ def run(args: argparse.Namespace) -> int:
                          hosts=LOOPBACK if loopback else ("*",))
     except NotFound as exc:
         raise ConfigError(exc.message, exc.hint) from None
-    say(f"workbench on http://{args.host}:{args.port}/ (Ctrl-C to stop)")
-    uvicorn.run(app, host=args.host, port=args.port, log_level="warning")
+    sock = _bound(args.host, args.port)
+    port = sock.getsockname()[1]  # the one the system chose for --port 0
+    say(f"workbench on http://{args.host}:{port}/ (Ctrl-C to stop)")
+    uvicorn.Server(uvicorn.Config(app, log_level="warning")).run(sockets=[sock])
     return 0
+
+
+def _bound(host: str, port: int):
+    """A listening socket on (host, port), bound here so that a port in use is one line
+    (exit 2) and ``--port 0`` prints the port it got."""
+    import socket
+
+    from audit.core.errors import ConfigError
+
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        raise ConfigError(f"cannot listen on {host}:{port} ({exc.strerror or exc})",
+                          "pass another --port (0: any free one)") from None
+    sock.listen(128)
+    return sock
