@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from audit.core.errors import ConfigError
+from audit.core.frozen import FrozenLists, plain
 from model.engines import ENGINES
 
 try:
@@ -56,36 +57,8 @@ def setting(default, doc: str, *, bounds: tuple | None = None, choices: tuple | 
     return field(default=default, metadata=meta)
 
 
-def _frozen(value):
-    """Lists as tuples, all the way down: a frozen section's lists cannot be changed."""
-    if isinstance(value, (list, tuple)):
-        return tuple(_frozen(v) for v in value)
-    return value
-
-
-def _plain(value):
-    """Tuples back to lists, all the way down: the plain data validated, hashed and
-    written to results.json (as TOML and JSON hold it)."""
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    return value
-
-
-class _Section:
-    """A frozen section whose list settings are tuples (``cfg.robustness.severities
-    .append(9)`` fails instead of changing every later reader's config)."""
-
-    def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            if isinstance(value, list):
-                object.__setattr__(self, f.name, _frozen(value))
-
-
 @dataclass(frozen=True)
-class RunSettings(_Section):
+class RunSettings(FrozenLists):
     engine: str = setting("auto", "forward engine: auto uses LiteRT when it agrees with "
                           "Keras on the calibration items", choices=ENGINES)
     engine_tolerance: float = setting(1e-3, "largest logit difference that still agrees",
@@ -103,7 +76,7 @@ class RunSettings(_Section):
 
 
 @dataclass(frozen=True)
-class ModelSettings(_Section):
+class ModelSettings(FrozenLists):
     path: str | None = setting(None, "the model file (.keras, .h5, or .tflite / .onnx with "
                                "its sidecar)", path=True)
     recipe: str | None = setting(None, "instead of path: train this recipe on the data first")
@@ -116,7 +89,7 @@ class ModelSettings(_Section):
 
 
 @dataclass(frozen=True)
-class DataSettings(_Section):
+class DataSettings(FrozenLists):
     eval: str | None = setting(None, "image folder, one sub-folder per class", path=True)
     manifest: str | None = setting(None, "CSV, JSON Lines or Parquet table of items instead: "
                                    "path, optional label and id, other columns metadata",
@@ -151,7 +124,7 @@ class DataSettings(_Section):
 
 
 @dataclass(frozen=True)
-class RobustnessSettings(_Section):
+class RobustnessSettings(FrozenLists):
     corruptions: list = setting(list(CORRUPTIONS_DEFAULT), "corruptions scored on every "
                                 "labelled item")
     severities: list = setting([1, 2, 3, 4, 5], "severities of each corruption (increasing, "
@@ -161,7 +134,7 @@ class RobustnessSettings(_Section):
 
 
 @dataclass(frozen=True)
-class CalibrationSettings(_Section):
+class CalibrationSettings(FrozenLists):
     bins: int = setting(15, "equal-width confidence bins (ECE, MCE, reliability)",
                         bounds=(2, 1000, False, False))
     target_accuracy: float = setting(0.95, "accuracy wanted on items not sent to manual "
@@ -172,7 +145,7 @@ class CalibrationSettings(_Section):
 
 
 @dataclass(frozen=True)
-class OODSettings(_Section):
+class OODSettings(FrozenLists):
     score: str = setting("mahalanobis", "score of the OOD review rule (feature scores need "
                          "a Dense head; else msp, with a warning)", choices=OOD_SCORES)
     k: int = setting(10, "neighbour rank of the kNN score", bounds=(1, 1000, False, False))
@@ -184,7 +157,7 @@ class OODSettings(_Section):
 
 
 @dataclass(frozen=True)
-class DriftSettings(_Section):
+class DriftSettings(FrozenLists):
     reference: str | None = setting(None, "an earlier audit (results.json or its folder) or "
                                     "a folder of images to test for drift against", path=True)
     permutations: int = setting(500, "permutations of the MMD test",
@@ -208,7 +181,7 @@ class DriftSettings(_Section):
 
 
 @dataclass(frozen=True)
-class FairnessSettings(_Section):
+class FairnessSettings(FrozenLists):
     slice_bins: int = setting(4, "quantile bins of each image property (weak slices)",
                               bounds=(1, 50, False, False))
     alpha: float = setting(0.05, "significance level of the weak-slice tests",
@@ -224,13 +197,13 @@ class FairnessSettings(_Section):
 
 
 @dataclass(frozen=True)
-class ThresholdSettings(_Section):
+class ThresholdSettings(FrozenLists):
     rules_file: str | None = setting(None, "gate rules TOML (default: the shipped rules)",
                                      path=True)
 
 
 @dataclass(frozen=True)
-class SimSettings(_Section):
+class SimSettings(FrozenLists):
     enabled: bool = setting(True, "replay the sorting stream on the simulated arm")
     layout: str = setting("seed", "\"seed\" (the paper's bins) or \"custom\" ([sim.custom])")
     shuffle: bool = setting(False, "replay in a seeded random order")
@@ -254,13 +227,13 @@ class SimSettings(_Section):
 
 
 @dataclass(frozen=True)
-class ReportSettings(_Section):
+class ReportSettings(FrozenLists):
     enabled: bool = setting(True, "write report.html")
     archive: str | None = setting(None, "archive folder every audit is stored in", path=True)
 
 
 @dataclass(frozen=True)
-class MlflowSettings(_Section):
+class MlflowSettings(FrozenLists):
     enabled: bool = setting(False, "log each audit as an MLflow run (`--mlflow [URI]`; "
                             "`pip install waste-audit[mlflow]`)")
     tracking_uri: str | None = setting(None, "MLflow tracking URI (sqlite:///mlflow.db, "
@@ -307,7 +280,7 @@ class Config:
 
     def to_dict(self) -> dict:
         """Plain nested dicts (what results.json records as ``config``)."""
-        return _plain(dataclasses.asdict(self))
+        return plain(dataclasses.asdict(self))
 
     def replace(self, **changes) -> Config:
         """A copy with ``changes`` applied: ``section__key=value`` or ``key=value``; the
@@ -344,7 +317,7 @@ def _field_specs():
 
 #: Every setting's default, as nested dicts (built from the fields: a Config() would
 #: validate itself with functions defined below).
-DEFAULTS: dict = {f.name: (_plain(dataclasses.asdict(f.default_factory())) if f.default is
+DEFAULTS: dict = {f.name: (plain(dataclasses.asdict(f.default_factory())) if f.default is
                            dataclasses.MISSING else f.default) for f in dataclasses.fields(Config)}
 
 
@@ -608,4 +581,4 @@ def sim_settings(recorded: dict | None = None, where: str = "[sim]", **changes) 
 def as_dict(config: Any) -> dict:
     """A section (or the whole config) as plain dicts, for code that takes a mapping
     (the arm replay reads ``[sim]`` from results.json too)."""
-    return _plain(dataclasses.asdict(config))
+    return plain(dataclasses.asdict(config))
