@@ -250,7 +250,8 @@ class _Pages:
 
 def thumbnail(bench: Workbench, name: str, item_id: int) -> bytes:
     """A WebP thumbnail (at most :data:`THUMB_SIDE` px) of an item's image, made from the
-    file only when its sha256 is the one the item table records; cached by that sha256."""
+    file only when its sha256 is the one the item table records (and within Pillow's own
+    pixel limit, which raises DecompressionBombError past it); cached by that sha256."""
     from PIL import Image, UnidentifiedImageError
 
     from audit.core.files import atomic_write_bytes
@@ -271,7 +272,6 @@ def thumbnail(bench: Workbench, name: str, item_id: int) -> bytes:
     if hashlib.sha256(data).hexdigest() != sha:
         raise NotFound(f"item {item_id}: its image is not where the audit read it, or it "
                        "changed since (sha256 differs)")
-    Image.MAX_IMAGE_PIXELS = 89_478_485  # Pillow's own bomb limit, kept
     try:
         with Image.open(io.BytesIO(data)) as im:
             im.thumbnail((THUMB_SIDE, THUMB_SIDE))

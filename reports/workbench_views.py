@@ -14,7 +14,8 @@ from reports.workbench import Entry, NotFound, Workbench, near_pairs
 
 #: How long an archive's verify result is reused by the timeline (it hashes every file).
 VERIFY_TTL_S = 30.0
-_VERIFIED: dict[tuple, tuple[float, list[str]]] = {}
+#: archive root -> (the log's size and mtime, when verified, the problems): one per archive.
+_VERIFIED: dict[str, tuple[tuple, float, list[str]]] = {}
 
 
 def items_link(entry: str, **filters) -> str:
@@ -28,14 +29,14 @@ def _verify(bench: Workbench) -> list[str]:
     archive = bench.archive
     try:
         st = archive.log_path.stat()
-        key = (str(archive.root), st.st_size, st.st_mtime_ns)
+        stamp = (st.st_size, st.st_mtime_ns)
     except OSError:
-        key = (str(archive.root), None, None)
-    hit = _VERIFIED.get(key)
-    if hit and time.monotonic() - hit[0] < VERIFY_TTL_S:
-        return hit[1]
+        stamp = (None, None)
+    hit = _VERIFIED.get(str(archive.root))
+    if hit and hit[0] == stamp and time.monotonic() - hit[1] < VERIFY_TTL_S:
+        return hit[2]
     problems = archive.verify(allowed_signers=bench.allowed_signers)
-    _VERIFIED[key] = (time.monotonic(), problems)
+    _VERIFIED[str(archive.root)] = (stamp, time.monotonic(), problems)
     return problems
 
 
