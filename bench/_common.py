@@ -67,4 +67,5 @@ def tiny_audit(manifest: Path, out: Path, config: Path, *extra: str) -> dict:
     if status != 0:
         raise SystemExit(f"audit failed: {log.read_text(errors='replace')[-800:]}")
     results = json.loads((out / "results.json").read_text())
-    return {"wall_s": wall, "peak_rss_mb": usage.ru_maxrss / 1024, "results": results}
+    return {"wall_s": wall, "peak_rss_mb": usage.ru_maxrss / 1024,
+            "cpu_s": usage.ru_utime + usage.ru_stime, "results": results}

@@ -128,13 +128,12 @@ def test_bad_beam_option_is_a_config_error():
 def test_a_lost_or_repeated_chunk_fails_closed():
     from audit.core.errors import PipelineError
     from audit.pipeline.beam import check_chunks
-    from audit.pipeline.stream import StreamSide
 
     elements = [{"first_rank": 0, "positions": [0, 1]}, {"first_rank": 2, "positions": [2]}]
 
     def chunk(rank, n, rows=None):
         return {"first_rank": rank, "n_items": n, "n_rows": n if rows is None else rows,
-                "side": StreamSide(ids=list(range(n if rows is None else rows)))}
+                "n_ids": n if rows is None else rows, "n_bad": 0}
 
     check_chunks([chunk(0, 2), chunk(2, 1)], elements, ["--runner=X"])
     for chunks, what in (([chunk(0, 2)], r"1 chunk\(s\) lost"),

@@ -146,6 +146,68 @@ def _read(path: str) -> Path:
     return Path(path)
 
 
+def worker_engine(spec: WorkerSpec):
+    """(engine, (deployed classifier, its engine) or None) rebuilt in a worker from
+    ``spec``: the checked flatbuffer when the engine is LiteRT, else the model file."""
+    from audit.core.tf_quiet import import_tensorflow
+    from model.engines import build_engine
+    from model.store import load_classifier
+
+    import_tensorflow()
+    _set_threads(spec.threads)
+    if spec.flatbuffer_path or spec.flatbuffer is not None:
+        from model.engines import Engine, litert_forward
+
+        flat = spec.flatbuffer if spec.flatbuffer is not None else _read(spec.flatbuffer_path)
+        engine = Engine("litert", litert_forward(flat, spec.threads,
+                                                 sha256=spec.flatbuffer_sha256),
+                        spec.has_logits)
+    else:
+        clf = load_classifier(spec.model_path, unsafe=spec.unsafe, classes=spec.classes,
+                              preprocessing=spec.preprocessing)
+        engine = build_engine(clf, spec.engine, spec.threads)
+    deployed = None
+    if spec.deployed_path:
+        dep = load_classifier(spec.deployed_path, unsafe=spec.unsafe, classes=spec.classes)
+        deployed = (dep, build_engine(dep, spec.deployed_engine, spec.threads))
+    return engine, deployed
+
+
+def worker_spec(clf, config, engine, deployed, plan, options: list[str]) -> WorkerSpec:
+    """What the workers rebuild the scoring from (:func:`worker_engine`): paths and the
+    plan; the checked flatbuffer's path on this machine's runners, its bytes for a
+    cluster's workers."""
+    workers = _workers(options)
+    spec = WorkerSpec(model_path=clf.path, unsafe=config.model.unsafe,
+                      preprocessing=clf.preprocessing, classes=clf.classes,
+                      engine=engine.name,
+                      deployed_path=deployed[0].path if deployed else None,
+                      deployed_engine=deployed[1].name if deployed else None,
+                      plan=plan, threads=max(1, (os.cpu_count() or 1) // workers)
+                      if workers > 1 else None, has_logits=engine.has_logits)
+    flat = _flatbuffer_of(engine)
+    if flat is not None:
+        path, data, spec.flatbuffer_sha256 = flat
+        if _on_this_machine(options) and path.is_file():
+            spec.flatbuffer_path = str(path)
+        else:
+            spec.flatbuffer = data
+    return spec
+
+
+def run_pipeline(p) -> None:
+    """Run a built pipeline to the end (the Dask runner's client closed after)."""
+    result = p.run()
+    try:
+        result.wait_until_finish()
+    finally:
+        # The Dask runner's client: closed now, or it keeps reconnecting to a cluster
+        # that may go away before this process ends.
+        client = getattr(result, "client", None)
+        if client is not None:
+            client.close()
+
+
 def _on_this_machine(options: list[str]) -> bool:
     runner = next((o.split("=", 1)[1] for o in options if o.startswith("--runner=")), "")
     return runner in ("FnApiRunner", "DirectRunner", "BundleBasedDirectRunner")
@@ -181,29 +243,8 @@ def make_transforms():
             self.spec, self.fields, self.work = spec, fields, work
 
         def setup(self):
-            from audit.core.tf_quiet import import_tensorflow
-            from model.engines import build_engine
-            from model.store import load_classifier
-
-            import_tensorflow()
-            _set_threads(self.spec.threads)
-            s = self.spec
-            self.source = s.model_path
-            if s.flatbuffer_path or s.flatbuffer is not None:
-                from model.engines import Engine, litert_forward
-
-                flat = s.flatbuffer if s.flatbuffer is not None else _read(s.flatbuffer_path)
-                self.engine = Engine("litert", litert_forward(flat, s.threads,
-                                                              sha256=s.flatbuffer_sha256),
-                                     s.has_logits)
-            else:
-                clf = load_classifier(s.model_path, unsafe=s.unsafe, classes=s.classes,
-                                      preprocessing=s.preprocessing)
-                self.engine = build_engine(clf, s.engine, s.threads)
-            self.deployed = None
-            if s.deployed_path:
-                dep = load_classifier(s.deployed_path, unsafe=s.unsafe, classes=s.classes)
-                self.deployed = (dep, build_engine(dep, s.deployed_engine, s.threads))
+            self.source = self.spec.model_path
+            self.engine, self.deployed = worker_engine(self.spec)
 
         def process(self, element):
             from audit.pipeline.stream import accumulate_stream, deployed_forward
@@ -219,32 +260,46 @@ def make_transforms():
                                           sink=rows.append, first_row=element["first_rank"])
             side.positions = [element["positions"][k] for k in side.positions]
             side.row_of = {}
+            n_ids, n_bad = len(side.ids), len(side.bad)
             # Row ids are item ranks; renumbered when the shards are merged.
-            shard = f"{self.work}/items-{element['first_rank']:012d}.parquet"
+            rank = element["first_rank"]
+            shard = f"{self.work}/items-{rank:012d}.parquet"
             n_rows = _write_shard(rows, self.fields, shard)
-            yield {"first_rank": element["first_rank"], "n_items": len(element["positions"]),
-                   "acc": acc, "side": side, "shard": shard if n_rows else None,
-                   "n_rows": n_rows}
+            # The accumulator and the side facts leave through files, and the record
+            # that Dask keeps until the merge is a few hundred bytes: a worker's memory
+            # does not grow with the chunks it scored (it held ~1.6 MB per chunk).
+            acc_file, side_file = f"{self.work}/acc-{rank:012d}.pkl", \
+                f"{self.work}/side-{rank:012d}.pkl"
+            write_pickle(acc, acc_file)
+            write_pickle(side, side_file)
+            del acc, side, rows
+            release_memory()
+            yield {"first_rank": rank, "n_items": len(element["positions"]),
+                   "acc_file": acc_file, "side_file": side_file,
+                   "n_ids": n_ids, "n_bad": n_bad,
+                   "shard": shard if n_rows else None, "n_rows": n_rows}
 
     class ChunkCombineFn(beam.CombineFn):
-        """Every chunk's record merged: one accumulator (the accumulators' own ``merge``),
-        and the chunks' side facts, shards and counts listed."""
+        """Every chunk's record merged: one accumulator (the accumulators' own ``merge``,
+        each read from its file as it arrives, so a merging worker holds one at a time),
+        and the chunks' records listed. ``level`` 1 merges a group's chunks and leaves
+        its accumulator in a file; level 2 merges the groups' and keeps it."""
 
-        def __init__(self, plan):
-            self.plan = plan
+        def __init__(self, plan, work: str = "", level: int = 2):
+            self.plan, self.work, self.level = plan, work, level
 
         def create_accumulator(self):
             from audit.pipeline.stages import AuditAccumulator
 
             return {"acc": AuditAccumulator(self.plan), "chunks": []}
 
-        def add_input(self, merged, chunk):
+        def add_input(self, merged, record):
             # A chunk's record, or a group's merged record (the second level).
-            merged["acc"].merge(chunk["acc"])
-            if "chunks" in chunk:
-                merged["chunks"] += chunk["chunks"]
+            merged["acc"].merge(read_pickle(record["acc_file"]))
+            if "chunks" in record:
+                merged["chunks"] += record["chunks"]
             else:
-                merged["chunks"].append({k: v for k, v in chunk.items() if k != "acc"})
+                merged["chunks"].append({k: v for k, v in record.items() if k != "acc_file"})
             return merged
 
         def merge_accumulators(self, accumulators):
@@ -256,7 +311,13 @@ def make_transforms():
             return first
 
         def extract_output(self, merged):
-            return merged
+            if self.level == 2 or not merged["chunks"]:
+                return merged
+            # Named by the group's first chunk: a retried group rewrites the same file.
+            first = min(c["first_rank"] for c in merged["chunks"])
+            path = f"{self.work}/group-{first:012d}.pkl"
+            write_pickle(merged["acc"], path)
+            return {"acc_file": path, "chunks": merged["chunks"]}
 
     return ScoreChunk, ChunkCombineFn
 
@@ -277,8 +338,8 @@ def check_chunks(chunks: list[dict], elements: list[dict], options: list[str]) -
     # Each item is a row, or a bad file the chunk listed (skipped with --skip-bad).
     short = sorted(c["first_rank"] for c in chunks
                    if c["n_items"] != want.get(c["first_rank"])
-                   or c["n_rows"] != len(c["side"].ids)
-                   or len(c["side"].ids) + len(c["side"].bad) != c["n_items"])
+                   or c["n_rows"] != c["n_ids"]
+                   or c["n_ids"] + c["n_bad"] != c["n_items"])
     if lost or twice or short:
         what = (f"{len(lost)} chunk(s) lost (first items {lost[:3]})" if lost else
                 f"{len(twice)} chunk(s) counted twice (first items {twice[:3]})" if twice else
@@ -289,20 +350,41 @@ def check_chunks(chunks: list[dict], elements: list[dict], options: list[str]) -
             "a worker was lost or a runner repeated work; run the audit again")
 
 
-def _write_pickle(value, path: str) -> str:
-    # Beam's FileSystems: a local path in process, gs://, s3://, hdfs:// on a cluster.
+def write_pickle(value, path: str) -> str:
+    """``value`` pickled to ``path`` (Beam's FileSystems: a local path in process, gs://,
+    s3://, hdfs:// on a cluster), written under another name first and renamed, so a
+    reader never sees half a file (a worker lost mid-write, its retry)."""
+    import uuid
+
     from apache_beam.io.filesystems import FileSystems
 
-    with FileSystems.create(path) as fh:
-        fh.write(pickle.dumps(value))
+    tmp = f"{path}.tmp-{uuid.uuid4().hex[:8]}"
+    with FileSystems.create(tmp) as fh:
+        fh.write(pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL))
+    if FileSystems.exists(path):
+        FileSystems.delete([path])
+    FileSystems.rename([tmp], [path])
     return path
 
 
-def _read_pickle(path: str):
+def read_pickle(path: str):
     from apache_beam.io.filesystems import FileSystems
 
     with FileSystems.open(path) as fh:
         return pickle.loads(fh.read())
+
+
+def release_memory() -> None:
+    """Hand freed heap back to the system after a chunk (glibc only): the decode threads'
+    malloc arenas otherwise keep what a chunk's arrays used, and a worker's RSS grew by
+    about 5 MB per chunk with nothing held."""
+    import contextlib
+    import ctypes
+    import ctypes.util
+
+    # Not glibc (musl, macOS): nothing to hand back this way.
+    with contextlib.suppress(OSError, AttributeError, TypeError):
+        ctypes.CDLL(ctypes.util.find_library("c")).malloc_trim(0)
 
 
 def work_location(options: list[str], out_dir: Path) -> str:
@@ -329,23 +411,9 @@ def stream_on_beam(prep, out_dir: Path, options: list[str]):
     work = work_location(options, out_dir)
     if not FileSystems.exists(work):
         FileSystems.mkdirs(work)
-    workers = _workers(options)
-    threads = max(1, (os.cpu_count() or 1) // workers) if workers > 1 else None
     plan = prep.plan
     deployed = prep.deployed
-    spec = WorkerSpec(model_path=prep.clf.path, unsafe=prep.config.model.unsafe,
-                      preprocessing=prep.clf.preprocessing, classes=prep.clf.classes,
-                      engine=prep.engine.name,
-                      deployed_path=deployed[0].path if deployed else None,
-                      deployed_engine=deployed[1].name if deployed else None,
-                      plan=plan, threads=threads, has_logits=prep.engine.has_logits)
-    flat = _flatbuffer_of(prep.engine)
-    if flat is not None:
-        path, data, spec.flatbuffer_sha256 = flat
-        if _on_this_machine(options) and path.is_file():
-            spec.flatbuffer_path = str(path)
-        else:
-            spec.flatbuffer = data
+    spec = worker_spec(prep.clf, prep.config, prep.engine, deployed, plan, options)
     ScoreChunk, ChunkCombineFn = make_transforms()
     fields = table_fields(plan, sorted(prep.data.meta), deployed is not None)
     elements = _elements(prep, plan.batch_size)
@@ -360,26 +428,19 @@ def stream_on_beam(prep, out_dir: Path, options: list[str]):
      | "Reshuffle" >> beam.Reshuffle()
      | "Score" >> beam.ParDo(ScoreChunk(spec, fields, work))
      | "Group" >> beam.Map(lambda r: ((r["first_rank"] // step) % groups, r))
-     | "MergeGroups" >> beam.CombinePerKey(ChunkCombineFn(plan))
+     | "MergeGroups" >> beam.CombinePerKey(ChunkCombineFn(plan, work, level=1))
      | "Merged" >> beam.Values()
      | "Merge" >> beam.CombineGlobally(ChunkCombineFn(plan))
-     | "Save" >> beam.Map(_write_pickle, f"{work}/merged.pkl"))
-    result = p.run()
-    try:
-        result.wait_until_finish()
-    finally:
-        # The Dask runner's client: closed now, or it keeps reconnecting to a cluster
-        # that may go away before this process ends.
-        client = getattr(result, "client", None)
-        if client is not None:
-            client.close()
-    merged = _read_pickle(f"{work}/merged.pkl")
+     | "Save" >> beam.Map(write_pickle, f"{work}/merged.pkl"))
+    run_pipeline(p)
+    merged = read_pickle(f"{work}/merged.pkl")
     chunks = sorted(merged["chunks"], key=lambda c: c["first_rank"])
     check_chunks(chunks, elements, options)
     from audit.pipeline.stream import StreamSide
 
-    return (merged["acc"], StreamSide.concatenate([c["side"] for c in chunks]),
-            [c["shard"] for c in chunks if c["shard"]], work)
+    # The side facts, chunk by chunk (the launcher holds them, the workers never do).
+    side = StreamSide.concatenate([read_pickle(c["side_file"]) for c in chunks])
+    return merged["acc"], side, [c["shard"] for c in chunks if c["shard"]], work
 
 
 def clean_up(work: str) -> None:

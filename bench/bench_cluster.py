@@ -1,0 +1,50 @@
+"""The launcher's share of a cluster audit: its CPU time and peak RSS, and each Dask
+worker's peak RSS, for 2-worker Dask audits of growing manifests (bench_scale.py's rows:
+the tiny model, one corruption at one severity, site groups).
+
+The launcher's CPU per 1 000 rows beyond start-up is the slope between the smallest and
+the largest manifest; a worker's RSS growth per 1 000 rows the same for its peak.
+
+    KERAS_HOME=../shared/keras .venv/bin/python bench/bench_cluster.py [--rows 1000 4000]
+        [--all-corruptions] [--profile]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from bench_scale import ALL_CORRUPTIONS, build, on_dask
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--rows", type=int, nargs="*", default=[1000, 4000])
+    p.add_argument("--all-corruptions", action="store_true")
+    p.add_argument("--work", default="/tmp/bench_scale")
+    args = p.parse_args()
+    ALL_CORRUPTIONS[0] = args.all_corruptions
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    runs = {}
+    for n in args.rows:
+        run = on_dask(build(work, n), work / f"out-{n}-cluster", work)
+        runs[n] = {"wall_s": round(run["wall_s"], 1), "launcher_cpu_s": round(run["cpu_s"], 2),
+                   "launcher_rss_mb": round(run["peak_rss_mb"]),
+                   "worker_rss_mb": [round(r) for r in run["worker_rss_mb"]]}
+        print(n, runs[n], flush=True)
+    lo, hi = min(runs), max(runs)
+    per = (hi - lo) / 1000
+    summary = {"runs": runs,
+               "launcher_cpu_s_per_1000_rows": round(
+                   (runs[hi]["launcher_cpu_s"] - runs[lo]["launcher_cpu_s"]) / per, 3),
+               "worker_rss_mb_per_1000_rows": [
+                   round((b - a) / per, 1) for a, b in zip(runs[lo]["worker_rss_mb"],
+                                                           runs[hi]["worker_rss_mb"])]}
+    print(json.dumps(summary, indent=1))
+
+
+if __name__ == "__main__":
+
+    main()
