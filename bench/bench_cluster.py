@@ -28,6 +28,9 @@ def main() -> None:
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     runs = {}
+    # A first audit, not counted: it converts the model to LiteRT (cached after), which
+    # would otherwise be charged to the smallest manifest's launcher.
+    on_dask(build(work, min(args.rows)), work / "out-warm-up-cluster", work)
     for n in args.rows:
         run = on_dask(build(work, n), work / f"out-{n}-cluster", work)
         runs[n] = {"wall_s": round(run["wall_s"], 1), "launcher_cpu_s": round(run["cpu_s"], 2),

@@ -115,6 +115,29 @@ def _check(location: str, max_pixels: int) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
+def file_facts(location: str, max_pixels: int, with_phash: bool
+               ) -> tuple[str, tuple[int, int, int], int] | None:
+    """What the listing learns of one local file, in one read: (its sha256 as
+    :func:`_check` gives it, (size, mtime_ns, inode) taken before the read, its
+    perceptual hash as :func:`perceptual_hashes` gives it, 0 when not asked or not
+    decodable); None for a file that fails the check (the listing then checks it
+    again, to name the problem). A Beam worker runs this for the launcher."""
+    try:
+        st = os.stat(location)
+        data = read_bytes(location)
+        decode_image(location, 1, max_pixels, data=data, header_only=True)
+    except (DataError, OSError):
+        return None
+    sha = hashlib.sha256(data).hexdigest()  # as _check hashes it
+    phash = 0
+    if with_phash:
+        try:
+            phash = int(decode_image(location, 1, max_pixels, data=data, with_phash=True)[1])
+        except DataError:
+            phash = 0
+    return sha, (st.st_size, st.st_mtime_ns, st.st_ino), phash
+
+
 def _check_all(jobs: list[tuple[str, str]], skip_bad: bool, workers: int, max_pixels: int,
                extra: dict[str, str] | None = None, rows: bool = False, hashes=None
                ) -> tuple[list[str | None], list[BadFile]]:

@@ -251,3 +251,46 @@ def test_an_altered_shard_is_named_never_read(runs, manifest_and_config, tmp_pat
         shards.pop()
     with pytest.raises(ResultsError, match=message):
         load_table(results, folder)
+
+
+@pytest.mark.parametrize("name", ["beam", "dask"])
+def test_the_listing_and_the_calibration_split_ran_on_the_workers(runs, name):
+    """The launcher read no image for the listing or the leakage search and scored no
+    calibration item beyond the engine's check: the workers' passes did, and the results
+    are the local ones (test_beam_gives_the_local_aggregates_and_item_table)."""
+    passes = runs[name]["timings"]["runner_passes"]
+    data = runs[name]["data"]["eval"]
+    assert passes["listing_files"] == data["accounting"]["listed"] == 30
+    assert passes["perceptual_hashes"] is True  # the tiny model records its training files
+    assert passes["calibration_items"] == data["n_calibration"] > 0
+    assert "runner_passes" not in runs["local"]["timings"]
+
+
+def test_the_listing_pass_answers_as_the_local_listing(tmp_path):
+    """Every file's sha256 and perceptual hash from the workers equal the local listing's;
+    a file that fails there is named as the local listing names it; with a re-audit cache,
+    the answers are kept in it and a second listing reads no file on the workers."""
+    from audit.config import Config, apply_overrides
+    from audit.core.itemcache import ItemCache
+    from audit.pipeline.beam import beam_options
+    from audit.pipeline.beam_passes import RunnerHashes
+    from model.items import perceptual_hashes, scan_items
+
+    data = make_folder(tmp_path / "d", per_class=3, seed=4)
+    (data / "glass" / "broken.jpg").write_bytes(b"\xff\xd8 not a jpeg")
+    options = beam_options(apply_overrides(Config(), runner="beam"))
+    local = scan_items(data, skip_bad=True)
+    cache = ItemCache(tmp_path / "cache")
+    hashes = RunnerHashes(options, str(tmp_path / "work"), cache, with_phash=True)
+    remote = scan_items(data, skip_bad=True, hash_cache=hashes)
+    assert remote.paths == local.paths and remote.sha256 == local.sha256
+    assert [(b.path, b.reason) for b in remote.bad] == [(b.path, b.reason) for b in local.bad]
+    assert len(remote.bad) == 1 and hashes.n_files == len(local.paths) + 1
+    assert perceptual_hashes(remote, cache=hashes).tolist() == \
+        perceptual_hashes(local).tolist()
+    assert not (tmp_path / "work").exists() or not any((tmp_path / "work").iterdir())
+    again = RunnerHashes(options, str(tmp_path / "work"), ItemCache(tmp_path / "cache"),
+                         with_phash=True)
+    assert scan_items(data, skip_bad=True, hash_cache=again).sha256 == local.sha256
+    assert again.n_files == 1  # only the broken file, which is never remembered
+    assert perceptual_hashes(remote, cache=again).tolist() == perceptual_hashes(local).tolist()

@@ -98,15 +98,16 @@ def _workers(options: list[str]) -> int:
     return 1
 
 
-def _elements(prep, batch_size: int) -> list[dict]:
-    """Chunks of items, each its own pixel-less Dataset (no pixels, no file lists)."""
+def chunk_elements(data, positions: np.ndarray, batch_size: int) -> list[dict]:
+    """Chunks of the items of ``data`` at ``positions``, each its own pixel-less Dataset
+    (no pixels, no file lists)."""
     import dataclasses
 
     step = batch_size * BATCHES_PER_ELEMENT
     return [{"first_rank": start, "positions": pos.tolist(),
-             "data": dataclasses.replace(prep.data.subset(pos), bad=[], ignored=[], links=[])}
-            for start in range(0, len(prep.eval_idx), step)
-            for pos in [prep.eval_idx[start:start + step]]]
+             "data": dataclasses.replace(data.subset(pos), bad=[], ignored=[], links=[])}
+            for start in range(0, len(positions), step)
+            for pos in [positions[start:start + step]]]
 
 
 def _set_threads(threads: int | None) -> None:
@@ -246,9 +247,10 @@ def make_transforms():
             self.source = self.spec.model_path
             self.engine, self.deployed = worker_engine(self.spec)
 
-        def process(self, element):
+        def process(self, staged):
             from audit.pipeline.stream import accumulate_stream, deployed_forward
 
+            element = read_pickle(staged["file"])
             plan = self.spec.plan
             data = element["data"]
             positions = np.arange(len(data.paths))
@@ -367,6 +369,16 @@ def write_pickle(value, path: str) -> str:
     return path
 
 
+def stage(elements: list[dict], work: str) -> list[dict]:
+    """Each element pickled to a file of its own under ``work``; what the pipeline is
+    given instead: ``{"first_rank", "file"}``. Beam pickles (and bz2-compresses) a
+    ``Create``'s values into the pipeline it submits, and a Dask client ships them through
+    the scheduler: that cost the launcher about 0.2 s of CPU per 1 000 items per pass."""
+    return [{"first_rank": e["first_rank"],
+             "file": write_pickle(e, f"{work}/in-{e['first_rank']:012d}.pkl")}
+            for e in elements]
+
+
 def read_pickle(path: str):
     from apache_beam.io.filesystems import FileSystems
 
@@ -396,7 +408,7 @@ def work_location(options: list[str], out_dir: Path) -> str:
     for o in options:
         if o.startswith("--temp_location="):
             return f"{o.split('=', 1)[1].rstrip('/')}/waste-audit-{uuid.uuid4().hex[:12]}"
-    return str(out_dir / ".beam")
+    return str(Path(out_dir) / ".beam")
 
 
 def stream_on_beam(prep, out_dir: Path, options: list[str]):
@@ -416,7 +428,7 @@ def stream_on_beam(prep, out_dir: Path, options: list[str]):
     spec = worker_spec(prep.clf, prep.config, prep.engine, deployed, plan, options)
     ScoreChunk, ChunkCombineFn = make_transforms()
     fields = table_fields(plan, sorted(prep.data.meta), deployed is not None)
-    elements = _elements(prep, plan.batch_size)
+    elements = chunk_elements(prep.data, prep.eval_idx, plan.batch_size)
     p = beam.Pipeline(options=PipelineOptions(options))
     # Merged in two levels, about sqrt(chunks) groups of about sqrt(chunks): a runner
     # that gathers every value of a key on one worker (Beam on Dask) then holds that many
@@ -424,7 +436,7 @@ def stream_on_beam(prep, out_dir: Path, options: list[str]):
     # Beam's Dask runner.)
     groups = math.isqrt(max(0, len(elements) - 1)) + 1
     step = plan.batch_size * BATCHES_PER_ELEMENT
-    (p | "Chunks" >> beam.Create(elements)
+    (p | "Chunks" >> beam.Create(stage(elements, work))
      | "Reshuffle" >> beam.Reshuffle()
      | "Score" >> beam.ParDo(ScoreChunk(spec, fields, work))
      | "Group" >> beam.Map(lambda r: ((r["first_rank"] // step) % groups, r))

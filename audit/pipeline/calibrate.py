@@ -61,10 +61,16 @@ def calibrate(prep: Prepared, *, quiet: bool = False, advance=None) -> Calibrate
              quiet or advance is not None) as own:
         engine, parts, check_images, engine_s = _calibration_engine(
             clf, config, cal_set, plan, advance or own, warnings,
-            check_set=data.subset(prep.eval_idx[:ENGINE_CHECK_ITEMS]), cache=cache)
+            check_set=data.subset(prep.eval_idx[:ENGINE_CHECK_ITEMS]), cache=cache,
+            # On Beam the workers score the split (a cached audit still reads the cache
+            # here: the workers do not use it yet).
+            on_workers=prep.runner_work if cache is None else None)
     t_dep = time.perf_counter()
     deployed = _load_deployed(config, clf, check_images) if config.model.deployed else None
     timings["engine_s"] = engine_s + time.perf_counter() - t_dep
+    if "runner_passes" in timings and prep.cache is None:
+        timings["runner_passes"] = {**timings["runner_passes"],
+                                    "calibration_items": len(cal_set.paths)}
     parts = parts or [Scored.empty(len(clf.classes))]
     cal_bad = [b for p in parts for b in p.bad]
     warnings += bad_file_warnings(cal_bad)
@@ -126,7 +132,7 @@ def _score_calibration(cal_set, plan, engine, clf, advance, cache=None):
 
 
 def _calibration_engine(clf, config: Config, cal_set, plan, advance, warnings: list,
-                        check_set=None, cache=None):
+                        check_set=None, cache=None, on_workers: str | None = None):
     """Score the calibration split on the engine the audit will use; the engine, its
     scored parts and the check pixels.
 
@@ -135,7 +141,19 @@ def _calibration_engine(clf, config: Config, cal_set, plan, advance, warnings: l
     so the check costs one Keras pass and no extra decode or LiteRT pass. If it
     fails or disagrees, the split is scored again on Keras. Without calibration items
     (a label-free audit) the engine is checked on ``check_set`` (the first evaluation
-    items), whose scores are then dropped: ([], ...) is returned for the parts."""
+    items), whose scores are then dropped: ([], ...) is returned for the parts.
+
+    ``on_workers`` (the Beam runner's work location): the engine is chosen and checked
+    here on the split's first items only, and the workers score the whole split
+    (:func:`audit.pipeline.beam_passes.calibration_on_workers`)."""
+    if on_workers is not None and len(cal_set.paths):
+        from audit.pipeline.beam_passes import calibration_on_workers
+
+        first = cal_set.subset(np.arange(min(ENGINE_CHECK_ITEMS, len(cal_set.paths))))
+        engine, _, pixels, engine_s = _calibration_engine(clf, config, first, plan,
+                                                          lambda n: None, warnings)
+        return (engine, calibration_on_workers(cal_set, plan, clf, config, engine, on_workers),
+                pixels, engine_s)
     if not len(cal_set.paths) and check_set is not None:
         engine, _, pixels, engine_s = _calibration_engine(clf, config, check_set, plan,
                                                           lambda n: None, warnings,

@@ -303,12 +303,18 @@ class Listed:
     cal_folder: object | None
     ood: object | None
     cache: object | None = None  # audit.core.itemcache.ItemCache of [run] cache
+    #: What the listing asked for file hashes (:func:`runner_hashes`): the cache, or on
+    #: Beam the workers' answers, which also hold the perceptual hashes they computed.
+    hashes: object | None = None
 
 
 def list_items(config: Config, *, quiet: bool = False) -> Listed:
     """List and check every input file against the model's classes (read from its
     sidecar, else the data's), with no TensorFlow: a bad file, an unknown class folder or
     an unlabelled manifest with nothing to compare it with is refused in this step."""
+    import shutil
+    import tempfile
+
     from model.items import scan_items, scan_unlabelled
     from model.store import peek_classes
 
@@ -316,15 +322,47 @@ def list_items(config: Config, *, quiet: bool = False) -> Listed:
     files = file_options(config)
     cache = open_cache(config)
     say("listing and checking the input files", quiet)
-    data = load_source(config, classes, files, cache)
-    if len(data.labels) and not np.any(data.labels >= 0):
-        require_comparison(config, data.manifest or data.root)
-    cal_dir = config.data.calibration
-    cal_folder = scan_items(cal_dir, classes=classes, hash_cache=cache, **files) \
-        if cal_dir and cal_dir != "split" else None
-    ood = scan_unlabelled(config.data.ood, hash_cache=cache, **files) \
-        if config.data.ood else None
-    return Listed(classes, data, cal_folder, ood, cache)
+    work = tempfile.mkdtemp(prefix="waste-audit-listing-") if config.run.runner == "beam" \
+        else None
+    try:
+        from model.store import check_model_file, read_metadata
+
+        meta = read_metadata(check_model_file(config.model.path)) if work else {}
+        hashes = runner_hashes(config, meta, cache, work)
+        data = load_source(config, classes, files, hashes)
+        if len(data.labels) and not np.any(data.labels >= 0):
+            require_comparison(config, data.manifest or data.root)
+        cal_dir = config.data.calibration
+        cal_folder = scan_items(cal_dir, classes=classes, hash_cache=hashes, **files) \
+            if cal_dir and cal_dir != "split" else None
+        ood = scan_unlabelled(config.data.ood, hash_cache=hashes, **files) \
+            if config.data.ood else None
+    finally:
+        if work:
+            shutil.rmtree(work, ignore_errors=True)
+    return Listed(classes, data, cal_folder, ood, cache, hashes)
+
+
+def runner_hashes(config: Config, meta: dict, cache, out_dir):
+    """What the listing asks for file hashes: on Beam the listing pass on the workers
+    (:class:`audit.pipeline.beam_passes.RunnerHashes`, over the re-audit cache when there
+    is one, its work under ``out_dir`` unless ``temp_location`` is given); else the cache."""
+    if config.run.runner != "beam":
+        return cache
+    from audit.pipeline.beam import beam_options, work_location
+    from audit.pipeline.beam_passes import RunnerHashes
+
+    options = beam_options(config)
+    return RunnerHashes(options, work_location(options, out_dir), cache,
+                        with_phash=compares_phashes(config, meta))
+
+
+def compares_phashes(config: Config, meta: dict) -> bool:
+    """Whether the leakage search compares the items' perceptual hashes (it needs the
+    model's record of its training files, and a near-copy distance)."""
+    data = config.data
+    return bool(_reference(meta, "train").paths) and not (
+        data.near_duplicate_distance < 0 and data.near_leakage_distance < 0)
 
 
 def source_classes(config: Config) -> list[str]:

@@ -21,10 +21,12 @@ from audit.pipeline.items import (
     check_leakage,
     check_sizes,
     choose_items,
+    compares_phashes,
     file_options,
     load_source,
     open_cache,
     require_comparison,
+    runner_hashes,
     source_classes,
 )
 
@@ -67,6 +69,8 @@ class Prepared:
     cache: object | None = None  # audit.core.itemcache.ItemCache of [run] cache
     #: ``[drift] reference`` as audit.reference.load_reference read it (None: none given)
     reference_source: tuple | None = None
+    #: On the Beam runner: where its passes before the stream leave their outputs.
+    runner_work: str | None = None
 
 
 def prepare(config: Config, out_dir: Path, *, quiet: bool = False,
@@ -82,7 +86,14 @@ def prepare(config: Config, out_dir: Path, *, quiet: bool = False,
     clf = _load_model(config, out_dir, quiet)
     warnings: list[str] = list(clf.assumptions)
     cache = listed.cache if listed is not None else open_cache(config)
-    chosen = _choose(config, clf, listed, warnings, cache)
+    hashes = runner_hashes(config, clf.meta, cache, out_dir) if listed is None else \
+        listed.hashes if listed.hashes is not None else cache
+    chosen = _choose(config, clf, listed, warnings, hashes)
+    work = None
+    if config.run.runner == "beam":
+        from audit.pipeline.beam import beam_options, work_location
+
+        work = work_location(beam_options(config), out_dir)
     reference = load_reference(config.drift.reference, {"skip_bad": True},
                                clf.classes) if config.drift.reference else None
     return Prepared(config=config, clf=clf, data=chosen["data"], eval_idx=chosen["eval_idx"],
@@ -90,9 +101,17 @@ def prepare(config: Config, out_dir: Path, *, quiet: bool = False,
                     ood_data=chosen["ood"], source=chosen["source"],
                     leakage=chosen["leakage"], label_conflicts=chosen["label_conflicts"],
                     plan=_plan(config, clf, chosen["label_free"]), warnings=tuple(warnings),
-                    timings={"load_s": time.perf_counter() - t0},
+                    timings={"load_s": time.perf_counter() - t0,
+                             **_passes(hashes)},
                     label_free=chosen["label_free"], cache=cache,
-                    reference_source=reference)
+                    reference_source=reference, runner_work=work)
+
+
+def _passes(hashes) -> dict:
+    """What the Beam runner's workers did before the stream, for timings.runner_passes."""
+    n = getattr(hashes, "n_files", None)
+    return {} if n is None else {"runner_passes": {"listing_files": n,
+                                                   "perceptual_hashes": hashes.with_phash}}
 
 
 def _load_model(config: Config, out_dir: Path, quiet: bool):
@@ -170,14 +189,12 @@ def _leakage_hashes(config: Config, meta: dict, eval_set, cal_set, cache) -> np.
     """The audited items' perceptual hashes (evaluation, then calibration), when the
     leakage check compares any: computed before the stream, so near copies of training
     images are left out of every metric like exact ones, in one leakage check."""
-    from audit.pipeline.items import _reference
     from model.items import perceptual_hashes
 
-    data = config.data
-    if not _reference(meta, "train").paths or (data.near_duplicate_distance < 0
-                                                and data.near_leakage_distance < 0):
+    if not compares_phashes(config, meta):
         return None
-    return np.concatenate([perceptual_hashes(s, max_pixels=data.max_image_pixels, cache=cache)
+    return np.concatenate([perceptual_hashes(s, max_pixels=config.data.max_image_pixels,
+                                             cache=cache)
                            for s in (eval_set, cal_set)]).astype(np.uint64)
 
 
