@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from audit.cli import main
@@ -294,3 +295,47 @@ def test_the_listing_pass_answers_as_the_local_listing(tmp_path):
     assert scan_items(data, skip_bad=True, hash_cache=again).sha256 == local.sha256
     assert again.n_files == 1  # only the broken file, which is never remembered
     assert perceptual_hashes(remote, cache=again).tolist() == perceptual_hashes(local).tolist()
+
+
+def test_the_workers_use_the_re_audit_cache_through_the_launcher(manifest_and_config,
+                                                                 tiny_model_file, runs):
+    """Issue 46: on Beam the launcher reads each chunk's cache entries and writes what the
+    workers scored (the one reader and writer; no worker opens the database): the counts
+    are a local cached audit's, a re-audit scores nothing afresh, every result is the
+    local one, and entries that lie (rewritten with the key) are caught on a worker, the
+    cache set aside and the audit run again without it."""
+    from tests.test_cache import _rewrite_entries
+
+    tmp, manifest, cfg = manifest_and_config
+    local, cache_l, cache_b = runs["local"], tmp / "cache-local", tmp / "cache-beam"
+    first_local = _audit(tmp, manifest, cfg, tiny_model_file, "c-local", "--cache",
+                         str(cache_l))
+    first = _audit(tmp, manifest, cfg, tiny_model_file, "c-beam", "--runner", "beam",
+                   "--cache", str(cache_b))
+    again = _audit(tmp, manifest, cfg, tiny_model_file, "c-beam-2", "--runner", "beam",
+                   "--cache", str(cache_b))
+    n = first["data"]["eval"]["accounting"]["listed"]
+    assert first["timings"]["cache"] == first_local["timings"]["cache"]
+    assert first["timings"]["cache"]["written"] == n
+    counts = again["timings"]["cache"]
+    assert counts["hits"] == n and counts["misses"] == counts["written"] == 0
+    assert counts["hash_hits"] == n and counts["verified"] >= 1
+    assert again["timings"]["runner_passes"]["listing_files"] == 0  # no file read again
+    for run in (first, again):
+        assert json.dumps(run["checks"], sort_keys=True) == json.dumps(local["checks"],
+                                                                       sort_keys=True)
+        assert run["items_table"] == local["items_table"]
+
+    def always_glass(e):
+        raw = np.full_like(e.raw, -20.0)
+        raw[0] = 20.0
+        return type(e)(raw=raw, phash=e.phash, features=e.features, corrupted=e.corrupted,
+                       properties=e.properties, deployed=e.deployed)
+
+    assert _rewrite_entries(cache_b, always_glass) == n
+    lied = _audit(tmp, manifest, cfg, tiny_model_file, "c-beam-3", "--runner", "beam",
+                  "--cache", str(cache_b))
+    assert any("re-audit cache distrusted" in w for w in lied["warnings"])
+    assert json.dumps(lied["checks"], sort_keys=True) == json.dumps(local["checks"],
+                                                                    sort_keys=True)
+    assert lied["items_table"] == local["items_table"]

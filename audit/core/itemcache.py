@@ -249,6 +249,20 @@ class CacheStats:
                 "written": self.written, "hash_hits": self.hash_hits,
                 "hash_misses": self.hash_misses, "verified": self.verified}
 
+    def count(self, n_keys: int, n_found: int, *, first_look: bool) -> None:
+        """``n_found`` of ``n_keys`` looked up were hits; ``first_look``: hits and misses
+        counted, not a second look for the misses of the first (a miss turned hit)."""
+        if first_look:
+            self.misses += n_keys - n_found
+        else:
+            self.misses -= n_found
+        self.hits += n_found
+
+    def add(self, counts: dict) -> None:
+        """Counts of :meth:`record` made elsewhere (a Beam worker's) added to these."""
+        for name, n in counts.items():
+            setattr(self, name, getattr(self, name) + int(n))
+
 
 class ItemCache:
     """The cache folder's database (see the module docstring). Thread-safe: one
@@ -351,11 +365,7 @@ class ItemCache:
                 found[key] = Entry.decode(payload)
             except (ValueError, TypeError):
                 self.stats.damaged += 1
-        if count:
-            self.stats.misses += len(keys) - len(found)
-        else:  # found on a second look: a miss of the first turned hit
-            self.stats.misses -= len(found)
-        self.stats.hits += len(found)
+        self.stats.count(len(keys), len(found), first_look=count)
         return found
 
     def _select_in(self, query: str, values: list[str], *first) -> list[tuple]:
@@ -373,14 +383,39 @@ class ItemCache:
         return rows
 
     def put(self, entries: dict[str, Entry]) -> None:
-        if not entries or self.broken:
+        self.put_encoded({key: entry.encode() for key, entry in entries.items()})
+
+    def put_encoded(self, payloads: dict[str, bytes]) -> None:
+        """Entries already encoded (:meth:`Entry.encode`: a Beam worker's), signed here:
+        the key never leaves this process."""
+        if not payloads or self.broken:
             return
-        rows = []
-        for key, entry in entries.items():
-            payload = entry.encode()
-            rows.append((key, payload, _mac(self.key, key, payload)))
+        rows = [(key, payload, _mac(self.key, key, payload))
+                for key, payload in payloads.items()]
         self._write("insert or replace into items values (?, ?, ?)", rows)
         self.stats.written += len(rows) if not self.broken else 0
+
+    def payloads(self, keys: list[str]) -> dict[str, bytes]:
+        """The encoded entries of ``keys`` whose digest verifies (for a Beam worker, which
+        decodes them; a damaged one is counted here and left out, so the worker counts it
+        a miss, as :meth:`get` does); hits and misses are counted where they are used."""
+        try:
+            rows = self._select_in("select key, payload, digest from items where key in",
+                                   keys) if keys else []
+        except sqlite3.Error as exc:
+            self._failed(exc)
+            rows = []
+        out = {}
+        for key, payload, digest in rows:
+            if hmac.compare_digest(_mac(self.key, key, payload), digest):
+                out[key] = payload
+            else:
+                self.stats.damaged += 1
+        return out
+
+    def check_sample(self, keys) -> set[str]:
+        """The keys of ``keys`` that :meth:`wants_check` picks."""
+        return {k for k in keys if self.wants_check(k)}
 
     def _write(self, statement: str, rows: list[tuple]) -> None:
         """``rows`` in one transaction (all or none of them, also when killed)."""

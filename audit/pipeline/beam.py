@@ -68,6 +68,9 @@ class WorkerSpec:
     #: What the file at ``flatbuffer_path`` must still hold (a cache file can change).
     flatbuffer_sha256: str | None = None
     has_logits: bool = True
+    #: The stream's re-audit cache view without its store (audit.pipeline.cached): the
+    #: launcher ships each chunk's entries with it and writes what the workers scored.
+    cache: object | None = None
 
 
 #: Short runner names Beam itself does not know, by their full class path.
@@ -156,6 +159,7 @@ def worker_engine(spec: WorkerSpec):
 
     import_tensorflow()
     _set_threads(spec.threads)
+    bound_arenas()
     if spec.flatbuffer_path or spec.flatbuffer is not None:
         from model.engines import Engine, litert_forward
 
@@ -248,36 +252,48 @@ def make_transforms():
             self.engine, self.deployed = worker_engine(self.spec)
 
         def process(self, staged):
-            from audit.pipeline.stream import accumulate_stream, deployed_forward
+            from audit.core.itemcache import CacheDisagreement
+            from audit.pipeline.cached import on_worker
+            from audit.pipeline.stages import AuditAccumulator
+            from audit.pipeline.stream import StreamSide, accumulate_stream, deployed_forward
 
             element = read_pickle(staged["file"])
             plan = self.spec.plan
             data = element["data"]
+            rank = element["first_rank"]
             positions = np.arange(len(data.paths))
             deployed = deployed_forward(*self.deployed) if self.deployed is not None else None
+            cache = on_worker(self.spec.cache, element.get("cache"))
             rows: list[dict] = []
-            # The local runner's stream over this chunk: decode-ahead, the same stages.
-            acc, side = accumulate_stream(data, positions, plan, self.engine,
-                                          source=self.source, deployed=deployed,
-                                          sink=rows.append, first_row=element["first_rank"])
+            disagreement = None
+            try:
+                # The local runner's stream over this chunk: decode-ahead, the same stages.
+                acc, side = accumulate_stream(data, positions, plan, self.engine,
+                                              source=self.source, deployed=deployed,
+                                              sink=rows.append, first_row=rank, cache=cache)
+            except CacheDisagreement as exc:
+                # Handed to the launcher, which sets the cache aside and audits again.
+                acc, side, rows, disagreement = AuditAccumulator(plan), \
+                    StreamSide(first_row=rank), [], exc.message
             side.positions = [element["positions"][k] for k in side.positions]
             side.row_of = {}
             n_ids, n_bad = len(side.ids), len(side.bad)
             # Row ids are item ranks; renumbered when the shards are merged.
-            rank = element["first_rank"]
             shard = f"{self.work}/items-{rank:012d}.parquet"
             n_rows = _write_shard(rows, self.fields, shard)
             # The accumulator and the side facts leave through files, and the record
             # that Dask keeps until the merge is a few hundred bytes: a worker's memory
             # does not grow with the chunks it scored (it held ~1.6 MB per chunk).
-            acc_file, side_file = f"{self.work}/acc-{rank:012d}.pkl", \
-                f"{self.work}/side-{rank:012d}.pkl"
-            write_pickle(acc, acc_file)
-            write_pickle(side, side_file)
+            files = {name: write_pickle(value, f"{self.work}/{name}-{rank:012d}.pkl")
+                     for name, value in (("acc", acc), ("side", side),
+                                         ("fresh", cache and cache.store.fresh))
+                     if value is not None}
             del acc, side, rows
             release_memory()
             yield {"first_rank": rank, "n_items": len(element["positions"]),
-                   "acc_file": acc_file, "side_file": side_file,
+                   "acc_file": files["acc"], "side_file": files["side"],
+                   "fresh_file": files.get("fresh"), "disagreement": disagreement,
+                   "cache_counts": cache.store.counts() if cache else None,
                    "n_ids": n_ids, "n_bad": n_bad,
                    "shard": shard if n_rows else None, "n_rows": n_rows}
 
@@ -322,6 +338,29 @@ def make_transforms():
             return {"acc_file": path, "chunks": merged["chunks"]}
 
     return ScoreChunk, ChunkCombineFn
+
+
+def absorb(cache, chunks: list, parts) -> None:
+    """The workers' use of the re-audit cache (``cache``: a StreamCache, or None), per
+    chunk ``parts(chunk)`` = (its fresh entries or their file, its counts, a disagreement
+    or None):
+    a disagreement anywhere raises :class:`~audit.core.itemcache.CacheDisagreement`
+    (the audit runs again without the cache); else the fresh entries are signed and
+    written here, the one writer, and the counts added to the audit's."""
+    if cache is None:
+        return
+    from audit.core.itemcache import CacheDisagreement
+
+    for chunk in chunks:
+        disagreement = parts(chunk)[2]
+        if disagreement:
+            raise CacheDisagreement(disagreement, "the cache was set aside; the audit runs "
+                                    "again without it")
+    for chunk in chunks:
+        fresh, counts, _ = parts(chunk)
+        # The fresh entries themselves, or the file a chunk left them in.
+        cache.absorb(fresh if isinstance(fresh, dict) else read_pickle(fresh) if fresh else {},
+                     counts or {})
 
 
 def check_chunks(chunks: list[dict], elements: list[dict], options: list[str]) -> None:
@@ -386,17 +425,37 @@ def read_pickle(path: str):
         return pickle.loads(fh.read())
 
 
+#: glibc's ``mallopt`` parameter for the number of malloc arenas.
+_M_ARENA_MAX = -8
+
+
+def _glibc():
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c"))
+        return libc if hasattr(libc, "malloc_trim") and hasattr(libc, "mallopt") else None
+    except (OSError, TypeError):
+        return None  # not glibc (musl, macOS): its allocator is left as it is
+
+
+def bound_arenas(n: int = 2) -> None:
+    """At most ``n`` malloc arenas for the threads a worker starts from now on (glibc,
+    as ``MALLOC_ARENA_MAX`` would at start-up): each chunk's decode threads otherwise
+    take arenas of their own, and the freed memory in them is never handed back."""
+    libc = _glibc()
+    if libc is not None:
+        libc.mallopt(_M_ARENA_MAX, n)
+
+
 def release_memory() -> None:
     """Hand freed heap back to the system after a chunk (glibc only): the decode threads'
     malloc arenas otherwise keep what a chunk's arrays used, and a worker's RSS grew by
     about 5 MB per chunk with nothing held."""
-    import contextlib
-    import ctypes
-    import ctypes.util
-
-    # Not glibc (musl, macOS): nothing to hand back this way.
-    with contextlib.suppress(OSError, AttributeError, TypeError):
-        ctypes.CDLL(ctypes.util.find_library("c")).malloc_trim(0)
+    libc = _glibc()
+    if libc is not None:
+        libc.malloc_trim(0)
 
 
 def work_location(options: list[str], out_dir: Path) -> str:
@@ -426,6 +485,11 @@ def stream_on_beam(prep, out_dir: Path, options: list[str]):
     plan = prep.plan
     deployed = prep.deployed
     spec = worker_spec(prep.clf, prep.config, prep.engine, deployed, plan, options)
+    from audit.pipeline.cached import StreamCache, with_cache
+
+    cache = StreamCache.for_stream(prep.cache, prep.clf, plan, prep.engine, corrupt=True,
+                                   properties=True, deployed=deployed)
+    spec.cache = cache.template() if cache is not None else None
     ScoreChunk, ChunkCombineFn = make_transforms()
     fields = table_fields(plan, sorted(prep.data.meta), deployed is not None)
     elements = chunk_elements(prep.data, prep.eval_idx, plan.batch_size)
@@ -436,7 +500,7 @@ def stream_on_beam(prep, out_dir: Path, options: list[str]):
     # Beam's Dask runner.)
     groups = math.isqrt(max(0, len(elements) - 1)) + 1
     step = plan.batch_size * BATCHES_PER_ELEMENT
-    (p | "Chunks" >> beam.Create(stage(elements, work))
+    (p | "Chunks" >> beam.Create(stage(with_cache(cache, elements), work))
      | "Reshuffle" >> beam.Reshuffle()
      | "Score" >> beam.ParDo(ScoreChunk(spec, fields, work))
      | "Group" >> beam.Map(lambda r: ((r["first_rank"] // step) % groups, r))
@@ -447,6 +511,12 @@ def stream_on_beam(prep, out_dir: Path, options: list[str]):
     run_pipeline(p)
     merged = read_pickle(f"{work}/merged.pkl")
     chunks = sorted(merged["chunks"], key=lambda c: c["first_rank"])
+    try:
+        absorb(cache, chunks, lambda c: (c["fresh_file"], c["cache_counts"],
+                                         c["disagreement"]))
+    except Exception:
+        clean_up(work)  # the audit runs again (without the cache) or fails: nothing kept
+        raise
     check_chunks(chunks, elements, options)
     from audit.pipeline.stream import StreamSide
 

@@ -44,6 +44,9 @@ def _run_task_fn():
             self.task, self.work = task, work
 
         def setup(self):
+            from audit.pipeline.beam import bound_arenas
+
+            bound_arenas()
             self.task.setup()
 
         def process(self, staged):
@@ -62,9 +65,11 @@ def _chunk_file(work: str, first_rank: int) -> str:
     return f"{work}/chunk-{first_rank:012d}.pkl"
 
 
-def map_chunks(options: list[str], base: str, elements: list[dict], task) -> list:
+def map_chunks(options: list[str], base: str, elements, task,
+               ranks: list[int] | None = None) -> list:
     """``task(element)`` of every element on the runner, in the elements' order (each
-    element a dict with a ``first_rank``); fails closed when a chunk's value is missing."""
+    element a dict with a ``first_rank``; an iterable, staged one at a time, with
+    ``ranks`` their first ranks); fails closed when a chunk's value is missing."""
     import apache_beam as beam
     from apache_beam.io.filesystems import FileSystems
     from apache_beam.options.pipeline_options import PipelineOptions
@@ -72,7 +77,10 @@ def map_chunks(options: list[str], base: str, elements: list[dict], task) -> lis
     from audit.core.errors import PipelineError
     from audit.pipeline.beam import clean_up, read_pickle, run_pipeline, stage
 
-    if not elements:
+    if ranks is None:
+        elements = list(elements)
+        ranks = [e["first_rank"] for e in elements]
+    if not ranks:
         return []
     work = f"{base.rstrip('/')}/{task.name}-{uuid.uuid4().hex[:12]}"
     FileSystems.mkdirs(work)
@@ -82,11 +90,11 @@ def map_chunks(options: list[str], base: str, elements: list[dict], task) -> lis
          | "Reshuffle" >> beam.Reshuffle()
          | "Run" >> beam.ParDo(_run_task_fn()(task, work)))
         run_pipeline(p)
-        files = [_chunk_file(work, e["first_rank"]) for e in elements]
-        lost = [e["first_rank"] for e, f in zip(elements, files) if not FileSystems.exists(f)]
+        files = [_chunk_file(work, r) for r in ranks]
+        lost = [r for r, f in zip(ranks, files) if not FileSystems.exists(f)]
         if lost:
-            raise PipelineError(f"the {task.name} pass on Beam returned {len(elements) - len(lost)}"
-                                f" of {len(elements)} chunks (first items {lost[:3]} lost); "
+            raise PipelineError(f"the {task.name} pass on Beam returned {len(ranks) - len(lost)}"
+                                f" of {len(ranks)} chunks (first items {lost[:3]} lost); "
                                 "nothing was written",
                                 "a worker was lost or a runner dropped work; run the audit again")
         return [read_pickle(f) for f in files]
@@ -189,7 +197,8 @@ class RunnerHashes:
 @dataclass
 class ScoreCalibration:
     """The calibration pass's task: a chunk's clean forward passes (the local runner's
-    stream over it), its scored batches without pixels, positions into the split."""
+    stream over it, through the re-audit cache the launcher shipped with it), its scored
+    batches without pixels, positions into the split."""
 
     spec: object  # audit.pipeline.beam.WorkerSpec
     name: str = "calibration"
@@ -199,29 +208,43 @@ class ScoreCalibration:
 
         self.engine, _ = worker_engine(self.spec)
 
-    def __call__(self, element: dict) -> list:
+    def __call__(self, element: dict) -> dict:
+        from audit.core.itemcache import CacheDisagreement
+        from audit.pipeline.cached import on_worker
         from audit.pipeline.stream import stream
 
         data, positions = element["data"], np.asarray(element["positions"], np.int64)
+        cache = on_worker(self.spec.cache, element.get("cache"))
         parts = []
-        for s in stream(data, np.arange(len(data.paths)), self.spec.plan, self.engine,
-                        source=self.spec.model_path, corrupt=False):
-            s.pixels = np.zeros((0,), np.uint8)
-            s.positions = positions[s.positions]
-            parts.append(s)
-        return parts
+        try:
+            for s in stream(data, np.arange(len(data.paths)), self.spec.plan, self.engine,
+                            source=self.spec.model_path, corrupt=False, cache=cache):
+                s.pixels = np.zeros((0,), np.uint8)
+                s.positions = positions[s.positions]
+                parts.append(s)
+        except CacheDisagreement as exc:
+            return {"parts": [], "fresh": {}, "counts": {}, "disagreement": exc.message}
+        return {"parts": parts, "fresh": cache.store.fresh if cache else {},
+                "counts": cache.store.counts() if cache else {}, "disagreement": None}
 
     def __getstate__(self):
         return {k: v for k, v in self.__dict__.items() if k != "engine"}
 
 
-def calibration_on_workers(cal_set, plan, clf, config, engine, base: str) -> list:
+def calibration_on_workers(cal_set, plan, clf, config, engine, base: str, cache=None) -> list:
     """The calibration split scored on the workers with ``engine`` (checked in the
-    launcher); its scored batches in item order."""
-    from audit.pipeline.beam import beam_options, chunk_elements, worker_spec
+    launcher), through the re-audit ``cache`` (an ItemCache, or None) as a local audit's
+    is: the launcher reads each chunk's entries and writes the workers' fresh ones. Its
+    scored batches in item order."""
+    from audit.pipeline.beam import absorb, beam_options, chunk_elements, worker_spec
+    from audit.pipeline.cached import StreamCache, with_cache
 
     options = beam_options(config)
     spec = worker_spec(clf, config, engine, None, plan, options)
+    cached = StreamCache.for_stream(cache, clf, plan, engine, corrupt=False, properties=False)
+    spec.cache = cached.template() if cached is not None else None
     elements = chunk_elements(cal_set, np.arange(len(cal_set.paths)), plan.batch_size)
-    return [s for parts in map_chunks(options, base, elements, ScoreCalibration(spec))
-            for s in parts]
+    done = map_chunks(options, base, with_cache(cached, elements), ScoreCalibration(spec),
+                      ranks=[e["first_rank"] for e in elements])
+    absorb(cached, done, lambda d: (d["fresh"], d["counts"], d["disagreement"]))
+    return [s for d in done for s in d["parts"]]

@@ -10,13 +10,14 @@ item, the engine check's items): :class:`LazyPixels`.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from dataclasses import dataclass
 
 import numpy as np
 
-from audit.core.itemcache import CacheDisagreement, Entry, ItemCache, plan_key
+from audit.core.itemcache import CacheDisagreement, CacheStats, Entry, ItemCache, plan_key
 
 
 def _versions() -> dict:
@@ -102,6 +103,29 @@ class StreamCache:
                 break
         return out, check
 
+    # -- on a Beam runner: the launcher reads and writes, the workers score ------------
+
+    def ship(self, data, positions, seen_hit: bool) -> dict:
+        """What a worker needs to use the cache for the items of ``data`` at
+        ``positions``: the verified encoded entries of their keys (this stream's and the
+        fuller fallback's), the sample to re-score, and whether an earlier chunk had a
+        hit (the stream's first hit is re-scored once, not once per chunk)."""
+        sha = data.sha256 or []
+        keys = [ItemCache.item_key(plan, sha[p]) for plan in (self.key, *self.fallback)
+                for p in map(int, positions) if p < len(sha) and sha[p]]
+        payloads = self.store.payloads(keys)
+        return {"payloads": payloads, "checks": self.store.check_sample(payloads),
+                "checked_any": seen_hit}
+
+    def template(self) -> StreamCache:
+        """This view without its store (for a worker: the secret key stays here)."""
+        return dataclasses.replace(self, store=None)
+
+    def absorb(self, fresh: dict[str, bytes], counts: dict) -> None:
+        """A worker's fresh entries written (signed here) and its counts added."""
+        self.store.put_encoded(fresh)
+        self.store.stats.add(counts)
+
     def verify(self, data, fresh, plan, check: dict[int, Entry], *, corrupt: bool,
                properties: bool) -> None:
         """The re-scored sample ``check`` against its fresh outputs in ``fresh``: one
@@ -153,6 +177,64 @@ class StreamCache:
                 if properties else None,
                 deployed=None if s.deployed is None else s.deployed[r])
         return entries
+
+
+class ChunkStore:
+    """The cache as a Beam worker sees it for one chunk (:meth:`StreamCache.ship`): the
+    encoded entries the launcher read and verified, the sample to re-score, and the fresh
+    entries kept for the launcher to sign and write. No database and no key on a worker:
+    the launcher is the cache's one reader and one writer, so it is safe with any number of
+    workers (SQLite on shared storage is not)."""
+
+    def __init__(self, payloads: dict[str, bytes], checks: set[str]):
+        self.payloads, self.checks = payloads, checks
+        self.stats = CacheStats()
+        self.fresh: dict[str, bytes] = {}
+
+    def get(self, keys: list[str], count: bool = True) -> dict[str, Entry]:
+        found = {}
+        for key in keys:
+            if key in self.payloads:
+                try:
+                    found[key] = Entry.decode(self.payloads[key])
+                except (ValueError, TypeError):
+                    self.stats.damaged += 1
+        self.stats.count(len(keys), len(found), first_look=count)
+        return found
+
+    def wants_check(self, key: str) -> bool:
+        return key in self.checks
+
+    def put(self, entries: dict[str, Entry]) -> None:
+        self.fresh.update((key, entry.encode()) for key, entry in entries.items())
+
+    def counts(self) -> dict:
+        return {k: v for k, v in self.stats.record().items() if not k.startswith("hash_")}
+
+
+def on_worker(template: StreamCache | None, shipped: dict | None) -> StreamCache | None:
+    """A worker's :class:`StreamCache` for one chunk, from the launcher's ``template`` and
+    what it ``shipped`` with the chunk (None without a cache)."""
+    if template is None or shipped is None:
+        return None
+    return dataclasses.replace(template, store=ChunkStore(shipped["payloads"],
+                                                          shipped["checks"]),
+                               checked_any=shipped["checked_any"])
+
+
+def with_cache(cache: StreamCache | None, elements):
+    """Each chunk element (``data``, ``positions`` into it implied by its items) with what
+    a worker needs of the cache, one at a time (a generator: the entries of one chunk are
+    held at once, never all of them)."""
+    seen_hit = False
+    for element in elements:
+        if cache is None:
+            yield element
+            continue
+        data = element["data"]
+        shipped = cache.ship(data, np.arange(len(data.paths)), seen_hit)
+        seen_hit = seen_hit or bool(shipped["payloads"])
+        yield {**element, "cache": shipped}
 
 
 class LazyPixels:

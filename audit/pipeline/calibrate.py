@@ -62,13 +62,11 @@ def calibrate(prep: Prepared, *, quiet: bool = False, advance=None) -> Calibrate
         engine, parts, check_images, engine_s = _calibration_engine(
             clf, config, cal_set, plan, advance or own, warnings,
             check_set=data.subset(prep.eval_idx[:ENGINE_CHECK_ITEMS]), cache=cache,
-            # On Beam the workers score the split (a cached audit still reads the cache
-            # here: the workers do not use it yet).
-            on_workers=prep.runner_work if cache is None else None)
+            on_workers=prep.runner_work)  # on Beam the workers score the split
     t_dep = time.perf_counter()
     deployed = _load_deployed(config, clf, check_images) if config.model.deployed else None
     timings["engine_s"] = engine_s + time.perf_counter() - t_dep
-    if "runner_passes" in timings and prep.cache is None:
+    if "runner_passes" in timings:
         timings["runner_passes"] = {**timings["runner_passes"],
                                     "calibration_items": len(cal_set.paths)}
     parts = parts or [Scored.empty(len(clf.classes))]
@@ -152,8 +150,8 @@ def _calibration_engine(clf, config: Config, cal_set, plan, advance, warnings: l
         first = cal_set.subset(np.arange(min(ENGINE_CHECK_ITEMS, len(cal_set.paths))))
         engine, _, pixels, engine_s = _calibration_engine(clf, config, first, plan,
                                                           lambda n: None, warnings)
-        return (engine, calibration_on_workers(cal_set, plan, clf, config, engine, on_workers),
-                pixels, engine_s)
+        return (engine, calibration_on_workers(cal_set, plan, clf, config, engine, on_workers,
+                                               cache), pixels, engine_s)
     if not len(cal_set.paths) and check_set is not None:
         engine, _, pixels, engine_s = _calibration_engine(clf, config, check_set, plan,
                                                           lambda n: None, warnings,
