@@ -63,7 +63,8 @@ class RunSettings(FrozenLists):
                           "Keras on the calibration items", choices=ENGINES)
     engine_tolerance: float = setting(1e-3, "largest logit difference that still agrees",
                                       bounds=(0, 1, False, True))
-    runner: str = setting("local", "where the evaluation stream runs (beam: Apache Beam, "
+    runner: str = setting("local", "where the per-item passes run (beam: the listing, the "
+                          "calibration split and the stream on Apache Beam, "
                           "`pip install waste-audit[beam]`)", choices=("local", "beam"))
     beam_options: list = setting([], "Beam pipeline options, e.g. [\"runner=FlinkRunner\"]; "
                                  "the in-process FnApiRunner when no runner is named")

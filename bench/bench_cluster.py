@@ -6,7 +6,11 @@ The launcher's CPU per 1 000 rows beyond start-up is the slope between the small
 the largest manifest; a worker's RSS growth per 1 000 rows the same for its peak.
 
     KERAS_HOME=../shared/keras .venv/bin/python bench/bench_cluster.py [--rows 1000 4000]
-        [--all-corruptions] [--profile]
+        [--all-corruptions] [--cached N]
+
+``--cached N``: instead, the re-audit cache on the cluster: a 2-worker Dask audit of N rows
+with an empty cache, one of N + 1 % rows with it, and the same without it (their checks and
+item table compared).
 """
 
 from __future__ import annotations
@@ -15,7 +19,28 @@ import argparse
 import json
 from pathlib import Path
 
-from bench_scale import ALL_CORRUPTIONS, build, on_dask
+from bench_scale import ALL_CORRUPTIONS, _same_checks, build, on_dask
+
+
+def cached(work: Path, n: int) -> None:
+    import shutil
+
+    cache = work / f"cache-cluster-{n}"
+    shutil.rmtree(cache, ignore_errors=True)
+    grown = int(round(n * 1.01))
+    first = on_dask(build(work, n), work / f"out-{n}-cluster-cache", work, 2,
+                    "--cache", str(cache))
+    again = on_dask(build(work, grown), work / f"out-{grown}-cluster-cached", work, 2,
+                    "--cache", str(cache))
+    plain = on_dask(build(work, grown), work / f"out-{grown}-cluster-plain", work, 2,
+                    "--no-cache")
+    print(json.dumps({
+        "rows": n, "first_s": round(first["wall_s"], 1), "cached_s": round(again["wall_s"], 1),
+        "plain_s": round(plain["wall_s"], 1), "ratio": round(again["wall_s"] / first["wall_s"], 3),
+        "cache": again["results"]["timings"]["cache"],
+        "launcher_cpu_s": [round(r["cpu_s"], 1) for r in (first, again, plain)],
+        "same_as_no_cache": _same_checks(work / f"out-{grown}-cluster-cached",
+                                         work / f"out-{grown}-cluster-plain")}, indent=1))
 
 
 def main() -> None:
@@ -23,10 +48,14 @@ def main() -> None:
     p.add_argument("--rows", type=int, nargs="*", default=[1000, 4000])
     p.add_argument("--all-corruptions", action="store_true")
     p.add_argument("--work", default="/tmp/bench_scale")
+    p.add_argument("--cached", type=int, default=0)
     args = p.parse_args()
     ALL_CORRUPTIONS[0] = args.all_corruptions
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
+    if args.cached:
+        cached(work, args.cached)
+        return
     runs = {}
     # A first audit, not counted: it converts the model to LiteRT (cached after), which
     # would otherwise be charged to the smallest manifest's launcher.
@@ -49,5 +78,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-
     main()

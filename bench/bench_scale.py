@@ -110,7 +110,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def on_dask(manifest: Path, out: Path, work: Path, n_workers: int = 2) -> dict:
+def on_dask(manifest: Path, out: Path, work: Path, n_workers: int = 2, *extra: str) -> dict:
     """The audit on a scheduler and ``n_workers`` worker processes on 127.0.0.1, and the
     workers' peak RSS."""
     from distributed import Client
@@ -130,7 +130,7 @@ def on_dask(manifest: Path, out: Path, work: Path, n_workers: int = 2) -> dict:
         with Client(f"127.0.0.1:{port}", timeout=60) as client:
             client.wait_for_workers(n_workers, timeout=120)
         run = audit(manifest, out, work, "--runner", "beam", "--beam-option", "runner=dask",
-                    "--beam-option", f"dask_client_address=127.0.0.1:{port}")
+                    "--beam-option", f"dask_client_address=127.0.0.1:{port}", *extra)
     finally:
         rss = []
         for w in workers:

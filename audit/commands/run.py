@@ -54,7 +54,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-report", action="store_true", help="do not write report.html")
     p.add_argument("--no-sim", action="store_true", help="skip the arm replay")
     p.add_argument("--runner", choices=("local", "beam"),
-                   help="where the evaluation stream runs (default: [run].runner, local)")
+                   help="where the per-item passes run (default: [run].runner, local)")
     p.add_argument("--beam-option", action="append", metavar="KEY=VALUE",
                    help="an Apache Beam pipeline option, e.g. direct_num_workers=2 (repeatable)")
     p.add_argument("--cache", metavar="DIR", help="re-audit cache folder (default: [run].cache): "
