@@ -339,3 +339,26 @@ def test_the_workers_use_the_re_audit_cache_through_the_launcher(manifest_and_co
     assert json.dumps(lied["checks"], sort_keys=True) == json.dumps(local["checks"],
                                                                     sort_keys=True)
     assert lied["items_table"] == local["items_table"]
+
+
+def test_a_worker_builds_its_engine_once_for_every_chunk(tiny_model_file):
+    """Beam's Dask runner calls a DoFn's setup() for every partition (every chunk): the
+    engine is the process's, built once per model and settings, not once per chunk."""
+    from audit.config import Config, apply_overrides
+    from audit.pipeline import beam
+    from audit.pipeline.stages import Plan
+    from model.engines import build_engine
+    from model.store import load_classifier
+
+    clf = load_classifier(tiny_model_file)
+    config = apply_overrides(Config(), runner="beam")
+    engine = build_engine(clf, "keras")
+    plan = Plan(classes=clf.classes, image_size=clf.image_size, corruptions=[],
+                severities=[], seed=0, batch_size=2, n_resamples=0, calibration={})
+    spec = beam.worker_spec(clf, config, engine, None, plan, beam.beam_options(config))
+    first = beam.worker_engine(spec)
+    assert beam.worker_engine(spec) is first  # a second chunk's setup()
+    other = beam.worker_spec(clf, config, engine, None, plan, beam.beam_options(config))
+    other.model_sha256 = "0" * 64  # another model at the same path: built anew
+    assert beam.worker_engine(other) is not first
+    assert len(beam._ENGINES) <= 2

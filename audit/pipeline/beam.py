@@ -8,8 +8,9 @@ item list, leakage: :func:`audit.pipeline.prepare.prepare`; engine, calibration:
         -> CombinePerKey(ChunkCombineFn) over sqrt(chunks) groups
         -> CombineGlobally(ChunkCombineFn) -> one file for the launching process
 
-``ScoreChunk`` loads the model once per worker in ``setup()`` (only paths and the
-plan are pickled), streams its chunk through :func:`audit.pipeline.stages.score_batch`
+``ScoreChunk`` builds the engine once per worker process (:func:`worker_engine`, from
+``setup()``, which Beam's Dask runner calls for every chunk; only paths and the plan are
+pickled), streams its chunk through :func:`audit.pipeline.stages.score_batch`
 into a fresh :class:`~audit.pipeline.stages.AuditAccumulator`, writes the chunk's item
 rows as one Parquet shard named by the chunk's first item (a retried chunk rewrites the
 same shard), and yields one record: the accumulator, the side facts, the shard and its
@@ -31,6 +32,7 @@ from __future__ import annotations
 import math
 import os
 import pickle
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -68,6 +70,7 @@ class WorkerSpec:
     #: What the file at ``flatbuffer_path`` must still hold (a cache file can change).
     flatbuffer_sha256: str | None = None
     has_logits: bool = True
+    model_sha256: str = ""  # of the model the launcher loaded: part of the engine's key
     #: The stream's re-audit cache view without its store (audit.pipeline.cached): the
     #: launcher ships each chunk's entries with it and writes what the workers scored.
     cache: object | None = None
@@ -150,7 +153,29 @@ def _read(path: str) -> Path:
     return Path(path)
 
 
+#: Engines this process built, by what they were built from (at most two: the
+#: calibration pass's and the stream's are one). Beam's Dask runner calls a DoFn's
+#: ``setup()`` for every partition, and a partition is one chunk: a worker loaded the model
+#: again for every chunk, and its RSS grew by about 8 MB per chunk.
+_ENGINES: dict[tuple, tuple] = {}
+_ENGINES_LOCK = threading.Lock()
+
+
 def worker_engine(spec: WorkerSpec):
+    """(engine, (deployed classifier, its engine) or None) for a worker, built once per
+    process from ``spec`` (:func:`build_worker_engine`) and reused by every chunk."""
+    key = (spec.model_path, spec.model_sha256, spec.unsafe, spec.preprocessing,
+           tuple(spec.classes), spec.engine, spec.deployed_path, spec.deployed_engine,
+           spec.threads, spec.flatbuffer_path, spec.flatbuffer_sha256, spec.has_logits)
+    with _ENGINES_LOCK:
+        if key not in _ENGINES:
+            while len(_ENGINES) >= 2:
+                _ENGINES.pop(next(iter(_ENGINES)))
+            _ENGINES[key] = build_worker_engine(spec)
+        return _ENGINES[key]
+
+
+def build_worker_engine(spec: WorkerSpec):
     """(engine, (deployed classifier, its engine) or None) rebuilt in a worker from
     ``spec``: the checked flatbuffer when the engine is LiteRT, else the model file."""
     from audit.core.tf_quiet import import_tensorflow
@@ -189,7 +214,8 @@ def worker_spec(clf, config, engine, deployed, plan, options: list[str]) -> Work
                       deployed_path=deployed[0].path if deployed else None,
                       deployed_engine=deployed[1].name if deployed else None,
                       plan=plan, threads=max(1, (os.cpu_count() or 1) // workers)
-                      if workers > 1 else None, has_logits=engine.has_logits)
+                      if workers > 1 else None, has_logits=engine.has_logits,
+                      model_sha256=clf.sha256)
     flat = _flatbuffer_of(engine)
     if flat is not None:
         path, data, spec.flatbuffer_sha256 = flat
