@@ -423,8 +423,13 @@ def perceptual_hashes(data: Dataset, *, max_pixels: int = DEFAULT_MAX_PIXELS,
         except DataError:
             return 0
 
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        out = np.array(list(pool.map(one, range(len(data.paths)))), np.uint64)
+    # Known hashes answered here: a thread pool's task per item costs more than the answer
+    # (40 us; 4 s of a 100 000-row launcher whose workers had hashed every file).
+    out = np.array([known.get(h, 0) for h in data.sha256], np.uint64)
+    todo = [k for k, h in enumerate(data.sha256) if h not in known]
+    if todo:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            out[todo] = np.array(list(pool.map(one, todo)), np.uint64)
     if cache is not None:
         fresh = {data.sha256[k]: int(h) for k, h in enumerate(out)
                  if h and data.sha256[k] not in known}

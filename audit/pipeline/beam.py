@@ -476,9 +476,12 @@ def bound_arenas(n: int = 2) -> None:
 
 
 def release_memory() -> None:
-    """Hand freed heap back to the system after a chunk (glibc only): the decode threads'
-    malloc arenas otherwise keep what a chunk's arrays used, and a worker's RSS grew by
-    about 5 MB per chunk with nothing held."""
+    """Hand freed heap back to the system after a chunk: Arrow's pool (the shard writer's)
+    and glibc's malloc, whose decode-thread arenas otherwise keep what a chunk's arrays
+    used (a worker's RSS grew by about 5 MB per chunk with nothing held)."""
+    import pyarrow as pa
+
+    pa.default_memory_pool().release_unused()  # the shard writer's (mimalloc, jemalloc)
     libc = _glibc()
     if libc is not None:
         libc.malloc_trim(0)
