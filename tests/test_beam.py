@@ -60,6 +60,20 @@ def dask_cluster(folder: Path, n_workers: int = 2):
                 p.kill()
 
 
+@pytest.fixture(scope="module", autouse=True)
+def small_chunks():
+    """Chunks of 8 batches and listing chunks of 16 files (1 024 items and 2 048 files by
+    default), so this module's 30-item audits are several chunks on every pass and the
+    two-level merge has groups to merge. The launcher cuts the chunks: workers need no
+    patch."""
+    from audit.pipeline import beam, beam_passes
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(beam, "BATCHES_PER_ELEMENT", 8)
+        mp.setattr(beam_passes, "FILES_PER_CHUNK", 16)
+        yield
+
+
 @pytest.fixture(scope="module")
 def manifest_and_config(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("beam")
@@ -69,8 +83,9 @@ def manifest_and_config(tmp_path_factory):
     manifest.write_text("path,label,site\n" + "".join(
         f"{r},{r.split('/')[0]},{('north', 'south')[k % 2]}\n" for k, r in enumerate(rows)))
     cfg = tmp / "c.toml"
-    # Two items per batch: a chunk is 16 items, so the 30 items are two chunks. Item tables
-    # of more than 8 rows are sharded: every runner writes the same shards.
+    # Two items per batch: a chunk is 16 items (small_chunks), so the 30 items are two
+    # chunks. Item tables of more than 8 rows are sharded: every runner writes the same
+    # shards.
     settings = ('batch_size = 2\n[robustness]\ncorruptions = ["gaussian_noise", '
                 '"occlusion"]\nseverities = [1, 4]\n[fairness]\ngroups = ["site"]\n'
                 'min_group_items = 5\nmin_cell_items = 2\n')

@@ -45,8 +45,11 @@ if TYPE_CHECKING:
 #: What the launching process passes when no runner is named: the in-process runner
 #: (recent Beam otherwise tries to download its Prism runner first).
 DEFAULT_OPTIONS = ("--runner=FnApiRunner",)
-#: Batches per pipeline element: a worker streams them with the local decode-ahead.
-BATCHES_PER_ELEMENT = 8
+#: Batches per pipeline element (1 024 items at the default batch size): a worker streams
+#: them with the local decode-ahead. Each element is a Dask task, and a worker's memory and
+#: the launcher's CPU grow with the tasks: at 8 batches a 100 000-row audit's workers grew by
+#: 3.7-4.0 MB and the launcher spent 0.18 s per 1 000 rows, at 32 by 0.9-1.0 MB and 0.14 s.
+BATCHES_PER_ELEMENT = 32
 
 
 @dataclass

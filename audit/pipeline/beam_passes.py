@@ -31,7 +31,7 @@ from typing import NamedTuple
 import numpy as np
 
 #: Files per chunk of the listing pass.
-FILES_PER_CHUNK = 512
+FILES_PER_CHUNK = 2048
 
 
 def _run_task_fn():
