@@ -413,10 +413,6 @@ class ItemCache:
                 self.stats.damaged += 1
         return out
 
-    def check_sample(self, keys) -> set[str]:
-        """The keys of ``keys`` that :meth:`wants_check` picks."""
-        return {k for k in keys if self.wants_check(k)}
-
     def _write(self, statement: str, rows: list[tuple]) -> None:
         """``rows`` in one transaction (all or none of them, also when killed)."""
         try:

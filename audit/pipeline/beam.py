@@ -13,8 +13,9 @@ item list, leakage: :func:`audit.pipeline.prepare.prepare`; engine, calibration:
 pickled), streams its chunk through :func:`audit.pipeline.stages.score_batch`
 into a fresh :class:`~audit.pipeline.stages.AuditAccumulator`, writes the chunk's item
 rows as one Parquet shard named by the chunk's first item (a retried chunk rewrites the
-same shard), and yields one record: the accumulator, the side facts, the shard and its
-row count. ``ChunkCombineFn`` merges the accumulators with their own ``merge``, so the
+same shard), and yields one record: the files of its accumulator and side facts, the
+shard and its row count. ``ChunkCombineFn`` merges the accumulators with their own
+``merge``, so the
 aggregates equal the local runner's. One output per chunk, not tagged outputs: Beam's
 Dask runner sends every tagged output down every branch. The merged record leaves the
 pipeline through a file (a Beam function's side effects never reach the launching
@@ -369,25 +370,21 @@ def make_transforms():
     return ScoreChunk, ChunkCombineFn
 
 
-def absorb(cache, chunks: list, parts) -> None:
-    """The workers' use of the re-audit cache (``cache``: a StreamCache, or None), per
-    chunk ``parts(chunk)`` = (its fresh entries or their file, its counts, a disagreement
-    or None):
-    a disagreement anywhere raises :class:`~audit.core.itemcache.CacheDisagreement`
+def absorb(cache, chunks: list[tuple]) -> None:
+    """The workers' use of the re-audit cache (``cache``: a StreamCache, or None), one
+    (fresh entries or the file a chunk left them in, counts, disagreement or None) per
+    chunk: a disagreement anywhere raises :class:`~audit.core.itemcache.CacheDisagreement`
     (the audit runs again without the cache); else the fresh entries are signed and
     written here, the one writer, and the counts added to the audit's."""
     if cache is None:
         return
     from audit.core.itemcache import CacheDisagreement
 
-    for chunk in chunks:
-        disagreement = parts(chunk)[2]
+    for _, _, disagreement in chunks:
         if disagreement:
             raise CacheDisagreement(disagreement, "the cache was set aside; the audit runs "
                                     "again without it")
-    for chunk in chunks:
-        fresh, counts, _ = parts(chunk)
-        # The fresh entries themselves, or the file a chunk left them in.
+    for fresh, counts, _ in chunks:
         cache.absorb(fresh if isinstance(fresh, dict) else read_pickle(fresh) if fresh else {},
                      counts or {})
 
@@ -544,8 +541,8 @@ def stream_on_beam(prep, out_dir: Path, options: list[str]):
     merged = read_pickle(f"{work}/merged.pkl")
     chunks = sorted(merged["chunks"], key=lambda c: c["first_rank"])
     try:
-        absorb(cache, chunks, lambda c: (c["fresh_file"], c["cache_counts"],
-                                         c["disagreement"]))
+        absorb(cache, [(c["fresh_file"], c["cache_counts"], c["disagreement"])
+                       for c in chunks])
     except Exception:
         clean_up(work)  # the audit runs again (without the cache) or fails: nothing kept
         raise

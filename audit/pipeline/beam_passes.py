@@ -246,5 +246,5 @@ def calibration_on_workers(cal_set, plan, clf, config, engine, base: str, cache=
     elements = chunk_elements(cal_set, np.arange(len(cal_set.paths)), plan.batch_size)
     done = map_chunks(options, base, with_cache(cached, elements), ScoreCalibration(spec),
                       ranks=[e["first_rank"] for e in elements])
-    absorb(cached, done, lambda d: (d["fresh"], d["counts"], d["disagreement"]))
+    absorb(cached, [(d["fresh"], d["counts"], d["disagreement"]) for d in done])
     return [s for d in done for s in d["parts"]]

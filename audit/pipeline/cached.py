@@ -114,7 +114,8 @@ class StreamCache:
         keys = [ItemCache.item_key(plan, sha[p]) for plan in (self.key, *self.fallback)
                 for p in map(int, positions) if p < len(sha) and sha[p]]
         payloads = self.store.payloads(keys)
-        return {"payloads": payloads, "checks": self.store.check_sample(payloads),
+        return {"payloads": payloads, "checks": {k for k in payloads
+                                                 if self.store.wants_check(k)},
                 "checked_any": seen_hit}
 
     def template(self) -> StreamCache:
