@@ -69,6 +69,22 @@ def local_path(written: str, base: Path) -> str:
     return str(Path(written) if Path(written).is_absolute() else base / written)
 
 
+def _joiner(base: Path):
+    """``local_path`` for many rows of one manifest: a plain relative path (no ``//``, no
+    ``.`` component, no trailing slash) is joined as text, which is what pathlib makes of
+    it, at a tenth of the cost; anything else goes through :func:`local_path`."""
+    prefix = str(base)
+    prefix = "" if prefix == "." else prefix.rstrip("/") + "/"
+
+    def join(written: str) -> str:
+        if written.startswith(("/", "./", "file:")) or "//" in written or "/./" in written \
+                or written.endswith(("/", "/.")) or written == ".":
+            return local_path(written, base)
+        return prefix + written
+
+    return join
+
+
 def read_bytes(location: str) -> bytes:
     """The bytes of a local file or of a URI (through fsspec)."""
     if is_uri(location):
@@ -319,14 +335,16 @@ def read_manifest(manifest: str | os.PathLike, *, classes: list[str] | None = No
     meta_cols = [str(c) for c in table.columns if c not in RESERVED]
     problems: dict[str, str] = {}
     jobs, ids, labels, seen = [], [], [], {}
-    for row, record in enumerate(table.to_dict("records"), start=1):
-        written = _text(record["path"])
+    join = _joiner(base)
+    column = {c: list(map(_text, table[c].tolist())) if c in table.columns
+              else [None] * len(table) for c in ("path", "label", "id")}
+    for row, (written, label, given) in enumerate(zip(column["path"], column["label"],
+                                                      column["id"]), start=1):
         name = f"{path.name} row {row}" + (f" ({written})" if written else "")
         location = written or ""
-        label = _text(record.get("label"))
         try:
             if written and not is_uri(written):
-                location = local_path(written, base)
+                location = join(written)
         except DataError as exc:
             problems[name] = exc.message
         if not written:
@@ -337,7 +355,7 @@ def read_manifest(manifest: str | os.PathLike, *, classes: list[str] | None = No
             problems[name] = (f"label {label!r} is not one of the model's classes {names}")
         seen.setdefault(location, row)
         jobs.append((name, location))
-        ids.append(_text(record.get("id")) or written or name)
+        ids.append(given or written or name)
         labels.append(index.get(label, -1))
     hashes, bad = _check_all(jobs, skip_bad, workers, max_pixels, problems, rows=True,
                              hashes=hash_cache)
@@ -345,7 +363,6 @@ def read_manifest(manifest: str | os.PathLike, *, classes: list[str] | None = No
     if not keep:
         raise DataError(f"manifest {path}: none of its {len(jobs)} rows can be read",
                         "fix the paths (relative to the manifest's folder)")
-    records = table.to_dict("list")
     ids_kept = [ids[k] for k in keep]
     dupes = {i for i in ids_kept if ids_kept.count(i) > 1} if len(set(ids_kept)) < len(
         ids_kept) else set()
@@ -357,7 +374,8 @@ def read_manifest(manifest: str | os.PathLike, *, classes: list[str] | None = No
                    labels=np.array([labels[k] for k in keep], np.int64), images=None,
                    fingerprint=fingerprint_of(ids_kept, sha), bad=bad, ignored=[], sha256=sha,
                    locations=[jobs[k][1] for k in keep],
-                   meta={c: [_text(records[c][k]) for k in keep] for c in meta_cols},
+                   meta={c: [_text(v) for v in table[c].iloc[keep].tolist()]
+                         for c in meta_cols},
                    manifest=str(path))
 
 

@@ -66,12 +66,22 @@ def label_conflicts(sha256: list[str], labels: np.ndarray, paths: list[str],
     labels = np.asarray(labels, np.int64)
     if not (len(sha256) == len(paths) == len(labels)):
         raise ValueError("sha256, labels and paths must have the same length")
-    by_hash: dict[str, list[int]] = {}
-    for k, (h, y) in enumerate(zip(sha256, labels.tolist())):
-        if h and y >= 0:
-            by_hash.setdefault(h, []).append(k)
-    groups = sorted((sorted(ix, key=lambda k: paths[k]) for ix in by_hash.values()
-                     if len({int(labels[k]) for k in ix}) > 1), key=lambda ix: paths[ix[0]])
+    import pandas as pd
+
+    # Items grouped by content in arrays (no Python object per item: a manifest of a
+    # million rows is grouped in about a second, in tens of MB); only the groups whose
+    # labels differ become lists.
+    code = pd.factorize(pd.Series(sha256, dtype=object), use_na_sentinel=True)[0]
+    blank = np.array([not h for h in sha256], bool) if len(sha256) else np.zeros(0, bool)
+    candidates = np.flatnonzero((labels >= 0) & ~blank)
+    order = candidates[np.lexsort((candidates, code[candidates]))]
+    starts = np.flatnonzero(np.r_[True, np.diff(code[order]) != 0]) if len(order) else order
+    lo = np.minimum.reduceat(labels[order], starts) if len(order) else order
+    hi = np.maximum.reduceat(labels[order], starts) if len(order) else order
+    ends = np.r_[starts[1:], len(order)]
+    groups = sorted((sorted(order[a:b].tolist(), key=lambda k: paths[k])
+                     for a, b in zip(starts[lo != hi], ends[lo != hi])),
+                    key=lambda ix: paths[ix[0]])
     exclude = sorted(k for ix in groups for k in ix)
     return {"n_groups": len(groups), "n_items": len(exclude),
             "groups": [{"sha256": sha256[ix[0]],

@@ -308,7 +308,12 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--if-changed needs --archive DIR (or [report].archive)")
     listed = None
     if config.model.path:
+        from audit.core.heap import bound_arenas
         from audit.pipeline.items import list_items
+
+        # Before the listing's threads start: each thread arena keeps what a stage freed,
+        # and a large audit's launcher counted it again at the next stage's peak.
+        bound_arenas()
 
         # Every file listed, header-checked and hashed against the model's classes (from
         # its sidecar) before TensorFlow is imported; the audit reuses the listing.

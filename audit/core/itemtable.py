@@ -225,14 +225,48 @@ def load_table(results: dict, base: str | Path, *, verify: bool = True,
     Raises ResultsError when a file is missing, its sha256 is not the one results.json
     records, or its columns, types or values are not an item table's.
     """
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
     path = table_path(results, base, must_exist=True)
     if path is None:
         return _frame_of_items(results.get("items") or [], results.get("ood_items") or [],
                                results)
     wanted = None if columns is None else list(dict.fromkeys([*REQUIRED_COLUMNS, *columns]))
+    frame = _read_arrow(results, base, path, verify, wanted).to_pandas()
+    check_table_values(frame, results, path)
+    return frame
+
+
+def load_matrix(results: dict, base: str | Path, column: str = "proba", *,
+                verify: bool = True) -> np.ndarray:
+    """One list column of every row (``proba``, ``logits``) as an array of shape
+    (n_rows, k), float64, in row order: what a pandas column of one array per row holds,
+    without an object per row (a million rows' probabilities in 48 MB, not 200).
+
+    Raises ResultsError as :func:`load_table`, and when a row's list is missing or not
+    of the first row's length."""
+    import pyarrow.compute as pc
+
+    path = table_path(results, base, must_exist=True)
+    if path is None:
+        raise ResultsError(f"{base}: no item table file to read {column!r} from",
+                           "re-run the audit with this version")
+    values = _read_arrow(results, base, path, verify, [column]).column(column).combine_chunks()
+    n = len(values)
+    lengths = pc.list_value_length(values).to_numpy(zero_copy_only=False) if n else \
+        np.zeros(0, np.int64)
+    if values.null_count or (n and np.any(lengths != lengths[0])):
+        raise ResultsError(f"{path}: column {column!r} has rows of different lengths or "
+                           "none", "the table was altered; re-run the audit")
+    width = int(lengths[0]) if n else 0
+    return np.asarray(values.flatten().to_numpy(zero_copy_only=False),
+                      np.float64).reshape(n, width)
+
+
+def _read_arrow(results: dict, base: str | Path, path: Path, verify: bool,
+                wanted: list[str] | None):
+    """Every shard's ``wanted`` columns (all when None), checked and concatenated."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
     parts = []
     for shard, record in table_files(results, base):
         if verify:
@@ -251,12 +285,10 @@ def load_table(results: dict, base: str | Path, *, verify: bool = True,
             raise ResultsError(f"{shard}: not a readable Parquet file ({str(exc)[:100]})",
                                "re-run the audit to regenerate it") from None
     try:
-        frame = pa.concat_tables(parts).to_pandas()
+        return pa.concat_tables(parts)
     except pa.ArrowInvalid as exc:  # shards whose schemas differ
         raise ResultsError(f"{path}: its shards do not share one schema ({str(exc)[:100]})",
                            "the table was altered; re-run the audit") from None
-    check_table_values(frame, results, path)
-    return frame
 
 
 #: Columns every reader needs, and the Arrow type of every column the audit writes

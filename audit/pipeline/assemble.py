@@ -171,7 +171,7 @@ def _checks(prep: Calibrated, acc, side: StreamSide, out_dir: Path, table: dict,
     """Every check's section (the registry's computed ones, then those that read the item
     table), and the thumbnails they show."""
     from audit.core import corruptions as corr
-    from audit.core.itemtable import load_table
+    from audit.core.itemtable import load_matrix, load_table
     from reports.assets import write_thumbnails
 
     config, clf = prep.config, prep.clf
@@ -199,12 +199,14 @@ def _checks(prep: Calibrated, acc, side: StreamSide, out_dir: Path, table: dict,
     if checks.get("labels") is not None:
         checks["labels"]["conflicts"] = prep.label_conflicts
     checks["deployment"] = deployment_check(prep, side) if prep.deployed is not None else None
-    # Read once, for label issues and Grad-CAM: only the columns they read.
-    frame = load_table({"items_table": table, "model": {"classes": clf.classes}}, out_dir,
-                       columns=["sha256", "proba"])
+    # Read once, for label issues and Grad-CAM: only the columns they read; the
+    # probabilities as one array, not an array object per row.
+    record = {"items_table": table, "model": {"classes": clf.classes}}
+    frame = load_table(record, out_dir, columns=["sha256"])
     if checks.get("labels") is not None:
-        checks["labels"]["likely_issues"] = label_issues_check(checks["labels"], frame,
-                                                               clf.classes)
+        checks["labels"]["likely_issues"] = label_issues_check(
+            checks["labels"], frame, load_matrix(record, out_dir, "proba", verify=False),
+            clf.classes)  # the files the frame's read has just verified
     checks.update(table_checks(prep, checks, table, out_dir))
     timings["checks_s"] = time.perf_counter() - t2
     worst = [(side.row_of[i], data) for _, i, data in acc.worst.items]
@@ -307,17 +309,19 @@ def _accounting(prep: Calibrated, described: dict, n_streamed: int) -> dict:
             "not_selected": readable - n_streamed - n_cal - excluded - conflicts}
 
 
-def label_issues_check(section: dict, frame, classes: list[str]) -> dict:
-    """Confident learning over the labelled evaluation rows of the item table, with the
-    thresholds the stream summed (the same numbers, from mergeable counts)."""
+def label_issues_check(section: dict, frame, proba: np.ndarray, classes: list[str]) -> dict:
+    """Confident learning over the labelled evaluation rows of the item table (``frame``;
+    ``proba``: its rows' probabilities, (n_rows, n_classes)), with the thresholds the
+    stream summed (the same numbers, from mergeable counts)."""
     from audit.checks.labels import find_label_issues, label_issues_report
 
-    rows = frame[(frame["split"] == "eval") & frame["true"].notna()]
+    labelled = ((frame["split"] == "eval") & frame["true"].notna()).to_numpy()
+    rows = frame[labelled]
     if not len(rows):
         return {"status": "not_run", "reason": "no labelled evaluation items"}
     index = {c: i for i, c in enumerate(classes)}
     y = rows["true"].map(index).to_numpy(np.int64)
-    proba = np.stack(rows["proba"].to_numpy()).astype(np.float64)
+    proba = proba[labelled]
     thresholds = np.array([np.nan if section["thresholds"][c] is None
                            else section["thresholds"][c] for c in classes])
     found = find_label_issues(y, proba, thresholds, keys=rows["item_id"].to_numpy())

@@ -44,13 +44,14 @@ def _run_task_fn():
             self.task, self.work = task, work
 
         def setup(self):
-            from audit.pipeline.beam import bound_arenas
+            from audit.core.heap import bound_arenas
 
             bound_arenas()
             self.task.setup()
 
         def process(self, staged):
-            from audit.pipeline.beam import read_pickle, release_memory, write_pickle
+            from audit.core.heap import release_memory
+            from audit.pipeline.beam import read_pickle, write_pickle
 
             value = self.task(read_pickle(staged["file"]))
             write_pickle(value, _chunk_file(self.work, staged["first_rank"]))

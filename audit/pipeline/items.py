@@ -119,12 +119,13 @@ def check_label_conflicts(config: Config, eval_set, cal_set
                              eval_set.paths + cal_set.paths, eval_set.classes)
     mode = config.data.label_conflicts
     report["mode"] = mode
-    drop = set(report.pop("exclude")) if mode == "exclude" else set()
+    drop = np.array(report.pop("exclude") if mode == "exclude" else [], np.int64)
     report["excluded"] = len(drop)
-    report["excluded_eval"] = sum(1 for k in drop if k < n_eval)
+    report["excluded_eval"] = int(np.sum(drop < n_eval))
     report["excluded_calibration"] = len(drop) - report["excluded_eval"]
-    keep_eval = np.array([k for k in range(n_eval) if k not in drop], np.int64)
-    keep_cal = np.array([k for k in range(n_cal) if k + n_eval not in drop], np.int64)
+    keep = np.ones(n_eval + n_cal, bool)
+    keep[drop] = False
+    keep_eval, keep_cal = np.flatnonzero(keep[:n_eval]), np.flatnonzero(keep[n_eval:])
     if n_eval and not len(keep_eval):
         raise DataError(f"all {n_eval} evaluation items are identical images under different "
                         f"labels (first: {eval_set.paths[0]})",
