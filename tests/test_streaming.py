@@ -11,7 +11,7 @@ import pytest
 
 from audit.config import DEFAULTS
 from audit.core.errors import DataError
-from audit.core.itemtable import load_table
+from audit.core.itemtable import load_matrix, load_table
 from audit.core.results import to_jsonable
 from audit.pipeline.calibrate import calibrate
 from audit.pipeline.prepare import prepare
@@ -143,6 +143,34 @@ def test_every_number_recomputes_from_the_item_table(folder, tiny_model_file, tm
         m = (ev["meta.site"] == g).to_numpy()
         assert site[g]["accuracy"] == np.mean(pred[m] == y[m])
     assert len(table[table.split == "calibration"]) == res["data"]["eval"]["n_calibration"]
+    # The probabilities label issues read, as one array: the frame's, row for row.
+    proba = load_matrix(to_jsonable(res), tmp_path, "proba")
+    assert np.array_equal(proba, np.stack(table["proba"].to_numpy()).astype(np.float64))
+    peaks = res["timings"]["peak_rss_mb"]
+    assert list(peaks) == ["started", "prepare", "calibrate", "stream", "finish"]
+    assert 0 < peaks["started"] <= peaks["prepare"] <= peaks["finish"]
+
+
+def test_a_ragged_probability_column_is_refused(folder, tiny_model_file, tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from audit.core.errors import ResultsError
+
+    cfg = _config(manifest=_manifest(folder))
+    cfg["model"]["path"] = str(tiny_model_file)
+    res = to_jsonable(run_audit(cfg, tmp_path, quiet=True))
+    path = tmp_path / res["items_table"]["file"]
+    table = pq.read_table(path)
+    rows = table.column("proba").to_pylist()
+    rows[3] = rows[3][:-1]  # one row a class short
+    at = table.schema.get_field_index("proba")
+    pq.write_table(table.set_column(at, table.schema.field(at), pa.array(
+        rows, table.schema.field(at).type)), path)
+    with pytest.raises(ResultsError, match="different lengths"):
+        load_matrix(res, tmp_path, "proba", verify=False)
+    with pytest.raises(ResultsError, match="sha256"):  # and verified, it is refused earlier
+        load_matrix(res, tmp_path, "proba")
 
 
 def test_small_groups_are_too_small_not_zero(folder, tiny_model_file, tmp_path):
