@@ -209,7 +209,8 @@ def _checks(prep: Calibrated, acc, side: StreamSide, out_dir: Path, table: dict,
             clf.classes)  # the files the frame's read has just verified
     checks.update(table_checks(prep, checks, table, out_dir))
     timings["checks_s"] = time.perf_counter() - t2
-    worst = [(side.row_of[i], data) for _, i, data in acc.worst.items]
+    row_of = side.rows_of(i for _, i, _ in acc.worst.items)
+    worst = [(row_of[i], data) for _, i, data in acc.worst.items]
     assets = write_thumbnails(out_dir, worst, side.first, side.first_key,
                               config.robustness.corruptions,
                               config.robustness.severities, int(config.seed))

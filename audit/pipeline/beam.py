@@ -308,7 +308,6 @@ def make_transforms():
                 acc, side, rows, disagreement = AuditAccumulator(plan), \
                     StreamSide(first_row=rank), [], exc.message
             side.positions = [element["positions"][k] for k in side.positions]
-            side.row_of = {}
             n_ids, n_bad = len(side.ids), len(side.bad)
             # Row ids are item ranks; renumbered when the shards are merged.
             shard = f"{self.work}/items-{rank:012d}.parquet"

@@ -7,6 +7,8 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from audit.core.heap import peak_rss_mb, release_memory
 from audit.core.progress import bar, say
 from audit.pipeline.assemble import finish
@@ -124,11 +126,11 @@ def check_counts(prep: Calibrated, side, runner: str) -> None:
     from audit.core.errors import PipelineError
 
     listed = len(prep.eval_idx)
-    positions = [int(p) for p in side.positions]
-    scored, bad = len(positions), len(side.bad)
-    if scored + bad != listed or len(set(positions)) != scored or len(side.ids) != scored:
+    positions = np.asarray(side.positions, np.int64)
+    scored, bad, distinct = len(positions), len(side.bad), len(np.unique(positions))
+    if scored + bad != listed or distinct != scored or len(side.ids) != scored:
         raise PipelineError(f"the {runner} stream returned {scored} scored and {bad} bad "
-                            f"items for {listed} listed ({scored - len(set(positions))} "
+                            f"items for {listed} listed ({scored - distinct} "
                             "twice); nothing was written",
                             "run the audit again; report it if it repeats")
 

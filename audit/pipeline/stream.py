@@ -15,33 +15,41 @@ if TYPE_CHECKING:  # an annotation only: prepare imports this module
 
 @dataclass
 class StreamSide:
-    """Per-item facts gathered during the stream that are not aggregates: what the
-    leakage search and the deployed-model comparison need (hashes, probabilities;
-    never pixels), the first item's pixels for the corruption grid."""
+    """Per-item facts gathered during the stream that are not aggregates: what the item
+    accounting and the deployed-model comparison need (ids, labels, probabilities; never
+    pixels), the first item's pixels for the corruption grid. Joined
+    (:meth:`concatenate`), ``positions`` and ``labels`` are arrays: a million items'
+    side facts are their ids and 16 bytes each, not a dict entry and two objects each."""
 
-    positions: list = field(default_factory=list)
-    phash: list = field(default_factory=list)
+    positions: list | np.ndarray = field(default_factory=list)
     source_proba: list = field(default_factory=list)
     deployed_proba: list = field(default_factory=list)
-    labels: list = field(default_factory=list)
+    labels: list | np.ndarray = field(default_factory=list)
     ids: list = field(default_factory=list)
     bad: list = field(default_factory=list)
     first: np.ndarray | None = None
     first_key: int = 0
-    row_of: dict = field(default_factory=dict)
-    first_row: int = 0
+    first_row: int = 0  # the item table's row of ids[0]; the rest follow in order
+
+    def rows_of(self, wanted) -> dict[str, int]:
+        """item id -> its item-table row, for the few ``wanted`` ids (the worst errors')."""
+        wanted = set(wanted)
+        return {i: self.first_row + k for k, i in enumerate(self.ids) if i in wanted}
 
     @staticmethod
     def concatenate(parts: list[StreamSide]) -> StreamSide:
         """Parts of one stream (e.g. from Beam workers), joined in item order."""
         out = StreamSide()
-        for p in sorted(parts, key=lambda p: p.first_row):
-            for name in ("positions", "phash", "labels", "ids", "bad", "source_proba",
-                         "deployed_proba"):
+        parts = sorted(parts, key=lambda p: p.first_row)
+        for p in parts:
+            for name in ("ids", "bad", "source_proba", "deployed_proba"):
                 getattr(out, name).extend(getattr(p, name))
             if out.first is None and p.first is not None:
                 out.first, out.first_key = p.first, p.first_key
-        out.row_of = {i: k for k, i in enumerate(out.ids)}
+        out.positions = np.concatenate([np.asarray(p.positions, np.int64) for p in parts]) \
+            if parts else np.zeros(0, np.int64)
+        out.labels = np.concatenate([np.asarray(p.labels, np.int64) for p in parts]) \
+            if parts else np.zeros(0, np.int64)
         return out
 
 
@@ -138,11 +146,8 @@ def accumulate_stream(data, positions: np.ndarray, plan, engine, *, source: str,
         acc.add(s)
         side.bad += s.bad
         side.positions += s.positions.tolist()
-        side.phash += s.phash.tolist()
         side.labels += s.labels.tolist()
         side.ids += s.ids
-        for k, item_id in enumerate(s.ids):
-            side.row_of[item_id] = row + k
         if s.deployed is not None:
             side.source_proba.append(s.proba)
             side.deployed_proba.append(s.deployed)
