@@ -134,6 +134,24 @@ def test_beam_gives_the_local_aggregates_and_item_table(runs, name):
     assert beam["checks"]["groups"]["site"]["north"]["accuracy"] is not None
 
 
+def test_chunks_grow_past_max_chunks_with_the_same_results(runs, manifest_and_config,
+                                                           tiny_model_file, monkeypatch):
+    """A pass of more than MAX_CHUNKS smallest chunks gets larger chunks, not more of
+    them (a 10 M-row audit's tasks stay a few hundred); the results do not change."""
+    from audit.pipeline import beam
+
+    assert beam.chunk_step(100, 16) == 16 and beam.chunk_step(10 ** 7, 1024) == 19532
+    monkeypatch.setattr(beam, "MAX_CHUNKS", 1)  # every pass one chunk
+    assert beam.chunk_step(100, 16) == 100 and beam.chunk_step(0, 16) == 16
+    tmp, manifest, cfg = manifest_and_config
+    one = _audit(tmp, manifest, cfg, tiny_model_file, "one-chunk", "--runner", "beam")
+    local = runs["local"]
+    assert json.dumps(one["checks"], sort_keys=True) == json.dumps(local["checks"],
+                                                                    sort_keys=True)
+    assert one["items_table"] == local["items_table"]
+    assert one["timings"]["runner_passes"] == runs["beam"]["timings"]["runner_passes"]
+
+
 def test_bad_beam_option_is_a_config_error():
     from audit.config import Config, apply_overrides
 

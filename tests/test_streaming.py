@@ -149,6 +149,8 @@ def test_every_number_recomputes_from_the_item_table(folder, tiny_model_file, tm
     peaks = res["timings"]["peak_rss_mb"]
     assert list(peaks) == ["started", "prepare", "calibrate", "stream", "finish"]
     assert 0 < peaks["started"] <= peaks["prepare"] <= peaks["finish"]
+    assert list(res["timings"]["stage_cpu_s"]) == list(peaks)[1:]
+    assert all(v >= 0 for v in res["timings"]["stage_cpu_s"].values())
 
 
 def test_a_ragged_probability_column_is_refused(folder, tiny_model_file, tmp_path):

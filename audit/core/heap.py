@@ -53,3 +53,27 @@ def peak_rss_mb() -> float | None:
 
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux, bytes on macOS
     return round(peak / (2 ** 20 if sys.platform == "darwin" else 1024), 1)
+
+
+class StageUse:
+    """What each stage of an audit used: the process's peak RSS after it (MiB; a peak so
+    far, so a stage's own peak is where the value rises) and the CPU seconds it took, all
+    threads (the launcher's share of a cluster audit, stage by stage). :meth:`done` also
+    hands the stage's freed heap back."""
+
+    def __init__(self) -> None:
+        import time
+
+        self.peak = {"started": peak_rss_mb()}
+        self.cpu: dict[str, float] = {}
+        self._clock = time.process_time
+        self._last = self._clock()
+
+    def done(self, stage: str) -> None:
+        release_memory()
+        now = self._clock()
+        self.peak[stage], self.cpu[stage] = peak_rss_mb(), round(now - self._last, 3)
+        self._last = now
+
+    def record(self) -> dict:
+        return {"peak_rss_mb": self.peak, "stage_cpu_s": self.cpu}

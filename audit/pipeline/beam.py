@@ -53,6 +53,16 @@ DEFAULT_OPTIONS = ("--runner=FnApiRunner",)
 #: the launcher's CPU grow with the tasks: at 8 batches a 100 000-row audit's workers grew by
 #: 3.7-4.0 MB and the launcher spent 0.18 s per 1 000 rows, at 32 by 0.9-1.0 MB and 0.14 s.
 BATCHES_PER_ELEMENT = 32
+#: At most about this many chunks per pass: past MAX_CHUNKS times the smallest chunk a
+#: chunk grows instead, so the tasks of a 10 M-row audit (each costs the launcher's Dask
+#: client about 10 ms of CPU and a worker about 1 MB of bookkeeping) stay a few hundred.
+MAX_CHUNKS = 512
+
+
+def chunk_step(n_items: int, smallest: int) -> int:
+    """Items per chunk of a pass over ``n_items``: ``smallest``, or more to keep the pass
+    within :data:`MAX_CHUNKS` chunks. Any chunking gives the same results."""
+    return max(smallest, -(-n_items // MAX_CHUNKS))
 
 
 @dataclass
@@ -115,7 +125,7 @@ def chunk_elements(data, positions: np.ndarray, batch_size: int) -> list[dict]:
     (no pixels, no file lists)."""
     import dataclasses
 
-    step = batch_size * BATCHES_PER_ELEMENT
+    step = chunk_step(len(positions), batch_size * BATCHES_PER_ELEMENT)
     return [{"first_rank": start, "positions": pos.tolist(),
              "data": dataclasses.replace(data.subset(pos), bad=[], ignored=[], links=[])}
             for start in range(0, len(positions), step)
@@ -493,7 +503,7 @@ def stream_on_beam(prep, out_dir: Path, options: list[str]):
     # accumulators at once, not all of them. (CombineGlobally's own with_fanout fails on
     # Beam's Dask runner.)
     groups = math.isqrt(max(0, len(elements) - 1)) + 1
-    step = plan.batch_size * BATCHES_PER_ELEMENT
+    step = chunk_step(len(prep.eval_idx), plan.batch_size * BATCHES_PER_ELEMENT)
     (p | "Chunks" >> beam.Create(stage(with_cache(cache, elements), work))
      | "Reshuffle" >> beam.Reshuffle()
      | "Score" >> beam.ParDo(ScoreChunk(spec, fields, work))

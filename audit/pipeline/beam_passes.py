@@ -151,11 +151,13 @@ class RunnerHashes:
 
     def file_hashes(self, locations: list[str], max_pixels: int) -> dict[str, str]:
         from audit.core.imagehash import PHASH_VARIANT
+        from audit.pipeline.beam import chunk_step
 
         known = self.cache.file_hashes(locations, max_pixels) if self.cache is not None else {}
         todo = [loc for loc in locations if loc not in known]
-        elements = [{"first_rank": k, "locations": todo[k:k + FILES_PER_CHUNK]}
-                    for k in range(0, len(todo), FILES_PER_CHUNK)]
+        step = chunk_step(len(todo), FILES_PER_CHUNK)
+        elements = [{"first_rank": k, "locations": todo[k:k + step]}
+                    for k in range(0, len(todo), step)]
         facts = map_chunks(self.options, self.base, elements,
                            FileFacts(max_pixels, self.with_phash))
         self.n_files += len(todo)

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from audit.core.heap import peak_rss_mb, release_memory
+from audit.core.heap import StageUse
 from audit.core.progress import bar, say
 from audit.pipeline.assemble import finish
 from audit.pipeline.calibrate import Calibrated, calibrate
@@ -78,13 +78,11 @@ def _run_audit(config: Config, out_dir: Path, *, quiet: bool, listed: Listed | N
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     severities = config.robustness.severities
-    peaks = {"started": peak_rss_mb()}  # the process's peak after each stage
+    use = StageUse()  # each stage's peak and CPU; what it freed handed back after it
     prep = prepare(config, out_dir, quiet=quiet, listed=listed)
-    release_memory()  # what each stage freed (the manifest's parse, the fits) handed back
-    peaks["prepare"] = peak_rss_mb()
+    use.done("prepare")
     prep = calibrate(prep, quiet=quiet)
-    release_memory()
-    peaks["calibrate"] = peak_rss_mb()
+    use.done("calibrate")
     n_eval = len(prep.eval_idx)
     n_ood = len(prep.ood_data.paths) if prep.ood_data else 0
     # The plan's corruptions: none in a label-free audit (its bar must reach 100 %).
@@ -109,14 +107,13 @@ def _run_audit(config: Config, out_dir: Path, *, quiet: bool, listed: Listed | N
             writer.write(reference_rows(prep, row, fields))
     stream_timings["forward_s"] = time.perf_counter() - t1
     table = writer.close()
-    release_memory()
-    peaks["stream"] = peak_rss_mb()
+    use.done("stream")
     with working("checks after the stream (leakage, drift, thumbnails, Grad-CAM)", quiet):
         results = finish(prep, acc, side, out_dir, table, started=started, t0=t0,
                          n_forward=total + len(prep.cal_set.paths),
                          stream_timings=stream_timings)
-    peaks["finish"] = peak_rss_mb()
-    results["timings"]["peak_rss_mb"] = peaks
+    use.done("finish")
+    results["timings"].update(use.record())
     return results
 
 
