@@ -99,6 +99,9 @@ class DataSettings(FrozenLists):
                                "the same class sub-folders", path=True)
     calibration_fraction: float = setting(0.3, "share of the labelled items held out to "
                                           "calibrate on", bounds=(0, 1, True, True))
+    max_calibration: int = setting(50_000, "at most this many of them (the share is lowered "
+                                   "to fit): the launcher holds and cross-scores the split",
+                                   bounds=(100, None, False, False))
     ood: str | None = setting(None, "folder of materials the model never saw", path=True)
     skip_bad: bool = setting(False, "skip and record unreadable files instead of refusing")
     leakage: str = setting("exclude", "items identical to a training image of the model: "

@@ -234,6 +234,29 @@ def test_a_model_s_one_held_out_split_is_divided_into_calibration_and_evaluation
         assert not set(ev) & set(cal) and source.startswith(f"held-out {name} split")
 
 
+def test_a_large_calibration_split_is_capped_stratified_and_said_so():
+    """[data] max_calibration: a share that would give more items is lowered to fit (each
+    class keeps its share), nothing changes under the cap, and the source says it."""
+    from types import SimpleNamespace
+
+    from audit.pipeline.items import choose_items
+
+    labels = np.repeat(np.arange(3), [600, 300, 100])
+    paths = [f"c{k}/{i}.png" for i, k in enumerate(labels)]
+    data = SimpleNamespace(paths=paths, labels=labels, fingerprint="f", manifest="m.csv",
+                           sha256=[f"{i:064x}" for i in range(len(paths))])
+    ev, cal, source = choose_items(data, {}, 0.3, seed=0)
+    assert len(cal) == 300 and "max_calibration" not in source
+    assert np.array_equal(np.sort(cal), np.sort(choose_items(data, {}, 0.3, seed=0,
+                                                             max_calibration=300)[1]))
+    ev, cal, source = choose_items(data, {}, 0.3, seed=0, max_calibration=100)
+    assert len(cal) <= 100 and len(ev) + len(cal) == len(paths)
+    assert np.bincount(labels[cal]).tolist() == [58, 29, 10]  # 9.7 % of each class
+    assert "calibration 97 items, 9.7% instead of 30%: [data] max_calibration" in source
+    # A prefix of each class's seeded key order: the capped split is inside the full one.
+    assert set(cal) <= set(choose_items(data, {}, 0.3, seed=0)[1])
+
+
 def test_the_train_validation_gap_of_several_members_averages_each_member_s_last_epoch():
     from audit.pipeline.assemble import add_history
 

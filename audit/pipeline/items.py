@@ -133,8 +133,8 @@ def check_label_conflicts(config: Config, eval_set, cal_set
     return report, keep_eval, keep_cal
 
 
-def choose_items(data, meta: dict, calibration_fraction: float, seed: int
-                 ) -> tuple[np.ndarray, np.ndarray, str]:
+def choose_items(data, meta: dict, calibration_fraction: float, seed: int,
+                 max_calibration: int | None = None) -> tuple[np.ndarray, np.ndarray, str]:
     """Evaluation and calibration indices into ``data`` (:func:`_choose_items`), the
     calibration items in content-key order: the temperature fit sums over them, and a
     float sum depends on its order, so a manifest listed in another order fits the same
@@ -142,12 +142,14 @@ def choose_items(data, meta: dict, calibration_fraction: float, seed: int
     from audit.core.accumulators import content_keys
 
     keys = content_keys(getattr(data, "sha256", None) or [""] * len(data.paths), data.paths)
-    ev, cal, source = _choose_items(data, meta, calibration_fraction, seed, keys)
+    ev, cal, source = _choose_items(data, meta, calibration_fraction, seed, keys,
+                                    max_calibration)
     return ev, cal[np.argsort(keys[cal], kind="stable")], source
 
 
 def _choose_items(data, meta: dict, calibration_fraction: float, seed: int,
-                  keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, str]:
+                  keys: np.ndarray, max_calibration: int | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, str]:
     """Evaluation and calibration indices into ``data``, and where they came from.
 
     When the data holds exactly the model's training data (the same folder, or the same
@@ -155,7 +157,9 @@ def _choose_items(data, meta: dict, calibration_fraction: float, seed: int,
     split for evaluation and the validation split for calibration (or, when only one of
     them is there, that one divided by ``calibration_fraction``). Otherwise the labelled
     items are split, stratified;
-    unlabelled items (manifest rows without a label) are all evaluation items.
+    unlabelled items (manifest rows without a label) are all evaluation items. A split
+    is at most ``max_calibration`` items (:func:`stable_split`); the model's own validation
+    split is used whole.
     """
     parts = _training_parts(data, meta)
     if parts is not None:
@@ -165,14 +169,37 @@ def _choose_items(data, meta: dict, calibration_fraction: float, seed: int,
         # One held-out part (a model trained on its validation split too, or one without
         # a test split): divided, as a folder the model never saw would be.
         part, name = (test, "test") if len(test) else (val, "validation")
-        cal, ev = stable_split(data.labels[part], calibration_fraction, seed, keys[part])
+        cal, ev = stable_split(data.labels[part], calibration_fraction, seed, keys[part],
+                               max_calibration)
         return part[ev], part[cal], (f"held-out {name} split of the model's training data, "
-                                     "stratified into calibration and evaluation parts")
+                                     "stratified into calibration and evaluation parts"
+                                     + _capped(len(cal), data.labels[part],
+                                               calibration_fraction))
     labelled = np.flatnonzero(data.labels >= 0)
-    cal, ev = stable_split(data.labels[labelled], calibration_fraction, seed, keys[labelled])
+    cal, ev = stable_split(data.labels[labelled], calibration_fraction, seed, keys[labelled],
+                           max_calibration)
     ev = np.sort(np.concatenate([labelled[ev], np.flatnonzero(data.labels < 0)]))
     what = "manifest" if data.manifest else "whole data folder"
-    return ev, labelled[cal], f"{what}, stratified into calibration and evaluation parts"
+    return ev, labelled[cal], (f"{what}, stratified into calibration and evaluation parts"
+                               + _capped(len(cal), data.labels[labelled],
+                                         calibration_fraction))
+
+
+def _capped(n_cal: int, labels: np.ndarray, fraction: float) -> str:
+    """What the source says when [data] max_calibration made the split smaller."""
+    if n_cal >= sum(_class_sizes(labels, fraction)[1]):
+        return ""
+    return (f" (calibration {n_cal} items, {n_cal / len(labels):.1%} instead of "
+            f"{fraction:.0%}: [data] max_calibration)")
+
+
+def _class_sizes(labels: np.ndarray, fraction: float) -> tuple[np.ndarray, list[int]]:
+    """The classes of ``labels`` and each one's calibration part at ``fraction``."""
+    from model.data import part_sizes
+
+    classes = np.unique(labels)
+    return classes, [int(part_sizes((fraction, 1 - fraction), int(np.sum(labels == c)))[0])
+                     for c in classes]
 
 
 def _training_parts(data, meta: dict) -> tuple[np.ndarray, np.ndarray] | None:
@@ -205,8 +232,8 @@ def _training_parts(data, meta: dict) -> tuple[np.ndarray, np.ndarray] | None:
 _SPLIT_SALT = 0xCA11B
 
 
-def stable_split(labels: np.ndarray, fraction: float, seed: int, keys: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray]:
+def stable_split(labels: np.ndarray, fraction: float, seed: int, keys: np.ndarray,
+                 max_items: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Calibration and evaluation indices, stratified by class as
     :func:`model.data.stratified_split` (largest-remainder sizes per class), but each
     class taken in the order of its items' seeded content keys rather than a permutation
@@ -222,21 +249,28 @@ def stable_split(labels: np.ndarray, fraction: float, seed: int, keys: np.ndarra
     seed : int
     keys : ndarray of shape (n,), uint64
         :func:`audit.core.accumulators.content_keys` of the items.
+    max_items : int, optional
+        At most this many calibration items: when ``fraction`` gives more, the smaller
+        share ``(max_items - n_classes) / n`` (each class's part rounds up by at most
+        one item), stratified as before. Temperature and the review threshold need tens
+        of thousands of items, and the launcher holds and cross-scores the whole split.
 
     Returns
     -------
     (calibration, evaluation) : sorted int64 indices into ``labels``.
     """
     from audit.core.accumulators import mix
-    from model.data import part_sizes
 
     labels = np.asarray(labels)
     order_key = mix(np.asarray(keys, np.uint64), seed, _SPLIT_SALT)
+    classes, sizes = _class_sizes(labels, fraction)
+    if max_items is not None and sum(sizes) > max_items:
+        sizes = _class_sizes(labels, max(0.0, (max_items - len(classes)) / len(labels)))[1]
     cal: list[int] = []
-    for c in np.unique(labels):
+    for c, size in zip(classes, sizes):
         members = np.flatnonzero(labels == c)
         members = members[np.lexsort((members, order_key[members]))]
-        cal += members[: part_sizes((fraction, 1 - fraction), len(members))[0]].tolist()
+        cal += members[:size].tolist()
     cal_idx = np.array(sorted(cal), np.int64)
     return cal_idx, np.setdiff1d(np.arange(len(labels), dtype=np.int64), cal_idx)
 

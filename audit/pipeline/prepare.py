@@ -146,7 +146,8 @@ def _choose(config: Config, clf, listed: Listed | None, warnings: list[str], cac
     warnings += bad_file_warnings(data.bad)
     check_groups(config, data)
     eval_idx, cal_idx, source = choose_items(
-        data, clf.meta, config.data.calibration_fraction, int(config.seed))
+        data, clf.meta, config.data.calibration_fraction, int(config.seed),
+        int(config.data.max_calibration))
     cal_dir = config.data.calibration
     cal_folder = None
     if cal_dir and cal_dir != "split":
