@@ -55,7 +55,8 @@ def saliency_check(prep: Calibrated, out_dir: Path, frame, worst_ids: list[str],
     picked = pd.concat(picked)
     if not len(picked):
         return None
-    position = {p: k for k, p in enumerate(prep.data.paths)}
+    wanted = set(picked["item_id"])  # a few dozen items: no dict of every item
+    position = {p: k for k, p in enumerate(prep.data.paths) if p in wanted}
     idx = np.array([position[i] for i in picked["item_id"]])
     pixels, ok, _ = decode_batch(prep.data, idx, clf.image_size, skip_bad=True,
                                  max_pixels=prep.plan.max_pixels)
@@ -220,8 +221,9 @@ def _checks(prep: Calibrated, acc, side: StreamSide, out_dir: Path, table: dict,
     if issues.get("items"):
         from reports.assets import write_item_thumbnails
 
-        assets["label_issues"] = write_item_thumbnails(
-            out_dir, [i["path"] for i in issues["items"]], _pixels_of(prep), "label_issue")
+        listed = [i["path"] for i in issues["items"]]
+        assets["label_issues"] = write_item_thumbnails(out_dir, listed,
+                                                       _pixels_of(prep, listed), "label_issue")
     t3 = time.perf_counter()
     checks["saliency"] = saliency_check(prep, out_dir, frame,
                                         [i for _, i, _ in acc.worst.items], warnings)
@@ -350,14 +352,15 @@ def deployment_check(prep: Calibrated, side: StreamSide) -> dict:
     return report
 
 
-def _pixels_of(prep: Calibrated):
-    """path -> pixels of an audited item (evaluation or calibration), decoded again: for
-    the few thumbnails the report lists."""
+def _pixels_of(prep: Calibrated, paths: list[str]):
+    """path -> pixels of an audited item (evaluation or calibration) among ``paths``,
+    decoded again: for the few thumbnails the report lists."""
     from model.data import decode_image
     from model.items import read_bytes
 
-    sets = [prep.data, prep.cal_set]
-    where = {p: (d, k) for d in sets for k, p in enumerate(d.paths)}
+    wanted = set(paths)
+    where = {p: (d, k) for d in (prep.data, prep.cal_set) for k, p in enumerate(d.paths)
+             if p in wanted}
 
     def pixels(path: str) -> np.ndarray:
         d, k = where[path]
@@ -371,7 +374,8 @@ def _near_duplicate_thumbnails(out_dir: Path, leakage: dict, prep: Calibrated) -
     """Pair thumbnails of the listed near-duplicates (their few files decoded again)."""
     from reports.assets import write_pair_thumbnails
 
-    pixels = _pixels_of(prep)
+    pairs = leakage["near_train"] + leakage["near_val"]
+    pixels = _pixels_of(prep, [pair["path"] for pair in pairs])
     meta = prep.clf.meta
     split = (meta.get("data") or {}).get("split") or {}
     reference_sha = {p: h for part in ("train", "val")
@@ -387,6 +391,5 @@ def _near_duplicate_thumbnails(out_dir: Path, leakage: dict, prep: Calibrated) -
         except DataError:
             return None
 
-    return write_pair_thumbnails(out_dir, leakage["near_train"] + leakage["near_val"], pixels,
-                                 roots, reference_sha, decode)
+    return write_pair_thumbnails(out_dir, pairs, pixels, roots, reference_sha, decode)
 
