@@ -261,7 +261,13 @@ def scan_items(root: str | os.PathLike, *, classes: list[str] | None = None,
 
 def read_table(path: Path):
     """A manifest as a DataFrame (not to be modified: the last two are kept, since the
-    pre-flight check, the class list and the item list all read the same file)."""
+    pre-flight check, the class list and the item list all read the same file, until
+    :func:`read_manifest` has listed it)."""
+    return _parse_table(*_table_key(path))
+
+
+def _table_key(path: Path) -> tuple:
+    """What names one version of a manifest: its path, format, mtime and size."""
     fmt = MANIFEST_FORMATS.get(path.suffix.lower())
     if fmt is None:
         raise DataError(f"manifest {path}: unknown format {path.suffix or '(no extension)'}",
@@ -269,7 +275,7 @@ def read_table(path: Path):
     if not path.is_file():
         raise DataError(f"manifest {path} does not exist", "pass the path of a manifest file")
     st = path.stat()
-    return _parse_table(str(path), str(path.resolve()), fmt, st.st_mtime_ns, st.st_size)
+    return str(path), str(path.resolve()), fmt, st.st_mtime_ns, st.st_size
 
 
 @functools.lru_cache(maxsize=2)
@@ -302,8 +308,14 @@ def _text(value) -> str | None:
 
 
 def manifest_classes(manifest: str | os.PathLike) -> list[str]:
-    """The class names a manifest's label column holds, sorted."""
-    return _labels_in(read_table(Path(manifest)))
+    """The class names a manifest's label column holds, sorted (kept per version of the
+    file: the model is loaded with them after the listing has dropped the table)."""
+    return list(_classes_of(*_table_key(Path(manifest))))
+
+
+@functools.lru_cache(maxsize=8)
+def _classes_of(*key) -> tuple[str, ...]:
+    return tuple(_labels_in(_parse_table(*key)))
 
 
 def _labels_in(table) -> list[str]:
@@ -370,12 +382,16 @@ def read_manifest(manifest: str | os.PathLike, *, classes: list[str] | None = No
         raise DataError(f"manifest {path}: item id {sorted(dupes)[0]!r} is used by more than "
                         "one row", "give every row a unique id (or drop the id column)")
     sha = [hashes[k] for k in keep]
+    meta = {c: [_text(v) for v in table[c].iloc[keep].tolist()] for c in meta_cols}
+    # Listed: the parsed table is dropped (a million rows' frame is hundreds of MB that
+    # the audit would otherwise hold to its end); the class list stays cached.
+    del table
+    _parse_table.cache_clear()
     return Dataset(root=str(base), classes=names, paths=ids_kept,
                    labels=np.array([labels[k] for k in keep], np.int64), images=None,
                    fingerprint=fingerprint_of(ids_kept, sha), bad=bad, ignored=[], sha256=sha,
                    locations=[jobs[k][1] for k in keep],
-                   meta={c: [_text(v) for v in table[c].iloc[keep].tolist()]
-                         for c in meta_cols},
+                   meta=meta,
                    manifest=str(path))
 
 

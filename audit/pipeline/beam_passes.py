@@ -222,7 +222,10 @@ class ScoreCalibration:
         try:
             for s in stream(data, np.arange(len(data.paths)), self.spec.plan, self.engine,
                             source=self.spec.model_path, corrupt=False, cache=cache):
+                # The launcher has the split's ids, paths, hashes and metadata: only the
+                # outputs go back (300 bytes an item fewer to send and to hold there).
                 s.pixels = np.zeros((0,), np.uint8)
+                s.ids, s.paths, s.sha256, s.meta = [], [], [], {}
                 s.positions = positions[s.positions]
                 parts.append(s)
         except CacheDisagreement as exc:
