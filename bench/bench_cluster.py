@@ -6,7 +6,12 @@ The launcher's CPU per 1 000 rows beyond start-up is the slope between the small
 the largest manifest; a worker's RSS growth per 1 000 rows the same for its peak.
 
     KERAS_HOME=../shared/keras .venv/bin/python bench/bench_cluster.py [--rows 1000 4000]
-        [--all-corruptions] [--cached N]
+        [--all-corruptions] [--cached N] [--max-calibration N]
+
+Each run also prints what results.json says of the launcher's stages (``timings.peak_rss_mb``
+and ``timings.stage_cpu_s``: prepare, calibrate, stream, finish). ``--max-calibration N``
+bounds the calibration split the same at every size (``[data] max_calibration``; the default
+50 000 changes nothing below 167 000 rows), so the slope is the launcher's cost beyond it.
 
 ``--cached N``: instead, the re-audit cache on the cluster: a 2-worker Dask audit of N rows
 with an empty cache, one of N + 1 % rows with it, and the same without it (their checks and
@@ -19,7 +24,7 @@ import argparse
 import json
 from pathlib import Path
 
-from bench_scale import ALL_CORRUPTIONS, _same_checks, build, on_dask
+from bench_scale import ALL_CORRUPTIONS, MAX_CALIBRATION, _same_checks, build, on_dask
 
 
 def cached(work: Path, n: int) -> None:
@@ -49,8 +54,11 @@ def main() -> None:
     p.add_argument("--all-corruptions", action="store_true")
     p.add_argument("--work", default="/tmp/bench_scale")
     p.add_argument("--cached", type=int, default=0)
+    p.add_argument("--max-calibration", type=int, default=None,
+                   help="[data] max_calibration: the same bounded split at every size")
     args = p.parse_args()
     ALL_CORRUPTIONS[0] = args.all_corruptions
+    MAX_CALIBRATION[0] = args.max_calibration
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     if args.cached:
@@ -62,9 +70,13 @@ def main() -> None:
     on_dask(build(work, min(args.rows)), work / "out-warm-up-cluster", work)
     for n in args.rows:
         run = on_dask(build(work, n), work / f"out-{n}-cluster", work)
+        timings = run["results"]["timings"]
         runs[n] = {"wall_s": round(run["wall_s"], 1), "launcher_cpu_s": round(run["cpu_s"], 2),
                    "launcher_rss_mb": round(run["peak_rss_mb"]),
-                   "worker_rss_mb": [round(r) for r in run["worker_rss_mb"]]}
+                   "worker_rss_mb": [round(r) for r in run["worker_rss_mb"]],
+                   "n_calibration": run["results"]["data"]["eval"]["n_calibration"],
+                   "stage_peak_mb": timings.get("peak_rss_mb"),
+                   "stage_cpu_s": timings.get("stage_cpu_s")}
         print(n, runs[n], flush=True)
     lo, hi = min(runs), max(runs)
     per = (hi - lo) / 1000

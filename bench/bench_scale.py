@@ -85,6 +85,8 @@ def build(work: Path, n: int) -> Path:
 
 #: Set by --all-corruptions: the default robustness grid instead of one pass.
 ALL_CORRUPTIONS: list[bool] = [False]
+#: Set by bench_cluster.py --max-calibration: [data] max_calibration (None: the default).
+MAX_CALIBRATION: list[int | None] = [None]
 
 
 def _config(work: Path) -> Path:
@@ -93,7 +95,8 @@ def _config(work: Path) -> Path:
     # excluded (every row is a stamped copy of a TrashNet photo), as this measures scale.
     robustness = "" if ALL_CORRUPTIONS[0] else \
         '[robustness]\ncorruptions = ["gaussian_noise"]\nseverities = [1]\n'
-    config.write_text('[data]\nleakage = "flag"\nnear_leakage = "flag"\n' + robustness +
+    cap = "" if MAX_CALIBRATION[0] is None else f"max_calibration = {MAX_CALIBRATION[0]}\n"
+    config.write_text('[data]\nleakage = "flag"\nnear_leakage = "flag"\n' + cap + robustness +
                       '[fairness]\n'
                       f'groups = ["site"]\n[run]\ntable_shard_rows = {SHARD_ROWS}\n')
     return config
