@@ -153,3 +153,23 @@ def test_split_is_deterministic_stratified_and_disjoint():
 def test_split_fractions_must_sum_to_one():
     with pytest.raises(DataError, match=re.escape("(0.5, 0.2)")):
         stratified_split(np.zeros(4), (0.5, 0.2), 0)
+
+
+def test_manifest_paths_joined_as_text_are_what_pathlib_makes_of_them():
+    """The manifest's fast join (plain relative paths as text) against pathlib's, on
+    random paths with every awkward part (``.``, ``..``, ``//``, trailing slashes, ``~``,
+    spaces, backslashes, non-ASCII) and every kind of base."""
+    import random
+    from pathlib import Path
+
+    from model.items import _joiner, local_path
+
+    parts = ["a", "b", ".", "..", "", "x y", "é", "/", "//", "c.png", "~", "\\"]
+    rng = random.Random(1)
+    for base in (Path("."), Path("/"), Path("/tmp/x"), Path("rel/dir"), Path("../up")):
+        join = _joiner(base)
+        for _ in range(3000):
+            written = "".join(rng.choice(parts) + rng.choice(["/", ""])
+                              for _ in range(rng.randint(1, 5)))
+            if written:
+                assert join(written) == local_path(written, base), (base, written)

@@ -162,3 +162,27 @@ def test_the_list_is_cleanlabs(seed):
         warnings.simplefilter("ignore")
         theirs = cleanlab.find_label_issues(given, proba, n_jobs=1)
     np.testing.assert_array_equal(find_label_issues(given, proba)["mask"], theirs)
+
+
+def test_label_conflicts_groups_as_a_dict_of_lists_would():
+    """The array grouping against the plain definition (every hash's labelled items; a
+    group conflicts when its labels differ), on random small cases with blanks,
+    unlabelled items and ties in the paths' order."""
+    import random
+
+    rng = random.Random(0)
+    for _ in range(300):
+        n = rng.randint(0, 40)
+        sha = [rng.choice(["", "a", "b", "c", "d"]) for _ in range(n)]
+        labels = np.array([rng.randint(-1, 2) for _ in range(n)], np.int64)
+        paths = [f"p{rng.randint(0, 50)}_{k}" for k in range(n)]
+        by_hash: dict[str, list[int]] = {}
+        for k, (h, y) in enumerate(zip(sha, labels)):
+            if h and y >= 0:
+                by_hash.setdefault(h, []).append(k)
+        want = sorted((sorted(ix, key=lambda k: paths[k]) for ix in by_hash.values()
+                       if len({int(labels[k]) for k in ix}) > 1), key=lambda ix: paths[ix[0]])
+        rep = label_conflicts(sha, labels, paths, ["x", "y", "z"], max_listed=100)
+        assert [[i["path"] for i in g["items"]] for g in rep["groups"]] == \
+            [[paths[k] for k in ix] for ix in want]
+        assert rep["exclude"] == sorted(k for ix in want for k in ix)
