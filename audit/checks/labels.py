@@ -71,17 +71,19 @@ def label_conflicts(sha256: list[str], labels: np.ndarray, paths: list[str],
     # Items grouped by content in arrays (no Python object per item: a manifest of a
     # million rows is grouped in about a second, in tens of MB); only the groups whose
     # labels differ become lists.
-    code = pd.factorize(pd.Series(sha256, dtype=object), use_na_sentinel=True)[0]
-    blank = np.array([not h for h in sha256], bool) if len(sha256) else np.zeros(0, bool)
-    candidates = np.flatnonzero((labels >= 0) & ~blank)
-    order = candidates[np.lexsort((candidates, code[candidates]))]
-    starts = np.flatnonzero(np.r_[True, np.diff(code[order]) != 0]) if len(order) else order
-    lo = np.minimum.reduceat(labels[order], starts) if len(order) else order
-    hi = np.maximum.reduceat(labels[order], starts) if len(order) else order
-    ends = np.r_[starts[1:], len(order)]
-    groups = sorted((sorted(order[a:b].tolist(), key=lambda k: paths[k])
-                     for a, b in zip(starts[lo != hi], ends[lo != hi])),
-                    key=lambda ix: paths[ix[0]])
+    code = pd.factorize(pd.Series(sha256, dtype=object))[0]
+    hashed = np.array([bool(h) for h in sha256], bool)
+    candidates = np.flatnonzero((labels >= 0) & hashed)
+    groups = []
+    if len(candidates):
+        order = candidates[np.lexsort((candidates, code[candidates]))]
+        starts = np.flatnonzero(np.r_[True, np.diff(code[order]) != 0])
+        ends = np.r_[starts[1:], len(order)]
+        differ = np.minimum.reduceat(labels[order], starts) != \
+            np.maximum.reduceat(labels[order], starts)
+        groups = sorted((sorted(order[a:b].tolist(), key=lambda k: paths[k])
+                         for a, b in zip(starts[differ], ends[differ])),
+                        key=lambda ix: paths[ix[0]])
     exclude = sorted(k for ix in groups for k in ix)
     return {"n_groups": len(groups), "n_items": len(exclude),
             "groups": [{"sha256": sha256[ix[0]],

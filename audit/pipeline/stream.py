@@ -46,10 +46,9 @@ class StreamSide:
                 getattr(out, name).extend(getattr(p, name))
             if out.first is None and p.first is not None:
                 out.first, out.first_key = p.first, p.first_key
-        out.positions = np.concatenate([np.asarray(p.positions, np.int64) for p in parts]) \
-            if parts else np.zeros(0, np.int64)
-        out.labels = np.concatenate([np.asarray(p.labels, np.int64) for p in parts]) \
-            if parts else np.zeros(0, np.int64)
+        for name in ("positions", "labels"):
+            setattr(out, name, np.concatenate([np.zeros(0, np.int64)] + [
+                np.asarray(getattr(p, name), np.int64) for p in parts]))
         return out
 
 
