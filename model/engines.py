@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import weakref
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -131,8 +132,13 @@ def interpreter(flat: bytes, threads: int):
     from audit.core.tf_quiet import quiet_call
 
     interp = quiet_call(Interpreter, model_content=flat, num_threads=threads)
-    allocate = interp.allocate_tensors
-    interp.allocate_tensors = lambda: quiet_call(allocate)  # where the delegate is created
+    # Where the delegate is created. Through a weak reference: the interpreter holding a
+    # closure over itself was a reference cycle, so it was freed by the cyclic collector,
+    # at any moment in any thread; once that was inside Dask's worker profiler
+    # (sys._current_frames, which holds CPython's thread-list lock), and the interpreter's
+    # destructor, releasing the GIL there, deadlocked the worker with a thread starting.
+    me, allocate = weakref.ref(interp), type(interp).allocate_tensors
+    interp.allocate_tensors = lambda: quiet_call(allocate, me())
     return interp
 
 

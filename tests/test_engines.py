@@ -213,3 +213,39 @@ def test_an_engine_batch_of_another_width_is_a_model_error_naming_the_file():
     assert as_logits(good, True, "m.tflite", 3)[0].shape == (4, 3)
     with pytest.raises(ModelError, match=r"m.tflite: a batch of its outputs has shape \(4, 6\)"):
         as_logits(np.zeros((4, 6), np.float32), True, "m.tflite", 3)
+
+
+def test_interpreters_are_freed_when_their_engine_goes_not_by_the_collector(tiny_model_file):
+    """No LiteRT interpreter in a reference cycle: the cyclic collector would free it at any
+    moment in any thread, and once it did so inside a Dask worker's profiler (which holds
+    CPython's thread-list lock) the interpreter's destructor deadlocked the worker."""
+    import gc
+    import time
+
+    from ai_edge_litert.interpreter import Interpreter
+
+    from model.engines import interpreter, litert_forward
+
+    clf = load_classifier(str(tiny_model_file))
+    path = cache_dir() / choose_engine(clf, "litert", _images(), 8).record["flatbuffer"]
+
+    def alive() -> int:
+        return sum(isinstance(o, Interpreter) for o in gc.get_objects())
+
+    gc.collect()
+    gc.disable()
+    try:
+        before = alive()
+        one = interpreter(path.read_bytes(), 1)
+        one.allocate_tensors()  # the wrapped call still works
+        forward = litert_forward(path, 2, 1)
+        forward(_images()[:6])  # each forward thread makes its own interpreter
+        assert alive() >= before + 2
+        del one, forward
+        for _ in range(50):  # the pool's threads end on their own
+            if alive() == before:
+                break
+            time.sleep(0.05)
+        assert alive() == before
+    finally:
+        gc.enable()
