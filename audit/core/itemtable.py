@@ -65,7 +65,8 @@ def arrow_schema(fields: dict[str, str]):
 
 
 class ItemTableWriter:
-    """Append rows (dicts of equal-length columns) to the item table, atomically named.
+    """Append rows (dicts of equal-length columns, or Arrow tables of the writer's
+    columns) to the item table, atomically named.
 
     Rows go out in row groups of ``ROW_GROUP`` as they come (memory: one row group). With
     ``shard_rows``, a table of more rows is a Parquet dataset instead of one file: the
@@ -82,7 +83,7 @@ class ItemTableWriter:
         self.shard_rows = shard_rows or None
         self.writer = None
         self.schema = arrow_schema(fields)
-        self.pending: list[dict] = []
+        self.pending: list = []  # pyarrow Tables of the schema, in row order
         self.n_pending = 0
         self.rows = 0
         self.shards: list[tuple[Path, int]] = []  # (file, rows) of every shard begun
@@ -97,13 +98,29 @@ class ItemTableWriter:
         used = self.shards[-1][1] if self.writer is not None else 0
         return min(ROW_GROUP, self.shard_rows - used)
 
-    def write(self, columns: dict[str, list | np.ndarray]) -> None:
-        n = len(next(iter(columns.values())))
-        if n:
-            self.pending.append(columns)
-            self.n_pending += n
+    def write(self, columns) -> None:
+        """Append ``columns``: a dict of equal-length columns (lists or arrays; a column
+        left out is null), or a pyarrow Table of this writer's columns (a worker's shard:
+        appended as it is, never turned into Python objects)."""
+        table = self._as_table(columns)
+        if table.num_rows:
+            self.pending.append(table)
+            self.n_pending += table.num_rows
         while self.n_pending >= self._room():
             self._flush(self._room())
+
+    def _as_table(self, columns):
+        import pyarrow as pa
+
+        if isinstance(columns, pa.Table):
+            if columns.schema.names != self.schema.names:
+                raise ResultsError(f"{self.path}: rows with columns {columns.schema.names[:6]}"
+                                   f"... for a table of {self.schema.names[:6]}...",
+                                   "report it: a shard of another audit was merged")
+            return columns.cast(self.schema)
+        n = len(next(iter(columns.values()))) if columns else 0
+        return pa.table({c: _as_list(columns[c]) if c in columns else [None] * n
+                         for c in self.schema.names}, schema=self.schema)
 
     def _flush(self, n: int) -> None:
         import pyarrow as pa
@@ -111,19 +128,18 @@ class ItemTableWriter:
 
         take, rest, got = [], [], 0
         for part in self.pending:
-            m = len(next(iter(part.values())))
             if got >= n:
                 rest.append(part)
                 continue
-            k = min(m, n - got)
-            take.append({c: v[:k] for c, v in part.items()} | {
-                c: [None] * k for c in self.schema.names if c not in part})
-            if k < m:
-                rest.append({c: v[k:] for c, v in part.items()})
+            k = min(part.num_rows, n - got)
+            take.append(part.slice(0, k))
+            if k < part.num_rows:
+                rest.append(part.slice(k))
             got += k
         self.pending, self.n_pending = rest, self.n_pending - got
-        cols = {c: [x for part in take for x in _as_list(part[c])] for c in self.schema.names}
-        table = pa.table(cols, schema=self.schema)
+        # One chunk per column, however the rows came (a batch, a shard, a slice of one):
+        # the bytes written depend on the rows only.
+        table = pa.concat_tables(take).combine_chunks()
         if self.writer is None:
             self.tmp.mkdir(exist_ok=True)
             shard = self.tmp / f"part-{len(self.shards):05d}.parquet"

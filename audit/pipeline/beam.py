@@ -549,8 +549,10 @@ def merge_shards(shards: list[str], writer) -> int:
         with FileSystems.open(path) as fh:
             # Within a chunk rows are in stream order; by rank, as the chunks are.
             table = pq.read_table(pa.BufferReader(fh.read())).sort_by("id")
-        columns = table.to_pydict()
-        columns["id"] = list(range(n, n + table.num_rows))
-        writer.write(columns)
+        at = table.schema.get_field_index("id")
+        # Appended as Arrow columns: a million rows' cells never become Python objects.
+        writer.write(table.set_column(at, table.schema.field(at),
+                                      pa.array(np.arange(n, n + table.num_rows, dtype=np.int64),
+                                               table.schema.field(at).type)))
         n += table.num_rows
     return n
