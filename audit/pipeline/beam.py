@@ -30,6 +30,7 @@ local audit.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import pickle
@@ -286,8 +287,12 @@ def make_transforms():
     import apache_beam as beam
 
     class ScoreChunk(beam.DoFn):
-        def __init__(self, spec: WorkerSpec, fields: dict[str, str], work: str):
-            self.spec, self.fields, self.work = spec, fields, work
+        def __init__(self, shipped: Shipped, fields: dict[str, str], work: str):
+            self.shipped, self.fields, self.work = shipped, fields, work
+
+        @property
+        def spec(self) -> WorkerSpec:
+            return self.shipped.value
 
         def setup(self):
             self.source = self.spec.model_path
@@ -344,8 +349,12 @@ def make_transforms():
         and the chunks' records listed. ``level`` 1 merges a group's chunks and leaves
         its accumulator in a file; level 2 merges the groups' and keeps it."""
 
-        def __init__(self, plan, work: str = "", level: int = 2):
-            self.plan, self.work, self.level = plan, work, level
+        def __init__(self, shipped: Shipped, work: str = "", level: int = 2):
+            self.shipped, self.work, self.level = shipped, work, level
+
+        @property
+        def plan(self):
+            return self.shipped.value.plan
 
         def create_accumulator(self):
             from audit.pipeline.stages import AuditAccumulator
@@ -462,6 +471,43 @@ def read_pickle(path: str):
         return pickle.loads(fh.read())
 
 
+class Shipped:
+    """A large value a pipeline's transforms need (the worker spec: the fitted plan with
+    its kNN bank and feature statistics, the checked flatbuffer), pickled once to a file
+    at ``path`` (any Beam filesystem); the transforms carry its path. Beam pickles and
+    bz2-compresses every transform several times as it builds and submits a pipeline: a
+    spec inside them cost the launcher about 2 s of CPU per 30 000-row audit, growing with
+    the calibration split. A process reads the file once (:func:`_shipped`)."""
+
+    def __init__(self, value, path: str):
+        self.path = write_pickle(value, path)
+        self._value = value
+
+    def __getstate__(self) -> dict:
+        return {"path": self.path}
+
+    def __setstate__(self, state: dict) -> None:
+        self.path, self._value = state["path"], None
+
+    @property
+    def value(self):
+        if self._value is None:
+            self._value = _shipped(self.path)
+        return self._value
+
+    def remove(self) -> None:
+        from apache_beam.io.filesystems import FileSystems
+
+        if FileSystems.exists(self.path):
+            FileSystems.delete([self.path])
+
+
+@functools.lru_cache(maxsize=2)
+def _shipped(path: str):
+    """A shipped value, read once per process and path (each pass ships to a new path)."""
+    return read_pickle(path)
+
+
 def work_location(options: list[str], out_dir: Path) -> str:
     """Where the pipeline leaves its outputs for the launching process: under
     ``temp_location`` when given (a bucket every worker can write), else beside the
@@ -494,6 +540,7 @@ def stream_on_beam(prep, out_dir: Path, options: list[str]):
     cache = StreamCache.for_stream(prep.cache, prep.clf, plan, prep.engine, corrupt=True,
                                    properties=True, deployed=deployed)
     spec.cache = cache.template() if cache is not None else None
+    shipped = Shipped(spec, f"{work}/spec.pkl")  # removed with the work location
     ScoreChunk, ChunkCombineFn = make_transforms()
     fields = table_fields(plan, sorted(prep.data.meta), deployed is not None)
     elements = chunk_elements(prep.data, prep.eval_idx, plan.batch_size)
@@ -506,11 +553,11 @@ def stream_on_beam(prep, out_dir: Path, options: list[str]):
     step = chunk_step(len(prep.eval_idx), plan.batch_size * BATCHES_PER_ELEMENT)
     (p | "Chunks" >> beam.Create(stage(with_cache(cache, elements), work))
      | "Reshuffle" >> beam.Reshuffle()
-     | "Score" >> beam.ParDo(ScoreChunk(spec, fields, work))
+     | "Score" >> beam.ParDo(ScoreChunk(shipped, fields, work))
      | "Group" >> beam.Map(lambda r: ((r["first_rank"] // step) % groups, r))
-     | "MergeGroups" >> beam.CombinePerKey(ChunkCombineFn(plan, work, level=1))
+     | "MergeGroups" >> beam.CombinePerKey(ChunkCombineFn(shipped, work, level=1))
      | "Merged" >> beam.Values()
-     | "Merge" >> beam.CombineGlobally(ChunkCombineFn(plan))
+     | "Merge" >> beam.CombineGlobally(ChunkCombineFn(shipped))
      | "Save" >> beam.Map(write_pickle, f"{work}/merged.pkl"))
     run_pipeline(p)
     merged = read_pickle(f"{work}/merged.pkl")

@@ -203,8 +203,12 @@ class ScoreCalibration:
     stream over it, through the re-audit cache the launcher shipped with it), its scored
     batches without pixels, positions into the split."""
 
-    spec: object  # audit.pipeline.beam.WorkerSpec
+    shipped: object  # audit.pipeline.beam.Shipped of the WorkerSpec
     name: str = "calibration"
+
+    @property
+    def spec(self):
+        return self.shipped.value
 
     def setup(self) -> None:
         from audit.pipeline.beam import worker_engine
@@ -242,7 +246,9 @@ def calibration_on_workers(cal_set, plan, clf, config, engine, base: str, cache=
     launcher), through the re-audit ``cache`` (an ItemCache, or None) as a local audit's
     is: the launcher reads each chunk's entries and writes the workers' fresh ones. Its
     scored batches in item order."""
-    from audit.pipeline.beam import absorb, beam_options, chunk_elements, worker_spec
+    from apache_beam.io.filesystems import FileSystems
+
+    from audit.pipeline.beam import Shipped, absorb, beam_options, chunk_elements, worker_spec
     from audit.pipeline.cached import StreamCache, with_cache
 
     options = beam_options(config)
@@ -250,7 +256,13 @@ def calibration_on_workers(cal_set, plan, clf, config, engine, base: str, cache=
     cached = StreamCache.for_stream(cache, clf, plan, engine, corrupt=False, properties=False)
     spec.cache = cached.template() if cached is not None else None
     elements = chunk_elements(cal_set, np.arange(len(cal_set.paths)), plan.batch_size)
-    done = map_chunks(options, base, with_cache(cached, elements), ScoreCalibration(spec),
-                      ranks=[e["first_rank"] for e in elements])
+    if not FileSystems.exists(base):
+        FileSystems.mkdirs(base)
+    shipped = Shipped(spec, f"{base.rstrip('/')}/calibration-spec-{uuid.uuid4().hex[:12]}.pkl")
+    try:
+        done = map_chunks(options, base, with_cache(cached, elements),
+                          ScoreCalibration(shipped), ranks=[e["first_rank"] for e in elements])
+    finally:
+        shipped.remove()
     absorb(cached, [(d["fresh"], d["counts"], d["disagreement"]) for d in done])
     return [s for d in done for s in d["parts"]]
