@@ -395,3 +395,23 @@ def test_a_worker_builds_its_engine_once_for_every_chunk(tiny_model_file):
     other.model_sha256 = "0" * 64  # another model at the same path: built anew
     assert beam.worker_engine(other) is not first
     assert len(beam._ENGINES) <= 2
+
+
+def test_a_shipped_value_travels_by_path_and_is_never_an_earlier_audits(tmp_path):
+    """The worker spec reaches the transforms as a file (Beam pickles and compresses every
+    transform several times); a process reads each file once, and a second value shipped to
+    the same folder (a second audit into the same output) gets a path of its own, so the
+    process never answers with the first one from its cache."""
+    import pickle
+
+    from audit.pipeline.beam import Shipped
+
+    first = Shipped({"plan": np.arange(50_000)}, str(tmp_path))
+    travelled = pickle.dumps(first)
+    assert len(travelled) < 500  # the path, not the value
+    assert pickle.loads(travelled).value["plan"].sum() == np.arange(50_000).sum()
+    second = Shipped({"plan": np.zeros(3)}, str(tmp_path))
+    assert second.path != first.path
+    assert pickle.loads(pickle.dumps(second)).value["plan"].tolist() == [0, 0, 0]
+    second.remove()
+    assert not Path(second.path).exists() and Path(first.path).exists()

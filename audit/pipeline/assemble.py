@@ -23,16 +23,30 @@ if TYPE_CHECKING:  # annotations only: the stages import each other at run time 
 SALIENCY_CORRECT_PER_CLASS = 4
 
 
-def saliency_check(prep: Calibrated, out_dir: Path, frame, worst_ids: list[str],
-              warnings: list[str]) -> dict | None:
-    """Grad-CAM of the worst errors (for their predicted class) and of a few correct items
-    per class (``frame``: the item table), with each map's background share; overlays
-    under ``assets/saliency``. None, with the reason in ``warnings``, when the model has
-    no gradients to read."""
+def saliency_items(frame, worst_ids: list[str]):
+    """The items Grad-CAM explains: the worst errors and the first
+    :data:`SALIENCY_CORRECT_PER_CLASS` correct items of each class in content-key order
+    (``frame``: the item table's evaluation rows); a small frame, with ``kind``."""
     import pandas as pd
 
-    from audit.checks import saliency
     from audit.core.accumulators import content_keys
+
+    frame = frame[(frame["split"] == "eval") & frame["true"].notna()]
+    frame = frame.assign(key=content_keys(frame["sha256"].fillna("").astype(str).tolist(),
+                                          frame["item_id"].astype(str).tolist()))
+    picked = frame[frame["item_id"].isin(worst_ids)].assign(kind="error")
+    correct = frame[frame["true"] == frame["pred"]].sort_values("key")
+    return pd.concat([picked] + [g.head(SALIENCY_CORRECT_PER_CLASS).assign(kind="correct")
+                                 for _, g in correct.groupby("true", sort=True)])
+
+
+def saliency_check(prep: Calibrated, out_dir: Path, picked, warnings: list[str]
+                   ) -> dict | None:
+    """Grad-CAM of ``picked`` (:func:`saliency_items`: the worst errors for their
+    predicted class, a few correct items per class), with each map's background share;
+    overlays under ``assets/saliency``. None, with the reason in ``warnings``, when the
+    model has no gradients to read."""
+    from audit.checks import saliency
     from model.items import decode_batch
     from reports.assets import jpeg
 
@@ -45,14 +59,6 @@ def saliency_check(prep: Calibrated, out_dir: Path, frame, worst_ids: list[str],
     if layer is None:
         warnings.append("Grad-CAM not run: the model has no convolutional (4-D) layer")
         return None
-    frame = frame[(frame["split"] == "eval") & frame["true"].notna()]
-    frame = frame.assign(key=content_keys(frame["sha256"].fillna("").astype(str).tolist(),
-                                          frame["item_id"].astype(str).tolist()))
-    picked = frame[frame["item_id"].isin(worst_ids)].assign(kind="error")
-    correct = frame[frame["true"] == frame["pred"]].sort_values("key")
-    picked = [picked] + [g.head(SALIENCY_CORRECT_PER_CLASS).assign(kind="correct")
-                         for _, g in correct.groupby("true", sort=True)]
-    picked = pd.concat(picked)
     if not len(picked):
         return None
     wanted = set(picked["item_id"])  # a few dozen items: no dict of every item
@@ -172,6 +178,7 @@ def _checks(prep: Calibrated, acc, side: StreamSide, out_dir: Path, table: dict,
     """Every check's section (the registry's computed ones, then those that read the item
     table), and the thumbnails they show."""
     from audit.core import corruptions as corr
+    from audit.core.heap import release_memory
     from audit.core.itemtable import load_matrix, load_table
     from reports.assets import write_thumbnails
 
@@ -208,6 +215,11 @@ def _checks(prep: Calibrated, acc, side: StreamSide, out_dir: Path, table: dict,
         checks["labels"]["likely_issues"] = label_issues_check(
             checks["labels"], frame, load_matrix(record, out_dir, "proba", verify=False),
             clf.classes)  # the files the frame's read has just verified
+    picked = saliency_items(frame, [i for _, i, _ in acc.worst.items])
+    # The frame goes before the other table reads and Grad-CAM's TensorFlow work, so
+    # their memory does not stack on a million rows' ids and hashes.
+    del frame
+    release_memory()
     checks.update(table_checks(prep, checks, table, out_dir))
     timings["checks_s"] = time.perf_counter() - t2
     row_of = side.rows_of(i for _, i, _ in acc.worst.items)
@@ -225,8 +237,7 @@ def _checks(prep: Calibrated, acc, side: StreamSide, out_dir: Path, table: dict,
         assets["label_issues"] = write_item_thumbnails(out_dir, listed,
                                                        _pixels_of(prep, listed), "label_issue")
     t3 = time.perf_counter()
-    checks["saliency"] = saliency_check(prep, out_dir, frame,
-                                        [i for _, i, _ in acc.worst.items], warnings)
+    checks["saliency"] = saliency_check(prep, out_dir, picked, warnings)
     timings["saliency_s"] = time.perf_counter() - t3
     return checks, assets
 

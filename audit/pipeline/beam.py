@@ -477,10 +477,14 @@ class Shipped:
     at ``path`` (any Beam filesystem); the transforms carry its path. Beam pickles and
     bz2-compresses every transform several times as it builds and submits a pipeline: a
     spec inside them cost the launcher about 2 s of CPU per 30 000-row audit, growing with
-    the calibration split. A process reads the file once (:func:`_shipped`)."""
+    the calibration split. A process reads the file once (:func:`_shipped`); each value
+    gets a name of its own under ``folder``, so a process that ran an earlier audit into
+    the same folder never reads that audit's value from its cache."""
 
-    def __init__(self, value, path: str):
-        self.path = write_pickle(value, path)
+    def __init__(self, value, folder: str):
+        import uuid
+
+        self.path = write_pickle(value, f"{folder.rstrip('/')}/shipped-{uuid.uuid4().hex}.pkl")
         self._value = value
 
     def __getstate__(self) -> dict:
@@ -504,7 +508,7 @@ class Shipped:
 
 @functools.lru_cache(maxsize=2)
 def _shipped(path: str):
-    """A shipped value, read once per process and path (each pass ships to a new path)."""
+    """A shipped value, read once per process and path (each value has a path of its own)."""
     return read_pickle(path)
 
 
@@ -540,7 +544,7 @@ def stream_on_beam(prep, out_dir: Path, options: list[str]):
     cache = StreamCache.for_stream(prep.cache, prep.clf, plan, prep.engine, corrupt=True,
                                    properties=True, deployed=deployed)
     spec.cache = cache.template() if cache is not None else None
-    shipped = Shipped(spec, f"{work}/spec.pkl")  # removed with the work location
+    shipped = Shipped(spec, work)  # removed with the work location
     ScoreChunk, ChunkCombineFn = make_transforms()
     fields = table_fields(plan, sorted(prep.data.meta), deployed is not None)
     elements = chunk_elements(prep.data, prep.eval_idx, plan.batch_size)

@@ -258,7 +258,7 @@ def calibration_on_workers(cal_set, plan, clf, config, engine, base: str, cache=
     elements = chunk_elements(cal_set, np.arange(len(cal_set.paths)), plan.batch_size)
     if not FileSystems.exists(base):
         FileSystems.mkdirs(base)
-    shipped = Shipped(spec, f"{base.rstrip('/')}/calibration-spec-{uuid.uuid4().hex[:12]}.pkl")
+    shipped = Shipped(spec, base)
     try:
         done = map_chunks(options, base, with_cache(cached, elements),
                           ScoreCalibration(shipped), ranks=[e["first_rank"] for e in elements])
