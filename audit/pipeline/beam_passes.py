@@ -24,7 +24,9 @@ computes, so the results are the same bytes (``tests/test_beam.py``).
 
 from __future__ import annotations
 
+import contextlib
 import uuid
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -71,6 +73,14 @@ def map_chunks(options: list[str], base: str, elements, task,
     """``task(element)`` of every element on the runner, in the elements' order (each
     element a dict with a ``first_rank``; an iterable, staged one at a time, with
     ``ranks`` their first ranks); fails closed when a chunk's value is missing."""
+    return list(iter_chunks(options, base, elements, task, ranks))
+
+
+def iter_chunks(options: list[str], base: str, elements, task,
+                ranks: list[int] | None = None) -> Iterator:
+    """:func:`map_chunks`' values read one at a time as they are consumed (the listing
+    of a million files need not hold every chunk's answers at once); every chunk's file
+    is checked before the first value is given, the work folder removed at the end."""
     import apache_beam as beam
     from apache_beam.io.filesystems import FileSystems
     from apache_beam.options.pipeline_options import PipelineOptions
@@ -82,7 +92,7 @@ def map_chunks(options: list[str], base: str, elements, task,
         elements = list(elements)
         ranks = [e["first_rank"] for e in elements]
     if not ranks:
-        return []
+        return
     work = f"{base.rstrip('/')}/{task.name}-{uuid.uuid4().hex[:12]}"
     FileSystems.mkdirs(work)
     try:
@@ -98,7 +108,8 @@ def map_chunks(options: list[str], base: str, elements, task,
                                 f" of {len(ranks)} chunks (first items {lost[:3]} lost); "
                                 "nothing was written",
                                 "a worker was lost or a runner dropped work; run the audit again")
-        return [read_pickle(f) for f in files]
+        for f in files:
+            yield read_pickle(f)
     finally:
         clean_up(work)
 
@@ -158,20 +169,22 @@ class RunnerHashes:
         step = chunk_step(len(todo), FILES_PER_CHUNK)
         elements = [{"first_rank": k, "locations": todo[k:k + step]}
                     for k in range(0, len(todo), step)]
-        facts = map_chunks(self.options, self.base, elements,
-                           FileFacts(max_pixels, self.with_phash))
         self.n_files += len(todo)
         fresh = {}
-        for element, answers in zip(elements, facts):
-            for loc, answer in zip(element["locations"], answers):
-                if answer is None:
-                    continue  # checked again by the listing, which names the problem
-                sha, st, phash = answer
-                known[loc] = sha
-                fresh[loc] = (_Stat(*st), sha)
-                if self.with_phash:
-                    self.phash_of[sha] = phash
-        if self.cache is not None:
+        keep = self.cache is not None  # the stats are for the cache only: none, none kept
+        with contextlib.closing(iter_chunks(self.options, self.base, elements,
+                                            FileFacts(max_pixels, self.with_phash))) as facts:
+            for element, answers in zip(elements, facts):
+                for loc, answer in zip(element["locations"], answers):
+                    if answer is None:
+                        continue  # checked again by the listing, which names the problem
+                    sha, st, phash = answer
+                    known[loc] = sha
+                    if keep:
+                        fresh[loc] = (_Stat(*st), sha)
+                    if self.with_phash:
+                        self.phash_of[sha] = phash
+        if keep:
             self.cache.put_hashes(fresh, max_pixels)
             if self.with_phash:
                 self.cache.put_phashes({s: h for s, h in self.phash_of.items() if h},
