@@ -154,6 +154,16 @@ def file_facts(location: str, max_pixels: int, with_phash: bool
     return sha, (st.st_size, st.st_mtime_ns, st.st_ino), phash
 
 
+def absolute(location: str) -> str:
+    """``os.path.abspath(location)``; the same string object when it already is one (an
+    absolute path with no ``.``, ``..``, empty or trailing parts): a million manifest rows
+    joined to an absolute folder need no second copy of every path."""
+    if location.startswith("/") and "/." not in location and "//" not in location \
+            and not location.endswith("/"):
+        return location
+    return os.path.abspath(location)
+
+
 def _check_all(jobs: list[tuple[str, str]], skip_bad: bool, workers: int, max_pixels: int,
                extra: dict[str, str] | None = None, rows: bool = False, hashes=None
                ) -> tuple[list[str | None], list[BadFile]]:
@@ -163,7 +173,7 @@ def _check_all(jobs: list[tuple[str, str]], skip_bad: bool, workers: int, max_pi
     ``hashes``: an :class:`audit.core.itemcache.ItemCache`: a local file unchanged since
     it passed this check (same size, mtime and inode) is not read again."""
     extra = extra or {}
-    local = {loc: os.path.abspath(loc) for _, loc in jobs if loc and not is_uri(loc)
+    local = {loc: absolute(loc) for _, loc in jobs if loc and not is_uri(loc)
              and not loc.startswith("file:")} if hashes is not None else {}
     known = hashes.file_hashes(sorted(set(local.values())), max_pixels) if local else {}
     fresh: dict[str, tuple] = {}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 
 import numpy as np
@@ -162,7 +163,7 @@ def test_manifest_paths_joined_as_text_are_what_pathlib_makes_of_them():
     import random
     from pathlib import Path
 
-    from model.items import _joiner, local_path
+    from model.items import _joiner, absolute, local_path
 
     parts = ["a", "b", ".", "..", "", "x y", "é", "/", "//", "c.png", "~", "\\"]
     rng = random.Random(1)
@@ -173,3 +174,8 @@ def test_manifest_paths_joined_as_text_are_what_pathlib_makes_of_them():
                               for _ in range(rng.randint(1, 5)))
             if written:
                 assert join(written) == local_path(written, base), (base, written)
+                joined = join(written)
+                # The listing's absolute path: always os.path's.
+                assert absolute(joined) == os.path.abspath(joined), joined
+    plain = "/tmp/x/glass/a b.png"
+    assert absolute(plain) is plain  # a plain absolute path is not copied
