@@ -308,6 +308,13 @@ def _parse_table(shown: str, where: str, fmt: str, mtime_ns: int, size: int):
                         "check the file; one row per image with a path column") from None
 
 
+def _shared(values: list) -> list:
+    """``values`` with equal strings one object: a metadata column (site, camera) repeats
+    a few values over a million rows, each otherwise its own string for the whole audit."""
+    one: dict = {}
+    return [one.setdefault(v, v) for v in values]
+
+
 def _text(value) -> str | None:
     if value is None:
         return None
@@ -392,7 +399,7 @@ def read_manifest(manifest: str | os.PathLike, *, classes: list[str] | None = No
         raise DataError(f"manifest {path}: item id {sorted(dupes)[0]!r} is used by more than "
                         "one row", "give every row a unique id (or drop the id column)")
     sha = [hashes[k] for k in keep]
-    meta = {c: [_text(v) for v in table[c].iloc[keep].tolist()] for c in meta_cols}
+    meta = {c: _shared([_text(v) for v in table[c].iloc[keep].tolist()]) for c in meta_cols}
     # Listed: the parsed table is dropped (a million rows' frame is hundreds of MB that
     # the audit would otherwise hold to its end); the class list stays cached.
     del table

@@ -326,3 +326,15 @@ def test_intersection_groups_are_validated(groups, ok):
     else:
         with pytest.raises(ConfigError, match="fairness.groups"):
             validate_config(cfg)
+
+
+@pytest.mark.parametrize("name", ["items.csv", "items.jsonl", "items.parquet"])
+def test_a_metadata_column_holds_each_value_once(folder, name):
+    """A million rows of a few sites are a few strings, not a million (the launcher keeps
+    the metadata for the whole audit); the values are the manifest's, row for row."""
+    from model.items import read_manifest
+
+    data = read_manifest(_manifest(folder, name), classes=["glass", "metal", "paper"])
+    rows = sorted(p.relative_to(folder).as_posix() for p in folder.glob("*/*"))
+    assert data.meta["site"] == [SITES[rows.index(p) % 3] for p in data.paths]
+    assert len({id(v) for v in data.meta["site"]}) == len(SITES)
