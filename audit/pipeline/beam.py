@@ -9,13 +9,13 @@ item list, leakage: :func:`audit.pipeline.prepare.prepare`; engine, calibration:
         -> CombineGlobally(ChunkCombineFn) -> one file for the launching process
 
 ``ScoreChunk`` builds the engine once per worker process (:func:`worker_engine`, from
-``setup()``, which Beam's Dask runner calls for every chunk; only paths and the plan are
-pickled), streams its chunk through :func:`audit.pipeline.stages.score_batch`
-into a fresh :class:`~audit.pipeline.stages.AuditAccumulator`, writes the chunk's item
-rows as one Parquet shard named by the chunk's first item (a retried chunk rewrites the
-same shard), and yields one record: the files of its accumulator and side facts, the
-shard and its row count. ``ChunkCombineFn`` merges the accumulators with their own
-``merge``, so the
+``setup()``, which Beam's Dask runner calls for every chunk; the transforms carry paths,
+the worker spec with the fitted plan is one file: :class:`Shipped`), streams its chunk
+through :func:`audit.pipeline.stages.score_batch` into a fresh
+:class:`~audit.pipeline.stages.AuditAccumulator`, writes the chunk's item rows as one
+Parquet shard named by the chunk's first item (a retried chunk rewrites the same shard),
+and yields one record: the files of its accumulator and side facts, the shard and its row
+count. ``ChunkCombineFn`` merges the accumulators with their own ``merge``, so the
 aggregates equal the local runner's. One output per chunk, not tagged outputs: Beam's
 Dask runner sends every tagged output down every branch. The merged record leaves the
 pipeline through a file (a Beam function's side effects never reach the launching
@@ -474,7 +474,7 @@ def read_pickle(path: str):
 class Shipped:
     """A large value a pipeline's transforms need (the worker spec: the fitted plan with
     its kNN bank and feature statistics, the checked flatbuffer), pickled once to a file
-    at ``path`` (any Beam filesystem); the transforms carry its path. Beam pickles and
+    under ``folder`` (any Beam filesystem); the transforms carry its path. Beam pickles and
     bz2-compresses every transform several times as it builds and submits a pipeline: a
     spec inside them cost the launcher about 2 s of CPU per 30 000-row audit, growing with
     the calibration split. A process reads the file once (:func:`_shipped`); each value
