@@ -415,3 +415,21 @@ def test_a_shipped_value_travels_by_path_and_is_never_an_earlier_audits(tmp_path
     assert pickle.loads(pickle.dumps(second)).value["plan"].tolist() == [0, 0, 0]
     second.remove()
     assert not Path(second.path).exists() and Path(first.path).exists()
+
+
+def test_the_side_facts_keep_the_launchers_id_strings_and_refuse_foreign_ones():
+    """A chunk's item ids come back from a worker as new strings: the launcher keeps its own
+    (one string per item for the audit, not two), and a chunk whose ids are not the listed
+    items' at its positions fails the audit."""
+    from audit.core.errors import PipelineError
+    from audit.pipeline.beam import own_ids
+    from audit.pipeline.stream import StreamSide
+
+    paths = [f"glass/{k}.jpg" for k in range(6)]
+    back = StreamSide(positions=[4, 1], ids=["glass/4.jpg", "glass/1.jpg"], first_row=3)
+    part = own_ids(back, paths)
+    assert part.ids == ["glass/4.jpg", "glass/1.jpg"]
+    assert part.ids[0] is paths[4] and part.ids[1] is paths[1]
+    with pytest.raises(PipelineError, match="first row 3"):
+        own_ids(StreamSide(positions=[4, 1], ids=["glass/4.jpg", "glass/2.jpg"],
+                           first_row=3), paths)

@@ -576,8 +576,24 @@ def stream_on_beam(prep, out_dir: Path, options: list[str]):
     from audit.pipeline.stream import StreamSide
 
     # The side facts, chunk by chunk (the launcher holds them, the workers never do).
-    side = StreamSide.concatenate([read_pickle(c["side_file"]) for c in chunks])
+    side = StreamSide.concatenate(own_ids(read_pickle(c["side_file"]), prep.data.paths)
+                                  for c in chunks)
     return merged["acc"], side, [c["shard"] for c in chunks if c["shard"]], work
+
+
+def own_ids(part, paths: list[str]):
+    """A chunk's side facts with its item ids the launcher's own strings (``paths``, by
+    position), once they are checked equal: the unpickled copies would otherwise be a
+    second string per item for the rest of the audit (about 90 MB at a million rows)."""
+    from audit.core.errors import PipelineError
+
+    ids = [paths[p] for p in part.positions]
+    if ids != part.ids:
+        raise PipelineError(f"the Beam pipeline returned a chunk (first row {part.first_row}) "
+                            "whose item ids are not the listed items'; nothing was written",
+                            "a worker read another audit's chunk; run the audit again")
+    part.ids = ids
+    return part
 
 
 def clean_up(work: str) -> None:

@@ -3,6 +3,7 @@ batch by batch (the same stages run on Apache Beam workers)."""
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -37,7 +38,7 @@ class StreamSide:
         return {i: self.first_row + k for k, i in enumerate(self.ids) if i in wanted}
 
     @staticmethod
-    def concatenate(parts: list[StreamSide]) -> StreamSide:
+    def concatenate(parts: Iterable[StreamSide]) -> StreamSide:
         """Parts of one stream (e.g. from Beam workers), joined in item order."""
         out = StreamSide()
         parts = sorted(parts, key=lambda p: p.first_row)
