@@ -22,6 +22,7 @@ import functools
 import hashlib
 import os
 import stat
+from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -364,6 +365,7 @@ def read_manifest(manifest: str | os.PathLike, *, classes: list[str] | None = No
     meta_cols = [str(c) for c in table.columns if c not in RESERVED]
     problems: dict[str, str] = {}
     jobs, ids, labels, seen = [], [], [], {}
+    derived = True  # every location is the manifest's folder joined with the item's id
     join = _joiner(base)
     column = {c: list(map(_text, table[c].tolist())) if c in table.columns
               else [None] * len(table) for c in ("path", "label", "id")}
@@ -385,6 +387,8 @@ def read_manifest(manifest: str | os.PathLike, *, classes: list[str] | None = No
         seen.setdefault(location, row)
         jobs.append((name, location))
         ids.append(given or written or name)
+        derived = derived and bool(written) and not written.startswith("file:") \
+            and not is_uri(written) and (not given or given == written)
         labels.append(index.get(label, -1))
     hashes, bad = _check_all(jobs, skip_bad, workers, max_pixels, problems, rows=True,
                              hashes=hash_cache)
@@ -393,8 +397,8 @@ def read_manifest(manifest: str | os.PathLike, *, classes: list[str] | None = No
         raise DataError(f"manifest {path}: none of its {len(jobs)} rows can be read",
                         "fix the paths (relative to the manifest's folder)")
     ids_kept = [ids[k] for k in keep]
-    dupes = {i for i in ids_kept if ids_kept.count(i) > 1} if len(set(ids_kept)) < len(
-        ids_kept) else set()
+    dupes = {i for i, n in Counter(ids_kept).items() if n > 1} \
+        if len(set(ids_kept)) < len(ids_kept) else set()
     if dupes:
         raise DataError(f"manifest {path}: item id {sorted(dupes)[0]!r} is used by more than "
                         "one row", "give every row a unique id (or drop the id column)")
@@ -407,7 +411,9 @@ def read_manifest(manifest: str | os.PathLike, *, classes: list[str] | None = No
     return Dataset(root=str(base), classes=names, paths=ids_kept,
                    labels=np.array([labels[k] for k in keep], np.int64), images=None,
                    fingerprint=fingerprint_of(ids_kept, sha), bad=bad, ignored=[], sha256=sha,
-                   locations=[jobs[k][1] for k in keep],
+                   # Not kept when each is the folder joined with the id (what
+                   # Dataset.location makes of it): a second string per item otherwise.
+                   locations=[] if derived else [jobs[k][1] for k in keep],
                    meta=meta,
                    manifest=str(path))
 

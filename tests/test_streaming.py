@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import json
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -338,3 +339,25 @@ def test_a_metadata_column_holds_each_value_once(folder, name):
     rows = sorted(p.relative_to(folder).as_posix() for p in folder.glob("*/*"))
     assert data.meta["site"] == [SITES[rows.index(p) % 3] for p in data.paths]
     assert len({id(v) for v in data.meta["site"]}) == len(SITES)
+
+
+def test_locations_derived_from_ids_are_not_kept_twice(folder):
+    """A manifest of plain paths keeps no second string per item for where it is read
+    from: each location is the manifest's folder joined with the id, as listed. With an id
+    column (or a URI, or a file:// row) the locations are kept as written."""
+    from model.items import local_path, read_manifest
+
+    path = _manifest(folder, "plain.csv")
+    data = read_manifest(path, classes=["glass", "metal", "paper"])
+    assert data.locations == []
+    assert [data.location(k) for k in range(len(data.paths))] == \
+        [local_path(p, Path(path).parent) for p in data.paths]
+    frame = pd.read_csv(path)
+    frame["id"] = [f"item-{k}" for k in range(len(frame))]
+    frame.loc[0, "path"] = (folder / frame.loc[0, "path"]).as_uri()  # a file:// row
+    frame.to_csv(folder / "ids.csv", index=False)
+    named = read_manifest(folder / "ids.csv", classes=["glass", "metal", "paper"])
+    assert named.paths[1] == "item-1" and len(named.locations) == len(named.paths)
+    assert [named.location(k) for k in range(1, len(named.paths))] == \
+        [local_path(p, folder) for p in frame["path"][1:]]
+    assert named.sha256 == data.sha256
