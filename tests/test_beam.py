@@ -322,6 +322,10 @@ def test_the_listing_pass_answers_as_the_local_listing(tmp_path):
     assert len(remote.bad) == 1 and hashes.n_files == len(local.paths) + 1
     assert perceptual_hashes(remote, cache=hashes).tolist() == \
         perceptual_hashes(local).tolist()
+    hashes.release()  # once the items are chosen: asked again, the cache answers
+    assert not hashes.phash_of
+    assert perceptual_hashes(remote, cache=hashes).tolist() == \
+        perceptual_hashes(local).tolist()
     assert not (tmp_path / "work").exists() or not any((tmp_path / "work").iterdir())
     again = RunnerHashes(options, str(tmp_path / "work"), ItemCache(tmp_path / "cache"),
                          with_phash=True)

@@ -209,6 +209,12 @@ class RunnerHashes:
         if self.cache is not None:
             self.cache.put_phashes(hashed, variant)
 
+    def release(self) -> None:
+        """Forget the workers' perceptual hashes once the items are chosen (the leakage
+        check holds them as one array): a dict entry per file for the rest of the audit
+        otherwise. Asked again, they come from the cache or are computed afresh."""
+        self.phash_of = {}
+
 
 @dataclass
 class ScoreCalibration:

@@ -89,6 +89,8 @@ def prepare(config: Config, out_dir: Path, *, quiet: bool = False,
     hashes = runner_hashes(config, clf.meta, cache, out_dir) if listed is None else \
         listed.hashes if listed.hashes is not None else cache
     chosen = _choose(config, clf, listed, warnings, hashes)
+    if hasattr(hashes, "release"):
+        hashes.release()  # the workers' answers: the chosen items have what they need
     work = None
     if config.run.runner == "beam":
         from audit.pipeline.beam import beam_options, work_location
