@@ -137,10 +137,14 @@ def test_beam_gives_the_local_aggregates_and_item_table(runs, name):
 def test_chunks_grow_past_max_chunks_with_the_same_results(runs, manifest_and_config,
                                                            tiny_model_file, monkeypatch):
     """A pass of more than MAX_CHUNKS smallest chunks gets larger chunks, not more of
-    them (a 10 M-row audit's tasks stay a few hundred); the results do not change."""
+    them (a 10 M-row audit's tasks stay a few hundred), a small pass at least MIN_CHUNKS
+    (of whole batches: every worker gets some); the results do not change."""
     from audit.pipeline import beam
 
-    assert beam.chunk_step(100, 16) == 16 and beam.chunk_step(10 ** 7, 1024) == 19532
+    assert beam.chunk_step(10 ** 5, 1024, 32) == 1024
+    assert beam.chunk_step(10 ** 7, 1024, 32) == 19532
+    assert beam.chunk_step(700, 1024, 32) == 96 and beam.chunk_step(100, 16) == 13
+    assert beam.chunk_step(5, 1024, 32) == 32  # one batch is the least
     monkeypatch.setattr(beam, "MAX_CHUNKS", 1)  # every pass one chunk
     assert beam.chunk_step(100, 16) == 100 and beam.chunk_step(0, 16) == 16
     tmp, manifest, cfg = manifest_and_config

@@ -58,12 +58,21 @@ BATCHES_PER_ELEMENT = 32
 #: chunk grows instead, so the tasks of a 10 M-row audit (each costs the launcher's Dask
 #: client about 10 ms of CPU and a worker about 1 MB of bookkeeping) stay a few hundred.
 MAX_CHUNKS = 512
+#: At least about this many chunks per pass while a chunk would be smaller than the
+#: smallest: a 1 000-row audit's stream was one chunk, scored by one worker while the
+#: others waited (and their memory then said nothing of the items').
+MIN_CHUNKS = 8
 
 
-def chunk_step(n_items: int, smallest: int) -> int:
-    """Items per chunk of a pass over ``n_items``: ``smallest``, or more to keep the pass
-    within :data:`MAX_CHUNKS` chunks. Any chunking gives the same results."""
-    return max(smallest, -(-n_items // MAX_CHUNKS))
+def chunk_step(n_items: int, smallest: int, unit: int = 1) -> int:
+    """Items per chunk of a pass over ``n_items``: ``smallest``; less (whole ``unit``s: a
+    batch) to make at least :data:`MIN_CHUNKS` chunks of a small pass; more to keep a large
+    one within :data:`MAX_CHUNKS` chunks. Any chunking gives the same results."""
+    if not n_items:
+        return smallest
+    spread = -(-n_items // MIN_CHUNKS)
+    spread = -(-spread // unit) * unit
+    return max(min(smallest, spread), -(-n_items // MAX_CHUNKS))
 
 
 @dataclass
@@ -126,7 +135,7 @@ def chunk_elements(data, positions: np.ndarray, batch_size: int) -> list[dict]:
     (no pixels, no file lists)."""
     import dataclasses
 
-    step = chunk_step(len(positions), batch_size * BATCHES_PER_ELEMENT)
+    step = chunk_step(len(positions), batch_size * BATCHES_PER_ELEMENT, batch_size)
     return [{"first_rank": start, "positions": pos.tolist(),
              "data": dataclasses.replace(data.subset(pos), bad=[], ignored=[], links=[])}
             for start in range(0, len(positions), step)
@@ -554,7 +563,8 @@ def stream_on_beam(prep, out_dir: Path, options: list[str]):
     # accumulators at once, not all of them. (CombineGlobally's own with_fanout fails on
     # Beam's Dask runner.)
     groups = math.isqrt(max(0, len(elements) - 1)) + 1
-    step = chunk_step(len(prep.eval_idx), plan.batch_size * BATCHES_PER_ELEMENT)
+    step = chunk_step(len(prep.eval_idx), plan.batch_size * BATCHES_PER_ELEMENT,
+                      plan.batch_size)
     (p | "Chunks" >> beam.Create(stage(with_cache(cache, elements), work))
      | "Reshuffle" >> beam.Reshuffle()
      | "Score" >> beam.ParDo(ScoreChunk(shipped, fields, work))
