@@ -412,7 +412,7 @@ def test_a_shipped_value_travels_by_path_and_is_never_an_earlier_audits(tmp_path
     process never answers with the first one from its cache."""
     import pickle
 
-    from audit.pipeline.beam import Shipped
+    from audit.pipeline.beam_files import Shipped
 
     first = Shipped({"plan": np.arange(50_000)}, str(tmp_path))
     travelled = pickle.dumps(first)

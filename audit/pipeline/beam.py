@@ -30,10 +30,8 @@ local audit.
 
 from __future__ import annotations
 
-import functools
 import math
 import os
-import pickle
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,6 +40,14 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from audit.core.heap import bound_arenas, release_memory
+from audit.pipeline.beam_files import (
+    Shipped,
+    clean_up,
+    read_pickle,
+    stage,
+    work_location,
+    write_pickle,
+)
 
 if TYPE_CHECKING:
     from audit.config import Config
@@ -446,93 +452,6 @@ def check_chunks(chunks: list[dict], elements: list[dict], options: list[str]) -
             "a worker was lost or a runner repeated work; run the audit again")
 
 
-def write_pickle(value, path: str) -> str:
-    """``value`` pickled to ``path`` (Beam's FileSystems: a local path in process, gs://,
-    s3://, hdfs:// on a cluster), written under another name first and renamed, so a
-    reader never sees half a file (a worker lost mid-write, its retry)."""
-    import uuid
-
-    from apache_beam.io.filesystems import FileSystems
-
-    tmp = f"{path}.tmp-{uuid.uuid4().hex[:8]}"
-    with FileSystems.create(tmp) as fh:
-        fh.write(pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL))
-    if FileSystems.exists(path):
-        FileSystems.delete([path])
-    FileSystems.rename([tmp], [path])
-    return path
-
-
-def stage(elements: list[dict], work: str) -> list[dict]:
-    """Each element pickled to a file of its own under ``work``; what the pipeline is
-    given instead: ``{"first_rank", "file"}``. Beam pickles (and bz2-compresses) a
-    ``Create``'s values into the pipeline it submits, and a Dask client ships them through
-    the scheduler: that cost the launcher about 0.2 s of CPU per 1 000 items per pass."""
-    return [{"first_rank": e["first_rank"],
-             "file": write_pickle(e, f"{work}/in-{e['first_rank']:012d}.pkl")}
-            for e in elements]
-
-
-def read_pickle(path: str):
-    from apache_beam.io.filesystems import FileSystems
-
-    with FileSystems.open(path) as fh:
-        return pickle.loads(fh.read())
-
-
-class Shipped:
-    """A large value a pipeline's transforms need (the worker spec: the fitted plan with
-    its kNN bank and feature statistics, the checked flatbuffer), pickled once to a file
-    under ``folder`` (any Beam filesystem); the transforms carry its path. Beam pickles and
-    bz2-compresses every transform several times as it builds and submits a pipeline: a
-    spec inside them cost the launcher about 2 s of CPU per 30 000-row audit, growing with
-    the calibration split. A process reads the file once (:func:`_shipped`); each value
-    gets a name of its own under ``folder``, so a process that ran an earlier audit into
-    the same folder never reads that audit's value from its cache."""
-
-    def __init__(self, value, folder: str):
-        import uuid
-
-        self.path = write_pickle(value, f"{folder.rstrip('/')}/shipped-{uuid.uuid4().hex}.pkl")
-        self._value = value
-
-    def __getstate__(self) -> dict:
-        return {"path": self.path}
-
-    def __setstate__(self, state: dict) -> None:
-        self.path, self._value = state["path"], None
-
-    @property
-    def value(self):
-        if self._value is None:
-            self._value = _shipped(self.path)
-        return self._value
-
-    def remove(self) -> None:
-        from apache_beam.io.filesystems import FileSystems
-
-        if FileSystems.exists(self.path):
-            FileSystems.delete([self.path])
-
-
-@functools.lru_cache(maxsize=2)
-def _shipped(path: str):
-    """A shipped value, read once per process and path (each value has a path of its own)."""
-    return read_pickle(path)
-
-
-def work_location(options: list[str], out_dir: Path) -> str:
-    """Where the pipeline leaves its outputs for the launching process: under
-    ``temp_location`` when given (a bucket every worker can write), else beside the
-    audit (in-process and local worker processes)."""
-    import uuid
-
-    for o in options:
-        if o.startswith("--temp_location="):
-            return f"{o.split('=', 1)[1].rstrip('/')}/waste-audit-{uuid.uuid4().hex[:12]}"
-    return str(Path(out_dir) / ".beam")
-
-
 def stream_on_beam(prep, out_dir: Path, options: list[str]):
     """Run the evaluation stream of ``prep`` on Beam; (accumulator, side, shard paths,
     the work location to delete)."""
@@ -604,13 +523,6 @@ def own_ids(part, paths: list[str]):
                             "a worker read another audit's chunk; run the audit again")
     part.ids = ids
     return part
-
-
-def clean_up(work: str) -> None:
-    from apache_beam.io.filesystems import FileSystems
-
-    if FileSystems.exists(work):
-        FileSystems.delete([work])
 
 
 def merge_shards(shards: list[str], writer) -> int:

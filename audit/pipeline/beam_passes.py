@@ -53,7 +53,7 @@ def _run_task_fn():
 
         def process(self, staged):
             from audit.core.heap import release_memory
-            from audit.pipeline.beam import read_pickle, write_pickle
+            from audit.pipeline.beam_files import read_pickle, write_pickle
 
             value = self.task(read_pickle(staged["file"]))
             write_pickle(value, _chunk_file(self.work, staged["first_rank"]))
@@ -86,7 +86,8 @@ def iter_chunks(options: list[str], base: str, elements, task,
     from apache_beam.options.pipeline_options import PipelineOptions
 
     from audit.core.errors import PipelineError
-    from audit.pipeline.beam import clean_up, read_pickle, run_pipeline, stage
+    from audit.pipeline.beam import run_pipeline
+    from audit.pipeline.beam_files import clean_up, read_pickle, stage
 
     if ranks is None:
         elements = list(elements)
@@ -267,7 +268,8 @@ def calibration_on_workers(cal_set, plan, clf, config, engine, base: str, cache=
     scored batches in item order."""
     from apache_beam.io.filesystems import FileSystems
 
-    from audit.pipeline.beam import Shipped, absorb, beam_options, chunk_elements, worker_spec
+    from audit.pipeline.beam import absorb, beam_options, chunk_elements, worker_spec
+    from audit.pipeline.beam_files import Shipped
     from audit.pipeline.cached import StreamCache, with_cache
 
     options = beam_options(config)

@@ -384,7 +384,8 @@ def runner_hashes(config: Config, meta: dict, cache, out_dir):
     is one, its work under ``out_dir`` unless ``temp_location`` is given); else the cache."""
     if config.run.runner != "beam":
         return cache
-    from audit.pipeline.beam import beam_options, work_location
+    from audit.pipeline.beam import beam_options
+    from audit.pipeline.beam_files import work_location
     from audit.pipeline.beam_passes import RunnerHashes
 
     options = beam_options(config)

@@ -93,7 +93,8 @@ def prepare(config: Config, out_dir: Path, *, quiet: bool = False,
         hashes.release()  # the workers' answers: the chosen items have what they need
     work = None
     if config.run.runner == "beam":
-        from audit.pipeline.beam import beam_options, work_location
+        from audit.pipeline.beam import beam_options
+        from audit.pipeline.beam_files import work_location
 
         work = work_location(beam_options(config), out_dir)
     reference = load_reference(config.drift.reference, {"skip_bad": True},

@@ -136,7 +136,8 @@ def beam_stream(prep: Calibrated, out_dir: Path, writer, quiet: bool,
                 timings: dict[str, float]):
     """The evaluation stream on Apache Beam (``[run] runner = "beam"``); its time in
     ``timings["beam_s"]``."""
-    from audit.pipeline.beam import beam_options, clean_up, merge_shards, stream_on_beam
+    from audit.pipeline.beam import beam_options, merge_shards, stream_on_beam
+    from audit.pipeline.beam_files import clean_up
 
     options = beam_options(prep.config)
     say(f"streaming {len(prep.eval_idx)} items on Apache Beam ({' '.join(options)})", quiet)
